@@ -1,0 +1,134 @@
+"""The ONNX policy contract, defined once: tensor names, shapes and ``metadata_props`` keys.
+
+``training.export`` writes it, ``service`` reads it. Standard library only, so that both sides can import it.
+
+Graph inputs (float32, batch dimension dynamic, physical units, shapes ``(batch, time, dim)``):
+
+=====================  ==============  =================================================
+name                   shape           meaning
+=====================  ==============  =================================================
+past_outputs           (B, P, ny)      measured zone temperatures, degC, oldest first
+output_lower           (B, N, ny)      lower comfort bound for the next N steps, degC
+output_upper           (B, N, ny)      upper comfort bound for the next N steps, degC
+input_lower            (B, N, nu)      lower input bound for the next N steps (input units)
+input_upper            (B, N, nu)      upper input bound for the next N steps (input units)
+disturbance_forecast   (B, N, nd)      forecast of the measured disturbances (their units)
+=====================  ==============  =================================================
+
+Graph output: ``controls`` (B, N, nu), physical input units, row 0 = the action to apply now. The graph does
+not clip: the service clips into the request's input bounds.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from typing import Any
+
+__all__ = [
+    "INPUT_TENSORS",
+    "LIST_KEYS",
+    "METADATA_KEYS",
+    "OUTPUT_TENSOR",
+    "SCHEMA_VERSION",
+    "MetadataError",
+    "decode_metadata",
+    "encode_metadata",
+]
+
+SCHEMA_VERSION = "1"
+
+INPUT_TENSORS: tuple[str, ...] = (
+    "past_outputs",
+    "output_lower",
+    "output_upper",
+    "input_lower",
+    "input_upper",
+    "disturbance_forecast",
+)
+OUTPUT_TENSOR = "controls"
+
+INT_KEYS: tuple[str, ...] = ("past_window", "horizon", "ny", "nu", "nd")
+FLOAT_KEYS: tuple[str, ...] = ("sampling_time_s",)
+STRING_KEYS: tuple[str, ...] = ("dpc_schema_version", "model_version", "ssm_sha256")
+LIST_KEYS: tuple[str, ...] = (
+    "output_names",
+    "output_units",
+    "input_names",
+    "input_units",
+    "input_min",
+    "input_max",
+    "disturbance_names",
+    "disturbance_units",
+)
+JSON_OBJECT_KEYS: tuple[str, ...] = ("training_settings",)
+METADATA_KEYS: tuple[str, ...] = STRING_KEYS + INT_KEYS + FLOAT_KEYS + LIST_KEYS + JSON_OBJECT_KEYS
+
+_LIST_LENGTH = {
+    "output_names": "ny",
+    "output_units": "ny",
+    "input_names": "nu",
+    "input_units": "nu",
+    "input_min": "nu",
+    "input_max": "nu",
+    "disturbance_names": "nd",
+    "disturbance_units": "nd",
+}
+
+
+class MetadataError(ValueError):
+    """The ONNX metadata is missing a key or holds a value of the wrong form; the message names the key."""
+
+
+def encode_metadata(values: Mapping[str, Any]) -> dict[str, str]:
+    """Encode contract values as the ``metadata_props`` string map (lists and objects as JSON).
+
+    Raises :class:`MetadataError` naming the first missing or inconsistent key.
+    """
+    encoded = {key: (json.dumps(values[key]) if key in LIST_KEYS + JSON_OBJECT_KEYS else str(values[key]))
+               for key in METADATA_KEYS if key in values}
+    decode_metadata(encoded)  # validates completeness and consistency
+    return encoded
+
+
+def decode_metadata(props: Mapping[str, str]) -> dict[str, Any]:
+    """Decode and validate a ``metadata_props`` string map into typed values.
+
+    Returns a dict with ints for ``INT_KEYS``, a float for ``sampling_time_s``, lists for ``LIST_KEYS`` and a
+    dict for ``training_settings``. Raises :class:`MetadataError` naming the key and what was expected.
+    """
+    missing = [key for key in METADATA_KEYS if key not in props]
+    if missing:
+        raise MetadataError(f"ONNX metadata is missing keys {missing}; expected all of {list(METADATA_KEYS)}")
+    out: dict[str, Any] = {key: props[key] for key in STRING_KEYS}
+    if out["dpc_schema_version"] != SCHEMA_VERSION:
+        raise MetadataError(
+            f"metadata 'dpc_schema_version' is {out['dpc_schema_version']!r}, expected {SCHEMA_VERSION!r}"
+        )
+    for key in INT_KEYS:
+        try:
+            out[key] = int(props[key])
+        except ValueError:
+            raise MetadataError(f"metadata {key!r} must be an integer, got {props[key]!r}") from None
+        if out[key] < 1:
+            raise MetadataError(f"metadata {key!r} must be >= 1, got {out[key]}")
+    for key in FLOAT_KEYS:
+        try:
+            out[key] = float(props[key])
+        except ValueError:
+            raise MetadataError(f"metadata {key!r} must be a number, got {props[key]!r}") from None
+    for key in LIST_KEYS + JSON_OBJECT_KEYS:
+        try:
+            out[key] = json.loads(props[key])
+        except json.JSONDecodeError:
+            raise MetadataError(f"metadata {key!r} must be JSON, got {props[key][:80]!r}") from None
+    for key, dim in _LIST_LENGTH.items():
+        value = out[key]
+        if not isinstance(value, list) or len(value) != out[dim]:
+            raise MetadataError(f"metadata {key!r} must be a list of {dim}={out[dim]} entries, got {value!r}")
+    if not isinstance(out["training_settings"], dict):
+        raise MetadataError("metadata 'training_settings' must be a JSON object")
+    for lo, hi, name in zip(out["input_min"], out["input_max"], out["input_names"], strict=True):
+        if not (isinstance(lo, int | float) and isinstance(hi, int | float) and lo <= hi):
+            raise MetadataError(f"metadata input limits for {name!r} must be numbers with min <= max, got {lo}, {hi}")
+    return out

@@ -1,0 +1,1 @@
+"""Offline learning: system identification (neural SSM) and DPC policy training, exported to ONNX."""

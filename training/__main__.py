@@ -1,0 +1,37 @@
+"""Command line: ``python -m training <command> --help``."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# command -> module; each module defines HELP (one line), add_arguments(parser) and run(args) -> int.
+COMMANDS: dict[str, str] = {
+    "sysid": "training.cli_sysid",
+    "policy": "training.cli_policy",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser with one subcommand per entry of ``COMMANDS``."""
+    parser = argparse.ArgumentParser(prog="python -m training", description=(
+        'Identify the building model and learn the DPC policy.'
+    ))
+    sub = parser.add_subparsers(dest="command", required=True, metavar="command")
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        cmd = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(cmd)
+        cmd.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and run the chosen command; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    return int(args._run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
