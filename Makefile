@@ -1,11 +1,29 @@
 # The two commands a newcomer needs:  `make demo` (the whole pipeline on the built-in house) and `make test`.
 # Every stage is a file target, so re-running skips the stages whose outputs are up to date.
+# Another building: make demo ENVELOPE=my_envelope.npz DISTURBANCES=my_disturbances.csv
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
+PY     := $(BIN)/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test install lint clean
+ENVELOPE     ?=
+DISTURBANCES ?=
+PLANT        := $(if $(ENVELOPE),--envelope $(ENVELOPE) --disturbances $(DISTURBANCES),)
+SYSID_DAYS   ?= 90
+LOOP_DAYS    ?= 14
+LOOP_START   ?= 2026-01-10
+SEED         ?= 0
+
+DATA    := data/sysid.csv
+SSM     := artifacts/ssm/metrics.json
+POLICY  := artifacts/policy.onnx
+REPORTS := reports/dpc/kpis.json reports/rbc/kpis.json reports/mpc/kpis.json
+
+.PHONY: demo test install lint data ssm policy loop clean
+
+demo: reports/comparison.txt
+	@cat reports/comparison.txt
 
 install: $(STAMP)
 
@@ -16,15 +34,39 @@ $(STAMP): pyproject.toml
 	touch $@
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(PY) -m pytest
 
 lint: $(STAMP)
-	$(BIN)/ruff check service training emulator tests benchmarks
+	$(BIN)/ruff check service training emulator tests benchmarks scripts
 
-data/sysid.csv: $(STAMP)
-	$(BIN)/python -m emulator generate --days 90 --seed 0 --out $@
+data: $(DATA)
+ssm: $(SSM)
+policy: $(POLICY)
+loop: $(REPORTS)
 
-demo: data/sysid.csv
+$(DATA): $(STAMP) $(ENVELOPE) $(DISTURBANCES)
+	$(PY) -m emulator generate --days $(SYSID_DAYS) --seed $(SEED) $(PLANT) --out $@
+
+$(SSM): $(DATA)
+	$(PY) -m training sysid --data $(DATA) --seed $(SEED) --out artifacts/ssm
+
+$(POLICY): $(SSM)
+	$(PY) -m training policy --ssm artifacts/ssm --seed $(SEED) --out $@
+
+LOOP_ARGS := --days $(LOOP_DAYS) --start $(LOOP_START) --seed $(SEED) $(PLANT)
+
+reports/dpc/kpis.json: $(POLICY)
+	$(PY) scripts/with_service.py --model-dir artifacts --log reports/service.log -- \
+	    $(PY) -m emulator loop --controller dpc --url {url} --model policy $(LOOP_ARGS) --out reports/dpc
+
+reports/rbc/kpis.json: $(STAMP) $(ENVELOPE) $(DISTURBANCES)
+	$(PY) -m emulator loop --controller rbc $(LOOP_ARGS) --out reports/rbc
+
+reports/mpc/kpis.json: $(STAMP) $(ENVELOPE) $(DISTURBANCES)
+	$(PY) -m emulator loop --controller mpc $(LOOP_ARGS) --out reports/mpc
+
+reports/comparison.txt: $(REPORTS)
+	$(PY) -m emulator compare reports/dpc reports/rbc reports/mpc | tee $@
 
 clean:
 	rm -rf data artifacts reports
