@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give the command to run after --")
     port = free_port(args.host)
     url = f"http://{args.host}:{port}"
+    if args.log:
+        args.log.parent.mkdir(parents=True, exist_ok=True)
     log = open(args.log, "ab") if args.log else None  # noqa: SIM115 - closed in finally
     service = subprocess.Popen(
         [sys.executable, "-m", "service", "--model-dir", str(args.model_dir), "--host", args.host,
