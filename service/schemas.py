@@ -1,0 +1,249 @@
+"""The HTTP API's request and response models: the wire format, defined once.
+
+The emulator's client imports these (pydantic only). Arrays are nested JSON lists in the order (time, dim); the
+dimensions P (past window), N (horizon), ny, nu and nd come from the served model (``GET /v1/models/{name}``).
+Temperatures are in degC; inputs and disturbances are in the units the model's metadata lists.
+
+The hot routes parse their bodies with orjson and validate them by hand (same rules, same field names); these
+models are what the OpenAPI document at ``/docs`` shows and what clients build and parse.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, get_args
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "FALLBACK_NAMES",
+    "BatchControlRequest",
+    "BatchControlResponse",
+    "ControlRequest",
+    "ControlResponse",
+    "ErrorResponse",
+    "FallbackName",
+    "HealthResponse",
+    "ModelInfo",
+    "ModelList",
+    "ModelRef",
+    "ReloadResponse",
+    "V2InferRequest",
+    "V2InferResponse",
+    "V2ModelMetadata",
+    "V2ReadyResponse",
+    "V2LiveResponse",
+    "V2RequestedOutput",
+    "V2ServerMetadata",
+    "V2Tensor",
+    "V2TensorMetadata",
+]
+
+FallbackName = Literal["midpoint", "lower", "upper"]
+FALLBACK_NAMES: tuple[str, ...] = get_args(FallbackName)
+"""The safe trajectories the service may answer with when the network's output is not finite (see settings)."""
+
+Matrix = list[list[float]]
+
+
+class ControlRequest(BaseModel):
+    """One call of the control law: the measured past, the comfort band, the input bounds and the forecast."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    model: str | None = Field(
+        default=None,
+        description="Name of the policy (file stem of its .onnx); may be omitted when exactly one model is loaded.",
+        examples=["policy"],
+    )
+    past_outputs: Matrix = Field(
+        description="Measured zone air temperatures, degC, shape (P, ny), oldest row first, last row = now.",
+    )
+    output_lower: Matrix = Field(description="Lower comfort bound for the next N steps, degC, shape (N, ny).")
+    output_upper: Matrix = Field(description="Upper comfort bound for the next N steps, degC, shape (N, ny).")
+    input_lower: Matrix | None = Field(
+        default=None,
+        description="Lower input bound for the next N steps, input units (e.g. degC, kg/s), shape (N, nu); "
+        "default: the model's physical input_min on every step.",
+    )
+    input_upper: Matrix | None = Field(
+        default=None,
+        description="Upper input bound for the next N steps, input units (e.g. degC, kg/s), shape (N, nu); "
+        "default: the model's physical input_max on every step.",
+    )
+    disturbance_forecast: Matrix = Field(
+        description="Forecast of the measured disturbances for the next N steps, their units "
+        "(e.g. degC, W/m2), shape (N, nd).",
+    )
+    request_id: str | None = Field(
+        default=None,
+        max_length=128,
+        description="Caller's id, echoed in the response and the logs; default: the X-Request-ID header or a new id.",
+    )
+
+
+class ModelRef(BaseModel):
+    """Which model answered."""
+
+    name: str = Field(description="Model name (file stem of its .onnx).")
+    version: str = Field(description="The model_version written by the exporter.")
+    sha256: str = Field(description="SHA-256 of the .onnx file served, hex.")
+
+
+class ControlResponse(BaseModel):
+    """The control trajectory, inside the request's input bounds."""
+
+    controls: Matrix = Field(
+        description="Control trajectory, input units, shape (N, nu); row 0 is the action to apply now. Every entry "
+        "lies inside [input_lower, input_upper] (and the model's physical limits).",
+    )
+    model: ModelRef = Field(description="The model that answered.")
+    clipped: int = Field(ge=0, description="Number of entries of the network's output clipped into the input bounds.")
+    fallback: FallbackName | None = Field(
+        default=None,
+        description="null when the network's output was used; otherwise the network's output was not finite and "
+        "`controls` is this safe trajectory instead: 'midpoint' of the bounds, or the 'lower' or 'upper' bound.",
+    )
+    request_id: str = Field(description="The request's id (from the body, the X-Request-ID header, or generated).")
+
+
+class BatchControlRequest(BaseModel):
+    """Several control calls answered in one round trip (one onnxruntime call per model)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    requests: list[ControlRequest] = Field(min_length=1, description="The calls, answered in this order.")
+
+
+class BatchControlResponse(BaseModel):
+    """The answers, in the order of the requests."""
+
+    responses: list[ControlResponse] = Field(description="One response per request, same order.")
+
+
+class ModelInfo(BaseModel):
+    """A served model's contract: dimensions, names, units, limits and identity."""
+
+    name: str = Field(description="Model name (file stem of its .onnx).")
+    version: str = Field(description="The model_version written by the exporter.")
+    sha256: str = Field(description="SHA-256 of the .onnx file served, hex.")
+    past_window: int = Field(description="P: rows of past_outputs, steps.")
+    horizon: int = Field(description="N: rows of the bounds, the forecast and the controls, steps.")
+    sampling_time_s: float = Field(description="Time between two rows, s.")
+    ny: int = Field(description="Number of outputs (zone temperatures).")
+    nu: int = Field(description="Number of inputs (actuators).")
+    nd: int = Field(description="Number of measured disturbances.")
+    output_names: list[str] = Field(description="Output names, in column order.")
+    output_units: list[str] = Field(description="Output units, in column order (degC).")
+    input_names: list[str] = Field(description="Input names, in column order.")
+    input_units: list[str] = Field(description="Input units, in column order.")
+    input_min: list[float] = Field(description="Physical lower limit of each input, input units.")
+    input_max: list[float] = Field(description="Physical upper limit of each input, input units.")
+    disturbance_names: list[str] = Field(description="Disturbance names, in column order.")
+    disturbance_units: list[str] = Field(description="Disturbance units, in column order.")
+
+
+class ModelList(BaseModel):
+    """The models loaded, by name."""
+
+    models: list[ModelInfo] = Field(description="Every loaded model, sorted by name.")
+
+
+class ReloadResponse(BaseModel):
+    """A model was loaded again, checked, and swapped in."""
+
+    model: ModelInfo = Field(description="The model now serving.")
+    previous_sha256: str | None = Field(description="SHA-256 of the file served before, hex; null if none was.")
+
+
+class ErrorResponse(BaseModel):
+    """Every error of the v1 API and the health routes (the v2 routes answer ``{"error": ...}``)."""
+
+    detail: str = Field(description="What was wrong, naming the field with the expected and the actual value.")
+
+
+class HealthResponse(BaseModel):
+    """Liveness or readiness."""
+
+    status: Literal["ok", "unavailable"] = Field(description="'ok', or 'unavailable' with the reason in `models`.")
+    models: dict[str, str] = Field(
+        default_factory=dict, description="Per model: 'ok' or why it does not answer its probe."
+    )
+
+
+# Open Inference Protocol (KServe V2) --------------------------------------------------------------------------------
+
+
+class V2ServerMetadata(BaseModel):
+    """``GET /v2``."""
+
+    name: str = Field(description="Server name.")
+    version: str = Field(description="Server version.")
+    extensions: list[str] = Field(description="Supported protocol extensions.")
+
+
+class V2LiveResponse(BaseModel):
+    """``GET /v2/health/live``."""
+
+    live: bool = Field(description="True while the process serves requests.")
+
+
+class V2ReadyResponse(BaseModel):
+    """``GET /v2/health/ready`` and ``GET /v2/models/{name}/ready``."""
+
+    ready: bool = Field(description="True when the server (or the model) answers a probe inference.")
+
+
+class V2TensorMetadata(BaseModel):
+    """One graph input or output."""
+
+    name: str = Field(description="Tensor name, as in the ONNX graph.")
+    datatype: str = Field(description="Element type, e.g. 'FP32'.")
+    shape: list[int] = Field(description="Shape (batch, time, dim); -1 marks the dynamic batch dimension.")
+
+
+class V2ModelMetadata(BaseModel):
+    """``GET /v2/models/{name}``."""
+
+    name: str = Field(description="Model name.")
+    versions: list[str] = Field(description="The model_version served.")
+    platform: str = Field(description="'onnxruntime_onnx'.")
+    inputs: list[V2TensorMetadata] = Field(description="Graph inputs; units as in GET /v1/models/{name}.")
+    outputs: list[V2TensorMetadata] = Field(description="Graph outputs.")
+
+
+class V2Tensor(BaseModel):
+    """A tensor on the wire: shape, element type and row-major data (flat or nested)."""
+
+    name: str = Field(description="Tensor name: one of the graph's inputs, or 'controls'.")
+    shape: list[int] = Field(description="Shape (batch, time, dim).")
+    datatype: str = Field(description="'FP32' (FP64 is accepted on input and cast).")
+    data: list[Any] = Field(description="Values in row-major order, physical units (degC, input units, ...).")
+    parameters: dict[str, Any] | None = Field(default=None, description="Unused.")
+
+
+class V2RequestedOutput(BaseModel):
+    """An output the caller asks for."""
+
+    name: str = Field(description="'controls'.")
+    parameters: dict[str, Any] | None = Field(default=None, description="Unused.")
+
+
+class V2InferRequest(BaseModel):
+    """``POST /v2/models/{name}/infer``: the graph's named inputs; input_lower/input_upper may be left out."""
+
+    id: str | None = Field(default=None, description="Request id, echoed.")
+    parameters: dict[str, Any] | None = Field(default=None, description="Unused.")
+    inputs: list[V2Tensor] = Field(description="past_outputs, output_lower, output_upper, disturbance_forecast and "
+                                   "optionally input_lower, input_upper, each (B, time, dim) with one B.")
+    outputs: list[V2RequestedOutput] | None = Field(default=None, description="Only 'controls' exists.")
+
+
+class V2InferResponse(BaseModel):
+    """The controls, clipped into the input bounds; parameters tell how many entries were clipped."""
+
+    model_name: str = Field(description="Model name.")
+    model_version: str = Field(description="The model_version served.")
+    id: str = Field(description="Request id.")
+    parameters: dict[str, Any] = Field(description="'clipped': entries clipped into the bounds; 'fallback_rows': "
+                                       "batch rows answered with the fallback because the output was not finite.")
+    outputs: list[V2Tensor] = Field(description="'controls', FP32, shape (B, N, nu), input units.")
