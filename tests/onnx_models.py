@@ -1,0 +1,225 @@
+"""Small ONNX policies of the exported interface, built with ``onnx.helper`` (no torch), for tests and benchmarks.
+
+They follow ``service/model_contract.py`` exactly: the six named float32 inputs ``(batch, time, dim)`` with a
+dynamic batch dimension, the ``controls`` output ``(batch, N, nu)`` and complete ``metadata_props``.
+
+    path = write_policy_onnx(tmp_path / "policy.onnx", ny=3, nu=2, nd=2)
+    body = random_request(ny=3, nu=2, nd=2, seed=0)
+
+Kinds (``KINDS``), all deterministic for a given ``seed``:
+
+* ``affine``: ``controls = mid(input bounds) + (mid(output bounds) - mean_t(past_outputs)) @ K + d @ G``, with
+  ``K`` (ny, nu) and ``G`` (nd, nu) drawn from ``N(0, gain^2)``: a proportional law, big enough to need clipping.
+* ``nan``: the affine law plus NaN: every output is NaN.
+* ``nan_if_negative_past``: the affine law, but NaN in every batch row whose past outputs hold a negative value.
+* ``wrong_shape``: the affine law with one control too many: ``(batch, N, nu + 1)``, what a broken export looks like.
+* ``slow``: the affine law after ``delay_iterations`` passes of a tiny matrix loop (for in-flight reload tests).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
+
+__all__ = ["KINDS", "contract_metadata", "random_request", "write_policy_onnx"]
+
+KINDS: tuple[str, ...] = ("affine", "nan", "nan_if_negative_past", "wrong_shape", "slow")
+OPSET = 17
+
+
+def contract_metadata(
+    *,
+    ny: int,
+    nu: int,
+    nd: int,
+    past_window: int = 32,
+    horizon: int = 32,
+    input_min: Sequence[float] | None = None,
+    input_max: Sequence[float] | None = None,
+    model_version: str = "test-1",
+) -> dict[str, Any]:
+    """Complete contract values for a model of these dimensions (inputs limited to [0, 1] unless given)."""
+    return {
+        "dpc_schema_version": SCHEMA_VERSION,
+        "model_version": model_version,
+        "ssm_sha256": "0" * 64,
+        "past_window": past_window,
+        "horizon": horizon,
+        "ny": ny,
+        "nu": nu,
+        "nd": nd,
+        "sampling_time_s": 900.0,
+        "output_names": [f"zone_{i}" for i in range(ny)],
+        "output_units": ["degC"] * ny,
+        "input_names": [f"input_{i}" for i in range(nu)],
+        "input_units": ["1"] * nu,
+        "input_min": list(input_min) if input_min is not None else [0.0] * nu,
+        "input_max": list(input_max) if input_max is not None else [1.0] * nu,
+        "disturbance_names": [f"disturbance_{i}" for i in range(nd)],
+        "disturbance_units": ["1"] * nd,
+        "training_settings": {"builder": "tests/onnx_models.py"},
+    }
+
+
+def _affine_nodes(ny: int, nu_out: int, nd: int, *, gain: float, seed: int) -> tuple[list[Any], list[Any], str]:
+    """Nodes and initializers of the affine law; returns (nodes, initializers, name of the result)."""
+    rng = np.random.default_rng(seed)
+    k = (gain * rng.standard_normal((ny, nu_out))).astype(np.float32)
+    g = (gain * rng.standard_normal((nd, nu_out))).astype(np.float32)
+    inits = [
+        numpy_helper.from_array(k, "K"),
+        numpy_helper.from_array(g, "G"),
+        numpy_helper.from_array(np.array(0.5, dtype=np.float32), "half"),
+    ]
+    nodes = [
+        helper.make_node("ReduceMean", ["past_outputs"], ["mean_y"], axes=[1], keepdims=1),
+        helper.make_node("Add", ["output_lower", "output_upper"], ["sum_y"]),
+        helper.make_node("Mul", ["sum_y", "half"], ["mid_y"]),
+        helper.make_node("Sub", ["mid_y", "mean_y"], ["err"]),
+        helper.make_node("MatMul", ["err", "K"], ["feedback"]),
+        helper.make_node("MatMul", ["disturbance_forecast", "G"], ["feedforward"]),
+        helper.make_node("Add", ["feedback", "feedforward"], ["law"]),
+    ]
+    return nodes, inits, "law"
+
+
+def write_policy_onnx(
+    path: Path,
+    *,
+    ny: int,
+    nu: int,
+    nd: int,
+    past_window: int = 32,
+    horizon: int = 32,
+    kind: str = "affine",
+    gain: float = 1.0,
+    seed: int = 0,
+    input_min: Sequence[float] | None = None,
+    input_max: Sequence[float] | None = None,
+    model_version: str = "test-1",
+    metadata_overrides: Mapping[str, str | None] | None = None,
+    delay_iterations: int = 2000,
+) -> Path:
+    """Write a policy of the exported interface to ``path`` and return it.
+
+    ``metadata_overrides`` replaces encoded ``metadata_props`` values (a value of None removes the key), to build
+    models with broken metadata. Raises ValueError naming ``kind`` and the valid kinds.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {list(KINDS)}, got {kind!r}")
+    for name, value in (("ny", ny), ("nu", nu), ("nd", nd), ("past_window", past_window), ("horizon", horizon)):
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    nu_out = nu + 1 if kind == "wrong_shape" else nu
+    nodes, inits, law = _affine_nodes(ny, nu_out, nd, gain=gain, seed=seed)
+    if kind == "wrong_shape":
+        nodes.append(helper.make_node("Identity", [law], [OUTPUT_TENSOR]))
+    else:
+        nodes += [
+            helper.make_node("Add", ["input_lower", "input_upper"], ["sum_u"]),
+            helper.make_node("Mul", ["sum_u", "half"], ["mid_u"]),
+            helper.make_node("Add", ["mid_u", law], ["affine"]),
+        ]
+        last = "affine"
+        if kind == "nan":
+            inits.append(numpy_helper.from_array(np.array(np.nan, dtype=np.float32), "nan"))
+            nodes.append(helper.make_node("Add", [last, "nan"], ["with_nan"]))
+            last = "with_nan"
+        elif kind == "nan_if_negative_past":
+            inits.append(numpy_helper.from_array(np.array(0.0, dtype=np.float32), "zero"))
+            nodes += [
+                helper.make_node("ReduceMin", ["past_outputs"], ["min_y"], axes=[1, 2], keepdims=1),
+                helper.make_node("Sqrt", ["min_y"], ["root"]),  # NaN where min_y < 0
+                helper.make_node("Mul", ["root", "zero"], ["poison"]),  # 0 or NaN, shape (B, 1, 1)
+                helper.make_node("Add", [last, "poison"], ["poisoned"]),
+            ]
+            last = "poisoned"
+        elif kind == "slow":
+            eye = np.eye(64, dtype=np.float32) * np.float32(0.5)
+            inits += [numpy_helper.from_array(eye, "eye"),
+                      numpy_helper.from_array(np.ones((64, 64), dtype=np.float32), "start"),
+                      numpy_helper.from_array(np.array(delay_iterations, dtype=np.int64), "trip"),
+                      numpy_helper.from_array(np.array(True), "cond")]
+            body = helper.make_graph(
+                [helper.make_node("Identity", ["cond_in"], ["cond_out"]),
+                 helper.make_node("MatMul", ["acc_in", "eye"], ["acc_out"])],
+                "delay",
+                [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+                 helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
+                 helper.make_tensor_value_info("acc_in", TensorProto.FLOAT, [64, 64])],
+                [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
+                 helper.make_tensor_value_info("acc_out", TensorProto.FLOAT, [64, 64])],
+            )
+            nodes += [
+                helper.make_node("Loop", ["trip", "cond", "start"], ["delayed"], body=body),
+                helper.make_node("ReduceSum", ["delayed"], ["delay_sum"], keepdims=0),
+                helper.make_node("Mul", ["delay_sum", "zero_f"], ["delay_zero"]),
+                helper.make_node("Add", [last, "delay_zero"], ["delayed_law"]),
+            ]
+            inits.append(numpy_helper.from_array(np.array(0.0, dtype=np.float32), "zero_f"))
+            last = "delayed_law"
+        nodes.append(helper.make_node("Identity", [last], [OUTPUT_TENSOR]))
+
+    dims = {"past_outputs": (past_window, ny), "output_lower": (horizon, ny), "output_upper": (horizon, ny),
+            "input_lower": (horizon, nu), "input_upper": (horizon, nu), "disturbance_forecast": (horizon, nd)}
+    inputs = [helper.make_tensor_value_info(name, TensorProto.FLOAT, ["batch", *dims[name]]) for name in INPUT_TENSORS]
+    outputs = [helper.make_tensor_value_info(OUTPUT_TENSOR, TensorProto.FLOAT, ["batch", horizon, nu_out])]
+    graph = helper.make_graph(nodes, f"test_policy_{kind}", inputs, outputs, initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="tests")
+    model.ir_version = 9
+    props = encode_metadata(contract_metadata(ny=ny, nu=nu, nd=nd, past_window=past_window, horizon=horizon,
+                                              input_min=input_min, input_max=input_max, model_version=model_version))
+    for key, value in (metadata_overrides or {}).items():
+        if value is None:
+            props.pop(key, None)
+        else:
+            props[key] = value
+    helper.set_model_props(model, props)
+    onnx.checker.check_model(model)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(path))
+    return path
+
+
+def random_request(
+    *,
+    ny: int,
+    nu: int,
+    nd: int,
+    past_window: int = 32,
+    horizon: int = 32,
+    seed: int = 0,
+    model: str | None = None,
+    with_input_bounds: bool = True,
+    input_min: Sequence[float] | None = None,
+    input_max: Sequence[float] | None = None,
+) -> dict[str, Any]:
+    """A valid ``POST /v1/control`` body as plain lists: temperatures near 21 degC, band [20, 23] degC.
+
+    Input bounds default to a random sub-interval of ``[input_min, input_max]`` (default [0, 1]) per step.
+    """
+    rng = np.random.default_rng(seed)
+    lo_phys = np.asarray(input_min if input_min is not None else [0.0] * nu, dtype=np.float64)
+    hi_phys = np.asarray(input_max if input_max is not None else [1.0] * nu, dtype=np.float64)
+    span = hi_phys - lo_phys
+    a, b = rng.uniform(0.0, 0.3, (horizon, nu)), rng.uniform(0.7, 1.0, (horizon, nu))
+    body: dict[str, Any] = {
+        "past_outputs": (21.0 + rng.standard_normal((past_window, ny))).round(3).tolist(),
+        "output_lower": np.full((horizon, ny), 20.0).tolist(),
+        "output_upper": np.full((horizon, ny), 23.0).tolist(),
+        "disturbance_forecast": rng.standard_normal((horizon, nd)).round(3).tolist(),
+    }
+    if with_input_bounds:
+        body["input_lower"] = (lo_phys + a * span).round(4).tolist()
+        body["input_upper"] = (lo_phys + b * span).round(4).tolist()
+    if model is not None:
+        body["model"] = model
+    return body
