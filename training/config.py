@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ConfigError", "SysidConfig", "config_from_mapping", "load_config_json"]
+__all__ = ["ConfigError", "PolicyConfig", "SysidConfig", "config_from_mapping", "load_config_json"]
 
 
 class ConfigError(ValueError):
@@ -122,3 +122,101 @@ def load_config_json(cls: type, path: Path) -> Any:
     if not isinstance(values, dict):
         raise ConfigError(f"config file {path}: expected a JSON object, got {type(values).__name__}")
     return config_from_mapping(cls, values)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Settings of the DPC policy, of its synthetic training data D_ctrl and of its training (``python -m training
+    policy``). Temperatures in degC, temperature differences in K, times in steps of the SSM's sampling time."""
+
+    horizon: int = 32
+    """N, control horizon: the policy outputs N x nu inputs; bounds and forecasts cover the next N steps."""
+    hidden: tuple[int, ...] = (100, 100, 100, 100)
+    """Hidden layer widths of the policy MLP (the paper: 4 x 100)."""
+    activation: str = "gelu"
+    """Hidden activation, one of ``training.policy.ACTIVATIONS``."""
+    updates: int = 1000
+    """Number of Adam updates (gradient steps)."""
+    batch_size: int = 256
+    """Samples of D_ctrl per update, drawn fresh from the train split each update."""
+    learning_rate: float = 1e-3
+    """Adam learning rate."""
+    seed: int = 0
+    """Seed of the policy initialisation and of every D_ctrl draw."""
+    threads: int = 2
+    """torch.set_num_threads during training."""
+    eval_every: int = 50
+    """Evaluate the loss on the dev set every this many updates; the best dev weights are kept."""
+    dev_size: int = 512
+    """Samples in the fixed dev set (drawn from the dataset's dev split)."""
+    test_size: int = 512
+    """Samples in the fixed test set (dataset's test split) of the nominal evaluation."""
+    energy: str = "heat"
+    """Energy term, one of ``training.losses.ENERGY_TERMS``: 'heat' (delivered heat proxy sum_i m_i c_p
+    (T_supply - y_i)^+, relative to the largest deliverable heat; needs u = [T_supply, m_1..m_ny]) or 'input' (the
+    paper's squared inputs, each scaled to its actuator range)."""
+    energy_weight: float = 1.0
+    """Q_umin, weight of the energy term."""
+    rate_weight: float = 0.1
+    """Q_du, weight of the squared input change between consecutive steps (inputs scaled to their range)."""
+    output_weight: float = 20.0
+    """Q_y, weight of the squared violation of the (tightened) comfort bounds, per K^2 and zone."""
+    input_weight: float = 20.0
+    """Q_u, weight of the squared violation of the input bounds (inputs scaled to their range)."""
+    comfort_margin: float = 0.3
+    """Constraint back-off, K: training penalises leaving [lower + margin, upper - margin] (capped at a third of
+    the band), so that plant-model mismatch does not take the real building out of [lower, upper]."""
+    past_noise: float = 0.1
+    """Standard deviation of the white noise added to the sampled past outputs, K."""
+    past_offset: float = 1.0
+    """Half-width of the uniform offset added to a whole past window (common to all zones), K."""
+    zone_offset: float = 0.5
+    """Half-width of the uniform per-zone offset added to a past window on top of ``past_offset``, K."""
+    occupied_lower: tuple[float, float] = (19.5, 22.5)
+    """Range of the lower comfort bound while occupied, degC."""
+    occupied_width: tuple[float, float] = (1.5, 5.0)
+    """Range of the width of the occupied comfort band, K."""
+    unoccupied_lower: tuple[float, float] = (15.0, 19.5)
+    """Range of the lower comfort bound while unoccupied (setback), degC; capped at the occupied lower bound."""
+    unoccupied_width: tuple[float, float] = (5.0, 12.0)
+    """Range of the width of the unoccupied comfort band, K; its upper bound is at least the occupied upper bound."""
+    schedule_shift_hours: float = 3.0
+    """Half-width of the uniform shift of a schedule template's hours, h."""
+    full_input_range_share: float = 0.5
+    """Share of samples whose input bounds are the whole actuator range; the others are narrowed at random."""
+    input_narrowing: float = 0.3
+    """Largest fraction of the actuator range cut from each end of a narrowed input bound."""
+
+    def __post_init__(self) -> None:
+        positive_ints = ("horizon", "updates", "batch_size", "threads", "eval_every", "dev_size", "test_size")
+        for name in positive_ints:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"PolicyConfig.{name} must be an integer >= 1, got {value!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise ConfigError(f"PolicyConfig.seed must be an integer, got {self.seed!r}")
+        if not isinstance(self.hidden, tuple) or not all(isinstance(v, int) and v >= 1 for v in self.hidden):
+            raise ConfigError(f"PolicyConfig.hidden must be a tuple of integers >= 1, got {self.hidden!r}")
+        if not self.learning_rate > 0:
+            raise ConfigError(f"PolicyConfig.learning_rate must be > 0, got {self.learning_rate!r}")
+        nonnegative = ("energy_weight", "rate_weight", "output_weight", "input_weight", "comfort_margin",
+                       "past_noise", "past_offset", "zone_offset", "schedule_shift_hours")
+        for name in nonnegative:
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"PolicyConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("occupied_lower", "occupied_width", "unoccupied_lower", "unoccupied_width"):
+            value = getattr(self, name)
+            if not (isinstance(value, tuple) and len(value) == 2 and value[0] <= value[1]):
+                raise ConfigError(f"PolicyConfig.{name} must be a (low, high) pair with low <= high, got {value!r}")
+        for name in ("occupied_width", "unoccupied_width"):
+            if not getattr(self, name)[0] > 0:
+                raise ConfigError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if not 0.0 <= self.full_input_range_share <= 1.0:
+            raise ConfigError(
+                f"PolicyConfig.full_input_range_share must be in [0, 1], got {self.full_input_range_share}")
+        if not 0.0 <= self.input_narrowing < 0.5:
+            raise ConfigError(f"PolicyConfig.input_narrowing must be in [0, 0.5), got {self.input_narrowing}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict of all fields (tuples as lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
