@@ -1,0 +1,196 @@
+"""The HTTP control client: the DPC policy served by ``service``, called like a building controller would.
+
+``ControlClient.connect(http, ...)`` reads the model's contract (``GET /v1/models/{name}``: P, N, names, limits)
+and refuses a plant whose zones, inputs or measured disturbances do not match it. ``step(obs) -> u_traj`` (N, nu)
+then builds the request (past P measured outputs, the comfort bounds and the measured-disturbance forecast of the
+next N steps in the model's disturbance order, the actuator limits as input bounds), POSTs it with a timeout and a
+bounded retry, and returns the controls. When the service cannot answer in time, answers an error, or answers
+with its own safe fallback, that step is controlled by the rule-based controller instead and counted in
+``fallback_steps`` (by reason in ``fallback_reasons``). The wire format is ``service.schemas`` (defined once).
+"""
+
+from __future__ import annotations
+
+import collections
+import uuid
+from collections.abc import Sequence
+
+import httpx
+import numpy as np
+import pydantic
+
+from emulator.loop import Observation
+from emulator.rbc import RuleBasedController
+from service.schemas import ControlRequest, ControlResponse, ModelInfo, ModelList
+
+__all__ = ["ClientError", "ControlClient"]
+
+RETRY_STATUS = frozenset({429, 500, 502, 503, 504})
+
+
+class ClientError(ValueError):
+    """The served model does not fit the plant (names, dimensions, sampling time), or it cannot be found."""
+
+
+def _get_json(http: httpx.Client, url: str, headers: dict[str, str]) -> bytes:
+    try:
+        response = http.get(url, headers=headers)
+    except httpx.HTTPError as exc:
+        raise ClientError(f"GET {url} failed: {type(exc).__name__}: {exc}") from exc
+    if response.status_code != 200:
+        raise ClientError(f"GET {url} answered {response.status_code}: {response.text[:300]}")
+    return response.content
+
+
+class ControlClient:
+    """DPC over HTTP with a rule-based fallback; build it with :meth:`connect`."""
+
+    name = "dpc"
+
+    def __init__(
+        self,
+        http: httpx.Client,
+        info: ModelInfo,
+        *,
+        fallback: RuleBasedController,
+        measured_names: Sequence[str],
+        u_min: np.ndarray,
+        u_max: np.ndarray,
+        timeout_s: float = 2.0,
+        retries: int = 1,
+        api_key: str | None = None,
+    ) -> None:
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be > 0 s, got {timeout_s}")
+        if retries < 0:
+            raise ValueError(f"retries must be >= 0, got {retries}")
+        missing = sorted(set(info.disturbance_names) - set(measured_names))
+        extra = sorted(set(measured_names) - set(info.disturbance_names))
+        if missing or extra:
+            raise ClientError(
+                f"model {info.name!r} expects disturbances {info.disturbance_names} but the plant measures "
+                f"{list(measured_names)} (missing: {missing}, not used by the model: {extra})"
+            )
+        self.http, self.info, self.fallback = http, info, fallback
+        self.timeout = httpx.Timeout(timeout_s)
+        self.retries = int(retries)
+        self.headers = {"X-API-Key": api_key} if api_key else {}
+        self._columns = [list(measured_names).index(name) for name in info.disturbance_names]
+        n = info.horizon
+        self._input_lower = np.tile(np.asarray(u_min, float), (n, 1)).tolist()
+        self._input_upper = np.tile(np.asarray(u_max, float), (n, 1)).tolist()
+        self._past: collections.deque[list[float]] = collections.deque(maxlen=info.past_window)
+        self.last_fallback = False
+        self.last_error = ""
+        self.fallback_steps = 0
+        self.fallback_reasons: collections.Counter[str] = collections.Counter()
+        self.service_clipped = 0
+
+    @classmethod
+    def connect(
+        cls,
+        http: httpx.Client,
+        *,
+        model: str | None,
+        fallback: RuleBasedController,
+        zone_names: Sequence[str],
+        measured_names: Sequence[str],
+        u_min: np.ndarray,
+        u_max: np.ndarray,
+        ts: float,
+        timeout_s: float = 2.0,
+        retries: int = 1,
+        api_key: str | None = None,
+    ) -> ControlClient:
+        """Read the served model's contract and check it against the plant: ``zone_names`` (nz,), measured
+        disturbance names, actuator limits ``u_min``/``u_max`` (nu,) and step ``ts``, s."""
+        headers = {"X-API-Key": api_key} if api_key else {}
+        try:
+            if model is None:
+                listed = ModelList.model_validate_json(_get_json(http, "/v1/models", headers)).models
+                if len(listed) != 1:
+                    raise ClientError(f"the service serves {[m.name for m in listed]}; name one with --model")
+                info = listed[0]
+            else:
+                info = ModelInfo.model_validate_json(_get_json(http, f"/v1/models/{model}", headers))
+        except pydantic.ValidationError as exc:
+            raise ClientError(f"the service's model description does not match service.schemas: {exc}") from exc
+        nu = len(u_min)
+        if info.ny != len(zone_names):
+            raise ClientError(f"model {info.name!r} has ny={info.ny} outputs, the plant has {len(zone_names)} zones")
+        if info.nu != nu:
+            raise ClientError(f"model {info.name!r} has nu={info.nu} inputs, the plant has {nu} actuators")
+        if abs(info.sampling_time_s - ts) > 1e-6:
+            raise ClientError(f"model {info.name!r} has sampling_time_s={info.sampling_time_s}, the loop steps {ts} s")
+        return cls(http, info, fallback=fallback, measured_names=measured_names, u_min=u_min, u_max=u_max,
+                   timeout_s=timeout_s, retries=retries, api_key=api_key)
+
+    def request(self, obs: Observation) -> ControlRequest:
+        """The request for this step (after recording ``obs.y`` in the past window)."""
+        n = self.info.horizon
+        if len(obs.lower) < n or len(obs.forecast) < n:
+            raise ValueError(f"the observation needs {n} rows of bounds and forecast, got {len(obs.lower)} "
+                             f"and {len(obs.forecast)}")
+        y = [float(v) for v in obs.y]
+        if not self._past:
+            self._past.extend([y] * self.info.past_window)  # no history yet: replicate the first measurement
+        else:
+            self._past.append(y)
+        return ControlRequest(
+            model=self.info.name,
+            past_outputs=list(self._past),
+            output_lower=np.asarray(obs.lower[:n], float).tolist(),
+            output_upper=np.asarray(obs.upper[:n], float).tolist(),
+            input_lower=self._input_lower,
+            input_upper=self._input_upper,
+            disturbance_forecast=np.asarray(obs.forecast[:n], float)[:, self._columns].tolist(),
+            request_id=f"k{obs.k}-{uuid.uuid4().hex[:8]}",
+        )
+
+    def _post(self, body: bytes) -> tuple[np.ndarray | None, str]:
+        """POST with bounded retry; returns (controls or None, reason of failure)."""
+        reason = ""
+        for _ in range(self.retries + 1):
+            try:
+                response = self.http.post("/v1/control", content=body, timeout=self.timeout,
+                                          headers={**self.headers, "Content-Type": "application/json"})
+            except httpx.TimeoutException:
+                reason = "timeout"
+                continue
+            except httpx.HTTPError as exc:
+                reason = f"transport:{type(exc).__name__}"
+                continue
+            if response.status_code != 200:
+                reason = f"http_{response.status_code}"
+                self.last_error = response.text[:300]
+                if response.status_code in RETRY_STATUS:
+                    continue
+                return None, reason
+            try:
+                answer = ControlResponse.model_validate_json(response.content)
+            except pydantic.ValidationError as exc:
+                self.last_error = str(exc)[:300]
+                return None, "bad_response"
+            if answer.fallback is not None:
+                return None, f"service_fallback_{answer.fallback}"
+            controls = np.asarray(answer.controls, dtype=float)
+            if controls.shape != (self.info.horizon, self.info.nu) or not np.all(np.isfinite(controls)):
+                self.last_error = f"controls of shape {controls.shape}, expected ({self.info.horizon}, {self.info.nu})"
+                return None, "bad_response"
+            self.service_clipped += answer.clipped
+            return controls, ""
+        return None, reason
+
+    def step(self, obs: Observation) -> np.ndarray:
+        """The control trajectory u_traj (N, nu) from the service, or (1, nu) from the fallback; row 0 applies now."""
+        body = self.request(obs).model_dump_json(exclude_none=True).encode()
+        controls, reason = self._post(body)
+        if controls is not None:
+            self.last_fallback = False
+            return controls
+        if not self.last_fallback:
+            self.fallback.reset()  # a fresh PI start rather than an integrator that was not in the loop
+        self.last_fallback = True
+        self.fallback_steps += 1
+        self.fallback_reasons[reason] += 1
+        return self.fallback.step(obs)
