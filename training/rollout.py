@@ -1,0 +1,72 @@
+"""The closed loop of DPC on the learned model: policy trajectory applied to the frozen SSM, step by step.
+
+``rollout`` is written out explicitly (observe, then N times step and output) with named tensors, so the loss reads
+``result.outputs`` and ``result.controls`` instead of keys of a graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+from training.policy import DPCPolicy, PolicyInputs
+
+__all__ = ["Rollout", "StateSpaceModel", "rollout"]
+
+
+class StateSpaceModel(Protocol):
+    """What DPC needs of the identified model (``training.ssm.NeuralSSM``); physical units in and out."""
+
+    ny: int
+    nu: int
+    nd: int
+    nx: int
+    past_window: int
+
+    def observe(self, y_past: Tensor) -> Tensor:
+        """(B, P, ny) degC, oldest first -> x_t (B, nx)."""
+        ...
+
+    def step(self, x: Tensor, u: Tensor, d: Tensor) -> Tensor:
+        """x_t (B, nx), u_t (B, nu), d_t (B, nd) -> x_{t+1} (B, nx)."""
+        ...
+
+    def output(self, x: Tensor) -> Tensor:
+        """(B, nx) -> y (B, ny) degC."""
+        ...
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One closed-loop prediction, shapes (batch, time, dim)."""
+
+    controls: Tensor
+    """(B, N, nu) the policy's input trajectory, physical units; controls[:, k] acts from t+k to t+k+1."""
+    outputs: Tensor
+    """(B, N, ny) predicted zone temperatures at t+1..t+N, degC (aligned with the comfort bounds)."""
+    states: Tensor
+    """(B, N + 1, nx) latent states x_t..x_{t+N}, states[:, 0] estimated by the observer from the past outputs."""
+
+
+def rollout(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs) -> Rollout:
+    """Apply ``policy(inputs)`` to ``model`` from the state it observes in ``inputs.past_outputs``.
+
+    Gradients flow through the model into the policy; whether the model's own parameters get gradients depends
+    only on their ``requires_grad`` (DPC training freezes them).
+    """
+    if (policy.ny, policy.nu, policy.nd) != (model.ny, model.nu, model.nd):
+        raise ValueError(f"policy dimensions (ny, nu, nd) = {(policy.ny, policy.nu, policy.nd)} do not match the "
+                         f"model's {(model.ny, model.nu, model.nd)}")
+    if policy.past_window != model.past_window:
+        raise ValueError(f"policy past_window={policy.past_window} does not match the model's {model.past_window}")
+    controls = policy.act(inputs)
+    x = model.observe(inputs.past_outputs)
+    states, outputs = [x], []
+    for k in range(policy.horizon):
+        x = model.step(x, controls[:, k], inputs.disturbance_forecast[:, k])
+        states.append(x)
+        outputs.append(model.output(x))
+    return Rollout(controls=controls, outputs=torch.stack(outputs, dim=1), states=torch.stack(states, dim=1))
