@@ -60,7 +60,7 @@ class SysidConfig:
     window_stride: int = 1
     """Stride between the start times of consecutive training windows, steps."""
     arx_lags: int = 4
-    """Number of past outputs (including now) the least-squares ARX baseline regresses on (<= past_window)."""
+    """Number of past outputs (including now) the least-squares ARX baseline regresses on (capped at past_window)."""
     arx_ridge: float = 1e-6
     """Ridge regularisation of the ARX least squares, relative to the mean diagonal of the normal matrix."""
     seed: int = 0
@@ -93,8 +93,6 @@ class SysidConfig:
         for name in ("contribution_weight", "smoothness_weight", "observer_weight", "weight_decay", "arx_ridge"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"SysidConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        if self.arx_lags > self.past_window:
-            raise ConfigError(f"SysidConfig.arx_lags must be <= past_window={self.past_window}, got {self.arx_lags}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict of all fields (tuples as lists)."""

@@ -1,0 +1,185 @@
+"""Dataset loading and validation (training/data.py), on small synthetic RC-plant datasets written here."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from training import data as data_module
+from training.data import DatasetError, load_dataset, make_windows, window_starts
+
+CP_WATER = 4186.0  # J/(kg K)
+
+
+def simulate_rc_plant(*, zones: int = 2, days: float = 6.0, seed: int = 0, dt: float = 900.0,
+                      noise_sigma: float = 0.02) -> dict[str, np.ndarray]:
+    """A hydronically heated multi-zone RC plant (air + thermal mass per zone), numpy, 1-minute Euler sub-steps.
+
+    Returns times (T,) datetime64[s], y (T, zones) degC with sensor noise, u (T, 1 + zones) = supply temperature
+    degC then one mass flow per zone kg/s, d (T, 2) = ambient degC and global irradiance W/m2.
+    """
+    rng = np.random.default_rng(seed)
+    n = int(days * 86400 / dt)
+    hold = rng.integers(4, 16, size=n)  # random piecewise-constant excitation, 1-4 h holds
+    u = np.empty((n, 1 + zones))
+    t = 0
+    while t < n:
+        u[t:t + hold[t], 0] = rng.uniform(30.0, 60.0)
+        u[t:t + hold[t], 1:] = rng.uniform(0.0, 0.08, size=zones) * (rng.uniform(size=zones) > 0.3)
+        t += hold[t]
+    hours = np.arange(n) * dt / 3600.0
+    ambient = 2.0 + 5.0 * np.sin(2 * np.pi * (hours - 9) / 24) + np.cumsum(rng.normal(0, 0.05, n))
+    ghi = np.clip(600.0 * np.sin(2 * np.pi * (hours - 6) / 24), 0.0, None)
+    d = np.stack([ambient, ghi], axis=1)
+    ua_out, ua_mass, ua_zone, c_air, c_mass, eps = 80.0, 400.0, 40.0, 1.5e6, 2.0e7, 0.3
+    window_area = 2.0 + np.arange(zones)
+    air = np.full(zones, 20.0)
+    mass = np.full(zones, 20.0)
+    y = np.empty((n, zones))
+    sub = int(dt // 60)
+    for k in range(n):
+        y[k] = air
+        for _ in range(sub):
+            heat = eps * u[k, 1:] * CP_WATER * (u[k, 0] - air)
+            neighbours = np.roll(air, 1) + np.roll(air, -1) - 2 * air if zones > 1 else 0.0
+            q_air = (heat + ua_out * (d[k, 0] - air) + ua_mass * (mass - air) + ua_zone * neighbours
+                     + 0.3 * window_area * d[k, 1])
+            q_mass = ua_mass * (air - mass) + 0.2 * window_area * d[k, 1]
+            air = air + 60.0 * q_air / c_air
+            mass = mass + 60.0 * q_mass / c_mass
+    y = y + rng.normal(0.0, noise_sigma, y.shape)
+    times = np.datetime64("2026-01-01T00:00:00") + (np.arange(n) * dt).astype("timedelta64[s]")
+    return {"times": times, "y": y, "u": u, "d": d}
+
+
+def write_rc_dataset(path: Path, *, zones: int = 2, days: float = 6.0, seed: int = 0, meta: bool = True) -> Path:
+    """Write a synthetic plant dataset in the documented CSV (+ sidecar) format; returns the CSV path."""
+    sim = simulate_rc_plant(zones=zones, days=days, seed=seed)
+    names = [f"zone{i}" for i in range(zones)]
+    frame = pd.DataFrame({"time": [str(pd.Timestamp(t, tz="UTC").isoformat()) for t in sim["times"]]})
+    for j, name in enumerate(names):
+        frame[f"y:{name}[degC]"] = sim["y"][:, j]
+    frame["u:supply_temperature[degC]"] = sim["u"][:, 0]
+    for j, name in enumerate(names):
+        frame[f"u:mass_flow_{name}[kg/s]"] = sim["u"][:, 1 + j]
+    frame["d:ambient_temperature[degC]"] = sim["d"][:, 0]
+    frame["d:global_horizontal_irradiance[W/m2]"] = sim["d"][:, 1]
+    frame["aux:ignored[W]"] = 0.0
+    frame.to_csv(path, index=False)
+    if meta:
+        n = len(frame)
+        data_module.meta_path_for(path).write_text(json.dumps({
+            "sampling_time_s": 900, "input_min": [20.0] + [0.0] * zones, "input_max": [70.0] + [0.1] * zones,
+            "noise_sigma_k": 0.02, "seed": seed,
+            "split": {"train": [0, n // 3], "dev": [n // 3, 2 * n // 3], "test": [2 * n // 3, n]},
+            "source": {"generator": "tests.simulate_rc_plant"},
+        }))
+    return path
+
+
+@pytest.fixture
+def rc_csv(tmp_path: Path) -> Path:
+    return write_rc_dataset(tmp_path / "rc.csv", zones=2, days=3.0)
+
+
+def test_load_reads_columns_in_order_and_sidecar(rc_csv: Path) -> None:
+    ds = load_dataset(rc_csv)
+    assert ds.output_names == ("zone0", "zone1")
+    assert ds.input_names == ("supply_temperature", "mass_flow_zone0", "mass_flow_zone1")
+    assert ds.input_units == ("degC", "kg/s", "kg/s")
+    assert ds.disturbance_names == ("ambient_temperature", "global_horizontal_irradiance")
+    assert ds.sampling_time_s == 900.0
+    assert (ds.y.shape, ds.u.shape, ds.d.shape) == ((288, 2), (288, 3), (288, 2))
+    np.testing.assert_array_equal(ds.input_max, [70.0, 0.1, 0.1])
+    assert ds.split == {"train": (0, 96), "dev": (96, 192), "test": (192, 288)}
+    assert ds.times[1] - ds.times[0] == np.timedelta64(900, "s")
+    assert ds.source["seed"] == 0
+
+
+def test_without_sidecar_uses_observed_limits_and_thirds(tmp_path: Path) -> None:
+    path = write_rc_dataset(tmp_path / "foreign.csv", days=1.0, meta=False)
+    ds = load_dataset(path)
+    np.testing.assert_allclose(ds.input_min, ds.u.min(axis=0))
+    np.testing.assert_allclose(ds.input_max, ds.u.max(axis=0))
+    assert ds.split == {"train": (0, 32), "dev": (32, 64), "test": (64, 96)}
+
+
+def test_timestamps_with_other_utc_offset_are_converted(tmp_path: Path) -> None:
+    path = tmp_path / "tz.csv"
+    pd.DataFrame({"time": ["2026-01-01T01:00:00+01:00", "2026-01-01T01:15:00+01:00", "2026-01-01T01:30:00+01:00"],
+                  "y:a[degC]": [20.0, 20.1, 20.2], "u:s[degC]": [40.0, 41, 42], "d:ambient_temperature[degC]": 0.0,
+                  }).to_csv(path, index=False)
+    ds = load_dataset(path)
+    assert ds.times[0] == np.datetime64("2026-01-01T00:00:00")
+
+
+def test_windows_align_past_inputs_and_next_outputs(rc_csv: Path) -> None:
+    ds = load_dataset(rc_csv)
+    w = make_windows(ds, "dev", past_window=8, horizon=4)
+    start, stop = ds.split["dev"]
+    assert w.starts[0] == start + 7 and w.starts[-1] == stop - 5
+    i, t = 3, int(w.starts[3])
+    np.testing.assert_allclose(w.y_past[i], ds.y[t - 7:t + 1], rtol=1e-6)
+    np.testing.assert_allclose(w.u[i], ds.u[t:t + 4], rtol=1e-6)
+    np.testing.assert_allclose(w.d[i], ds.d[t:t + 4], rtol=1e-6)
+    np.testing.assert_allclose(w.y_next[i], ds.y[t + 1:t + 5], rtol=1e-6)
+    assert w.y_past.dtype == np.float32
+
+
+def _corrupt(path: Path, edit) -> Path:
+    edit(pd.read_csv(path)).to_csv(path, index=False)
+    return path
+
+
+def _set(column: str, value_where):
+    return lambda f: f.assign(**{column: value_where(f)})
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda f: f.drop(columns=["time"]), "missing column 'time'"),
+    (lambda f: f.drop(columns=[c for c in f.columns if c.startswith("d:")]), "no 'd:' columns"),
+    (lambda f: f.drop(columns=[c for c in f.columns if c.startswith("y:")]), "no 'y:' columns"),
+    (lambda f: f.rename(columns={"y:zone0[degC]": "zone0"}), "column 'zone0' is not of the form"),
+    (lambda f: f.rename(columns={"y:zone0[degC]": "y:zone0[K]"}), "unit 'K', expected 'degC'"),
+    (_set("y:zone1[degC]", lambda f: f["y:zone1[degC]"].where(f.index != 17)),
+     "column 'y:zone1[degC]' has 1 NaN/non-numeric/infinite values (first at row 17"),
+    (_set("time", lambda f: f["time"].where(f.index != 40, "2026-01-01T10:07:00+00:00")),
+     "irregular sampling: 'time' step at row 40"),
+    (_set("time", lambda f: "yesterday"), "column 'time' is not ISO 8601"),
+], ids=["no-time", "no-disturbance", "no-output", "bad-name", "bad-unit", "nan", "irregular", "bad-time"])
+def test_bad_dataset_errors_name_the_problem(rc_csv: Path, edit, message: str) -> None:
+    _corrupt(rc_csv, edit)
+    with pytest.raises(DatasetError) as info:
+        load_dataset(rc_csv)
+    assert message in str(info.value)
+
+
+@pytest.mark.parametrize(("meta_edit", "message"), [
+    ({"sampling_time_s": 600}, "sampling interval of 'time' is 900 s but meta 'sampling_time_s' is 600 s"),
+    ({"input_min": [0.0, 0.0]}, "meta 'input_min' must be a list of nu=3 numbers"),
+    ({"input_min": [80.0, 0.0, 0.0]}, "input_min 80.0 > input_max 70.0"),
+    ({"split": {"train": [0, 96], "dev": [96, 192], "test": [192, 999]}}, "meta split 'test' must be [start, stop]"),
+], ids=["wrong-interval", "limits-length", "limits-order", "split-range"])
+def test_bad_sidecar_errors_name_the_field(rc_csv: Path, meta_edit: dict, message: str) -> None:
+    meta_path = data_module.meta_path_for(rc_csv)
+    meta = json.loads(meta_path.read_text()) | meta_edit
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(DatasetError) as info:
+        load_dataset(rc_csv)
+    assert message in str(info.value)
+
+
+def test_too_few_samples_for_horizon(rc_csv: Path) -> None:
+    ds = load_dataset(rc_csv)
+    with pytest.raises(DatasetError, match=r"split 'train' has 96 samples, too few for the horizon: expected at "
+                                           r"least past_window \+ horizon = 64 \+ 40 = 104"):
+        window_starts(ds, "train", past_window=64, horizon=40)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="file not found"):
+        load_dataset(tmp_path / "nope.csv")

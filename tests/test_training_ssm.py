@@ -1,0 +1,135 @@
+"""The neural SSM (training/ssm.py): stability by construction, rollout semantics, linear oracle, gradients."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from training import ssm as ssm_module
+from training.config import ConfigError, SysidConfig
+from training.ssm import NeuralSSM
+
+SMALL = SysidConfig(latent_size=6, past_window=4, horizon=5, observer_hidden=(16,), input_hidden=(8,),
+                    disturbance_hidden=(8,))
+
+
+def test_public_surface() -> None:
+    assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "NeuralSSM", "Rollout", "mlp"]
+    assert sorted(ssm_module.A_PARAMETRIZATIONS) == ["perron_frobenius", "spectral"]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+@pytest.mark.parametrize("parametrization", ["spectral", "perron_frobenius"])
+@pytest.mark.parametrize("seed", range(5))
+def test_eigenvalues_stay_in_band_for_random_parameters(parametrization: str, seed: int, dtype) -> None:
+    config = SysidConfig(latent_size=12, a_parametrization=parametrization, lambda_min=0.3, lambda_max=0.97)
+    torch.manual_seed(seed)
+    model = NeuralSSM(ny=3, nu=2, nd=1, config=config).to(dtype)
+    with torch.no_grad():
+        for p in model.transition.parameters():
+            p.copy_(torch.randn_like(p) * 10.0)  # far from the initialisation
+    tol = 1e-12 if dtype == torch.float64 else 3e-5  # float32 rounding of the orthogonal factor
+    radius = model.spectral_radius()
+    eig = model.eigenvalues()
+    assert 0.3 - tol <= radius <= 0.97 + tol
+    if parametrization == "spectral":  # every eigenvalue is real and inside the band
+        np.testing.assert_allclose(eig.imag, 0.0, atol=tol)
+        assert eig.real.min() >= 0.3 - tol and eig.real.max() <= 0.97 + tol
+    else:  # non-negative with row sums in the band
+        a = model.transition_matrix().detach().double().numpy()
+        assert a.min() >= 0.0
+        assert np.all((a.sum(1) >= 0.3 - tol) & (a.sum(1) <= 0.97 + tol))
+
+
+def test_forward_is_observe_then_steps_then_output() -> None:
+    torch.manual_seed(0)
+    model = NeuralSSM(ny=2, nu=3, nd=2, config=SMALL)
+    model.set_normalization(y_mean=np.array([20.0, 21.0]), y_scale=np.array([2.0, 2.0]),
+                            u_mean=np.array([40.0, 0.05, 0.05]), u_scale=np.array([10.0, 0.03, 0.03]),
+                            d_mean=np.array([3.0, 100.0]), d_scale=np.array([5.0, 200.0]))
+    y_past, u, d = 20 + torch.randn(3, 4, 2), 40 + torch.randn(3, 5, 3), torch.randn(3, 5, 2)
+    y = model(y_past, u, d)
+    x = model.observe(y_past)
+    manual = []
+    for k in range(5):
+        x = model.step(x, u[:, k], d[:, k])
+        manual.append(model.output(x))
+    torch.testing.assert_close(y, torch.stack(manual, dim=1))
+    rollout = model.rollout(y_past, u, d)
+    torch.testing.assert_close(rollout.y_now, model.output(model.observe(y_past)))
+    assert rollout.x.shape == (3, 6, 6)
+
+
+def test_linear_model_matches_exact_linear_system() -> None:
+    """With linear maps the model is x+ = A x + B u + E d + b, y = C x + c: compare to the closed-form solution."""
+    config = SysidConfig(latent_size=3, past_window=2, horizon=6, observer_hidden=(), input_hidden=(),
+                         disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95)
+    torch.manual_seed(1)
+    model = NeuralSSM(ny=2, nu=1, nd=1, config=config).double()
+    a = model.transition_matrix().detach().numpy()
+    b, e = model.input_map[0].weight.detach().numpy(), model.disturbance_map[0].weight.detach().numpy()
+    bias = (model.input_map[0].bias + model.disturbance_map[0].bias).detach().numpy()
+    c, c0 = model.output_map.weight.detach().numpy(), model.output_map.bias.detach().numpy()
+    y_past = torch.randn(1, 2, 2, dtype=torch.float64)
+    u, d = torch.randn(1, 6, 1, dtype=torch.float64), torch.randn(1, 6, 1, dtype=torch.float64)
+    x0 = model.observe(y_past).detach().numpy()[0]
+    expected = []
+    for k in range(6):  # x_{k+1} = A^{k+1} x0 + sum_j A^{k-j} (B u_j + E d_j + bias)
+        x = np.linalg.matrix_power(a, k + 1) @ x0
+        for j in range(k + 1):
+            x = x + np.linalg.matrix_power(a, k - j) @ (b @ u[0, j].numpy() + e @ d[0, j].numpy() + bias)
+        expected.append(c @ x + c0)
+    np.testing.assert_allclose(model(y_past, u, d).detach().numpy()[0], np.array(expected), rtol=1e-10)
+
+
+def test_gradcheck_of_float64_rollout() -> None:
+    torch.manual_seed(2)
+    model = NeuralSSM(ny=2, nu=2, nd=1, config=SMALL).double()
+    y_past = torch.randn(2, 4, 2, dtype=torch.float64)
+    d = torch.randn(2, 5, 1, dtype=torch.float64)
+    u = torch.randn(2, 5, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda uu: model(y_past, uu, d), (u,))
+
+
+def test_rollout_length_follows_inputs_not_config() -> None:
+    model = NeuralSSM(ny=2, nu=2, nd=1, config=SMALL)
+    assert model(torch.zeros(1, 4, 2), torch.zeros(1, 9, 2), torch.zeros(1, 9, 1)).shape == (1, 9, 2)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    ((torch.zeros(1, 3, 2), torch.zeros(1, 5, 2), torch.zeros(1, 5, 1)), r"y_past must have shape \(B, 4, 2\)"),
+    ((torch.zeros(1, 4, 2), torch.zeros(1, 5, 3), torch.zeros(1, 5, 1)), r"u must have shape \(B, 5, 2\)"),
+    ((torch.zeros(1, 4, 2), torch.zeros(1, 5, 2), torch.zeros(1, 4, 1)), r"d must have shape \(B, 5, 1\)"),
+], ids=["window", "inputs", "disturbance-length"])
+def test_shape_errors_name_the_tensor(args, message: str) -> None:
+    model = NeuralSSM(ny=2, nu=2, nd=1, config=SMALL)
+    with pytest.raises(ValueError, match=message):
+        model(*args)
+
+
+def test_normalisation_is_validated() -> None:
+    model = NeuralSSM(ny=2, nu=2, nd=1, config=SMALL)
+    good = {"y_mean": np.zeros(2), "y_scale": np.ones(2), "u_mean": np.zeros(2), "u_scale": np.ones(2),
+            "d_mean": np.zeros(1), "d_scale": np.ones(1)}
+    with pytest.raises(ValueError, match=r"normalisation u_scale must be > 0, got \[1.0, 0.0\]"):
+        model.set_normalization(**good | {"u_scale": np.array([1.0, 0.0])})
+    with pytest.raises(ValueError, match=r"normalisation d_mean must have shape \(1,\), got \(2,\)"):
+        model.set_normalization(**good | {"d_mean": np.zeros(2)})
+
+
+def test_default_size_is_about_the_papers_25k_parameters() -> None:
+    model = NeuralSSM(ny=6, nu=7, nd=4, config=SysidConfig())
+    assert 20_000 <= model.parameter_count() <= 30_000
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("lambda_max", 1.0, "0 <= lambda_min < lambda_max < 1"),
+    ("a_parametrization", "free", "must be one of ['perron_frobenius', 'spectral'], got 'free'"),
+    ("horizon", 0, "SysidConfig.horizon must be an integer >= 1, got 0"),
+    ("input_hidden", [8], "SysidConfig.input_hidden must be a tuple of integers >= 1"),
+], ids=["unstable-band", "parametrization", "horizon", "hidden-list"])
+def test_config_errors(field: str, value, message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        SysidConfig(**{field: value})
+    assert message in str(info.value)

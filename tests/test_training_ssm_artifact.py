@@ -1,0 +1,91 @@
+"""The SSM artifact (training/artifact.py): round trip, frozen model, format version and hash checks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_training_data import write_rc_dataset
+from training.artifact import FORMAT_VERSION, ArtifactError, load_ssm, save_ssm
+from training.config import SysidConfig
+from training.data import load_dataset, make_windows
+from training.ssm import NeuralSSM
+
+CONFIG = SysidConfig(latent_size=5, past_window=6, horizon=4, observer_hidden=(12,), input_hidden=(6,),
+                     disturbance_hidden=())
+
+
+@pytest.fixture
+def saved(tmp_path: Path):
+    dataset = load_dataset(write_rc_dataset(tmp_path / "rc.csv", zones=2, days=1.5))
+    torch.manual_seed(0)
+    model = NeuralSSM(ny=dataset.ny, nu=dataset.nu, nd=dataset.nd, config=CONFIG)
+    model.set_normalization(y_mean=dataset.y.mean(0), y_scale=dataset.y.std(0), u_mean=dataset.u.mean(0),
+                            u_scale=dataset.u.std(0), d_mean=dataset.d.mean(0), d_scale=dataset.d.std(0) + 1)
+    digest = save_ssm(tmp_path / "ssm", model=model, config=CONFIG, dataset=dataset, metrics={"mae_k": 0.25})
+    return tmp_path / "ssm", model, dataset, digest
+
+
+def test_round_trip_reproduces_predictions_exactly(saved) -> None:
+    directory, model, dataset, digest = saved
+    artifact = load_ssm(directory)
+    w = make_windows(dataset, "test", past_window=6, horizon=4)
+    args = (torch.from_numpy(w.y_past), torch.from_numpy(w.u), torch.from_numpy(w.d))
+    with torch.no_grad():
+        torch.testing.assert_close(artifact.model(*args), model.eval()(*args), rtol=0, atol=0)
+    assert artifact.sha256 == digest and len(digest) == 64
+    assert artifact.metrics == {"mae_k": 0.25}
+    assert artifact.sysid_config == CONFIG
+    assert not artifact.model.training
+    assert all(not p.requires_grad for p in artifact.model.parameters())
+
+
+def test_config_describes_columns_and_normalisation(saved) -> None:
+    directory, model, dataset, _ = saved
+    config = json.loads((directory / "config.json").read_text())
+    assert config["format_version"] == FORMAT_VERSION
+    assert (config["ny"], config["nu"], config["nd"], config["nx"]) == (2, 3, 2, 5)
+    assert (config["past_window"], config["horizon"], config["sampling_time_s"]) == (6, 4, 900.0)
+    assert config["input_names"] == ["supply_temperature", "mass_flow_zone0", "mass_flow_zone1"]
+    assert config["input_max"] == [70.0, 0.1, 0.1]
+    np.testing.assert_allclose(config["normalization"]["y_mean"], dataset.y.mean(0), rtol=1e-6)
+    assert config["parameter_count"] == model.parameter_count()
+
+
+def test_dataset_round_trip(saved) -> None:
+    directory, _, dataset, _ = saved
+    loaded = load_ssm(directory).dataset
+    np.testing.assert_array_equal(loaded.times, dataset.times)
+    np.testing.assert_array_equal(loaded.y, dataset.y)
+    np.testing.assert_array_equal(loaded.u, dataset.u)
+    np.testing.assert_array_equal(loaded.d, dataset.d)
+    assert loaded.split == dataset.split
+    assert loaded.disturbance_units == ("degC", "W/m2")
+    assert loaded.source == dataset.source
+
+
+def test_tampered_weights_are_refused(saved) -> None:
+    directory = saved[0]
+    with (directory / "weights.pt").open("ab") as f:
+        f.write(b"x")
+    with pytest.raises(ArtifactError, match="weights.pt sha256 is .*, config.json expects"):
+        load_ssm(directory)
+
+
+def test_other_format_version_is_refused(saved) -> None:
+    directory = saved[0]
+    config = json.loads((directory / "config.json").read_text())
+    (directory / "config.json").write_text(json.dumps(config | {"format_version": 99}))
+    with pytest.raises(ArtifactError, match="format_version is 99, expected 1"):
+        load_ssm(directory)
+
+
+def test_missing_file_is_named(saved) -> None:
+    directory = saved[0]
+    (directory / "data.npz").unlink()
+    with pytest.raises(ArtifactError, match="missing data.npz"):
+        load_ssm(directory)

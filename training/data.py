@@ -1,0 +1,268 @@
+"""The dataset file (docs/contracts.md section 1): loading, validation and multi-step windows.
+
+Errors: every problem with a dataset raises :class:`DatasetError` (a ``ValueError``) whose message names the file,
+the column or field, and what was expected.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["KINDS", "Dataset", "DatasetError", "Windows", "check_windows", "load_dataset", "make_windows",
+           "meta_path_for", "window_starts"]
+
+KINDS: tuple[str, ...] = ("y", "u", "d", "aux")
+SPLITS: tuple[str, ...] = ("train", "dev", "test")
+_COLUMN = re.compile(r"^(?P<kind>[a-z]+):(?P<name>[^\[\]]+)\[(?P<unit>[^\[\]]*)\]$")
+
+
+class DatasetError(ValueError):
+    """The dataset file is missing, malformed or unusable; the message names the problem."""
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """One validated dataset: outputs, inputs and disturbances on a regular time grid.
+
+    Arrays are float64 with time first: ``y`` (T, ny) degC, ``u`` (T, nu) input units, ``d`` (T, nd). Row t holds
+    the outputs measured at ``times[t]`` and the inputs and disturbances acting from ``times[t]`` to
+    ``times[t + 1]``, so ``y[t + 1]`` is the first output that ``u[t]`` affects.
+    """
+
+    times: np.ndarray
+    """(T,) datetime64[s], UTC."""
+    y: np.ndarray
+    """(T, ny) measured zone temperatures, degC."""
+    u: np.ndarray
+    """(T, nu) applied inputs, in ``input_units``."""
+    d: np.ndarray
+    """(T, nd) measured disturbances, in ``disturbance_units``."""
+    output_names: tuple[str, ...]
+    output_units: tuple[str, ...]
+    input_names: tuple[str, ...]
+    input_units: tuple[str, ...]
+    disturbance_names: tuple[str, ...]
+    disturbance_units: tuple[str, ...]
+    input_min: np.ndarray
+    """(nu,) physical actuator lower limits."""
+    input_max: np.ndarray
+    """(nu,) physical actuator upper limits."""
+    sampling_time_s: float
+    """Constant sampling interval, s."""
+    split: dict[str, tuple[int, int]]
+    """Row ranges [start, stop) of 'train', 'dev' and 'test'."""
+    source: dict[str, Any] = field(default_factory=dict)
+    """Free-form provenance from the sidecar (seed, noise level, generator settings); may be empty."""
+
+    @property
+    def ny(self) -> int:
+        return int(self.y.shape[1])
+
+    @property
+    def nu(self) -> int:
+        return int(self.u.shape[1])
+
+    @property
+    def nd(self) -> int:
+        return int(self.d.shape[1])
+
+    def __len__(self) -> int:
+        return int(self.y.shape[0])
+
+
+def meta_path_for(path: Path) -> Path:
+    """The sidecar path of a dataset CSV: ``<name>.meta.json`` beside ``<name>.csv``."""
+    path = Path(path)
+    return path.with_name(path.name.removesuffix(".csv") + ".meta.json")
+
+
+def load_dataset(path: Path) -> Dataset:
+    """Read and validate a dataset CSV (and its ``.meta.json`` sidecar if present).
+
+    Raises :class:`DatasetError` for a missing file, unparsable or missing columns, non-finite values, an irregular
+    time grid or one that disagrees with the sidecar's ``sampling_time_s``, and inconsistent sidecar fields.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"dataset {path}: file not found")
+    try:
+        frame = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"dataset {path}: not a readable CSV ({exc})") from None
+    meta_path = meta_path_for(path)
+    meta = _read_meta(meta_path) if meta_path.is_file() else {}
+    return dataset_from_frame(frame, meta, name=str(path))
+
+
+def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str = "dataset") -> Dataset:
+    """Validate a parsed CSV ``frame`` and sidecar ``meta`` into a :class:`Dataset` (see :func:`load_dataset`)."""
+    if "time" not in frame.columns:
+        raise DatasetError(f"{name}: missing column 'time' (ISO 8601 timestamps with UTC offset)")
+    columns: dict[str, list[tuple[str, str, str]]] = {kind: [] for kind in KINDS}
+    for column in frame.columns:
+        if column == "time":
+            continue
+        match = _COLUMN.match(column)
+        if match is None or match["kind"] not in KINDS:
+            raise DatasetError(f"{name}: column {column!r} is not of the form '<kind>:<name>[<unit>]' with kind in "
+                               f"{list(KINDS)}")
+        columns[match["kind"]].append((column, match["name"], match["unit"]))
+    for kind, meaning in (("y", "zone temperature outputs"), ("u", "inputs"), ("d", "disturbances")):
+        if not columns[kind]:
+            raise DatasetError(f"{name}: no '{kind}:' columns ({meaning}); expected at least one, e.g. "
+                               f"'{kind}:<name>[<unit>]'")
+    for column, _, unit in columns["y"]:
+        if unit != "degC":
+            raise DatasetError(f"{name}: output column {column!r} has unit {unit!r}, expected 'degC'")
+
+    times = _parse_times(frame["time"], name)
+    n = len(times)
+    if n < 3:
+        raise DatasetError(f"{name}: {n} rows, expected at least 3")
+    steps = np.diff(times.astype("datetime64[s]").astype(np.int64)).astype(float)
+    dt = float(steps[0])
+    if dt <= 0 or not np.all(steps == dt):
+        bad = int(np.flatnonzero(steps != dt)[0]) + 1 if dt > 0 else 1
+        raise DatasetError(f"{name}: irregular sampling: 'time' step at row {bad} is {steps[bad - 1]:g} s, "
+                           f"expected the constant {dt:g} s of the first step (strictly increasing, no gaps)")
+    if "sampling_time_s" in meta and float(meta["sampling_time_s"]) != dt:
+        raise DatasetError(f"{name}: sampling interval of 'time' is {dt:g} s but meta 'sampling_time_s' is "
+                           f"{float(meta['sampling_time_s']):g} s")
+
+    arrays = {kind: _numeric(frame, [c for c, _, _ in columns[kind]], name) for kind in ("y", "u", "d")}
+    nu = arrays["u"].shape[1]
+    input_min, input_max = _input_limits(meta, arrays["u"], nu, name)
+    split = _split(meta, n, name)
+    source = {k: v for k, v in meta.items() if k not in ("sampling_time_s", "input_min", "input_max", "split")}
+    return Dataset(
+        times=times.astype("datetime64[s]"),
+        y=arrays["y"], u=arrays["u"], d=arrays["d"],
+        output_names=tuple(c[1] for c in columns["y"]), output_units=tuple(c[2] for c in columns["y"]),
+        input_names=tuple(c[1] for c in columns["u"]), input_units=tuple(c[2] for c in columns["u"]),
+        disturbance_names=tuple(c[1] for c in columns["d"]), disturbance_units=tuple(c[2] for c in columns["d"]),
+        input_min=input_min, input_max=input_max, sampling_time_s=dt, split=split, source=source,
+    )
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Multi-step windows of one split, float32, shapes (batch, time, dim).
+
+    For start time t: ``y_past`` = y[t-P+1..t], ``u`` = u[t..t+N-1], ``d`` = d[t..t+N-1], ``y_next`` =
+    y[t+1..t+N]; ``starts`` holds t (row index into the dataset).
+    """
+
+    y_past: np.ndarray
+    """(B, P, ny) degC, oldest first, last = now."""
+    u: np.ndarray
+    """(B, N, nu) inputs applied from now on."""
+    d: np.ndarray
+    """(B, N, nd) disturbances from now on."""
+    y_next: np.ndarray
+    """(B, N, ny) degC, measured outputs at steps t+1..t+N."""
+    starts: np.ndarray
+    """(B,) int64 row index of 'now'."""
+
+
+def window_starts(dataset: Dataset, split: str, *, past_window: int, horizon: int, stride: int = 1) -> np.ndarray:
+    """Row indices t of 'now' whose whole window [t-P+1, t+N] lies inside ``split``."""
+    check_windows(dataset, past_window=past_window, horizon=horizon, splits=(split,))
+    start, stop = dataset.split[split]
+    return np.arange(start + past_window - 1, stop - horizon, stride, dtype=np.int64)
+
+
+def check_windows(dataset: Dataset, *, past_window: int, horizon: int, splits: tuple[str, ...] = SPLITS) -> None:
+    """Raise :class:`DatasetError` if a split is too short for one window of P past and N future samples."""
+    for split in splits:
+        if split not in dataset.split:
+            raise DatasetError(f"dataset has no split {split!r}; expected one of {sorted(dataset.split)}")
+        start, stop = dataset.split[split]
+        needed = past_window + horizon
+        if stop - start < needed:
+            raise DatasetError(f"dataset split {split!r} has {stop - start} samples, too few for the horizon: expected"
+                               f" at least past_window + horizon = {past_window} + {horizon} = {needed}")
+
+
+def make_windows(dataset: Dataset, split: str, *, past_window: int, horizon: int, stride: int = 1) -> Windows:
+    """All windows of ``split`` as float32 arrays (see :class:`Windows`)."""
+    starts = window_starts(dataset, split, past_window=past_window, horizon=horizon, stride=stride)
+    past = starts[:, None] + np.arange(-past_window + 1, 1)[None, :]
+    ahead = starts[:, None] + np.arange(horizon)[None, :]
+    f32 = np.float32
+    return Windows(y_past=dataset.y[past].astype(f32), u=dataset.u[ahead].astype(f32), d=dataset.d[ahead].astype(f32),
+                   y_next=dataset.y[ahead + 1].astype(f32), starts=starts)
+
+
+def _read_meta(path: Path) -> dict[str, Any]:
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"sidecar {path}: not readable JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"sidecar {path}: expected a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def _parse_times(column: pd.Series, name: str) -> np.ndarray:
+    try:
+        parsed = pd.to_datetime(column, utc=True, format="ISO8601")
+    except (ValueError, TypeError) as exc:
+        raise DatasetError(f"{name}: column 'time' is not ISO 8601 with UTC offset ({exc})") from None
+    if parsed.isna().any():
+        row = int(np.flatnonzero(parsed.isna().to_numpy())[0])
+        raise DatasetError(f"{name}: column 'time' is empty at row {row}")
+    return parsed.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy().astype("datetime64[s]")
+
+
+def _numeric(frame: pd.DataFrame, columns: list[str], name: str) -> np.ndarray:
+    out = np.empty((len(frame), len(columns)))
+    for j, column in enumerate(columns):
+        values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=float)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise DatasetError(f"{name}: column {column!r} has {int(bad.sum())} NaN/non-numeric/infinite values "
+                               f"(first at row {row}, value {frame[column].iloc[row]!r}); expected finite numbers")
+        out[:, j] = values
+    return out
+
+
+def _input_limits(meta: dict[str, Any], u: np.ndarray, nu: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+    if "input_min" not in meta and "input_max" not in meta:
+        return u.min(axis=0), u.max(axis=0)
+    limits = []
+    for key in ("input_min", "input_max"):
+        value = meta.get(key)
+        if not isinstance(value, list) or len(value) != nu:
+            raise DatasetError(f"{name}: meta {key!r} must be a list of nu={nu} numbers (one per 'u:' column), "
+                               f"got {value!r}")
+        limits.append(np.asarray(value, dtype=float))
+    lo, hi = limits
+    if np.any(lo > hi):
+        j = int(np.flatnonzero(lo > hi)[0])
+        raise DatasetError(f"{name}: meta input limits of input {j} have input_min {lo[j]} > input_max {hi[j]}")
+    return lo, hi
+
+
+def _split(meta: dict[str, Any], n: int, name: str) -> dict[str, tuple[int, int]]:
+    if "split" not in meta:
+        return {"train": (0, n // 3), "dev": (n // 3, 2 * n // 3), "test": (2 * n // 3, n)}
+    raw = meta["split"]
+    if not isinstance(raw, dict) or any(k not in raw for k in SPLITS):
+        raise DatasetError(f"{name}: meta 'split' must map {list(SPLITS)} to [start, stop], got {raw!r}")
+    split: dict[str, tuple[int, int]] = {}
+    for key in SPLITS:
+        value = raw[key]
+        if (not isinstance(value, list | tuple) or len(value) != 2
+                or not all(isinstance(v, int) for v in value) or not 0 <= value[0] < value[1] <= n):
+            raise DatasetError(f"{name}: meta split {key!r} must be [start, stop] with 0 <= start < stop <= {n} "
+                               f"rows, got {value!r}")
+        split[key] = (int(value[0]), int(value[1]))
+    return split

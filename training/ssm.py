@@ -1,0 +1,209 @@
+"""The physics-constrained neural state-space model (Hammerstein structure of Drgona et al.).
+
+    x_t     = f_o(y_{t-P+1..t})                  observer, MLP over the past window
+    x_{t+1} = A x_t + f_u(u_t) + f_d(d_t)        A stable by construction, eigenvalues in [lambda_min, lambda_max]
+    y_t     = C x_t + c                          linear output map
+
+All public methods take and return physical units (degC, input and disturbance units); normalisation statistics
+are buffers of the module, so they are saved with the weights. Shapes are (batch, time, dim).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from training.config import SysidConfig
+
+__all__ = ["A_PARAMETRIZATIONS", "NeuralSSM", "Rollout", "mlp"]
+
+
+def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.0) -> nn.Sequential:
+    """A GELU multilayer perceptron ``n_in -> hidden... -> n_out`` (linear if ``hidden`` is empty).
+
+    The last layer's initial weights are multiplied by ``out_scale`` (small values start near zero contribution).
+    """
+    layers: list[nn.Module] = []
+    width = n_in
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.GELU()]
+        width = h
+    last = nn.Linear(width, n_out)
+    with torch.no_grad():
+        last.weight.mul_(out_scale)
+        last.bias.zero_()
+    layers.append(last)
+    return nn.Sequential(*layers)
+
+
+class _SpectralA(nn.Module):
+    """A = Q diag(s) Q^T, Q = exp(W - W^T) orthogonal, s = lambda_min + (lambda_max - lambda_min) sigmoid(p).
+
+    Symmetric with every eigenvalue (= s) in the band. Building envelopes (RC networks) have real eigenvalues and
+    are similar to a symmetric matrix, so this loses no generality for them: the similarity goes into B and C.
+    """
+
+    def __init__(self, nx: int, lambda_min: float, lambda_max: float) -> None:
+        super().__init__()
+        self.lambda_min, self.lambda_max = lambda_min, lambda_max
+        self.skew = nn.Parameter(0.01 * torch.randn(nx, nx))
+        # initial eigenvalues spread over the upper part of the band: slow (thermal mass) and faster (air) modes
+        target = torch.linspace(lambda_min + 0.5 * (lambda_max - lambda_min), lambda_max - 1e-3 * (lambda_max -
+                                lambda_min), nx)
+        frac = (target - lambda_min) / (lambda_max - lambda_min)
+        self.logit = nn.Parameter(torch.log(frac / (1 - frac)))
+
+    def forward(self) -> Tensor:
+        q = torch.linalg.matrix_exp(self.skew - self.skew.T)
+        s = self.lambda_min + (self.lambda_max - self.lambda_min) * torch.sigmoid(self.logit)
+        return (q * s) @ q.T
+
+
+class _PerronFrobeniusA(nn.Module):
+    """A_ij = r_i softmax(M_i)_j with r_i = lambda_min + (lambda_max - lambda_min) sigmoid(p_i).
+
+    Non-negative with row sums r_i, so by Perron-Frobenius the spectral radius lies in [min r, max r], inside the
+    band; the other eigenvalues lie in the disc of that radius.
+    """
+
+    def __init__(self, nx: int, lambda_min: float, lambda_max: float) -> None:
+        super().__init__()
+        self.lambda_min, self.lambda_max = lambda_min, lambda_max
+        self.weight = nn.Parameter(torch.eye(nx) * 4.0 + 0.01 * torch.randn(nx, nx))
+        self.logit = nn.Parameter(torch.full((nx,), 3.0))
+
+    def forward(self) -> Tensor:
+        r = self.lambda_min + (self.lambda_max - self.lambda_min) * torch.sigmoid(self.logit)
+        return r[:, None] * torch.softmax(self.weight, dim=1)
+
+
+A_PARAMETRIZATIONS: dict[str, type[nn.Module]] = {"spectral": _SpectralA, "perron_frobenius": _PerronFrobeniusA}
+
+
+class Rollout(NamedTuple):
+    """Internals of one multi-step rollout (normalised latent units), used by the training penalties."""
+
+    y: Tensor
+    """(B, N, ny) predicted outputs at t+1..t+N, degC."""
+    y_now: Tensor
+    """(B, ny) output of the observed state x_t, degC (should match the last past output)."""
+    x: Tensor
+    """(B, N + 1, nx) latent states x_t..x_{t+N}."""
+    input_part: Tensor
+    """(B, N, nx) f_u(u_k)."""
+    disturbance_part: Tensor
+    """(B, N, nx) f_d(d_k)."""
+
+
+class NeuralSSM(nn.Module):
+    """Neural state-space model ``x+ = A x + f_u(u) + f_d(d)``, ``y = C x + c``, ``x_t = f_o(y_past)``.
+
+    Build with the dimensions and a :class:`SysidConfig`, then set the normalisation statistics from the training
+    split with :meth:`set_normalization` (they default to zero mean, unit scale).
+    """
+
+    def __init__(self, *, ny: int, nu: int, nd: int, config: SysidConfig) -> None:
+        super().__init__()
+        for name, value in (("ny", ny), ("nu", nu), ("nd", nd)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"NeuralSSM {name} must be an integer >= 1, got {value!r}")
+        if config.a_parametrization not in A_PARAMETRIZATIONS:
+            raise ValueError(f"a_parametrization must be one of {sorted(A_PARAMETRIZATIONS)}, "
+                             f"got {config.a_parametrization!r}")
+        self.ny, self.nu, self.nd = ny, nu, nd
+        self.nx, self.past_window, self.horizon = config.latent_size, config.past_window, config.horizon
+        self.lambda_min, self.lambda_max = config.lambda_min, config.lambda_max
+        nx = self.nx
+        self.observer = mlp(config.past_window * ny, config.observer_hidden, nx)
+        self.transition = A_PARAMETRIZATIONS[config.a_parametrization](nx, config.lambda_min, config.lambda_max)
+        self.input_map = mlp(nu, config.input_hidden, nx, out_scale=0.1)
+        self.disturbance_map = mlp(nd, config.disturbance_hidden, nx, out_scale=0.1)
+        self.output_map = nn.Linear(nx, ny)
+        for name, size in (("y", ny), ("u", nu), ("d", nd)):
+            self.register_buffer(f"{name}_mean", torch.zeros(size))
+            self.register_buffer(f"{name}_scale", torch.ones(size))
+
+    def set_normalization(self, *, y_mean: np.ndarray, y_scale: np.ndarray, u_mean: np.ndarray,
+                          u_scale: np.ndarray, d_mean: np.ndarray, d_scale: np.ndarray) -> None:
+        """Store the normalisation statistics (physical = normalised * scale + mean); scales must be > 0."""
+        values = {"y_mean": y_mean, "y_scale": y_scale, "u_mean": u_mean, "u_scale": u_scale,
+                  "d_mean": d_mean, "d_scale": d_scale}
+        for name, value in values.items():
+            buffer = getattr(self, name)
+            array = np.asarray(value, dtype=float)
+            if array.shape != tuple(buffer.shape):
+                raise ValueError(f"normalisation {name} must have shape {tuple(buffer.shape)}, got {array.shape}")
+            if name.endswith("scale") and not np.all(array > 0):
+                raise ValueError(f"normalisation {name} must be > 0, got {array.tolist()}")
+            buffer.copy_(torch.as_tensor(array, dtype=buffer.dtype))
+
+    def transition_matrix(self) -> Tensor:
+        """A (nx, nx), with eigenvalues (spectral) or spectral radius (perron_frobenius) in the band."""
+        return self.transition()
+
+    def observe(self, y_past: Tensor) -> Tensor:
+        """Latent state from past outputs: y_past (B, P, ny) degC, oldest first, last = now -> x_t (B, nx)."""
+        self._check(y_past, "y_past", (self.past_window, self.ny))
+        z = (y_past - self.y_mean) / self.y_scale
+        return self.observer(z.flatten(1))
+
+    def step(self, x: Tensor, u: Tensor, d: Tensor) -> Tensor:
+        """One step: x_t (B, nx), u_t (B, nu), d_t (B, nd) in physical units -> x_{t+1} (B, nx)."""
+        return x @ self.transition_matrix().T + self.input_contribution(u) + self.disturbance_contribution(d)
+
+    def output(self, x: Tensor) -> Tensor:
+        """Outputs of latent states: x (..., nx) -> y (..., ny) degC."""
+        return self.output_map(x) * self.y_scale + self.y_mean
+
+    def input_contribution(self, u: Tensor) -> Tensor:
+        """f_u(u): u (..., nu) in input units -> (..., nx)."""
+        return self.input_map((u - self.u_mean) / self.u_scale)
+
+    def disturbance_contribution(self, d: Tensor) -> Tensor:
+        """f_d(d): d (..., nd) in disturbance units -> (..., nx)."""
+        return self.disturbance_map((d - self.d_mean) / self.d_scale)
+
+    def rollout(self, y_past: Tensor, u: Tensor, d: Tensor) -> Rollout:
+        """Observe, then simulate N steps: y_past (B, P, ny), u (B, N, nu), d (B, N, nd) -> :class:`Rollout`."""
+        x = self.observe(y_past)
+        horizon = u.shape[1]
+        self._check(u, "u", (horizon, self.nu))
+        self._check(d, "d", (horizon, self.nd))
+        a_t = self.transition_matrix().T
+        input_part = self.input_contribution(u)
+        disturbance_part = self.disturbance_contribution(d)
+        drive = input_part + disturbance_part
+        states = [x]
+        for k in range(horizon):
+            x = x @ a_t + drive[:, k]
+            states.append(x)
+        xs = torch.stack(states, dim=1)
+        return Rollout(y=self.output(xs[:, 1:]), y_now=self.output(xs[:, 0]), x=xs, input_part=input_part,
+                       disturbance_part=disturbance_part)
+
+    def forward(self, y_past: Tensor, u: Tensor, d: Tensor) -> Tensor:
+        """Predictions: y_past (B, P, ny), u (B, N, nu), d (B, N, nd) -> y (B, N, ny) degC.
+
+        ``y[:, k]`` is the output at step t+k+1, after applying ``u[:, k]`` and ``d[:, k]`` (any N >= 1).
+        """
+        return self.rollout(y_past, u, d).y
+
+    def eigenvalues(self) -> np.ndarray:
+        """Eigenvalues of A, complex (nx,), computed in float64."""
+        with torch.no_grad():
+            return torch.linalg.eigvals(self.transition_matrix().double()).numpy()
+
+    def spectral_radius(self) -> float:
+        """max |eig(A)|."""
+        return float(np.abs(self.eigenvalues()).max())
+
+    def parameter_count(self) -> int:
+        """Number of trainable scalars (all parameters, whether currently frozen or not)."""
+        return sum(p.numel() for p in self.parameters())
+
+    def _check(self, tensor: Tensor, name: str, tail: tuple[int, int]) -> None:
+        if tensor.dim() != 3 or tuple(tensor.shape[1:]) != tail:
+            raise ValueError(f"NeuralSSM {name} must have shape (B, {tail[0]}, {tail[1]}), got {tuple(tensor.shape)}")
