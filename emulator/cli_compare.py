@@ -1,0 +1,110 @@
+"""``python -m emulator compare reports/*``: the KPIs of several runs side by side, one table."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+__all__ = ["COLUMNS", "HELP", "add_arguments", "format_table", "load_runs", "run"]
+
+HELP = "Print the KPIs of several loop runs (directories holding kpis.json) side by side."
+
+# kpis.json key -> (column header, format)
+COLUMNS: dict[str, tuple[str, str]] = {
+    "energy_kwh": ("energy kWh", "{:.1f}"),
+    "discomfort_kh": ("discomf. Kh", "{:.2f}"),
+    "discomfort_kh_per_zone": ("Kh/zone", "{:.3f}"),
+    "max_violation_k": ("max viol K", "{:.2f}"),
+    "comfort_fraction": ("in band", "{:.1%}"),
+    "input_violations": ("u viol", "{:d}"),
+    "fallback_steps": ("fallback", "{:d}"),
+    "steps": ("steps", "{:d}"),
+    "compute_ms_p50": ("ms p50", "{:.3g}"),
+    "compute_ms_p99": ("ms p99", "{:.3g}"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``compare``."""
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories (each with kpis.json)")
+    parser.add_argument("--reference", default="mpc",
+                        help="controller or run name the ratios refer to (default: mpc, if present)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the table as JSON here")
+    parser.add_argument("--plot", type=Path, default=None, help="also write a bar chart of energy and discomfort")
+
+
+def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
+    """``kpis.json`` of each run directory (or file), with ``run`` = the directory name."""
+    runs = []
+    for path in paths:
+        file = path / "kpis.json" if path.is_dir() else path
+        if not file.is_file():
+            raise FileNotFoundError(f"no kpis.json in {path}; expected a run directory of 'python -m emulator loop'")
+        data = json.loads(file.read_text(encoding="utf-8"))
+        missing = [key for key in COLUMNS if key not in data]
+        if missing:
+            raise ValueError(f"{file} is missing KPIs {missing}")
+        runs.append({"run": file.parent.name, **data})
+    return runs
+
+
+def _reference(runs: list[dict[str, Any]], name: str) -> dict[str, Any] | None:
+    for item in runs:
+        if name in (item["run"], item.get("controller")):
+            return item
+    return None
+
+
+def format_table(runs: list[dict[str, Any]], *, reference: str = "mpc") -> str:
+    """The runs as an aligned text table; with a reference run, energy and compute-time ratios against it."""
+    ref = _reference(runs, reference)
+    headers = ["run", "controller", *(title for title, _ in COLUMNS.values())]
+    if ref is not None:
+        headers += [f"E/E_{ref['run']}", f"t_{ref['run']}/t"]
+    rows = []
+    for item in runs:
+        row = [item["run"], str(item.get("controller", "?")) + ("" if item.get("complete", True) else " (partial)")]
+        row += [fmt.format(item[key]) for key, (_, fmt) in COLUMNS.items()]
+        if ref is not None:
+            row.append(f"{item['energy_kwh'] / ref['energy_kwh']:.3f}" if ref["energy_kwh"] > 0 else "-")
+            row.append(f"{ref['compute_ms_p50'] / item['compute_ms_p50']:.3g}" if item["compute_ms_p50"] > 0 else "-")
+        rows.append(row)
+    widths = [max(len(r[i]) for r in [headers, *rows]) for i in range(len(headers))]
+    lines = ["  ".join(cell.rjust(w) if i > 1 else cell.ljust(w) for i, (cell, w) in enumerate(zip(r, widths)))
+             for r in [headers, *rows]]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _plot(runs: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [item["run"] for item in runs]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    for ax, key, label in zip(axes, ("energy_kwh", "discomfort_kh_per_zone", "compute_ms_p50"),
+                              ("boiler gas energy [kWh]", "discomfort [K h per zone]", "controller time p50 [ms]"),
+                              strict=True):
+        ax.bar(names, [item[key] for item in runs], color="tab:blue")
+        ax.set_title(label, fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    axes[2].set_yscale("log")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the table (and write the JSON and the plot if asked)."""
+    runs = load_runs(args.runs)
+    print(format_table(runs, reference=args.reference))
+    if args.json is not None:
+        args.json.write_text(json.dumps(runs, indent=2) + "\n", encoding="utf-8")
+    if args.plot is not None:
+        _plot(runs, args.plot)
+    return 0

@@ -1,0 +1,164 @@
+"""``python -m emulator loop``: run one controller in closed loop on the emulator and write its report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+
+from emulator.comfort import PROFILES, ComfortConfig, comfort_bounds
+
+if TYPE_CHECKING:
+    from emulator.disturbances import Disturbances
+    from emulator.envelope import Envelope
+
+__all__ = ["CONTROLLERS", "HELP", "add_arguments", "comfort_from_args", "run"]
+
+HELP = "Run the DPC service (over HTTP), the rule-based or the oracle MPC controller in closed loop; write a report."
+CONTROLLERS: tuple[str, ...] = ("dpc", "rbc", "mpc")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``loop``."""
+    parser.add_argument("--controller", choices=CONTROLLERS, default="dpc", help="which controller (default: dpc)")
+    parser.add_argument("--url", default="http://127.0.0.1:8000", help="service base URL (dpc)")
+    parser.add_argument("--model", default=None, help="served model name (dpc; default: the only one loaded)")
+    parser.add_argument("--api-key", default=os.environ.get("DPC_API_KEY"),
+                        help="X-API-Key for the service (dpc; default: $DPC_API_KEY)")
+    parser.add_argument("--timeout-s", type=float, default=2.0, help="per-attempt HTTP timeout, s (default 2)")
+    parser.add_argument("--retries", type=int, default=1, help="retries per step before the RBC fallback (default 1)")
+    parser.add_argument("--days", type=float, default=14.0, help="simulated days (default 14)")
+    parser.add_argument("--start", default="2026-01-10", help="start time, UTC (default 2026-01-10)")
+    parser.add_argument("--envelope", type=Path, default=None, help="envelope .npz (default: the built-in house)")
+    parser.add_argument("--disturbances", type=Path, default=None,
+                        help="disturbance file .npz/.csv for --envelope (default: built-in weather)")
+    parser.add_argument("--weather", type=Path, default=None, help="EPW/TMY3 file for the built-in disturbances")
+    parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise, gains and forecast error")
+    parser.add_argument("--noise-sigma-k", type=float, default=0.05, help="sensor noise std, K (default 0.05)")
+    parser.add_argument("--forecast-noise-k", type=float, default=0.0,
+                        help="ambient forecast error std at the end of the horizon, K (random walk; default 0)")
+    parser.add_argument("--horizon", type=int, default=32, help="MPC horizon, steps (dpc: the model's; default 32)")
+    parser.add_argument("--occupied", type=float, nargs=2, default=(21.0, 24.0), metavar=("LO", "HI"),
+                        help="comfort band while occupied, degC (default 21 24)")
+    parser.add_argument("--unoccupied", type=float, nargs=2, default=(17.0, 26.0), metavar=("LO", "HI"),
+                        help="comfort band while unoccupied, degC (default 17 26)")
+    parser.add_argument("--timezone", default="UTC", help="time zone of the occupancy schedule (default UTC)")
+    parser.add_argument("--profile", action="append", default=[], metavar="ZONE=PROFILE",
+                        help=f"occupancy profile of a zone, one of {sorted(PROFILES)} (repeatable)")
+    parser.add_argument("--out", type=Path, required=True, help="output directory of the report")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def comfort_from_args(args: argparse.Namespace) -> ComfortConfig:
+    """The comfort settings from ``--occupied``, ``--unoccupied``, ``--timezone`` and ``--profile``."""
+    overrides = []
+    for item in args.profile:
+        zone, sep, profile = item.partition("=")
+        if not sep:
+            raise ValueError(f"--profile must be ZONE=PROFILE, got {item!r}")
+        overrides.append((zone, profile))
+    return ComfortConfig(occupied_lower=args.occupied[0], occupied_upper=args.occupied[1],
+                         unoccupied_lower=args.unoccupied[0], unoccupied_upper=args.unoccupied[1],
+                         timezone=args.timezone, overrides=tuple(overrides))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the loop; returns 0, or 130 if interrupted (the report of the steps so far is still written)."""
+    import httpx
+
+    from emulator.building import Building
+    from emulator.client import ControlClient
+    from emulator.envelope import load_envelope
+    from emulator.house import builtin_house
+    from emulator.hydronics import Hydronics
+    from emulator.loop import run_loop
+    from emulator.mpc import MpcConfig, OracleMpc
+    from emulator.rbc import RuleBasedController
+    from emulator.report import (
+        TrajectoryWriter,
+        kpis_from_trajectory,
+        plot_trajectory,
+        read_trajectory,
+        trajectory_columns,
+        write_kpis,
+    )
+
+    if args.days <= 0:
+        raise ValueError(f"--days must be > 0, got {args.days}")
+    if args.disturbances is not None and args.envelope is None:
+        raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
+    comfort = comfort_from_args(args)
+    envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
+    hydronics = Hydronics.for_envelope(envelope)
+    steps = int(round(args.days * 86400.0 / envelope.ts))
+    rbc = RuleBasedController(hydronics, ts=envelope.ts, ambient_column=0)
+    http = None
+    extra: dict[str, object] = {"controller": args.controller}
+    horizon = args.horizon
+    if args.controller == "dpc":
+        http = httpx.Client(base_url=args.url, timeout=args.timeout_s)
+    try:
+        start = pd.Timestamp(args.start)
+        start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
+        disturbances = _disturbances(args, envelope, start, steps + horizon)
+        if args.controller == "dpc":
+            controller = ControlClient.connect(
+                http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
+                measured_names=disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
+                ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key)
+            if controller.info.horizon > horizon:
+                disturbances = _disturbances(args, envelope, start, steps + controller.info.horizon)
+            horizon = controller.info.horizon
+            extra["model"] = {"name": controller.info.name, "version": controller.info.version,
+                              "sha256": controller.info.sha256}
+        elif args.controller == "mpc":
+            controller = OracleMpc(envelope, hydronics, fallback=rbc, config=MpcConfig(horizon=horizon))
+        else:
+            controller = rbc
+        lower, upper = comfort_bounds(envelope.zone_names, disturbances.times, config=comfort)
+        building = Building(envelope, hydronics, noise_sigma_k=args.noise_sigma_k, seed=args.seed)
+        columns = trajectory_columns(envelope.zone_names, hydronics.input_names, hydronics.input_units,
+                                     disturbances.measured_names, disturbances.measured_units)
+        args.out.mkdir(parents=True, exist_ok=True)
+        complete = True
+        with TrajectoryWriter(args.out / "trajectory.csv", columns) as writer:
+            try:
+                run_loop(building, disturbances, controller, writer, lower=lower, upper=upper, steps=steps,
+                         horizon=horizon, u_min=hydronics.u_min, u_max=hydronics.u_max,
+                         forecast_noise_k=args.forecast_noise_k, seed=args.seed, progress=not args.no_progress)
+            except KeyboardInterrupt:
+                complete = False
+    finally:
+        if http is not None:
+            http.close()
+    frame = read_trajectory(args.out / "trajectory.csv")
+    kpis = kpis_from_trajectory(frame, ts=envelope.ts)
+    if args.controller == "dpc":
+        extra["fallback_reasons"] = dict(controller.fallback_reasons)
+        extra["service_clipped"] = controller.service_clipped
+    if args.controller == "mpc" and controller.solve_ms:
+        extra["solve_ms_p50"] = float(np.percentile(controller.solve_ms, 50))
+        extra["solve_ms_p99"] = float(np.percentile(controller.solve_ms, 99))
+    payload = write_kpis(args.out / "kpis.json", kpis, complete=complete, start=start.isoformat(), days=args.days,
+                         seed=args.seed, horizon=horizon, forecast_noise_k=args.forecast_noise_k,
+                         zones=list(envelope.zone_names), **extra)
+    if len(frame):
+        plot_trajectory(frame, args.out / "plot.png", title=f"{args.controller}: {kpis.energy_kwh:.1f} kWh, "
+                        f"{kpis.discomfort_kh_per_zone:.2f} K h/zone, {kpis.steps} steps")
+    print(json.dumps({k: payload[k] for k in ("controller", "energy_kwh", "discomfort_kh_per_zone",
+                                              "max_violation_k", "fallback_steps", "compute_ms_p50", "complete")}))
+    return 0 if complete else 130
+
+
+def _disturbances(args: argparse.Namespace, envelope: Envelope, start: pd.Timestamp, steps: int) -> Disturbances:
+    """``steps`` rows of disturbances from ``--disturbances`` or the built-in weather (``--weather``)."""
+    from emulator.disturbances import builtin_disturbances, load_disturbances
+
+    if args.disturbances is not None:
+        return load_disturbances(args.disturbances, envelope, steps=steps)
+    return builtin_disturbances(envelope, start=start, steps=steps, weather=args.weather, seed=args.seed)
