@@ -72,7 +72,8 @@ def format_table(runs: list[dict[str, Any]], *, reference: str = "mpc") -> str:
             row.append(f"{ref['compute_ms_p50'] / item['compute_ms_p50']:.3g}" if item["compute_ms_p50"] > 0 else "-")
         rows.append(row)
     widths = [max(len(r[i]) for r in [headers, *rows]) for i in range(len(headers))]
-    lines = ["  ".join(cell.rjust(w) if i > 1 else cell.ljust(w) for i, (cell, w) in enumerate(zip(r, widths)))
+    lines = ["  ".join(cell.rjust(w) if i > 1 else cell.ljust(w)
+                       for i, (cell, w) in enumerate(zip(r, widths, strict=True)))
              for r in [headers, *rows]]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
