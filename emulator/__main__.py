@@ -9,6 +9,8 @@ import sys
 # command -> module; each module defines HELP (one line), add_arguments(parser) and run(args) -> int.
 COMMANDS: dict[str, str] = {
     "generate": "emulator.cli_generate",
+    "loop": "emulator.cli_loop",
+    "compare": "emulator.cli_compare",
 }
 
 
