@@ -94,7 +94,7 @@ def occupancy(zone_names: tuple[str, ...], times: pd.DatetimeIndex, *, config: C
         raise ComfortError("times must be a tz-aware pandas.DatetimeIndex (the loop uses UTC)")
     local = times.tz_convert(config.timezone)
     hours = np.asarray(local.hour + local.minute / 60.0 + local.second / 3600.0, dtype=float)
-    weekend = np.asarray(local.dayofweek >= 5)
+    weekend = np.asarray(local.day_of_week >= 5)
     columns = []
     for zone in zone_names:
         weekday_hours, weekend_hours = PROFILES[zone_profile(zone, config=config)]
