@@ -1,0 +1,286 @@
+"""The linear thermal envelope ``x[k+1] = A x[k] + B q[k] + E d[k]``, ``y = C x``, and its ``.npz`` file format.
+
+Errors: :class:`EnvelopeError` (a ``ValueError``) for every bad envelope or envelope file; the message names the
+field or key and gives what was expected and what was found.
+
+File format (``load_envelope`` / ``save_envelope``), one ``.npz`` with keys:
+
+* ``A`` (nx, nx), ``B`` (nx, nz) heat flow into each zone in W, ``E`` (nx, nd), ``C`` (nz, nx) zone air temperatures;
+* ``continuous`` (bool): true = continuous-time matrices (per second), discretized by zero-order hold at the
+  emulator's sampling time; false = discrete, and ``ts`` (float, s) must equal the emulator's sampling time;
+* ``temperature_unit`` ("C" or "K"): unit of the states, the outputs and every temperature-valued disturbance;
+* ``ambient_index`` (int): the disturbance column holding the outdoor air temperature;
+* ``q_max`` (nz,): nominal heating power per zone, W (sizes the radiators);
+* optional ``x0`` (nx,) initial state (default: 20 degC everywhere), ``zone_names`` (nz,), ``disturbance_names``
+  (nd,), ``temperature_disturbances`` (indices of the temperature-valued disturbance columns; default: only
+  ``ambient_index``).
+
+A file in K is converted to degC at load. That is exact only if the model is a thermal network, i.e. a common
+temperature offset of every state and every temperature-valued disturbance is a steady state; the loader checks it.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+__all__ = [
+    "KELVIN_OFFSET",
+    "Envelope",
+    "EnvelopeError",
+    "discretize",
+    "load_envelope",
+    "save_envelope",
+]
+
+KELVIN_OFFSET = 273.15
+_REQUIRED_KEYS = ("A", "B", "E", "C", "continuous", "temperature_unit", "ambient_index", "q_max")
+_TS_TOLERANCE_S = 1e-6
+
+
+class EnvelopeError(ValueError):
+    """An envelope or envelope file is malformed; the message names the key and what was expected."""
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """Linear RC envelope ``x[k+1] = A x[k] + B q[k] + E d[k]``, ``y = C x``; discrete time at ``ts``; temperatures
+    in degC internally (a file in K is converted at load)."""
+
+    A: np.ndarray
+    """(nx, nx) discrete state transition over one step ``ts``."""
+    B: np.ndarray
+    """(nx, nz) response to the heat flow into each zone, per W."""
+    E: np.ndarray
+    """(nx, nd) response to the disturbances (their units: degC, W/m2, W)."""
+    C: np.ndarray
+    """(nz, nx) zone air temperatures from the state."""
+    ts: float
+    """Sampling time, s."""
+    zone_names: tuple[str, ...]
+    """(nz,) zone names, in the order of the columns of B and the rows of C."""
+    disturbance_names: tuple[str, ...]
+    """(nd,) disturbance names, in the order of the columns of E."""
+    ambient_index: int
+    """Column of E that is the outdoor air temperature, degC."""
+    q_max: np.ndarray
+    """(nz,) nominal heating power per zone, W (radiator sizing)."""
+    x0: np.ndarray
+    """(nx,) initial state, degC."""
+    temperature_disturbances: tuple[int, ...] = field(default=())
+    """Indices of temperature-valued disturbance columns (converted K -> degC when a file is in K); default: ambient."""
+    source_temperature_unit: str = "C"
+    """Unit the envelope was given in ("C" or "K"); its disturbance files use the same unit."""
+
+    def __post_init__(self) -> None:
+        for name in ("A", "B", "E", "C", "q_max", "x0"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float))
+        if not self.temperature_disturbances:
+            object.__setattr__(self, "temperature_disturbances", (int(self.ambient_index),))
+        _validate(self)
+
+    @property
+    def nx(self) -> int:
+        """Number of states."""
+        return int(self.A.shape[0])
+
+    @property
+    def nz(self) -> int:
+        """Number of zones (heat inputs and outputs)."""
+        return int(self.B.shape[1])
+
+    @property
+    def nd(self) -> int:
+        """Number of disturbances."""
+        return int(self.E.shape[1])
+
+
+def _validate(env: Envelope) -> None:
+    """Raise :class:`EnvelopeError` naming the first inconsistent field."""
+    if env.A.ndim != 2 or env.A.shape[0] != env.A.shape[1] or env.A.shape[0] == 0:
+        raise EnvelopeError(f"A must be a non-empty square (nx, nx) matrix, got shape {env.A.shape}")
+    nx = env.A.shape[0]
+    if env.B.ndim != 2 or env.B.shape[0] != nx or env.B.shape[1] == 0:
+        raise EnvelopeError(f"B must have shape (nx, nz) = ({nx}, nz >= 1), got {env.B.shape}")
+    nz = env.B.shape[1]
+    if env.E.ndim != 2 or env.E.shape[0] != nx or env.E.shape[1] == 0:
+        raise EnvelopeError(f"E must have shape (nx, nd) = ({nx}, nd >= 1), got {env.E.shape}")
+    nd = env.E.shape[1]
+    if env.C.shape != (nz, nx):
+        raise EnvelopeError(f"C must have shape (nz, nx) = ({nz}, {nx}), got {env.C.shape}")
+    if env.q_max.shape != (nz,):
+        raise EnvelopeError(f"q_max must have shape (nz,) = ({nz},), got {env.q_max.shape}")
+    if env.x0.shape != (nx,):
+        raise EnvelopeError(f"x0 must have shape (nx,) = ({nx},), got {env.x0.shape}")
+    for name in ("A", "B", "E", "C", "q_max", "x0"):
+        if not np.all(np.isfinite(getattr(env, name))):
+            raise EnvelopeError(f"{name} must be finite, found NaN or inf")
+    if not np.all(env.q_max > 0):
+        raise EnvelopeError(f"q_max must be > 0 W for every zone, got {env.q_max.tolist()}")
+    if not (env.ts > 0 and np.isfinite(env.ts)):
+        raise EnvelopeError(f"ts must be a positive number of seconds, got {env.ts}")
+    if len(env.zone_names) != nz or len(set(env.zone_names)) != nz:
+        raise EnvelopeError(f"zone_names must be {nz} distinct names, got {list(env.zone_names)}")
+    if len(env.disturbance_names) != nd or len(set(env.disturbance_names)) != nd:
+        raise EnvelopeError(f"disturbance_names must be {nd} distinct names, got {list(env.disturbance_names)}")
+    if not 0 <= env.ambient_index < nd:
+        raise EnvelopeError(f"ambient_index must be in [0, {nd}), got {env.ambient_index}")
+    bad = [i for i in env.temperature_disturbances if not 0 <= i < nd]
+    if bad:
+        raise EnvelopeError(f"temperature_disturbances must be column indices in [0, {nd}), got {bad}")
+    if env.source_temperature_unit not in ("C", "K"):
+        raise EnvelopeError(f"temperature_unit must be 'C' or 'K', got {env.source_temperature_unit!r}")
+    radius = float(np.max(np.abs(np.linalg.eigvals(env.A))))
+    if radius >= 1.0:
+        raise EnvelopeError(f"A must be stable (spectral radius < 1 in discrete time), got {radius:.6g}")
+
+
+def discretize(a: np.ndarray, b: np.ndarray, *, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretization of ``dx/dt = a x + b w`` over ``ts`` seconds: returns ``(A, B)``.
+
+    ``a`` (nx, nx) per second, ``b`` (nx, nw); exact for inputs held constant over each step.
+    """
+    nx, nw = b.shape
+    block = np.zeros((nx + nw, nx + nw))
+    block[:nx, :nx] = a * ts
+    block[:nx, nx:] = b * ts
+    phi = scipy.linalg.expm(block)
+    return phi[:nx, :nx], phi[:nx, nx:]
+
+
+def save_envelope(envelope: Envelope, path: Path) -> None:
+    """Write ``envelope`` as a discrete-time ``.npz`` in degC (the format of :func:`load_envelope`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        path,
+        A=envelope.A, B=envelope.B, E=envelope.E, C=envelope.C,
+        continuous=np.array(False), ts=np.array(envelope.ts), temperature_unit=np.array("C"),
+        ambient_index=np.array(envelope.ambient_index), q_max=envelope.q_max, x0=envelope.x0,
+        zone_names=np.array(envelope.zone_names), disturbance_names=np.array(envelope.disturbance_names),
+        temperature_disturbances=np.array(envelope.temperature_disturbances, dtype=int),
+    )
+
+
+def _read_npz(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise EnvelopeError(f"envelope file {str(path)!r} does not exist; expected an .npz file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {key: data[key] for key in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise EnvelopeError(f"envelope file {str(path)!r} is not a readable .npz archive ({exc})") from None
+
+
+def _matrix(raw: dict[str, Any], key: str) -> np.ndarray:
+    value = np.asarray(raw[key])
+    if value.dtype.kind not in "biuf":
+        raise EnvelopeError(f"key {key!r} must be numeric, got dtype {value.dtype}")
+    value = value.astype(float)
+    if not np.all(np.isfinite(value)):
+        raise EnvelopeError(f"key {key!r} must be finite, found {int(np.sum(~np.isfinite(value)))} NaN/inf entries")
+    return value
+
+
+def _names(raw: dict[str, Any], key: str, count: int, default_prefix: str) -> tuple[str, ...]:
+    if key not in raw:
+        return tuple(f"{default_prefix}{i}" for i in range(count))
+    names = tuple(str(n) for n in np.atleast_1d(raw[key]).tolist())
+    if len(names) != count:
+        raise EnvelopeError(f"key {key!r} must hold {count} names, got {len(names)}")
+    return names
+
+
+def load_envelope(path: Path, *, ts: float = 900.0) -> Envelope:
+    """Load an envelope ``.npz`` (format in the module docstring) as a discrete-time model at ``ts`` s in degC.
+
+    Raises :class:`EnvelopeError` naming the key for a missing key, wrong shape, NaN, unstable ``A``, a unit other
+    than C/K, or a sampling time that differs from ``ts``.
+    """
+    path = Path(path)
+    raw = _read_npz(path)
+    missing = [key for key in _REQUIRED_KEYS if key not in raw]
+    if missing:
+        raise EnvelopeError(f"envelope file {path.name!r} is missing keys {missing}; required: {list(_REQUIRED_KEYS)}")
+    a, b, e, c = (_matrix(raw, key) for key in ("A", "B", "E", "C"))
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise EnvelopeError(f"key 'A' must be a square (nx, nx) matrix, got shape {a.shape}")
+    nx = a.shape[0]
+    if b.ndim != 2 or b.shape[0] != nx:
+        raise EnvelopeError(f"key 'B' must have shape (nx, nz) with nx={nx}, got {b.shape}")
+    if e.ndim != 2 or e.shape[0] != nx:
+        raise EnvelopeError(f"key 'E' must have shape (nx, nd) with nx={nx}, got {e.shape}")
+    nz, nd = b.shape[1], e.shape[1]
+    if c.shape != (nz, nx):
+        raise EnvelopeError(f"key 'C' must have shape (nz, nx) = ({nz}, {nx}), got {c.shape}")
+    unit = str(np.asarray(raw["temperature_unit"]).item())
+    if unit not in ("C", "K"):
+        raise EnvelopeError(f"key 'temperature_unit' must be 'C' or 'K', got {unit!r}")
+    continuous = np.asarray(raw["continuous"])
+    if continuous.shape != () or continuous.dtype.kind not in "bi":
+        raise EnvelopeError(f"key 'continuous' must be a boolean scalar, got {continuous!r}")
+    if bool(continuous):
+        worst = float(np.max(np.linalg.eigvals(a).real))
+        if worst >= 0.0:
+            raise EnvelopeError(f"key 'A' must be stable (continuous time: all eigenvalues with real part < 0), "
+                                f"got max real part {worst:.6g} 1/s")
+        a, be = discretize(a, np.hstack([b, e]), ts=ts)
+        b, e = be[:, :nz], be[:, nz:]
+    else:
+        if "ts" not in raw:
+            raise EnvelopeError("key 'ts' is required when 'continuous' is false (the matrices' sampling time, s)")
+        file_ts = float(_matrix(raw, "ts"))
+        if abs(file_ts - ts) > _TS_TOLERANCE_S:
+            raise EnvelopeError(f"key 'ts' must equal the emulator's sampling time {ts} s, got {file_ts} s")
+        radius = float(np.max(np.abs(np.linalg.eigvals(a))))
+        if radius >= 1.0:
+            raise EnvelopeError(f"key 'A' must be stable (discrete time: spectral radius < 1), got {radius:.6g}")
+    ambient_index = int(_matrix(raw, "ambient_index"))
+    if not 0 <= ambient_index < nd:
+        raise EnvelopeError(f"key 'ambient_index' must be in [0, {nd}), got {ambient_index}")
+    q_max = _matrix(raw, "q_max")
+    if q_max.shape != (nz,):
+        raise EnvelopeError(f"key 'q_max' must have shape (nz,) = ({nz},), got {q_max.shape}")
+    if "temperature_disturbances" in raw:
+        temps = tuple(int(i) for i in np.atleast_1d(_matrix(raw, "temperature_disturbances")).tolist())
+        if ambient_index not in temps:
+            raise EnvelopeError(f"key 'temperature_disturbances' must include ambient_index={ambient_index}, "
+                                f"got {list(temps)}")
+    else:
+        temps = (ambient_index,)
+    if any(not 0 <= i < nd for i in temps):
+        raise EnvelopeError(f"key 'temperature_disturbances' must hold indices in [0, {nd}), got {list(temps)}")
+    offset = KELVIN_OFFSET if unit == "K" else 0.0
+    if "x0" in raw:
+        x0 = _matrix(raw, "x0")
+        if x0.shape != (nx,):
+            raise EnvelopeError(f"key 'x0' must have shape (nx,) = ({nx},), got {x0.shape}")
+        x0 = x0 - offset
+    else:
+        x0 = np.full(nx, 20.0)
+    if unit == "K":
+        _check_offset_invariant(a, e, temps)
+    return Envelope(
+        A=a, B=b, E=e, C=c, ts=float(ts),
+        zone_names=_names(raw, "zone_names", nz, "zone_"),
+        disturbance_names=_names(raw, "disturbance_names", nd, "d_"),
+        ambient_index=ambient_index, q_max=q_max, x0=x0,
+        temperature_disturbances=temps, source_temperature_unit=unit,
+    )
+
+
+def _check_offset_invariant(a: np.ndarray, e: np.ndarray, temps: tuple[int, ...]) -> None:
+    """Converting K -> degC is exact iff ``(A - I) 1 + E[:, temps] 1 = 0`` (shifting every temperature is steady)."""
+    residual = (a - np.eye(a.shape[0])) @ np.ones(a.shape[0]) + e[:, list(temps)].sum(axis=1)
+    worst = float(np.max(np.abs(residual)))
+    if worst > 1e-6:
+        raise EnvelopeError(
+            "temperature_unit 'K' can only be converted to degC for a thermal network: rows of (A - I) plus the "
+            f"temperature-valued columns of E {list(temps)} must sum to 0, max |row sum| is {worst:.3g}; list every "
+            "temperature-valued disturbance column in key 'temperature_disturbances'"
+        )
