@@ -1,0 +1,99 @@
+"""``python -m training policy``: learn the DPC policy through the frozen SSM, evaluate it, export it to ONNX."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from service.model_contract import MetadataError
+from training.artifact import ArtifactError, load_ssm
+from training.config import ConfigError, PolicyConfig, load_config_json
+from training.data import DatasetError, check_windows
+from training.dpc import plot_evaluation, train_policy, write_evaluation
+from training.export import check_parity, export_policy, policy_metadata
+from training.losses import ENERGY_TERMS
+
+__all__ = ["HELP", "add_arguments", "build_config", "report_paths", "run"]
+
+HELP = "Learn the DPC policy through the frozen SSM artifact; write policy.onnx, its evaluation JSON and a plot."
+
+# command-line option -> PolicyConfig field; each overrides the --config file
+_OVERRIDES: dict[str, str] = {
+    "updates": "updates", "batch_size": "batch_size", "seed": "seed", "learning_rate": "learning_rate",
+    "energy": "energy", "comfort_margin": "comfort_margin", "threads": "threads", "horizon": "horizon",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the policy command."""
+    defaults = PolicyConfig()
+    parser.add_argument("--ssm", type=Path, required=True, help="SSM artifact directory (python -m training sysid)")
+    parser.add_argument("--out", type=Path, required=True, help="ONNX file to write, e.g. artifacts/policy.onnx")
+    parser.add_argument("--config", type=Path, help="JSON object of PolicyConfig fields (options below override it)")
+    parser.add_argument("--updates", type=int, help=f"Adam updates (default {defaults.updates})")
+    parser.add_argument("--batch-size", type=int, help=f"samples per update (default {defaults.batch_size})")
+    parser.add_argument("--seed", type=int, help=f"random seed (default {defaults.seed})")
+    parser.add_argument("--learning-rate", type=float, help=f"Adam learning rate (default {defaults.learning_rate})")
+    parser.add_argument("--energy", choices=sorted(ENERGY_TERMS), help=f"energy term (default {defaults.energy})")
+    parser.add_argument("--comfort-margin", type=float,
+                        help=f"constraint back-off, K (default {defaults.comfort_margin})")
+    parser.add_argument("--horizon", type=int, help=f"control horizon N, steps (default {defaults.horizon})")
+    parser.add_argument("--threads", type=int, help=f"torch threads (default {defaults.threads})")
+    parser.add_argument("--parity-samples", type=int, default=1000,
+                        help="random feature sets of the onnxruntime-vs-torch parity check (default 1000)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def build_config(args: argparse.Namespace) -> PolicyConfig:
+    """PolicyConfig from ``--config`` (or the defaults) with the command-line overrides applied."""
+    config = load_config_json(PolicyConfig, args.config) if args.config else PolicyConfig()
+    overrides = {field: getattr(args, option) for option, field in _OVERRIDES.items()
+                 if getattr(args, option, None) is not None}
+    return dataclasses.replace(config, **overrides)
+
+
+def report_paths(out: Path) -> tuple[Path, Path]:
+    """Evaluation JSON and PNG beside the ONNX file: ``<stem>.evaluation.json`` and ``<stem>.evaluation.png``."""
+    return out.with_name(out.stem + ".evaluation.json"), out.with_name(out.stem + ".evaluation.png")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train, export, check parity, report. Returns 0, or 2 with a message for a bad artifact or settings."""
+    try:
+        config = build_config(args)
+        artifact = load_ssm(args.ssm)
+        check_windows(artifact.dataset, past_window=artifact.model.past_window, horizon=config.horizon)
+        if args.parity_samples < 1:
+            raise ConfigError(f"--parity-samples must be >= 1, got {args.parity_samples}")
+    except (ArtifactError, DatasetError, ConfigError) as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    result = train_policy(artifact.model, artifact.dataset, config=config, progress=not args.no_progress)
+    settings = {**config.to_dict(), "training_seconds": round(result.seconds, 2), "best_update": result.best_update,
+                "parameter_count": result.policy.parameter_count()}
+    metadata = policy_metadata(result.policy, dataset=artifact.dataset, ssm_sha256=artifact.sha256,
+                               training_settings=settings)
+    try:
+        export_policy(result.policy, args.out, metadata=metadata)
+    except (MetadataError, ValueError) as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    parity = check_parity(result.policy, args.out, samples=args.parity_samples, seed=config.seed)
+    result.evaluation["export"] = {"path": str(args.out), "model_version": metadata["model_version"],
+                                   "parity_max_abs_diff": parity, "parity_samples": args.parity_samples}
+    json_path, png_path = report_paths(args.out)
+    write_evaluation(result, json_path)
+    plot_evaluation(result.policy, artifact.model, result.test_inputs, png_path, dataset=artifact.dataset)
+    ev = result.evaluation
+    sys.stdout.write(json.dumps({
+        "policy": str(args.out), "model_version": metadata["model_version"],
+        "parameters": result.policy.parameter_count(), "training_seconds": round(result.seconds, 1),
+        "best_update": result.best_update, "test_output_violation_mean_k": round(ev["output_violation_k"]["mean"], 4),
+        "test_output_violation_max_k": round(ev["output_violation_k"]["max"], 4),
+        "test_energy": round(ev["loss"]["energy"], 5), "parity_max_abs_diff": parity,
+        "evaluation": str(json_path), "plot": str(png_path),
+    }) + "\n")
+    return 0

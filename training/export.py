@@ -1,0 +1,136 @@
+"""Export of a trained :class:`~training.policy.DPCPolicy` to ``policy.onnx`` (contract: service/model_contract.py).
+
+The graph takes the six physical-unit feature tensors by name with a dynamic batch dimension and returns
+``controls`` (B, N, nu) in physical units; the normalisation and the sigmoid scaling are inside it. The contract's
+``metadata_props`` are written with :func:`service.model_contract.encode_metadata`, which validates them.
+:func:`check_parity` compares onnxruntime with torch on random feature sets.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
+from training.data import Dataset
+from training.policy import DPCPolicy, PolicyInputs
+
+__all__ = ["OPSET", "PARITY_TOLERANCE", "ExportError", "check_parity", "export_policy", "policy_metadata",
+           "random_policy_inputs"]
+
+OPSET = 17
+PARITY_TOLERANCE = 1e-4
+"""Largest accepted |onnxruntime - torch| of any control, input units."""
+
+
+class ExportError(RuntimeError):
+    """The exported graph does not reproduce the torch policy (parity) or could not be written."""
+
+
+def policy_metadata(policy: DPCPolicy, *, dataset: Dataset, ssm_sha256: str, training_settings: Mapping[str, Any],
+                    model_version: str | None = None) -> dict[str, Any]:
+    """The contract values of ``policy``: dimensions, names and units from ``dataset``, the SSM's weights hash and
+    the training settings. ``model_version`` defaults to ``"dpc-"`` + the first 12 hex digits of the sha256 of the
+    policy's parameters (deterministic for a given training)."""
+    if model_version is None:
+        digest = hashlib.sha256()
+        for name, tensor in sorted(policy.state_dict().items()):
+            digest.update(name.encode())
+            digest.update(tensor.detach().cpu().numpy().astype(np.float32).tobytes())
+        model_version = "dpc-" + digest.hexdigest()[:12]
+    return {
+        "dpc_schema_version": SCHEMA_VERSION,
+        "model_version": model_version,
+        "ssm_sha256": ssm_sha256,
+        "past_window": policy.past_window,
+        "horizon": policy.horizon,
+        "ny": policy.ny,
+        "nu": policy.nu,
+        "nd": policy.nd,
+        "sampling_time_s": float(dataset.sampling_time_s),
+        "output_names": list(dataset.output_names),
+        "output_units": list(dataset.output_units),
+        "input_names": list(dataset.input_names),
+        "input_units": list(dataset.input_units),
+        "input_min": [float(v) for v in dataset.input_min],
+        "input_max": [float(v) for v in dataset.input_max],
+        "disturbance_names": list(dataset.disturbance_names),
+        "disturbance_units": list(dataset.disturbance_units),
+        "training_settings": dict(training_settings),
+    }
+
+
+def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any]) -> None:
+    """Write ``policy`` as an ONNX graph with ``metadata`` (see :func:`policy_metadata`) to ``path``.
+
+    Raises :class:`service.model_contract.MetadataError` naming an incomplete or inconsistent metadata key, and
+    ``ValueError`` if the metadata's dimensions are not the policy's.
+    """
+    props = encode_metadata(metadata)
+    for key in ("past_window", "horizon", "ny", "nu", "nd"):
+        if int(props[key]) != getattr(policy, key):
+            raise ValueError(f"metadata {key!r} is {props[key]}, expected the policy's {getattr(policy, key)}")
+    policy = policy.eval()
+    example = random_policy_inputs(policy, 2, rng=np.random.default_rng(0)).as_tuple()
+    dynamic = {name: {0: "batch"} for name in (*INPUT_TENSORS, OUTPUT_TENSOR)}
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():
+        # torch 2.13 marks the TorchScript exporter deprecated; the torch.export-based one needs onnxscript, an
+        # extra dependency that buys nothing for a plain MLP
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(policy, example, buffer, input_names=list(INPUT_TENSORS), output_names=[OUTPUT_TENSOR],
+                          dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
+    model = onnx.load_from_string(buffer.getvalue())
+    for key, value in props.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    model.producer_name = "dpc-buildings training.export"
+    onnx.checker.check_model(model)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(path))
+
+
+def random_policy_inputs(policy: DPCPolicy, size: int, *, rng: np.random.Generator) -> PolicyInputs:
+    """``size`` random, physically plausible feature sets for ``policy`` (float32): temperatures and disturbances
+    within +-3 of the policy's normalisation scales around its centers, lower <= upper for every bound."""
+    p, n, ny, nu, nd = policy.past_window, policy.horizon, policy.ny, policy.nu, policy.nd
+    y_c, y_s = policy.output_center.numpy(), policy.output_scale.numpy()
+    d_c, d_s = policy.disturbance_center.numpy(), policy.disturbance_scale.numpy()
+    u_min, span = policy.input_min.numpy(), policy.input_span.numpy()
+    past = y_c + y_s * rng.uniform(-3, 3, size=(size, p, ny))
+    lower = y_c + y_s * rng.uniform(-3, 2, size=(size, n, ny))
+    upper = lower + y_s * rng.uniform(0.1, 2, size=(size, n, ny))
+    input_lower = u_min + span * rng.uniform(0.0, 0.45, size=(size, n, nu))
+    input_upper = u_min + span * rng.uniform(0.55, 1.0, size=(size, n, nu))
+    forecast = d_c + d_s * rng.uniform(-3, 3, size=(size, n, nd))
+    arrays = (past, lower, upper, input_lower, input_upper, forecast)
+    return PolicyInputs(*(torch.as_tensor(a, dtype=torch.float32) for a in arrays))
+
+
+def check_parity(policy: DPCPolicy, path: Path, *, samples: int = 1000, seed: int = 0,
+                 tolerance: float = PARITY_TOLERANCE) -> float:
+    """Max |onnxruntime - torch| over ``samples`` random feature sets (input units); raises :class:`ExportError`
+    if it exceeds ``tolerance`` or the graph's output has another shape than the policy's."""
+    inputs = random_policy_inputs(policy, samples, rng=np.random.default_rng(seed))
+    with torch.no_grad():
+        expected = policy.eval().act(inputs).numpy()
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
+    (actual,) = session.run([OUTPUT_TENSOR], feed)
+    if actual.shape != expected.shape:
+        raise ExportError(f"{path}: ONNX output {OUTPUT_TENSOR!r} has shape {actual.shape}, expected "
+                          f"{expected.shape}")
+    difference = float(np.max(np.abs(actual - expected)))
+    if not difference <= tolerance:
+        raise ExportError(f"{path}: max |onnxruntime - torch| = {difference:.3g} on {samples} random feature sets, "
+                          f"expected <= {tolerance:g}")
+    return difference
