@@ -1,0 +1,176 @@
+"""System identification: fit a :class:`NeuralSSM` to a dataset with a multi-step loss.
+
+Loss per batch of windows (all on normalised outputs, ``(y - mean) / scale``):
+
+* prediction: MSE over the N-step open-loop rollout;
+* observer (``observer_weight``): MSE of the output of the observed state against the current output;
+* contribution (``contribution_weight``): mean squared excess of |f_u(u)| and |f_d(d)| over ``contribution_bound``;
+* smoothness (``smoothness_weight``): mean squared latent change per step.
+
+Adam(W) with a cosine learning-rate decay, early stopping on the dev prediction MSE (best weights kept), seeded.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from training.config import SysidConfig
+from training.data import Dataset, Windows, check_windows, make_windows
+from training.ssm import NeuralSSM
+
+__all__ = ["Batch", "TrainResult", "fit_normalization", "sysid_loss", "to_batch", "train_ssm"]
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Windows as float32 tensors, shapes (batch, time, dim); see :class:`training.data.Windows`."""
+
+    y_past: Tensor
+    u: Tensor
+    d: Tensor
+    y_next: Tensor
+
+    def __getitem__(self, index: Tensor) -> Batch:
+        return Batch(self.y_past[index], self.u[index], self.d[index], self.y_next[index])
+
+    def __len__(self) -> int:
+        return int(self.y_past.shape[0])
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """Outcome of :func:`train_ssm`."""
+
+    model: NeuralSSM
+    """The model with the best dev weights, in eval mode."""
+    history: list[dict[str, float]]
+    """Per epoch: 'epoch', 'train_loss' (total), 'train_prediction', 'dev_prediction' (normalised MSE)."""
+    best_epoch: int
+    """Epoch (1-based) whose weights were kept."""
+    seconds: float
+    """Wall-clock training time, s."""
+    stop_reason: str
+    """'epochs', 'patience' or 'time budget'."""
+
+
+def to_batch(windows: Windows) -> Batch:
+    """Tensors from numpy windows (shared memory, no copy)."""
+    return Batch(*(torch.from_numpy(np.ascontiguousarray(a)) for a in
+                   (windows.y_past, windows.u, windows.d, windows.y_next)))
+
+
+def fit_normalization(model: NeuralSSM, dataset: Dataset) -> None:
+    """Set the model's normalisation from the training split.
+
+    Outputs: per-zone mean, one pooled scale for all zones (so the loss weighs every zone's kelvin equally). Inputs
+    and disturbances: per-column mean and standard deviation; a constant column falls back to half its actuator
+    range (inputs) or 1.
+    """
+    start, stop = dataset.split["train"]
+    y, u, d = dataset.y[start:stop], dataset.u[start:stop], dataset.d[start:stop]
+    y_scale = np.full(dataset.ny, max(float(np.sqrt(np.mean((y - y.mean(0)) ** 2))), 1e-3))
+    half_range = np.where(dataset.input_max > dataset.input_min, (dataset.input_max - dataset.input_min) / 2, 1.0)
+    u_scale = np.where(u.std(0) > 1e-9, u.std(0), half_range)
+    d_scale = np.where(d.std(0) > 1e-9, d.std(0), 1.0)
+    model.set_normalization(y_mean=y.mean(0), y_scale=y_scale, u_mean=u.mean(0), u_scale=u_scale,
+                            d_mean=d.mean(0), d_scale=d_scale)
+
+
+def sysid_loss(model: NeuralSSM, batch: Batch, config: SysidConfig) -> tuple[Tensor, dict[str, float]]:
+    """Total training loss of a batch and its parts (floats: 'prediction', 'observer', 'contribution', 'smooth')."""
+    out = model.rollout(batch.y_past, batch.u, batch.d)
+    scale = model.y_scale
+    prediction = (((out.y - batch.y_next) / scale) ** 2).mean()
+    observer = (((out.y_now - batch.y_past[:, -1]) / scale) ** 2).mean()
+    bound = config.contribution_bound
+    contribution = (torch.relu(out.input_part.abs() - bound) ** 2).mean() + \
+        (torch.relu(out.disturbance_part.abs() - bound) ** 2).mean()
+    smooth = ((out.x[:, 1:] - out.x[:, :-1]) ** 2).mean()
+    total = (prediction + config.observer_weight * observer + config.contribution_weight * contribution
+             + config.smoothness_weight * smooth)
+    parts = {name: float(value.detach()) for name, value in
+             (("prediction", prediction), ("observer", observer), ("contribution", contribution), ("smooth", smooth))}
+    return total, parts
+
+
+def prediction_mse(model: NeuralSSM, batch: Batch, *, chunk: int = 4096) -> float:
+    """Normalised N-step prediction MSE of ``model`` on ``batch`` (no gradients)."""
+    total = 0.0
+    with torch.no_grad():
+        for i in range(0, len(batch), chunk):
+            part = batch[torch.arange(i, min(i + chunk, len(batch)))]
+            total += float((((model(part.y_past, part.u, part.d) - part.y_next) / model.y_scale) ** 2).sum())
+    return total / (len(batch) * batch.y_next.shape[1] * batch.y_next.shape[2])
+
+
+def train_ssm(dataset: Dataset, config: SysidConfig, *, progress: bool = True) -> TrainResult:
+    """Build, normalise and train a :class:`NeuralSSM` on ``dataset`` (train split; early stopping on dev).
+
+    Raises :class:`training.data.DatasetError` if a split is too short for ``past_window + horizon`` samples.
+    """
+    check_windows(dataset, past_window=config.past_window, horizon=config.horizon)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _train(dataset, config, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(dataset: Dataset, config: SysidConfig, *, progress: bool) -> TrainResult:
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    model = NeuralSSM(ny=dataset.ny, nu=dataset.nu, nd=dataset.nd, config=config)
+    fit_normalization(model, dataset)
+    kw = {"past_window": config.past_window, "horizon": config.horizon}
+    train = to_batch(make_windows(dataset, "train", stride=config.window_stride, **kw))
+    dev = to_batch(make_windows(dataset, "dev", **kw))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    steps_per_epoch = math.ceil(len(train) / config.batch_size)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 0.05 + 0.95 * 0.5 * (
+        1 + math.cos(math.pi * min(step / (config.epochs * steps_per_epoch), 1.0))))
+    best = (math.inf, 0, copy.deepcopy(model.state_dict()))
+    history: list[dict[str, float]] = []
+    stop_reason = "epochs"
+    started = time.perf_counter()
+    bar = tqdm(range(1, config.epochs + 1), desc="sysid", unit="epoch", disable=not progress, leave=False)
+    for epoch in bar:
+        model.train()
+        order = torch.from_numpy(rng.permutation(len(train)))
+        totals = np.zeros(2)
+        for i in range(0, len(train), config.batch_size):
+            batch = train[order[i:i + config.batch_size]]
+            loss, parts = sysid_loss(model, batch, config)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            schedule.step()
+            totals += np.array([float(loss.detach()), parts["prediction"]]) * len(batch)
+        model.eval()
+        dev_mse = prediction_mse(model, dev)
+        record = {"epoch": epoch, "train_loss": totals[0] / len(train), "train_prediction": totals[1] / len(train),
+                  "dev_prediction": dev_mse}
+        history.append(record)
+        if dev_mse < best[0]:
+            best = (dev_mse, epoch, copy.deepcopy(model.state_dict()))
+        bar.set_postfix(train=f"{record['train_loss']:.4f}", dev=f"{dev_mse:.4f}", best=best[1])
+        if epoch - best[1] >= config.patience:
+            stop_reason = "patience"
+            break
+        if time.perf_counter() - started > 60.0 * config.max_minutes:
+            stop_reason = "time budget"
+            break
+    bar.close()
+    model.load_state_dict(best[2])
+    model.eval()
+    return TrainResult(model=model, history=history, best_epoch=best[1], seconds=time.perf_counter() - started,
+                       stop_reason=stop_reason)
