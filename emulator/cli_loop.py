@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from emulator.disturbances import Disturbances
     from emulator.envelope import Envelope
 
-__all__ = ["CONTROLLERS", "HELP", "add_arguments", "comfort_from_args", "run"]
+__all__ = ["CONTROLLERS", "HELP", "add_arguments", "comfort_from_args", "run", "weather_timezone"]
 
 HELP = "Run the DPC service (over HTTP), the rule-based or the oracle MPC controller in closed loop; write a report."
 CONTROLLERS: tuple[str, ...] = ("dpc", "rbc", "mpc")
@@ -33,7 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=float, default=2.0, help="per-attempt HTTP timeout, s (default 2)")
     parser.add_argument("--retries", type=int, default=1, help="retries per step before the RBC fallback (default 1)")
     parser.add_argument("--days", type=float, default=14.0, help="simulated days (default 14)")
-    parser.add_argument("--start", default="2026-01-10", help="start time, UTC (default 2026-01-10)")
+    parser.add_argument("--start", default="2026-01-10", help="start of the logged run, UTC (default 2026-01-10)")
+    parser.add_argument("--warmup-days", type=float, default=1.0,
+                        help="days before --start run with the rule-based controller and not logged, so that every "
+                        "controller starts from the same settled state and history (default 1)")
     parser.add_argument("--envelope", type=Path, default=None, help="envelope .npz (default: the built-in house)")
     parser.add_argument("--disturbances", type=Path, default=None,
                         help="disturbance file .npz/.csv for --envelope (default: built-in weather)")
@@ -47,15 +50,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comfort band while occupied, degC (default 21 24)")
     parser.add_argument("--unoccupied", type=float, nargs=2, default=(17.0, 26.0), metavar=("LO", "HI"),
                         help="comfort band while unoccupied, degC (default 17 26)")
-    parser.add_argument("--timezone", default="UTC", help="time zone of the occupancy schedule (default UTC)")
+    parser.add_argument("--timezone", default="weather",
+                        help="time zone of the occupancy schedule, e.g. Europe/Berlin or UTC-05:00 (default: the "
+                        "weather station's UTC offset, else UTC)")
     parser.add_argument("--profile", action="append", default=[], metavar="ZONE=PROFILE",
                         help=f"occupancy profile of a zone, one of {sorted(PROFILES)} (repeatable)")
     parser.add_argument("--out", type=Path, required=True, help="output directory of the report")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def comfort_from_args(args: argparse.Namespace) -> ComfortConfig:
-    """The comfort settings from ``--occupied``, ``--unoccupied``, ``--timezone`` and ``--profile``."""
+def weather_timezone(source: dict) -> str:
+    """The fixed-offset time zone (``UTC-05:00``) of the weather station in a disturbance ``source``, else UTC."""
+    offset = source.get("weather_station", {}).get("utc_offset_h")
+    if offset is None:
+        return "UTC"
+    minutes = int(round(float(offset) * 60.0))
+    sign = "-" if minutes < 0 else "+"
+    return f"UTC{sign}{abs(minutes) // 60:02d}:{abs(minutes) % 60:02d}"
+
+
+def comfort_from_args(args: argparse.Namespace, *, timezone: str = "UTC") -> ComfortConfig:
+    """The comfort settings from ``--occupied``, ``--unoccupied``, ``--timezone`` and ``--profile``; ``timezone``
+    replaces ``--timezone weather``."""
     overrides = []
     for item in args.profile:
         zone, sep, profile = item.partition("=")
@@ -64,7 +80,8 @@ def comfort_from_args(args: argparse.Namespace) -> ComfortConfig:
         overrides.append((zone, profile))
     return ComfortConfig(occupied_lower=args.occupied[0], occupied_upper=args.occupied[1],
                          unoccupied_lower=args.unoccupied[0], unoccupied_upper=args.unoccupied[1],
-                         timezone=args.timezone, overrides=tuple(overrides))
+                         timezone=timezone if args.timezone == "weather" else args.timezone,
+                         overrides=tuple(overrides))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,10 +109,13 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--days must be > 0, got {args.days}")
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
-    comfort = comfort_from_args(args)
+    comfort_from_args(args)  # fail early on bad comfort options
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
     steps = int(round(args.days * 86400.0 / envelope.ts))
+    if args.warmup_days < 0:
+        raise ValueError(f"--warmup-days must be >= 0, got {args.warmup_days}")
+    warmup_steps = int(round(args.warmup_days * 86400.0 / envelope.ts))
     rbc = RuleBasedController(hydronics, ts=envelope.ts, ambient_column=0)
     http = None
     extra: dict[str, object] = {"controller": args.controller}
@@ -105,14 +125,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         start = pd.Timestamp(args.start)
         start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
-        disturbances = _disturbances(args, envelope, start, steps + horizon)
+        first = start - pd.Timedelta(seconds=warmup_steps * envelope.ts)
+        disturbances = _disturbances(args, envelope, first, warmup_steps + steps + horizon)
         if args.controller == "dpc":
             controller = ControlClient.connect(
                 http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
                 measured_names=disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
                 ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key)
             if controller.info.horizon > horizon:
-                disturbances = _disturbances(args, envelope, start, steps + controller.info.horizon)
+                disturbances = _disturbances(args, envelope, first, warmup_steps + steps + controller.info.horizon)
             horizon = controller.info.horizon
             extra["model"] = {"name": controller.info.name, "version": controller.info.version,
                               "sha256": controller.info.sha256}
@@ -120,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
             controller = OracleMpc(envelope, hydronics, fallback=rbc, config=MpcConfig(horizon=horizon))
         else:
             controller = rbc
+        comfort = comfort_from_args(args, timezone=weather_timezone(dict(disturbances.source)))
         lower, upper = comfort_bounds(envelope.zone_names, disturbances.times, config=comfort)
         building = Building(envelope, hydronics, noise_sigma_k=args.noise_sigma_k, seed=args.seed)
         columns = trajectory_columns(envelope.zone_names, hydronics.input_names, hydronics.input_units,
@@ -129,7 +151,8 @@ def run(args: argparse.Namespace) -> int:
         with TrajectoryWriter(args.out / "trajectory.csv", columns) as writer:
             try:
                 run_loop(building, disturbances, controller, writer, lower=lower, upper=upper, steps=steps,
-                         horizon=horizon, u_min=hydronics.u_min, u_max=hydronics.u_max,
+                         horizon=horizon, u_min=hydronics.u_min, u_max=hydronics.u_max, warmup=rbc,
+                         warmup_steps=warmup_steps,
                          forecast_noise_k=args.forecast_noise_k, seed=args.seed, progress=not args.no_progress)
             except KeyboardInterrupt:
                 complete = False
@@ -145,8 +168,9 @@ def run(args: argparse.Namespace) -> int:
         extra["solve_ms_p50"] = float(np.percentile(controller.solve_ms, 50))
         extra["solve_ms_p99"] = float(np.percentile(controller.solve_ms, 99))
     payload = write_kpis(args.out / "kpis.json", kpis, complete=complete, start=start.isoformat(), days=args.days,
+                         warmup_days=args.warmup_days,
                          seed=args.seed, horizon=horizon, forecast_noise_k=args.forecast_noise_k,
-                         zones=list(envelope.zone_names), **extra)
+                         zones=list(envelope.zone_names), comfort_timezone=comfort.timezone, **extra)
     if len(frame):
         plot_trajectory(frame, args.out / "plot.png", title=f"{args.controller}: {kpis.energy_kwh:.1f} kWh, "
                         f"{kpis.discomfort_kh_per_zone:.2f} K h/zone, {kpis.steps} steps")
@@ -160,5 +184,5 @@ def _disturbances(args: argparse.Namespace, envelope: Envelope, start: pd.Timest
     from emulator.disturbances import builtin_disturbances, load_disturbances
 
     if args.disturbances is not None:
-        return load_disturbances(args.disturbances, envelope, steps=steps)
+        return load_disturbances(args.disturbances, envelope, steps=steps, start=start)
     return builtin_disturbances(envelope, start=start, steps=steps, weather=args.weather, seed=args.seed)

@@ -79,7 +79,6 @@ class ControlClient:
         n = info.horizon
         self._input_lower = np.tile(np.asarray(u_min, float), (n, 1)).tolist()
         self._input_upper = np.tile(np.asarray(u_max, float), (n, 1)).tolist()
-        self._past: collections.deque[list[float]] = collections.deque(maxlen=info.past_window)
         self.last_fallback = False
         self.last_error = ""
         self.fallback_steps = 0
@@ -126,19 +125,17 @@ class ControlClient:
                    timeout_s=timeout_s, retries=retries, api_key=api_key)
 
     def request(self, obs: Observation) -> ControlRequest:
-        """The request for this step (after recording ``obs.y`` in the past window)."""
+        """The request for this step: the last P rows of ``obs.history`` as past outputs."""
         n = self.info.horizon
         if len(obs.lower) < n or len(obs.forecast) < n:
             raise ValueError(f"the observation needs {n} rows of bounds and forecast, got {len(obs.lower)} "
                              f"and {len(obs.forecast)}")
-        y = [float(v) for v in obs.y]
-        if not self._past:
-            self._past.extend([y] * self.info.past_window)  # no history yet: replicate the first measurement
-        else:
-            self._past.append(y)
+        past = np.asarray(obs.history, float)[-self.info.past_window:]
+        if len(past) < self.info.past_window:  # not enough history yet: replicate the oldest measurement
+            past = np.vstack([np.repeat(past[:1], self.info.past_window - len(past), axis=0), past])
         return ControlRequest(
             model=self.info.name,
-            past_outputs=list(self._past),
+            past_outputs=past.tolist(),
             output_lower=np.asarray(obs.lower[:n], float).tolist(),
             output_upper=np.asarray(obs.upper[:n], float).tolist(),
             input_lower=self._input_lower,

@@ -8,6 +8,7 @@ plant by one step, and log the row (see :mod:`emulator.report`).
 
 from __future__ import annotations
 
+import collections
 import time as _time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
@@ -21,7 +22,10 @@ if TYPE_CHECKING:
     from emulator.disturbances import Disturbances
     from emulator.report import TrajectoryWriter
 
-__all__ = ["Controller", "LoopError", "Observation", "forecast_with_error", "run_loop"]
+__all__ = ["HISTORY_STEPS", "Controller", "LoopError", "Observation", "forecast_with_error", "run_loop"]
+
+HISTORY_STEPS = 672
+"""Rows of measured history an observation carries (a week at 15 min)."""
 
 
 class LoopError(ValueError):
@@ -38,6 +42,9 @@ class Observation:
     """UTC time at the start of the step."""
     y: np.ndarray
     """Measured zone temperatures (nz,), degC, with sensor noise."""
+    history: np.ndarray
+    """Measured zone temperatures of the last steps (H, nz), degC, oldest first, last row = ``y``
+    (H <= ``HISTORY_STEPS``; fewer at the start of a run, warm-up steps included)."""
     lower: np.ndarray
     """Lower comfort bounds (N, nz), degC."""
     upper: np.ndarray
@@ -84,53 +91,67 @@ def run_loop(
     horizon: int,
     u_min: np.ndarray,
     u_max: np.ndarray,
+    warmup: Controller | None = None,
+    warmup_steps: int = 0,
     forecast_noise_k: float = 0.0,
     seed: int = 0,
     progress: bool = True,
 ) -> int:
-    """Run ``steps`` closed-loop steps, writing one row per step to ``writer`` (a
-    :class:`emulator.report.TrajectoryWriter`); returns the number of steps run.
+    """Run ``warmup_steps`` unlogged steps with ``warmup`` (e.g. the rule-based controller, so that every
+    controller starts from the same settled state and measured history), then ``steps`` closed-loop steps with
+    ``controller``, writing one row per step to ``writer`` (a :class:`emulator.report.TrajectoryWriter`); returns
+    the number of steps logged.
 
     ``building`` is an :class:`emulator.building.Building` (reset here), ``disturbances`` an
-    :class:`emulator.disturbances.Disturbances` with at least ``steps + horizon`` rows, ``lower``/``upper`` (T, nz)
-    the comfort bounds on the same time grid, ``u_min``/``u_max`` (nu,) the actuator limits. Rows are flushed as
-    they are written, so an interruption (KeyboardInterrupt) loses nothing that was logged.
+    :class:`emulator.disturbances.Disturbances` with at least ``warmup_steps + steps + horizon`` rows from the
+    start of the warm-up, ``lower``/``upper`` (T, nz) the comfort bounds on the same time grid, ``u_min``/``u_max``
+    (nu,) the actuator limits. Rows are flushed as they are written, so an interruption (KeyboardInterrupt)
+    loses nothing that was logged.
     """
     times, values, measured = disturbances.times, disturbances.values, disturbances.measured
-    need = steps + horizon
+    if warmup_steps < 0 or (warmup_steps > 0 and warmup is None):
+        raise LoopError(f"warmup_steps must be >= 0 and needs a warmup controller, got {warmup_steps} and {warmup}")
+    total = warmup_steps + steps
+    need = total + horizon
     for name, array in (("disturbances", values), ("lower", lower), ("upper", upper)):
         if len(array) < need:
-            raise LoopError(f"{name} must have at least steps + horizon = {need} rows, got {len(array)}")
+            raise LoopError(f"{name} must have at least warmup_steps + steps + horizon = {need} rows, "
+                            f"got {len(array)}")
     rng = np.random.default_rng(seed)
     tol = 1e-6 * np.maximum(1.0, np.abs(u_max))
     y = np.asarray(building.reset(), dtype=float)
+    history = collections.deque([y.copy()], maxlen=HISTORY_STEPS)
     clipped_before = int(building.clipped_entries)
-    bar = tqdm(range(steps), desc=f"loop {controller.name}", unit="step", disable=not progress, mininterval=2.0)
+    bar = tqdm(range(total), desc=f"loop {controller.name}", unit="step", disable=not progress, mininterval=2.0)
     for k in bar:
+        active = warmup if k < warmup_steps else controller
         window = slice(k, k + horizon)
         y_true = np.asarray(building.true_outputs, dtype=float)
         obs = Observation(
-            k=k, time=times[k], y=y.copy(), lower=lower[window], upper=upper[window],
+            k=k - warmup_steps, time=times[k], y=y.copy(), history=np.array(history), lower=lower[window],
+            upper=upper[window],
             forecast=forecast_with_error(measured[window], sigma_k=forecast_noise_k, column=0, rng=rng),
             state=np.array(building.state, dtype=float), disturbances=values[window],
         )
         started = _time.perf_counter()
-        u_traj = np.asarray(controller.step(obs), dtype=float)
+        u_traj = np.asarray(active.step(obs), dtype=float)
         compute_ms = (_time.perf_counter() - started) * 1000.0
         if u_traj.ndim != 2 or u_traj.shape[1] != len(u_min) or u_traj.shape[0] < 1:
-            raise LoopError(f"controller {controller.name!r} returned u_traj of shape {u_traj.shape}, "
+            raise LoopError(f"controller {active.name!r} returned u_traj of shape {u_traj.shape}, "
                             f"expected (n >= 1, nu={len(u_min)})")
         u_cmd = u_traj[0]
         if not np.all(np.isfinite(u_cmd)):
-            raise LoopError(f"controller {controller.name!r} returned a non-finite action at step {k}: {u_cmd}")
+            raise LoopError(f"controller {active.name!r} returned a non-finite action at step {k}: {u_cmd}")
         violations = int(np.sum((u_cmd < u_min - tol) | (u_cmd > u_max + tol)))
         y = np.asarray(building.step(u_cmd, values[k]), dtype=float)
+        history.append(y.copy())
         clipped_now = int(building.clipped_entries)
-        writer.write(times[k], [
-            *obs.y, *y_true, *lower[k], *upper[k],
-            *building.last_u_applied, *u_cmd, *measured[k], *building.last_heat_w, building.last_gas_w,
-            compute_ms, float(controller.last_fallback), violations, clipped_now - clipped_before,
-        ])
+        if k >= warmup_steps:
+            writer.write(times[k], [
+                *obs.y, *y_true, *lower[k], *upper[k],
+                *building.last_u_applied, *u_cmd, *measured[k], *building.last_heat_w, building.last_gas_w,
+                compute_ms, float(active.last_fallback), violations, clipped_now - clipped_before,
+            ])
         clipped_before = clipped_now
     bar.close()
     return steps

@@ -23,7 +23,7 @@ __all__ = ["RbcConfig", "RuleBasedController"]
 class RbcConfig:
     """Tuning of the rule-based controller."""
 
-    margin_k: float = 0.4
+    margin_k: float = 0.3
     """The zone setpoint is the lower comfort bound plus this margin, K."""
     preheat_h: float = 2.0
     """Look-ahead over the comfort schedule: the setpoint is the highest lower bound of the next hours, h."""
@@ -33,9 +33,9 @@ class RbcConfig:
     """Radiator exponent of the heating curve (1 = linear); the curve bends like radiator output."""
     boost_k_per_k: float = 10.0
     """Supply temperature raise per K of the coldest zone's error, K/K (demand-led correction)."""
-    gain_per_k: float = 1.0
+    gain_per_k: float = 0.4
     """Proportional gain: share of the maximum mass flow per K of zone error, 1/K."""
-    integral_time_h: float = 1.5
+    integral_time_h: float = 1.0
     """PI integral time, h."""
 
     def __post_init__(self) -> None:
