@@ -1,0 +1,140 @@
+"""Request bodies to numpy, fast: orjson, then one ``np.array`` call per field for a whole batch.
+
+FastAPI's default path (JSON decode, pydantic validation of nested float lists, ``jsonable_encoder``) costs
+several times the inference, so the control routes read the raw body here and check the same rules as
+``service.schemas`` by hand. Every error names the field (``requests[3].past_outputs``), what was expected and
+what was got.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import orjson
+from starlette.requests import Request
+
+from service.errors import BadRequest, InvalidInput, PayloadTooLarge
+from service.model_contract import INPUT_TENSORS
+
+__all__ = [
+    "CONTROL_FIELDS",
+    "OPTIONAL_TENSORS",
+    "check_fields",
+    "parse_object",
+    "read_body",
+    "shape_of",
+    "stack_field",
+    "string_field",
+]
+
+OPTIONAL_TENSORS: frozenset[str] = frozenset({"input_lower", "input_upper"})
+"""Inputs a request may leave out; they default to the model's physical limits."""
+CONTROL_FIELDS: frozenset[str] = frozenset({*INPUT_TENSORS, "model", "request_id"})
+"""The fields of a ControlRequest."""
+
+
+async def read_body(request: Request, *, limit: int) -> bytes:
+    """The request body; raises :class:`PayloadTooLarge` as soon as it is over ``limit`` bytes."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise PayloadTooLarge(f"body: expected at most {limit} bytes, got {int(declared)}")
+    chunks: list[bytes] = []
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise PayloadTooLarge(f"body: expected at most {limit} bytes, got more")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def parse_object(body: bytes) -> dict[str, Any]:
+    """The body as a JSON object; raises :class:`BadRequest` for malformed JSON or another JSON value."""
+    try:
+        value = orjson.loads(body)
+    except orjson.JSONDecodeError as error:
+        raise BadRequest(f"body: malformed JSON ({error})") from None
+    if not isinstance(value, dict):
+        raise BadRequest(f"body: expected a JSON object, got {_json_type(value)}")
+    return value
+
+
+def _json_type(value: Any) -> str:
+    names = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", int: "a number",
+             float: "a number", type(None): "null"}
+    return names.get(type(value), type(value).__name__)
+
+
+def string_field(obj: Mapping[str, Any], field: str, *, prefix: str = "", max_length: int = 128) -> str | None:
+    """``obj[field]`` if a string of at most ``max_length`` characters, None if absent or null."""
+    value = obj.get(field)
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise InvalidInput(f"{prefix}{field}: expected a string, got {_json_type(value)}")
+    if len(value) > max_length:
+        raise InvalidInput(f"{prefix}{field}: expected at most {max_length} characters, got {len(value)}")
+    return value
+
+
+def check_fields(obj: Mapping[str, Any], *, allowed: frozenset[str], prefix: str = "") -> None:
+    """Raise :class:`InvalidInput` naming the first field of ``obj`` not in ``allowed``."""
+    unknown = [key for key in obj if key not in allowed]
+    if unknown:
+        raise InvalidInput(f"{prefix}{unknown[0]}: unknown field; expected only {sorted(allowed)}")
+
+
+def shape_of(value: Any) -> str:
+    """The shape of a nested list as text, e.g. ``(31, 6)``, or why it has none (ragged, not a list)."""
+    if not isinstance(value, list):
+        return _json_type(value)
+    if not value or not isinstance(value[0], list):
+        return f"({len(value)},)"
+    lengths = {len(row) if isinstance(row, list) else -1 for row in value}
+    if lengths == {len(value[0])}:
+        return f"({len(value)}, {len(value[0])})"
+    return f"a ragged list of {len(value)} rows"
+
+
+def _check_matrix(value: Any, label: str, shape: tuple[int, int]) -> np.ndarray:
+    """One (time, dim) field, checked element by element, with a precise message on the first fault."""
+    expected = f"expected shape {shape}"
+    if not isinstance(value, list) or len(value) != shape[0]:
+        raise InvalidInput(f"{label}: {expected}, got {shape_of(value)}")
+    for t, row in enumerate(value):
+        if not isinstance(row, list) or len(row) != shape[1]:
+            got = f"{len(row)} entries" if isinstance(row, list) else _json_type(row)
+            raise InvalidInput(f"{label}: {expected}, got {shape_of(value)} (row {t}: {got})")
+        for j, item in enumerate(row):
+            if isinstance(item, bool) or not isinstance(item, int | float):
+                raise InvalidInput(f"{label}[{t}][{j}]: expected a number, got {_json_type(item)}")
+    return np.asarray(value, dtype=np.float64)
+
+
+def stack_field(items: Sequence[Mapping[str, Any]], field: str, shape: tuple[int, int], *,
+                prefixes: Sequence[str], default: np.ndarray | None = None) -> np.ndarray | None:
+    """``field`` of every item stacked into a (B, time, dim) float32 array.
+
+    ``default`` (time, dim) fills items that leave the field out (only for ``OPTIONAL_TENSORS``); returns None
+    when every item leaves an optional field out. Raises :class:`InvalidInput` naming ``prefixes[i] + field``.
+    """
+    values = [item.get(field) for item in items]
+    missing = [i for i, value in enumerate(values) if value is None]
+    if missing:
+        if field not in OPTIONAL_TENSORS:
+            raise InvalidInput(f"{prefixes[missing[0]]}{field}: required, expected shape {shape}, got nothing")
+        if len(missing) == len(values):
+            return None
+        fill = (default if default is not None else np.zeros(shape)).tolist()
+        values = [fill if value is None else value for value in values]
+    try:
+        stacked = np.array(values)  # one C call for the whole batch; dtype tells numbers from anything else
+    except (ValueError, TypeError):
+        stacked = None
+    if stacked is not None and stacked.shape == (len(values), *shape) and stacked.dtype.kind in "fiu":
+        return stacked.astype(np.float32)
+    for value, prefix in zip(values, prefixes, strict=True):  # slow path: find the first bad item, say why
+        _check_matrix(value, f"{prefix}{field}", shape)
+    raise InvalidInput(f"{prefixes[0]}{field}: expected numbers of shape {shape}")  # e.g. integers too big for a float

@@ -1,0 +1,242 @@
+"""``OnnxPolicy``: one exported policy behind ``predict(inputs) -> outputs``, with the service's hard guarantees.
+
+``predict`` runs ``_pre_process`` (check finiteness and lower <= upper, default and intersect the input bounds with
+the model's physical limits), ``_run`` (one onnxruntime call for the whole batch) and ``_post_process`` (replace
+a non-finite row by the fallback, clip into the bounds, count the clipped entries). Whatever the network does,
+every returned control is finite and inside the request's input bounds and the model's physical limits.
+
+Shapes are (batch, time, dim) everywhere: P = past_window, N = horizon.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from service.errors import InvalidInput, ModelLoadError
+from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, MetadataError, decode_metadata
+from service.schemas import FALLBACK_NAMES, ModelInfo
+
+__all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "probe_inputs"]
+
+_BOUND_PAIRS: tuple[tuple[str, str], ...] = (("output_lower", "output_upper"), ("input_lower", "input_upper"))
+
+FALLBACKS: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    "midpoint": lambda lower, upper: 0.5 * (lower + upper),
+    "lower": lambda lower, upper: lower.copy(),
+    "upper": lambda lower, upper: upper.copy(),
+}
+"""Safe trajectory (N, nu) from the effective input bounds, used for a batch row whose network output is not finite."""
+if tuple(FALLBACKS) != FALLBACK_NAMES:  # pragma: no cover - guards the schema and this table against drifting apart
+    raise RuntimeError(f"FALLBACKS {list(FALLBACKS)} and schemas.FALLBACK_NAMES {list(FALLBACK_NAMES)} differ")
+
+
+@dataclass(frozen=True)
+class PolicyOutputs:
+    """The answer for a batch of B requests."""
+
+    controls: np.ndarray
+    """(B, N, nu) float32, input units: finite, inside the effective input bounds."""
+    clipped: np.ndarray
+    """(B,) int64: entries of the network's output moved into the bounds, per row (0 for a fallback row)."""
+    fallback: np.ndarray
+    """(B,) bool: True where the network's output was not finite and the fallback trajectory was answered."""
+
+
+def _no_prefix(row: int) -> str:
+    return ""
+
+
+class OnnxPolicy:
+    """A loaded ``policy.onnx``: its session (reused, thread-safe), its decoded metadata and file identity.
+
+    Build it with :meth:`load`; the constructor only stores what it is given.
+    """
+
+    def __init__(self, *, name: str, session: ort.InferenceSession, metadata: Mapping[str, Any], sha256: str,
+                 path: Path, fallback: str = "midpoint") -> None:
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {list(FALLBACKS)}, got {fallback!r}")
+        self.name = name
+        self.session = session
+        self.metadata = dict(metadata)
+        self.sha256 = sha256
+        self.path = path
+        self.fallback = fallback
+        self.version = str(metadata["model_version"])
+        self.past_window: int = metadata["past_window"]
+        self.horizon: int = metadata["horizon"]
+        self.ny: int = metadata["ny"]
+        self.nu: int = metadata["nu"]
+        self.nd: int = metadata["nd"]
+        self.input_min = np.asarray(metadata["input_min"], dtype=np.float32)
+        self.input_max = np.asarray(metadata["input_max"], dtype=np.float32)
+        self.shapes: dict[str, tuple[int, int]] = {
+            "past_outputs": (self.past_window, self.ny),
+            "output_lower": (self.horizon, self.ny),
+            "output_upper": (self.horizon, self.ny),
+            "input_lower": (self.horizon, self.nu),
+            "input_upper": (self.horizon, self.nu),
+            "disturbance_forecast": (self.horizon, self.nd),
+        }
+        """(time, dim) of each graph input, without the batch dimension."""
+        self.info = ModelInfo(
+            name=name, version=self.version, sha256=sha256, past_window=self.past_window, horizon=self.horizon,
+            sampling_time_s=metadata["sampling_time_s"], ny=self.ny, nu=self.nu, nd=self.nd,
+            output_names=metadata["output_names"], output_units=metadata["output_units"],
+            input_names=metadata["input_names"], input_units=metadata["input_units"],
+            input_min=metadata["input_min"], input_max=metadata["input_max"],
+            disturbance_names=metadata["disturbance_names"], disturbance_units=metadata["disturbance_units"],
+        )
+        self.ref = {"name": name, "version": self.version, "sha256": sha256}
+        """The ``model`` object of a ControlResponse, prebuilt."""
+
+    @classmethod
+    def load(cls, path: Path, *, name: str | None = None, intra_op_threads: int = 1,
+             fallback: str = "midpoint") -> OnnxPolicy:
+        """Read, check and probe ``path``; raises :class:`ModelLoadError` saying what is wrong with the file."""
+        path = Path(path)
+        name = name or path.stem
+        try:
+            raw = path.read_bytes()
+        except OSError as error:
+            raise ModelLoadError(f"model {name!r}: cannot read {path}: {error.strerror}") from None
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = intra_op_threads
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        try:
+            session = ort.InferenceSession(raw, sess_options=options, providers=["CPUExecutionProvider"])
+        except Exception as error:  # onnxruntime raises its own untyped errors for unreadable graphs
+            raise ModelLoadError(f"model {name!r}: {path} is not a loadable ONNX graph: {str(error)[:200]}") from None
+        try:
+            metadata = decode_metadata(session.get_modelmeta().custom_metadata_map)
+        except MetadataError as error:
+            raise ModelLoadError(f"model {name!r}: {error}") from None
+        policy = cls(name=name, session=session, metadata=metadata, sha256=hashlib.sha256(raw).hexdigest(),
+                     path=path, fallback=fallback)
+        policy._check_graph()
+        policy.probe()
+        return policy
+
+    def _check_graph(self) -> None:
+        """The graph's inputs and output are the contract's names, float32, with the metadata's shapes."""
+        inputs = {node.name: node for node in self.session.get_inputs()}
+        if set(inputs) != set(INPUT_TENSORS):
+            raise ModelLoadError(f"model {self.name!r}: graph inputs are {sorted(inputs)}, "
+                                 f"expected {sorted(INPUT_TENSORS)}")
+        outputs = [node.name for node in self.session.get_outputs()]
+        if OUTPUT_TENSOR not in outputs:
+            raise ModelLoadError(f"model {self.name!r}: graph outputs are {outputs}, expected {OUTPUT_TENSOR!r}")
+        expected = {**self.shapes, OUTPUT_TENSOR: (self.horizon, self.nu)}
+        nodes = [*inputs.values(), *(n for n in self.session.get_outputs() if n.name == OUTPUT_TENSOR)]
+        for node in nodes:
+            if node.type != "tensor(float)":
+                raise ModelLoadError(f"model {self.name!r}: {node.name} has type {node.type}, expected tensor(float)")
+            dims = tuple(node.shape[1:])
+            if len(node.shape) != 3 or dims != expected[node.name]:
+                raise ModelLoadError(f"model {self.name!r}: {node.name} has shape {node.shape}, expected "
+                                     f"[batch, {expected[node.name][0]}, {expected[node.name][1]}] from the metadata")
+
+    def probe(self) -> None:
+        """One inference on :func:`probe_inputs`; raises :class:`ModelLoadError` unless it is finite, of shape."""
+        feed = probe_inputs(self)
+        try:
+            out = self._run(feed)
+        except Exception as error:  # onnxruntime errors are untyped
+            raise ModelLoadError(f"model {self.name!r}: probe inference failed: {str(error)[:200]}") from None
+        expected = (1, self.horizon, self.nu)
+        if out.shape != expected:
+            raise ModelLoadError(f"model {self.name!r}: probe output {OUTPUT_TENSOR} has shape {out.shape}, "
+                                 f"expected {expected}")
+        if not np.isfinite(out).all():
+            raise ModelLoadError(f"model {self.name!r}: probe output is not finite "
+                                 f"({int((~np.isfinite(out)).sum())} of {out.size} entries)")
+
+    def predict(self, inputs: Mapping[str, np.ndarray | None], *,
+                row_prefix: Callable[[int], str] = _no_prefix) -> PolicyOutputs:
+        """Controls for a batch.
+
+        ``inputs`` maps each name of ``INPUT_TENSORS`` to an array (B, time, dim) already of the shapes in
+        :attr:`shapes`; ``input_lower``/``input_upper`` may be None (the physical limits). Raises
+        :class:`InvalidInput` naming the field (prefixed by ``row_prefix(row)``) for non-finite values or
+        lower > upper.
+        """
+        feed = self._pre_process(inputs, row_prefix=row_prefix)
+        return self._post_process(self._run(feed), feed)
+
+    def _pre_process(self, inputs: Mapping[str, np.ndarray | None], *,
+                     row_prefix: Callable[[int], str]) -> dict[str, np.ndarray]:
+        batch = inputs["past_outputs"].shape[0]  # type: ignore[union-attr]
+        feed: dict[str, np.ndarray] = {}
+        for field in INPUT_TENSORS:
+            value = inputs.get(field)
+            if value is None:
+                if field == "input_lower":
+                    value = np.broadcast_to(self.input_min, (batch, self.horizon, self.nu))
+                elif field == "input_upper":
+                    value = np.broadcast_to(self.input_max, (batch, self.horizon, self.nu))
+                else:
+                    raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
+            value = np.ascontiguousarray(value, dtype=np.float32)
+            finite = np.isfinite(value)
+            if not finite.all():
+                row, t, j = np.argwhere(~finite)[0]
+                raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected a finite number, "
+                                   f"got {value[row, t, j]}")
+            feed[field] = value
+        for lower_name, upper_name in _BOUND_PAIRS:
+            bad = feed[lower_name] > feed[upper_name]
+            if bad.any():
+                row, t, j = np.argwhere(bad)[0]
+                raise InvalidInput(f"{row_prefix(int(row))}{lower_name}[{t}][{j}] = {feed[lower_name][row, t, j]:g} "
+                                   f"is above {upper_name}[{t}][{j}] = {feed[upper_name][row, t, j]:g}; "
+                                   "expected lower <= upper")
+        lower = np.maximum(feed["input_lower"], self.input_min)
+        upper = np.minimum(feed["input_upper"], self.input_max)
+        empty = lower > upper
+        if empty.any():
+            row, t, j = np.argwhere(empty)[0]
+            raise InvalidInput(
+                f"{row_prefix(int(row))}input_lower/input_upper[{t}][{j}] = [{feed['input_lower'][row, t, j]:g}, "
+                f"{feed['input_upper'][row, t, j]:g}] does not meet the model's physical limits "
+                f"[{self.input_min[j]:g}, {self.input_max[j]:g}] of {self.info.input_names[j]!r}")
+        feed["_lower"], feed["_upper"] = lower, upper
+        return feed
+
+    def _run(self, feed: Mapping[str, np.ndarray]) -> np.ndarray:
+        """One onnxruntime call: (B, N, nu) float32, exactly as the network computes it."""
+        return self.session.run([OUTPUT_TENSOR], {name: feed[name] for name in INPUT_TENSORS})[0]
+
+    def _post_process(self, raw: np.ndarray, feed: Mapping[str, np.ndarray]) -> PolicyOutputs:
+        lower, upper = feed["_lower"], feed["_upper"]
+        finite = np.isfinite(raw).all(axis=(1, 2))
+        if finite.all():
+            controls = np.clip(raw, lower, upper)
+            clipped = np.count_nonzero(controls != raw, axis=(1, 2))
+            return PolicyOutputs(controls=controls, clipped=clipped, fallback=~finite)
+        safe = FALLBACKS[self.fallback](lower, upper).astype(np.float32)
+        raw_or_safe = np.where(finite[:, None, None], raw, safe)
+        controls = np.clip(raw_or_safe, lower, upper)
+        clipped = np.where(finite, np.count_nonzero(controls != raw_or_safe, axis=(1, 2)), 0)
+        return PolicyOutputs(controls=controls, clipped=clipped, fallback=~finite)
+
+
+def probe_inputs(policy: OnnxPolicy) -> dict[str, np.ndarray]:
+    """A batch of one plausible request: past outputs 21 degC, band [20, 23] degC, the physical input limits,
+    zero disturbances (shapes from the policy's metadata)."""
+    n, p = policy.horizon, policy.past_window
+    return {
+        "past_outputs": np.full((1, p, policy.ny), 21.0, dtype=np.float32),
+        "output_lower": np.full((1, n, policy.ny), 20.0, dtype=np.float32),
+        "output_upper": np.full((1, n, policy.ny), 23.0, dtype=np.float32),
+        "input_lower": np.broadcast_to(policy.input_min, (1, n, policy.nu)).astype(np.float32),
+        "input_upper": np.broadcast_to(policy.input_max, (1, n, policy.nu)).astype(np.float32),
+        "disturbance_forecast": np.zeros((1, n, policy.nd), dtype=np.float32),
+    }
