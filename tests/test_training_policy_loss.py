@@ -1,0 +1,141 @@
+"""DPC loss terms and the explicit rollout: hand-computed values, gradients, frozen model, clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_training_policy import ToyPlant, make_policy, random_inputs
+from training.losses import SPECIFIC_HEAT_WATER, dpc_loss, energy_term, heat_delivered, tightened_bounds
+from training.policy import PolicyInputs
+from training.rollout import Rollout, rollout
+
+
+def _inputs(*, y_now: float, lower: float, upper: float, n: int = 2, ny: int = 1, nu: int = 2) -> PolicyInputs:
+    return PolicyInputs(past_outputs=torch.full((1, 3, ny), y_now), output_lower=torch.full((1, n, ny), lower),
+                        output_upper=torch.full((1, n, ny), upper), input_lower=torch.zeros(1, n, nu),
+                        input_upper=torch.ones(1, n, nu), disturbance_forecast=torch.zeros(1, n, 1))
+
+
+def test_heat_proxy_is_flow_times_cp_times_positive_temperature_lift() -> None:
+    controls = torch.tensor([[[50.0, 0.1, 0.2], [19.0, 0.1, 0.0]]])  # (1, 2, 3): step 1 supply below zone 0
+    zones = torch.tensor([[[20.0, 30.0], [20.0, 18.0]]])
+    heat = heat_delivered(controls, zones)
+    expected = torch.tensor([[[0.1 * SPECIFIC_HEAT_WATER * 30.0, 0.2 * SPECIFIC_HEAT_WATER * 20.0],
+                              [0.0, 0.0]]])
+    torch.testing.assert_close(heat, expected)
+
+
+def test_heat_proxy_needs_one_flow_per_zone() -> None:
+    with pytest.raises(ValueError, match=r"expected nu = ny \+ 1 = 3, got nu = 2; use energy='input'"):
+        heat_delivered(torch.ones(1, 2, 2), torch.ones(1, 2, 2))
+
+
+def test_tightened_bounds_back_off_by_the_margin_but_at_most_a_third_of_the_band() -> None:
+    lower = torch.tensor([20.0, 20.0])
+    upper = torch.tensor([24.0, 20.6])
+    lo, hi = tightened_bounds(lower, upper, 0.5)
+    torch.testing.assert_close(lo, torch.tensor([20.5, 20.2]))
+    torch.testing.assert_close(hi, torch.tensor([23.5, 20.4]))
+
+
+def test_loss_terms_match_hand_computation() -> None:
+    # one zone, u = [T_supply, m], actuator range [20, 70] degC and [0, 0.2] kg/s, N = 2
+    inputs = _inputs(y_now=20.0, lower=21.0, upper=23.0)
+    inputs = PolicyInputs(inputs.past_outputs, inputs.output_lower, inputs.output_upper,
+                          input_lower=torch.tensor([[[20.0, 0.0], [20.0, 0.0]]]),
+                          input_upper=torch.tensor([[[60.0, 0.2], [60.0, 0.1]]]),
+                          disturbance_forecast=inputs.disturbance_forecast)
+    controls = torch.tensor([[[45.0, 0.1], [70.0, 0.2]]])  # step 1 breaks both upper input bounds
+    outputs = torch.tensor([[[20.5], [23.5]]])  # below the tightened lower bound, then above the upper bound
+    result = Rollout(controls=controls, outputs=outputs, states=torch.zeros(1, 3, 1))
+    u_min, u_max = np.array([20.0, 0.0]), np.array([70.0, 0.2])
+    terms = dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="heat", energy_weight=2.0,
+                     rate_weight=3.0, output_weight=5.0, input_weight=7.0, comfort_margin=0.3)
+    reference = SPECIFIC_HEAT_WATER * 0.2 * 50.0
+    heat = [0.1 * SPECIFIC_HEAT_WATER * (45.0 - 20.0), 0.2 * SPECIFIC_HEAT_WATER * (70.0 - 20.5)]
+    energy = np.mean(heat) / reference
+    rate = ((70.0 - 45.0) / 50.0) ** 2 + ((0.2 - 0.1) / 0.2) ** 2
+    output = np.mean([(21.3 - 20.5) ** 2, (23.5 - 22.7) ** 2])
+    input_violation = np.mean([0.0, ((70.0 - 60.0) / 50.0) ** 2 + ((0.2 - 0.1) / 0.2) ** 2])
+    values = terms.as_floats()
+    assert values["energy"] == pytest.approx(energy, rel=1e-5)
+    assert values["input_rate"] == pytest.approx(rate, rel=1e-5)
+    assert values["output_violation"] == pytest.approx(output, rel=1e-4)
+    assert values["input_violation"] == pytest.approx(input_violation, rel=1e-5)
+    assert values["total"] == pytest.approx(2 * energy + 3 * rate + 5 * output + 7 * input_violation, rel=1e-4)
+
+
+def test_input_energy_is_the_papers_squared_scaled_inputs() -> None:
+    inputs = _inputs(y_now=21.0, lower=20.0, upper=24.0)
+    result = Rollout(controls=torch.tensor([[[45.0, 0.1], [45.0, 0.1]]]), outputs=torch.full((1, 2, 1), 22.0),
+                     states=torch.zeros(1, 3, 1))
+    terms = dpc_loss(result, inputs, input_min=np.array([20.0, 0.0]), input_max=np.array([70.0, 0.2]),
+                     energy="input")
+    assert terms.as_floats()["energy"] == pytest.approx(0.5 ** 2 + 0.5 ** 2)
+    assert terms.as_floats()["input_rate"] == 0.0
+    assert terms.as_floats()["output_violation"] == 0.0
+
+
+def test_unknown_energy_term_lists_the_valid_ones() -> None:
+    with pytest.raises(ValueError, match=r"energy term 'gas' is unknown; expected one of \['heat', 'input'\]"):
+        energy_term("gas")
+
+
+def test_rollout_matches_a_hand_written_simulation_of_the_toy_plant() -> None:
+    plant = ToyPlant(ny=2, past_window=4)
+    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
+    policy.input_min.copy_(torch.tensor([20.0, 0.0, 0.0]))
+    policy.input_span.copy_(torch.tensor([50.0, 0.2, 0.2]))
+    inputs = random_inputs(policy, 5)
+    inputs = PolicyInputs(inputs.past_outputs, inputs.output_lower, inputs.output_upper,
+                          input_lower=policy.input_min.expand(5, 6, 3), input_upper=torch.tensor([70.0, 0.2, 0.2])
+                          .expand(5, 6, 3), disturbance_forecast=inputs.disturbance_forecast)
+    with torch.no_grad():
+        result = rollout(policy, plant, inputs)
+        u = policy.act(inputs)
+        x = inputs.past_outputs[:, -1]
+        for k in range(6):
+            x = x + 0.02 * (inputs.disturbance_forecast[:, k] - x) + 0.1 * u[:, k, 1:] * torch.relu(u[:, k, :1] - x)
+            torch.testing.assert_close(result.outputs[:, k], x)
+    assert result.states.shape == (5, 7, 2) and result.controls.shape == (5, 6, 3)
+    torch.testing.assert_close(result.states[:, 0], inputs.past_outputs[:, -1])
+
+
+def test_gradient_reaches_the_policy_only_when_the_model_is_frozen() -> None:
+    plant = ToyPlant(ny=2, past_window=4).requires_grad_(False)
+    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
+    inputs = random_inputs(policy, 8)
+    result = rollout(policy, plant, inputs)
+    terms = dpc_loss(result, inputs, input_min=policy.input_min, input_max=policy.input_min + policy.input_span,
+                     comfort_margin=0.2)
+    terms.total.backward()
+    assert all(p.grad is None for p in plant.parameters())
+    grads = [p.grad for p in policy.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_rollout_gradient_is_correct_in_float64() -> None:
+    plant = ToyPlant(ny=1, past_window=2).double().requires_grad_(False)
+    policy = make_policy(past_window=2, horizon=3, ny=1, nu=2, nd=1, hidden=(4,)).double()
+    base = random_inputs(policy, 2).to(torch.float64)
+
+    def loss_of_past(past: torch.Tensor) -> torch.Tensor:
+        inputs = PolicyInputs(past, *base.as_tuple()[1:])
+        result = rollout(policy, plant, inputs)
+        return dpc_loss(result, inputs, input_min=np.zeros(2), input_max=np.array([1.0, 1.5]),
+                        energy="input").total
+
+    past = base.past_outputs.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(loss_of_past, (past,), eps=1e-6, atol=1e-5)
+
+
+def test_rollout_refuses_a_model_of_other_dimensions() -> None:
+    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
+    with pytest.raises(ValueError, match=r"policy dimensions \(ny, nu, nd\) = \(2, 3, 1\) do not match the model's "
+                                         r"\(3, 4, 1\)"):
+        rollout(policy, ToyPlant(ny=3, past_window=4), random_inputs(policy, 2))
+    with pytest.raises(ValueError, match=r"policy past_window=4 does not match the model's 5"):
+        rollout(policy, ToyPlant(ny=2, past_window=5), random_inputs(policy, 2))
