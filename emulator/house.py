@@ -39,7 +39,8 @@ DOOR_CONDUCTANCE_W_PER_K = 15.0   # air exchange through (half-)open doors betwe
 WINDOW_U = 1.1                    # double glazing incl. frame, W/(m2 K)
 WINDOW_G = 0.5                    # total solar energy transmittance of the glazing
 WINDOW_FRAME_FACTOR = 0.7         # glazed fraction of the window area
-WINDOW_FRACTION = {"south": 0.35, "east": 0.15, "west": 0.15, "north": 0.10}  # of the gross facade area
+WINDOW_FRACTION = {"south": 0.25, "east": 0.15, "west": 0.15, "north": 0.10}  # of the gross facade area
+WINDOW_SHADING = 0.7              # reveals, overhangs, neighbours, curtains: share of the sun reaching the glazing
 SOLAR_ABSORPTANCE = {"wall": 0.6, "roof": 0.7}
 ROOF_PITCH_DEG = 35.0
 R_SI = 0.13                       # interior surface resistance, m2 K / W
@@ -242,7 +243,7 @@ def builtin_house(*, ts: float = 900.0, exterior_layers: int = 5, interior_layer
                              outer_bound=col["ambient_temperature"], r_outer_surface=R_SE,
                              solar=(col[f"solar_{facade}"], SOLAR_ABSORPTANCE["wall"]))
             net.bounds.append((a, col["ambient_temperature"], WINDOW_U * window))
-            transmitted = WINDOW_G * WINDOW_FRAME_FACTOR * window
+            transmitted = WINDOW_G * WINDOW_FRAME_FACTOR * WINDOW_SHADING * window
             net.heat_d += [(a, col[f"solar_{facade}"], SOLAR_TO_AIR_FRACTION * transmitted),
                            (m, col[f"solar_{facade}"], (1.0 - SOLAR_TO_AIR_FRACTION) * transmitted)]
         if z.floor == 0:

@@ -1,0 +1,90 @@
+"""``python -m emulator generate``: write a system-identification dataset (CSV + .meta.json + PNG)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from emulator.building import Building
+from emulator.dataset import DatasetError, ExcitationConfig, excitation_settings, generate_dataset, write_dataset
+from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
+from emulator.envelope import EnvelopeError, load_envelope
+from emulator.house import builtin_house
+from emulator.hydronics import Hydronics
+from emulator.plots_dataset import plot_dataset
+from emulator.weather import WeatherError
+
+__all__ = ["DEFAULT_START", "FORECAST_HORIZON", "HELP", "add_arguments", "run"]
+
+HELP = "generate a system-identification dataset (excitation + thermostat + heating off) with plot and sidecar"
+# Default: 90 days from Oct 11 end on Jan 8, so the closed-loop test weeks from Jan 10 are weather never seen here.
+DEFAULT_START = "2026-10-11T00:00:00+00:00"
+FORECAST_HORIZON = 32  # rows a disturbance file must hold beyond the simulated period (the controllers' horizon)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the generate command."""
+    parser.add_argument("--days", type=float, default=90.0, help="days to simulate (default 90 = 8640 rows)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of excitation, gains and sensor noise")
+    parser.add_argument("--out", type=Path, default=Path("data/sysid.csv"), help="dataset CSV to write")
+    parser.add_argument("--start", default=DEFAULT_START,
+                        help=f"first timestamp, UTC (default {DEFAULT_START}); typical-year weather is mapped onto it")
+    parser.add_argument("--envelope", type=Path, default=None, help="own envelope .npz (default: the built-in house)")
+    parser.add_argument("--disturbances", type=Path, default=None,
+                        help="disturbance .npz (key D) or CSV for --envelope (default: built-in weather and gains)")
+    parser.add_argument("--weather", type=Path, default=None,
+                        help="TMY3 .csv or EPW .epw file (default: pvlib's 723170TYA.CSV, Greensboro NC)")
+    parser.add_argument("--noise", type=float, default=0.05, help="sensor noise standard deviation, K (default 0.05)")
+    parser.add_argument("--no-plot", action="store_true", help="skip the PNG")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Generate, write and plot; returns 0, or 2 with the reason on stderr for a bad file or option."""
+    try:
+        start = pd.Timestamp(args.start)
+    except ValueError:
+        print(f"error: --start must be an ISO 8601 timestamp, got {args.start!r}", file=sys.stderr)
+        return 2
+    steps = int(round(args.days * 96))
+    try:
+        envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)
+        steps = int(round(args.days * 86400.0 / envelope.ts))
+        if steps < 1:
+            raise DatasetError(f"--days must give at least one step, got {args.days}")
+        if args.disturbances is None:
+            disturbances = builtin_disturbances(envelope, start=start, steps=steps, horizon=FORECAST_HORIZON,
+                                                weather=args.weather, seed=args.seed)
+        else:
+            disturbances = load_disturbances(args.disturbances, envelope, steps=steps, horizon=FORECAST_HORIZON,
+                                             start=start)
+        hydronics = Hydronics.for_envelope(envelope)
+        building = Building(envelope, hydronics, noise_sigma_k=args.noise, seed=args.seed)
+        config = ExcitationConfig()
+        offset = float(disturbances.source.get("weather_station", {}).get("utc_offset_h", 0.0))
+        frame = generate_dataset(building, disturbances, steps=steps, config=config, seed=args.seed,
+                                 utc_offset_h=offset)
+        source = {
+            "generator": "python -m emulator generate",
+            "envelope": "builtin_house" if args.envelope is None else args.envelope.name,
+            "n_states": envelope.nx,
+            "zone_names": list(envelope.zone_names),
+            "days": args.days,
+            "start": disturbances.times[0].isoformat(),
+            "disturbances": dict(disturbances.source),
+            "excitation": excitation_settings(config),
+            "clipped_entries": building.clipped_entries,
+            "row_semantics": "y at time t_k; u applied over [t_k, t_k + ts); d at t_k",
+        }
+        sidecar = write_dataset(frame, args.out, building=building, seed=args.seed, source=source)
+    except (EnvelopeError, DisturbanceError, WeatherError, DatasetError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out} ({len(frame)} rows, {envelope.nx} states) and {sidecar}")
+    if not args.no_plot:
+        png = plot_dataset(frame, args.out.with_suffix(".png"),
+                           title=f"{args.out.name}: {len(frame)} rows from {frame['time'].iloc[0]}")
+        print(f"wrote {png}")
+    return 0
