@@ -37,15 +37,22 @@ RUN apt-get update \
 
 # ---- service-venv: only the .[service] extra (no torch, no training, no emulator) ----
 FROM venv-builder AS service-venv
+# pip's own settings, for builds behind a TLS-inspecting proxy or from a local wheel mirror (unset by default;
+# scripts/build-image passes them through, with the files mounted for the build only, never copied in).
+ARG PIP_CERT
+ARG PIP_FIND_LINKS
 COPY --from=requirements /requirements-service.txt /tmp/requirements.txt
 RUN python3 -m venv /opt/venv \
     && /opt/venv/bin/pip install --no-cache-dir --disable-pip-version-check -r /tmp/requirements.txt \
-    && /opt/venv/bin/pip uninstall --yes --disable-pip-version-check pip setuptools
+    && /opt/venv/bin/pip uninstall --yes --disable-pip-version-check pip setuptools \
+    && find /opt/venv/lib -depth -type d -name tests -path '*/site-packages/*' -exec rm -rf {} +
 
 # ---- trainer: the training pipeline (and the emulator, to make data when a building has none) ----
 FROM venv-builder AS trainer
 # torch's CPU-only wheels; the default wheels on PyPI pull several GB of CUDA libraries.
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG PIP_CERT
+ARG PIP_FIND_LINKS
 COPY --from=requirements /requirements-trainer.txt /tmp/requirements.txt
 RUN python3 -m venv /opt/venv \
     && /opt/venv/bin/pip install --no-cache-dir --disable-pip-version-check \
