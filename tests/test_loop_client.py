@@ -1,0 +1,215 @@
+"""The HTTP control client: against the service app in-process, and its fallback when the service fails."""
+
+from __future__ import annotations
+
+import json
+
+import httpx
+import numpy as np
+import pytest
+
+from emulator.client import ClientError, ControlClient
+from emulator.comfort import ComfortConfig, comfort_bounds
+from emulator.loop import run_loop
+from emulator.rbc import RuleBasedController
+from emulator.report import TrajectoryWriter, kpis_from_trajectory, read_trajectory, trajectory_columns
+from service.main import create_app
+from service.settings import Settings
+from tests.onnx_models import contract_metadata, write_policy_onnx
+from tests.test_loop_plant import toy_disturbances, toy_plant
+from tests.test_service_inprocess import serve_in_process
+
+N, P = 32, 8
+
+
+def _write_model(path, hyd, zone_names, *, gain: float = 0.0, disturbances=("ambient_temperature",), kind="affine"):
+    names = {"output_names": json.dumps(list(zone_names)), "input_names": json.dumps(list(hyd.input_names)),
+             "input_units": json.dumps(list(hyd.input_units)), "disturbance_names": json.dumps(list(disturbances)),
+             "disturbance_units": json.dumps(["degC"] * len(disturbances))}
+    return write_policy_onnx(path, ny=len(zone_names), nu=hyd.nu, nd=len(disturbances), past_window=P, horizon=N,
+                             kind=kind, gain=gain, seed=1, input_min=hyd.u_min.tolist(),
+                             input_max=hyd.u_max.tolist(), metadata_overrides=names)
+
+
+@pytest.fixture()
+def plant():
+    return toy_plant(("living", "bedroom"))
+
+
+def _served(tmp_path, plant, **kwargs):
+    """An ``httpx.Client`` on the service app in-process, serving a test policy for the plant."""
+    env, hyd, _ = plant
+    _write_model(tmp_path / "models" / "policy.onnx", hyd, env.zone_names, **kwargs)
+    return serve_in_process(create_app(Settings(model_dir=tmp_path / "models", access_log=False)))
+
+
+def _connect(http: httpx.Client, plant, **kwargs) -> ControlClient:
+    env, hyd, _ = plant
+    return ControlClient.connect(http, model="policy", fallback=RuleBasedController(hyd, ts=env.ts),
+                                 zone_names=env.zone_names, measured_names=("ambient_temperature",),
+                                 u_min=hyd.u_min, u_max=hyd.u_max, ts=env.ts, **kwargs)
+
+
+def _run(tmp_path, plant, controller, steps: int, *, warmup_steps: int = 0):
+    env, hyd, building = plant
+    dist = toy_disturbances(warmup_steps + steps + N)
+    lower, upper = comfort_bounds(env.zone_names, dist.times, config=ComfortConfig())
+    cols = trajectory_columns(env.zone_names, hyd.input_names, hyd.input_units, dist.measured_names,
+                              dist.measured_units)
+    with TrajectoryWriter(tmp_path / "run" / "trajectory.csv", cols) as writer:
+        run_loop(building, dist, controller, writer, lower=lower, upper=upper, steps=steps, horizon=N,
+                 u_min=hyd.u_min, u_max=hyd.u_max, warmup=RuleBasedController(hyd, ts=env.ts),
+                 warmup_steps=warmup_steps, progress=False)
+    return read_trajectory(tmp_path / "run" / "trajectory.csv")
+
+
+def test_closed_loop_against_the_app_in_process(tmp_path, plant) -> None:
+    env, hyd, _ = plant
+    with _served(tmp_path, plant, gain=0.0) as http:
+        client = _connect(http, plant)
+        assert (client.info.past_window, client.info.horizon) == (P, N)
+        frame = _run(tmp_path, plant, client, steps=16, warmup_steps=4)  # 4 h of simulated time
+    assert client.fallback_steps == 0 and len(frame) == 16
+    # gain 0: the served law is the middle of the input bounds the client sent (the actuator limits)
+    u_cmd = frame[[c for c in frame.columns if c.startswith("u_cmd:")]].to_numpy()
+    np.testing.assert_allclose(u_cmd, np.tile((hyd.u_min + hyd.u_max) / 2, (16, 1)), rtol=1e-6)
+    applied = frame[[c for c in frame.columns if c.startswith("u:")]].to_numpy()
+    assert np.all(applied >= hyd.u_min) and np.all(applied <= hyd.u_max)
+    assert np.all(np.isfinite(frame.to_numpy(float)))
+    kpis = kpis_from_trajectory(frame, ts=env.ts)
+    assert kpis.input_violations == 0 and kpis.fallback_steps == 0 and kpis.steps == 16 and kpis.energy_kwh > 0
+
+
+def test_answers_are_32_steps_inside_the_bounds_even_when_clipped(tmp_path, plant) -> None:
+    env, hyd, _ = plant
+    with _served(tmp_path, plant, gain=50.0) as http:  # a law far outside the limits: the service must clip
+        client = _connect(http, plant)
+        frame = _run(tmp_path, plant, client, steps=6)
+        assert client.service_clipped > 0 and client.fallback_steps == 0
+    u_cmd = frame[[c for c in frame.columns if c.startswith("u_cmd:")]].to_numpy()
+    assert np.all(u_cmd >= hyd.u_min - 1e-5) and np.all(u_cmd <= hyd.u_max + 1e-5)
+    assert kpis_from_trajectory(frame, ts=env.ts).input_violations == 0
+
+
+def test_the_request_carries_the_past_window_and_the_forecast(tmp_path, plant) -> None:
+    env, hyd, _ = plant
+    with _served(tmp_path, plant) as http:
+        client = _connect(http, plant)
+    dist = toy_disturbances(40)
+    lower, upper = comfort_bounds(env.zone_names, dist.times, config=ComfortConfig())
+    from emulator.loop import Observation
+
+    history = np.arange(6.0).reshape(3, 2) + 20.0
+    obs = Observation(k=0, time=dist.times[0], y=history[-1], history=history, lower=lower[:N], upper=upper[:N],
+                      forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N])
+    req = client.request(obs)
+    past = np.array(req.past_outputs)
+    assert past.shape == (P, 2)
+    np.testing.assert_allclose(past[-3:], history)
+    np.testing.assert_allclose(past[:P - 3], np.tile(history[0], (P - 3, 1)))  # oldest replicated
+    np.testing.assert_allclose(np.array(req.disturbance_forecast)[:, 0], dist.measured[:N, 0])
+    assert np.array(req.input_upper).shape == (N, hyd.nu)
+
+
+def test_a_model_with_other_disturbances_is_refused(tmp_path, plant) -> None:
+    with (_served(tmp_path, plant, disturbances=("ambient_temperature", "global_horizontal_irradiance")) as http,
+          pytest.raises(ClientError, match=r"expects disturbances \['ambient_temperature', "
+                        r"'global_horizontal_irradiance'\] but the plant measures \['ambient_temperature'\]")):
+        _connect(http, plant)
+
+
+def test_an_unknown_model_is_refused(tmp_path, plant) -> None:
+    env, hyd, _ = plant
+    with _served(tmp_path, plant) as http, pytest.raises(ClientError, match="GET /v1/models/other answered 404"):
+        ControlClient.connect(http, model="other", fallback=RuleBasedController(hyd, ts=env.ts),
+                              zone_names=env.zone_names, measured_names=("ambient_temperature",),
+                              u_min=hyd.u_min, u_max=hyd.u_max, ts=env.ts)
+
+
+def _mock_info(plant) -> dict:
+    env, hyd, _ = plant
+    meta = contract_metadata(ny=env.nz, nu=hyd.nu, nd=1, past_window=P, horizon=N, input_min=hyd.u_min.tolist(),
+                             input_max=hyd.u_max.tolist())
+    meta.update(output_names=list(env.zone_names), disturbance_names=["ambient_temperature"], name="policy",
+                version="test-1", sha256="0" * 64)
+    keep = ("name", "version", "sha256", "past_window", "horizon", "sampling_time_s", "ny", "nu", "nd",
+            "output_names", "output_units", "input_names", "input_units", "input_min", "input_max",
+            "disturbance_names", "disturbance_units")
+    return {key: meta[key] for key in keep}
+
+
+def _mock_client(plant, control_handler, **kwargs) -> tuple[ControlClient, list[int]]:
+    calls: list[int] = []
+    info = _mock_info(plant)
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.method == "GET":
+            return httpx.Response(200, json=info)
+        calls.append(1)
+        return control_handler(request)
+
+    http = httpx.Client(transport=httpx.MockTransport(handler), base_url="http://service")
+    return _connect(http, plant, **kwargs), calls
+
+
+def _timeout(request: httpx.Request) -> httpx.Response:
+    raise httpx.ReadTimeout("timed out", request=request)
+
+
+def _connect_error(request: httpx.Request) -> httpx.Response:
+    raise httpx.ConnectError("connection refused", request=request)
+
+
+def _nan_fallback(request: httpx.Request) -> httpx.Response:
+    body = json.loads(request.content)
+    return httpx.Response(200, json={"controls": body["input_lower"], "model": {"name": "policy", "version": "1",
+                                     "sha256": "0"}, "clipped": 0, "fallback": "midpoint", "request_id": "x"})
+
+
+@pytest.mark.parametrize(
+    ("handler", "reason", "attempts"),
+    [
+        (lambda request: httpx.Response(500, json={"detail": "internal error"}), "http_500", 3),
+        (lambda request: httpx.Response(503, json={"detail": "no model loaded"}), "http_503", 3),
+        (lambda request: httpx.Response(422, json={"detail": "past_outputs: expected (8, 2)"}), "http_422", 1),
+        (_timeout, "timeout", 3),
+        (_connect_error, "transport:ConnectError", 3),
+        (lambda request: httpx.Response(200, json={"controls": [[1.0]]}), "bad_response", 1),
+        (_nan_fallback, "service_fallback_midpoint", 1),
+    ],
+    ids=["500", "503", "422", "timeout", "connect", "malformed", "service-fallback"],
+)
+def test_failed_steps_fall_back_to_the_rbc_and_are_counted(tmp_path, plant, handler, reason, attempts) -> None:
+    env, hyd, _ = plant
+    client, calls = _mock_client(plant, handler, retries=2, timeout_s=0.5)
+    frame = _run(tmp_path, plant, client, steps=3)
+    assert client.fallback_steps == 3 and client.fallback_reasons == {reason: 3}
+    assert len(calls) == 3 * attempts  # bounded retry: retries only for timeouts, transport errors and 5xx
+    assert frame["fallback"].tolist() == [1.0, 1.0, 1.0]
+    kpis = kpis_from_trajectory(frame, ts=env.ts)
+    assert kpis.fallback_steps == 3 and kpis.input_violations == 0
+    # the steps were the rule-based controller's: the same as running it alone on an identical plant
+    alone = _run(tmp_path / "alone", toy_plant(env.zone_names), RuleBasedController(hyd, ts=env.ts), steps=3)
+    np.testing.assert_allclose(frame.filter(like="u_cmd:").to_numpy(), alone.filter(like="u_cmd:").to_numpy())
+
+
+def test_recovery_after_one_failed_step(tmp_path, plant) -> None:
+    env, hyd, _ = plant
+    answers = iter([500, 500, 200, 200])
+
+    def flaky(request: httpx.Request) -> httpx.Response:
+        status = next(answers)
+        if status != 200:
+            return httpx.Response(status, json={"detail": "internal error"})
+        controls = np.tile((hyd.u_min + hyd.u_max) / 2, (N, 1)).tolist()
+        return httpx.Response(200, json={"controls": controls, "model": {"name": "policy", "version": "1",
+                                         "sha256": "0"}, "clipped": 0, "request_id": "x"})
+
+    client, calls = _mock_client(plant, flaky, retries=1)
+    frame = _run(tmp_path, plant, client, steps=3)
+    assert frame["fallback"].tolist() == [1.0, 0.0, 0.0] and client.fallback_steps == 1 and len(calls) == 4
+
+
+def test_client_refuses_bad_options(plant) -> None:
+    with pytest.raises(ValueError, match="retries must be >= 0, got -1"):
+        _mock_client(plant, _timeout, retries=-1)
