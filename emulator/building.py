@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from emulator.envelope import Envelope
-from emulator.hydronics import Hydronics
+from emulator.hydronics import WATER_CP, Hydronics
 
 __all__ = ["Building", "BuildingError", "Trajectory"]
 
@@ -52,6 +52,9 @@ class Building:
         self._rng = np.random.default_rng(seed)
         self._zone_rows = self._zone_selector(envelope.C)
         self._u_min, self._u_max = hydronics.u_min, hydronics.u_max
+        self._ua = hydronics.ua
+        self._a = np.ascontiguousarray(envelope.A)
+        self._be = np.ascontiguousarray(np.hstack([envelope.B, envelope.E]))
         self.reset()
 
     @staticmethod
@@ -88,18 +91,21 @@ class Building:
         Afterwards: ``last_u_applied`` (nu,), ``last_heat_w`` (nz,), ``last_gas_w`` (W), ``clipped_entries``
         (cumulative count), ``true_outputs`` (nz,) noise-free, ``state`` (nx,).
         """
+        u = np.asarray(u, dtype=float)
         d = np.asarray(d, dtype=float)
-        if d.shape != (self.envelope.nd,) or not np.all(np.isfinite(d)):
-            raise BuildingError(f"d must be finite with shape (nd,) = ({self.envelope.nd},), got {d.shape}")
-        applied, clipped = self.hydronics.clip(u)
-        q = self.hydronics.heat(applied, self.true_outputs)
-        env = self.envelope
-        self.state = env.A @ self.state + env.B @ q + env.E @ d
+        if u.shape != self._u_min.shape or d.shape != (self.envelope.nd,) or not np.isfinite(u.sum() + d.sum()):
+            raise BuildingError(f"u must be finite (nu,) = ({self.hydronics.nu},) and d finite (nd,) = "
+                                f"({self.envelope.nd},), got shapes {u.shape}, {d.shape}")
+        applied = np.minimum(np.maximum(u, self._u_min), self._u_max)
+        capacity = applied[1:] * WATER_CP
+        gain = capacity * -np.expm1(-self._ua / np.maximum(capacity, 1e-300))  # exactly 0 W/K without flow
+        q = gain * np.maximum(applied[0] - self.true_outputs, 0.0)
+        self.state = self._a @ self.state + self._be @ np.concatenate([q, d])
         self.true_outputs = self._zones(self.state)
         self.last_u_applied = applied
         self.last_heat_w = q
-        self.last_gas_w = float(q.sum() / self.hydronics.efficiency)
-        self.clipped_entries += clipped
+        self.last_gas_w = float(q.sum()) / self.hydronics.efficiency
+        self.clipped_entries += int(np.count_nonzero(applied != u))
         return self._measure(self.true_outputs)
 
     def simulate(self, u: np.ndarray, d: np.ndarray) -> Trajectory:

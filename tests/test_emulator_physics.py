@@ -132,5 +132,5 @@ def test_step_and_simulate_agree_and_book_keep(house: Envelope, hydronics: Hydro
 
 def test_building_rejects_bad_disturbance_row(house: Envelope, hydronics: Hydronics) -> None:
     building = Building(house, hydronics)
-    with pytest.raises(BuildingError, match=r"d must be finite with shape \(nd,\) = \(13,\)"):
+    with pytest.raises(BuildingError, match=r"d finite \(nd,\) = \(13,\), got shapes \(7,\), \(4,\)"):
         building.step(np.r_[50.0, np.zeros(6)], np.zeros(4))
