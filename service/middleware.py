@@ -63,7 +63,8 @@ class RequestContextMiddleware:
             self.metrics.observe_request(route=route_path, method=scope["method"], status=status, model=model,
                                          seconds=seconds)
             if self.access_log:
-                access_logger.info("request", extra={"method": scope["method"], "route": route_path,
+                access_logger.info("request", extra={"request_id": request_id, "method": scope["method"],
+                                                     "route": route_path,
                                                      "path": scope["path"], "status": status, "model": model,
                                                      "duration_ms": round(seconds * 1e3, 3)})
             request_id_var.reset(token)

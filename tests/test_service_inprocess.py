@@ -1,0 +1,157 @@
+"""The app in-process: a synchronous httpx client on the ASGI app with its lifespan, and the app's wiring.
+
+``serve_in_process(app)`` is reused by the other service tests and by the emulator client's tests (their client
+takes an ``httpx.Client``). It uses httpx's ``ASGITransport`` behind an anyio blocking portal, the way
+``starlette.testclient`` does, without its deprecation warning.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import anyio.from_thread
+import httpx
+import pytest
+from fastapi import FastAPI
+
+from service.main import create_app
+from service.settings import Settings
+from tests.onnx_models import random_request, write_policy_onnx
+
+__all__ = ["serve_in_process"]
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class _PortalTransport(httpx.BaseTransport):
+    """A sync transport that runs each request on the app through ``httpx.ASGITransport`` in the portal's loop."""
+
+    def __init__(self, app: FastAPI, portal: anyio.from_thread.BlockingPortal) -> None:
+        self._inner = httpx.ASGITransport(app=app)
+        self._portal = portal
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        content = request.read()
+
+        async def call() -> tuple[int, httpx.Headers, bytes]:
+            inner = httpx.Request(request.method, request.url, headers=request.headers, content=content)
+            response = await self._inner.handle_async_request(inner)
+            body = b"".join([chunk async for chunk in response.stream])  # type: ignore[union-attr]
+            return response.status_code, response.headers, body
+
+        status, headers, body = self._portal.call(call)
+        return httpx.Response(status, headers=headers, content=body, request=request)
+
+
+@contextmanager
+def serve_in_process(app: FastAPI) -> Iterator[httpx.Client]:
+    """An ``httpx.Client`` on ``app`` (base URL ``http://testserver``), with the app's lifespan run around it."""
+    with anyio.from_thread.start_blocking_portal() as portal:
+        lifespan = app.router.lifespan_context(app)
+        portal.call(lifespan.__aenter__)
+        try:
+            with httpx.Client(transport=_PortalTransport(app, portal), base_url="http://testserver") as client:
+                yield client
+        finally:
+            portal.call(lifespan.__aexit__, None, None, None)
+
+
+def test_lifespan_loads_every_onnx_file_by_stem(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "house_a.onnx", ny=2, nu=1, nd=1)
+    write_policy_onnx(tmp_path / "house_b.onnx", ny=3, nu=2, nd=2, past_window=4, horizon=8)
+    (tmp_path / "notes.txt").write_text("not a model")
+    app = create_app(Settings(model_dir=tmp_path))
+    assert app.state.registry.names() == []  # nothing loads before the lifespan runs
+    with serve_in_process(app) as client:
+        models = client.get("/v1/models").json()["models"]
+    assert [(m["name"], m["ny"], m["nu"], m["nd"], m["past_window"], m["horizon"]) for m in models] == [
+        ("house_a", 2, 1, 1, 32, 32), ("house_b", 3, 2, 2, 4, 8)]
+
+
+def test_request_id_is_echoed_or_generated(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        body = random_request(ny=2, nu=1, nd=1)
+        given = client.post("/v1/control", json=body, headers={"X-Request-ID": "bms-42"})
+        fresh = client.post("/v1/control", json=body)
+        own = client.post("/v1/control", json={**body, "request_id": "from-body"}, headers={"X-Request-ID": "hdr"})
+    assert (given.headers["x-request-id"], given.json()["request_id"]) == ("bms-42", "bms-42")
+    assert len(fresh.headers["x-request-id"]) == 32 and fresh.json()["request_id"] == fresh.headers["x-request-id"]
+    assert (own.headers["x-request-id"], own.json()["request_id"]) == ("hdr", "from-body")
+
+
+def test_access_log_is_json_with_the_request_id(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import json
+
+    from service.logs import JsonFormatter
+
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client, caplog.at_level("INFO"):
+        client.post("/v1/control", json=random_request(ny=2, nu=1, nd=1), headers={"X-Request-ID": "abc-1"})
+    records = [r for r in caplog.records if r.name == "service.access"]
+    assert len(records) == 1
+    line = json.loads(JsonFormatter().format(records[0]))
+    assert (line["route"], line["status"], line["model"], line["method"]) == ("/v1/control", 200, "policy", "POST")
+    assert line["duration_ms"] > 0 and line["level"] == "INFO" and line["request_id"] == "abc-1"
+    startup = [json.loads(JsonFormatter().format(r)) for r in caplog.records if r.name == "service.registry"]
+    assert startup and all("request_id" not in entry for entry in startup)  # start-up lines belong to no request
+
+
+def test_openapi_documents_the_raw_body_routes(tmp_path: Path) -> None:
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        spec = client.get("/openapi.json").json()
+    post = spec["paths"]["/v1/control"]["post"]
+    assert post["requestBody"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/ControlRequest"}
+    assert post["responses"]["200"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/ControlResponse"}
+    fields = spec["components"]["schemas"]["ControlRequest"]["properties"]
+    assert "degC" in fields["past_outputs"]["description"] and "(P, ny)" in fields["past_outputs"]["description"]
+    batch = spec["components"]["schemas"]["BatchControlRequest"]["properties"]["requests"]
+    assert batch["items"] == {"$ref": "#/components/schemas/ControlRequest"}
+    assert "V2InferRequest" in spec["components"]["schemas"]
+
+
+def test_serving_imports_no_torch_training_or_emulator(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    script = textwrap.dedent(f"""
+        import os, sys
+        os.environ["DPC_MODEL_DIR"] = {str(tmp_path)!r}
+        import service.__main__, service.app  # the two entry points
+        from service.main import create_app
+        from tests.test_service_inprocess import serve_in_process
+        from tests.onnx_models import random_request
+        body = random_request(ny=2, nu=1, nd=1)
+        with serve_in_process(create_app()) as client:
+            assert client.post("/v1/control", json=body).status_code == 200
+            assert client.get("/readyz").status_code == 200
+        bad = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "training", "emulator"))
+        print("BAD", bad)
+    """)
+    # tests.onnx_models imports onnx (the builder), which is not torch; run the app in a fresh interpreter
+    result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60,
+                            check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "BAD []" in result.stdout, result.stdout
+
+
+def test_module_surfaces_are_small() -> None:
+    import service.auth
+    import service.errors
+    import service.main
+    import service.metrics
+    import service.policy
+    import service.registry
+    import service.schemas
+    import service.settings
+
+    assert service.main.__all__ == ["create_app"]
+    assert service.settings.__all__ == ["ENV_PREFIX", "Settings"]
+    assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "probe_inputs"}
+    for module in (service.auth, service.errors, service.metrics, service.registry, service.schemas):
+        assert all(hasattr(module, name) for name in module.__all__), module.__name__
