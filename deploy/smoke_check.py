@@ -146,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--command", required=True, help="the image's command as a JSON list (entrypoint + cmd)")
     parser.add_argument("--healthcheck", required=True, help="the image's HEALTHCHECK test as a JSON list")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for /readyz (default 120)")
+    parser.add_argument("--allow-root", action="store_true",
+                        help="skip the non-root check (when checking a venv outside the image)")
     args = parser.parse_args(argv)
     port = _free_port()
     env = {**os.environ, "DPC_HOST": "127.0.0.1", "DPC_PORT": str(port)}
@@ -153,9 +155,9 @@ def main(argv: list[str] | None = None) -> int:
     server = subprocess.Popen(json.loads(args.command), env=env)
     try:
         _wait_ready(base, server, timeout_s=args.timeout)
-        if os.getuid() == 0:
+        if os.getuid() == 0 and not args.allow_root:
             raise SmokeError("the service runs as uid 0; expected the image's non-root USER")
-        lines = [f"uid {os.getuid()}: not root", _check_control(base),
+        lines = [f"uid {os.getuid()}" + (": not root" if os.getuid() != 0 else ": root allowed"), _check_control(base),
                  _check_healthcheck(json.loads(args.healthcheck), env), _check_no_torch()]
     except SmokeError as error:
         print(f"smoke check FAILED: {error}", file=sys.stderr)

@@ -1,0 +1,156 @@
+"""The scripts of the deployment: deploy/train-policy (the trainer image's entry point), deploy/smoke_check.py
+(the check run inside the built image) and scripts/build-image's argument handling (the build itself needs root,
+minutes and the network: it is run on its own, see docs/deployment.md)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN_POLICY = ROOT / "deploy" / "train-policy"
+SMOKE_CHECK = ROOT / "deploy" / "smoke_check.py"
+BUILD_IMAGE = ROOT / "scripts" / "build-image"
+
+# A stand-in for `python` that records each call and writes the file named by --out, as the real commands do.
+FAKE_PYTHON = """#!/bin/sh
+echo "$*" >> "$FAKE_LOG"
+out=""
+while [ "$#" -gt 0 ]; do
+    if [ "$1" = "--out" ]; then out=$2; fi
+    shift
+done
+[ -n "$out" ] && mkdir -p "$(dirname "$out")" && echo "made by fake python" > "$out"
+exit 0
+"""
+
+
+@pytest.fixture()
+def fake_python(tmp_path: Path) -> dict[str, str]:
+    """An environment whose ``python`` is FAKE_PYTHON, logging to ``tmp_path / "calls.log"``."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    script = bin_dir / "python"
+    script.write_text(FAKE_PYTHON)
+    script.chmod(0o755)
+    return {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "FAKE_LOG": str(tmp_path / "calls.log")}
+
+
+def _train(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["sh", str(TRAIN_POLICY), *args], env=env, capture_output=True, text=True, check=False)
+
+
+def test_train_policy_runs_sysid_then_policy_and_moves_the_result_in_place(tmp_path: Path,
+                                                                           fake_python: dict[str, str]) -> None:
+    data = tmp_path / "data" / "building-7.csv"
+    data.parent.mkdir()
+    data.write_text("time\n")
+    out = tmp_path / "models" / "building-7.onnx"
+    result = _train(["--data", str(data), "--out", str(out), "--work", str(tmp_path / "work")], fake_python)
+    assert result.returncode == 0, result.stderr
+    calls = (tmp_path / "calls.log").read_text().splitlines()
+    assert calls == [
+        f"-m training sysid --data {data} --out {tmp_path / 'work' / 'ssm'}",
+        f"-m training policy --ssm {tmp_path / 'work' / 'ssm'} --out {tmp_path / 'work' / 'policy.onnx'}",
+    ]
+    assert out.read_text() == "made by fake python\n"
+    assert sorted(path.name for path in out.parent.iterdir()) == ["building-7.onnx"]  # no partial file left
+    assert f"wrote {out}" in result.stdout
+
+
+def test_train_policy_emulates_data_only_when_asked(tmp_path: Path, fake_python: dict[str, str]) -> None:
+    data = tmp_path / "data" / "sysid.csv"
+    out = tmp_path / "models" / "policy.onnx"
+    refused = _train(["--data", str(data), "--out", str(out)], fake_python)
+    assert refused.returncode == 2
+    assert f"--data '{data}' does not exist; give an existing CSV or --generate-days N" in refused.stderr
+    made = _train(["--data", str(data), "--out", str(out), "--generate-days", "3", "--seed", "5",
+                   "--work", str(tmp_path / "work")], fake_python)
+    assert made.returncode == 0, made.stderr
+    first = (tmp_path / "calls.log").read_text().splitlines()[0]
+    assert first == f"-m emulator generate --days 3 --seed 5 --out {data}"
+    assert out.exists()
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--out", "m.onnx"], "--data is required (a dataset CSV), got nothing"),
+    (["--data", "d.csv"], "--out is required (the policy .onnx to write), got nothing"),
+    (["--data", "d.csv", "--out", "m.pt"], "--out must end in .onnx (the service loads *.onnx), got 'm.pt'"),
+    (["--data", "d.csv", "--out", "m.onnx", "--epochs", "3"], "unknown argument '--epochs'"),
+    (["--data"], "--data needs a FILE"),
+], ids=["no-data", "no-out", "out-not-onnx", "unknown-option", "missing-value"])
+def test_train_policy_rejects_bad_arguments(args: list[str], message: str, fake_python: dict[str, str]) -> None:
+    result = _train(args, fake_python)
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert not Path(fake_python["FAKE_LOG"]).exists()  # nothing ran
+
+
+def test_train_policy_help_lists_every_option(fake_python: dict[str, str]) -> None:
+    result = _train(["--help"], fake_python)
+    assert result.returncode == 0
+    for option in ("--data FILE", "--out FILE", "--work DIR", "--generate-days N", "--seed S"):
+        assert option in result.stdout
+
+
+# ---- deploy/smoke_check.py ----
+
+def _load_smoke_check() -> ModuleType:
+    sys.path.insert(0, str(SMOKE_CHECK.parent))
+    try:
+        import smoke_check
+    finally:
+        sys.path.remove(str(SMOKE_CHECK.parent))
+    return smoke_check
+
+
+@pytest.mark.parametrize(("ny", "nu", "nd", "past", "horizon"), [(6, 7, 2, 32, 32), (1, 1, 1, 4, 8), (3, 2, 5, 1, 16)],
+                         ids=["house", "single-zone", "short-past"])
+def test_smoke_request_fits_the_model_and_stays_inside_its_limits(ny: int, nu: int, nd: int, past: int,
+                                                                 horizon: int) -> None:
+    smoke_check = _load_smoke_check()
+    info = {"name": "b", "ny": ny, "nu": nu, "nd": nd, "past_window": past, "horizon": horizon,
+            "input_min": [float(-j) for j in range(nu)], "input_max": [float(10 + j) for j in range(nu)]}
+    body = smoke_check.control_request(info)
+    shapes = {key: (len(value), len(value[0])) for key, value in body.items() if isinstance(value, list)}
+    assert shapes == {"past_outputs": (past, ny), "output_lower": (horizon, ny), "output_upper": (horizon, ny),
+                      "input_lower": (horizon, nu), "input_upper": (horizon, nu), "disturbance_forecast": (horizon, nd)}
+    for j in range(nu):
+        lo, hi = info["input_min"][j], info["input_max"][j]
+        assert lo < body["input_lower"][0][j] < body["input_upper"][0][j] < hi
+    assert body["model"] == "b"
+
+
+def test_smoke_check_fails_when_the_service_does_not_start() -> None:
+    command = json.dumps([sys.executable, "-c", "raise SystemExit(3)"])
+    result = subprocess.run([sys.executable, str(SMOKE_CHECK), "--command", command, "--healthcheck", '["CMD", "true"]',
+                             "--timeout", "20", "--allow-root"], capture_output=True, text=True, check=False)
+    assert result.returncode == 1
+    assert "smoke check FAILED: the service exited with code 3 before /readyz answered 200" in result.stderr
+
+
+# ---- scripts/build-image (arguments only) ----
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--target", "gpu"], "--target must be one of [service, trainer], got 'gpu'"),
+    (["--model", "/nonexistent/policy.onnx"], "--model must be an existing .onnx file, got '/nonexistent/policy.onnx'"),
+    (["--pip-cert", "/nonexistent/ca.pem"], "--pip-cert must be an existing CA bundle file, got '/nonexistent/ca.pem'"),
+    (["--frobnicate"], "unknown argument '--frobnicate'"),
+], ids=["target", "model", "pip-cert", "unknown"])
+def test_build_image_rejects_bad_arguments_before_building(args: list[str], message: str) -> None:
+    result = subprocess.run(["bash", str(BUILD_IMAGE), *args], capture_output=True, text=True, check=False, timeout=30)
+    assert result.returncode == 2
+    assert message in result.stderr
+
+
+def test_build_image_help_names_every_option() -> None:
+    result = subprocess.run(["bash", str(BUILD_IMAGE), "--help"], capture_output=True, text=True, check=True)
+    for option in ("--target", "--tag", "--model", "--no-verify", "--rebuild-base", "--root", "--mirror",
+                   "--build-arg", "--pip-cert", "--pip-find-links"):
+        assert option in result.stdout
