@@ -1,0 +1,123 @@
+"""The loop command end to end on a small plant from files, and an interrupted run's log."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from emulator import cli_loop
+from emulator.envelope import save_envelope
+from emulator.loop import LoopError, run_loop
+from emulator.rbc import RuleBasedController
+from emulator.report import ReportError, TrajectoryWriter, kpis_from_trajectory, read_trajectory, trajectory_columns
+from tests.test_loop_plant import toy_disturbances, toy_envelope, toy_plant
+
+
+def _files(tmp_path, steps: int = 400):
+    env = toy_envelope(("living", "bedroom", "office"))
+    save_envelope(env, tmp_path / "env.npz")
+    np.savez(tmp_path / "dist.npz", D=toy_disturbances(steps).values)
+    return tmp_path / "env.npz", tmp_path / "dist.npz"
+
+
+def _args(tmp_path, *extra: str) -> argparse.Namespace:
+    envelope, disturbances = _files(tmp_path)
+    parser = argparse.ArgumentParser()
+    cli_loop.add_arguments(parser)
+    return parser.parse_args(["--envelope", str(envelope), "--disturbances", str(disturbances), "--days", "0.5",
+                              "--warmup-days", "0.25", "--no-progress", "--out", str(tmp_path / "out"), *extra])
+
+
+@pytest.mark.parametrize("controller", ["rbc", "mpc"])
+def test_loop_command_writes_the_report(tmp_path, controller, capsys) -> None:
+    assert cli_loop.run(_args(tmp_path, "--controller", controller, "--horizon", "16")) == 0
+    out = tmp_path / "out"
+    kpis = json.loads((out / "kpis.json").read_text())
+    frame = read_trajectory(out / "trajectory.csv")
+    assert len(frame) == kpis["steps"] == 48 and kpis["complete"] is True and kpis["controller"] == controller
+    assert kpis["zones"] == ["living", "bedroom", "office"] and kpis["input_violations"] == 0
+    assert kpis["energy_kwh"] == pytest.approx(frame["aux:boiler_gas_power[W]"].sum() * 0.25 / 1000.0)
+    assert (out / "plot.png").stat().st_size > 10_000
+    assert str(frame.index[0]) == "2026-01-10 00:00:00+00:00"  # npz rows are placed so the log starts at --start
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["energy_kwh"] == pytest.approx(kpis["energy_kwh"])
+
+
+def test_interrupted_run_keeps_a_readable_log(tmp_path, monkeypatch) -> None:
+    calls = {"n": 0}
+    step = RuleBasedController.step
+
+    def interrupted(self, obs):
+        calls["n"] += 1
+        if calls["n"] > 24 + 10:  # 24 warm-up steps, then 10 logged steps
+            raise KeyboardInterrupt
+        return step(self, obs)
+
+    monkeypatch.setattr(RuleBasedController, "step", interrupted)
+    assert cli_loop.run(_args(tmp_path, "--controller", "rbc")) == 130
+    kpis = json.loads((tmp_path / "out" / "kpis.json").read_text())
+    assert kpis["complete"] is False and kpis["steps"] == 10
+    assert len(read_trajectory(tmp_path / "out" / "trajectory.csv")) == 10
+
+
+def test_a_torn_last_line_is_dropped(tmp_path) -> None:
+    env, hyd, building = toy_plant()
+    dist = toy_disturbances(40)
+    lower, upper = np.full((40, 2), 20.0), np.full((40, 2), 24.0)
+    cols = trajectory_columns(env.zone_names, hyd.input_names, hyd.input_units, dist.measured_names,
+                              dist.measured_units)
+    with TrajectoryWriter(tmp_path / "trajectory.csv", cols) as writer:
+        run_loop(building, dist, RuleBasedController(hyd, ts=env.ts), writer, lower=lower, upper=upper, steps=5,
+                 horizon=8, u_min=hyd.u_min, u_max=hyd.u_max, progress=False)
+    text = (tmp_path / "trajectory.csv").read_text()
+    (tmp_path / "trajectory.csv").write_text(text + "2026-01-12T01:15:00+00:00,21.0,21")  # killed mid-row
+    frame = read_trajectory(tmp_path / "trajectory.csv")
+    assert len(frame) == 5
+    assert kpis_from_trajectory(frame, ts=env.ts).steps == 5
+
+
+def test_loop_refuses_too_short_disturbances() -> None:
+    env, hyd, building = toy_plant()
+    dist = toy_disturbances(20)
+    lower = upper = np.zeros((20, 2))
+    with pytest.raises(LoopError, match=r"disturbances must have at least warmup_steps \+ steps \+ horizon = 28 "
+                       r"rows, got 20"):
+        run_loop(building, dist, RuleBasedController(hyd, ts=env.ts), None, lower=lower, upper=upper, steps=20,
+                 horizon=8, u_min=hyd.u_min, u_max=hyd.u_max, progress=False)
+
+
+def test_controller_with_a_bad_answer_is_refused(tmp_path) -> None:
+    env, hyd, building = toy_plant()
+    dist = toy_disturbances(20)
+
+    class Broken:
+        name, last_fallback = "broken", False
+
+        def step(self, obs):
+            return np.full((1, hyd.nu), np.nan)
+
+    cols = trajectory_columns(env.zone_names, hyd.input_names, hyd.input_units, dist.measured_names,
+                              dist.measured_units)
+    with (TrajectoryWriter(tmp_path / "t.csv", cols) as writer,
+          pytest.raises(LoopError, match="controller 'broken' returned a non-finite action at step 0")):
+        run_loop(building, dist, Broken(), writer, lower=np.zeros((20, 2)), upper=np.ones((20, 2)), steps=4,
+                 horizon=8, u_min=hyd.u_min, u_max=hyd.u_max, progress=False)
+
+
+def test_missing_trajectory_is_a_clear_error(tmp_path) -> None:
+    with pytest.raises(ReportError, match="trajectory file .* does not exist"):
+        read_trajectory(tmp_path / "nothing.csv")
+
+
+def test_bad_profile_option_names_the_flag(tmp_path) -> None:
+    with pytest.raises(ValueError, match="--profile must be ZONE=PROFILE, got 'living'"):
+        cli_loop.run(_args(tmp_path, "--controller", "rbc", "--profile", "living"))
+
+
+def test_weather_timezone_from_the_station_offset() -> None:
+    assert cli_loop.weather_timezone({"weather_station": {"utc_offset_h": -5.0}}) == "UTC-05:00"
+    assert cli_loop.weather_timezone({"weather_station": {"utc_offset_h": 5.5}}) == "UTC+05:30"
+    assert cli_loop.weather_timezone({}) == "UTC"
