@@ -25,8 +25,10 @@ from emulator.envelope import Envelope, discretize
 __all__ = [
     "AIR_CHANGE_PER_H",
     "CONSTRUCTIONS",
+    "HouseNetwork",
     "Layer",
     "builtin_house",
+    "house_network",
     "zone_layout",
 ]
 
@@ -204,8 +206,32 @@ def _overlap(a0: float, a1: float, b0: float, b1: float) -> float:
     return max(0.0, min(a1, b1) - max(a0, b0))
 
 
-def builtin_house(*, ts: float = 900.0, exterior_layers: int = 5, interior_layers: int = 3) -> Envelope:
-    """The built-in six-zone house at sampling time ``ts`` s (``21 L + 11 M + 12`` states, 150 by default).
+@dataclass(frozen=True)
+class HouseNetwork:
+    """The built-in house as a continuous-time model ``dx/dt = a x + b q + e d``, ``y = c x`` (degC, W, per s)."""
+
+    a: np.ndarray
+    """(nx, nx) 1/s."""
+    b: np.ndarray
+    """(nx, nz) K/(s W)."""
+    e: np.ndarray
+    """(nx, nd) per second, per disturbance unit."""
+    c: np.ndarray
+    """(nz, nx) picks the zone air nodes."""
+    q_max: np.ndarray
+    """(nz,) radiator nominal power, W."""
+    zone_names: tuple[str, ...]
+    """(nz,) zone names."""
+    disturbance_names: tuple[str, ...]
+    """(nd,) disturbance names."""
+    ambient_index: int
+    """Column of the outdoor air temperature."""
+    temperature_disturbances: tuple[int, ...]
+    """Temperature-valued disturbance columns (ambient, ground)."""
+
+
+def house_network(*, exterior_layers: int = 5, interior_layers: int = 3) -> HouseNetwork:
+    """The built-in house in continuous time (``21 L + 11 M + 12`` states, 150 by default).
 
     ``exterior_layers`` (L) nodes per exterior wall, roof and slab element; ``interior_layers`` (M) per internal
     wall and intermediate floor. Radiators are sized at ``RADIATOR_OVERSIZE`` x the steady design heat load.
@@ -269,17 +295,28 @@ def builtin_house(*, ts: float = 900.0, exterior_layers: int = 5, interior_layer
                     net.construction(CONSTRUCTIONS["intermediate_floor"], interior_layers, area, air[j],
                                      outer_node=air[i])
     a_c, b_c, e_c = net.continuous()
-    nx = a_c.shape[0]
-    c = np.zeros((nz, nx))
+    c = np.zeros((nz, a_c.shape[0]))
     c[np.arange(nz), air] = 1.0
-    q_max = RADIATOR_OVERSIZE * _design_load(a_c, b_c, e_c, c, col)
-    a_d, be = discretize(a_c, np.hstack([b_c, e_c]), ts=ts)
-    temps = (col["ambient_temperature"], col["ground_temperature"])
-    return Envelope(
-        A=a_d, B=be[:, :nz], E=be[:, nz:], C=c, ts=float(ts),
+    return HouseNetwork(
+        a=a_c, b=b_c, e=e_c, c=c, q_max=RADIATOR_OVERSIZE * _design_load(a_c, b_c, e_c, c, col),
         zone_names=tuple(z.name for z in zones), disturbance_names=d_names,
-        ambient_index=col["ambient_temperature"], q_max=q_max, x0=np.full(nx, DESIGN_ZONE_C),
-        temperature_disturbances=temps,
+        ambient_index=col["ambient_temperature"],
+        temperature_disturbances=(col["ambient_temperature"], col["ground_temperature"]),
+    )
+
+
+def builtin_house(*, ts: float = 900.0, exterior_layers: int = 5, interior_layers: int = 3) -> Envelope:
+    """The built-in six-zone house discretized (zero-order hold) at ``ts`` s; 150 states by default.
+
+    Layer counts as in :func:`house_network`; x0 = 20 degC everywhere.
+    """
+    net = house_network(exterior_layers=exterior_layers, interior_layers=interior_layers)
+    a_d, be = discretize(net.a, np.hstack([net.b, net.e]), ts=ts)
+    nz = net.b.shape[1]
+    return Envelope(
+        A=a_d, B=be[:, :nz], E=be[:, nz:], C=net.c, ts=float(ts), zone_names=net.zone_names,
+        disturbance_names=net.disturbance_names, ambient_index=net.ambient_index, q_max=net.q_max,
+        x0=np.full(net.a.shape[0], DESIGN_ZONE_C), temperature_disturbances=net.temperature_disturbances,
     )
 
 

@@ -1,0 +1,170 @@
+"""Bring-your-own envelope and disturbance files: round trips, unit conversion, and every bad-file message."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from emulator.building import Building
+from emulator.disturbances import DisturbanceError, load_disturbances
+from emulator.envelope import KELVIN_OFFSET, Envelope, EnvelopeError, load_envelope, save_envelope
+from emulator.house import HouseNetwork, builtin_house, house_network
+from emulator.hydronics import Hydronics
+
+
+@pytest.fixture(scope="module")
+def network() -> HouseNetwork:
+    return house_network(exterior_layers=2, interior_layers=1)
+
+
+@pytest.fixture(scope="module")
+def house() -> Envelope:
+    return builtin_house(exterior_layers=2, interior_layers=1)
+
+
+def _continuous_file(path: Path, net: HouseNetwork, *, unit: str = "C", **override: object) -> Path:
+    """Write the house network as a continuous-time envelope file in ``unit``, with keys replaced by ``override``."""
+    offset = KELVIN_OFFSET if unit == "K" else 0.0
+    keys: dict[str, object] = dict(
+        A=net.a, B=net.b, E=net.e, C=net.c, continuous=True, temperature_unit=unit,
+        ambient_index=net.ambient_index, q_max=net.q_max, x0=np.full(net.a.shape[0], 20.0 + offset),
+        zone_names=np.array(net.zone_names), disturbance_names=np.array(net.disturbance_names),
+        temperature_disturbances=np.array(net.temperature_disturbances),
+    )
+    keys.update(override)
+    np.savez(path, **{k: v for k, v in keys.items() if v is not None})
+    return path
+
+
+def _run(env: Envelope, d: np.ndarray, steps: int = 96) -> np.ndarray:
+    hyd = Hydronics.for_envelope(env)
+    u = np.tile(np.r_[55.0, 0.6 * hyd.m_max], (steps, 1))
+    return Building(env, hyd, noise_sigma_k=0.0).simulate(u, d[:steps]).true_outputs
+
+
+def _weather(env: Envelope, steps: int, offset: float = 0.0) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    d = np.zeros((steps + 32, env.nd))
+    d[:, list(env.temperature_disturbances)] = rng.uniform(-5, 10, (steps + 32, 1)) + offset
+    d[:, 2:7] = rng.uniform(0, 300, (steps + 32, 5))
+    return d
+
+
+def test_saved_envelope_round_trips_exactly(tmp_path: Path, house: Envelope) -> None:
+    path = tmp_path / "house.npz"
+    save_envelope(house, path)
+    loaded = load_envelope(path)
+    for name in ("A", "B", "E", "C", "q_max", "x0"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(house, name))
+    assert loaded.zone_names == house.zone_names and loaded.disturbance_names == house.disturbance_names
+    assert loaded.temperature_disturbances == house.temperature_disturbances == (0, 1)
+
+
+@pytest.mark.parametrize("unit", ["C", "K"])
+def test_continuous_file_reproduces_the_builtin_house(tmp_path: Path, network: HouseNetwork, house: Envelope,
+                                                      unit: str) -> None:
+    loaded = load_envelope(_continuous_file(tmp_path / "c.npz", network, unit=unit))
+    np.testing.assert_allclose(loaded.A, house.A, atol=1e-12)
+    np.testing.assert_allclose(loaded.x0, 20.0, atol=1e-9)
+    assert loaded.source_temperature_unit == unit
+    d = _weather(house, 96)
+    file_rows = d.copy()
+    file_rows[:, list(house.temperature_disturbances)] += KELVIN_OFFSET if unit == "K" else 0.0
+    np.savez(tmp_path / "d.npz", D=file_rows)
+    read = load_disturbances(tmp_path / "d.npz", loaded, steps=96, horizon=32)
+    np.testing.assert_allclose(read.values, d, atol=1e-9)
+    assert read.measured_names == ("ambient_temperature",) and read.measured_units == ("degC",)
+    np.testing.assert_allclose(read.measured[:, 0], d[:, 0], atol=1e-9)
+    np.testing.assert_allclose(_run(loaded, read.values), _run(house, d), atol=1e-8)
+
+
+def test_disturbance_csv_by_name(tmp_path: Path, house: Envelope) -> None:
+    d = _weather(house, 10)
+    times = pd.date_range("2026-02-01", periods=len(d), freq="15min", tz="UTC")
+    frame = pd.DataFrame(d[:, ::-1], columns=list(house.disturbance_names)[::-1])  # column order must not matter
+    frame.insert(0, "time", [t.isoformat() for t in times])
+    frame.to_csv(tmp_path / "d.csv", index=False)
+    read = load_disturbances(tmp_path / "d.csv", house, steps=10, horizon=32)
+    np.testing.assert_allclose(read.values, d)
+    assert read.times[0] == times[0] and read.steps == 42
+
+
+BAD_ENVELOPES = {
+    "missing_key": (dict(q_max=None), r"missing keys \['q_max'\]"),
+    "wrong_shape": (dict(C=np.zeros((3, 4))), r"key 'C' must have shape \(nz, nx\) = \(6, 65\), got \(3, 4\)"),
+    "nan": (dict(B="nan"), r"key 'B' must be finite, found 1 NaN/inf"),
+    "unstable": (dict(A="unstable"), r"key 'A' must be stable .*max real part"),
+    "unit": (dict(temperature_unit="F"), r"key 'temperature_unit' must be 'C' or 'K', got 'F'"),
+    "ambient_index": (dict(ambient_index=13), r"key 'ambient_index' must be in \[0, 13\), got 13"),
+    "q_max_shape": (dict(q_max=np.ones(5)), r"key 'q_max' must have shape \(nz,\) = \(6,\), got \(5,\)"),
+    "names": (dict(zone_names=np.array(["a", "b"])), r"key 'zone_names' must hold 6 names, got 2"),
+    "ts_missing": (dict(continuous=False), r"key 'ts' is required when 'continuous' is false"),
+    "ts_mismatch": (dict(continuous=False, ts=600.0), r"key 'ts' must equal the emulator's sampling time 900.0 s"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_ENVELOPES), ids=list(BAD_ENVELOPES))
+def test_bad_envelope_file_is_refused_with_its_message(tmp_path: Path, network: HouseNetwork, case: str) -> None:
+    override, message = BAD_ENVELOPES[case]
+    override = dict(override)
+    if override.get("B") == "nan":
+        b = network.b.copy()
+        b[0, 0] = np.nan
+        override["B"] = b
+    if override.get("A") == "unstable":
+        override["A"] = network.a + np.eye(network.a.shape[0]) * 1e-2
+    with pytest.raises(EnvelopeError, match=message):
+        load_envelope(_continuous_file(tmp_path / "bad.npz", network, **override))
+
+
+def test_discrete_unstable_and_unreadable_files(tmp_path: Path, house: Envelope) -> None:
+    path = tmp_path / "u.npz"
+    save_envelope(house, path)
+    keys = dict(np.load(path))
+    keys["A"] = keys["A"] * 1.01 + 0.01 * np.eye(house.nx)
+    np.savez(path, **keys)
+    with pytest.raises(EnvelopeError, match=r"key 'A' must be stable \(discrete time: spectral radius < 1\)"):
+        load_envelope(path)
+    (tmp_path / "junk.npz").write_text("not a zip")
+    with pytest.raises(EnvelopeError, match="is not a readable .npz archive"):
+        load_envelope(tmp_path / "junk.npz")
+    with pytest.raises(EnvelopeError, match="does not exist"):
+        load_envelope(tmp_path / "absent.npz")
+
+
+def test_kelvin_file_that_is_not_a_thermal_network_is_refused(tmp_path: Path, network: HouseNetwork) -> None:
+    path = _continuous_file(tmp_path / "k.npz", network, unit="K", temperature_disturbances=np.array([0]))
+    with pytest.raises(EnvelopeError, match=r"temperature_unit 'K' can only be converted .* \[0\]"):
+        load_envelope(path)
+
+
+def test_bad_disturbance_files(tmp_path: Path, house: Envelope) -> None:
+    d = _weather(house, 10)
+    np.savez(tmp_path / "short.npz", D=d[:20])
+    with pytest.raises(DisturbanceError, match=r"has 20 rows, needs at least 42 \(10 simulated steps \+ 32 forecast"):
+        load_disturbances(tmp_path / "short.npz", house, steps=10, horizon=32)
+    np.savez(tmp_path / "nokey.npz", X=d)
+    with pytest.raises(DisturbanceError, match=r"missing key 'D' \(T, nd=13\); found keys \['X'\]"):
+        load_disturbances(tmp_path / "nokey.npz", house, steps=10)
+    np.savez(tmp_path / "shape.npz", D=d[:, :5])
+    with pytest.raises(DisturbanceError, match=r"key 'D' must have shape \(T, nd=13\), got \(42, 5\)"):
+        load_disturbances(tmp_path / "shape.npz", house, steps=10)
+    bad = d.copy()
+    bad[3, 4] = np.nan
+    np.savez(tmp_path / "nan.npz", D=bad)
+    with pytest.raises(DisturbanceError, match=r"column 'solar_south' has NaN/inf at row 3"):
+        load_disturbances(tmp_path / "nan.npz", house, steps=10)
+    frame = pd.DataFrame(d, columns=list(house.disturbance_names))
+    frame.to_csv(tmp_path / "notime.csv", index=False)
+    with pytest.raises(DisturbanceError, match="must have a 'time' column"):
+        load_disturbances(tmp_path / "notime.csv", house, steps=10)
+    frame.insert(0, "time", pd.date_range("2026-01-01", periods=len(d), freq="10min", tz="UTC").astype(str))
+    frame.to_csv(tmp_path / "irregular.csv", index=False)
+    with pytest.raises(DisturbanceError, match=r"column 'time' must step by 900.0 s, got steps from 600.0"):
+        load_disturbances(tmp_path / "irregular.csv", house, steps=10)
+    frame.drop(columns=["solar_roof"]).to_csv(tmp_path / "nocol.csv", index=False)
+    with pytest.raises(DisturbanceError, match=r"lacks columns \['solar_roof'\]"):
+        load_disturbances(tmp_path / "nocol.csv", house, steps=10)
