@@ -1,0 +1,162 @@
+#!/usr/bin/env python3
+"""Controller time per step, DPC vs the oracle MPC, on the same problem in the same run: the headline ratio.
+
+    python benchmarks/bench_controller_time.py --model artifacts/policy.onnx --steps 96
+    python scripts/with_service.py --model-dir artifacts -- \\
+        python benchmarks/bench_controller_time.py --model artifacts/policy.onnx --url {url}
+
+The built-in house runs in closed loop under the oracle MPC for ``--steps`` steps (after a one-day RBC warm-up).
+At every step, on the very same observation, it times: the MPC step (QP solve + mapping to actuators), the DPC
+policy through onnxruntime in-process (request arrays built as the client builds them, one session run), and,
+with ``--url``, the DPC over HTTP (``ControlClient.step``: build, POST, parse; what ``loop`` logs as compute time).
+The DPC answers are computed but not applied, so all three see the same states. Prints medians, p99 and the
+ratios MPC / DPC.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def _percentiles(values: list[float]) -> dict[str, float]:
+    return {"p50_ms": float(np.percentile(values, 50)), "p99_ms": float(np.percentile(values, 99)),
+            "mean_ms": float(np.mean(values)), "n": len(values)}
+
+
+class InProcessDpc:
+    """The policy in onnxruntime, fed like the client feeds the service (float32, batch of one)."""
+
+    def __init__(self, path: Path, measured_names: tuple[str, ...], u_min: np.ndarray, u_max: np.ndarray) -> None:
+        import onnxruntime as ort
+
+        from service.model_contract import OUTPUT_TENSOR, decode_metadata
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        self.session = ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+        meta = decode_metadata(self.session.get_modelmeta().custom_metadata_map)
+        self.p, self.n = meta["past_window"], meta["horizon"]
+        missing = sorted(set(meta["disturbance_names"]) - set(measured_names))
+        if missing:
+            raise ValueError(f"policy needs disturbances {missing} the built-in house does not measure")
+        self.columns = [measured_names.index(name) for name in meta["disturbance_names"]]
+        self.input_lower = np.tile(u_min, (1, self.n, 1)).astype(np.float32)
+        self.input_upper = np.tile(u_max, (1, self.n, 1)).astype(np.float32)
+        self.output = OUTPUT_TENSOR
+
+    def step(self, obs) -> np.ndarray:  # noqa: ANN001 - an emulator.loop.Observation
+        past = np.asarray(obs.history, dtype=np.float32)[-self.p:]
+        if len(past) < self.p:
+            past = np.vstack([np.repeat(past[:1], self.p - len(past), axis=0), past])
+        feeds = {
+            "past_outputs": past[None],
+            "output_lower": np.asarray(obs.lower[:self.n], dtype=np.float32)[None],
+            "output_upper": np.asarray(obs.upper[:self.n], dtype=np.float32)[None],
+            "input_lower": self.input_lower,
+            "input_upper": self.input_upper,
+            "disturbance_forecast": np.asarray(obs.forecast[:self.n], dtype=np.float32)[:, self.columns][None],
+        }
+        controls = self.session.run([self.output], feeds)[0][0]
+        return np.clip(controls, self.input_lower[0], self.input_upper[0])
+
+
+class Timed:
+    """Wraps the MPC (the controller in the loop) and times the DPC variants on each of its observations."""
+
+    def __init__(self, mpc, others: dict[str, object]) -> None:  # noqa: ANN001
+        self.mpc, self.others = mpc, others
+        self.name, self.last_fallback = "mpc", False
+        self.times: dict[str, list[float]] = {"mpc": [], **{name: [] for name in others}}
+
+    def step(self, obs) -> np.ndarray:  # noqa: ANN001
+        for name, controller in self.others.items():
+            started = time.perf_counter()
+            controller.step(obs)
+            self.times[name].append((time.perf_counter() - started) * 1000.0)
+        started = time.perf_counter()
+        u = self.mpc.step(obs)
+        self.times["mpc"].append((time.perf_counter() - started) * 1000.0)
+        self.last_fallback = self.mpc.last_fallback
+        return u
+
+
+class _NullWriter:
+    def write(self, time, values) -> None:  # noqa: ANN001
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", type=Path, required=True, help="policy.onnx to time in-process")
+    parser.add_argument("--url", default=None, help="service base URL to time the DPC over HTTP too")
+    parser.add_argument("--model-name", default=None, help="served model name (default: the --model file stem)")
+    parser.add_argument("--steps", type=int, default=96, help="closed-loop steps timed (default 96 = 1 day)")
+    parser.add_argument("--start", default="2026-01-10", help="start, UTC (default 2026-01-10)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = parser.parse_args(argv)
+
+    import httpx
+
+    from emulator.building import Building
+    from emulator.cli_loop import weather_timezone
+    from emulator.client import ControlClient
+    from emulator.comfort import ComfortConfig, comfort_bounds
+    from emulator.disturbances import builtin_disturbances
+    from emulator.house import builtin_house
+    from emulator.hydronics import Hydronics
+    from emulator.loop import run_loop
+    from emulator.mpc import MpcConfig, OracleMpc
+    from emulator.rbc import RuleBasedController
+
+    env = builtin_house()
+    hyd = Hydronics.for_envelope(env)
+    warmup = 96
+    start = pd.Timestamp(args.start, tz="UTC") - pd.Timedelta(days=1)
+    dist = builtin_disturbances(env, start=start, steps=warmup + args.steps + 64)
+    comfort = ComfortConfig(timezone=weather_timezone(dict(dist.source)))
+    lower, upper = comfort_bounds(env.zone_names, dist.times, config=comfort)
+    rbc = RuleBasedController(hyd, ts=env.ts)
+    dpc = InProcessDpc(args.model, dist.measured_names, hyd.u_min, hyd.u_max)
+    mpc = OracleMpc(env, hyd, fallback=RuleBasedController(hyd, ts=env.ts), config=MpcConfig(horizon=dpc.n))
+    others: dict[str, object] = {"dpc_onnxruntime": dpc}
+    http = None
+    if args.url:
+        http = httpx.Client(base_url=args.url, timeout=5.0)
+        others["dpc_http"] = ControlClient.connect(
+            http, model=args.model_name or args.model.stem, fallback=RuleBasedController(hyd, ts=env.ts),
+            zone_names=env.zone_names, measured_names=dist.measured_names, u_min=hyd.u_min, u_max=hyd.u_max,
+            ts=env.ts)
+    timed = Timed(mpc, others)
+    try:
+        run_loop(Building(env, hyd, seed=0), dist, timed, _NullWriter(), lower=lower, upper=upper,
+                 steps=args.steps, horizon=dpc.n, u_min=hyd.u_min, u_max=hyd.u_max, warmup=rbc,
+                 warmup_steps=warmup, progress=True)
+    finally:
+        if http is not None:
+            http.close()
+    if args.url and others["dpc_http"].fallback_steps:
+        print(f"warning: {others['dpc_http'].fallback_steps} HTTP steps fell back: "
+              f"{dict(others['dpc_http'].fallback_reasons)}", file=sys.stderr)
+    figures = {name: _percentiles(values) for name, values in timed.times.items()}
+    figures["mpc_solve"] = _percentiles(mpc.solve_ms)
+    print(f"controller time per step, built-in house ({env.nx} states, {env.nz} zones), N={dpc.n}, "
+          f"{args.steps} steps")
+    print(f"{'controller':<18}{'p50 ms':>10}{'p99 ms':>10}{'MPC p50 / p50':>16}")
+    mpc_p50 = figures["mpc"]["p50_ms"]
+    for name, fig in figures.items():
+        print(f"{name:<18}{fig['p50_ms']:>10.3f}{fig['p99_ms']:>10.3f}{mpc_p50 / fig['p50_ms']:>16.1f}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
