@@ -94,7 +94,7 @@ def _internal_gains(zone: str, local: pd.DatetimeIndex, rng: np.random.Generator
     scale = rng.lognormal(0.0, 0.2, n_days)[days]
     hour = (local.hour.to_numpy() + local.minute.to_numpy() / 60.0 + shift_h) % 24.0
     base = np.interp(hour, np.arange(25), np.concatenate([profile, profile[:1]]))
-    weekend = (local.dayofweek.to_numpy() >= 5) & (local.hour.to_numpy() >= 9) & (local.hour.to_numpy() < 17)
+    weekend = (local.day_of_week.to_numpy() >= 5) & (local.hour.to_numpy() >= 9) & (local.hour.to_numpy() < 17)
     base = np.where(weekend, np.maximum(base, profile.mean()), base)
     return base * scale
 

@@ -82,7 +82,7 @@ def read_weather(path: Path | None = None) -> Weather:
 
 def _time_of_year_s(local_naive: pd.DatetimeIndex) -> np.ndarray:
     """Seconds since Jan 1 00:00 of a 365-day year (Feb 29 repeats Feb 28)."""
-    day = local_naive.dayofyear.to_numpy() - 1
+    day = local_naive.day_of_year.to_numpy() - 1
     day = day - ((local_naive.is_leap_year) & (day >= 59)).astype(int)
     seconds = (local_naive.hour.to_numpy() * 3600 + local_naive.minute.to_numpy() * 60
                + local_naive.second.to_numpy())

@@ -1,0 +1,123 @@
+"""The identification dataset: columns, length, split, sidecar, ranges; the generate command on own files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from emulator.__main__ import main
+from emulator.dataset import DatasetError, ExcitationConfig, split_rows
+from emulator.envelope import save_envelope
+from emulator.house import builtin_house
+
+ZONES = ("living", "kitchen", "bathroom", "bedroom_1", "bedroom_2", "bedroom_3")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[pd.DataFrame, dict, Path]:
+    out = tmp_path_factory.mktemp("data") / "sysid.csv"
+    assert main(["generate", "--days", "4", "--seed", "3", "--out", str(out)]) == 0
+    return pd.read_csv(out), json.loads(out.with_name("sysid.meta.json").read_text()), out
+
+
+def test_columns_follow_the_contract(dataset: tuple[pd.DataFrame, dict, Path]) -> None:
+    frame, _, _ = dataset
+    columns = list(frame.columns)
+    assert columns[0] == "time"
+    assert [c for c in columns if c.startswith("y:")] == [f"y:{z}[degC]" for z in ZONES]
+    assert [c for c in columns if c.startswith("u:")] == ["u:supply_temperature[degC]",
+                                                         *(f"u:mass_flow_{z}[kg/s]" for z in ZONES)]
+    assert [c for c in columns if c.startswith("d:")] == ["d:ambient_temperature[degC]",
+                                                         "d:global_horizontal_irradiance[W/m2]"]
+    assert all(c == "time" or c.split(":")[0] in ("y", "u", "d", "aux") for c in columns)
+
+
+def test_length_time_step_and_split(dataset: tuple[pd.DataFrame, dict, Path]) -> None:
+    frame, meta, _ = dataset
+    assert len(frame) == 4 * 96
+    times = pd.to_datetime(frame["time"], utc=True)
+    assert frame["time"].iloc[0] == "2026-10-11T00:00:00+00:00"
+    assert (times.diff().dt.total_seconds().iloc[1:] == 900.0).all()
+    assert meta["split"] == {"train": [0, 128], "dev": [128, 256], "test": [256, 384]}
+    assert split_rows(8640) == {"train": [0, 2880], "dev": [2880, 5760], "test": [5760, 8640]}
+    assert meta["sampling_time_s"] == 900.0 and meta["seed"] == 3 and meta["noise_sigma_k"] == 0.05
+
+
+def test_inputs_stay_in_the_sidecar_limits_and_heat_matches_gas(dataset: tuple[pd.DataFrame, dict, Path]) -> None:
+    frame, meta, _ = dataset
+    u = frame.filter(like="u:").to_numpy()
+    assert np.all(u >= np.array(meta["input_min"]) - 1e-9) and np.all(u <= np.array(meta["input_max"]) * (1 + 1e-6))
+    assert meta["input_min"][0] == 20.0 and meta["input_max"][0] == 80.0
+    heat = frame.filter(regex=r"^aux:heat_").to_numpy()
+    np.testing.assert_allclose(frame["aux:boiler_gas_power[W]"], heat.sum(axis=1) / 0.9, rtol=1e-5, atol=1e-3)
+    noise = frame.filter(like="y:").to_numpy() - frame.filter(regex=r"^aux:true_").to_numpy()
+    assert 0.03 < noise.std() < 0.07
+    assert set(frame["aux:mode[code]"].unique()) <= {0, 1, 2}
+
+
+def test_sidecar_records_the_weather_dates(dataset: tuple[pd.DataFrame, dict, Path]) -> None:
+    _, meta, out = dataset
+    source = meta["source"]["disturbances"]
+    assert source["weather_file"] == "723170TYA.CSV"
+    # 2026-10-11 00:00 UTC is 10-10 19:00 at the station (UTC-5): the TMY row ending 20:00 (October is from 1980)
+    assert source["weather_first_source_time"] == "1980-10-10T20:00:00-05:00"
+    assert source["weather_last_source_time"] == "1980-10-15T04:00:00-05:00"  # 4 days + 32 forecast rows later
+    assert meta["source"]["n_states"] == 150
+    assert out.with_suffix(".png").stat().st_size > 10_000
+
+
+def test_every_mode_and_the_whole_input_range_appear_in_a_long_run(tmp_path: Path) -> None:
+    out = tmp_path / "long.csv"
+    assert main(["generate", "--days", "30", "--seed", "0", "--out", str(out), "--no-plot"]) == 0
+    frame = pd.read_csv(out)
+    shares = frame["aux:mode[code]"].value_counts(normalize=True)
+    assert set(shares.index) == {0, 1, 2} and shares.min() > 0.05
+    supply = frame["u:supply_temperature[degC]"]
+    assert supply.min() == 20.0 and supply.max() > 75.0
+    meta = json.loads(out.with_name("long.meta.json").read_text())
+    for i, column in enumerate(c for c in frame.columns if c.startswith("u:mass_flow")):
+        flow = frame[column]
+        assert (flow == 0).mean() > 0.1 and flow.max() == pytest.approx(meta["input_max"][i + 1], rel=1e-6)
+    flows = frame.filter(like="u:mass_flow").to_numpy()[frame["aux:mode[code]"] == 2]
+    correlation = np.corrcoef(flows.T)[np.triu_indices(6, 1)]
+    assert np.max(np.abs(correlation)) < 0.5  # excited independently per zone
+
+
+def test_generate_on_own_envelope_and_disturbances(tmp_path: Path) -> None:
+    house = builtin_house(exterior_layers=2, interior_layers=1)
+    save_envelope(house, tmp_path / "env.npz")
+    steps = 96 + 32
+    d = np.zeros((steps, house.nd))
+    d[:, 0], d[:, 1] = 2.0, 10.0
+    np.savez(tmp_path / "d.npz", D=d)
+    out = tmp_path / "own.csv"
+    args = ["generate", "--days", "1", "--out", str(out), "--envelope", str(tmp_path / "env.npz"),
+            "--disturbances", str(tmp_path / "d.npz"), "--no-plot"]
+    assert main(args) == 0
+    frame = pd.read_csv(out)
+    assert len(frame) == 96 and [c for c in frame.columns if c.startswith("d:")] == ["d:ambient_temperature[degC]"]
+    assert np.all(frame["d:ambient_temperature[degC]"] == 2.0)
+    np.savez(tmp_path / "d.npz", D=d[:100])
+    assert main(args) == 2
+
+
+def test_generate_refuses_a_short_disturbance_file_naming_the_rows(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    house = builtin_house(exterior_layers=1, interior_layers=1)
+    save_envelope(house, tmp_path / "env.npz")
+    np.savez(tmp_path / "d.npz", D=np.zeros((50, house.nd)))
+    code = main(["generate", "--days", "1", "--out", str(tmp_path / "x.csv"), "--envelope", str(tmp_path / "env.npz"),
+                 "--disturbances", str(tmp_path / "d.npz")])
+    assert code == 2
+    assert "has 50 rows, needs at least 128 (96 simulated steps + 32 forecast steps" in capsys.readouterr().err
+
+
+def test_bad_excitation_config_is_refused() -> None:
+    with pytest.raises(DatasetError, match=r"mode_shares must be 3 non-negative numbers summing to 1"):
+        ExcitationConfig(mode_shares=(0.5, 0.5, 0.5))
+    with pytest.raises(DatasetError, match=r"setpoint_range must be \(low, high\) with low <= high"):
+        ExcitationConfig(setpoint_range=(23.0, 19.0))
