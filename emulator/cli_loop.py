@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -85,11 +86,12 @@ def comfort_from_args(args: argparse.Namespace, *, timezone: str = "UTC") -> Com
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the loop; returns 0, or 130 if interrupted (the report of the steps so far is still written)."""
+    """Run the loop; returns 0, 2 if the service's model does not fit the plant or cannot be reached, or 130 if
+    interrupted (the report of the steps so far is still written)."""
     import httpx
 
     from emulator.building import Building
-    from emulator.client import ControlClient
+    from emulator.client import ClientError, ControlClient
     from emulator.envelope import load_envelope
     from emulator.house import builtin_house
     from emulator.hydronics import Hydronics
@@ -128,10 +130,14 @@ def run(args: argparse.Namespace) -> int:
         first = start - pd.Timedelta(seconds=warmup_steps * envelope.ts)
         disturbances = _disturbances(args, envelope, first, warmup_steps + steps + horizon)
         if args.controller == "dpc":
-            controller = ControlClient.connect(
-                http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
-                measured_names=disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
-                ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key)
+            try:
+                controller = ControlClient.connect(
+                    http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
+                    measured_names=disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
+                    ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key)
+            except ClientError as error:
+                print(f"error: the service at {args.url} cannot control this plant: {error}", file=sys.stderr)
+                return 2
             if controller.info.horizon > horizon:
                 disturbances = _disturbances(args, envelope, first, warmup_steps + steps + controller.info.horizon)
             horizon = controller.info.horizon

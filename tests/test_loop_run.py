@@ -121,3 +121,10 @@ def test_weather_timezone_from_the_station_offset() -> None:
     assert cli_loop.weather_timezone({"weather_station": {"utc_offset_h": -5.0}}) == "UTC-05:00"
     assert cli_loop.weather_timezone({"weather_station": {"utc_offset_h": 5.5}}) == "UTC+05:30"
     assert cli_loop.weather_timezone({}) == "UTC"
+
+
+def test_unreachable_service_is_a_clear_error(tmp_path, capsys) -> None:
+    args = _args(tmp_path, "--controller", "dpc", "--url", "http://127.0.0.1:9", "--timeout-s", "0.5")
+    assert cli_loop.run(args) == 2
+    assert "error: the service at http://127.0.0.1:9 cannot control this plant: GET /v1/models failed: ConnectError" \
+        in capsys.readouterr().err
