@@ -25,8 +25,9 @@ logger = logging.getLogger("service.control")
 
 
 def predict_items(policy: OnnxPolicy, items: Sequence[Mapping[str, Any]], *, prefixes: Sequence[str],
-                  metrics: Metrics) -> PolicyOutputs:
-    """Stack the items' arrays (checked against ``policy.shapes``) and run one batched prediction."""
+                  metrics: Metrics, strict: bool) -> PolicyOutputs:
+    """Stack the items' arrays (checked against ``policy.shapes``; element by element if ``strict``) and run one
+    batched prediction."""
     arrays = {}
     for field in INPUT_TENSORS:
         default = None
@@ -35,7 +36,7 @@ def predict_items(policy: OnnxPolicy, items: Sequence[Mapping[str, Any]], *, pre
         elif field == "input_upper":
             default = policy.input_max
         shape = policy.shapes[field]
-        arrays[field] = stack_field(items, field, shape, prefixes=prefixes,
+        arrays[field] = stack_field(items, field, shape, prefixes=prefixes, strict=strict,
                                     default=None if default is None else default[None, :].repeat(shape[0], 0))
     start = time.perf_counter()
     out = policy.predict(arrays, row_prefix=lambda row: prefixes[row])
@@ -63,19 +64,20 @@ def _item_model(item: Mapping[str, Any], prefix: str) -> str | None:
 
 
 def answer_one(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Caller, metrics: Metrics,
-               request_id: str, state: dict[str, Any]) -> dict[str, Any]:
-    """The ControlResponse payload (controls as a numpy array) for one ControlRequest object."""
+               request_id: str, state: dict[str, Any], strict: bool) -> dict[str, Any]:
+    """The ControlResponse payload (controls as a numpy array) for one ControlRequest object; ``strict``: check
+    every element's type (see :func:`service.parsing.may_hold_booleans`)."""
     check_fields(obj, allowed=CONTROL_FIELDS)
     policy = registry.get(_item_model(obj, ""))
     state["model"] = policy.name
     caller.require_model(policy.name)
     own_id = string_field(obj, "request_id") or request_id
-    out = predict_items(policy, [obj], prefixes=("",), metrics=metrics)
+    out = predict_items(policy, [obj], prefixes=("",), metrics=metrics, strict=strict)
     return _payload(policy, out, 0, own_id)
 
 
 def answer_batch(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Caller, metrics: Metrics,
-                 request_id: str, max_batch: int, state: dict[str, Any]) -> dict[str, Any]:
+                 request_id: str, max_batch: int, state: dict[str, Any], strict: bool) -> dict[str, Any]:
     """The BatchControlResponse payload for one BatchControlRequest object, in request order."""
     check_fields(obj, allowed=frozenset({"requests"}))
     items = obj.get("requests")
@@ -100,7 +102,7 @@ def answer_batch(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Cal
     for name, rows in groups.items():
         policy = policies[name]
         out = predict_items(policy, [items[i] for i in rows], prefixes=[f"requests[{i}]." for i in rows],
-                            metrics=metrics)
+                            metrics=metrics, strict=strict)
         for k, i in enumerate(rows):
             responses[i] = _payload(policy, out, k, ids[i])
     return {"responses": responses}

@@ -22,6 +22,7 @@ __all__ = [
     "CONTROL_FIELDS",
     "OPTIONAL_TENSORS",
     "check_fields",
+    "may_hold_booleans",
     "parse_object",
     "read_body",
     "shape_of",
@@ -113,12 +114,19 @@ def _check_matrix(value: Any, label: str, shape: tuple[int, int]) -> np.ndarray:
     return np.asarray(value, dtype=np.float64)
 
 
+def may_hold_booleans(body: bytes) -> bool:
+    """Whether a JSON body might hold ``true``/``false`` (numpy would take them for 1 and 0): one C-level scan."""
+    return b"true" in body or b"false" in body
+
+
 def stack_field(items: Sequence[Mapping[str, Any]], field: str, shape: tuple[int, int], *,
-                prefixes: Sequence[str], default: np.ndarray | None = None) -> np.ndarray | None:
+                prefixes: Sequence[str], default: np.ndarray | None = None, strict: bool = False) -> np.ndarray | None:
     """``field`` of every item stacked into a (B, time, dim) float32 array.
 
     ``default`` (time, dim) fills items that leave the field out (only for ``OPTIONAL_TENSORS``); returns None
-    when every item leaves an optional field out. Raises :class:`InvalidInput` naming ``prefixes[i] + field``.
+    when every item leaves an optional field out. ``strict`` checks every element's type in Python (needed when
+    the body may hold booleans, see :func:`may_hold_booleans`). Raises :class:`InvalidInput` naming
+    ``prefixes[i] + field``.
     """
     values = [item.get(field) for item in items]
     missing = [i for i, value in enumerate(values) if value is None]
@@ -134,7 +142,13 @@ def stack_field(items: Sequence[Mapping[str, Any]], field: str, shape: tuple[int
     except (ValueError, TypeError):
         stacked = None
     if stacked is not None and stacked.shape == (len(values), *shape) and stacked.dtype.kind in "fiu":
-        return stacked.astype(np.float32)
+        if not strict:
+            with np.errstate(over="ignore"):  # too big for float32: inf, refused by the finiteness check
+                return stacked.astype(np.float32)
+        for value, prefix in zip(values, prefixes, strict=True):
+            _check_matrix(value, f"{prefix}{field}", shape)
+        with np.errstate(over="ignore"):
+            return stacked.astype(np.float32)
     for value, prefix in zip(values, prefixes, strict=True):  # slow path: find the first bad item, say why
         _check_matrix(value, f"{prefix}{field}", shape)
     raise InvalidInput(f"{prefixes[0]}{field}: expected numbers of shape {shape}")  # e.g. integers too big for a float

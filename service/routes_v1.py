@@ -16,7 +16,7 @@ from fastapi import APIRouter, Request, Response
 from service.control import answer_batch, answer_one
 from service.deps import CallerDep, MetricsDep, RegistryDep, SettingsDep
 from service.errors import ModelLoadError
-from service.parsing import parse_object, read_body
+from service.parsing import may_hold_booleans, parse_object, read_body
 from service.schemas import (
     BatchControlResponse,
     ControlResponse,
@@ -61,7 +61,7 @@ async def control(request: Request, caller: CallerDep, registry: RegistryDep, se
     body = await read_body(request, limit=settings.max_body_bytes)
     state = request.scope["state"]
     payload = answer_one(parse_object(body), registry=registry, caller=caller, metrics=metrics,
-                         request_id=state["request_id"], state=state)
+                         request_id=state["request_id"], state=state, strict=may_hold_booleans(body))
     return _encode(payload)
 
 
@@ -73,7 +73,8 @@ async def control_batch(request: Request, caller: CallerDep, registry: RegistryD
     body = await read_body(request, limit=settings.max_body_bytes)
     state = request.scope["state"]
     payload = answer_batch(parse_object(body), registry=registry, caller=caller, metrics=metrics,
-                           request_id=state["request_id"], max_batch=settings.max_batch, state=state)
+                           request_id=state["request_id"], max_batch=settings.max_batch, state=state,
+                           strict=may_hold_booleans(body))
     return _encode(payload)
 
 

@@ -20,7 +20,14 @@ from service import __version__
 from service.deps import CallerDep, MetricsDep, RegistryDep, SettingsDep
 from service.errors import InvalidInput, ModelNotFound, NoModelLoaded
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
-from service.parsing import OPTIONAL_TENSORS, check_fields, parse_object, read_body, string_field
+from service.parsing import (
+    OPTIONAL_TENSORS,
+    check_fields,
+    may_hold_booleans,
+    parse_object,
+    read_body,
+    string_field,
+)
 from service.policy import OnnxPolicy
 from service.schemas import (
     V2InferResponse,
@@ -36,6 +43,7 @@ __all__ = ["router"]
 router = APIRouter(prefix="/v2", tags=["v2 (Open Inference Protocol)"])
 
 _DATATYPES = {"FP32": np.float32, "FP64": np.float64}
+_KINDS = {"U": "strings", "O": "null or objects", "b": "booleans"}
 _ERROR = {"content": {"application/json": {"schema": {"type": "object", "properties": {"error": {"type": "string"}}}}},
           "description": "The protocol's error object."}
 _ERRORS: dict[int | str, dict[str, Any]] = {code: _ERROR for code in (400, 401, 403, 404, 413, 422, 503)}
@@ -95,7 +103,7 @@ async def model_ready(name: str, caller: CallerDep, registry: RegistryDep) -> Re
     return Response(orjson.dumps({"ready": ok}), status_code=200 if ok else 400, media_type="application/json")
 
 
-def _parse_tensor(index: int, tensor: Any, policy: OnnxPolicy) -> tuple[str, np.ndarray]:
+def _parse_tensor(index: int, tensor: Any, policy: OnnxPolicy, *, strict: bool) -> tuple[str, np.ndarray]:
     label = f"inputs[{index}]"
     if not isinstance(tensor, dict):
         raise InvalidInput(f"{label}: expected a tensor object, got {type(tensor).__name__}")
@@ -116,11 +124,12 @@ def _parse_tensor(index: int, tensor: Any, policy: OnnxPolicy) -> tuple[str, np.
         data = np.array(tensor.get("data"))
     except (ValueError, TypeError):
         raise InvalidInput(f"{label}.data: expected numbers, flat or nested, got a ragged list") from None
-    if data.dtype.kind not in "fiu":
-        raise InvalidInput(f"{label}.data: expected numbers, got elements of type {data.dtype.kind!r}")
+    if data.dtype.kind not in "fiu" or (strict and any(isinstance(x, bool) for x in data.astype(object).ravel())):
+        raise InvalidInput(f"{label}.data: expected numbers, got {_KINDS.get(data.dtype.kind, 'booleans')}")
     if data.size != math.prod(shape):
         raise InvalidInput(f"{label}.data: expected {math.prod(shape)} values for shape {shape}, got {data.size}")
-    return name, data.reshape(shape).astype(np.float32)
+    with np.errstate(over="ignore"):  # too big for float32: inf, refused by the finiteness check
+        return name, data.reshape(shape).astype(np.float32)
 
 
 @router.post("/models/{name}/infer", response_model=V2InferResponse, responses=_ERRORS,
@@ -141,7 +150,7 @@ async def infer(name: str, request: Request, caller: CallerDep, registry: Regist
         raise InvalidInput(f"inputs: expected a list of tensors named {list(INPUT_TENSORS)}")
     arrays: dict[str, np.ndarray | None] = dict.fromkeys(INPUT_TENSORS)
     for index, tensor in enumerate(tensors):
-        tensor_name, array = _parse_tensor(index, tensor, policy)
+        tensor_name, array = _parse_tensor(index, tensor, policy, strict=may_hold_booleans(body))
         if arrays[tensor_name] is not None:
             raise InvalidInput(f"inputs: tensor {tensor_name!r} given twice")
         arrays[tensor_name] = array

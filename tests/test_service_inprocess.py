@@ -10,7 +10,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -32,14 +32,20 @@ class _PortalTransport(httpx.BaseTransport):
     """A sync transport that runs each request on the app through ``httpx.ASGITransport`` in the portal's loop."""
 
     def __init__(self, app: FastAPI, portal: anyio.from_thread.BlockingPortal) -> None:
-        self._inner = httpx.ASGITransport(app=app)
+        self._inner = httpx.ASGITransport(app=app, raise_app_exceptions=False)  # a 500 is an answer, as over HTTP
         self._portal = portal
 
     def handle_request(self, request: httpx.Request) -> httpx.Response:
         content = request.read()
 
+        async def chunked() -> AsyncIterator[bytes]:  # no Content-Length, as a streaming client sends it
+            yield content
+
+        streamed = "content-length" not in request.headers
+
         async def call() -> tuple[int, httpx.Headers, bytes]:
-            inner = httpx.Request(request.method, request.url, headers=request.headers, content=content)
+            inner = httpx.Request(request.method, request.url, headers=request.headers,
+                                  content=chunked() if streamed else content)
             response = await self._inner.handle_async_request(inner)
             body = b"".join([chunk async for chunk in response.stream])  # type: ignore[union-attr]
             return response.status_code, response.headers, body
