@@ -26,7 +26,7 @@ from typing import Any
 
 from service.errors import Forbidden, NotAuthenticated
 
-__all__ = ["API_KEY_HEADER", "ApiKey", "Caller", "KeyStore", "KeysFileError"]
+__all__ = ["API_KEY_HEADER", "ApiKey", "Caller", "KeyStore", "KeysFileError", "parse_keys"]
 
 API_KEY_HEADER = "X-API-Key"
 
