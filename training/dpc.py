@@ -31,8 +31,9 @@ class PolicyTrainingResult:
     """A trained policy (eval mode, the weights of the best dev loss) with its training record."""
 
     policy: DPCPolicy
-    history: list[dict[str, float]]
-    """One entry per dev evaluation: 'update', 'train_loss' (mean since the last entry) and the dev loss terms."""
+    history: list[dict[str, float | None]]
+    """One entry per dev evaluation: 'update', 'train_loss' (mean since the last entry; None at update 0) and the
+    dev loss terms ('dev_total', 'dev_energy', ...)."""
     evaluation: dict[str, Any]
     """Nominal evaluation on the test set, see :func:`evaluate_policy`."""
     best_update: int
@@ -93,7 +94,7 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
 
     best = dev_terms()["total"]
     best_state, best_update = copy.deepcopy(policy.state_dict()), 0
-    history: list[dict[str, float]] = [{"update": 0, "train_loss": float("nan"),
+    history: list[dict[str, float | None]] = [{"update": 0, "train_loss": None,
                                         **{f"dev_{k}": v for k, v in dev_terms().items()}}]
     running: list[float] = []
     started = time.perf_counter()
