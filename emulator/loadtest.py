@@ -1,0 +1,551 @@
+"""Load test: N virtual buildings, each closing its own loop against one service, all at once.
+
+Every virtual building has its own plant (:class:`~emulator.building.Building`, seeded sensor noise), its own comfort
+schedule (the occupancy profiles of :mod:`emulator.comfort` shifted by a seeded number of hours) and its own
+rule-based fallback. All of them run in one asyncio loop and share one ``httpx.AsyncClient`` (one connection
+pool). Per step a building builds its request exactly as the closed-loop client does (``ControlClient.request``),
+POSTs it (``/v1/control``, or queued into ``/v1/control/batch`` calls with ``batch=True``), checks the answer
+(shape, finite, every entry inside the requested input bounds), applies row 0 and advances its plant. An error,
+a timeout or the service's own fallback makes that step run on the building's rule-based controller; it is
+counted.
+
+Pacing: one simulated step (``ts`` s) maps to ``step_interval_s`` wall-clock seconds per building, buildings start
+at seeded offsets inside the first interval; or, with ``as_fast_as_possible``, a building sends its next request
+as soon as its answer arrived (closed-loop concurrency = number of buildings). The run stops by itself at
+``duration_s``, after ``max_requests``, or when a building's weather runs out. Requests in flight at the end finish
+(each within ``timeout_s``).
+
+Targets: :func:`open_client` refuses anything but a loopback address unless ``allow_remote=True``.
+
+Errors: :class:`LoadTestError` (a ``ValueError``) naming the field, with the expected and the actual value.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import ipaddress
+import time
+import urllib.parse
+from dataclasses import dataclass, field
+
+import httpx
+import numpy as np
+import pandas as pd
+import pydantic
+from tqdm import tqdm
+
+from emulator.building import Building
+from emulator.client import ControlClient
+from emulator.comfort import ComfortConfig, comfort_bounds
+from emulator.disturbances import Disturbances
+from emulator.envelope import Envelope
+from emulator.hydronics import Hydronics
+from emulator.kpis import Kpis, compute_kpis
+from emulator.loop import HISTORY_STEPS, Observation
+from emulator.rbc import RuleBasedController
+from service.schemas import BatchControlResponse, ControlResponse
+
+__all__ = [
+    "BOUND_RTOL",
+    "Fleet",
+    "FleetConfig",
+    "LoadConfig",
+    "LoadResult",
+    "LoadTestError",
+    "VirtualBuilding",
+    "check_loopback",
+    "make_fleet",
+    "open_client",
+    "outside_bounds",
+    "run_fleet",
+]
+
+BOUND_RTOL = 1e-6
+"""Relative tolerance of the input-bound check: the service computes in float32, so a bound is met up to its
+float32 rounding (relative 6e-8); anything beyond 1e-6 of the bound's magnitude counts as outside."""
+
+
+class LoadTestError(ValueError):
+    """A load-test setting or target is invalid; the message names the field, expected and actual values."""
+
+
+def check_loopback(url: str, *, allow_remote: bool = False) -> str:
+    """Return ``url`` if its host is a loopback address (127.0.0.0/8, ::1, ``localhost``), or if ``allow_remote``.
+
+    Raises :class:`LoadTestError` otherwise, and for a URL that is not ``http(s)://host[:port]``.
+    """
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise LoadTestError(f"url must look like http://127.0.0.1:8000, got {url!r}")
+    if allow_remote:
+        return url
+    host = parts.hostname
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = host.lower().rstrip(".") == "localhost"
+    if not loopback:
+        raise LoadTestError(f"url host {host!r} is not a loopback address (expected 127.0.0.0/8, ::1 or localhost); "
+                            "load-testing another machine needs allow_remote=True (--allow-remote)")
+    return url
+
+
+def open_client(url: str, *, allow_remote: bool = False, max_connections: int = 100,
+                timeout_s: float = 5.0) -> httpx.AsyncClient:
+    """The shared ``httpx.AsyncClient`` of a load test: connection pooling with at most ``max_connections``
+    connections to ``url``, which must be loopback unless ``allow_remote`` (see :func:`check_loopback`)."""
+    check_loopback(url, allow_remote=allow_remote)
+    if max_connections < 1:
+        raise LoadTestError(f"max_connections must be >= 1, got {max_connections}")
+    limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections)
+    return httpx.AsyncClient(base_url=url, limits=limits, timeout=httpx.Timeout(timeout_s))
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """How the virtual buildings differ from each other."""
+
+    buildings: int = 10
+    """Number of virtual buildings."""
+    seed: int = 0
+    """Seed of every building's sensor noise, schedule shift and start offset."""
+    schedule_shift_h: float = 2.0
+    """Each building's occupancy schedule is shifted by a uniform draw in [-x, +x] h."""
+    noise_sigma_k: float = 0.05
+    """Sensor noise standard deviation of every building, K."""
+    warmup_h: float = 24.0
+    """Simulated hours each building runs on its rule-based controller before the load starts (settled state and
+    a real measured history)."""
+
+    def __post_init__(self) -> None:
+        if self.buildings < 1:
+            raise LoadTestError(f"buildings must be >= 1, got {self.buildings}")
+        for name in ("schedule_shift_h", "noise_sigma_k", "warmup_h"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise LoadTestError(f"{name} must be a finite number >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class LoadConfig:
+    """How hard and how long the fleet calls the service."""
+
+    duration_s: float = 60.0
+    """Wall-clock budget, s: no request is sent after it."""
+    max_requests: int = 1_000_000
+    """Budget of building requests over the whole fleet."""
+    step_interval_s: float = 1.0
+    """Wall-clock seconds per simulated step of each building (fixed rate; ignored if ``as_fast_as_possible``)."""
+    as_fast_as_possible: bool = False
+    """Send a building's next request as soon as its answer arrived."""
+    batch: bool = False
+    """Send the requests through ``POST /v1/control/batch``, grouped by a batcher."""
+    batch_size: int = 64
+    """Most requests per batch call."""
+    batch_wait_ms: float = 2.0
+    """Longest wait after a batch's first request for more requests to join it, ms."""
+    timeout_s: float = 5.0
+    """Timeout of one HTTP call, s."""
+    api_key: str | None = None
+    """X-API-Key sent with every request; None: no key (an open service)."""
+
+    def __post_init__(self) -> None:
+        for name in ("duration_s", "step_interval_s", "timeout_s"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise LoadTestError(f"{name} must be a finite number > 0 s, got {value}")
+        if not (np.isfinite(self.batch_wait_ms) and self.batch_wait_ms >= 0):
+            raise LoadTestError(f"batch_wait_ms must be a finite number >= 0 ms, got {self.batch_wait_ms}")
+        for name in ("max_requests", "batch_size"):
+            if getattr(self, name) < 1:
+                raise LoadTestError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def outside_bounds(controls: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> int:
+    """Entries of ``controls`` (N, nu) outside [lower, upper] (N, nu), beyond :data:`BOUND_RTOL` of the bound."""
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    tol_lo = BOUND_RTOL * np.maximum(1.0, np.abs(lower))
+    tol_hi = BOUND_RTOL * np.maximum(1.0, np.abs(upper))
+    return int(np.count_nonzero((controls < lower - tol_lo) | (controls > upper + tol_hi)))
+
+
+class VirtualBuilding:
+    """One building's closed loop: its plant, its comfort schedule, its fallback and its log.
+
+    ``lower``/``upper`` (T, nz) are its comfort bounds on the fleet's disturbance time grid; the loop starts at row
+    ``start`` (after the warm-up) and may log at most ``capacity`` steps.
+    """
+
+    def __init__(self, index: int, building: Building, fallback: RuleBasedController, *, lower: np.ndarray,
+                 upper: np.ndarray, shift_h: float, start: int, capacity: int) -> None:
+        self.index, self.building, self.fallback = index, building, fallback
+        self.lower, self.upper, self.shift_h = lower, upper, float(shift_h)
+        self.k = int(start)
+        self.capacity = int(capacity)
+        nz = building.envelope.nz
+        self.y = np.asarray(building.reset(), dtype=float)
+        self.history: collections.deque[np.ndarray] = collections.deque([self.y.copy()], maxlen=HISTORY_STEPS)
+        self.steps = 0
+        self.last_fallback = False
+        self.input_violations = 0
+        self._y_true = np.empty((capacity, nz))
+        self._lower = np.empty((capacity, nz))
+        self._upper = np.empty((capacity, nz))
+        self._gas_w = np.empty(capacity)
+        self._latency_ms = np.empty(capacity)
+        self._fallback = np.zeros(capacity, dtype=bool)
+        self._clipped_at_start = 0
+
+    @property
+    def done(self) -> bool:
+        """True when the building's weather is used up."""
+        return self.steps >= self.capacity
+
+    def observation(self, disturbances: Disturbances, horizon: int) -> Observation:
+        """What the controller gets now: bounds and forecast for the next ``horizon`` steps, the history."""
+        window = slice(self.k, self.k + horizon)
+        return Observation(k=self.k, time=disturbances.times[self.k], y=self.y.copy(), history=np.array(self.history),
+                           lower=self.lower[window], upper=self.upper[window], forecast=disturbances.measured[window],
+                           state=self.building.state, disturbances=disturbances.values[window])
+
+    def advance(self, u_cmd: np.ndarray, d: np.ndarray) -> None:
+        """Apply ``u_cmd`` (nu,) for one step with disturbance row ``d`` (nd,) without logging (warm-up)."""
+        self.y = np.asarray(self.building.step(u_cmd, d), dtype=float)
+        self.history.append(self.y.copy())
+        self.k += 1
+
+    def warm_up(self, disturbances: Disturbances, steps: int, *, horizon: int) -> None:
+        """Run ``steps`` unlogged steps on the rule-based controller; the load starts from there."""
+        for _ in range(steps):
+            obs = self.observation(disturbances, horizon)
+            self.advance(self.fallback.step(obs)[0], disturbances.values[self.k])
+        self.fallback.reset()
+        self._clipped_at_start = int(self.building.clipped_entries)
+
+    def apply(self, u_cmd: np.ndarray, disturbances: Disturbances, *, latency_ms: float, fallback: bool,
+              u_min: np.ndarray, u_max: np.ndarray) -> None:
+        """Apply ``u_cmd`` (nu,) now, log the step (true zone temperatures at its start, bounds, gas, latency)."""
+        row = self.steps
+        tol = 1e-6 * np.maximum(1.0, np.abs(u_max))
+        self.input_violations += int(np.count_nonzero((u_cmd < u_min - tol) | (u_cmd > u_max + tol)))
+        self._y_true[row] = self.building.true_outputs
+        self._lower[row], self._upper[row] = self.lower[self.k], self.upper[self.k]
+        self.advance(u_cmd, disturbances.values[self.k])
+        self._gas_w[row] = self.building.last_gas_w
+        self._latency_ms[row] = latency_ms
+        self._fallback[row] = fallback
+        self.steps += 1
+
+    def kpis(self, ts: float) -> Kpis:
+        """The building's KPIs over the logged steps (compute time = the request's round trip, ms)."""
+        n = self.steps
+        return compute_kpis(self._y_true[:n], self._lower[:n], self._upper[:n], self._gas_w[:n],
+                            self._latency_ms[:n], ts=ts, input_violations=self.input_violations,
+                            clipped_entries=int(self.building.clipped_entries) - self._clipped_at_start,
+                            fallback_steps=int(self._fallback[:n].sum()))
+
+
+@dataclass(frozen=True)
+class Fleet:
+    """The virtual buildings and what they share: the request template, the weather, the actuator limits."""
+
+    template: ControlClient
+    """Builds every request (``ControlClient.request``), from the served model's checked contract."""
+    buildings: tuple[VirtualBuilding, ...]
+    """The buildings, by index."""
+    disturbances: Disturbances
+    """The weather all buildings see, (T, nd) rows from the start of the warm-up."""
+    u_min: np.ndarray
+    """Actuator lower limits (nu,)."""
+    u_max: np.ndarray
+    """Actuator upper limits (nu,)."""
+    ts: float
+    """Simulated step, s."""
+    start_offsets: np.ndarray
+    """(buildings,) share of a step interval at which each building sends its first request, 0..1."""
+
+
+def make_fleet(template: ControlClient, envelope: Envelope, hydronics: Hydronics, disturbances: Disturbances, *,
+               comfort: ComfortConfig, config: FleetConfig, progress: bool = False) -> Fleet:
+    """Build ``config.buildings`` virtual buildings of ``envelope`` heated by ``hydronics`` and warm them up.
+
+    ``template`` is a :class:`ControlClient` already connected to (and checked against) the served model; only its
+    ``request`` is used. ``disturbances`` must hold warm-up + at least one step + the model's horizon rows.
+    """
+    horizon = template.info.horizon
+    warmup = int(round(config.warmup_h * 3600.0 / envelope.ts))
+    capacity = disturbances.steps - warmup - horizon
+    if capacity < 1:
+        raise LoadTestError(f"disturbances must have more than warm-up + horizon = {warmup + horizon} rows, "
+                            f"got {disturbances.steps}")
+    seeds = np.random.SeedSequence(config.seed).spawn(config.buildings + 1)
+    draws = np.random.default_rng(seeds[-1])
+    shifts = draws.uniform(-config.schedule_shift_h, config.schedule_shift_h, config.buildings)
+    offsets = draws.uniform(0.0, 1.0, config.buildings)
+    buildings = []
+    for i in tqdm(range(config.buildings), desc="warm-up", unit="building", disable=not progress):
+        times = disturbances.times - pd.Timedelta(hours=float(shifts[i]))
+        lower, upper = comfort_bounds(envelope.zone_names, pd.DatetimeIndex(times), config=comfort)
+        seed = int(seeds[i].generate_state(1)[0])
+        plant = Building(envelope, hydronics, noise_sigma_k=config.noise_sigma_k, seed=seed)
+        vb = VirtualBuilding(i, plant, RuleBasedController(hydronics, ts=envelope.ts, ambient_column=0),
+                             lower=lower, upper=upper, shift_h=float(shifts[i]), start=0, capacity=capacity)
+        vb.warm_up(disturbances, warmup, horizon=horizon)
+        buildings.append(vb)
+    return Fleet(template=template, buildings=tuple(buildings), disturbances=disturbances,
+                 u_min=np.asarray(hydronics.u_min, float), u_max=np.asarray(hydronics.u_max, float),
+                 ts=float(envelope.ts), start_offsets=offsets)
+
+
+@dataclass(frozen=True)
+class LoadResult:
+    """What a load test measured; one entry per building request in the (R,) arrays, in completion order."""
+
+    elapsed_s: float
+    """Wall-clock time from the start to the last answer, s."""
+    sent_at_s: np.ndarray
+    """(R,) when each request was sent, s since the start."""
+    latency_s: np.ndarray
+    """(R,) round trip of each building request (for batch: from joining the queue to the answer), s."""
+    outcome: tuple[str, ...]
+    """(R,) ``"ok"`` or why the answer could not be used (``http_503``, ``ReadTimeout``, ``bad_response``...)."""
+    building: np.ndarray
+    """(R,) index of the building that sent each request."""
+    status_counts: dict[str, int]
+    """Building requests answered, by HTTP status (a batch call's status counts for each of its requests)."""
+    error_counts: dict[str, int]
+    """Building requests without a usable answer, by error type."""
+    outside_bounds: int
+    """Answers with at least one control outside the requested input bounds (must be 0)."""
+    outside_bounds_entries: int
+    """Control entries outside the requested input bounds over all answers (must be 0)."""
+    http_calls: int
+    """HTTP calls made (equal to the requests unless batching)."""
+    late_steps: int
+    """Fixed rate only: steps whose answer came after the building's next tick (the building then sends at once)."""
+    client_cpu_s: float
+    """CPU time of this (client) process during the run, s."""
+    buildings: tuple[VirtualBuilding, ...] = field(repr=False)
+    """The buildings, for their KPIs."""
+
+    @property
+    def requests(self) -> int:
+        """Building requests sent."""
+        return len(self.outcome)
+
+
+@dataclass
+class _Answer:
+    outcome: str
+    status: int | None = None
+    controls: np.ndarray | None = None
+
+
+@dataclass
+class _Tally:
+    sent: int = 0
+    http_calls: int = 0
+    late: int = 0
+    outside: int = 0
+    outside_entries: int = 0
+    status: collections.Counter[str] = field(default_factory=collections.Counter)
+    errors: collections.Counter[str] = field(default_factory=collections.Counter)
+    sent_at: list[float] = field(default_factory=list)
+    latency: list[float] = field(default_factory=list)
+    outcome: list[str] = field(default_factory=list)
+    building: list[int] = field(default_factory=list)
+
+
+def _controls(response: ControlResponse, shape: tuple[int, int]) -> _Answer:
+    if response.fallback is not None:
+        return _Answer(f"service_fallback_{response.fallback}", 200)
+    controls = np.asarray(response.controls, dtype=float)
+    if controls.shape != shape or not np.all(np.isfinite(controls)):
+        return _Answer("bad_response", 200)
+    return _Answer("ok", 200, controls)
+
+
+class _Sender:
+    """POSTs one request per call to ``/v1/control``."""
+
+    def __init__(self, http: httpx.AsyncClient, *, headers: dict[str, str], timeout_s: float,
+                 shape: tuple[int, int], tally: _Tally) -> None:
+        self.http, self.headers, self.timeout, self.shape, self.tally = http, headers, timeout_s, shape, tally
+
+    async def _post(self, path: str, body: bytes) -> httpx.Response | _Answer:
+        self.tally.http_calls += 1
+        try:
+            response = await self.http.post(path, content=body, headers=self.headers, timeout=self.timeout)
+        except httpx.HTTPError as exc:  # timeouts, refused connections, broken pipes: by type
+            return _Answer(type(exc).__name__)
+        if response.status_code != 200:
+            return _Answer(f"http_{response.status_code}", response.status_code)
+        return response
+
+    async def send(self, body: bytes) -> _Answer:
+        response = await self._post("/v1/control", body)
+        if isinstance(response, _Answer):
+            return response
+        try:
+            return _controls(ControlResponse.model_validate_json(response.content), self.shape)
+        except pydantic.ValidationError:
+            return _Answer("bad_response", 200)
+
+    async def close(self) -> None:
+        """Nothing is pending outside the callers' own awaits."""
+
+
+class _BatchSender(_Sender):
+    """Queues requests and POSTs them in groups of up to ``size`` to ``/v1/control/batch``."""
+
+    def __init__(self, http: httpx.AsyncClient, *, headers: dict[str, str], timeout_s: float,
+                 shape: tuple[int, int], tally: _Tally, size: int, wait_s: float) -> None:
+        super().__init__(http, headers=headers, timeout_s=timeout_s, shape=shape, tally=tally)
+        self.size, self.wait_s = size, wait_s
+        self.queue: asyncio.Queue[tuple[bytes, asyncio.Future[_Answer]]] = asyncio.Queue()
+        self.calls: set[asyncio.Task[None]] = set()
+        self.runner = asyncio.create_task(self._collect())
+
+    async def send(self, body: bytes) -> _Answer:
+        future: asyncio.Future[_Answer] = asyncio.get_running_loop().create_future()
+        self.queue.put_nowait((body, future))
+        return await future
+
+    async def _collect(self) -> None:
+        while True:
+            items = [await self.queue.get()]
+            deadline = time.perf_counter() + self.wait_s
+            while len(items) < self.size:
+                if not self.queue.empty():
+                    items.append(self.queue.get_nowait())
+                    continue
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                try:
+                    items.append(await asyncio.wait_for(self.queue.get(), remaining))
+                except TimeoutError:
+                    break
+            task = asyncio.create_task(self._call(items))
+            self.calls.add(task)
+            task.add_done_callback(self.calls.discard)
+
+    async def _call(self, items: list[tuple[bytes, asyncio.Future[_Answer]]]) -> None:
+        body = b'{"requests":[' + b",".join(item[0] for item in items) + b"]}"
+        response = await self._post("/v1/control/batch", body)
+        if isinstance(response, _Answer):
+            answers = [response] * len(items)
+        else:
+            try:
+                parsed = BatchControlResponse.model_validate_json(response.content).responses
+            except pydantic.ValidationError:
+                parsed = []
+            if len(parsed) == len(items):
+                answers = [_controls(one, self.shape) for one in parsed]
+            else:
+                answers = [_Answer("bad_response", 200)] * len(items)
+        for (_, future), answer in zip(items, answers, strict=True):
+            if not future.done():
+                future.set_result(answer)
+
+    async def close(self) -> None:
+        self.runner.cancel()
+        await asyncio.gather(self.runner, *self.calls, return_exceptions=True)
+
+
+async def _building_loop(vb: VirtualBuilding, fleet: Fleet, sender: _Sender, *, config: LoadConfig, tally: _Tally,
+                         t0: float, deadline: float) -> None:
+    template = fleet.template
+    interval = config.step_interval_s
+    next_tick = t0 + (0.0 if config.as_fast_as_possible else float(fleet.start_offsets[vb.index]) * interval)
+    while True:
+        if not config.as_fast_as_possible:
+            wait = next_tick - time.perf_counter()
+            if wait > 0:
+                await asyncio.sleep(wait)
+        now = time.perf_counter()
+        if now >= deadline or tally.sent >= config.max_requests or vb.done:
+            return
+        tally.sent += 1
+        obs = vb.observation(fleet.disturbances, template.info.horizon)
+        request = template.request(obs)
+        request.request_id = f"b{vb.index}-k{vb.steps}"
+        body = request.model_dump_json(exclude_none=True).encode()
+        started = time.perf_counter()
+        answer = await sender.send(body)
+        latency = time.perf_counter() - started
+        tally.sent_at.append(started - t0)
+        tally.latency.append(latency)
+        tally.outcome.append(answer.outcome)
+        tally.building.append(vb.index)
+        if answer.status is not None:
+            tally.status[str(answer.status)] += 1
+        if answer.controls is not None:
+            bad = outside_bounds(answer.controls, np.asarray(request.input_lower), np.asarray(request.input_upper))
+            tally.outside += bad > 0
+            tally.outside_entries += bad
+        use_service = answer.controls is not None
+        if use_service:
+            u_cmd = answer.controls[0]
+        else:
+            tally.errors[answer.outcome] += 1
+            if not vb.last_fallback:
+                vb.fallback.reset()  # a fresh PI start rather than an integrator that was not in the loop
+            u_cmd = vb.fallback.step(obs)[0]
+        vb.last_fallback = not use_service
+        vb.apply(u_cmd, fleet.disturbances, latency_ms=latency * 1000.0, fallback=not use_service,
+                 u_min=fleet.u_min, u_max=fleet.u_max)
+        if not config.as_fast_as_possible:
+            done_at = time.perf_counter()
+            next_tick += interval
+            if done_at > next_tick:
+                tally.late += 1
+                next_tick = done_at
+
+
+async def _ticker(bar: tqdm, tally: _Tally, t0: float, duration_s: float) -> None:
+    while True:
+        await asyncio.sleep(0.5)
+        elapsed = time.perf_counter() - t0
+        bar.n = min(int(elapsed), int(duration_s))
+        bar.set_postfix(sent=tally.sent, rps=f"{len(tally.outcome) / max(elapsed, 1e-9):.0f}",
+                        errors=sum(tally.errors.values()), refresh=True)
+
+
+async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig,
+                    progress: bool = False) -> LoadResult:
+    """Run every building's loop concurrently against the service behind ``http`` until a budget is used up."""
+    tally = _Tally()
+    headers = {"Content-Type": "application/json"}
+    if config.api_key:
+        headers["X-API-Key"] = config.api_key
+    shape = (fleet.template.info.horizon, fleet.template.info.nu)
+    sender: _Sender
+    if config.batch:
+        sender = _BatchSender(http, headers=headers, timeout_s=config.timeout_s, shape=shape, tally=tally,
+                              size=config.batch_size, wait_s=config.batch_wait_ms / 1000.0)
+    else:
+        sender = _Sender(http, headers=headers, timeout_s=config.timeout_s, shape=shape, tally=tally)
+    cpu0 = time.process_time()
+    t0 = time.perf_counter()
+    bar = tqdm(total=int(config.duration_s), desc="load", unit="s", disable=not progress)
+    ticker = asyncio.create_task(_ticker(bar, tally, t0, config.duration_s)) if progress else None
+    try:
+        await asyncio.gather(*(_building_loop(vb, fleet, sender, config=config, tally=tally, t0=t0,
+                                              deadline=t0 + config.duration_s) for vb in fleet.buildings))
+    finally:
+        elapsed = time.perf_counter() - t0
+        if ticker is not None:
+            ticker.cancel()
+            await asyncio.gather(ticker, return_exceptions=True)
+        bar.close()
+        await sender.close()
+    return LoadResult(
+        elapsed_s=elapsed, sent_at_s=np.asarray(tally.sent_at), latency_s=np.asarray(tally.latency),
+        outcome=tuple(tally.outcome), building=np.asarray(tally.building, dtype=int),
+        status_counts=dict(sorted(tally.status.items())), error_counts=dict(sorted(tally.errors.items())),
+        outside_bounds=int(tally.outside), outside_bounds_entries=int(tally.outside_entries),
+        http_calls=tally.http_calls, late_steps=tally.late, client_cpu_s=time.process_time() - cpu0,
+        buildings=fleet.buildings,
+    )
