@@ -137,7 +137,8 @@ def builtin_disturbances(envelope: Envelope, *, start: pd.Timestamp, steps: int,
                 "give a disturbance file instead"
             )
     values = np.column_stack([columns[name] for name in envelope.disturbance_names])
-    measured = np.column_stack([frame["temp_air"].to_numpy(), frame["ghi"].to_numpy()])
+    ghi = np.where(solar["apparent_zenith"].to_numpy() < 90.0, frame["ghi"].to_numpy(), 0.0)  # as recorded
+    measured = np.column_stack([frame["temp_air"].to_numpy(), ghi])
     source = {
         "weather_file": wx.path.name,
         "weather_station": {"latitude": wx.latitude, "longitude": wx.longitude, "utc_offset_h": wx.utc_offset_h},

@@ -50,7 +50,8 @@ class Weather:
     utc_offset_h: float
     """Local standard time minus UTC, hours."""
     hourly: pd.DataFrame
-    """Hourly rows, original (per-month source year) local timestamps; columns temp_air degC, ghi/dni/dhi W/m2."""
+    """Hourly rows labelled by the end of their hour, original (per-month source year) local timestamps; columns
+    temp_air degC, ghi/dni/dhi W/m2."""
 
 
 def read_weather(path: Path | None = None) -> Weather:
@@ -61,6 +62,7 @@ def read_weather(path: Path | None = None) -> Weather:
     try:
         if path.suffix.lower() == ".epw":
             data, meta = pvlib.iotools.read_epw(path)
+            data.index = data.index + pd.Timedelta(hours=1)  # pvlib: EPW rows by hour start, TMY3 by end
             offset = float(meta["TZ"])
         else:
             data, meta = pvlib.iotools.read_tmy3(path, map_variables=True)
@@ -94,10 +96,10 @@ def _local(times: pd.DatetimeIndex, utc_offset_h: float) -> pd.DatetimeIndex:
 
 
 def weather_on_calendar(weather: Weather, times: pd.DatetimeIndex) -> tuple[pd.DataFrame, pd.DatetimeIndex]:
-    """Weather at the UTC ``times`` (T,): a frame (T, 4) of temp_air/ghi/dni/dhi and the nearest source timestamps.
+    """Weather at the UTC ``times`` (T,): a frame (T, 4) of temp_air/ghi/dni/dhi and the source timestamps (T,).
 
-    The source timestamps (T,) are the typical-year rows the values came from (their original years), so a dataset
-    can record which weather it used.
+    The source timestamps are the labels (end of hour, original year) of the typical-year rows whose hour contains
+    each time, so a dataset can record which weather it used.
     """
     if times.tz is None:
         raise WeatherError("times must be timezone-aware (UTC), got naive timestamps")
@@ -112,8 +114,8 @@ def weather_on_calendar(weather: Weather, times: pd.DatetimeIndex) -> tuple[pd.D
     for column in _COLUMNS:
         values = weather.hourly[column].to_numpy()[order]
         out[column] = np.interp(target, grid, np.concatenate([[values[-1]], values, [values[0]]]))
-    nearest = np.clip(np.searchsorted(toy, target), 0, len(toy) - 1)
-    return pd.DataFrame(out, index=times), weather.hourly.index[order[nearest]]
+    containing = np.clip(np.searchsorted(toy + 1800.0, target, side="right"), 0, len(toy) - 1)
+    return pd.DataFrame(out, index=times), weather.hourly.index[order[containing]]
 
 
 def solar_position(weather: Weather, times: pd.DatetimeIndex) -> pd.DataFrame:
@@ -126,6 +128,8 @@ def plane_irradiance(frame: pd.DataFrame, solar: pd.DataFrame, *, tilt_deg: floa
                      albedo: float = 0.2) -> np.ndarray:
     """(T,) total irradiance on a plane, W/m2 (isotropic sky + ground reflection); azimuth 0 = north, 90 = east.
 
+    Zero while the sun is below the horizon.
+
     ``frame`` is the output of :func:`weather_on_calendar` (ghi/dni/dhi columns), ``solar`` of :func:`solar_position`.
     """
     poa = pvlib.irradiance.get_total_irradiance(
@@ -133,4 +137,5 @@ def plane_irradiance(frame: pd.DataFrame, solar: pd.DataFrame, *, tilt_deg: floa
         solar_azimuth=solar["azimuth"], dni=frame["dni"], ghi=frame["ghi"], dhi=frame["dhi"], albedo=albedo,
         model="isotropic",
     )
-    return np.nan_to_num(poa["poa_global"].to_numpy(dtype=float), nan=0.0).clip(min=0.0)
+    total = np.nan_to_num(poa["poa_global"].to_numpy(dtype=float), nan=0.0).clip(min=0.0)
+    return np.where(solar["apparent_zenith"].to_numpy() < 90.0, total, 0.0)  # hourly means smear past sunset
