@@ -90,11 +90,16 @@ def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any])
         torch.onnx.export(policy, example, buffer, input_names=list(INPUT_TENSORS), output_names=[OUTPUT_TENSOR],
                           dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
     model = onnx.load_from_string(buffer.getvalue())
+    # the exporter names the broadcast output's static dims symbolically; the contract fixes them to (N, nu)
+    output_dims = model.graph.output[0].type.tensor_type.shape.dim
+    for dim, size in zip(output_dims[1:], (policy.horizon, policy.nu), strict=True):
+        dim.Clear()
+        dim.dim_value = size
     for key, value in props.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, value
     model.producer_name = "dpc-buildings training.export"
-    onnx.checker.check_model(model)
+    onnx.checker.check_model(model, full_check=True)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(path))
 

@@ -1,0 +1,114 @@
+"""ONNX export of the DPC policy: parity with torch, complete metadata, contract shapes, clear failures."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from service.model_contract import INPUT_TENSORS, METADATA_KEYS, OUTPUT_TENSOR, MetadataError, decode_metadata
+from tests.test_training_policy import toy_dataset
+from training.config import PolicyConfig
+from training.dpc import build_policy
+from training.export import PARITY_TOLERANCE, ExportError, check_parity, export_policy, policy_metadata
+
+CONFIG = PolicyConfig(horizon=8, hidden=(32, 32, 32))
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    data = toy_dataset(ny=3)
+    torch.manual_seed(0)
+    policy = build_policy(data, past_window=5, config=CONFIG)
+    with torch.no_grad():  # a non-trivial network: larger weights than at initialisation
+        policy.network[-1].weight.mul_(30.0)
+    path = tmp_path_factory.mktemp("export") / "policy.onnx"
+    metadata = policy_metadata(policy, dataset=data, ssm_sha256="ab" * 32, training_settings=CONFIG.to_dict())
+    export_policy(policy, path, metadata=metadata)
+    return policy, data, path, metadata
+
+
+def test_onnxruntime_matches_torch_on_1000_random_feature_sets(exported) -> None:
+    policy, _, path, _ = exported
+    difference = check_parity(policy, path, samples=1000, seed=0)
+    assert 0 <= difference <= PARITY_TOLERANCE
+
+
+def test_parity_check_detects_another_policy(exported) -> None:
+    policy, data, path, _ = exported
+    torch.manual_seed(1)
+    other = build_policy(data, past_window=5, config=CONFIG)
+    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| = .* on 50 random feature sets, expected <="):
+        check_parity(other, path, samples=50)
+
+
+def test_metadata_is_complete_and_decodes_to_the_policy_and_dataset(exported) -> None:
+    policy, data, path, metadata = exported
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    props = session.get_modelmeta().custom_metadata_map
+    assert set(METADATA_KEYS) <= set(props)
+    decoded = decode_metadata(props)
+    assert (decoded["past_window"], decoded["horizon"], decoded["ny"], decoded["nu"], decoded["nd"]) == (5, 8, 3, 4, 1)
+    assert decoded["sampling_time_s"] == 900.0
+    assert decoded["output_names"] == list(data.output_names)
+    assert decoded["input_names"][0] == "supply_temperature" and decoded["input_units"][1:] == ["kg/s"] * 3
+    assert decoded["input_min"] == data.input_min.tolist() and decoded["input_max"] == data.input_max.tolist()
+    assert decoded["disturbance_names"] == ["ambient_temperature"]
+    assert decoded["ssm_sha256"] == "ab" * 32
+    assert decoded["training_settings"]["hidden"] == [32, 32, 32]
+    assert decoded["model_version"] == metadata["model_version"] and decoded["model_version"].startswith("dpc-")
+
+
+def test_graph_has_the_contract_names_and_shapes_with_a_dynamic_batch(exported) -> None:
+    policy, _, path, _ = exported
+    model = onnx.load(str(path))
+    dims = {v.name: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim] for v in
+            [*model.graph.input, *model.graph.output]}
+    assert [v.name for v in model.graph.input] == list(INPUT_TENSORS)
+    assert dims == {"past_outputs": ["batch", 5, 3], "output_lower": ["batch", 8, 3], "output_upper": ["batch", 8, 3],
+                    "input_lower": ["batch", 8, 4], "input_upper": ["batch", 8, 4],
+                    "disturbance_forecast": ["batch", 8, 1], OUTPUT_TENSOR: ["batch", 8, 4]}
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for batch in (1, 17):
+        feed = {v.name: np.full([batch, *dims[v.name][1:]], 0.5, dtype=np.float32) for v in model.graph.input}
+        feed["input_upper"] = feed["input_upper"] + 1.0
+        (controls,) = session.run([OUTPUT_TENSOR], feed)
+        assert controls.shape == (batch, 8, 4) and np.all((controls >= 0.5) & (controls <= 1.5))
+
+
+@pytest.mark.parametrize("name", INPUT_TENSORS)
+def test_wrong_shape_input_to_the_exported_model_fails_naming_the_input(exported, name: str) -> None:
+    _, _, path, _ = exported
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {node.name: np.zeros([2, *node.shape[1:]], dtype=np.float32) for node in session.get_inputs()}
+    feed[name] = np.zeros([2, feed[name].shape[1] + 1, feed[name].shape[2]], dtype=np.float32)
+    with pytest.raises(Exception, match=rf"invalid dimensions for input: {name}"):
+        session.run([OUTPUT_TENSOR], feed)
+
+
+def test_export_refuses_incomplete_or_mismatched_metadata(exported, tmp_path) -> None:
+    policy, _, _, metadata = exported
+    incomplete = {k: v for k, v in metadata.items() if k != "ssm_sha256"}
+    with pytest.raises(MetadataError, match=r"missing keys \['ssm_sha256'\]"):
+        export_policy(policy, tmp_path / "a.onnx", metadata=incomplete)
+    wrong = {**metadata, "nd": 2, "disturbance_names": ["a", "b"], "disturbance_units": ["1", "1"]}
+    with pytest.raises(ValueError, match=r"metadata 'nd' is 2, expected the policy's 1"):
+        export_policy(policy, tmp_path / "b.onnx", metadata=wrong)
+    assert not (tmp_path / "a.onnx").exists() and not (tmp_path / "b.onnx").exists()
+
+
+def test_model_version_is_deterministic_and_follows_the_weights(exported) -> None:
+    policy, data, _, metadata = exported
+    again = policy_metadata(policy, dataset=data, ssm_sha256="ab" * 32, training_settings={})
+    assert again["model_version"] == metadata["model_version"]
+    changed = dataclasses.replace(CONFIG)
+    torch.manual_seed(2)
+    other = build_policy(data, past_window=5, config=changed)
+    assert policy_metadata(other, dataset=data, ssm_sha256="ab" * 32,
+                           training_settings={})["model_version"] != metadata["model_version"]
+    assert json.loads(json.dumps(metadata)) == metadata  # JSON-ready
