@@ -19,6 +19,7 @@ zone the mass flow that delivers its heat (both by bisection on ``Hydronics.heat
 from __future__ import annotations
 
 import time as _time
+import warnings
 from dataclasses import dataclass
 
 import cvxpy as cp
@@ -31,7 +32,8 @@ from emulator.rbc import RuleBasedController
 
 __all__ = ["MpcConfig", "OracleMpc", "heat_to_inputs"]
 
-SOLVERS: dict[str, str] = {"clarabel": cp.CLARABEL, "osqp": cp.OSQP}
+# OSQP was tried: on the built-in house it stops at its iteration limit ('user_limit') within a few steps.
+SOLVERS: dict[str, str] = {"clarabel": cp.CLARABEL, "scs": cp.SCS}
 
 
 @dataclass(frozen=True)
@@ -165,7 +167,9 @@ class OracleMpc:
         self._z_max.value = np.tile(cap / self._q_scale, n)
         started = _time.perf_counter()
         try:
-            self._problem.solve(solver=SOLVERS[cfg.solver], warm_start=True)
+            with warnings.catch_warnings():  # an inaccurate solution is judged by its status below
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
+                self._problem.solve(solver=SOLVERS[cfg.solver], warm_start=True)
         except cp.SolverError as exc:
             raise RuntimeError(f"MPC solver {cfg.solver} failed: {exc}") from exc
         finally:

@@ -176,5 +176,5 @@ def test_mpc_falls_back_when_the_solver_fails(monkeypatch) -> None:
 
 
 def test_mpc_config_refuses_an_unknown_solver() -> None:
-    with pytest.raises(ValueError, match=r"MpcConfig.solver is 'gurobi'; expected one of \['clarabel', 'osqp'\]"):
+    with pytest.raises(ValueError, match=r"MpcConfig.solver is 'gurobi'; expected one of \['clarabel', 'scs'\]"):
         MpcConfig(solver="gurobi")
