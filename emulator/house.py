@@ -218,6 +218,8 @@ class HouseNetwork:
     """(nx, nd) per second, per disturbance unit."""
     c: np.ndarray
     """(nz, nx) picks the zone air nodes."""
+    capacity: np.ndarray
+    """(nx,) heat capacity of each node, J/K."""
     q_max: np.ndarray
     """(nz,) radiator nominal power, W."""
     zone_names: tuple[str, ...]
@@ -298,7 +300,8 @@ def house_network(*, exterior_layers: int = 5, interior_layers: int = 3) -> Hous
     c = np.zeros((nz, a_c.shape[0]))
     c[np.arange(nz), air] = 1.0
     return HouseNetwork(
-        a=a_c, b=b_c, e=e_c, c=c, q_max=RADIATOR_OVERSIZE * _design_load(a_c, b_c, e_c, c, col),
+        a=a_c, b=b_c, e=e_c, c=c, capacity=np.asarray(net.capacity),
+        q_max=RADIATOR_OVERSIZE * _design_load(a_c, b_c, e_c, c, col),
         zone_names=tuple(z.name for z in zones), disturbance_names=d_names,
         ambient_index=col["ambient_temperature"],
         temperature_disturbances=(col["ambient_temperature"], col["ground_temperature"]),

@@ -8,7 +8,14 @@ import scipy.integrate
 
 from emulator.building import Building, BuildingError
 from emulator.envelope import Envelope, discretize
-from emulator.house import builtin_house
+from emulator.house import (
+    DESIGN_AMBIENT_C,
+    DESIGN_GROUND_C,
+    DESIGN_ZONE_C,
+    RADIATOR_OVERSIZE,
+    builtin_house,
+    house_network,
+)
 from emulator.hydronics import WATER_CP, Hydronics, HydronicsError
 
 
@@ -134,3 +141,25 @@ def test_building_rejects_bad_disturbance_row(house: Envelope, hydronics: Hydron
     building = Building(house, hydronics)
     with pytest.raises(BuildingError, match=r"d finite \(nd,\) = \(13,\), got shapes \(7,\), \(4,\)"):
         building.step(np.r_[50.0, np.zeros(6)], np.zeros(4))
+
+
+def test_energy_enters_the_house_once() -> None:
+    net = house_network()
+    names = net.disturbance_names
+    watts_b = net.capacity[:, None] * net.b  # W into each node per W of radiator heat
+    np.testing.assert_allclose(watts_b.sum(axis=0), 1.0, rtol=1e-12)
+    watts_e = net.capacity[:, None] * net.e
+    gains = [i for i, n in enumerate(names) if n.startswith("internal_gains_")]
+    np.testing.assert_allclose(watts_e[:, gains].sum(axis=0), 1.0, rtol=1e-12)
+    south = watts_e[:, names.index("solar_south")].sum()  # effective aperture, m2: windows + absorbed on walls
+    assert 3.0 < south < 15.0 and south > watts_e[:, names.index("solar_north")].sum()
+
+
+def test_radiators_are_sized_at_one_and_a_half_design_loads() -> None:
+    net = house_network()
+    d = np.zeros(net.e.shape[1])
+    d[net.disturbance_names.index("ambient_temperature")] = DESIGN_AMBIENT_C
+    d[net.disturbance_names.index("ground_temperature")] = DESIGN_GROUND_C
+    x_ss = np.linalg.solve(-net.a, net.b @ (net.q_max / RADIATOR_OVERSIZE) + net.e @ d)
+    np.testing.assert_allclose(net.c @ x_ss, DESIGN_ZONE_C, atol=1e-8)
+    assert 3000.0 < net.q_max.sum() / RADIATOR_OVERSIZE < 9000.0  # 192 m2 renovated house: 15-45 W/m2 at -10 degC
