@@ -11,6 +11,7 @@ COMMANDS: dict[str, str] = {
     "generate": "emulator.cli_generate",
     "loop": "emulator.cli_loop",
     "compare": "emulator.cli_compare",
+    "loadtest": "emulator.cli_loadtest",
 }
 
 
