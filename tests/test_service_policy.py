@@ -1,0 +1,103 @@
+"""OnnxPolicy on its own: loading checks, and the hard guarantees of predict over random inputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from service.errors import InvalidInput, ModelLoadError
+from service.model_contract import INPUT_TENSORS
+from service.policy import FALLBACKS, OnnxPolicy, probe_inputs
+from service.schemas import FALLBACK_NAMES
+from tests.onnx_models import write_policy_onnx
+
+CASES = [(6, 7, 3, 32, 32), (1, 1, 1, 1, 1), (4, 3, 5, 8, 16)]
+IDS = ["6zones", "minimal", "P8-N16"]
+
+
+@pytest.fixture(scope="module", params=CASES, ids=IDS)
+def policy(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> OnnxPolicy:
+    ny, nu, nd, p, n = request.param
+    path = write_policy_onnx(tmp_path_factory.mktemp("p") / "policy.onnx", ny=ny, nu=nu, nd=nd, past_window=p,
+                             horizon=n, gain=10.0, input_min=[-1.0] * nu, input_max=[2.0] * nu,
+                             kind="nan_if_negative_past")
+    return OnnxPolicy.load(path)
+
+
+def _inputs(policy: OnnxPolicy, rng: np.random.Generator, batch: int) -> dict[str, np.ndarray]:
+    shapes = policy.shapes
+    a = rng.uniform(-2.0, 3.0, (batch, *shapes["input_lower"]))
+    b = rng.uniform(-2.0, 3.0, (batch, *shapes["input_lower"]))
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    hi = np.maximum(hi, -1.0)
+    lo = np.minimum(lo, 2.0)  # every interval meets the physical limits [-1, 2]
+    return {
+        "past_outputs": rng.normal(15.0, 10.0, (batch, *shapes["past_outputs"])),  # some rows negative: NaN
+        "output_lower": np.full((batch, *shapes["output_lower"]), 20.0),
+        "output_upper": np.full((batch, *shapes["output_upper"]), 23.0),
+        "input_lower": lo,
+        "input_upper": hi,
+        "disturbance_forecast": rng.normal(0.0, 5.0, (batch, *shapes["disturbance_forecast"])),
+    }
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**31 - 1), batch=st.integers(1, 9))
+def test_controls_are_finite_inside_the_bounds_and_the_limits(policy: OnnxPolicy, seed: int, batch: int) -> None:
+    inputs = _inputs(policy, np.random.default_rng(seed), batch)
+    out = policy.predict(inputs)
+    lower = np.maximum(inputs["input_lower"], -1.0).astype(np.float32)
+    upper = np.minimum(inputs["input_upper"], 2.0).astype(np.float32)
+    assert out.controls.shape == (batch, policy.horizon, policy.nu) and out.controls.dtype == np.float32
+    assert np.isfinite(out.controls).all()
+    assert np.all(out.controls >= lower) and np.all(out.controls <= upper)
+    poisoned = (inputs["past_outputs"] < 0).any(axis=(1, 2))
+    assert out.fallback.tolist() == poisoned.tolist()
+    np.testing.assert_allclose(out.controls[poisoned], ((lower + upper) / 2)[poisoned], atol=1e-6)
+    assert np.all(out.clipped[poisoned] == 0) and np.all(out.clipped <= policy.horizon * policy.nu)
+
+
+def test_fallback_table_matches_the_schema() -> None:
+    assert tuple(FALLBACKS) == FALLBACK_NAMES == ("midpoint", "lower", "upper")
+    lower, upper = np.array([[0.0, 1.0]]), np.array([[2.0, 5.0]])
+    assert [FALLBACKS[name](lower, upper).tolist() for name in FALLBACK_NAMES] == [[[1.0, 3.0]], [[0.0, 1.0]],
+                                                                                   [[2.0, 5.0]]]
+
+
+def test_unknown_fallback_lists_the_choices(tmp_path: Path) -> None:
+    path = write_policy_onnx(tmp_path / "p.onnx", ny=1, nu=1, nd=1)
+    with pytest.raises(ValueError, match=r"fallback must be one of \['midpoint', 'lower', 'upper'\], got 'zero'"):
+        OnnxPolicy.load(path, fallback="zero")
+
+
+def test_load_reads_identity_and_metadata(tmp_path: Path) -> None:
+    import hashlib
+
+    path = write_policy_onnx(tmp_path / "house.onnx", ny=2, nu=3, nd=1, input_min=[20, 0, 0], input_max=[70, 1, 1],
+                             model_version="2026-12-13")
+    policy = OnnxPolicy.load(path)
+    assert (policy.name, policy.version, policy.sha256) == ("house", "2026-12-13",
+                                                          hashlib.sha256(path.read_bytes()).hexdigest())
+    assert policy.info.input_min == [20.0, 0.0, 0.0] and policy.info.input_names == ["input_0", "input_1", "input_2"]
+    assert {k: v.shape for k, v in probe_inputs(policy).items()} == {
+        "past_outputs": (1, 32, 2), "output_lower": (1, 32, 2), "output_upper": (1, 32, 2),
+        "input_lower": (1, 32, 3), "input_upper": (1, 32, 3), "disturbance_forecast": (1, 32, 1)}
+
+
+def test_load_of_a_missing_file_names_it(tmp_path: Path) -> None:
+    with pytest.raises(ModelLoadError, match=r"model 'gone': cannot read .*gone.onnx: No such file"):
+        OnnxPolicy.load(tmp_path / "gone.onnx")
+
+
+def test_non_finite_input_names_the_batch_row_and_cell(tmp_path: Path) -> None:
+    policy = OnnxPolicy.load(write_policy_onnx(tmp_path / "p.onnx", ny=2, nu=1, nd=1))
+    inputs = {name: np.zeros((3, *policy.shapes[name]), dtype=np.float32) for name in INPUT_TENSORS}
+    inputs["input_upper"] += 1.0
+    inputs["disturbance_forecast"][2, 4, 0] = np.nan
+    with pytest.raises(InvalidInput, match=r"^row 2: disturbance_forecast\[4\]\[0\]: expected a finite number, "
+                                           r"got nan$"):
+        policy.predict(inputs, row_prefix=lambda row: f"row {row}: ")

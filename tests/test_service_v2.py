@@ -1,0 +1,115 @@
+"""The Open Inference Protocol (KServe V2) routes: metadata, readiness, infer equal to v1, errors as {"error"}."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import httpx
+import numpy as np
+import pytest
+
+from service.main import create_app
+from service.model_contract import INPUT_TENSORS
+from service.settings import Settings
+from tests.onnx_models import random_request, write_policy_onnx
+from tests.test_service_inprocess import serve_in_process
+
+NY, NU, ND, P, N = 3, 2, 2, 6, 10
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[httpx.Client]:
+    model_dir = tmp_path_factory.mktemp("v2")
+    write_policy_onnx(model_dir / "policy.onnx", ny=NY, nu=NU, nd=ND, past_window=P, horizon=N, gain=2.0,
+                      model_version="7")
+    with serve_in_process(create_app(Settings(model_dir=model_dir))) as served:
+        yield served
+
+
+def _bodies(count: int) -> list[dict]:
+    return [random_request(ny=NY, nu=NU, nd=ND, past_window=P, horizon=N, seed=s) for s in range(count)]
+
+
+def _infer_body(bodies: list[dict], *, flat: bool = True, names: tuple[str, ...] = INPUT_TENSORS) -> dict:
+    inputs = []
+    for name in names:
+        array = np.asarray([b[name] for b in bodies], dtype=np.float32)
+        data = array.ravel().tolist() if flat else array.tolist()
+        inputs.append({"name": name, "datatype": "FP32", "shape": list(array.shape), "data": data})
+    return {"id": "req-1", "inputs": inputs, "outputs": [{"name": "controls"}]}
+
+
+def test_server_and_model_metadata(client: httpx.Client) -> None:
+    assert client.get("/v2").json() == {"name": "dpc-service", "version": "0.1.0", "extensions": []}
+    assert client.get("/v2/health/live").json() == {"live": True}
+    assert client.get("/v2/health/ready").json() == {"ready": True}
+    meta = client.get("/v2/models/policy").json()
+    assert (meta["name"], meta["versions"], meta["platform"]) == ("policy", ["7"], "onnxruntime_onnx")
+    assert {t["name"]: t["shape"] for t in meta["inputs"]} == {
+        "past_outputs": [-1, P, NY], "output_lower": [-1, N, NY], "output_upper": [-1, N, NY],
+        "input_lower": [-1, N, NU], "input_upper": [-1, N, NU], "disturbance_forecast": [-1, N, ND]}
+    assert meta["outputs"] == [{"name": "controls", "datatype": "FP32", "shape": [-1, N, NU]}]
+
+
+def test_model_readiness_is_200_or_4xx(client: httpx.Client) -> None:
+    assert client.get("/v2/models/policy/ready").status_code == 200
+    missing = client.get("/v2/models/nope/ready")
+    assert (missing.status_code, missing.json()) == (400, {"ready": False})
+
+
+@pytest.mark.parametrize("flat", [True, False], ids=["flat-data", "nested-data"])
+def test_infer_equals_the_v1_batch_route(client: httpx.Client, flat: bool) -> None:
+    bodies = _bodies(3)
+    answer = client.post("/v2/models/policy/infer", json=_infer_body(bodies, flat=flat)).json()
+    v1 = client.post("/v1/control/batch", json={"requests": bodies}).json()["responses"]
+    (output,) = answer["outputs"]
+    assert (answer["model_name"], answer["model_version"], answer["id"]) == ("policy", "7", "req-1")
+    assert (output["name"], output["datatype"], output["shape"]) == ("controls", "FP32", [3, N, NU])
+    controls = np.asarray(output["data"]).reshape(output["shape"])
+    np.testing.assert_allclose(controls, [r["controls"] for r in v1], atol=1e-6)
+    assert answer["parameters"]["clipped"] == sum(r["clipped"] for r in v1) > 0
+    assert answer["parameters"]["fallback_rows"] == []
+
+
+def test_infer_without_input_bounds_uses_the_physical_limits(client: httpx.Client) -> None:
+    bodies = _bodies(2)
+    names = tuple(n for n in INPUT_TENSORS if n not in ("input_lower", "input_upper"))
+    output = client.post("/v2/models/policy/infer", json=_infer_body(bodies, names=names)).json()["outputs"][0]
+    controls = np.asarray(output["data"])
+    assert controls.min() >= 0.0 and controls.max() <= 1.0 and {0.0, 1.0} <= set(controls.tolist())
+
+
+def _with(body: dict, index: int, **changes: object) -> dict:
+    body["inputs"][index] = {**body["inputs"][index], **changes}
+    return body
+
+
+V2_ERRORS = [
+    ("wrong-shape", lambda b: _with(b, 0, shape=[1, P + 1, NY]),
+     f"past_outputs.shape: expected [B, {P}, {NY}] with B >= 1, got [1, {P + 1}, {NY}]"),
+    ("too-few-values", lambda b: _with(b, 1, data=[20.0] * 5),
+     f"output_lower.data: expected {N * NY} values for shape [1, {N}, {NY}], got 5"),
+    ("datatype", lambda b: _with(b, 0, datatype="INT8"), "past_outputs.datatype: expected one of ['FP32', 'FP64']"),
+    ("unknown-tensor", lambda b: _with(b, 0, name="weather"), "inputs[0].name: expected one of ['past_outputs'"),
+    ("strings", lambda b: _with(b, 5, data=["x"] * (N * ND)), "disturbance_forecast.data: expected numbers, got "
+                                                                "strings"),
+    ("missing", lambda b: {**b, "inputs": b["inputs"][1:]}, "inputs: missing tensors ['past_outputs']"),
+    ("batch-mismatch", lambda b: _with(b, 5, shape=[2, N, ND], data=[0.0] * (2 * N * ND)),
+     "inputs: expected one batch size B for every tensor"),
+    ("bad-output", lambda b: {**b, "outputs": [{"name": "u"}]}, "outputs: the only output is 'controls'"),
+    ("lower-above-upper", lambda b: _with(b, 1, data=[30.0] * (N * NY)),
+     "batch row 0: output_lower[0][0] = 30 is above output_upper[0][0] = 23; expected lower <= upper"),
+]
+
+
+@pytest.mark.parametrize(("edit", "message"), [c[1:] for c in V2_ERRORS], ids=[c[0] for c in V2_ERRORS])
+def test_infer_errors_use_the_protocol_error_object(client: httpx.Client, edit, message: str) -> None:
+    response = client.post("/v2/models/policy/infer", json=edit(_infer_body(_bodies(1))))
+    assert response.status_code == 422
+    assert set(response.json()) == {"error"} and response.json()["error"].startswith(message), response.json()
+
+
+def test_infer_on_an_unknown_model_is_a_404(client: httpx.Client) -> None:
+    response = client.post("/v2/models/nope/infer", json=_infer_body(_bodies(1)))
+    assert response.status_code == 404
+    assert response.json() == {"error": "model 'nope' is not loaded; expected one of ['policy']"}
