@@ -151,6 +151,6 @@ def test_build_image_rejects_bad_arguments_before_building(args: list[str], mess
 
 def test_build_image_help_names_every_option() -> None:
     result = subprocess.run(["bash", str(BUILD_IMAGE), "--help"], capture_output=True, text=True, check=True)
-    for option in ("--target", "--tag", "--model", "--no-verify", "--rebuild-base", "--root", "--mirror",
+    for option in ("--target", "--tag", "--model", "--no-verify", "--layers", "--rebuild-base", "--root", "--mirror",
                    "--build-arg", "--pip-cert", "--pip-find-links"):
         assert option in result.stdout
