@@ -100,6 +100,7 @@ async def reload_model(name: str, request: Request, caller: CallerDep, registry:
     """Checks the file (metadata, graph, a finite probe) before swapping; a bad file is refused (422) and the old
     model keeps serving. Requests in flight finish on the model they started with."""
     caller.require_admin()
+    caller.require_model(name)  # an admin key limited to some models reloads only those
     request.scope["state"]["model"] = name
     try:
         new, old = await anyio.to_thread.run_sync(registry.reload, name)
