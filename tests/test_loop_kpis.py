@@ -91,3 +91,34 @@ def test_compare_table_has_ratios_against_mpc(tmp_path) -> None:
 def test_compare_refuses_a_directory_without_kpis(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match="no kpis.json in"):
         load_runs([tmp_path])
+
+
+@pytest.mark.parametrize(
+    ("module", "names"),
+    [
+        ("emulator.client", {"ClientError", "ControlClient"}),
+        ("emulator.loop", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "forecast_with_error",
+                           "run_loop"}),
+        ("emulator.rbc", {"RbcConfig", "RuleBasedController"}),
+        ("emulator.mpc", {"MpcConfig", "OracleMpc", "heat_to_inputs"}),
+        ("emulator.report", {"ReportError", "TrajectoryWriter", "kpis_from_trajectory", "plot_trajectory",
+                             "read_trajectory", "trajectory_columns", "write_kpis"}),
+    ],
+)
+def test_loop_module_surfaces_are_small(module: str, names: set[str]) -> None:
+    import importlib
+
+    loaded = importlib.import_module(module)
+    assert set(loaded.__all__) == names
+    assert all(hasattr(loaded, name) for name in names)
+
+
+def test_forecast_error_is_zero_now_and_grows_to_sigma() -> None:
+    from emulator.loop import forecast_with_error
+
+    rng = np.random.default_rng(0)
+    base = np.zeros((32, 2))
+    errors = np.stack([forecast_with_error(base, sigma_k=1.0, column=0, rng=rng) for _ in range(2000)])
+    assert np.all(errors[:, 0, 0] == 0.0) and np.all(errors[:, :, 1] == 0.0)
+    assert errors[:, -1, 0].std() == pytest.approx(1.0, rel=0.05)
+    assert errors[:, 8, 0].std() == pytest.approx(np.sqrt(8 / 31), rel=0.1)
