@@ -496,7 +496,9 @@ async def _building_loop(vb: VirtualBuilding, fleet: Fleet, sender: _Sender, *, 
         vb.last_fallback = not use_service
         vb.apply(u_cmd, fleet.disturbances, latency_ms=latency * 1000.0, fallback=not use_service,
                  u_min=fleet.u_min, u_max=fleet.u_max)
-        if not config.as_fast_as_possible:
+        if config.as_fast_as_possible:
+            await asyncio.sleep(0)  # let the other buildings run even if the answers never had to wait
+        else:
             done_at = time.perf_counter()
             next_tick += interval
             if done_at > next_tick:

@@ -1,0 +1,310 @@
+"""The load-test client in-process: targets, settings, pacing, budgets, batching, error accounting, bound check,
+per-building KPIs and the report. The service app runs in-process (httpx ``ASGITransport``), or an
+``httpx.MockTransport`` plays a misbehaving service."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import orjson
+import pytest
+
+from emulator.__main__ import build_parser
+from emulator.client import ControlClient
+from emulator.comfort import ComfortConfig
+from emulator.loadtest import (
+    BOUND_RTOL,
+    Fleet,
+    FleetConfig,
+    LoadConfig,
+    LoadResult,
+    LoadTestError,
+    check_loopback,
+    make_fleet,
+    open_client,
+    outside_bounds,
+    run_fleet,
+)
+from emulator.loadtest_report import format_table, summarize, write_report
+from emulator.rbc import RuleBasedController
+from service.main import create_app
+from service.settings import Settings
+from tests.onnx_models import write_policy_onnx
+from tests.test_loop_plant import toy_disturbances, toy_plant
+from tests.test_service_inprocess import serve_in_process
+
+N, P = 32, 8
+ZONES = ("living", "bedroom")
+
+
+def write_toy_policy(path: Path, *, gain: float = 0.5) -> Path:
+    """A policy of the toy plant's interface (2 zones, 3 inputs, ambient temperature only)."""
+    env, hyd, _ = toy_plant(ZONES)
+    names = {"output_names": json.dumps(list(env.zone_names)), "input_names": json.dumps(list(hyd.input_names)),
+             "input_units": json.dumps(list(hyd.input_units)),
+             "disturbance_names": json.dumps(["ambient_temperature"]), "disturbance_units": json.dumps(["degC"])}
+    return write_policy_onnx(path, ny=len(ZONES), nu=hyd.nu, nd=1, past_window=P, horizon=N, gain=gain, seed=1,
+                             input_min=hyd.u_min.tolist(), input_max=hyd.u_max.tolist(), metadata_overrides=names)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[object, ControlClient]]:
+    """The service app (lifespan running) and a request template connected to it."""
+    models = tmp_path_factory.mktemp("models")
+    write_toy_policy(models / "policy.onnx")
+    app = create_app(Settings(model_dir=models, access_log=False))
+    env, hyd, _ = toy_plant(ZONES)
+    with serve_in_process(app) as http:
+        template = ControlClient.connect(http, model="policy", fallback=RuleBasedController(hyd, ts=env.ts),
+                                         zone_names=env.zone_names, measured_names=("ambient_temperature",),
+                                         u_min=hyd.u_min, u_max=hyd.u_max, ts=env.ts)
+        yield app, template
+
+
+def fleet_of(template: ControlClient, buildings: int, *, days: float = 1.0, **kwargs: float) -> Fleet:
+    env, hyd, _ = toy_plant(ZONES)
+    dist = toy_disturbances(8 + int(days * 96) + N)
+    config = FleetConfig(buildings=buildings, warmup_h=2.0, **kwargs)
+    return make_fleet(template, env, hyd, dist, comfort=ComfortConfig(), config=config)
+
+
+def run_in_process(app: object, fleet: Fleet, config: LoadConfig) -> LoadResult:
+    async def go() -> LoadResult:
+        transport = httpx.ASGITransport(app=app)  # type: ignore[arg-type]
+        async with httpx.AsyncClient(transport=transport, base_url="http://testserver") as http:
+            return await run_fleet(fleet, http, config=config)
+
+    return asyncio.run(go())
+
+
+def run_mocked(fleet: Fleet, config: LoadConfig, handler: Callable[[httpx.Request], httpx.Response]) -> LoadResult:
+    async def go() -> LoadResult:
+        async with httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://testserver") as http:
+            return await run_fleet(fleet, http, config=config)
+
+    return asyncio.run(go())
+
+
+# targets and settings -------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("url", ["http://127.0.0.1:8000", "http://127.9.8.7", "http://localhost:1",
+                                 "https://LOCALHOST.:443", "http://[::1]:8000"],
+                         ids=["127.0.0.1", "127/8", "localhost", "localhost-fqdn", "ipv6"])
+def test_loopback_targets_are_accepted(url: str) -> None:
+    assert check_loopback(url) == url
+
+
+@pytest.mark.parametrize("url", ["http://10.0.0.1:8000", "http://0.0.0.0:8000", "http://example.com",
+                                 "http://192.0.2.7", "http://[2001:db8::1]:80", "http://localhost.example.org"],
+                         ids=["private", "any", "name", "test-net", "ipv6", "lookalike"])
+def test_non_loopback_targets_are_refused_unless_allowed(url: str) -> None:
+    with pytest.raises(LoadTestError, match=r"is not a loopback address .*--allow-remote"):
+        check_loopback(url)
+    with pytest.raises(LoadTestError, match="not a loopback"):
+        open_client(url)
+    assert check_loopback(url, allow_remote=True) == url
+
+
+def test_malformed_url_is_refused() -> None:
+    with pytest.raises(LoadTestError, match=r"url must look like http://127.0.0.1:8000, got '127.0.0.1:8000'"):
+        check_loopback("127.0.0.1:8000")
+
+
+def test_the_command_refuses_a_remote_target_before_any_work(tmp_path: Path) -> None:
+    args = build_parser().parse_args(["loadtest", "--url", "http://192.0.2.1:8000", "--out", str(tmp_path / "r")])
+    with pytest.raises(LoadTestError, match="'192.0.2.1' is not a loopback address"):
+        args._run(args)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(("cls", "kwargs", "message"), [
+    (LoadConfig, {"duration_s": 0.0}, "duration_s must be a finite number > 0 s, got 0.0"),
+    (LoadConfig, {"step_interval_s": float("nan")}, "step_interval_s must be a finite number > 0 s, got nan"),
+    (LoadConfig, {"max_requests": 0}, "max_requests must be >= 1, got 0"),
+    (LoadConfig, {"batch_size": 0}, "batch_size must be >= 1, got 0"),
+    (LoadConfig, {"batch_wait_ms": -1.0}, "batch_wait_ms must be a finite number >= 0 ms, got -1.0"),
+    (FleetConfig, {"buildings": 0}, "buildings must be >= 1, got 0"),
+    (FleetConfig, {"schedule_shift_h": -2.0}, "schedule_shift_h must be a finite number >= 0, got -2.0"),
+], ids=["duration", "interval", "max_requests", "batch_size", "batch_wait", "buildings", "shift"])
+def test_bad_settings_name_the_field(cls: type, kwargs: dict[str, float], message: str) -> None:
+    with pytest.raises(LoadTestError, match=message.replace("(", r"\(")):
+        cls(**kwargs)
+
+
+def test_too_little_weather_is_refused(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    env, hyd, _ = toy_plant(ZONES)
+    with pytest.raises(LoadTestError, match=r"more than warm-up \+ horizon = 40 rows, got 40"):
+        make_fleet(template, env, hyd, toy_disturbances(40), comfort=ComfortConfig(),
+                   config=FleetConfig(buildings=1, warmup_h=2.0))
+
+
+# the bound check -------------------------------------------------------------------------------------------------
+
+
+def test_outside_bounds_counts_entries_beyond_float32_rounding() -> None:
+    lower = np.array([[20.0, 0.0], [20.0, 0.0]])
+    upper = np.array([[80.0, 0.0134082501], [80.0, 0.0134082501]])
+    at_bounds = np.array([[20.0, 0.0], [80.0, 0.0134082501]])
+    float32 = np.asarray(upper, dtype=np.float32).astype(float)  # what the service answers after clipping
+    assert outside_bounds(at_bounds, lower, upper) == 0
+    assert outside_bounds(float32, lower, upper) == 0
+    beyond = at_bounds + np.array([[-1e-3, 0.0], [0.0, 2 * BOUND_RTOL]])
+    assert outside_bounds(beyond, lower, upper) == 2
+
+
+# against the app in-process --------------------------------------------------------------------------------------
+
+
+def test_fixed_rate_paces_each_building_and_logs_its_kpis(served: tuple[object, ControlClient]) -> None:
+    app, template = served
+    fleet = fleet_of(template, 4, schedule_shift_h=3.0, seed=3)
+    interval, duration = 0.05, 0.6
+    result = run_in_process(app, fleet, LoadConfig(duration_s=duration, step_interval_s=interval))
+    per_building = np.bincount(result.building, minlength=4)
+    # a building sends at offset + j * interval < duration: at most ceil(duration / interval) requests
+    assert per_building.max() <= int(np.ceil(duration / interval)) and per_building.min() >= 5
+    for i in range(4):  # the j-th request of a building never leaves before its tick: offset + j * interval
+        sent = np.sort(result.sent_at_s[result.building == i])
+        ticks = (fleet.start_offsets[i] + np.arange(len(sent))) * interval
+        assert np.all(sent >= ticks - 1e-6)
+    assert set(result.outcome) == {"ok"} and result.status_counts == {"200": result.requests}
+    assert result.error_counts == {} and result.outside_bounds == 0 and result.http_calls == result.requests
+    for vb, count in zip(fleet.buildings, per_building, strict=True):
+        kpis = vb.kpis(fleet.ts)
+        assert (kpis.steps, kpis.fallback_steps, kpis.input_violations) == (count, 0, 0)
+        assert kpis.energy_kwh >= 0 and 0.0 <= kpis.comfort_fraction <= 1.0 and kpis.compute_ms_p50 > 0
+    shifts = [vb.shift_h for vb in fleet.buildings]
+    assert len(set(shifts)) == 4 and all(-3.0 <= s <= 3.0 for s in shifts)
+    lowers = np.stack([vb.lower for vb in fleet.buildings])
+    assert not np.array_equal(lowers[0], lowers[1]) or not np.array_equal(lowers[2], lowers[3])
+
+
+def test_request_budget_stops_the_run_exactly(served: tuple[object, ControlClient]) -> None:
+    app, template = served
+    fleet = fleet_of(template, 3)
+    result = run_in_process(app, fleet, LoadConfig(duration_s=30.0, max_requests=25, as_fast_as_possible=True))
+    assert result.requests == 25 and sum(vb.steps for vb in fleet.buildings) == 25
+    assert result.elapsed_s < 30.0 and set(result.outcome) == {"ok"}
+
+
+def test_weather_running_out_stops_each_building(served: tuple[object, ControlClient]) -> None:
+    app, template = served
+    fleet = fleet_of(template, 2, days=0.25)  # 24 steps of weather after the warm-up
+    result = run_in_process(app, fleet, LoadConfig(duration_s=30.0, as_fast_as_possible=True))
+    assert [vb.steps for vb in fleet.buildings] == [24, 24] and result.requests == 48
+
+
+def test_batch_route_groups_requests(served: tuple[object, ControlClient]) -> None:
+    app, template = served
+    fleet = fleet_of(template, 8)
+    config = LoadConfig(duration_s=30.0, max_requests=40, as_fast_as_possible=True, batch=True, batch_size=4,
+                        batch_wait_ms=20.0)
+    result = run_in_process(app, fleet, config)
+    assert result.requests == 40 and set(result.outcome) == {"ok"} and result.outside_bounds == 0
+    assert 10 <= result.http_calls < 40  # at most 4 requests per call
+
+
+def test_seeded_fleets_are_reproducible(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    a, b, c = fleet_of(template, 3, seed=5), fleet_of(template, 3, seed=5), fleet_of(template, 3, seed=6)
+    assert [vb.shift_h for vb in a.buildings] == [vb.shift_h for vb in b.buildings]
+    np.testing.assert_array_equal(a.buildings[2].y, b.buildings[2].y)
+    assert [vb.shift_h for vb in a.buildings] != [vb.shift_h for vb in c.buildings]
+
+
+# a misbehaving service -------------------------------------------------------------------------------------------
+
+
+def _building_of(request: httpx.Request) -> int:
+    return int(orjson.loads(request.content)["request_id"].split("-")[0][1:])
+
+
+def _answer(body: dict, controls: np.ndarray) -> httpx.Response:
+    return httpx.Response(200, content=orjson.dumps({
+        "controls": controls.tolist(), "model": {"name": "policy", "version": "v", "sha256": "0" * 64},
+        "clipped": 0, "fallback": None, "request_id": body["request_id"]}))
+
+
+def test_errors_are_counted_by_type_and_fall_back(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    fleet = fleet_of(template, 4)
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        body = orjson.loads(request.content)
+        building = _building_of(request)
+        if building == 0:
+            raise httpx.ReadTimeout("slow", request=request)
+        if building == 1:
+            return httpx.Response(503, json={"detail": "no model is loaded"})
+        if building == 2:
+            return httpx.Response(200, content=b"{not json")
+        return _answer(body, np.asarray(body["input_lower"]))
+
+    result = run_mocked(fleet, LoadConfig(duration_s=30.0, max_requests=40, as_fast_as_possible=True), handler)
+    steps = [vb.steps for vb in fleet.buildings]
+    assert sum(steps) == 40 and min(steps) >= 1
+    assert result.error_counts == {"ReadTimeout": steps[0], "bad_response": steps[2], "http_503": steps[1]}
+    assert result.status_counts == {"200": steps[2] + steps[3], "503": steps[1]}
+    assert [vb.kpis(fleet.ts).fallback_steps for vb in fleet.buildings] == [steps[0], steps[1], steps[2], 0]
+    assert result.outside_bounds == 0
+
+
+def test_answers_outside_the_requested_bounds_are_counted(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    fleet = fleet_of(template, 2)
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        body = orjson.loads(request.content)
+        upper = np.asarray(body["input_upper"])
+        return _answer(body, upper + 0.1 if _building_of(request) == 0 else upper)
+
+    result = run_mocked(fleet, LoadConfig(duration_s=30.0, max_requests=10, as_fast_as_possible=True), handler)
+    bad = fleet.buildings[0].steps
+    assert bad >= 1 and result.outside_bounds == bad
+    assert result.outside_bounds_entries == bad * N * template.info.nu
+    # the service's answer is still applied: the actuators clip it, and the KPIs count the violation
+    assert fleet.buildings[0].kpis(fleet.ts).input_violations == bad * template.info.nu
+    assert fleet.buildings[1].kpis(fleet.ts).input_violations == 0
+
+
+# the report ------------------------------------------------------------------------------------------------------
+
+
+def test_report_matches_the_measurements(served: tuple[object, ControlClient], tmp_path: Path) -> None:
+    app, template = served
+    fleet = fleet_of(template, 3)
+    result = run_in_process(app, fleet, LoadConfig(duration_s=30.0, max_requests=30, as_fast_as_possible=True))
+    summary = write_report(tmp_path, result, ts=fleet.ts, buildings=3)
+    saved = json.loads((tmp_path / "report.json").read_text())
+    assert saved["requests"] == summary["requests"] == {
+        "sent": 30, "ok": 30, "answered_by_status": {"200": 30}, "errors_by_type": {}, "http_calls": 30,
+        "late_steps": 0}
+    ms = result.latency_s * 1000.0
+    assert saved["latency_ms"]["p99"] == pytest.approx(np.percentile(ms, 99))
+    assert saved["latency_ms"]["max"] == pytest.approx(ms.max()) and saved["outside_bounds"] == 0
+    assert saved["throughput_rps"] == pytest.approx(30 / result.elapsed_s)
+    assert [b["requests"] for b in saved["buildings"]] == [vb.steps for vb in fleet.buildings]
+    assert [b["steps"] for b in saved["buildings"]] == [vb.steps for vb in fleet.buildings]
+    assert saved["settings"] == {"buildings": 3} and saved["machine"]["cpu_count"] >= 1
+    assert (tmp_path / "latency.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = format_table(summary)
+    assert "requests sent                     30" in table and "200: 30" in table and "0 (must be 0)" in table
+
+
+def test_summary_of_an_empty_run_is_defined(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    fleet = fleet_of(template, 1)
+    empty = LoadResult(elapsed_s=0.0, sent_at_s=np.zeros(0), latency_s=np.zeros(0), outcome=(),
+                       building=np.zeros(0, dtype=int), status_counts={}, error_counts={}, outside_bounds=0,
+                       outside_bounds_entries=0, http_calls=0, late_steps=0, client_cpu_s=0.0,
+                       buildings=fleet.buildings)
+    summary = summarize(empty, ts=fleet.ts)
+    assert summary["latency_ms"]["p99"] == 0.0 and summary["throughput_rps"] == 0.0
+    assert summary["fleet"]["simulated_steps"] == 0
