@@ -68,7 +68,7 @@ def answer_one(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Calle
     """The ControlResponse payload (controls as a numpy array) for one ControlRequest object; ``strict``: check
     every element's type (see :func:`service.parsing.may_hold_booleans`)."""
     check_fields(obj, allowed=CONTROL_FIELDS)
-    policy = registry.get(_item_model(obj, ""))
+    policy = registry.get(_item_model(obj, ""), visible=caller.models)
     state["model"] = policy.name
     caller.require_model(policy.name)
     own_id = string_field(obj, "request_id") or request_id
@@ -92,7 +92,7 @@ def answer_batch(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Cal
         if not isinstance(item, dict):
             raise InvalidInput(f"requests[{i}]: expected a ControlRequest object, got {type(item).__name__}")
         check_fields(item, allowed=CONTROL_FIELDS, prefix=prefix)
-        policy = registry.get(_item_model(item, prefix))
+        policy = registry.get(_item_model(item, prefix), visible=caller.models)
         caller.require_model(policy.name)
         policies[policy.name] = policy
         groups.setdefault(policy.name, []).append(i)

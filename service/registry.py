@@ -59,21 +59,24 @@ class ModelRegistry:
         models = dict(self._models)
         return [models[name] for name in sorted(models)]
 
-    def get(self, name: str | None) -> OnnxPolicy:
+    def get(self, name: str | None, *, visible: frozenset[str] = frozenset({"*"})) -> OnnxPolicy:
         """The policy called ``name``; None picks the only one loaded.
 
-        Raises :class:`NoModelLoaded` (none loaded), :class:`ModelNotFound` (unknown name, or None with several).
+        Raises :class:`NoModelLoaded` (none loaded), :class:`ModelNotFound` (unknown name, or None with several);
+        its message lists only the models in ``visible`` (the caller's model names, ``"*"``: all), so that a key
+        does not learn the names of other buildings' models.
         """
         models = self._models
         if not models:
             raise NoModelLoaded("no model is loaded; see GET /readyz and the service log")
+        listed = sorted(n for n in models if "*" in visible or n in visible)
         if name is None:
             if len(models) == 1:
                 return next(iter(models.values()))
-            raise ModelNotFound(f"model: required when several models are loaded, expected one of {sorted(models)}")
+            raise ModelNotFound(f"model: required when several models are loaded, expected one of {listed}")
         policy = models.get(name)
         if policy is None:
-            raise ModelNotFound(f"model {name!r} is not loaded; expected one of {sorted(models)}")
+            raise ModelNotFound(f"model {name!r} is not loaded; expected one of {listed}")
         return policy
 
     def reload(self, name: str) -> tuple[OnnxPolicy, OnnxPolicy | None]:

@@ -88,7 +88,7 @@ async def list_models(caller: CallerDep, registry: RegistryDep) -> ModelList:
 @router.get("/models/{name}", response_model=ModelInfo, responses=_ERRORS, summary="One model's contract")
 async def model_info(name: str, request: Request, caller: CallerDep, registry: RegistryDep) -> ModelInfo:
     """The model's dimensions, names, units, input limits, version and sha256."""
-    policy = registry.get(name)
+    policy = registry.get(name, visible=caller.models)
     request.scope["state"]["model"] = policy.name
     caller.require_model(policy.name)
     return policy.info

@@ -83,7 +83,7 @@ def _tensor_metadata(policy: OnnxPolicy) -> tuple[list[V2TensorMetadata], list[V
 
 @router.get("/models/{name}", response_model=V2ModelMetadata, responses=_ERRORS, summary="Model metadata")
 async def model_metadata(name: str, caller: CallerDep, registry: RegistryDep) -> V2ModelMetadata:
-    policy = registry.get(name)
+    policy = registry.get(name, visible=caller.models)
     caller.require_model(policy.name)
     inputs, outputs = _tensor_metadata(policy)
     return V2ModelMetadata(name=policy.name, versions=[policy.version], platform="onnxruntime_onnx", inputs=inputs,
@@ -140,7 +140,7 @@ async def infer(name: str, request: Request, caller: CallerDep, registry: Regist
                 metrics: MetricsDep) -> Response:
     body = await read_body(request, limit=settings.max_body_bytes)
     obj = parse_object(body)
-    policy = registry.get(name)
+    policy = registry.get(name, visible=caller.models)
     request.scope["state"]["model"] = policy.name
     caller.require_model(policy.name)
     check_fields(obj, allowed=frozenset({"id", "parameters", "inputs", "outputs"}))
