@@ -8,12 +8,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from emulator.building import Building
+from emulator.building import Building, BuildingError
 from emulator.dataset import DatasetError, ExcitationConfig, excitation_settings, generate_dataset, write_dataset
 from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 from emulator.envelope import EnvelopeError, load_envelope
 from emulator.house import builtin_house
-from emulator.hydronics import Hydronics
+from emulator.hydronics import Hydronics, HydronicsError
 from emulator.plots_dataset import plot_dataset
 from emulator.weather import WeatherError
 
@@ -48,7 +48,6 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         print(f"error: --start must be an ISO 8601 timestamp, got {args.start!r}", file=sys.stderr)
         return 2
-    steps = int(round(args.days * 96))
     try:
         envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)
         steps = int(round(args.days * 86400.0 / envelope.ts))
@@ -79,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
             "row_semantics": "y at time t_k; u applied over [t_k, t_k + ts); d at t_k",
         }
         sidecar = write_dataset(frame, args.out, building=building, seed=args.seed, source=source)
-    except (EnvelopeError, DisturbanceError, WeatherError, DatasetError, ValueError) as exc:
+    except (EnvelopeError, DisturbanceError, WeatherError, DatasetError, HydronicsError, BuildingError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {args.out} ({len(frame)} rows, {envelope.nx} states) and {sidecar}")
