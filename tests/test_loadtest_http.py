@@ -1,0 +1,141 @@
+"""The load-test command against a real uvicorn server (``python -m service``) on a free loopback port, a few
+seconds per run, with a small ONNX policy of the toy plant's interface."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from emulator.__main__ import main
+from emulator.client import ControlClient
+from emulator.comfort import ComfortConfig
+from emulator.disturbances import load_disturbances
+from emulator.envelope import load_envelope, save_envelope
+from emulator.hydronics import Hydronics
+from emulator.loadtest import FleetConfig, LoadConfig, LoadResult, make_fleet, open_client, run_fleet
+from emulator.loadtest_report import summarize
+from emulator.rbc import RuleBasedController
+from tests.test_loadtest import ZONES, write_toy_policy
+from tests.test_loop_plant import toy_disturbances, toy_plant
+
+pytestmark = pytest.mark.slow  # starting the server process takes seconds on a busy machine
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """The base URL of ``python -m service`` serving the toy policy; stopped afterwards."""
+    root = tmp_path_factory.mktemp("server")
+    write_toy_policy(root / "models" / "policy.onnx")
+    port = _free_port()
+    log = (root / "service.log").open("wb")
+    process = subprocess.Popen([sys.executable, "-m", "service", "--model-dir", str(root / "models"), "--host",
+                                "127.0.0.1", "--port", str(port), "--log-level", "WARNING"], stdout=log, stderr=log)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60.0
+        while True:
+            if process.poll() is not None:
+                pytest.fail(f"the service exited with {process.returncode}: {(root / 'service.log').read_text()}")
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail("the service did not become ready within 60 s")
+            time.sleep(0.2)
+        yield url
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def plant_files(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The toy plant's envelope and two days of its weather, as files for ``--envelope``/``--disturbances``."""
+    root = tmp_path_factory.mktemp("plant")
+    env, _, _ = toy_plant(ZONES)
+    save_envelope(env, root / "envelope.npz")
+    np.savez(root / "disturbances.npz", D=toy_disturbances(2 * 96 + 64).values)
+    return root / "envelope.npz", root / "disturbances.npz"
+
+
+def _loadtest(url: str, plant_files: tuple[Path, Path], out: Path, *extra: str) -> dict:
+    envelope, disturbances = plant_files
+    code = main(["loadtest", "--url", url, "--envelope", str(envelope), "--disturbances", str(disturbances),
+                 "--days", "1", "--warmup-h", "2", "--buildings", "6", "--out", str(out), "--no-progress", *extra])
+    assert code == 0
+    return json.loads((out / "report.json").read_text())
+
+
+@pytest.mark.parametrize("mode", [["--as-fast-as-possible"], ["--as-fast-as-possible", "--batch", "--batch-size",
+                                                              "3"], ["--step-interval", "0.1"]],
+                         ids=["as-fast-as-possible", "batch", "fixed-rate"])
+def test_loadtest_against_uvicorn(server: str, plant_files: tuple[Path, Path], tmp_path: Path,
+                                  mode: list[str]) -> None:
+    report = _loadtest(server, plant_files, tmp_path / "load", "--duration", "1.5", *mode)
+    sent = report["requests"]["sent"]
+    assert sent >= 6 and report["requests"]["ok"] == sent
+    assert report["requests"]["answered_by_status"] == {"200": sent} and report["requests"]["errors_by_type"] == {}
+    assert report["outside_bounds"] == 0 and report["outside_bounds_entries"] == 0
+    assert report["throughput_rps"] == pytest.approx(sent / report["elapsed_s"])
+    assert 0 < report["latency_ms"]["p50"] <= report["latency_ms"]["p99"] <= report["latency_ms"]["max"]
+    assert len(report["buildings"]) == 6 and sum(b["steps"] for b in report["buildings"]) == sent
+    assert all(b["fallback_steps"] == 0 and b["input_violations"] == 0 for b in report["buildings"])
+    # the run stopped by itself: nothing sent after the 1.5 s budget
+    assert report["elapsed_s"] < 1.5 + 5.0
+    if "--batch" in mode:
+        assert report["requests"]["http_calls"] < sent
+    if "--step-interval" in mode:  # 1.5 s at one step per 0.1 s: at most 15 requests per building
+        assert max(b["requests"] for b in report["buildings"]) <= 15
+    assert (tmp_path / "load" / "latency.png").stat().st_size > 10_000
+
+
+def test_a_dead_service_is_counted_as_connection_errors(plant_files: tuple[Path, Path], server: str,
+                                                        tmp_path: Path) -> None:
+    """The contract is read from the live server; then the load goes to a port where nothing listens."""
+    report = _loadtest_dead(server, plant_files)
+    sent = report["requests"]["sent"]
+    assert sent >= 6 and report["requests"]["ok"] == 0 and report["requests"]["answered_by_status"] == {}
+    assert report["requests"]["errors_by_type"] == {"ConnectError": sent}
+    assert report["fleet"]["fallback_steps"] == sent  # every step ran on the buildings' rule-based controllers
+
+
+def _loadtest_dead(server: str, plant_files: tuple[Path, Path]) -> dict:
+    envelope = load_envelope(plant_files[0])
+    hyd = Hydronics.for_envelope(envelope)
+    dist = load_disturbances(plant_files[1], envelope, steps=96, horizon=40)
+    with httpx.Client(base_url=server) as http:
+        template = ControlClient.connect(http, model=None, fallback=RuleBasedController(hyd, ts=envelope.ts),
+                                         zone_names=envelope.zone_names, measured_names=dist.measured_names,
+                                         u_min=hyd.u_min, u_max=hyd.u_max, ts=envelope.ts)
+    fleet = make_fleet(template, envelope, hyd, dist, comfort=ComfortConfig(),
+                       config=FleetConfig(buildings=3, warmup_h=2.0))
+
+    async def go() -> LoadResult:
+        async with open_client(f"http://127.0.0.1:{_free_port()}", timeout_s=1.0) as http:
+            return await run_fleet(fleet, http, config=LoadConfig(duration_s=10.0, max_requests=12,
+                                                                  as_fast_as_possible=True))
+
+    return summarize(asyncio.run(go()), ts=envelope.ts)
