@@ -15,7 +15,8 @@ SMALL = SysidConfig(latent_size=6, past_window=4, horizon=5, observer_hidden=(16
 
 
 def test_public_surface() -> None:
-    assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "NeuralSSM", "Rollout", "mlp"]
+    assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "NeuralSSM", "NonNegativeLinear", "Rollout", "mlp",
+                                          "monotone_mlp"]
     assert sorted(ssm_module.A_PARAMETRIZATIONS) == ["perron_frobenius", "spectral"]
 
 
@@ -23,7 +24,8 @@ def test_public_surface() -> None:
 @pytest.mark.parametrize("parametrization", ["spectral", "perron_frobenius"])
 @pytest.mark.parametrize("seed", range(5))
 def test_eigenvalues_stay_in_band_for_random_parameters(parametrization: str, seed: int, dtype) -> None:
-    config = SysidConfig(latent_size=12, a_parametrization=parametrization, lambda_min=0.3, lambda_max=0.97)
+    config = SysidConfig(latent_size=12, a_parametrization=parametrization, monotone_inputs=False, lambda_min=0.3,
+                         lambda_max=0.97)
     torch.manual_seed(seed)
     model = NeuralSSM(ny=3, nu=2, nd=1, config=config).to(dtype)
     with torch.no_grad():
@@ -40,6 +42,24 @@ def test_eigenvalues_stay_in_band_for_random_parameters(parametrization: str, se
         a = model.transition_matrix().detach().double().numpy()
         assert a.min() >= 0.0
         assert np.all((a.sum(1) >= 0.3 - tol) & (a.sum(1) <= 0.97 + tol))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_monotone_input_path_only_warms_for_random_parameters(seed: int) -> None:
+    """A >= 0, f_u non-decreasing, C >= 0: raising any input never lowers any output at any step."""
+    torch.manual_seed(seed)
+    model = NeuralSSM(ny=3, nu=4, nd=2, config=SysidConfig(latent_size=10, past_window=4, horizon=12))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 2.0)
+    y_past, d = 20 + torch.randn(8, 4, 3), torch.randn(8, 12, 2)
+    u = torch.randn(8, 12, 4)
+    base = model(y_past, u, d)
+    for j in range(4):
+        more = u.clone()
+        more[:, :, j] += torch.rand(8, 12)  # raise input j by a random non-negative amount at every step
+        assert torch.all(model(y_past, more, d) - base >= -1e-5)
+    assert model.transition_matrix().min() >= 0 and model.output_map.weight.min() >= 0
 
 
 def test_forward_is_observe_then_steps_then_output() -> None:
@@ -64,7 +84,7 @@ def test_forward_is_observe_then_steps_then_output() -> None:
 def test_linear_model_matches_exact_linear_system() -> None:
     """With linear maps the model is x+ = A x + B u + E d + b, y = C x + c: compare to the closed-form solution."""
     config = SysidConfig(latent_size=3, past_window=2, horizon=6, observer_hidden=(), input_hidden=(),
-                         disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95)
+                         disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95, monotone_inputs=False)
     torch.manual_seed(1)
     model = NeuralSSM(ny=2, nu=1, nd=1, config=config).double()
     a = model.transition_matrix().detach().numpy()
@@ -126,9 +146,10 @@ def test_default_size_is_about_the_papers_25k_parameters() -> None:
 @pytest.mark.parametrize(("field", "value", "message"), [
     ("lambda_max", 1.0, "0 <= lambda_min < lambda_max < 1"),
     ("a_parametrization", "free", "must be one of ['perron_frobenius', 'spectral'], got 'free'"),
+    ("a_parametrization", "spectral", "monotone_inputs=True needs a_parametrization='perron_frobenius'"),
     ("horizon", 0, "SysidConfig.horizon must be an integer >= 1, got 0"),
     ("input_hidden", [8], "SysidConfig.input_hidden must be a tuple of integers >= 1"),
-], ids=["unstable-band", "parametrization", "horizon", "hidden-list"])
+], ids=["unstable-band", "parametrization", "monotone-needs-pf", "horizon", "hidden-list"])
 def test_config_errors(field: str, value, message: str) -> None:
     with pytest.raises(ConfigError) as info:
         SysidConfig(**{field: value})

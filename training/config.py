@@ -32,9 +32,13 @@ class SysidConfig:
     """Hidden layer widths of the input map f_u (nu -> nx); empty tuple = linear."""
     disturbance_hidden: tuple[int, ...] = (32, 32)
     """Hidden layer widths of the disturbance map f_d (nd -> nx); empty tuple = linear."""
-    a_parametrization: str = "spectral"
+    a_parametrization: str = "perron_frobenius"
     """How A is kept stable: 'spectral' (A = Q diag(s) Q^T, every eigenvalue in the band) or 'perron_frobenius'
     (non-negative A with row sums in the band, so the spectral radius is in the band)."""
+    monotone_inputs: bool = True
+    """Sign the input path like heating: f_u non-decreasing in every input (non-negative weights, tanh) and C >= 0;
+    with the non-negative A of 'perron_frobenius' every input then raises every output. Needs 'perron_frobenius';
+    turn off for inputs that cool."""
     lambda_min: float = 0.5
     """Lower end of the eigenvalue band of A (per step, 0 <= lambda_min < lambda_max)."""
     lambda_max: float = 0.9995
@@ -65,8 +69,8 @@ class SysidConfig:
     """Ridge regularisation of the ARX least squares, relative to the mean diagonal of the normal matrix."""
     seed: int = 0
     """Seed of torch and numpy (initialisation, batch order)."""
-    threads: int = 2
-    """torch.set_num_threads during training."""
+    threads: int = 1
+    """torch.set_num_threads during training (1 is fastest for these small tensors, measured on 2 shared cores)."""
     max_minutes: float = 4.5
     """Wall-clock budget for the training loop, minutes; training stops early at the end of the epoch past it."""
 
@@ -84,6 +88,11 @@ class SysidConfig:
         if self.a_parametrization not in ("spectral", "perron_frobenius"):
             raise ConfigError(f"SysidConfig.a_parametrization must be one of ['perron_frobenius', 'spectral'], "
                               f"got {self.a_parametrization!r}")
+        if not isinstance(self.monotone_inputs, bool):
+            raise ConfigError(f"SysidConfig.monotone_inputs must be a bool, got {self.monotone_inputs!r}")
+        if self.monotone_inputs and self.a_parametrization != "perron_frobenius":
+            raise ConfigError(f"SysidConfig.monotone_inputs=True needs a_parametrization='perron_frobenius' (A >= 0),"
+                              f" got {self.a_parametrization!r}")
         if not 0.0 <= self.lambda_min < self.lambda_max < 1.0:
             raise ConfigError(f"SysidConfig.lambda_min/lambda_max must satisfy 0 <= lambda_min < lambda_max < 1, "
                               f"got {self.lambda_min}, {self.lambda_max}")
@@ -141,8 +150,8 @@ class PolicyConfig:
     """Adam learning rate."""
     seed: int = 0
     """Seed of the policy initialisation and of every D_ctrl draw."""
-    threads: int = 2
-    """torch.set_num_threads during training."""
+    threads: int = 1
+    """torch.set_num_threads during training (1 is fastest for these small tensors, measured on 2 shared cores)."""
     eval_every: int = 50
     """Evaluate the loss on the dev set every this many updates; the best dev weights are kept."""
     dev_size: int = 512

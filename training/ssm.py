@@ -4,6 +4,14 @@
     x_{t+1} = A x_t + f_u(u_t) + f_d(d_t)        A stable by construction, eigenvalues in [lambda_min, lambda_max]
     y_t     = C x_t + c                          linear output map
 
+With ``monotone_inputs`` (the default) the input path is signed like heating: A >= 0 (Perron-Frobenius), f_u
+non-decreasing in every input and C >= 0, so (I - A)^-1 = sum A^k >= 0 and every input can only raise every
+output, at every horizon and in steady state; RC networks are exactly such positive systems.
+
+f_u and f_d are centred (zero at the mean training input and disturbance). This loses nothing: a constant drive b
+is the same model as a shifted latent state and output bias c, since (I - A) is invertible. It keeps the initial
+model from drifting through the slow modes of A (a gain of up to 1 / (1 - lambda_max) on any offset).
+
 All public methods take and return physical units (degC, input and disturbance units); normalisation statistics
 are buffers of the module, so they are saved with the weights. Shapes are (batch, time, dim).
 """
@@ -18,7 +26,7 @@ from torch import Tensor, nn
 
 from training.config import SysidConfig
 
-__all__ = ["A_PARAMETRIZATIONS", "NeuralSSM", "Rollout", "mlp"]
+__all__ = ["A_PARAMETRIZATIONS", "NeuralSSM", "NonNegativeLinear", "Rollout", "mlp", "monotone_mlp"]
 
 
 def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.0) -> nn.Sequential:
@@ -36,6 +44,43 @@ def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.
         last.weight.mul_(out_scale)
         last.bias.zero_()
     layers.append(last)
+    return nn.Sequential(*layers)
+
+
+class NonNegativeLinear(nn.Module):
+    """Affine map ``x W^T + b`` with W = |raw| >= 0 elementwise (bias free): non-decreasing in every input.
+
+    The absolute value (rather than softplus or exp) keeps Adam's steps additive, so small weights can grow fast.
+    """
+
+    def __init__(self, n_in: int, n_out: int, *, scale: float = 1.0, bias: bool = True) -> None:
+        super().__init__()
+        self.raw_weight = nn.Parameter(torch.rand(n_out, n_in) * 2.0 / n_in ** 0.5 * scale)
+        self.bias = nn.Parameter(torch.zeros(n_out)) if bias else None
+
+    @property
+    def weight(self) -> Tensor:
+        """The effective non-negative weight (n_out, n_in)."""
+        return self.raw_weight.abs()
+
+    def forward(self, x: Tensor) -> Tensor:
+        return nn.functional.linear(x, self.weight, self.bias)
+
+
+def monotone_mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.0) -> nn.Sequential:
+    """An MLP non-decreasing in every input: non-negative weights and tanh (monotone) activations.
+
+    With two hidden layers it approximates any continuous function that is non-decreasing in each input.
+    """
+    layers: list[nn.Module] = []
+    width = n_in
+    for h in hidden:
+        layer = NonNegativeLinear(width, h)
+        with torch.no_grad():  # spread the tanh centres over the normalised input range
+            layer.bias.uniform_(-1.0, 1.0).mul_(float(layer.weight.sum(1).mean()))
+        layers += [layer, nn.Tanh()]
+        width = h
+    layers.append(NonNegativeLinear(width, n_out, scale=out_scale))
     return nn.Sequential(*layers)
 
 
@@ -119,9 +164,14 @@ class NeuralSSM(nn.Module):
         nx = self.nx
         self.observer = mlp(config.past_window * ny, config.observer_hidden, nx)
         self.transition = A_PARAMETRIZATIONS[config.a_parametrization](nx, config.lambda_min, config.lambda_max)
-        self.input_map = mlp(nu, config.input_hidden, nx, out_scale=0.1)
+        self.monotone_inputs = config.monotone_inputs
+        if config.monotone_inputs:  # non-negative A, f_u non-decreasing, C >= 0: every input raises every output
+            self.input_map = monotone_mlp(nu, config.input_hidden, nx, out_scale=0.001)
+            self.output_map: nn.Module = NonNegativeLinear(nx, ny)
+        else:
+            self.input_map = mlp(nu, config.input_hidden, nx, out_scale=0.1)
+            self.output_map = nn.Linear(nx, ny)
         self.disturbance_map = mlp(nd, config.disturbance_hidden, nx, out_scale=0.1)
-        self.output_map = nn.Linear(nx, ny)
         for name, size in (("y", ny), ("u", nu), ("d", nd)):
             self.register_buffer(f"{name}_mean", torch.zeros(size))
             self.register_buffer(f"{name}_scale", torch.ones(size))
@@ -159,12 +209,13 @@ class NeuralSSM(nn.Module):
         return self.output_map(x) * self.y_scale + self.y_mean
 
     def input_contribution(self, u: Tensor) -> Tensor:
-        """f_u(u): u (..., nu) in input units -> (..., nx)."""
-        return self.input_map((u - self.u_mean) / self.u_scale)
+        """f_u(u): u (..., nu) in input units -> (..., nx); zero at the mean training input ``u_mean``."""
+        return self.input_map((u - self.u_mean) / self.u_scale) - self.input_map(self.u_mean.new_zeros(self.nu))
 
     def disturbance_contribution(self, d: Tensor) -> Tensor:
-        """f_d(d): d (..., nd) in disturbance units -> (..., nx)."""
-        return self.disturbance_map((d - self.d_mean) / self.d_scale)
+        """f_d(d): d (..., nd) in disturbance units -> (..., nx); zero at the mean training disturbance ``d_mean``."""
+        return (self.disturbance_map((d - self.d_mean) / self.d_scale)
+                - self.disturbance_map(self.d_mean.new_zeros(self.nd)))
 
     def rollout(self, y_past: Tensor, u: Tensor, d: Tensor) -> Rollout:
         """Observe, then simulate N steps: y_past (B, P, ny), u (B, N, nu), d (B, N, nd) -> :class:`Rollout`."""

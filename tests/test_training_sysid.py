@@ -1,0 +1,172 @@
+"""Identification (training/sysid.py), baselines and evaluation on small synthetic RC-plant datasets."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_training_data import write_rc_dataset
+from training import cli_sysid
+from training.artifact import load_ssm
+from training.baselines import fit_arx, persistence
+from training.config import SysidConfig
+from training.data import Dataset, load_dataset, make_windows
+from training.evaluation import open_loop_errors, ssm_predictor
+from training.sysid import train_ssm
+
+TINY = SysidConfig(latent_size=8, past_window=8, horizon=8, observer_hidden=(32,), input_hidden=(16,),
+                   disturbance_hidden=(), epochs=25, batch_size=32, patience=25, threads=1)
+
+
+@pytest.fixture(scope="module")
+def rc_dataset(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
+    return load_dataset(write_rc_dataset(tmp_path_factory.mktemp("rc") / "rc.csv", zones=2, days=9.0, seed=3))
+
+
+@pytest.fixture(scope="module")
+def trained(rc_dataset: Dataset):
+    return train_ssm(rc_dataset, TINY, progress=False)
+
+
+def test_training_decreases_loss_and_keeps_the_best_dev_weights(trained) -> None:
+    history = trained.history
+    assert len(history) == 25 and trained.stop_reason == "epochs"
+    assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"]
+    dev = [h["dev_prediction"] for h in history]
+    assert min(dev) < 0.5 * dev[0]
+    assert trained.best_epoch == int(np.argmin(dev)) + 1
+
+
+def test_trained_model_respects_the_eigenvalue_band(trained) -> None:
+    eig = np.abs(trained.model.eigenvalues())
+    assert eig.max() <= TINY.lambda_max + 1e-5 and eig.min() >= TINY.lambda_min - 1e-5
+
+
+def test_trained_model_beats_persistence(trained, rc_dataset: Dataset) -> None:
+    w = make_windows(rc_dataset, "test", past_window=8, horizon=8)
+    ssm = open_loop_errors(ssm_predictor(trained.model), w)["mae_mean_k"]
+    still = open_loop_errors(persistence, w)["mae_mean_k"]
+    assert ssm < 0.8 * still
+
+
+def test_training_is_deterministic_for_a_seed(rc_dataset: Dataset, trained) -> None:
+    again = train_ssm(rc_dataset, TINY, progress=False)
+    assert [h["train_loss"] for h in again.history] == [h["train_loss"] for h in trained.history]
+    assert [h["dev_prediction"] for h in again.history] == [h["dev_prediction"] for h in trained.history]
+
+
+def test_dataset_too_short_for_horizon_is_refused(rc_dataset: Dataset) -> None:
+    with pytest.raises(ValueError, match=r"split 'train' has 288 samples, too few for the horizon: expected at least "
+                                         r"past_window \+ horizon = 200 \+ 100 = 300"):
+        train_ssm(rc_dataset, SysidConfig(past_window=200, horizon=100), progress=False)
+
+
+def test_persistence_repeats_the_current_output() -> None:
+    y_past = np.arange(12, dtype=float).reshape(1, 4, 3)
+    out = persistence(y_past, np.zeros((1, 5, 2)), np.zeros((1, 5, 1)))
+    np.testing.assert_array_equal(out, np.tile([[9.0, 10.0, 11.0]], (1, 5, 1)))
+
+
+def _arx_plant_dataset(n: int = 600, seed: int = 0) -> tuple[Dataset, np.ndarray, np.ndarray, np.ndarray]:
+    """Noise-free data of a known 2-output, 2-lag ARX system."""
+    rng = np.random.default_rng(seed)
+    a1 = np.array([[0.6, 0.1], [0.05, 0.5]])
+    a2 = np.array([[0.2, 0.0], [0.0, 0.3]])
+    b = np.array([[0.5, 0.1, -0.2], [0.0, 0.4, 0.3]])
+    u, d = rng.normal(size=(n, 2)), rng.normal(size=(n, 1))
+    y = np.zeros((n, 2))
+    for t in range(1, n - 1):
+        y[t + 1] = a1 @ y[t] + a2 @ y[t - 1] + b[:, :2] @ u[t] + b[:, 2:] @ d[t] + 1.0
+    times = np.datetime64("2026-01-01") + np.arange(n).astype("timedelta64[m]") * 15
+    ds = Dataset(times=times.astype("datetime64[s]"), y=y, u=u, d=d, output_names=("a", "b"),
+                 output_units=("degC", "degC"), input_names=("p", "q"), input_units=("-", "-"),
+                 disturbance_names=("r",), disturbance_units=("-",), input_min=u.min(0), input_max=u.max(0),
+                 sampling_time_s=900.0,
+                 split={"train": (0, n // 3), "dev": (n // 3, 2 * n // 3), "test": (2 * n // 3, n)})
+    return ds, a1, a2, b
+
+
+def test_arx_recovers_a_known_arx_system_and_its_gain() -> None:
+    ds, a1, a2, b = _arx_plant_dataset()
+    arx = fit_arx(ds, lags=2, ridge=0.0)
+    np.testing.assert_allclose(arx.theta[:2].T, a1, atol=1e-8)
+    np.testing.assert_allclose(arx.theta[2:4].T, a2, atol=1e-8)
+    np.testing.assert_allclose(arx.theta[4:7].T, b, atol=1e-8)
+    np.testing.assert_allclose(arx.steady_state_gain(), np.linalg.solve(np.eye(2) - a1 - a2, b[:, :2]), atol=1e-8)
+    w = make_windows(ds, "test", past_window=3, horizon=10)
+    assert open_loop_errors(arx, w)["mae_mean_k"] < 1e-5  # float32 windows
+
+
+def test_arx_needs_enough_transitions() -> None:
+    ds, *_ = _arx_plant_dataset(n=30)
+    with pytest.raises(ValueError, match="has 7 one-step transitions for ARX with lags=3, expected at least 10"):
+        fit_arx(ds, lags=3)
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser()
+    cli_sysid.add_arguments(parser)
+    return cli_sysid.run(parser.parse_args(argv))
+
+
+def test_cli_writes_an_artifact_whose_metrics_reproduce(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    csv = write_rc_dataset(tmp_path / "rc.csv", zones=2, days=4.0, seed=5)
+    config = tmp_path / "sysid.json"
+    config.write_text(json.dumps(TINY.to_dict() | {"epochs": 3}))
+    out = tmp_path / "ssm"
+    assert _cli(["--data", str(csv), "--out", str(out), "--config", str(config), "--horizon", "6",
+                 "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "6-step open-loop MAE / RMSE on the test split" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["horizon"] == 6 and metrics["training"]["epochs"] == 3
+    assert (out / "prediction.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    artifact = load_ssm(out)
+    assert artifact.sysid_config.horizon == 6 and artifact.sysid_config.latent_size == 8
+    w = make_windows(artifact.dataset, "test", past_window=8, horizon=6)
+    again = open_loop_errors(ssm_predictor(artifact.model), w)
+    assert again["mae_k"] == pytest.approx(metrics["models"]["neural_ssm"]["mae_k"], rel=1e-6)  # BLAS threads
+    still = open_loop_errors(persistence, w)
+    assert still["mae_mean_k"] == pytest.approx(metrics["models"]["persistence"]["mae_mean_k"], rel=1e-12)
+    assert metrics["eigenvalues"]["in_band"] is True
+    assert metrics["eigenvalues"]["max_modulus"] == pytest.approx(artifact.model.spectral_radius(), rel=1e-9)
+    assert np.array(metrics["gains"]["neural_ssm"]["step_response_k"]).shape == (2, 3)
+
+
+def test_cli_reports_bad_dataset(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    csv = write_rc_dataset(tmp_path / "rc.csv", zones=2, days=1.0)
+    assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--no-progress"]) == 2
+    assert "error: dataset split 'train' has 32 samples, too few for the horizon" in capsys.readouterr().err
+    assert not (tmp_path / "ssm").exists()
+
+
+def test_cli_reports_bad_config(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    config = tmp_path / "bad.json"
+    config.write_text(json.dumps({"latent_size": 8, "horizn": 4}))
+    assert _cli(["--data", str(tmp_path / "x.csv"), "--out", str(tmp_path / "o"), "--config", str(config)]) == 2
+    assert "SysidConfig has no fields ['horizn']" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_identified_gains_have_the_physical_sign(rc_dataset: Dataset) -> None:
+    """Heating a zone (its flow, or the supply temperature) must warm it, in the identified model and in ARX."""
+    import dataclasses
+
+    from training.evaluation import ssm_gains
+    config = dataclasses.replace(TINY, horizon=16, past_window=16, epochs=60, patience=60)
+    result = train_ssm(rc_dataset, config, progress=False)
+    start, stop = rc_dataset.split["train"]
+    step = 0.25 * (rc_dataset.input_max - rc_dataset.input_min)
+    gains = ssm_gains(result.model, rc_dataset.u[start:stop].mean(0), rc_dataset.d[start:stop].mean(0), step=step,
+                      horizon=16)
+    response = np.array(gains["step_response_k"])
+    assert np.all(response[:, 0] > 0.05), response  # supply temperature warms every zone
+    assert np.all(np.diag(response[:, 1:]) > 0.1), response  # a zone's own flow warms it
+    assert np.all(np.diag(response[:, 1:]) > np.abs(response[:, 1:][~np.eye(2, dtype=bool)]))
+    torch.testing.assert_close(torch.tensor(np.array(gains["steady_state_k_per_unit"])[:, 1:].diagonal() > 0),
+                               torch.tensor([True, True]))
