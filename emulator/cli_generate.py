@@ -54,8 +54,8 @@ def run(args: argparse.Namespace) -> int:
         if steps < 1:
             raise DatasetError(f"--days must give at least one step, got {args.days}")
         if args.disturbances is None:
-            disturbances = builtin_disturbances(envelope, start=start, steps=steps, horizon=FORECAST_HORIZON,
-                                                weather=args.weather, seed=args.seed)
+            disturbances = builtin_disturbances(envelope, start=start, steps=steps, weather=args.weather,
+                                                seed=args.seed)  # the dataset needs no forecast rows
         else:
             disturbances = load_disturbances(args.disturbances, envelope, steps=steps, horizon=FORECAST_HORIZON,
                                              start=start)

@@ -65,7 +65,7 @@ def test_sidecar_records_the_weather_dates(dataset: tuple[pd.DataFrame, dict, Pa
     assert source["weather_file"] == "723170TYA.CSV"
     # 2026-10-11 00:00 UTC is 10-10 19:00 at the station (UTC-5): the TMY row ending 20:00 (October is from 1980)
     assert source["weather_first_source_time"] == "1980-10-10T20:00:00-05:00"
-    assert source["weather_last_source_time"] == "1980-10-15T03:00:00-05:00"  # 4 days + 32 forecast rows later
+    assert source["weather_last_source_time"] == "1980-10-14T19:00:00-05:00"  # last row: 10-14 23:45 UTC
     assert meta["source"]["n_states"] == 150
     assert out.with_suffix(".png").stat().st_size > 10_000
 
