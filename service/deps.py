@@ -1,11 +1,15 @@
 """Route dependencies, as ``Annotated`` aliases: the registry, the settings, the metrics and the caller.
 
-All are ``async`` so FastAPI resolves them on the event loop, not in its thread pool.
+All are ``async`` so FastAPI resolves them on the event loop, not in its thread pool. The three hot routes
+(``/v1/control``, ``/v1/control/batch``, ``/v2/models/{name}/infer``) take :func:`hot_context` instead: FastAPI's
+dependency resolution was a third of their in-process time (benchmarks/bench_service_inprocess.py); their
+``X-API-Key`` header is documented with :data:`API_KEY_PARAMETER`.
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+from dataclasses import dataclass
+from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
 
@@ -14,7 +18,20 @@ from service.metrics import Metrics
 from service.registry import ModelRegistry
 from service.settings import Settings
 
-__all__ = ["CallerDep", "MetricsDep", "RegistryDep", "SettingsDep"]
+__all__ = [
+    "API_KEY_PARAMETER",
+    "CallerDep",
+    "HotContext",
+    "MetricsDep",
+    "RegistryDep",
+    "SettingsDep",
+    "hot_context",
+]
+
+_KEY_DESCRIPTION = "API key (see service/auth.py); not needed when the service runs open."
+API_KEY_PARAMETER: dict[str, Any] = {"name": API_KEY_HEADER, "in": "header", "required": False,
+                                     "schema": {"type": "string"}, "description": _KEY_DESCRIPTION}
+"""The OpenAPI parameter object of the ``X-API-Key`` header, for routes that read it without a dependency."""
 
 
 async def get_registry(request: Request) -> ModelRegistry:
@@ -34,8 +51,7 @@ async def get_metrics(request: Request) -> Metrics:
 
 async def get_caller(
     request: Request,
-    api_key: Annotated[str | None, Header(alias=API_KEY_HEADER, description="API key (see service/auth.py); "
-                                          "not needed when the service runs open.")] = None,
+    api_key: Annotated[str | None, Header(alias=API_KEY_HEADER, description=_KEY_DESCRIPTION)] = None,
 ) -> Caller:
     """The caller of the ``X-API-Key`` header; 401 without a valid key (unless no key is configured)."""
     keys: KeyStore = request.app.state.keys
@@ -46,3 +62,24 @@ RegistryDep = Annotated[ModelRegistry, Depends(get_registry)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 CallerDep = Annotated[Caller, Depends(get_caller)]
+
+
+@dataclass(frozen=True)
+class HotContext:
+    """What a hot route needs, read straight from ``app.state``."""
+
+    registry: ModelRegistry
+    """The models."""
+    settings: Settings
+    """The settings."""
+    metrics: Metrics
+    """The metrics."""
+    caller: Caller
+    """Who is calling (the key was checked)."""
+
+
+def hot_context(request: Request) -> HotContext:
+    """The registry, settings, metrics and the authenticated caller; raises NotAuthenticated (401)."""
+    state = request.app.state
+    caller = state.keys.authenticate(request.headers.get(API_KEY_HEADER))
+    return HotContext(registry=state.registry, settings=state.settings, metrics=state.metrics, caller=caller)

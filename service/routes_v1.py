@@ -14,7 +14,7 @@ import orjson
 from fastapi import APIRouter, Request, Response
 
 from service.control import answer_batch, answer_one
-from service.deps import CallerDep, MetricsDep, RegistryDep, SettingsDep
+from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
 from service.errors import ModelLoadError
 from service.parsing import may_hold_booleans, parse_object, read_body
 from service.schemas import (
@@ -46,7 +46,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 
 
 def _body_schema(name: str) -> dict[str, Any]:
-    return {"requestBody": {"required": True, "content": {_JSON: {"schema": {"$ref": f"#/components/schemas/{name}"}}}}}
+    return {"requestBody": {"required": True, "content": {_JSON: {"schema": {"$ref": f"#/components/schemas/{name}"}}}},
+            "parameters": [API_KEY_PARAMETER]}
 
 
 def _encode(payload: Any) -> Response:
@@ -55,25 +56,25 @@ def _encode(payload: Any) -> Response:
 
 @router.post("/control", response_model=ControlResponse, responses=_ERRORS,
              openapi_extra=_body_schema("ControlRequest"), summary="The control trajectory for one building")
-async def control(request: Request, caller: CallerDep, registry: RegistryDep, settings: SettingsDep,
-                  metrics: MetricsDep) -> Response:
+async def control(request: Request) -> Response:
     """Body: a ControlRequest. Answers a ControlResponse: N x nu controls inside the input bounds."""
-    body = await read_body(request, limit=settings.max_body_bytes)
+    ctx = hot_context(request)
+    body = await read_body(request, limit=ctx.settings.max_body_bytes)
     state = request.scope["state"]
-    payload = answer_one(parse_object(body), registry=registry, caller=caller, metrics=metrics,
+    payload = answer_one(parse_object(body), registry=ctx.registry, caller=ctx.caller, metrics=ctx.metrics,
                          request_id=state["request_id"], state=state, strict=may_hold_booleans(body))
     return _encode(payload)
 
 
 @router.post("/control/batch", response_model=BatchControlResponse, responses=_ERRORS,
              openapi_extra=_body_schema("BatchControlRequest"), summary="Many control trajectories in one call")
-async def control_batch(request: Request, caller: CallerDep, registry: RegistryDep, settings: SettingsDep,
-                        metrics: MetricsDep) -> Response:
+async def control_batch(request: Request) -> Response:
     """Body: a BatchControlRequest. One onnxruntime call per model; errors name ``requests[i].<field>``."""
-    body = await read_body(request, limit=settings.max_body_bytes)
+    ctx = hot_context(request)
+    body = await read_body(request, limit=ctx.settings.max_body_bytes)
     state = request.scope["state"]
-    payload = answer_batch(parse_object(body), registry=registry, caller=caller, metrics=metrics,
-                           request_id=state["request_id"], max_batch=settings.max_batch, state=state,
+    payload = answer_batch(parse_object(body), registry=ctx.registry, caller=ctx.caller, metrics=ctx.metrics,
+                           request_id=state["request_id"], max_batch=ctx.settings.max_batch, state=state,
                            strict=may_hold_booleans(body))
     return _encode(payload)
 

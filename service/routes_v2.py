@@ -17,7 +17,7 @@ import orjson
 from fastapi import APIRouter, Request, Response
 
 from service import __version__
-from service.deps import CallerDep, MetricsDep, RegistryDep, SettingsDep
+from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
 from service.errors import InvalidInput, ModelNotFound, NoModelLoaded
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
 from service.parsing import (
@@ -134,15 +134,15 @@ def _parse_tensor(index: int, tensor: Any, policy: OnnxPolicy, *, strict: bool) 
 
 @router.post("/models/{name}/infer", response_model=V2InferResponse, responses=_ERRORS,
              openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
-                 "schema": {"$ref": "#/components/schemas/V2InferRequest"}}}}},
+                 "schema": {"$ref": "#/components/schemas/V2InferRequest"}}}}, "parameters": [API_KEY_PARAMETER]},
              summary="Inference on the graph's named input tensors")
-async def infer(name: str, request: Request, caller: CallerDep, registry: RegistryDep, settings: SettingsDep,
-                metrics: MetricsDep) -> Response:
-    body = await read_body(request, limit=settings.max_body_bytes)
+async def infer(name: str, request: Request) -> Response:
+    ctx = hot_context(request)
+    body = await read_body(request, limit=ctx.settings.max_body_bytes)
     obj = parse_object(body)
-    policy = registry.get(name, visible=caller.models)
+    policy = ctx.registry.get(name, visible=ctx.caller.models)
     request.scope["state"]["model"] = policy.name
-    caller.require_model(policy.name)
+    ctx.caller.require_model(policy.name)
     check_fields(obj, allowed=frozenset({"id", "parameters", "inputs", "outputs"}))
     request_id = string_field(obj, "id") or request.scope["state"]["request_id"]
     tensors = obj.get("inputs")
@@ -167,7 +167,7 @@ async def infer(name: str, request: Request, caller: CallerDep, registry: Regist
         raise InvalidInput(f"outputs: the only output is {OUTPUT_TENSOR!r}, got {outputs!r}")
     start = time.perf_counter()
     out = policy.predict(arrays, row_prefix=lambda row: f"batch row {row}: ")
-    metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start,
+    ctx.metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start,
                               trajectories=int(out.controls.shape[0]), clipped=int(out.clipped.sum()),
                               fallbacks=int(out.fallback.sum()))
     payload = {

@@ -14,6 +14,9 @@ Kinds (``KINDS``), all deterministic for a given ``seed``:
 * ``nan_if_negative_past``: the affine law, but NaN in every batch row whose past outputs hold a negative value.
 * ``wrong_shape``: the affine law with one control too many: ``(batch, N, nu + 1)``, what a broken export looks like.
 * ``slow``: the affine law after ``delay_iterations`` passes of a tiny matrix loop (for in-flight reload tests).
+* ``mlp``: a policy of the paper's form and size: the six inputs flattened and concatenated, scaled, an MLP
+  (``hidden`` widths, GELU), then ``input_lower + sigmoid(z) * (input_upper - input_lower)``; weights from
+  :func:`mlp_parameters`, so a torch twin can be built for benchmarks.
 """
 
 from __future__ import annotations
@@ -28,9 +31,9 @@ from onnx import TensorProto, helper, numpy_helper
 
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
 
-__all__ = ["KINDS", "contract_metadata", "random_request", "write_policy_onnx"]
+__all__ = ["KINDS", "contract_metadata", "mlp_parameters", "random_request", "write_policy_onnx"]
 
-KINDS: tuple[str, ...] = ("affine", "nan", "nan_if_negative_past", "wrong_shape", "slow")
+KINDS: tuple[str, ...] = ("affine", "nan", "nan_if_negative_past", "wrong_shape", "slow", "mlp")
 OPSET = 17
 
 
@@ -90,6 +93,53 @@ def _affine_nodes(ny: int, nu_out: int, nd: int, *, gain: float, seed: int) -> t
     return nodes, inits, "law"
 
 
+def mlp_parameters(n_features: int, hidden: Sequence[int], n_out: int, *,
+                   seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Seeded (weight (in, out), bias (out,)) float32 pairs of an MLP, He-scaled, last layer scaled by 0.1."""
+    rng = np.random.default_rng(seed)
+    widths = (n_features, *hidden, n_out)
+    layers = []
+    for k, (w_in, w_out) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
+        scale = np.sqrt(2.0 / w_in) * (0.1 if k == len(widths) - 2 else 1.0)
+        layers.append(((scale * rng.standard_normal((w_in, w_out))).astype(np.float32),
+                       (0.01 * rng.standard_normal(w_out)).astype(np.float32)))
+    return layers
+
+
+def _mlp_nodes(dims: Mapping[str, tuple[int, int]], *, nu: int, horizon: int, hidden: Sequence[int],
+               seed: int) -> tuple[list[Any], list[Any]]:
+    """Nodes and initializers of the ``mlp`` kind, ending in the ``controls`` output."""
+    n_features = sum(t * d for t, d in dims.values())
+    inits = [numpy_helper.from_array(np.array([0, -1], dtype=np.int64), "flat_shape"),
+             numpy_helper.from_array(np.array([0, horizon, nu], dtype=np.int64), "out_shape"),
+             numpy_helper.from_array(np.array(21.0, dtype=np.float32), "center"),
+             numpy_helper.from_array(np.array(0.2, dtype=np.float32), "inv_scale"),
+             numpy_helper.from_array(np.array(0.5, dtype=np.float32), "half"),
+             numpy_helper.from_array(np.array(1.0, dtype=np.float32), "one"),
+             numpy_helper.from_array(np.array(1.0 / np.sqrt(2.0), dtype=np.float32), "inv_sqrt2")]
+    nodes = [helper.make_node("Reshape", [name, "flat_shape"], [f"{name}_flat"]) for name in INPUT_TENSORS]
+    nodes += [helper.make_node("Concat", [f"{name}_flat" for name in INPUT_TENSORS], ["features_raw"], axis=1),
+              helper.make_node("Sub", ["features_raw", "center"], ["features_centered"]),
+              helper.make_node("Mul", ["features_centered", "inv_scale"], ["h0"])]
+    layers = mlp_parameters(n_features, hidden, horizon * nu, seed=seed)
+    for k, (weight, bias) in enumerate(layers):
+        inits += [numpy_helper.from_array(weight, f"W{k}"), numpy_helper.from_array(bias, f"b{k}")]
+        nodes.append(helper.make_node("Gemm", [f"h{k}", f"W{k}", f"b{k}"], [f"z{k}"]))
+        if k < len(layers) - 1:  # GELU(z) = 0.5 z (1 + erf(z / sqrt 2))
+            nodes += [helper.make_node("Mul", [f"z{k}", "inv_sqrt2"], [f"s{k}"]),
+                      helper.make_node("Erf", [f"s{k}"], [f"e{k}"]),
+                      helper.make_node("Add", [f"e{k}", "one"], [f"p{k}"]),
+                      helper.make_node("Mul", [f"z{k}", f"p{k}"], [f"q{k}"]),
+                      helper.make_node("Mul", [f"q{k}", "half"], [f"h{k + 1}"])]
+    last = f"z{len(layers) - 1}"
+    nodes += [helper.make_node("Reshape", [last, "out_shape"], ["z_traj"]),
+              helper.make_node("Sigmoid", ["z_traj"], ["share"]),
+              helper.make_node("Sub", ["input_upper", "input_lower"], ["span"]),
+              helper.make_node("Mul", ["share", "span"], ["offset"]),
+              helper.make_node("Add", ["input_lower", "offset"], [OUTPUT_TENSOR])]
+    return nodes, inits
+
+
 def write_policy_onnx(
     path: Path,
     *,
@@ -106,6 +156,7 @@ def write_policy_onnx(
     model_version: str = "test-1",
     metadata_overrides: Mapping[str, str | None] | None = None,
     delay_iterations: int = 2000,
+    hidden: Sequence[int] = (100, 100, 100, 100),
 ) -> Path:
     """Write a policy of the exported interface to ``path`` and return it.
 
@@ -118,8 +169,12 @@ def write_policy_onnx(
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
     nu_out = nu + 1 if kind == "wrong_shape" else nu
+    dims = {"past_outputs": (past_window, ny), "output_lower": (horizon, ny), "output_upper": (horizon, ny),
+            "input_lower": (horizon, nu), "input_upper": (horizon, nu), "disturbance_forecast": (horizon, nd)}
     nodes, inits, law = _affine_nodes(ny, nu_out, nd, gain=gain, seed=seed)
-    if kind == "wrong_shape":
+    if kind == "mlp":
+        nodes, inits = _mlp_nodes(dims, nu=nu, horizon=horizon, hidden=hidden, seed=seed)
+    elif kind == "wrong_shape":
         nodes.append(helper.make_node("Identity", [law], [OUTPUT_TENSOR]))
     else:
         nodes += [
@@ -167,8 +222,6 @@ def write_policy_onnx(
             last = "delayed_law"
         nodes.append(helper.make_node("Identity", [last], [OUTPUT_TENSOR]))
 
-    dims = {"past_outputs": (past_window, ny), "output_lower": (horizon, ny), "output_upper": (horizon, ny),
-            "input_lower": (horizon, nu), "input_upper": (horizon, nu), "disturbance_forecast": (horizon, nd)}
     inputs = [helper.make_tensor_value_info(name, TensorProto.FLOAT, ["batch", *dims[name]]) for name in INPUT_TENSORS]
     outputs = [helper.make_tensor_value_info(OUTPUT_TENSOR, TensorProto.FLOAT, ["batch", horizon, nu_out])]
     graph = helper.make_graph(nodes, f"test_policy_{kind}", inputs, outputs, initializer=inits)

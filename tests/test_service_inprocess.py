@@ -116,6 +116,8 @@ def test_openapi_documents_the_raw_body_routes(tmp_path: Path) -> None:
         "$ref": "#/components/schemas/ControlRequest"}
     assert post["responses"]["200"]["content"]["application/json"]["schema"] == {
         "$ref": "#/components/schemas/ControlResponse"}
+    assert [p["name"] for p in post["parameters"]] == ["X-API-Key"]
+    assert [p["name"] for p in spec["paths"]["/v1/models/{name}"]["get"]["parameters"]] == ["name", "X-API-Key"]
     fields = spec["components"]["schemas"]["ControlRequest"]["properties"]
     assert "degC" in fields["past_outputs"]["description"] and "(P, ny)" in fields["past_outputs"]["description"]
     batch = spec["components"]["schemas"]["BatchControlRequest"]["properties"]["requests"]

@@ -1,0 +1,252 @@
+"""In-process cost of the service's control routes, measured side by side in one run (prints medians).
+
+    .venv/bin/python benchmarks/bench_service_inprocess.py            # paper-size policy: 6 zones, P = N = 32
+    .venv/bin/python benchmarks/bench_service_inprocess.py --ny 2 --nu 3 --nd 1
+
+The policy is the ``mlp`` kind of tests/onnx_models.py (4 x 100 GELU, the paper's form and size); its torch twin
+has the same weights. Each figure is the median over ``--repeats`` calls of the whole ASGI app (routing,
+middleware, JSON access log to /dev/null, metrics), called directly without a socket:
+
+* ``route``: POST /v1/control, the fast path (orjson, numpy checks, onnxruntime, clip, orjson);
+* ``fastapi-default``: the same work behind FastAPI's default path (pydantic body, ``response_model``);
+* ``torch-eager-route``: the fast route with the torch twin in place of onnxruntime;
+* ``batch64``: POST /v1/control/batch with 64 requests, as trajectories per second;
+* the parts on their own: JSON decode, array stacking, onnxruntime call, torch call, response encoding.
+
+This script imports torch (for the comparison); the service never does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import os
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+from fastapi import Request
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service.control import predict_items  # noqa: E402
+from service.main import create_app  # noqa: E402
+from service.model_contract import INPUT_TENSORS  # noqa: E402
+from service.policy import OnnxPolicy  # noqa: E402
+from service.schemas import ControlRequest, ControlResponse  # noqa: E402
+from service.settings import Settings  # noqa: E402
+from tests.onnx_models import mlp_parameters, random_request, write_policy_onnx  # noqa: E402
+
+TARGET_ROUTE_US = 200.0
+TARGET_BATCH_PER_S = 20_000.0
+
+
+def _scope(path: str, body: bytes) -> dict[str, Any]:
+    return {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+            "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+            "client": ("127.0.0.1", 50000), "server": ("127.0.0.1", 8000), "state": {}}
+
+
+async def call_asgi(app: Any, path: str, body: bytes) -> tuple[int, bytes]:
+    """One POST through the whole ASGI app; returns (status, body)."""
+    messages = [{"type": "http.request", "body": body, "more_body": False}]
+    status, chunks = [0], []
+
+    async def receive() -> dict[str, Any]:
+        return messages.pop() if messages else {"type": "http.disconnect"}
+
+    async def send(message: dict[str, Any]) -> None:
+        if message["type"] == "http.response.start":
+            status[0] = message["status"]
+        elif message["type"] == "http.response.body":
+            chunks.append(message.get("body", b""))
+
+    await app(_scope(path, body), receive, send)
+    return status[0], b"".join(chunks)
+
+
+async def time_route(app: Any, path: str, body: bytes, repeats: int) -> list[float]:
+    """Seconds per call, ``repeats`` calls after a warm-up; raises if a call does not answer 200."""
+    for _ in range(20):
+        status, answer = await call_asgi(app, path, body)
+        if status != 200:
+            raise RuntimeError(f"{path} answered {status}: {answer[:300]!r}")
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        await call_asgi(app, path, body)
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def time_call(fn: Callable[[], object], repeats: int) -> list[float]:
+    """Seconds per call of ``fn``."""
+    for _ in range(20):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def torch_twin(policy: OnnxPolicy, hidden: tuple[int, ...], seed: int) -> Any:
+    """The ``mlp`` policy in torch eager, same weights (imports torch)."""
+    import torch
+
+    n_features = sum(t * d for t, d in policy.shapes.values())
+    layers = mlp_parameters(n_features, hidden, policy.horizon * policy.nu, seed=seed)
+    modules: list[torch.nn.Module] = []
+    for k, (weight, bias) in enumerate(layers):
+        linear = torch.nn.Linear(*weight.shape)
+        with torch.no_grad():
+            linear.weight.copy_(torch.from_numpy(weight.T.copy()))
+            linear.bias.copy_(torch.from_numpy(bias))
+        modules.append(linear)
+        if k < len(layers) - 1:
+            modules.append(torch.nn.GELU())
+    network = torch.nn.Sequential(*modules).eval()
+    horizon, nu = policy.horizon, policy.nu
+
+    class Twin(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.network = network
+
+        def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+            features = torch.cat([x.flatten(1) for x in inputs], dim=1)
+            z = self.network((features - 21.0) * 0.2).reshape(-1, horizon, nu)
+            lower, upper = inputs[3], inputs[4]
+            return lower + torch.sigmoid(z) * (upper - lower)
+
+    return Twin().eval()
+
+
+class TorchPolicy(OnnxPolicy):
+    """The OnnxPolicy pipeline with torch eager in place of onnxruntime."""
+
+    twin: Any = None
+
+    def _run(self, feed: Any) -> np.ndarray:
+        import torch
+
+        with torch.inference_mode():
+            return self.twin(*(torch.from_numpy(feed[name]) for name in INPUT_TENSORS)).numpy()
+
+
+def add_fastapi_default_route(app: Any) -> None:
+    """POST /bench/default: the same answer through FastAPI's default body and response handling."""
+
+    @app.post("/bench/default", response_model=ControlResponse)
+    def default(body: ControlRequest, request: Request) -> ControlResponse:
+        policy = app.state.registry.get(body.model)
+        items = [body.model_dump()]
+        out = predict_items(policy, items, prefixes=("",), metrics=app.state.metrics, strict=False)
+        return ControlResponse(controls=out.controls[0].tolist(), model=policy.ref, clipped=int(out.clipped[0]),
+                               request_id=request.scope["state"]["request_id"])
+
+
+def _us(times: list[float]) -> float:
+    return statistics.median(times) * 1e6
+
+
+async def run(args: argparse.Namespace) -> int:
+    dims = {"ny": args.ny, "nu": args.nu, "nd": args.nd, "past_window": args.past_window, "horizon": args.horizon}
+    hidden = tuple(args.hidden)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_policy_onnx(Path(tmp) / "policy.onnx", **dims, kind="mlp", hidden=hidden, seed=args.seed,
+                                 input_min=[0.0] * args.nu, input_max=[1.0] * args.nu)
+        app = create_app(Settings(model_dir=Path(tmp)))
+        for handler in logging.getLogger("service").handlers:
+            if isinstance(handler, logging.StreamHandler):
+                handler.setStream(open(os.devnull, "w"))  # noqa: SIM115 - keeps the JSON formatting cost
+        add_fastapi_default_route(app)
+        async with app.router.lifespan_context(app):
+            policy = app.state.registry.get("policy")
+            body_dict = random_request(**dims, seed=args.seed)
+            body = orjson.dumps(body_dict)
+            batch = orjson.dumps({"requests": [random_request(**dims, seed=s) for s in range(args.batch)]})
+            feed = {k: np.asarray([body_dict[k]], dtype=np.float32) for k in INPUT_TENSORS}
+
+            twin = torch_twin(policy, hidden, args.seed)
+            torch_policy = TorchPolicy(name="policy", session=policy.session, metadata=policy.metadata,
+                                       sha256=policy.sha256, path=path)
+            torch_policy.twin = twin
+            onnx_out, torch_out = policy._run(feed), torch_policy._run(feed)
+            parity = float(np.abs(onnx_out - torch_out).max())
+
+            import torch
+
+            torch.set_num_threads(1)
+            results: dict[str, float] = {}
+            rounds: dict[str, list[float]] = {k: [] for k in ("route", "fastapi-default", "torch-eager-route",
+                                                              "batch64")}
+            for _ in range(args.rounds):  # interleaved, so that the machine's load hits every figure alike
+                rounds["route"] += await time_route(app, "/v1/control", body, args.repeats)
+                rounds["fastapi-default"] += await time_route(app, "/bench/default", body, args.repeats)
+                app.state.registry._models["policy"] = torch_policy
+                rounds["torch-eager-route"] += await time_route(app, "/v1/control", body, args.repeats)
+                app.state.registry._models["policy"] = policy
+                rounds["batch64"] += await time_route(app, "/v1/control/batch", batch, max(args.repeats // 20, 10))
+            results = {k: _us(v) for k, v in rounds.items()}
+
+            parsed = orjson.loads(body)
+            from service.parsing import stack_field
+
+            parts = {
+                "json-decode": _us(time_call(lambda: orjson.loads(body), args.repeats)),
+                "stack-arrays": _us(time_call(lambda: [stack_field([parsed], f, policy.shapes[f], prefixes=("",))
+                                                       for f in INPUT_TENSORS], args.repeats)),
+                "onnxruntime-call": _us(time_call(lambda: policy._run(feed), args.repeats)),
+                "torch-eager-call": _us(time_call(lambda: torch_policy._run(feed), args.repeats)),
+                "predict (pre+ort+post)": _us(time_call(lambda: policy.predict(feed), args.repeats)),
+                "encode-response": _us(time_call(lambda: orjson.dumps(
+                    {"controls": onnx_out[0], "model": policy.ref, "clipped": 0, "fallback": None,
+                     "request_id": "x" * 32}, option=orjson.OPT_SERIALIZE_NUMPY), args.repeats)),
+            }
+
+    batch_per_s = args.batch / (results["batch64"] * 1e-6)
+    print(f"service in-process benchmark: ny={args.ny} nu={args.nu} nd={args.nd} P={args.past_window} "
+          f"N={args.horizon} hidden={list(hidden)} body={len(body)} B, batch body={len(batch)} B; "
+          f"medians of {args.rounds} x {args.repeats} calls; onnx/torch max |diff| = {parity:.1e}")
+    print(f"  POST /v1/control (fast route, whole app)   {results['route']:8.1f} us   "
+          f"target <= {TARGET_ROUTE_US:.0f} us  {'OK' if results['route'] <= TARGET_ROUTE_US else 'MISSED'}")
+    print(f"  same work, FastAPI default path            {results['fastapi-default']:8.1f} us   "
+          f"fast route is {results['fastapi-default'] / results['route']:.2f}x faster")
+    print(f"  fast route with torch eager inference      {results['torch-eager-route']:8.1f} us   "
+          f"onnxruntime route is {results['torch-eager-route'] / results['route']:.2f}x faster")
+    print(f"  POST /v1/control/batch, {args.batch} requests        {results['batch64']:8.1f} us   "
+          f"= {batch_per_s:,.0f} trajectories/s, target >= {TARGET_BATCH_PER_S:,.0f}  "
+          f"{'OK' if batch_per_s >= TARGET_BATCH_PER_S else 'MISSED'}")
+    for name, value in parts.items():
+        print(f"    part: {name:<24} {value:8.1f} us")
+    print(f"  torch eager / onnxruntime, one call: {parts['torch-eager-call'] / parts['onnxruntime-call']:.2f}x")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ny", type=int, default=6, help="zones (outputs), default 6")
+    parser.add_argument("--nu", type=int, default=7, help="inputs, default 7 (supply temperature + 6 flows)")
+    parser.add_argument("--nd", type=int, default=3, help="disturbances, default 3")
+    parser.add_argument("--past-window", type=int, default=32, help="P, default 32")
+    parser.add_argument("--horizon", type=int, default=32, help="N, default 32")
+    parser.add_argument("--hidden", type=int, nargs="+", default=[100, 100, 100, 100], help="MLP widths")
+    parser.add_argument("--batch", type=int, default=64, help="requests per batch call, default 64")
+    parser.add_argument("--repeats", type=int, default=400, help="calls per figure and round, default 400")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds, default 3")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the request")
+    return asyncio.run(run(parser.parse_args(argv)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
