@@ -121,3 +121,12 @@ def test_bad_excitation_config_is_refused() -> None:
         ExcitationConfig(mode_shares=(0.5, 0.5, 0.5))
     with pytest.raises(DatasetError, match=r"setpoint_range must be \(low, high\) with low <= high"):
         ExcitationConfig(setpoint_range=(23.0, 19.0))
+
+
+def test_generate_is_deterministic_per_seed(tmp_path: Path) -> None:
+    frames = []
+    for name, seed in (("a", 7), ("b", 7), ("c", 8)):
+        out = tmp_path / f"{name}.csv"
+        assert main(["generate", "--days", "1", "--seed", str(seed), "--out", str(out), "--no-plot"]) == 0
+        frames.append(out.read_text())
+    assert frames[0] == frames[1] and frames[0] != frames[2]
