@@ -17,8 +17,10 @@ from service.control import answer_batch, answer_one
 from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
 from service.errors import ModelLoadError
 from service.parsing import may_hold_booleans, parse_object, read_body
+from service.policy import probe_inputs
 from service.schemas import (
     BatchControlResponse,
+    ControlRequest,
     ControlResponse,
     ErrorResponse,
     ModelInfo,
@@ -93,6 +95,18 @@ async def model_info(name: str, request: Request, caller: CallerDep, registry: R
     request.scope["state"]["model"] = policy.name
     caller.require_model(policy.name)
     return policy.info
+
+
+@router.get("/models/{name}/example", response_model=ControlRequest, responses=_ERRORS,
+             summary="A valid ControlRequest for this model (its probe), to try the API")
+async def model_example(name: str, request: Request, caller: CallerDep, registry: RegistryDep) -> ControlRequest:
+    """Past outputs 21 degC, comfort band [20, 23] degC, the physical input limits, zero disturbances: POST it to
+    /v1/control as is."""
+    policy = registry.get(name, visible=caller.models)
+    request.scope["state"]["model"] = policy.name
+    caller.require_model(policy.name)
+    arrays = {field: value[0].tolist() for field, value in probe_inputs(policy).items()}
+    return ControlRequest(model=policy.name, **arrays)
 
 
 @router.post("/models/{name}/reload", response_model=ReloadResponse, responses=_ERRORS,

@@ -181,3 +181,14 @@ def test_single_and_batch_routes_agree(tmp_path: Path) -> None:
         singles = [client.post("/v1/control", json=item).json()["controls"] for item in items]
         batch = client.post("/v1/control/batch", json={"requests": items}).json()["responses"]
     np.testing.assert_allclose([b["controls"] for b in batch], singles, atol=1e-5)
+
+
+def test_the_example_request_of_a_model_is_answered(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "house.onnx", ny=3, nu=2, nd=2, past_window=4, horizon=6, input_min=[20, 0],
+                      input_max=[70, 1])
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        example = client.get("/v1/models/house/example").json()
+        answer = client.post("/v1/control", json=example)
+    assert example["model"] == "house" and np.shape(example["past_outputs"]) == (4, 3)
+    assert example["input_lower"] == [[20.0, 0.0]] * 6 and example["input_upper"] == [[70.0, 1.0]] * 6
+    assert answer.status_code == 200 and np.shape(answer.json()["controls"]) == (6, 2)
