@@ -326,6 +326,8 @@ class LoadResult:
     """Fixed rate only: steps whose answer came after the building's next tick (the building then sends at once)."""
     client_cpu_s: float
     """CPU time of this (client) process during the run, s."""
+    started_unix_s: float
+    """Wall-clock time of the start, s since the epoch (to line the run up with other measurements)."""
     buildings: tuple[VirtualBuilding, ...] = field(repr=False)
     """The buildings, for their KPIs."""
 
@@ -530,6 +532,7 @@ async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig
     else:
         sender = _Sender(http, headers=headers, timeout_s=config.timeout_s, shape=shape, tally=tally)
     cpu0 = time.process_time()
+    started_unix = time.time()
     t0 = time.perf_counter()
     bar = tqdm(total=int(config.duration_s), desc="load", unit="s", disable=not progress)
     ticker = asyncio.create_task(_ticker(bar, tally, t0, config.duration_s)) if progress else None
@@ -549,5 +552,5 @@ async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig
         status_counts=dict(sorted(tally.status.items())), error_counts=dict(sorted(tally.errors.items())),
         outside_bounds=int(tally.outside), outside_bounds_entries=int(tally.outside_entries),
         http_calls=tally.http_calls, late_steps=tally.late, client_cpu_s=time.process_time() - cpu0,
-        buildings=fleet.buildings,
+        started_unix_s=started_unix, buildings=fleet.buildings,
     )

@@ -50,6 +50,7 @@ def summarize(result: LoadResult, *, ts: float, **extra: Any) -> dict[str, Any]:
     return {
         "settings": extra,
         "machine": machine_info(),
+        "started_unix_s": result.started_unix_s,
         "elapsed_s": result.elapsed_s,
         "requests": {
             "sent": result.requests,

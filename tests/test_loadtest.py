@@ -293,6 +293,7 @@ def test_report_matches_the_measurements(served: tuple[object, ControlClient], t
     assert [b["requests"] for b in saved["buildings"]] == [vb.steps for vb in fleet.buildings]
     assert [b["steps"] for b in saved["buildings"]] == [vb.steps for vb in fleet.buildings]
     assert saved["settings"] == {"buildings": 3} and saved["machine"]["cpu_count"] >= 1
+    assert saved["started_unix_s"] == result.started_unix_s > 1.7e9
     assert (tmp_path / "latency.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = format_table(summary)
     assert "requests sent                     30" in table and "200: 30" in table and "0 (must be 0)" in table
@@ -303,7 +304,7 @@ def test_summary_of_an_empty_run_is_defined(served: tuple[object, ControlClient]
     fleet = fleet_of(template, 1)
     empty = LoadResult(elapsed_s=0.0, sent_at_s=np.zeros(0), latency_s=np.zeros(0), outcome=(),
                        building=np.zeros(0, dtype=int), status_counts={}, error_counts={}, outside_bounds=0,
-                       outside_bounds_entries=0, http_calls=0, late_steps=0, client_cpu_s=0.0,
+                       outside_bounds_entries=0, http_calls=0, late_steps=0, client_cpu_s=0.0, started_unix_s=0.0,
                        buildings=fleet.buildings)
     summary = summarize(empty, ts=fleet.ts)
     assert summary["latency_ms"]["p99"] == 0.0 and summary["throughput_rps"] == 0.0
