@@ -21,7 +21,8 @@ __all__ = ["JsonFormatter", "configure_logging", "new_request_id", "request_id_v
 
 request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
 
-_RESERVED = set(logging.LogRecord("", 0, "", 0, "", None, None).__dict__) | {"message", "asctime", "taskName"}
+_RESERVED = set(logging.LogRecord("", 0, "", 0, "", None, None).__dict__) | {"message", "asctime", "taskName",
+                                                                              "color_message"}  # uvicorn's ANSI copy
 
 
 def new_request_id() -> str:
