@@ -52,12 +52,13 @@ def test_train_policy_runs_sysid_then_policy_and_moves_the_result_in_place(tmp_p
     data.parent.mkdir()
     data.write_text("time\n")
     out = tmp_path / "models" / "building-7.onnx"
-    result = _train(["--data", str(data), "--out", str(out), "--work", str(tmp_path / "work")], fake_python)
+    result = _train(["--data", str(data), "--out", str(out), "--work", str(tmp_path / "work"),
+                     "--sysid-args", "--epochs 2 --max-minutes 0.5", "--policy-args", "--updates 10"], fake_python)
     assert result.returncode == 0, result.stderr
     calls = (tmp_path / "calls.log").read_text().splitlines()
     assert calls == [
-        f"-m training sysid --data {data} --out {tmp_path / 'work' / 'ssm'}",
-        f"-m training policy --ssm {tmp_path / 'work' / 'ssm'} --out {tmp_path / 'work' / 'policy.onnx'}",
+        f"-m training sysid --data {data} --out {tmp_path / 'work' / 'ssm'} --epochs 2 --max-minutes 0.5",
+        f"-m training policy --ssm {tmp_path / 'work' / 'ssm'} --out {tmp_path / 'work' / 'policy.onnx'} --updates 10",
     ]
     assert out.read_text() == "made by fake python\n"
     assert sorted(path.name for path in out.parent.iterdir()) == ["building-7.onnx"]  # no partial file left
@@ -95,7 +96,8 @@ def test_train_policy_rejects_bad_arguments(args: list[str], message: str, fake_
 def test_train_policy_help_lists_every_option(fake_python: dict[str, str]) -> None:
     result = _train(["--help"], fake_python)
     assert result.returncode == 0
-    for option in ("--data FILE", "--out FILE", "--work DIR", "--generate-days N", "--seed S"):
+    for option in ("--data FILE", "--out FILE", "--work DIR", "--generate-days N", "--seed S", "--sysid-args",
+                   "--policy-args"):
         assert option in result.stdout
 
 
