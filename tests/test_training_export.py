@@ -15,7 +15,14 @@ from service.model_contract import INPUT_TENSORS, METADATA_KEYS, OUTPUT_TENSOR, 
 from tests.test_training_policy import toy_dataset
 from training.config import PolicyConfig
 from training.dpc import build_policy
-from training.export import PARITY_TOLERANCE, ExportError, check_parity, export_policy, policy_metadata
+from training.export import (
+    PARITY_TOLERANCE,
+    ExportError,
+    check_parity,
+    export_policy,
+    policy_metadata,
+    random_policy_inputs,
+)
 
 CONFIG = PolicyConfig(horizon=8, hidden=(32, 32, 32))
 
@@ -112,3 +119,18 @@ def test_model_version_is_deterministic_and_follows_the_weights(exported) -> Non
     assert policy_metadata(other, dataset=data, ssm_sha256="ab" * 32,
                            training_settings={})["model_version"] != metadata["model_version"]
     assert json.loads(json.dumps(metadata)) == metadata  # JSON-ready
+
+
+def test_the_service_loads_the_export_and_answers_like_torch(exported) -> None:
+    from service.policy import OnnxPolicy
+
+    policy, _, path, metadata = exported
+    served = OnnxPolicy.load(path)
+    assert served.version == metadata["model_version"] and (served.horizon, served.nu) == (8, 4)
+    inputs = random_policy_inputs(policy, 5, rng=np.random.default_rng(3))
+    answer = served.predict({name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs.as_tuple(),
+                                                                          strict=True)})
+    with torch.no_grad():
+        expected = policy.act(inputs).numpy()
+    np.testing.assert_allclose(answer.controls, expected, atol=PARITY_TOLERANCE)
+    assert not answer.fallback.any()

@@ -99,3 +99,13 @@ def test_input_energy_variant_trains_too() -> None:
     assert result.history[-1]["dev_total"] < result.history[0]["dev_total"]
     sampler = ControlSampler(data, past_window=4, horizon=8, config=config)
     assert sampler.sample("test", 3, rng=np.random.default_rng(0)).batch_size == 3
+
+
+class _DivergingPlant(ToyPlant):
+    def step(self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        return x * 1e30
+
+
+def test_a_diverging_model_stops_training_with_a_clear_error() -> None:
+    with pytest.raises(FloatingPointError, match=r"DPC loss is not finite at update 1 .* predictions diverge"):
+        train_policy(_DivergingPlant(ny=2, past_window=4), toy_dataset(ny=2), config=SMALL, progress=False)

@@ -102,6 +102,9 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
     for update in bar:
         terms, _ = policy_loss(policy, model, sampler.sample("train", config.batch_size, rng=rng), dataset=dataset,
                                config=config)
+        if not torch.isfinite(terms.total):
+            raise FloatingPointError(f"DPC loss is not finite at update {update} ({terms.as_floats()}): the SSM's "
+                                     f"predictions diverge for these inputs; check the artifact's metrics")
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
         optimizer.step()
