@@ -6,6 +6,7 @@ from collections.abc import Iterator
 
 import httpx
 import numpy as np
+import orjson
 import pytest
 
 from service.main import create_app
@@ -113,3 +114,53 @@ def test_infer_on_an_unknown_model_is_a_404(client: httpx.Client) -> None:
     response = client.post("/v2/models/nope/infer", json=_infer_body(_bodies(1)))
     assert response.status_code == 404
     assert response.json() == {"error": "model 'nope' is not loaded; expected one of ['policy']"}
+
+
+def _binary_body(bodies: list[dict], *, binary_output: bool = True) -> tuple[bytes, dict[str, str]]:
+    """An infer request in the binary tensor data extension: JSON header, then the raw float32 tensors."""
+    inputs, blobs = [], []
+    for name in INPUT_TENSORS:
+        array = np.asarray([b[name] for b in bodies], dtype="<f4")
+        blobs.append(array.tobytes())
+        inputs.append({"name": name, "datatype": "FP32", "shape": list(array.shape),
+                       "parameters": {"binary_data_size": len(blobs[-1])}})
+    head = orjson.dumps({"inputs": inputs, "outputs": [{"name": "controls",
+                                                        "parameters": {"binary_data": binary_output}}]})
+    return head + b"".join(blobs), {"Inference-Header-Content-Length": str(len(head)),
+                                    "Content-Type": "application/octet-stream"}
+
+
+def test_binary_tensor_extension_both_ways_equals_json(client: httpx.Client) -> None:
+    bodies = _bodies(4)
+    content, headers = _binary_body(bodies)
+    response = client.post("/v2/models/policy/infer", content=content, headers=headers)
+    assert response.status_code == 200, response.text[:300]
+    size = int(response.headers["inference-header-content-length"])
+    head = orjson.loads(response.content[:size])
+    (output,) = head["outputs"]
+    assert output["shape"] == [4, N, NU] and output["parameters"] == {"binary_data_size": 4 * N * NU * 4}
+    controls = np.frombuffer(response.content[size:], dtype="<f4").reshape(output["shape"])
+    json_answer = client.post("/v2/models/policy/infer", json=_infer_body(bodies)).json()["outputs"][0]
+    np.testing.assert_allclose(controls, np.asarray(json_answer["data"]).reshape(4, N, NU), atol=1e-7)
+    text, text_headers = _binary_body(bodies, binary_output=False)
+    as_json = client.post("/v2/models/policy/infer", content=text, headers=text_headers).json()["outputs"][0]
+    np.testing.assert_allclose(as_json["data"], controls.ravel(), atol=1e-7)
+
+
+def test_binary_tensor_extension_errors(client: httpx.Client) -> None:
+    content, headers = _binary_body(_bodies(1))
+    short = client.post("/v2/models/policy/infer", content=content[:-4], headers=headers)
+    assert short.status_code == 422
+    assert short.json()["error"].startswith("disturbance_forecast.parameters.binary_data_size: expected "
+                                            f"{N * ND * 4} bytes for FP32 [1, {N}, {ND}], got {N * ND * 4}")
+    extra = client.post("/v2/models/policy/infer", content=content + b"\0" * 8, headers=headers)
+    assert extra.status_code == 422 and extra.json()["error"].startswith("binary data: the tensors' binary_data_")
+    bad_header = client.post("/v2/models/policy/infer", content=content,
+                             headers={**headers, "Inference-Header-Content-Length": str(len(content) + 1)})
+    assert bad_header.status_code == 400
+    assert bad_header.json()["error"].startswith("Inference-Header-Content-Length: expected the byte size")
+    size = int(headers["Inference-Header-Content-Length"])
+    no_header = client.post("/v2/models/policy/infer", content=content[:size])
+    assert no_header.status_code == 422
+    assert no_header.json()["error"] == ("past_outputs.parameters.binary_data_size: given, but the request has no "
+                                         "Inference-Header-Content-Length header")
