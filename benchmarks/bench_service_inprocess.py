@@ -10,7 +10,9 @@ middleware, JSON access log to /dev/null, metrics), called directly without a so
 * ``route``: POST /v1/control, the fast path (orjson, numpy checks, onnxruntime, clip, orjson);
 * ``fastapi-default``: the same work behind FastAPI's default path (pydantic body, ``response_model``);
 * ``torch-eager-route``: the fast route with the torch twin in place of onnxruntime;
+* ``constant``: a route that reads the same body and answers a constant: the framework's own cost;
 * ``batch64``: POST /v1/control/batch with 64 requests, as trajectories per second;
+* ``v2-binary64``: the same 64 through POST /v2/models/policy/infer with the binary tensor data extension;
 * the parts on their own: JSON decode, array stacking, onnxruntime call, torch call, response encoding.
 
 This script imports torch (for the comparison); the service never does.
@@ -42,20 +44,22 @@ from service.model_contract import INPUT_TENSORS  # noqa: E402
 from service.policy import OnnxPolicy  # noqa: E402
 from service.schemas import ControlRequest, ControlResponse  # noqa: E402
 from service.settings import Settings  # noqa: E402
-from tests.onnx_models import mlp_parameters, random_request, write_policy_onnx  # noqa: E402
+from tests.onnx_models import binary_infer_body, mlp_parameters, random_request, write_policy_onnx  # noqa: E402
 
 TARGET_ROUTE_US = 200.0
 TARGET_BATCH_PER_S = 20_000.0
 
 
-def _scope(path: str, body: bytes) -> dict[str, Any]:
+def _scope(path: str, body: bytes, headers: dict[str, str]) -> dict[str, Any]:
+    extra = [(k.lower().encode(), v.encode()) for k, v in headers.items()]
     return {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
             "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
-            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                        *extra],
             "client": ("127.0.0.1", 50000), "server": ("127.0.0.1", 8000), "state": {}}
 
 
-async def call_asgi(app: Any, path: str, body: bytes) -> tuple[int, bytes]:
+async def call_asgi(app: Any, path: str, body: bytes, headers: dict[str, str] | None = None) -> tuple[int, bytes]:
     """One POST through the whole ASGI app; returns (status, body)."""
     messages = [{"type": "http.request", "body": body, "more_body": False}]
     status, chunks = [0], []
@@ -69,20 +73,21 @@ async def call_asgi(app: Any, path: str, body: bytes) -> tuple[int, bytes]:
         elif message["type"] == "http.response.body":
             chunks.append(message.get("body", b""))
 
-    await app(_scope(path, body), receive, send)
+    await app(_scope(path, body, headers or {}), receive, send)
     return status[0], b"".join(chunks)
 
 
-async def time_route(app: Any, path: str, body: bytes, repeats: int) -> list[float]:
+async def time_route(app: Any, path: str, body: bytes, repeats: int,
+                     headers: dict[str, str] | None = None) -> list[float]:
     """Seconds per call, ``repeats`` calls after a warm-up; raises if a call does not answer 200."""
     for _ in range(20):
-        status, answer = await call_asgi(app, path, body)
+        status, answer = await call_asgi(app, path, body, headers)
         if status != 200:
             raise RuntimeError(f"{path} answered {status}: {answer[:300]!r}")
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        await call_asgi(app, path, body)
+        await call_asgi(app, path, body, headers)
         times.append(time.perf_counter() - start)
     return times
 
@@ -143,6 +148,16 @@ class TorchPolicy(OnnxPolicy):
             return self.twin(*(torch.from_numpy(feed[name]) for name in INPUT_TENSORS)).numpy()
 
 
+def add_constant_route(app: Any, answer: bytes) -> None:
+    """POST /bench/constant: reads the body, answers ``answer``: what the framework alone costs."""
+    from fastapi import Response
+
+    @app.post("/bench/constant")
+    async def constant(request: Request) -> Response:
+        await request.body()
+        return Response(answer, media_type="application/json")
+
+
 def add_fastapi_default_route(app: Any) -> None:
     """POST /bench/default: the same answer through FastAPI's default body and response handling."""
 
@@ -174,7 +189,10 @@ async def run(args: argparse.Namespace) -> int:
             policy = app.state.registry.get("policy")
             body_dict = random_request(**dims, seed=args.seed)
             body = orjson.dumps(body_dict)
-            batch = orjson.dumps({"requests": [random_request(**dims, seed=s) for s in range(args.batch)]})
+            batch_bodies = [random_request(**dims, seed=s) for s in range(args.batch)]
+            batch = orjson.dumps({"requests": batch_bodies})
+            binary, binary_headers = binary_infer_body(batch_bodies)
+            add_constant_route(app, (await call_asgi(app, "/v1/control", body))[1])
             feed = {k: np.asarray([body_dict[k]], dtype=np.float32) for k in INPUT_TENSORS}
 
             twin = torch_twin(policy, hidden, args.seed)
@@ -188,15 +206,18 @@ async def run(args: argparse.Namespace) -> int:
 
             torch.set_num_threads(1)
             results: dict[str, float] = {}
-            rounds: dict[str, list[float]] = {k: [] for k in ("route", "fastapi-default", "torch-eager-route",
-                                                              "batch64")}
+            rounds: dict[str, list[float]] = {k: [] for k in ("route", "constant", "fastapi-default",
+                                                              "torch-eager-route", "batch64", "v2-binary64")}
             for _ in range(args.rounds):  # interleaved, so that the machine's load hits every figure alike
                 rounds["route"] += await time_route(app, "/v1/control", body, args.repeats)
+                rounds["constant"] += await time_route(app, "/bench/constant", body, args.repeats)
                 rounds["fastapi-default"] += await time_route(app, "/bench/default", body, args.repeats)
                 app.state.registry._models["policy"] = torch_policy
                 rounds["torch-eager-route"] += await time_route(app, "/v1/control", body, args.repeats)
                 app.state.registry._models["policy"] = policy
                 rounds["batch64"] += await time_route(app, "/v1/control/batch", batch, max(args.repeats // 20, 10))
+                rounds["v2-binary64"] += await time_route(app, "/v2/models/policy/infer", binary,
+                                                          max(args.repeats // 4, 10), binary_headers)
             results = {k: _us(v) for k, v in rounds.items()}
 
             parsed = orjson.loads(body)
@@ -220,6 +241,8 @@ async def run(args: argparse.Namespace) -> int:
           f"medians of {args.rounds} x {args.repeats} calls; onnx/torch max |diff| = {parity:.1e}")
     print(f"  POST /v1/control (fast route, whole app)   {results['route']:8.1f} us   "
           f"target <= {TARGET_ROUTE_US:.0f} us  {'OK' if results['route'] <= TARGET_ROUTE_US else 'MISSED'}")
+    print(f"  constant route reading the same body       {results['constant']:8.1f} us   "
+          f"the route's own work = {results['route'] - results['constant']:.1f} us")
     print(f"  same work, FastAPI default path            {results['fastapi-default']:8.1f} us   "
           f"fast route is {results['fastapi-default'] / results['route']:.2f}x faster")
     print(f"  fast route with torch eager inference      {results['torch-eager-route']:8.1f} us   "
@@ -227,6 +250,9 @@ async def run(args: argparse.Namespace) -> int:
     print(f"  POST /v1/control/batch, {args.batch} requests        {results['batch64']:8.1f} us   "
           f"= {batch_per_s:,.0f} trajectories/s, target >= {TARGET_BATCH_PER_S:,.0f}  "
           f"{'OK' if batch_per_s >= TARGET_BATCH_PER_S else 'MISSED'}")
+    binary_per_s = args.batch / (results["v2-binary64"] * 1e-6)
+    print(f"  POST /v2/.../infer, binary tensors, B={args.batch} {results['v2-binary64']:8.1f} us   "
+          f"= {binary_per_s:,.0f} trajectories/s")
     for name, value in parts.items():
         print(f"    part: {name:<24} {value:8.1f} us")
     print(f"  torch eager / onnxruntime, one call: {parts['torch-eager-call'] / parts['onnxruntime-call']:.2f}x")

@@ -31,7 +31,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
 
-__all__ = ["KINDS", "contract_metadata", "mlp_parameters", "random_request", "write_policy_onnx"]
+__all__ = ["KINDS", "binary_infer_body", "contract_metadata", "mlp_parameters", "random_request", "write_policy_onnx"]
 
 KINDS: tuple[str, ...] = ("affine", "nan", "nan_if_negative_past", "wrong_shape", "slow", "mlp")
 OPSET = 17
@@ -276,3 +276,23 @@ def random_request(
     if model is not None:
         body["model"] = model
     return body
+
+
+def binary_infer_body(bodies: Sequence[Mapping[str, Any]], *,
+                      binary_output: bool = True) -> tuple[bytes, dict[str, str]]:
+    """``POST /v2/models/{name}/infer`` content and headers in the binary tensor data extension for a batch of
+    control bodies (as from :func:`random_request`): the JSON header, then the raw little-endian float32 tensors."""
+    import orjson
+
+    inputs, blobs = [], []
+    for name in INPUT_TENSORS:
+        if name not in bodies[0]:
+            continue
+        array = np.asarray([b[name] for b in bodies], dtype="<f4")
+        blobs.append(array.tobytes())
+        inputs.append({"name": name, "datatype": "FP32", "shape": list(array.shape),
+                       "parameters": {"binary_data_size": len(blobs[-1])}})
+    head = orjson.dumps({"inputs": inputs, "outputs": [{"name": OUTPUT_TENSOR,
+                                                        "parameters": {"binary_data": binary_output}}]})
+    return head + b"".join(blobs), {"Inference-Header-Content-Length": str(len(head)),
+                                    "Content-Type": "application/octet-stream"}

@@ -12,7 +12,7 @@ import pytest
 from service.main import create_app
 from service.model_contract import INPUT_TENSORS
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
+from tests.onnx_models import binary_infer_body, random_request, write_policy_onnx
 from tests.test_service_inprocess import serve_in_process
 
 NY, NU, ND, P, N = 3, 2, 2, 6, 10
@@ -116,23 +116,9 @@ def test_infer_on_an_unknown_model_is_a_404(client: httpx.Client) -> None:
     assert response.json() == {"error": "model 'nope' is not loaded; expected one of ['policy']"}
 
 
-def _binary_body(bodies: list[dict], *, binary_output: bool = True) -> tuple[bytes, dict[str, str]]:
-    """An infer request in the binary tensor data extension: JSON header, then the raw float32 tensors."""
-    inputs, blobs = [], []
-    for name in INPUT_TENSORS:
-        array = np.asarray([b[name] for b in bodies], dtype="<f4")
-        blobs.append(array.tobytes())
-        inputs.append({"name": name, "datatype": "FP32", "shape": list(array.shape),
-                       "parameters": {"binary_data_size": len(blobs[-1])}})
-    head = orjson.dumps({"inputs": inputs, "outputs": [{"name": "controls",
-                                                        "parameters": {"binary_data": binary_output}}]})
-    return head + b"".join(blobs), {"Inference-Header-Content-Length": str(len(head)),
-                                    "Content-Type": "application/octet-stream"}
-
-
 def test_binary_tensor_extension_both_ways_equals_json(client: httpx.Client) -> None:
     bodies = _bodies(4)
-    content, headers = _binary_body(bodies)
+    content, headers = binary_infer_body(bodies)
     response = client.post("/v2/models/policy/infer", content=content, headers=headers)
     assert response.status_code == 200, response.text[:300]
     size = int(response.headers["inference-header-content-length"])
@@ -142,13 +128,13 @@ def test_binary_tensor_extension_both_ways_equals_json(client: httpx.Client) -> 
     controls = np.frombuffer(response.content[size:], dtype="<f4").reshape(output["shape"])
     json_answer = client.post("/v2/models/policy/infer", json=_infer_body(bodies)).json()["outputs"][0]
     np.testing.assert_allclose(controls, np.asarray(json_answer["data"]).reshape(4, N, NU), atol=1e-7)
-    text, text_headers = _binary_body(bodies, binary_output=False)
+    text, text_headers = binary_infer_body(bodies, binary_output=False)
     as_json = client.post("/v2/models/policy/infer", content=text, headers=text_headers).json()["outputs"][0]
     np.testing.assert_allclose(as_json["data"], controls.ravel(), atol=1e-7)
 
 
 def test_binary_tensor_extension_errors(client: httpx.Client) -> None:
-    content, headers = _binary_body(_bodies(1))
+    content, headers = binary_infer_body(_bodies(1))
     short = client.post("/v2/models/policy/infer", content=content[:-4], headers=headers)
     assert short.status_code == 422
     assert short.json()["error"].startswith("disturbance_forecast.parameters.binary_data_size: expected "

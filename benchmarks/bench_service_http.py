@@ -1,0 +1,225 @@
+"""The service over HTTP: uvicorn, 1 worker, 8 concurrent keep-alive clients; figures side by side in one run.
+
+    .venv/bin/python benchmarks/bench_service_http.py                 # paper-size policy, 3 rounds of 4 s
+    .venv/bin/python benchmarks/bench_service_http.py --seconds 2 --rounds 2
+
+One server process serves the app of ``create_app()`` plus ``POST /bench/constant``, which reads the same body and
+answers a constant, pre-encoded response of the same size (the ceiling for any route of this framework and server).
+Rounds alternate between the endpoints, so the machine's load hits each alike. Printed: requests/s, p50 and p99
+latency per endpoint, the ratio control/constant, trajectories/s of the batch route (64 per request), and the
+resident memory (VmRSS, VmHWM) of ``python -m service`` itself with one model after traffic.
+
+The load generator is a lean asyncio HTTP/1.1 client in this process (pre-built requests, no HTTP library), on the
+same machine as the server: on 2 cores, client and server share the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+from fastapi import Request, Response
+
+REPO = Path(__file__).resolve().parents[1]
+TARGET_RATIO = 0.5
+TARGET_P99_MS = 15.0
+TARGET_BATCH_PER_S = 20_000.0
+TARGET_RSS_MB = 150.0
+
+
+def serve(model_dir: Path, port: int) -> None:
+    """Run the benchmark server (the service app plus /bench/constant) until killed."""
+    import orjson
+    import uvicorn
+
+    from service.main import create_app
+    from service.settings import Settings
+
+    app = create_app(Settings(model_dir=model_dir))
+    constant: dict[str, bytes] = {}
+
+    @app.post("/bench/constant", include_in_schema=False)
+    async def bench_constant(request: Request) -> Response:
+        await request.body()
+        if "body" not in constant:  # a real answer's bytes, encoded once
+            policy = request.app.state.registry.get(None)
+            controls = [[0.5] * policy.nu for _ in range(policy.horizon)]
+            constant["body"] = orjson.dumps({"controls": controls, "model": policy.ref, "clipped": 0,
+                                             "fallback": None, "request_id": "0" * 32})
+        return Response(constant["body"], media_type="application/json")
+
+    uvicorn.run(app, host="127.0.0.1", port=port, workers=1, access_log=False, log_level="warning")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _wait_ready(url: str, process: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(f"server exited with {process.returncode}")
+        try:
+            with urllib.request.urlopen(url, timeout=1.0) as response:
+                if response.status == 200:
+                    return
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError(f"{url} not ready within {timeout_s} s")
+
+
+def _request(path: str, body: bytes) -> bytes:
+    return (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n").encode() + body
+
+
+async def _one_client(port: int, request: bytes, stop_at: float, latencies: list[float]) -> None:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        while time.perf_counter() < stop_at:
+            start = time.perf_counter()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            status = int(head[9:12])
+            length = 0
+            for line in head.split(b"\r\n"):
+                if line[:15].lower() == b"content-length:":
+                    length = int(line[15:])
+            await reader.readexactly(length)
+            if status != 200:
+                raise RuntimeError(f"status {status}: {head[:200]!r}")
+            latencies.append(time.perf_counter() - start)
+    finally:
+        writer.close()
+
+
+async def load(port: int, request: bytes, *, clients: int, seconds: float) -> list[float]:
+    """Latencies (s) of every request answered by ``clients`` connections in ``seconds``."""
+    latencies: list[float] = []
+    stop_at = time.perf_counter() + seconds
+    await asyncio.gather(*(_one_client(port, request, stop_at, latencies) for _ in range(clients)))
+    return latencies
+
+
+def _rss_mb(pid: int) -> tuple[float, float]:
+    fields = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        fields[key] = value.strip()
+    return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
+
+
+def _stop(process: subprocess.Popen[bytes]) -> None:
+    process.send_signal(signal.SIGTERM)
+    try:
+        process.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def measure_rss(model_dir: Path, body: bytes) -> tuple[float, float]:
+    """VmRSS and VmHWM (MB) of ``python -m service`` with the models of ``model_dir``, after 200 requests."""
+    port = _free_port()
+    process = subprocess.Popen([sys.executable, "-m", "service", "--model-dir", str(model_dir), "--port", str(port),
+                                "--workers", "1"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_ready(f"http://127.0.0.1:{port}/readyz", process)
+        asyncio.run(load(port, _request("/v1/control", body), clients=4, seconds=1.0))
+        return _rss_mb(process.pid)
+    finally:
+        _stop(process)
+
+
+def run(args: argparse.Namespace) -> int:
+    sys.path.insert(0, str(REPO))
+    import orjson
+
+    from tests.onnx_models import random_request, write_policy_onnx
+
+    dims = {"ny": args.ny, "nu": args.nu, "nd": args.nd, "past_window": args.past_window, "horizon": args.horizon}
+    with tempfile.TemporaryDirectory() as tmp:
+        model_dir = Path(tmp)
+        write_policy_onnx(model_dir / "policy.onnx", **dims, kind="mlp")
+        body = orjson.dumps(random_request(**dims, seed=0))
+        batch = orjson.dumps({"requests": [random_request(**dims, seed=s) for s in range(args.batch)]})
+        port = _free_port()
+        env = {**os.environ, "PYTHONPATH": str(REPO)}
+        server = subprocess.Popen([sys.executable, __file__, "--serve", str(model_dir), "--port", str(port)],
+                                  cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            _wait_ready(f"http://127.0.0.1:{port}/readyz", server)
+            requests = {"control": _request("/v1/control", body), "constant": _request("/bench/constant", body),
+                        "batch": _request("/v1/control/batch", batch)}
+            asyncio.run(load(port, requests["control"], clients=args.clients, seconds=1.0))  # warm-up
+            results: dict[str, list[list[float]]] = {name: [] for name in requests}
+            for _ in range(args.rounds):
+                for name, request in requests.items():
+                    results[name].append(asyncio.run(load(port, request, clients=args.clients,
+                                                          seconds=args.seconds)))
+        finally:
+            _stop(server)
+        rss, hwm = measure_rss(model_dir, body)
+
+    def rate(name: str) -> float:
+        return statistics.median(len(r) / args.seconds for r in results[name])
+
+    def pct(name: str, q: float) -> float:
+        merged = sorted(x for r in results[name] for x in r)
+        return merged[min(len(merged) - 1, int(q * len(merged)))] * 1e3
+
+    ratio = rate("control") / rate("constant")
+    batch_per_s = rate("batch") * args.batch
+    print(f"service HTTP benchmark: uvicorn 1 worker, {args.clients} concurrent keep-alive clients, "
+          f"{args.rounds} rounds x {args.seconds:g} s per endpoint; ny={args.ny} nu={args.nu} nd={args.nd} "
+          f"P={args.past_window} N={args.horizon}; body {len(body)} B, batch body {len(batch)} B")
+    for name, label in (("control", "POST /v1/control"), ("constant", "POST /bench/constant (reads body)"),
+                        ("batch", f"POST /v1/control/batch x{args.batch}")):
+        print(f"  {label:<36} {rate(name):8.0f} req/s   p50 {pct(name, 0.5):6.2f} ms   p99 {pct(name, 0.99):6.2f} ms")
+    print(f"  control / constant throughput          {ratio:8.2f}     target >= {TARGET_RATIO:.2f}  "
+          f"{'OK' if ratio >= TARGET_RATIO else 'MISSED'}")
+    print(f"  control p99                            {pct('control', 0.99):8.2f} ms  target <= {TARGET_P99_MS:.0f} ms  "
+          f"{'OK' if pct('control', 0.99) <= TARGET_P99_MS else 'MISSED'}")
+    print(f"  batch route                            {batch_per_s:8.0f} trajectories/s  target >= "
+          f"{TARGET_BATCH_PER_S:,.0f}  {'OK' if batch_per_s >= TARGET_BATCH_PER_S else 'MISSED'}")
+    print(f"  python -m service, 1 worker, 1 model   VmRSS {rss:6.1f} MB, peak VmHWM {hwm:6.1f} MB  target <= "
+          f"{TARGET_RSS_MB:.0f} MB  {'OK' if hwm <= TARGET_RSS_MB else 'MISSED'}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ny", type=int, default=6, help="zones (outputs), default 6")
+    parser.add_argument("--nu", type=int, default=7, help="inputs, default 7")
+    parser.add_argument("--nd", type=int, default=3, help="disturbances, default 3")
+    parser.add_argument("--past-window", type=int, default=32, help="P, default 32")
+    parser.add_argument("--horizon", type=int, default=32, help="N, default 32")
+    parser.add_argument("--clients", type=int, default=8, help="concurrent connections, default 8")
+    parser.add_argument("--batch", type=int, default=64, help="requests per batch call, default 64")
+    parser.add_argument("--seconds", type=float, default=4.0, help="seconds per endpoint and round, default 4")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds, default 3")
+    parser.add_argument("--serve", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.serve is not None:
+        serve(args.serve, args.port)
+        return 0
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
