@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="X-API-Key for the service (dpc; default: $DPC_API_KEY)")
     parser.add_argument("--timeout-s", type=float, default=2.0, help="per-attempt HTTP timeout, s (default 2)")
     parser.add_argument("--retries", type=int, default=1, help="retries per step before the RBC fallback (default 1)")
+    parser.add_argument("--offset-feedback", type=float, default=0.0, metavar="GAIN_PER_H",
+                        help="dpc: shift each zone's comfort band sent to the service by the integral of its measured "
+                        "violation, K per K h (offset-free feedback against plant-model mismatch; default 0 = off)")
     parser.add_argument("--days", type=float, default=14.0, help="simulated days (default 14)")
     parser.add_argument("--start", default="2026-01-10", help="start of the logged run, UTC (default 2026-01-10)")
     parser.add_argument("--warmup-days", type=float, default=1.0,
@@ -91,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     import httpx
 
     from emulator.building import Building
-    from emulator.client import ClientError, ControlClient
+    from emulator.client import ClientError, ControlClient, OffsetFeedback
     from emulator.envelope import load_envelope
     from emulator.house import builtin_house
     from emulator.hydronics import Hydronics
@@ -134,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
                 controller = ControlClient.connect(
                     http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
                     measured_names=disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
-                    ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key)
+                    ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key,
+                    offset_feedback=OffsetFeedback(gain_per_h=args.offset_feedback) if args.offset_feedback else None)
             except ClientError as error:
                 print(f"error: the service at {args.url} cannot control this plant: {error}", file=sys.stderr)
                 return 2
@@ -170,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
     if args.controller == "dpc":
         extra["fallback_reasons"] = dict(controller.fallback_reasons)
         extra["service_clipped"] = controller.service_clipped
+        extra["offset_feedback_gain_per_h"] = args.offset_feedback
+        extra["final_band_shift_k"] = [round(float(v), 3) for v in controller.shift_k]
     if args.controller == "mpc" and controller.solve_ms:
         extra["solve_ms_p50"] = float(np.percentile(controller.solve_ms, 50))
         extra["solve_ms_p99"] = float(np.percentile(controller.solve_ms, 99))

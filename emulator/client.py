@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import uuid
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import httpx
 import numpy as np
@@ -23,13 +24,40 @@ from emulator.loop import Observation
 from emulator.rbc import RuleBasedController
 from service.schemas import ControlRequest, ControlResponse, ModelInfo, ModelList
 
-__all__ = ["ClientError", "ControlClient"]
+__all__ = ["ClientError", "ControlClient", "OffsetFeedback"]
 
 RETRY_STATUS = frozenset({429, 500, 502, 503, 504})
 
 
 class ClientError(ValueError):
     """The served model does not fit the plant (names, dimensions, sampling time), or it cannot be found."""
+
+
+@dataclass(frozen=True)
+class OffsetFeedback:
+    """Offset-free feedback around the policy: a per-zone integral of the measured comfort violation shifts the
+    comfort band sent to the service (a zone that stays too cold is asked for a higher band, one that stays too
+    warm for a lower one). It corrects a steady plant-model mismatch without retraining."""
+
+    gain_per_h: float = 1.0
+    """Shift per K of violation per hour, K/(K h)."""
+    max_shift_k: float = 2.0
+    """Largest shift of a zone's band, K."""
+    leak_h: float = 24.0
+    """While a zone is inside its band its shift decays with this time constant, h."""
+
+    def __post_init__(self) -> None:
+        for name in ("gain_per_h", "max_shift_k", "leak_h"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"OffsetFeedback.{name} must be a finite number > 0, got {value}")
+
+    def update(self, shift: np.ndarray, y: np.ndarray, lower: np.ndarray, upper: np.ndarray, *,
+               hours: float) -> np.ndarray:
+        """The next shift (nz,) K from the current one, measured ``y`` (nz,) and the bounds now (nz,), degC."""
+        error = np.maximum(lower - y, 0.0) - np.maximum(y - upper, 0.0)
+        leak = np.where(error == 0.0, shift * hours / self.leak_h, 0.0)
+        return np.clip(shift + self.gain_per_h * hours * error - leak, -self.max_shift_k, self.max_shift_k)
 
 
 def _get_json(http: httpx.Client, url: str, headers: dict[str, str]) -> bytes:
@@ -59,6 +87,7 @@ class ControlClient:
         timeout_s: float = 2.0,
         retries: int = 1,
         api_key: str | None = None,
+        offset_feedback: OffsetFeedback | None = None,
     ) -> None:
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0 s, got {timeout_s}")
@@ -84,6 +113,9 @@ class ControlClient:
         self.fallback_steps = 0
         self.fallback_reasons: collections.Counter[str] = collections.Counter()
         self.service_clipped = 0
+        self.offset_feedback = offset_feedback
+        self.shift_k = np.zeros(info.ny)
+        self._last_k: int | None = None
 
     @classmethod
     def connect(
@@ -100,6 +132,7 @@ class ControlClient:
         timeout_s: float = 2.0,
         retries: int = 1,
         api_key: str | None = None,
+        offset_feedback: OffsetFeedback | None = None,
     ) -> ControlClient:
         """Read the served model's contract and check it against the plant: ``zone_names`` (nz,), measured
         disturbance names, actuator limits ``u_min``/``u_max`` (nu,) and step ``ts``, s."""
@@ -122,22 +155,30 @@ class ControlClient:
         if abs(info.sampling_time_s - ts) > 1e-6:
             raise ClientError(f"model {info.name!r} has sampling_time_s={info.sampling_time_s}, the loop steps {ts} s")
         return cls(http, info, fallback=fallback, measured_names=measured_names, u_min=u_min, u_max=u_max,
-                   timeout_s=timeout_s, retries=retries, api_key=api_key)
+                   timeout_s=timeout_s, retries=retries, api_key=api_key, offset_feedback=offset_feedback)
 
     def request(self, obs: Observation) -> ControlRequest:
-        """The request for this step: the last P rows of ``obs.history`` as past outputs."""
+        """The request for this step: the last P rows of ``obs.history`` as past outputs, the comfort band (shifted
+        by the offset feedback, if any: updated once per step index)."""
         n = self.info.horizon
         if len(obs.lower) < n or len(obs.forecast) < n:
             raise ValueError(f"the observation needs {n} rows of bounds and forecast, got {len(obs.lower)} "
                              f"and {len(obs.forecast)}")
+        lower, upper = np.asarray(obs.lower[:n], float), np.asarray(obs.upper[:n], float)
+        if self.offset_feedback is not None:
+            if obs.k != self._last_k:
+                self.shift_k = self.offset_feedback.update(self.shift_k, np.asarray(obs.y, float), lower[0],
+                                                           upper[0], hours=self.info.sampling_time_s / 3600.0)
+            self._last_k = obs.k
+            lower, upper = lower + self.shift_k, upper + self.shift_k
         past = np.asarray(obs.history, float)[-self.info.past_window:]
         if len(past) < self.info.past_window:  # not enough history yet: replicate the oldest measurement
             past = np.vstack([np.repeat(past[:1], self.info.past_window - len(past), axis=0), past])
         return ControlRequest(
             model=self.info.name,
             past_outputs=past.tolist(),
-            output_lower=np.asarray(obs.lower[:n], float).tolist(),
-            output_upper=np.asarray(obs.upper[:n], float).tolist(),
+            output_lower=lower.tolist(),
+            output_upper=upper.tolist(),
             input_lower=self._input_lower,
             input_upper=self._input_upper,
             disturbance_forecast=np.asarray(obs.forecast[:n], float)[:, self._columns].tolist(),

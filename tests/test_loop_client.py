@@ -213,3 +213,48 @@ def test_recovery_after_one_failed_step(tmp_path, plant) -> None:
 def test_client_refuses_bad_options(plant) -> None:
     with pytest.raises(ValueError, match="retries must be >= 0, got -1"):
         _mock_client(plant, _timeout, retries=-1)
+
+
+def test_offset_feedback_integrates_the_violation() -> None:
+    from emulator.client import OffsetFeedback
+
+    fb = OffsetFeedback(gain_per_h=1.0, max_shift_k=1.5, leak_h=10.0)
+    lower, upper = np.array([21.0, 21.0, 21.0]), np.array([24.0, 24.0, 24.0])
+    y = np.array([20.0, 22.0, 25.0])  # 1 K too cold, inside, 1 K too warm
+    shift = np.zeros(3)
+    for _ in range(4):  # 1 h
+        shift = fb.update(shift, y, lower, upper, hours=0.25)
+    np.testing.assert_allclose(shift, [1.0, 0.0, -1.0])
+    for _ in range(4):
+        shift = fb.update(shift, y, lower, upper, hours=0.25)
+    np.testing.assert_allclose(shift, [1.5, 0.0, -1.5])  # clipped
+    inside = fb.update(shift, np.full(3, 22.0), lower, upper, hours=1.0)
+    np.testing.assert_allclose(inside, shift * 0.9)  # leaks while inside the band
+    with pytest.raises(ValueError, match="OffsetFeedback.leak_h must be a finite number > 0, got 0"):
+        OffsetFeedback(leak_h=0)
+
+
+def test_offset_feedback_shifts_the_band_sent(tmp_path, plant) -> None:
+    from emulator.client import OffsetFeedback
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    sent: list[dict] = []
+
+    def record(request: httpx.Request) -> httpx.Response:
+        sent.append(json.loads(request.content))
+        controls = np.tile(hyd.u_min, (N, 1)).tolist()
+        return httpx.Response(200, json={"controls": controls, "model": {"name": "policy", "version": "1",
+                                         "sha256": "0"}, "clipped": 0, "request_id": "x"})
+
+    client, _ = _mock_client(plant, record, offset_feedback=OffsetFeedback(gain_per_h=2.0))
+    dist = toy_disturbances(40)
+    lower, upper = np.full((N, 2), 21.0), np.full((N, 2), 24.0)
+    y = np.array([20.0, 22.0])
+    for k in range(2):
+        client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=lower, upper=upper,
+                                forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+    # each step adds gain * violation * 0.25 h = 0.5 K to the cold zone's band, before the request is sent
+    np.testing.assert_allclose(np.array(sent[0]["output_lower"])[0], [21.5, 21.0])
+    np.testing.assert_allclose(np.array(sent[1]["output_lower"])[:, 0], 22.0)
+    np.testing.assert_allclose(np.array(sent[1]["output_upper"])[:, 0], 25.0)
