@@ -121,7 +121,7 @@ def may_hold_booleans(body: bytes) -> bool:
 
 def stack_field(items: Sequence[Mapping[str, Any]], field: str, shape: tuple[int, int], *,
                 prefixes: Sequence[str], default: np.ndarray | None = None, strict: bool = False) -> np.ndarray | None:
-    """``field`` of every item stacked into a (B, time, dim) float32 array.
+    """``field`` of every item stacked into a (B, time, dim) numeric array (float64 or int; the policy casts it).
 
     ``default`` (time, dim) fills items that leave the field out (only for ``OPTIONAL_TENSORS``); returns None
     when every item leaves an optional field out. ``strict`` checks every element's type in Python (needed when
@@ -142,13 +142,10 @@ def stack_field(items: Sequence[Mapping[str, Any]], field: str, shape: tuple[int
     except (ValueError, TypeError):
         stacked = None
     if stacked is not None and stacked.shape == (len(values), *shape) and stacked.dtype.kind in "fiu":
-        if not strict:
-            with np.errstate(over="ignore"):  # too big for float32: inf, refused by the finiteness check
-                return stacked.astype(np.float32)
-        for value, prefix in zip(values, prefixes, strict=True):
-            _check_matrix(value, f"{prefix}{field}", shape)
-        with np.errstate(over="ignore"):
-            return stacked.astype(np.float32)
+        if strict:
+            for value, prefix in zip(values, prefixes, strict=True):
+                _check_matrix(value, f"{prefix}{field}", shape)
+        return stacked
     for value, prefix in zip(values, prefixes, strict=True):  # slow path: find the first bad item, say why
         _check_matrix(value, f"{prefix}{field}", shape)
     raise InvalidInput(f"{prefixes[0]}{field}: expected numbers of shape {shape}")  # e.g. integers too big for a float

@@ -175,22 +175,24 @@ class OnnxPolicy:
                      row_prefix: Callable[[int], str]) -> dict[str, np.ndarray]:
         batch = inputs["past_outputs"].shape[0]  # type: ignore[union-attr]
         feed: dict[str, np.ndarray] = {}
-        for field in INPUT_TENSORS:
-            value = inputs.get(field)
-            if value is None:
-                if field == "input_lower":
-                    value = np.broadcast_to(self.input_min, (batch, self.horizon, self.nu))
-                elif field == "input_upper":
-                    value = np.broadcast_to(self.input_max, (batch, self.horizon, self.nu))
-                else:
-                    raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
-            value = np.ascontiguousarray(value, dtype=np.float32)
-            finite = np.isfinite(value)
-            if not finite.all():
-                row, t, j = np.argwhere(~finite)[0]
-                raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected a finite number, "
-                                   f"got {value[row, t, j]}")
-            feed[field] = value
+        with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused just below
+            for field in INPUT_TENSORS:
+                value = inputs.get(field)
+                if value is None:
+                    if field == "input_lower":
+                        value = np.broadcast_to(self.input_min, (batch, self.horizon, self.nu))
+                    elif field == "input_upper":
+                        value = np.broadcast_to(self.input_max, (batch, self.horizon, self.nu))
+                    else:
+                        raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
+                feed[field] = np.ascontiguousarray(value, dtype=np.float32)
+        if not np.isfinite(np.concatenate([feed[field].ravel() for field in INPUT_TENSORS])).all():  # one pass
+            for field in INPUT_TENSORS:
+                finite = np.isfinite(feed[field])
+                if not finite.all():
+                    row, t, j = np.argwhere(~finite)[0]
+                    raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected a finite number, "
+                                       f"got {feed[field][row, t, j]}")
         for lower_name, upper_name in _BOUND_PAIRS:
             bad = feed[lower_name] > feed[upper_name]
             if bad.any():
