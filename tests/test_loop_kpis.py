@@ -96,7 +96,7 @@ def test_compare_refuses_a_directory_without_kpis(tmp_path) -> None:
 @pytest.mark.parametrize(
     ("module", "names"),
     [
-        ("emulator.client", {"ClientError", "ControlClient"}),
+        ("emulator.client", {"ClientError", "ControlClient", "OffsetFeedback"}),
         ("emulator.loop", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "forecast_with_error",
                            "run_loop"}),
         ("emulator.rbc", {"RbcConfig", "RuleBasedController"}),
