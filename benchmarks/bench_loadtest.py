@@ -183,7 +183,7 @@ def run_row(service: Service, *, workers: int, mode: str, buildings: int, durati
     report_dir = out / f"w{workers}-{mode}-b{buildings}"
     command = [sys.executable, "-m", "emulator", "loadtest", "--url", service.url, "--buildings", str(buildings),
                "--duration", str(duration), "--as-fast-as-possible", "--out", str(report_dir), "--no-progress",
-               "--max-connections", str(max(buildings, 1)), *extra]
+               "--max-connections", str(min(buildings, 16)), *extra]
     if mode == "batch":
         command += ["--batch", "--batch-size", "64"]
     load_avg = os.getloadavg()[0]

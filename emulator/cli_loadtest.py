@@ -35,7 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-wait-ms", type=float, default=2.0,
                         help="longest wait for a batch to fill after its first request, ms (default 2)")
     parser.add_argument("--timeout-s", type=float, default=5.0, help="timeout of one HTTP call, s (default 5)")
-    parser.add_argument("--max-connections", type=int, default=100, help="connection pool size (default 100)")
+    parser.add_argument("--max-connections", type=int, default=16,
+                        help="connections to the service, and HTTP calls in flight at once; more buildings wait "
+                        "in the client (default 16)")
     parser.add_argument("--days", type=float, default=14.0,
                         help="simulated days of weather per building; a building stops when they run out "
                         "(default 14)")
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     load_config = LoadConfig(duration_s=args.duration, max_requests=args.max_requests,
                              step_interval_s=args.step_interval, as_fast_as_possible=args.as_fast_as_possible,
                              batch=args.batch, batch_size=args.batch_size, batch_wait_ms=args.batch_wait_ms,
-                             timeout_s=args.timeout_s, api_key=args.api_key)
+                             timeout_s=args.timeout_s, max_in_flight=args.max_connections, api_key=args.api_key)
     if args.days <= 0:
         raise ValueError(f"--days must be > 0, got {args.days}")
     if args.disturbances is not None and args.envelope is None:

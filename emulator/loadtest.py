@@ -91,7 +91,7 @@ def check_loopback(url: str, *, allow_remote: bool = False) -> str:
     return url
 
 
-def open_client(url: str, *, allow_remote: bool = False, max_connections: int = 100,
+def open_client(url: str, *, allow_remote: bool = False, max_connections: int = 64,
                 timeout_s: float = 5.0) -> httpx.AsyncClient:
     """The shared ``httpx.AsyncClient`` of a load test: connection pooling with at most ``max_connections``
     connections to ``url``, which must be loopback unless ``allow_remote`` (see :func:`check_loopback`)."""
@@ -147,6 +147,9 @@ class LoadConfig:
     """Longest wait after a batch's first request for more requests to join it, ms."""
     timeout_s: float = 5.0
     """Timeout of one HTTP call, s."""
+    max_in_flight: int = 64
+    """Most HTTP calls in flight at once; the others wait in the client, so that httpx's pool never queues (its
+    queue costs CPU that grows with its length). Give the client at least this many connections."""
     api_key: str | None = None
     """X-API-Key sent with every request; None: no key (an open service)."""
 
@@ -157,7 +160,7 @@ class LoadConfig:
                 raise LoadTestError(f"{name} must be a finite number > 0 s, got {value}")
         if not (np.isfinite(self.batch_wait_ms) and self.batch_wait_ms >= 0):
             raise LoadTestError(f"batch_wait_ms must be a finite number >= 0 ms, got {self.batch_wait_ms}")
-        for name in ("max_requests", "batch_size"):
+        for name in ("max_requests", "batch_size", "max_in_flight"):
             if getattr(self, name) < 1:
                 raise LoadTestError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -307,7 +310,8 @@ class LoadResult:
     sent_at_s: np.ndarray
     """(R,) when each request was sent, s since the start."""
     latency_s: np.ndarray
-    """(R,) round trip of each building request (for batch: from joining the queue to the answer), s."""
+    """(R,) round trip of each building request as the building sees it (waiting for a free connection included;
+    for batch: from joining the batch queue to the answer), s."""
     outcome: tuple[str, ...]
     """(R,) ``"ok"`` or why the answer could not be used (``http_503``, ``ReadTimeout``, ``bad_response``...)."""
     building: np.ndarray
@@ -372,13 +376,15 @@ class _Sender:
     """POSTs one request per call to ``/v1/control``."""
 
     def __init__(self, http: httpx.AsyncClient, *, headers: dict[str, str], timeout_s: float,
-                 shape: tuple[int, int], tally: _Tally) -> None:
+                 shape: tuple[int, int], tally: _Tally, max_in_flight: int) -> None:
         self.http, self.headers, self.timeout, self.shape, self.tally = http, headers, timeout_s, shape, tally
+        self.slots = asyncio.Semaphore(max_in_flight)
 
     async def _post(self, path: str, body: bytes) -> httpx.Response | _Answer:
         self.tally.http_calls += 1
         try:
-            response = await self.http.post(path, content=body, headers=self.headers, timeout=self.timeout)
+            async with self.slots:
+                response = await self.http.post(path, content=body, headers=self.headers, timeout=self.timeout)
         except httpx.HTTPError as exc:  # timeouts, refused connections, broken pipes: by type
             return _Answer(type(exc).__name__)
         if response.status_code != 200:
@@ -402,8 +408,9 @@ class _BatchSender(_Sender):
     """Queues requests and POSTs them in groups of up to ``size`` to ``/v1/control/batch``."""
 
     def __init__(self, http: httpx.AsyncClient, *, headers: dict[str, str], timeout_s: float,
-                 shape: tuple[int, int], tally: _Tally, size: int, wait_s: float) -> None:
-        super().__init__(http, headers=headers, timeout_s=timeout_s, shape=shape, tally=tally)
+                 shape: tuple[int, int], tally: _Tally, max_in_flight: int, size: int, wait_s: float) -> None:
+        super().__init__(http, headers=headers, timeout_s=timeout_s, shape=shape, tally=tally,
+                         max_in_flight=max_in_flight)
         self.size, self.wait_s = size, wait_s
         self.queue: asyncio.Queue[tuple[bytes, asyncio.Future[_Answer]]] = asyncio.Queue()
         self.calls: set[asyncio.Task[None]] = set()
@@ -528,9 +535,11 @@ async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig
     sender: _Sender
     if config.batch:
         sender = _BatchSender(http, headers=headers, timeout_s=config.timeout_s, shape=shape, tally=tally,
-                              size=config.batch_size, wait_s=config.batch_wait_ms / 1000.0)
+                              max_in_flight=config.max_in_flight, size=config.batch_size,
+                              wait_s=config.batch_wait_ms / 1000.0)
     else:
-        sender = _Sender(http, headers=headers, timeout_s=config.timeout_s, shape=shape, tally=tally)
+        sender = _Sender(http, headers=headers, timeout_s=config.timeout_s, shape=shape, tally=tally,
+                         max_in_flight=config.max_in_flight)
     cpu0 = time.process_time()
     started_unix = time.time()
     t0 = time.perf_counter()

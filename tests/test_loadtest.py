@@ -82,7 +82,7 @@ def run_in_process(app: object, fleet: Fleet, config: LoadConfig) -> LoadResult:
     return asyncio.run(go())
 
 
-def run_mocked(fleet: Fleet, config: LoadConfig, handler: Callable[[httpx.Request], httpx.Response]) -> LoadResult:
+def run_mocked(fleet: Fleet, config: LoadConfig, handler: Callable[[httpx.Request], object]) -> LoadResult:
     async def go() -> LoadResult:
         async with httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://testserver") as http:
             return await run_fleet(fleet, http, config=config)
@@ -128,10 +128,11 @@ def test_the_command_refuses_a_remote_target_before_any_work(tmp_path: Path) -> 
     (LoadConfig, {"step_interval_s": float("nan")}, "step_interval_s must be a finite number > 0 s, got nan"),
     (LoadConfig, {"max_requests": 0}, "max_requests must be >= 1, got 0"),
     (LoadConfig, {"batch_size": 0}, "batch_size must be >= 1, got 0"),
+    (LoadConfig, {"max_in_flight": 0}, "max_in_flight must be >= 1, got 0"),
     (LoadConfig, {"batch_wait_ms": -1.0}, "batch_wait_ms must be a finite number >= 0 ms, got -1.0"),
     (FleetConfig, {"buildings": 0}, "buildings must be >= 1, got 0"),
     (FleetConfig, {"schedule_shift_h": -2.0}, "schedule_shift_h must be a finite number >= 0, got -2.0"),
-], ids=["duration", "interval", "max_requests", "batch_size", "batch_wait", "buildings", "shift"])
+], ids=["duration", "interval", "max_requests", "batch_size", "in_flight", "batch_wait", "buildings", "shift"])
 def test_bad_settings_name_the_field(cls: type, kwargs: dict[str, float], message: str) -> None:
     with pytest.raises(LoadTestError, match=message.replace("(", r"\(")):
         cls(**kwargs)
@@ -254,6 +255,24 @@ def test_errors_are_counted_by_type_and_fall_back(served: tuple[object, ControlC
     assert result.status_counts == {"200": steps[2] + steps[3], "503": steps[1]}
     assert [vb.kpis(fleet.ts).fallback_steps for vb in fleet.buildings] == [steps[0], steps[1], steps[2], 0]
     assert result.outside_bounds == 0
+
+
+def test_calls_in_flight_are_capped_in_the_client(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    fleet = fleet_of(template, 8)
+    in_flight, peak = [0], [0]
+
+    async def handler(request: httpx.Request) -> httpx.Response:
+        in_flight[0] += 1
+        peak[0] = max(peak[0], in_flight[0])
+        await asyncio.sleep(0.005)
+        in_flight[0] -= 1
+        body = orjson.loads(request.content)
+        return _answer(body, np.asarray(body["input_lower"]))
+
+    config = LoadConfig(duration_s=30.0, max_requests=40, as_fast_as_possible=True, max_in_flight=3)
+    result = run_mocked(fleet, config, handler)  # type: ignore[arg-type]
+    assert result.requests == 40 and set(result.outcome) == {"ok"} and peak[0] == 3
 
 
 def test_answers_outside_the_requested_bounds_are_counted(served: tuple[object, ControlClient]) -> None:
