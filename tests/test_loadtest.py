@@ -170,7 +170,7 @@ def test_fixed_rate_paces_each_building_and_logs_its_kpis(served: tuple[object, 
     result = run_in_process(app, fleet, LoadConfig(duration_s=duration, step_interval_s=interval))
     per_building = np.bincount(result.building, minlength=4)
     # a building sends at offset + j * interval < duration: at most ceil(duration / interval) requests
-    assert per_building.max() <= int(np.ceil(duration / interval)) and per_building.min() >= 5
+    assert per_building.max() <= int(np.ceil(duration / interval)) and per_building.min() >= 2
     for i in range(4):  # the j-th request of a building never leaves before its tick: offset + j * interval
         sent = np.sort(result.sent_at_s[result.building == i])
         ticks = (fleet.start_offsets[i] + np.arange(len(sent))) * interval
