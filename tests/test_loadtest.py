@@ -90,6 +90,19 @@ def run_mocked(fleet: Fleet, config: LoadConfig, handler: Callable[[httpx.Reques
     return asyncio.run(go())
 
 
+def test_public_surface() -> None:
+    import emulator.cli_loadtest as cli
+    import emulator.loadtest as engine
+    import emulator.loadtest_report as report
+
+    for module in (engine, report, cli):
+        defined = {name for name, value in vars(module).items() if not name.startswith("_")
+                   and getattr(value, "__module__", module.__name__) == module.__name__ and callable(value)}
+        assert defined <= set(module.__all__), module.__name__
+        assert all(hasattr(module, name) for name in module.__all__)
+    assert sorted(cli.__all__) == ["HELP", "add_arguments", "run"]
+
+
 # targets and settings -------------------------------------------------------------------------------------------
 
 
