@@ -28,16 +28,8 @@ def predict_items(policy: OnnxPolicy, items: Sequence[Mapping[str, Any]], *, pre
                   metrics: Metrics, strict: bool) -> PolicyOutputs:
     """Stack the items' arrays (checked against ``policy.shapes``; element by element if ``strict``) and run one
     batched prediction."""
-    arrays = {}
-    for field in INPUT_TENSORS:
-        default = None
-        if field == "input_lower":
-            default = policy.input_min
-        elif field == "input_upper":
-            default = policy.input_max
-        shape = policy.shapes[field]
-        arrays[field] = stack_field(items, field, shape, prefixes=prefixes, strict=strict,
-                                    default=None if default is None else default[None, :].repeat(shape[0], 0))
+    arrays = {field: stack_field(items, field, policy.shapes[field], prefixes=prefixes, strict=strict,
+                                 default=policy.default_bounds.get(field)) for field in INPUT_TENSORS}
     start = time.perf_counter()
     out = policy.predict(arrays, row_prefix=lambda row: prefixes[row])
     fallbacks = int(out.fallback.sum())

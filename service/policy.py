@@ -86,6 +86,11 @@ class OnnxPolicy:
             "disturbance_forecast": (self.horizon, self.nd),
         }
         """(time, dim) of each graph input, without the batch dimension."""
+        self.default_bounds: dict[str, np.ndarray] = {
+            "input_lower": np.broadcast_to(self.input_min, (self.horizon, self.nu)),
+            "input_upper": np.broadcast_to(self.input_max, (self.horizon, self.nu)),
+        }
+        """(N, nu) input bounds of a request that leaves them out: the physical limits on every step."""
         self.info = ModelInfo(
             name=name, version=self.version, sha256=sha256, past_window=self.past_window, horizon=self.horizon,
             sampling_time_s=metadata["sampling_time_s"], ny=self.ny, nu=self.nu, nd=self.nd,
