@@ -6,7 +6,8 @@
 One server process serves the app of ``create_app()`` plus ``POST /bench/constant``, which reads the same body and
 answers a constant, pre-encoded response of the same size (the ceiling for any route of this framework and server).
 Rounds alternate between the endpoints, so the machine's load hits each alike. Printed: requests/s, p50 and p99
-latency per endpoint, the ratio control/constant, trajectories/s of the batch route (64 per request), and the
+latency per endpoint, the ratio control/constant, trajectories/s of the batch route (64 per request) and of the
+same 64 through the Open Inference Protocol's binary tensor extension, and the
 resident memory (VmRSS, VmHWM) of ``python -m service`` itself with one model after traffic.
 
 The load generator is a lean asyncio HTTP/1.1 client in this process (pre-built requests, no HTTP library), on the
@@ -37,7 +38,7 @@ TARGET_BATCH_PER_S = 20_000.0
 TARGET_RSS_MB = 150.0
 
 
-def serve(model_dir: Path, port: int) -> None:
+def serve(model_dir: Path, port: int, http: str) -> None:
     """Run the benchmark server (the service app plus /bench/constant) until killed."""
     import orjson
     import uvicorn
@@ -58,7 +59,7 @@ def serve(model_dir: Path, port: int) -> None:
                                              "fallback": None, "request_id": "0" * 32})
         return Response(constant["body"], media_type="application/json")
 
-    uvicorn.run(app, host="127.0.0.1", port=port, workers=1, access_log=False, log_level="warning")
+    uvicorn.run(app, host="127.0.0.1", port=port, workers=1, access_log=False, log_level="warning", http=http)
 
 
 def _free_port() -> int:
@@ -82,8 +83,9 @@ def _wait_ready(url: str, process: subprocess.Popen[bytes], timeout_s: float = 6
     raise RuntimeError(f"{url} not ready within {timeout_s} s")
 
 
-def _request(path: str, body: bytes) -> bytes:
-    return (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+def _request(path: str, body: bytes, headers: dict[str, str] | None = None) -> bytes:
+    extra = "".join(f"{k}: {v}\r\n" for k, v in (headers or {"Content-Type": "application/json"}).items())
+    return (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{extra}"
             f"Content-Length: {len(body)}\r\n\r\n").encode() + body
 
 
@@ -149,22 +151,26 @@ def run(args: argparse.Namespace) -> int:
     sys.path.insert(0, str(REPO))
     import orjson
 
-    from tests.onnx_models import random_request, write_policy_onnx
+    from tests.onnx_models import binary_infer_body, random_request, write_policy_onnx
 
     dims = {"ny": args.ny, "nu": args.nu, "nd": args.nd, "past_window": args.past_window, "horizon": args.horizon}
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = Path(tmp)
         write_policy_onnx(model_dir / "policy.onnx", **dims, kind="mlp")
         body = orjson.dumps(random_request(**dims, seed=0))
-        batch = orjson.dumps({"requests": [random_request(**dims, seed=s) for s in range(args.batch)]})
+        batch_bodies = [random_request(**dims, seed=s) for s in range(args.batch)]
+        batch = orjson.dumps({"requests": batch_bodies})
         port = _free_port()
         env = {**os.environ, "PYTHONPATH": str(REPO)}
-        server = subprocess.Popen([sys.executable, __file__, "--serve", str(model_dir), "--port", str(port)],
+        server = subprocess.Popen([sys.executable, __file__, "--serve", str(model_dir), "--port", str(port),
+                                   "--http", args.http],
                                   cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             _wait_ready(f"http://127.0.0.1:{port}/readyz", server)
+            binary, binary_headers = binary_infer_body(batch_bodies)
             requests = {"control": _request("/v1/control", body), "constant": _request("/bench/constant", body),
-                        "batch": _request("/v1/control/batch", batch)}
+                        "batch": _request("/v1/control/batch", batch),
+                        "binary": _request("/v2/models/policy/infer", binary, binary_headers)}
             asyncio.run(load(port, requests["control"], clients=args.clients, seconds=1.0))  # warm-up
             results: dict[str, list[list[float]]] = {name: [] for name in requests}
             for _ in range(args.rounds):
@@ -184,11 +190,13 @@ def run(args: argparse.Namespace) -> int:
 
     ratio = rate("control") / rate("constant")
     batch_per_s = rate("batch") * args.batch
-    print(f"service HTTP benchmark: uvicorn 1 worker, {args.clients} concurrent keep-alive clients, "
+    binary_per_s = rate("binary") * args.batch
+    print(f"service HTTP benchmark: uvicorn 1 worker (http={args.http}), {args.clients} concurrent keep-alive clients, "
           f"{args.rounds} rounds x {args.seconds:g} s per endpoint; ny={args.ny} nu={args.nu} nd={args.nd} "
           f"P={args.past_window} N={args.horizon}; body {len(body)} B, batch body {len(batch)} B")
     for name, label in (("control", "POST /v1/control"), ("constant", "POST /bench/constant (reads body)"),
-                        ("batch", f"POST /v1/control/batch x{args.batch}")):
+                        ("batch", f"POST /v1/control/batch x{args.batch}"),
+                        ("binary", f"POST /v2/.../infer binary, B={args.batch}")):
         print(f"  {label:<36} {rate(name):8.0f} req/s   p50 {pct(name, 0.5):6.2f} ms   p99 {pct(name, 0.99):6.2f} ms")
     print(f"  control / constant throughput          {ratio:8.2f}     target >= {TARGET_RATIO:.2f}  "
           f"{'OK' if ratio >= TARGET_RATIO else 'MISSED'}")
@@ -196,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
           f"{'OK' if pct('control', 0.99) <= TARGET_P99_MS else 'MISSED'}")
     print(f"  batch route                            {batch_per_s:8.0f} trajectories/s  target >= "
           f"{TARGET_BATCH_PER_S:,.0f}  {'OK' if batch_per_s >= TARGET_BATCH_PER_S else 'MISSED'}")
+    print(f"  v2 infer, binary tensors               {binary_per_s:8.0f} trajectories/s")
     print(f"  python -m service, 1 worker, 1 model   VmRSS {rss:6.1f} MB, peak VmHWM {hwm:6.1f} MB  target <= "
           f"{TARGET_RSS_MB:.0f} MB  {'OK' if hwm <= TARGET_RSS_MB else 'MISSED'}")
     return 0
@@ -212,11 +221,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=64, help="requests per batch call, default 64")
     parser.add_argument("--seconds", type=float, default=4.0, help="seconds per endpoint and round, default 4")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds, default 3")
+    parser.add_argument("--http", default="auto", choices=["auto", "h11", "httptools"],
+                        help="uvicorn's HTTP implementation (auto: httptools when installed)")
     parser.add_argument("--serve", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.serve is not None:
-        serve(args.serve, args.port)
+        serve(args.serve, args.port, args.http)
         return 0
     return run(args)
 
