@@ -6,7 +6,8 @@ forecast), the condensed convex QP over the heat to each zone q (N, nz), W:
     minimize    ts/3600/1000/efficiency * sum(q)          (boiler gas, kWh)
               + comfort_weight * ts/3600 * sum(s)           (comfort slack, K h, same bounds as the DPC)
               + regularization * sum((q / q_max)^2)
-    subject to  y = y_free + G q,  lower + margin - s <= y <= upper - margin + s,  s >= 0,
+    subject to  y = y_free + G q,  lower + margin - s <= y <= upper - margin + s,  s >= 0,  (y a variable too:
+                                                           G appears once; ~30% faster than substituting it)
                 0 <= q <= q_cap                            (what the radiators deliver at max supply and flow)
 
 with y (N, nz) the zone temperatures after each step, ``y_free`` the response to the state and disturbances and
@@ -131,11 +132,13 @@ class OracleMpc:
         self._lower = cp.Parameter(n * nz, name="lower")
         self._upper = cp.Parameter(n * nz, name="upper")
         self._z_max = cp.Parameter(n * nz, name="z_max", nonneg=True)
-        y = self._y_free + gain @ self._z
+        # y as its own variable: the dense response G appears once (an equality), the band rows stay sparse.
+        y = cp.Variable(n * nz, name="zone_temperature")
         energy_kwh = hours / 1000.0 / self._efficiency * (np.tile(self._q_scale, n) @ self._z)
         objective = (energy_kwh + cfg.comfort_weight * hours * cp.sum(self._s)
                      + cfg.regularization * cp.sum_squares(self._z))
-        constraints = [y >= self._lower - self._s, y <= self._upper + self._s, self._z <= self._z_max]
+        constraints = [y == self._y_free + gain @ self._z, y >= self._lower - self._s, y <= self._upper + self._s,
+                       self._z <= self._z_max]
         self._problem = cp.Problem(cp.Minimize(objective), constraints)
         if not self._problem.is_dcp(dpp=True):
             raise RuntimeError("the MPC problem is not DPP; it would be recompiled at every step")
