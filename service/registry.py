@@ -8,6 +8,7 @@ finishes on the policy it started with, so no request is ever dropped by a reloa
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from pathlib import Path
 
@@ -29,15 +30,20 @@ class ModelRegistry:
         self._models: dict[str, OnnxPolicy] = {}
         self._reload_lock = threading.Lock()
         self.load_errors: dict[str, str] = {}
-        """Per file stem, why its file was not loaded at start-up."""
+        """Per file stem, why its file was not loaded at start-up; ``"*"``: why the directory could not be read."""
 
     def _load_file(self, path: Path) -> OnnxPolicy:
         return OnnxPolicy.load(path, name=path.stem, intra_op_threads=self.intra_op_threads, fallback=self.fallback)
 
     def load_all(self) -> None:
         """Load every ``*.onnx`` of the directory; a file that does not load is logged and skipped."""
-        if not self.model_dir.is_dir():
-            logger.error("model directory does not exist", extra={"model_dir": str(self.model_dir)})
+        try:
+            with os.scandir(self.model_dir):  # glob() would hide an unreadable directory: it just finds nothing
+                pass
+        except OSError as error:
+            reason = f"model directory {self.model_dir} cannot be read: {error.strerror}"
+            self.load_errors["*"] = reason
+            logger.error("model directory cannot be read", extra={"model_dir": str(self.model_dir), "error": reason})
             return
         for path in sorted(self.model_dir.glob("*.onnx")):
             try:
@@ -97,6 +103,7 @@ class ModelRegistry:
             models[name] = policy
             self._models = models  # one assignment: readers see the old or the new dict, never a partial one
             self.load_errors.pop(name, None)
+            self.load_errors.pop("*", None)  # the directory is readable now
         logger.info("model reloaded", extra={"model": name, "sha256": policy.sha256,
                                              "previous_sha256": old.sha256 if old else None})
         return policy, old
