@@ -21,7 +21,7 @@ import onnxruntime as ort
 
 from service.errors import InvalidInput, ModelLoadError
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, MetadataError, decode_metadata
-from service.schemas import FALLBACK_NAMES, ModelInfo
+from service.schemas import ModelInfo
 
 __all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "probe_inputs"]
 
@@ -33,8 +33,6 @@ FALLBACKS: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "upper": lambda lower, upper: upper.copy(),
 }
 """Safe trajectory (N, nu) from the effective input bounds, used for a batch row whose network output is not finite."""
-if tuple(FALLBACKS) != FALLBACK_NAMES:  # pragma: no cover - guards the schema and this table against drifting apart
-    raise RuntimeError(f"FALLBACKS {list(FALLBACKS)} and schemas.FALLBACK_NAMES {list(FALLBACK_NAMES)} differ")
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,10 @@
 """The Open Inference Protocol (KServe V2) over REST, so that standard inference clients work.
 
-``POST /v2/models/{name}/infer`` takes the graph's named input tensors (FP32, shape (B, time, dim), data flat in
-row-major order or nested) and answers ``controls`` (FP32, (B, N, nu), flat), clipped into the input bounds like
-v1; ``parameters`` say how many entries were clipped and which rows got the fallback. Errors answer
-``{"error": message}`` as the protocol asks. Readiness is 200 when true, 400 when false. The binary tensor data
-extension is supported both ways (see ``service.oip``).
+``POST /v2/models/{name}/infer`` takes the graph's named input tensors (FP32, shape (B, time, dim); data flat in
+row-major order, nested, or raw bytes with the binary tensor data extension, see ``service.oip``) and answers
+``controls`` (FP32, (B, N, nu)), clipped into the input bounds like v1; ``parameters`` say how many entries were
+clipped and which rows got the fallback. Errors answer ``{"error": message}`` as the protocol asks. Readiness is
+200 when true, 400 when false.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import numpy as np
 import orjson
 from fastapi import APIRouter, Request, Response
 
@@ -36,8 +35,6 @@ __all__ = ["router"]
 
 router = APIRouter(prefix="/v2", tags=["v2 (Open Inference Protocol)"])
 
-_DATATYPES = {"FP32": np.float32, "FP64": np.float64}
-_KINDS = {"U": "strings", "O": "null or objects", "b": "booleans"}
 _ERROR = {"content": {"application/json": {"schema": {"type": "object", "properties": {"error": {"type": "string"}}}}},
           "description": "The protocol's error object."}
 _ERRORS: dict[int | str, dict[str, Any]] = {code: _ERROR for code in (400, 401, 403, 404, 413, 422, 503)}
@@ -45,7 +42,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {code: _ERROR for code in (400, 401, 
 
 @router.get("", response_model=V2ServerMetadata, summary="Server metadata")
 async def server_metadata() -> V2ServerMetadata:
-    return V2ServerMetadata(name="dpc-service", version=__version__, extensions=[])
+    return V2ServerMetadata(name="dpc-service", version=__version__, extensions=["binary_tensor_data"])
 
 
 @router.get("/health/live", response_model=V2LiveResponse, summary="Liveness")
