@@ -32,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", default="mpc",
                         help="controller or run name the ratios refer to (default: mpc, if present)")
     parser.add_argument("--json", type=Path, default=None, help="also write the table as JSON here")
-    parser.add_argument("--plot", type=Path, default=None, help="also write a bar chart of energy and discomfort")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="also write a comparison PNG (KPI bars, cumulative energy, coldest-zone margins)")
 
 
 def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
@@ -79,21 +80,49 @@ def format_table(runs: list[dict[str, Any]], *, reference: str = "mpc") -> str:
     return "\n".join(lines)
 
 
-def _plot(runs: list[dict[str, Any]], path: Path) -> None:
+def _plot(runs: list[dict[str, Any]], dirs: list[Path], path: Path) -> None:
+    """Bars of energy, discomfort and compute time; below, over time for every run with a trajectory: the
+    cumulative gas energy and the coldest zone's margin above its lower bound (negative = too cold)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from emulator.report import read_trajectory
+
     names = [item["run"] for item in runs]
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    for ax, key, label in zip(axes, ("energy_kwh", "discomfort_kh_per_zone", "compute_ms_p50"),
-                              ("boiler gas energy [kWh]", "discomfort [K h per zone]", "controller time p50 [ms]"),
-                              strict=True):
+    fig = plt.figure(figsize=(13, 8))
+    grid = fig.add_gridspec(2, 3, height_ratios=[1, 1.3])
+    for col, (key, label) in enumerate((("energy_kwh", "boiler gas energy [kWh]"),
+                                        ("discomfort_kh_per_zone", "discomfort [K h per zone]"),
+                                        ("compute_ms_p50", "controller time p50 [ms]"))):
+        ax = fig.add_subplot(grid[0, col])
         ax.bar(names, [item[key] for item in runs], color="tab:blue")
         ax.set_title(label, fontsize=10)
         ax.grid(axis="y", alpha=0.3)
-    axes[2].set_yscale("log")
+        ax.tick_params(axis="x", labelsize=8)
+        if key == "compute_ms_p50":
+            ax.set_yscale("log")
+    energy_ax = fig.add_subplot(grid[1, :2])
+    margin_ax = fig.add_subplot(grid[1, 2])
+    for name, directory in zip(names, dirs, strict=True):
+        file = (directory if directory.is_dir() else directory.parent) / "trajectory.csv"
+        if not file.is_file():
+            continue
+        frame = read_trajectory(file)
+        hours = (frame.index - frame.index[0]).total_seconds().to_numpy() / 3600.0
+        step_h = hours[1] - hours[0] if len(hours) > 1 else 0.25
+        energy_ax.plot(frame.index, frame["aux:boiler_gas_power[W]"].cumsum() * step_h / 1000.0, label=name)
+        y = frame[[c for c in frame.columns if c.startswith("y_true:")]].to_numpy()
+        lower = frame[[c for c in frame.columns if c.startswith("lower:")]].to_numpy()
+        margin_ax.hist((y - lower).min(axis=1), bins=60, histtype="step", label=name)
+    energy_ax.set_ylabel("cumulative gas energy [kWh]")
+    energy_ax.grid(alpha=0.3)
+    energy_ax.legend(fontsize=8)
+    margin_ax.axvline(0.0, color="k", lw=0.8)
+    margin_ax.set_xlabel("coldest zone - its lower bound [K]\n(< 0: too cold)")
+    margin_ax.set_ylabel("steps")
+    margin_ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -107,5 +136,5 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.write_text(json.dumps(runs, indent=2) + "\n", encoding="utf-8")
     if args.plot is not None:
-        _plot(runs, args.plot)
+        _plot(runs, args.runs, args.plot)
     return 0

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from emulator import cli_loop
+from emulator import cli_compare, cli_loop
 from emulator.envelope import save_envelope
 from emulator.loop import LoopError, run_loop
 from emulator.rbc import RuleBasedController
@@ -44,6 +44,12 @@ def test_loop_command_writes_the_report(tmp_path, controller, capsys) -> None:
     assert str(frame.index[0]) == "2026-01-10 00:00:00+00:00"  # npz rows are placed so the log starts at --start
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["energy_kwh"] == pytest.approx(kpis["energy_kwh"])
+    compare = argparse.ArgumentParser()
+    cli_compare.add_arguments(compare)
+    assert cli_compare.run(compare.parse_args([str(out), "--plot", str(tmp_path / "cmp.png")])) == 0
+    row = capsys.readouterr().out.splitlines()[2].split()
+    assert row[:2] == ["out", controller] and float(row[2]) == pytest.approx(kpis["energy_kwh"], abs=0.05)
+    assert (tmp_path / "cmp.png").stat().st_size > 10_000
 
 
 def test_interrupted_run_keeps_a_readable_log(tmp_path, monkeypatch) -> None:
