@@ -163,3 +163,37 @@ def test_module_surfaces_are_small() -> None:
     assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "probe_inputs"}
     for module in (service.auth, service.errors, service.metrics, service.registry, service.schemas):
         assert all(hasattr(module, name) for name in module.__all__), module.__name__
+
+
+def test_settings_come_from_dpc_environment_variables(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    monkeypatch.setenv("DPC_MODEL_DIR", str(tmp_path))
+    monkeypatch.setenv("DPC_MAX_BODY_BYTES", "2048")
+    monkeypatch.setenv("DPC_FALLBACK", "lower")
+    settings = Settings()
+    assert (settings.model_dir, settings.max_body_bytes, settings.fallback) == (tmp_path, 2048, "lower")
+    with serve_in_process(create_app()) as client:
+        response = client.post("/v1/control", json=random_request(ny=2, nu=1, nd=1))
+    assert response.status_code == 413 and response.json()["detail"].startswith("body: expected at most 2048 bytes")
+
+
+def test_bad_settings_name_the_field(monkeypatch: pytest.MonkeyPatch) -> None:
+    import pydantic
+
+    monkeypatch.setenv("DPC_FALLBACK", "zero")
+    with pytest.raises(pydantic.ValidationError, match="fallback"):
+        Settings()
+    monkeypatch.delenv("DPC_FALLBACK")
+    with pytest.raises(pydantic.ValidationError, match=r"log_level must be one of \['DEBUG'"):
+        Settings(log_level="loud")
+
+
+def test_command_line_help_and_checks(capsys: pytest.CaptureFixture[str]) -> None:
+    from service.__main__ import build_parser, main
+
+    help_text = build_parser().format_help()
+    for option in ("--model-dir", "--host", "--port", "--workers", "--api-keys-file", "--log-level"):
+        assert option in help_text
+    with pytest.raises(SystemExit) as stop:
+        main(["--workers", "0"])
+    assert stop.value.code == 2 and "--workers must be >= 1, got 0" in capsys.readouterr().err
