@@ -3,9 +3,11 @@
     .venv/bin/python benchmarks/bench_service_inprocess.py            # paper-size policy: 6 zones, P = N = 32
     .venv/bin/python benchmarks/bench_service_inprocess.py --ny 2 --nu 3 --nd 1
 
-The policy is the ``mlp`` kind of tests/onnx_models.py (4 x 100 GELU, the paper's form and size); its torch twin
-has the same weights. Each figure is the median over ``--repeats`` calls of the whole ASGI app (routing,
-middleware, JSON access log to /dev/null, metrics), called directly without a socket:
+The policy (``--policy``) is either ``exported`` (default): ``training.policy.DPCPolicy`` (4 x 100 GELU, the
+paper's form and size, random weights) written by ``training.export.export_policy``, served against that same
+torch module in eager mode; or ``synthetic``: the ``mlp`` kind of tests/onnx_models.py against a torch twin with
+the same weights (no training package needed). Each figure is the median over ``--repeats`` calls of the whole
+ASGI app (routing, middleware, JSON access log to /dev/null, metrics), called directly without a socket:
 
 * ``route``: POST /v1/control, the fast path (orjson, numpy checks, onnxruntime, clip, orjson);
 * ``fastapi-default``: the same work behind FastAPI's default path (pydantic body, ``response_model``);
@@ -104,6 +106,25 @@ def time_call(fn: Callable[[], object], repeats: int) -> list[float]:
     return times
 
 
+def exported_policy(path: Path, dims: dict[str, int], hidden: tuple[int, ...], seed: int) -> Any:
+    """A ``DPCPolicy`` with random weights, exported to ``path`` by ``training.export``; returns the torch module
+    wrapped to take the six tensors positionally (imports torch and training)."""
+    import torch
+
+    from tests.onnx_models import contract_metadata
+    from training.export import export_policy
+    from training.policy import DPCPolicy, FeatureScaling
+
+    torch.manual_seed(seed)
+    ny, nu, nd = dims["ny"], dims["nu"], dims["nd"]
+    scaling = FeatureScaling(output_center=np.full(ny, 21.0), output_scale=np.full(ny, 1.5),
+                             disturbance_center=np.zeros(nd), disturbance_scale=np.ones(nd),
+                             input_min=np.zeros(nu), input_max=np.ones(nu))
+    module = DPCPolicy(**dims, scaling=scaling, hidden=hidden).eval()
+    export_policy(module, path, metadata=contract_metadata(**dims, input_min=[0.0] * nu, input_max=[1.0] * nu))
+    return module
+
+
 def torch_twin(policy: OnnxPolicy, hidden: tuple[int, ...], seed: int) -> Any:
     """The ``mlp`` policy in torch eager, same weights (imports torch)."""
     import torch
@@ -178,8 +199,12 @@ async def run(args: argparse.Namespace) -> int:
     dims = {"ny": args.ny, "nu": args.nu, "nd": args.nd, "past_window": args.past_window, "horizon": args.horizon}
     hidden = tuple(args.hidden)
     with tempfile.TemporaryDirectory() as tmp:
-        path = write_policy_onnx(Path(tmp) / "policy.onnx", **dims, kind="mlp", hidden=hidden, seed=args.seed,
-                                 input_min=[0.0] * args.nu, input_max=[1.0] * args.nu)
+        path = Path(tmp) / "policy.onnx"
+        if args.policy == "exported":
+            twin = exported_policy(path, dims, hidden, args.seed)
+        else:
+            write_policy_onnx(path, **dims, kind="mlp", hidden=hidden, seed=args.seed,
+                              input_min=[0.0] * args.nu, input_max=[1.0] * args.nu)
         app = create_app(Settings(model_dir=Path(tmp)))
         for handler in logging.getLogger("service").handlers:
             if isinstance(handler, logging.StreamHandler):
@@ -195,7 +220,8 @@ async def run(args: argparse.Namespace) -> int:
             add_constant_route(app, (await call_asgi(app, "/v1/control", body))[1])
             feed = {k: np.asarray([body_dict[k]], dtype=np.float32) for k in INPUT_TENSORS}
 
-            twin = torch_twin(policy, hidden, args.seed)
+            if args.policy == "synthetic":
+                twin = torch_twin(policy, hidden, args.seed)
             torch_policy = TorchPolicy(name="policy", session=policy.session, metadata=policy.metadata,
                                        sha256=policy.sha256, path=path)
             torch_policy.twin = twin
@@ -236,8 +262,8 @@ async def run(args: argparse.Namespace) -> int:
             }
 
     batch_per_s = args.batch / (results["batch64"] * 1e-6)
-    print(f"service in-process benchmark: ny={args.ny} nu={args.nu} nd={args.nd} P={args.past_window} "
-          f"N={args.horizon} hidden={list(hidden)} body={len(body)} B, batch body={len(batch)} B; "
+    print(f"service in-process benchmark ({args.policy} policy): ny={args.ny} nu={args.nu} nd={args.nd} "
+          f"P={args.past_window} N={args.horizon} hidden={list(hidden)} body={len(body)} B, batch body={len(batch)} B; "
           f"medians of {args.rounds} x {args.repeats} calls; onnx/torch max |diff| = {parity:.1e}")
     print(f"  POST /v1/control (fast route, whole app)   {results['route']:8.1f} us   "
           f"target <= {TARGET_ROUTE_US:.0f} us  {'OK' if results['route'] <= TARGET_ROUTE_US else 'MISSED'}")
@@ -271,6 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=400, help="calls per figure and round, default 400")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds, default 3")
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the request")
+    parser.add_argument("--policy", choices=["exported", "synthetic"], default="exported",
+                        help="exported: training.policy.DPCPolicy via training.export (default); synthetic: the "
+                             "onnx.helper MLP of tests/onnx_models.py")
     return asyncio.run(run(parser.parse_args(argv)))
 
 
