@@ -12,7 +12,7 @@ from tests.test_training_policy import toy_dataset
 from training.config import ConfigError, PolicyConfig
 from training.sampling import SCHEDULES, ControlSampler, occupied_mask
 
-QUIET = PolicyConfig(horizon=8, past_noise=0.0, past_offset=0.0, zone_offset=0.0)
+QUIET = PolicyConfig(horizon=8, past_noise=0.0, past_offset=0.0, zone_offset=0.0, anchored_share=0.0)
 
 
 def _indexed_dataset():
@@ -49,6 +49,27 @@ def test_past_windows_are_perturbed_by_offsets_and_noise() -> None:
     assert common.std() == pytest.approx(np.sqrt(1 / 3 + 0.25 / 3 / 2 + 0.01 / 8), rel=0.05)
     residual = deviation - offset[:, None, :]
     assert residual.std() == pytest.approx(0.1 * np.sqrt(3 / 4), rel=0.05)
+
+
+def test_anchored_windows_end_near_the_first_lower_bound_and_keep_their_shape() -> None:
+    data = _indexed_dataset()
+    config = dataclasses.replace(QUIET, anchored_share=1.0, anchor_range=(-0.5, 2.0))
+    batch = ControlSampler(data, past_window=4, horizon=8, config=config).sample("train", 500,
+                                                                                rng=np.random.default_rng(4))
+    past, lower = batch.past_outputs.numpy(), batch.output_lower.numpy()
+    above = past[:, -1] - lower[:, 0]  # (B, ny)
+    assert above.min() >= -0.5 - 1e-4 and above.max() <= 2.0 + 1e-4 and above.std() > 0.5
+    np.testing.assert_allclose(np.diff(past, axis=1), 1.0, atol=1e-4)  # y[t] = t: the window's trend is kept
+    assert np.abs(above[:, 0] - above[:, 1]).mean() > 0.3  # zones are anchored independently
+
+
+def test_the_anchored_share_is_respected() -> None:
+    data = _indexed_dataset()  # raw windows end at row numbers >= 3 K above any comfort bound's range
+    config = dataclasses.replace(QUIET, anchored_share=0.3, anchor_range=(0.0, 1.0))
+    batch = ControlSampler(data, past_window=4, horizon=8, config=config).sample("train", 4000,
+                                                                                rng=np.random.default_rng(5))
+    above = batch.past_outputs.numpy()[:, -1, 0] - batch.output_lower.numpy()[:, 0, 0]
+    assert np.mean((above >= 0) & (above <= 1)) == pytest.approx(0.3, abs=0.03)
 
 
 def test_comfort_bounds_are_ordered_and_in_the_configured_ranges() -> None:
@@ -113,7 +134,10 @@ def test_bad_split_and_size_are_refused() -> None:
     ("updates", 0, r"PolicyConfig.updates must be an integer >= 1, got 0"),
     ("comfort_margin", -0.1, r"PolicyConfig.comfort_margin must be >= 0, got -0.1"),
     ("input_narrowing", 0.5, r"PolicyConfig.input_narrowing must be in \[0, 0.5\), got 0.5"),
-], ids=["reversed-range", "zero-width", "no-updates", "negative-margin", "narrowing-too-large"])
+    ("anchored_share", 1.5, r"PolicyConfig.anchored_share must be in \[0, 1\], got 1.5"),
+    ("anchor_range", (1.0, -1.0), r"PolicyConfig.anchor_range must be a \(low, high\) pair"),
+], ids=["reversed-range", "zero-width", "no-updates", "negative-margin", "narrowing-too-large", "share-above-one",
+        "reversed-anchor"])
 def test_policy_config_names_the_bad_field(field: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         PolicyConfig(**{field: value})

@@ -175,6 +175,12 @@ class PolicyConfig:
     the band), so that plant-model mismatch does not take the real building out of [lower, upper]."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the sampled past outputs, K."""
+    anchored_share: float = 0.8
+    """Share of samples whose past window is shifted, zone by zone, so that its last value lies ``anchor_range``
+    above the first lower comfort bound: the closed loop's states (in or near the band), whose bounds are feasible.
+    The other samples keep the dataset's level plus ``past_offset`` and ``zone_offset``."""
+    anchor_range: tuple[float, float] = (-1.0, 3.0)
+    """Range of the current zone temperature of an anchored sample relative to the first lower bound, K."""
     past_offset: float = 1.0
     """Half-width of the uniform offset added to a whole past window (common to all zones), K."""
     zone_offset: float = 0.5
@@ -211,13 +217,15 @@ class PolicyConfig:
         for name in nonnegative:
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"PolicyConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("occupied_lower", "occupied_width", "unoccupied_lower", "unoccupied_width"):
+        for name in ("occupied_lower", "occupied_width", "unoccupied_lower", "unoccupied_width", "anchor_range"):
             value = getattr(self, name)
             if not (isinstance(value, tuple) and len(value) == 2 and value[0] <= value[1]):
                 raise ConfigError(f"PolicyConfig.{name} must be a (low, high) pair with low <= high, got {value!r}")
         for name in ("occupied_width", "unoccupied_width"):
             if not getattr(self, name)[0] > 0:
                 raise ConfigError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if not 0.0 <= self.anchored_share <= 1.0:
+            raise ConfigError(f"PolicyConfig.anchored_share must be in [0, 1], got {self.anchored_share}")
         if not 0.0 <= self.full_input_range_share <= 1.0:
             raise ConfigError(
                 f"PolicyConfig.full_input_range_share must be in [0, 1], got {self.full_input_range_share}")

@@ -2,9 +2,11 @@
 
 One sample at a time t of a split is:
 
-* past outputs ``y[t-P+1..t]`` of the dataset, shifted by a uniform offset common to all zones, a uniform offset per
-  zone and white noise (``PolicyConfig.past_offset``, ``zone_offset``, ``past_noise``), so the policy sees states
-  the excitation did not visit and learns not to trust one noisy measurement;
+* past outputs ``y[t-P+1..t]`` of the dataset plus white noise (``PolicyConfig.past_noise``), shifted: for a share
+  ``anchored_share``, zone by zone so that the last value lies ``anchor_range`` K above the first lower comfort
+  bound (the states of the closed loop, in or near the band, so the bounds are feasible and violations teach the
+  policy something); for the others by a uniform offset common to all zones plus one per zone (``past_offset``,
+  ``zone_offset``), states the excitation did not visit;
 * disturbance forecast ``d[t..t+N-1]`` of the dataset (the real weather at those times);
 * comfort bounds for steps t+1..t+N from a randomised occupancy schedule per zone: a template of ``SCHEDULES``
   (local hours), shifted by up to ``schedule_shift_hours``, read at the dataset's time stamps, with occupied and
@@ -66,20 +68,26 @@ class ControlSampler:
         if not isinstance(size, int) or size < 1:
             raise ValueError(f"sample size must be an integer >= 1, got {size!r}")
         t = rng.choice(self._starts[split], size=size)
-        past = self._past_outputs(t, rng)
         ahead = t[:, None] + np.arange(self.horizon)[None, :]
         disturbances = self.dataset.d[ahead]
         lower, upper = self._comfort_bounds(self._hours[ahead + 1], rng)
+        past = self._past_outputs(t, lower[:, 0], rng)
         input_lower, input_upper = self._input_bounds(size, rng)
         arrays = (past, lower, upper, input_lower, input_upper, disturbances)
         return PolicyInputs(*(torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32) for a in arrays))
 
-    def _past_outputs(self, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def _past_outputs(self, t: np.ndarray, first_lower: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Past windows (B, P, ny) ending at rows ``t`` (B,), anchored or offset, plus noise; ``first_lower``
+        (B, ny) is the lower comfort bound of the first predicted step, degC."""
         c, ny = self.config, self.dataset.ny
+        batch = len(t)
         rows = t[:, None] + np.arange(-self.past_window + 1, 1)[None, :]
         past = self.dataset.y[rows]
-        past = past + rng.uniform(-c.past_offset, c.past_offset, size=(len(t), 1, 1))
-        past = past + rng.uniform(-c.zone_offset, c.zone_offset, size=(len(t), 1, ny))
+        offset = (rng.uniform(-c.past_offset, c.past_offset, size=(batch, 1, 1))
+                  + rng.uniform(-c.zone_offset, c.zone_offset, size=(batch, 1, ny)))
+        anchor = first_lower[:, None, :] + rng.uniform(*c.anchor_range, size=(batch, 1, ny)) - past[:, -1:, :]
+        anchored = rng.random(size=(batch, 1, 1)) < c.anchored_share
+        past = past + np.where(anchored, anchor, offset)
         return past + rng.normal(0.0, c.past_noise, size=past.shape)
 
     def _comfort_bounds(self, hours: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
