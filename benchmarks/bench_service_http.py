@@ -156,7 +156,12 @@ def run(args: argparse.Namespace) -> int:
     dims = {"ny": args.ny, "nu": args.nu, "nd": args.nd, "past_window": args.past_window, "horizon": args.horizon}
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = Path(tmp)
-        write_policy_onnx(model_dir / "policy.onnx", **dims, kind="mlp")
+        if args.policy == "exported":
+            from bench_service_inprocess import exported_policy  # this directory is on sys.path
+
+            exported_policy(model_dir / "policy.onnx", dims, (100, 100, 100, 100), 0)
+        else:
+            write_policy_onnx(model_dir / "policy.onnx", **dims, kind="mlp")
         body = orjson.dumps(random_request(**dims, seed=0))
         batch_bodies = [random_request(**dims, seed=s) for s in range(args.batch)]
         batch = orjson.dumps({"requests": batch_bodies})
@@ -191,7 +196,8 @@ def run(args: argparse.Namespace) -> int:
     ratio = rate("control") / rate("constant")
     batch_per_s = rate("batch") * args.batch
     binary_per_s = rate("binary") * args.batch
-    print(f"service HTTP benchmark: uvicorn 1 worker (http={args.http}), {args.clients} concurrent keep-alive clients, "
+    print(f"service HTTP benchmark ({args.policy} policy): uvicorn 1 worker (http={args.http}), "
+          f"{args.clients} concurrent keep-alive clients, "
           f"{args.rounds} rounds x {args.seconds:g} s per endpoint; ny={args.ny} nu={args.nu} nd={args.nd} "
           f"P={args.past_window} N={args.horizon}; body {len(body)} B, batch body {len(batch)} B")
     for name, label in (("control", "POST /v1/control"), ("constant", "POST /bench/constant (reads body)"),
@@ -223,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds, default 3")
     parser.add_argument("--http", default="auto", choices=["auto", "h11", "httptools"],
                         help="uvicorn's HTTP implementation (auto: httptools when installed)")
+    parser.add_argument("--policy", choices=["exported", "synthetic"], default="exported",
+                        help="exported: training.policy.DPCPolicy via training.export (default, imports torch in "
+                             "this process only); synthetic: the onnx.helper MLP of tests/onnx_models.py")
     parser.add_argument("--serve", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
