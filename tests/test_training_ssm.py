@@ -15,8 +15,8 @@ SMALL = SysidConfig(latent_size=6, past_window=4, horizon=5, observer_hidden=(16
 
 
 def test_public_surface() -> None:
-    assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "NeuralSSM", "NonNegativeLinear", "Rollout", "mlp",
-                                          "monotone_mlp"]
+    assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear",
+                                          "Rollout", "mlp", "monotone_mlp"]
     assert sorted(ssm_module.A_PARAMETRIZATIONS) == ["perron_frobenius", "spectral"]
 
 
@@ -82,14 +82,17 @@ def test_forward_is_observe_then_steps_then_output() -> None:
 
 
 def test_linear_model_matches_exact_linear_system() -> None:
-    """With linear maps the model is x+ = A x + B u + E d + b, y = C x + c: compare to the closed-form solution."""
+    """With linear maps the model is x+ = A x + B u + E d (centred), y = C x + c: compare to the closed form."""
     config = SysidConfig(latent_size=3, past_window=2, horizon=6, observer_hidden=(), input_hidden=(),
-                         disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95, monotone_inputs=False)
+                         disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95, monotone_inputs=False,
+                         input_products=False)
     torch.manual_seed(1)
     model = NeuralSSM(ny=2, nu=1, nd=1, config=config).double()
+    with torch.no_grad():
+        model.disturbance_map[0].bias.fill_(0.7)  # a constant drive cancels: contributions are centred
     a = model.transition_matrix().detach().numpy()
-    b, e = model.input_map[0].weight.detach().numpy(), model.disturbance_map[0].weight.detach().numpy()
-    bias = (model.input_map[0].bias + model.disturbance_map[0].bias).detach().numpy()
+    b, e = model.input_map.linear.weight.detach().numpy(), model.disturbance_map[0].weight.detach().numpy()
+    bias = np.zeros(3)
     c, c0 = model.output_map.weight.detach().numpy(), model.output_map.bias.detach().numpy()
     y_past = torch.randn(1, 2, 2, dtype=torch.float64)
     u, d = torch.randn(1, 6, 1, dtype=torch.float64), torch.randn(1, 6, 1, dtype=torch.float64)

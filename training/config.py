@@ -28,6 +28,9 @@ class SysidConfig:
     """N, prediction horizon of the multi-step loss and of the open-loop metrics, steps."""
     observer_hidden: tuple[int, ...] = (64, 64)
     """Hidden layer widths of the observer MLP f_o (P * ny -> nx)."""
+    observer_projection: bool = True
+    """Correct the observer's state z by the least-norm step onto C x + c = y_t (x = z + C^T (C C^T)^-1 (y_t - C z
+    - c)), so the observed state reproduces the current output; the MLP only sets the unobserved directions."""
     input_hidden: tuple[int, ...] = (32, 32)
     """Hidden layer widths of the input map f_u (nu -> nx); empty tuple = linear."""
     disturbance_hidden: tuple[int, ...] = (32, 32)
@@ -39,6 +42,9 @@ class SysidConfig:
     """Sign the input path like heating: f_u non-decreasing in every input (non-negative weights, tanh) and C >= 0;
     with the non-negative A of 'perron_frobenius' every input then raises every output. Needs 'perron_frobenius';
     turn off for inputs that cool."""
+    input_products: bool = True
+    """Append s_0 * s_j (j >= 1) to f_u's inputs, s = input scaled to [0, 1] on its actuator range: for hydronic
+    heating (supply temperature first, then one flow per zone, docs/contracts.md) the heat is ~ flow x supply."""
     lambda_min: float = 0.5
     """Lower end of the eigenvalue band of A (per step, 0 <= lambda_min < lambda_max)."""
     lambda_max: float = 0.9995
@@ -88,8 +94,9 @@ class SysidConfig:
         if self.a_parametrization not in ("spectral", "perron_frobenius"):
             raise ConfigError(f"SysidConfig.a_parametrization must be one of ['perron_frobenius', 'spectral'], "
                               f"got {self.a_parametrization!r}")
-        if not isinstance(self.monotone_inputs, bool):
-            raise ConfigError(f"SysidConfig.monotone_inputs must be a bool, got {self.monotone_inputs!r}")
+        for name in ("monotone_inputs", "input_products", "observer_projection"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"SysidConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if self.monotone_inputs and self.a_parametrization != "perron_frobenius":
             raise ConfigError(f"SysidConfig.monotone_inputs=True needs a_parametrization='perron_frobenius' (A >= 0),"
                               f" got {self.a_parametrization!r}")

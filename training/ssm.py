@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from training.config import SysidConfig
 
-__all__ = ["A_PARAMETRIZATIONS", "NeuralSSM", "NonNegativeLinear", "Rollout", "mlp", "monotone_mlp"]
+__all__ = ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear", "Rollout", "mlp", "monotone_mlp"]
 
 
 def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.0) -> nn.Sequential:
@@ -84,6 +84,42 @@ def monotone_mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: f
     return nn.Sequential(*layers)
 
 
+def _spread_logits(nx: int, lambda_min: float, lambda_max: float) -> Tensor:
+    """Logits whose sigmoid puts nx values geometrically spread in time constant over the upper half of the band.
+
+    From the band's midpoint up to 0.1 % below lambda_max: fast (air) to slow (thermal mass) modes from the start,
+    so Adam need not push saturated logits for hundreds of steps to reach the slow modes.
+    """
+    lo = lambda_min + 0.5 * (lambda_max - lambda_min)
+    hi = lambda_max - 1e-3 * (lambda_max - lambda_min)
+    tau = torch.logspace(np.log10(-1.0 / np.log(lo)), np.log10(-1.0 / np.log(hi)), nx, dtype=torch.float64)
+    frac = (torch.exp(-1.0 / tau) - lambda_min) / (lambda_max - lambda_min)
+    return torch.log(frac / (1 - frac)).float()
+
+
+class InputMap(nn.Module):
+    """f_u on the input features: a linear path plus an MLP (``hidden`` non-empty); monotone = non-negative weights.
+
+    The linear path learns the dominant, heat-like part fast; the MLP adds the saturation of radiators and valves.
+    """
+
+    def __init__(self, n_features: int, hidden: tuple[int, ...], nx: int, *, monotone: bool) -> None:
+        super().__init__()
+        if monotone:
+            self.linear: nn.Module = NonNegativeLinear(n_features, nx, scale=0.05, bias=False)
+            self.mlp = monotone_mlp(n_features, hidden, nx, out_scale=0.01) if hidden else None
+        else:
+            self.linear = nn.Linear(n_features, nx, bias=False)
+            with torch.no_grad():
+                self.linear.weight.mul_(0.05)
+            self.mlp = mlp(n_features, hidden, nx, out_scale=0.01) if hidden else None
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(..., n_features) -> (..., nx)."""
+        out = self.linear(features)
+        return out if self.mlp is None else out + self.mlp(features)
+
+
 class _SpectralA(nn.Module):
     """A = Q diag(s) Q^T, Q = exp(W - W^T) orthogonal, s = lambda_min + (lambda_max - lambda_min) sigmoid(p).
 
@@ -95,11 +131,7 @@ class _SpectralA(nn.Module):
         super().__init__()
         self.lambda_min, self.lambda_max = lambda_min, lambda_max
         self.skew = nn.Parameter(0.01 * torch.randn(nx, nx))
-        # initial eigenvalues spread over the upper part of the band: slow (thermal mass) and faster (air) modes
-        target = torch.linspace(lambda_min + 0.5 * (lambda_max - lambda_min), lambda_max - 1e-3 * (lambda_max -
-                                lambda_min), nx)
-        frac = (target - lambda_min) / (lambda_max - lambda_min)
-        self.logit = nn.Parameter(torch.log(frac / (1 - frac)))
+        self.logit = nn.Parameter(_spread_logits(nx, lambda_min, lambda_max))
 
     def forward(self) -> Tensor:
         q = torch.linalg.matrix_exp(self.skew - self.skew.T)
@@ -118,7 +150,7 @@ class _PerronFrobeniusA(nn.Module):
         super().__init__()
         self.lambda_min, self.lambda_max = lambda_min, lambda_max
         self.weight = nn.Parameter(torch.eye(nx) * 4.0 + 0.01 * torch.randn(nx, nx))
-        self.logit = nn.Parameter(torch.full((nx,), 3.0))
+        self.logit = nn.Parameter(_spread_logits(nx, lambda_min, lambda_max))
 
     def forward(self) -> Tensor:
         r = self.lambda_min + (self.lambda_max - self.lambda_min) * torch.sigmoid(self.logit)
@@ -164,13 +196,14 @@ class NeuralSSM(nn.Module):
         nx = self.nx
         self.observer = mlp(config.past_window * ny, config.observer_hidden, nx)
         self.transition = A_PARAMETRIZATIONS[config.a_parametrization](nx, config.lambda_min, config.lambda_max)
-        self.monotone_inputs = config.monotone_inputs
-        if config.monotone_inputs:  # non-negative A, f_u non-decreasing, C >= 0: every input raises every output
-            self.input_map = monotone_mlp(nu, config.input_hidden, nx, out_scale=0.001)
-            self.output_map: nn.Module = NonNegativeLinear(nx, ny)
-        else:
-            self.input_map = mlp(nu, config.input_hidden, nx, out_scale=0.1)
-            self.output_map = nn.Linear(nx, ny)
+        self.monotone_inputs, self.input_products = config.monotone_inputs, config.input_products
+        self.observer_projection = config.observer_projection
+        if config.observer_projection and config.latent_size < ny:
+            raise ValueError(f"observer_projection needs latent_size >= ny={ny}, got {config.latent_size}")
+        n_features = nu + (nu - 1 if config.input_products else 0)
+        self.input_map = InputMap(n_features, config.input_hidden, nx, monotone=config.monotone_inputs)
+        # monotone: non-negative A, f_u non-decreasing, C >= 0, so every input raises every output
+        self.output_map = NonNegativeLinear(nx, ny) if config.monotone_inputs else nn.Linear(nx, ny)
         self.disturbance_map = mlp(nd, config.disturbance_hidden, nx, out_scale=0.1)
         for name, size in (("y", ny), ("u", nu), ("d", nd)):
             self.register_buffer(f"{name}_mean", torch.zeros(size))
@@ -198,7 +231,13 @@ class NeuralSSM(nn.Module):
         """Latent state from past outputs: y_past (B, P, ny) degC, oldest first, last = now -> x_t (B, nx)."""
         self._check(y_past, "y_past", (self.past_window, self.ny))
         z = (y_past - self.y_mean) / self.y_scale
-        return self.observer(z.flatten(1))
+        x = self.observer(z.flatten(1))
+        if not self.observer_projection:
+            return x
+        # least-norm correction onto {x : C x + c = y_t}: the observed state reproduces the current output
+        c, c0 = self.output_map.weight, self.output_map.bias
+        residual = z[:, -1] - x @ c.T - c0
+        return x + torch.linalg.solve(c @ c.T, residual.T).T @ c
 
     def step(self, x: Tensor, u: Tensor, d: Tensor) -> Tensor:
         """One step: x_t (B, nx), u_t (B, nu), d_t (B, nd) in physical units -> x_{t+1} (B, nx)."""
@@ -208,9 +247,21 @@ class NeuralSSM(nn.Module):
         """Outputs of latent states: x (..., nx) -> y (..., ny) degC."""
         return self.output_map(x) * self.y_scale + self.y_mean
 
+    def input_features(self, u: Tensor) -> Tensor:
+        """phi(u): u (..., nu) -> (..., nu [+ nu - 1]) = s = (u - u_mean) / u_scale, then s_0+ * s_j+ for j >= 1.
+
+        ``fit_normalization`` sets u_mean/u_scale to the actuator range, so s is in [0, 1] and the products (supply
+        temperature x flow, i.e. heat) are non-decreasing in both inputs on the actuator box.
+        """
+        s = (u - self.u_mean) / self.u_scale
+        if not self.input_products:
+            return s
+        positive = torch.relu(s)  # below the actuator minimum a product would turn decreasing
+        return torch.cat([s, positive[..., :1] * positive[..., 1:]], dim=-1)
+
     def input_contribution(self, u: Tensor) -> Tensor:
-        """f_u(u): u (..., nu) in input units -> (..., nx); zero at the mean training input ``u_mean``."""
-        return self.input_map((u - self.u_mean) / self.u_scale) - self.input_map(self.u_mean.new_zeros(self.nu))
+        """f_u(u): u (..., nu) in input units -> (..., nx); zero at u = u_mean (heating off, see fit_normalization)."""
+        return self.input_map(self.input_features(u)) - self.input_map(self.input_features(self.u_mean))
 
     def disturbance_contribution(self, d: Tensor) -> Tensor:
         """f_d(d): d (..., nd) in disturbance units -> (..., nx); zero at the mean training disturbance ``d_mean``."""

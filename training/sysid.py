@@ -70,17 +70,18 @@ def to_batch(windows: Windows) -> Batch:
 def fit_normalization(model: NeuralSSM, dataset: Dataset) -> None:
     """Set the model's normalisation from the training split.
 
-    Outputs: per-zone mean, one pooled scale for all zones (so the loss weighs every zone's kelvin equally). Inputs
-    and disturbances: per-column mean and standard deviation; a constant column falls back to half its actuator
-    range (inputs) or 1.
+    Outputs: per-zone mean, one pooled scale for all zones (so the loss weighs every zone's kelvin equally).
+    Inputs: the actuator range, u_mean = input_min and u_scale = input_max - input_min (1 if zero), so the model
+    sees inputs in [0, 1] and f_u is zero with the heating off. Disturbances: per-column mean and standard deviation
+    (1 for a constant column).
     """
     start, stop = dataset.split["train"]
-    y, u, d = dataset.y[start:stop], dataset.u[start:stop], dataset.d[start:stop]
+    y, d = dataset.y[start:stop], dataset.d[start:stop]
     y_scale = np.full(dataset.ny, max(float(np.sqrt(np.mean((y - y.mean(0)) ** 2))), 1e-3))
-    half_range = np.where(dataset.input_max > dataset.input_min, (dataset.input_max - dataset.input_min) / 2, 1.0)
-    u_scale = np.where(u.std(0) > 1e-9, u.std(0), half_range)
+    u_range = dataset.input_max - dataset.input_min
+    u_scale = np.where(u_range > 1e-12, u_range, 1.0)
     d_scale = np.where(d.std(0) > 1e-9, d.std(0), 1.0)
-    model.set_normalization(y_mean=y.mean(0), y_scale=y_scale, u_mean=u.mean(0), u_scale=u_scale,
+    model.set_normalization(y_mean=y.mean(0), y_scale=y_scale, u_mean=dataset.input_min, u_scale=u_scale,
                             d_mean=d.mean(0), d_scale=d_scale)
 
 
