@@ -48,6 +48,10 @@ from service.schemas import ControlRequest, ControlResponse  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from tests.onnx_models import binary_infer_body, mlp_parameters, random_request, write_policy_onnx  # noqa: E402
 
+CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.thread_time, "wall": time.perf_counter}
+"""cpu: this thread's CPU time (robust to other processes taking the cores; onnxruntime and torch run in this
+thread with 1 intra-op thread); wall: elapsed time."""
+CLOCK: list[Callable[[], float]] = [time.thread_time]
 TARGET_ROUTE_US = 200.0
 TARGET_BATCH_PER_S = 20_000.0
 
@@ -88,9 +92,9 @@ async def time_route(app: Any, path: str, body: bytes, repeats: int,
             raise RuntimeError(f"{path} answered {status}: {answer[:300]!r}")
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = CLOCK[0]()
         await call_asgi(app, path, body, headers)
-        times.append(time.perf_counter() - start)
+        times.append(CLOCK[0]() - start)
     return times
 
 
@@ -100,9 +104,9 @@ def time_call(fn: Callable[[], object], repeats: int) -> list[float]:
         fn()
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = CLOCK[0]()
         fn()
-        times.append(time.perf_counter() - start)
+        times.append(CLOCK[0]() - start)
     return times
 
 
@@ -264,7 +268,7 @@ async def run(args: argparse.Namespace) -> int:
     batch_per_s = args.batch / (results["batch64"] * 1e-6)
     print(f"service in-process benchmark ({args.policy} policy): ny={args.ny} nu={args.nu} nd={args.nd} "
           f"P={args.past_window} N={args.horizon} hidden={list(hidden)} body={len(body)} B, batch body={len(batch)} B; "
-          f"medians of {args.rounds} x {args.repeats} calls; onnx/torch max |diff| = {parity:.1e}")
+          f"medians of {args.rounds} x {args.repeats} calls, {args.clock} clock; onnx/torch max |diff| = {parity:.1e}")
     print(f"  POST /v1/control (fast route, whole app)   {results['route']:8.1f} us   "
           f"target <= {TARGET_ROUTE_US:.0f} us  {'OK' if results['route'] <= TARGET_ROUTE_US else 'MISSED'}")
     print(f"  constant route reading the same body       {results['constant']:8.1f} us   "
@@ -297,10 +301,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=400, help="calls per figure and round, default 400")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds, default 3")
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the request")
+    parser.add_argument("--clock", choices=list(CLOCKS), default="cpu",
+                        help="cpu: the thread's CPU time per call (default; robust on a shared machine); wall")
     parser.add_argument("--policy", choices=["exported", "synthetic"], default="exported",
                         help="exported: training.policy.DPCPolicy via training.export (default); synthetic: the "
                              "onnx.helper MLP of tests/onnx_models.py")
-    return asyncio.run(run(parser.parse_args(argv)))
+    args = parser.parse_args(argv)
+    CLOCK[0] = CLOCKS[args.clock]
+    return asyncio.run(run(args))
 
 
 if __name__ == "__main__":
