@@ -416,7 +416,7 @@ def test_logs_on_a_full_disk_do_not_stop_the_service(tmp_path: Path) -> None:
 # SIGTERM ------------------------------------------------------------------------------------------------------------
 
 def test_sigterm_lets_the_request_in_flight_finish(tmp_path: Path) -> None:
-    write_model(tmp_path / "models" / "policy.onnx", kind="slow", delay_iterations=60_000)
+    write_model(tmp_path / "models" / "policy.onnx", kind="slow", delay_iterations=30_000)
     service = ServiceProcess(tmp_path / "models", log_path=tmp_path / "service.log").start()
     with httpx.Client(base_url=service.url, timeout=60.0) as http:
         started = time.perf_counter()

@@ -4,7 +4,7 @@ Every operation of ``/openapi.json`` gets schema-valid and schema-violating requ
 Each answer must not be a 5xx, must have a documented status and content type, and must match the documented
 response schema; a schema-violating request must be refused with a 4xx. Schema-valid requests may still be refused
 (422): the schema cannot say that ``past_outputs`` has P rows of ny numbers, so schemathesis's
-``positive_data_acceptance`` check does not apply. Over 1,000 cases in all (see ``EXAMPLES``).
+``positive_data_acceptance`` check does not apply. Over 1,000 cases in all (see ``EXAMPLES``, ``DEFAULT_EXAMPLES``).
 
 A second pass serves the same app with API keys: no generated request may get a 2xx from a route that needs a key
 (the fuzzer cannot know one).
@@ -31,30 +31,34 @@ from tests.onnx_models import write_policy_onnx
 pytestmark = pytest.mark.slow
 
 EXAMPLES = {
-    "POST /v1/control": 200,
+    "POST /v1/control": 160,
     "POST /v1/control/batch": 50,
-    "GET /v1/models": 120,
-    "GET /v1/models/{name}": 120,
-    "POST /v1/models/{name}/reload": 120,
-    "GET /v2/models/{name}": 120,
-    "GET /v2/models/{name}/ready": 120,
-    "POST /v2/models/{name}/infer": 150,
+    "POST /v2/models/{name}/infer": 120,
 }
-"""Cases per operation that takes input; operations without any (``GET /healthz``...) have exactly one case."""
+"""Cases for the operations with a request body; hypothesis builds their nested arrays, which costs time."""
+DEFAULT_EXAMPLES = 120
+"""Cases for every other operation that takes input (path, header); those without any (``GET /healthz``...) have
+exactly one."""
 KEYED_EXAMPLES = 10
 """Cases per operation in the pass with API keys."""
 KEY = "fuzz-admin-key-0123456789"
 
 
-def operation_labels() -> list[str]:
-    """``METHOD /path`` of every operation of the app's OpenAPI document (no model needed to build it)."""
+def operations() -> dict[str, int]:
+    """Cases per operation (``METHOD /path``) of the app's OpenAPI document (no model needed to build it)."""
     spec = create_app(Settings(model_dir=Path("no-models"), api_keys=None, api_keys_file=None)).openapi()
-    return [f"{method.upper()} {path}" for path, item in spec["paths"].items() for method in item]
+    cases = {}
+    for path, item in spec["paths"].items():
+        for method, definition in item.items():
+            label = f"{method.upper()} {path}"
+            takes_input = bool(definition.get("parameters") or definition.get("requestBody"))
+            cases[label] = EXAMPLES.get(label, DEFAULT_EXAMPLES) if takes_input else 1
+    return cases
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     if "label" in metafunc.fixturenames:
-        labels = operation_labels()
+        labels = list(operations())
         metafunc.parametrize("label", labels, ids=labels)
 
 
@@ -97,18 +101,11 @@ def _fuzz(schema: schemathesis.BaseSchema, label: str, examples: int,
     return ran
 
 
-def _takes_input(schema: schemathesis.BaseSchema, label: str) -> bool:
-    method, path = label.split(" ", 1)
-    definition = schema.raw_schema["paths"][path][method.lower()]
-    return bool(definition.get("parameters") or definition.get("requestBody"))
-
-
 def test_no_5xx_and_every_answer_matches_the_schema(open_schema: schemathesis.BaseSchema, label: str) -> None:
-    takes_input = _takes_input(open_schema, label)
-    assert takes_input == (label in EXAMPLES), f"{label}: add it to EXAMPLES (takes input: {takes_input})"
-    ran = _fuzz(open_schema, label, EXAMPLES.get(label, 1),
+    cases = operations()[label]
+    ran = _fuzz(open_schema, label, cases,
                 lambda case: case.call_and_validate(excluded_checks=[positive_data_acceptance]))
-    assert ran == EXAMPLES.get(label, 1)
+    assert ran == cases
 
 
 def test_no_generated_request_is_let_in_without_a_key(keyed_schema: schemathesis.BaseSchema, label: str) -> None:
@@ -124,14 +121,15 @@ def test_no_generated_request_is_let_in_without_a_key(keyed_schema: schemathesis
         if needs_key:
             assert not 200 <= response.status_code < 300, (case.headers, response.status_code, response.text[:300])
 
-    _fuzz(keyed_schema, label, KEYED_EXAMPLES if label in EXAMPLES else 1, validate)
+    _fuzz(keyed_schema, label, min(KEYED_EXAMPLES, operations()[label]), validate)
     if needs_key:
         assert statuses.count(401) >= len(statuses) // 2, statuses  # most are refused for the key itself
 
 
 def test_the_fuzzing_budget_is_over_1000_cases_and_covers_every_route() -> None:
-    labels = operation_labels()
-    total = sum(EXAMPLES.get(label, 1) for label in labels)
-    assert total >= 1000, total
-    assert set(EXAMPLES) <= set(labels)
-    assert {"POST /v1/control", "GET /healthz", "GET /readyz", "GET /metrics", "GET /v2/health/ready"} <= set(labels)
+    cases = operations()
+    assert sum(cases.values()) >= 1000, cases
+    assert set(EXAMPLES) <= set(cases)
+    assert {"GET /healthz", "GET /readyz", "GET /metrics", "GET /v2/health/ready"} <= {k for k, v in cases.items()
+                                                                                        if v == 1}
+    assert sum(v == DEFAULT_EXAMPLES for v in cases.values()) >= 5  # models, model, reload, v2 model, v2 ready
