@@ -312,6 +312,8 @@ class LoadResult:
     latency_s: np.ndarray
     """(R,) round trip of each building request as the building sees it (waiting for a free connection included;
     for batch: from joining the batch queue to the answer), s."""
+    http_s: np.ndarray
+    """(R,) duration of the HTTP call that carried each request, s: the latency without the wait in the client."""
     outcome: tuple[str, ...]
     """(R,) ``"ok"`` or why the answer could not be used (``http_503``, ``ReadTimeout``, ``bad_response``...)."""
     building: np.ndarray
@@ -346,6 +348,7 @@ class _Answer:
     outcome: str
     status: int | None = None
     controls: np.ndarray | None = None
+    http_s: float = 0.0
 
 
 @dataclass
@@ -359,6 +362,7 @@ class _Tally:
     errors: collections.Counter[str] = field(default_factory=collections.Counter)
     sent_at: list[float] = field(default_factory=list)
     latency: list[float] = field(default_factory=list)
+    http: list[float] = field(default_factory=list)
     outcome: list[str] = field(default_factory=list)
     building: list[int] = field(default_factory=list)
 
@@ -380,25 +384,31 @@ class _Sender:
         self.http, self.headers, self.timeout, self.shape, self.tally = http, headers, timeout_s, shape, tally
         self.slots = asyncio.Semaphore(max_in_flight)
 
-    async def _post(self, path: str, body: bytes) -> httpx.Response | _Answer:
+    async def _post(self, path: str, body: bytes) -> tuple[httpx.Response | _Answer, float]:
+        """The response (or why there is none) and the duration of the HTTP call itself, s."""
         self.tally.http_calls += 1
-        try:
-            async with self.slots:
+        async with self.slots:
+            started = time.perf_counter()
+            try:
                 response = await self.http.post(path, content=body, headers=self.headers, timeout=self.timeout)
-        except httpx.HTTPError as exc:  # timeouts, refused connections, broken pipes: by type
-            return _Answer(type(exc).__name__)
+            except httpx.HTTPError as exc:  # timeouts, refused connections, broken pipes: by type
+                return _Answer(type(exc).__name__), time.perf_counter() - started
+        elapsed = time.perf_counter() - started
         if response.status_code != 200:
-            return _Answer(f"http_{response.status_code}", response.status_code)
-        return response
+            return _Answer(f"http_{response.status_code}", response.status_code), elapsed
+        return response, elapsed
 
     async def send(self, body: bytes) -> _Answer:
-        response = await self._post("/v1/control", body)
+        response, http_s = await self._post("/v1/control", body)
         if isinstance(response, _Answer):
-            return response
-        try:
-            return _controls(ControlResponse.model_validate_json(response.content), self.shape)
-        except pydantic.ValidationError:
-            return _Answer("bad_response", 200)
+            answer = response
+        else:
+            try:
+                answer = _controls(ControlResponse.model_validate_json(response.content), self.shape)
+            except pydantic.ValidationError:
+                answer = _Answer("bad_response", 200)
+        answer.http_s = http_s
+        return answer
 
     async def close(self) -> None:
         """Nothing is pending outside the callers' own awaits."""
@@ -442,7 +452,7 @@ class _BatchSender(_Sender):
 
     async def _call(self, items: list[tuple[bytes, asyncio.Future[_Answer]]]) -> None:
         body = b'{"requests":[' + b",".join(item[0] for item in items) + b"]}"
-        response = await self._post("/v1/control/batch", body)
+        response, http_s = await self._post("/v1/control/batch", body)
         if isinstance(response, _Answer):
             answers = [response] * len(items)
         else:
@@ -455,6 +465,7 @@ class _BatchSender(_Sender):
             else:
                 answers = [_Answer("bad_response", 200)] * len(items)
         for (_, future), answer in zip(items, answers, strict=True):
+            answer.http_s = http_s
             if not future.done():
                 future.set_result(answer)
 
@@ -486,6 +497,7 @@ async def _building_loop(vb: VirtualBuilding, fleet: Fleet, sender: _Sender, *, 
         latency = time.perf_counter() - started
         tally.sent_at.append(started - t0)
         tally.latency.append(latency)
+        tally.http.append(answer.http_s)
         tally.outcome.append(answer.outcome)
         tally.building.append(vb.index)
         if answer.status is not None:
@@ -557,6 +569,7 @@ async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig
         await sender.close()
     return LoadResult(
         elapsed_s=elapsed, sent_at_s=np.asarray(tally.sent_at), latency_s=np.asarray(tally.latency),
+        http_s=np.asarray(tally.http),
         outcome=tuple(tally.outcome), building=np.asarray(tally.building, dtype=int),
         status_counts=dict(sorted(tally.status.items())), error_counts=dict(sorted(tally.errors.items())),
         outside_bounds=int(tally.outside), outside_bounds_entries=int(tally.outside_entries),

@@ -1,6 +1,7 @@
 """The load test's report: a summary dict (``report.json``), a printed table, and ``latency.png``.
 
-Latencies are per building request (for the batch route: from joining the queue to the answer), in ms;
+Latencies are per building request as the building sees it (waiting for a free connection, or for the batch to
+fill, included), in ms, and of the HTTP call alone;
 throughput counts the building requests that completed (answered or failed) per second of wall-clock time.
 """
 
@@ -64,6 +65,7 @@ def summarize(result: LoadResult, *, ts: float, **extra: Any) -> dict[str, Any]:
         "ok_rps": float(ok.sum()) / elapsed,
         "latency_ms": _latency_ms(result.latency_s),
         "latency_ok_ms": _latency_ms(result.latency_s[ok]),
+        "http_call_ms": _latency_ms(result.http_s),
         "outside_bounds": result.outside_bounds,
         "outside_bounds_entries": result.outside_bounds_entries,
         "client_cpu_s": result.client_cpu_s,
@@ -94,6 +96,8 @@ def format_table(summary: dict[str, Any]) -> str:
         ("throughput", f"{summary['throughput_rps']:.1f} req/s ({summary['ok_rps']:.1f} ok/s)"),
         ("latency p50 / p95 / p99 / max", f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} / "
                                           f"{lat['max']:.2f} ms"),
+        ("HTTP call alone p50 / p99", f"{summary['http_call_ms']['p50']:.2f} / {summary['http_call_ms']['p99']:.2f} ms "
+                                      "(without the wait for a connection or a batch)"),
         ("answers outside input bounds", f"{summary['outside_bounds']} (must be 0)"),
         ("client CPU", f"{summary['client_cpu_s']:.2f} s ({summary['client_cpu_share']:.0%} of one core)"),
         ("buildings / simulated steps", f"{fleet['buildings']} / {fleet['simulated_steps']}"),
@@ -116,7 +120,9 @@ def plot_latency(result: LoadResult, path: Path, *, title: str = "") -> None:
     ms = result.latency_s * 1000.0
     ok = np.asarray([o == "ok" for o in result.outcome], dtype=bool)
     fig, (ax_t, ax_h) = plt.subplots(1, 2, figsize=(13, 4.5), gridspec_kw={"width_ratios": [2, 1]})
-    ax_t.plot(result.sent_at_s[ok], ms[ok], ".", ms=2, alpha=0.4, label="answered")
+    ax_t.plot(result.sent_at_s[ok], ms[ok], ".", ms=2, alpha=0.4, label="answered (as the building sees it)")
+    ax_t.plot(result.sent_at_s, result.http_s * 1000.0, ".", ms=1.5, alpha=0.3, color="tab:orange",
+              label="the HTTP call alone")
     if (~ok).any():
         ax_t.plot(result.sent_at_s[~ok], ms[~ok], "rx", ms=4, label="error / fallback")
     if ms.size:

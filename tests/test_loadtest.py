@@ -286,6 +286,8 @@ def test_calls_in_flight_are_capped_in_the_client(served: tuple[object, ControlC
     config = LoadConfig(duration_s=30.0, max_requests=40, as_fast_as_possible=True, max_in_flight=3)
     result = run_mocked(fleet, config, handler)  # type: ignore[arg-type]
     assert result.requests == 40 and set(result.outcome) == {"ok"} and peak[0] == 3
+    waited = result.latency_s - result.http_s  # 8 buildings on 3 slots: most wait for a slot in the client
+    assert np.all(waited >= 0) and np.median(waited) > 0.004 and np.all(result.http_s >= 0.005)
 
 
 def test_answers_outside_the_requested_bounds_are_counted(served: tuple[object, ControlClient]) -> None:
@@ -321,6 +323,8 @@ def test_report_matches_the_measurements(served: tuple[object, ControlClient], t
     ms = result.latency_s * 1000.0
     assert saved["latency_ms"]["p99"] == pytest.approx(np.percentile(ms, 99))
     assert saved["latency_ms"]["max"] == pytest.approx(ms.max()) and saved["outside_bounds"] == 0
+    assert 0 < saved["http_call_ms"]["p50"] <= saved["latency_ms"]["p50"]
+    assert np.all(result.http_s <= result.latency_s) and np.all(result.http_s > 0)
     assert saved["throughput_rps"] == pytest.approx(30 / result.elapsed_s)
     assert [b["requests"] for b in saved["buildings"]] == [vb.steps for vb in fleet.buildings]
     assert [b["steps"] for b in saved["buildings"]] == [vb.steps for vb in fleet.buildings]
@@ -334,7 +338,7 @@ def test_report_matches_the_measurements(served: tuple[object, ControlClient], t
 def test_summary_of_an_empty_run_is_defined(served: tuple[object, ControlClient]) -> None:
     _, template = served
     fleet = fleet_of(template, 1)
-    empty = LoadResult(elapsed_s=0.0, sent_at_s=np.zeros(0), latency_s=np.zeros(0), outcome=(),
+    empty = LoadResult(elapsed_s=0.0, sent_at_s=np.zeros(0), latency_s=np.zeros(0), http_s=np.zeros(0), outcome=(),
                        building=np.zeros(0, dtype=int), status_counts={}, error_counts={}, outside_bounds=0,
                        outside_bounds_entries=0, http_calls=0, late_steps=0, client_cpu_s=0.0, started_unix_s=0.0,
                        buildings=fleet.buildings)
