@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import socket
 import subprocess
 import sys
@@ -251,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of load per row (default 10)")
     parser.add_argument("--out", type=Path, default=Path("reports/bench_loadtest"), help="reports and JSON here")
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the service on the way out, as on Ctrl-C
     if min(args.buildings) < 1 or min(args.workers) < 1 or args.duration <= 0:
         parser.error(f"--buildings and --workers must be >= 1 and --duration > 0, got {args.buildings}, "
                      f"{args.workers}, {args.duration}")
