@@ -47,7 +47,8 @@ services:
   emulator:
     <<: *tools
     entrypoint: ["python", "-m", "emulator"]
-    command: ["loop", "--url", "http://service:8000", "--days", "14", "--start", "2026-01-10", "--out", "/reports/dpc"]
+    command: ["loop", "--url", "http://service:8000", "--days", "14", "--start", "2026-01-10", "--out", "/reports/dpc",
+              "--no-progress"]
     volumes:
       - ./reports:/reports
     depends_on:
@@ -58,8 +59,9 @@ services:
     <<: *tools
     profiles: ["loadtest"]
     entrypoint: ["python", "-m", "emulator"]
-    command: ["loadtest", "--url", "http://service:8000", "--buildings", "200", "--duration", "60",
-              "--out", "/reports/load"]
+    # --allow-remote: the load test refuses non-loopback targets unless told; here the target is the compose service.
+    command: ["loadtest", "--url", "http://service:8000", "--allow-remote", "--buildings", "200", "--duration", "60",
+              "--out", "/reports/load", "--no-progress"]
     volumes:
       - ./reports:/reports
     depends_on:

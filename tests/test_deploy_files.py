@@ -259,7 +259,18 @@ def test_compose_wires_client_and_loadtest_to_the_service(service_stage: Stage) 
         command = services[name]["command"]
         assert command[command.index("--url") + 1] == "http://service:8000"
         assert services[name]["depends_on"] == {"service": {"condition": "service_healthy"}}
+    assert "--allow-remote" in services["loadtest"]["command"]  # 'service' is not a loopback address
     assert services["trainer"]["build"]["target"] == "trainer"
+
+
+@pytest.mark.parametrize("name", ["emulator", "loadtest"])
+def test_compose_client_commands_parse_with_the_emulator_cli(name: str) -> None:
+    from emulator.__main__ import build_parser
+
+    service = _documents(ROOT / "docker-compose.yml")[0]["services"][name]
+    assert service["entrypoint"] == ["python", "-m", "emulator"]
+    args = build_parser().parse_args(service["command"])
+    assert args.url == "http://service:8000" and str(args.out).startswith("/reports/")
 
 
 # ---- deploy/kubernetes ----
