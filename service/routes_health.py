@@ -18,12 +18,14 @@ PROMETHEUS_TEXT = "text/plain; version=0.0.4; charset=utf-8"
 
 @router.get("/healthz", response_model=HealthResponse, summary="Liveness: the process answers")
 async def healthz() -> HealthResponse:
+    """Always ok while the process answers."""
     return HealthResponse(status="ok")
 
 
 @router.get("/readyz", response_model=HealthResponse, responses={503: {"model": HealthResponse}},
             summary="Readiness: at least one model is loaded and every loaded model answers a probe (else 503)")
 async def readyz(registry: RegistryDep) -> Response:
+    """Per model 'ok' or why not (probe failure, or the file did not load at start-up); 503 unless ready."""
     models: dict[str, str] = {name: f"not loaded: {error}" for name, error in registry.load_errors.items()}
     answering = 0
     for policy in registry.all():
@@ -44,4 +46,5 @@ async def readyz(registry: RegistryDep) -> Response:
 @router.get("/metrics", response_class=Response, summary="Prometheus metrics (text exposition format)",
             responses={200: {"content": {PROMETHEUS_TEXT: {}}, "description": "The metrics."}})
 async def metrics(metrics: MetricsDep) -> Response:
+    """Counters and histograms in the Prometheus text format, version 0.0.4."""
     return Response(metrics.render(), media_type=PROMETHEUS_TEXT)

@@ -17,7 +17,7 @@ from fastapi import APIRouter, Request, Response
 
 from service import __version__
 from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
-from service.errors import ModelNotFound, NoModelLoaded
+from service.errors import ModelLoadError, ModelNotFound, NoModelLoaded
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
 from service.oip import HEADER_LENGTH, encode_response, parse_infer_request
 from service.parsing import read_body
@@ -42,17 +42,20 @@ _ERRORS: dict[int | str, dict[str, Any]] = {code: _ERROR for code in (400, 401, 
 
 @router.get("", response_model=V2ServerMetadata, summary="Server metadata")
 async def server_metadata() -> V2ServerMetadata:
+    """Server name, version and protocol extensions."""
     return V2ServerMetadata(name="dpc-service", version=__version__, extensions=["binary_tensor_data"])
 
 
 @router.get("/health/live", response_model=V2LiveResponse, summary="Liveness")
 async def live() -> V2LiveResponse:
+    """Always live while the process answers."""
     return V2LiveResponse(live=True)
 
 
 @router.get("/health/ready", response_model=V2ReadyResponse, responses={400: {"model": V2ReadyResponse}},
             summary="Readiness: every loaded model answers its probe (400 when not ready)")
 async def ready(registry: RegistryDep) -> Response:
+    """Ready when at least one model is loaded and every loaded model answers its probe."""
     policies = registry.all()
     ok = bool(policies) and all(_answers_probe(p) for p in policies)
     return Response(orjson.dumps({"ready": ok}), status_code=200 if ok else 400, media_type="application/json")
@@ -61,7 +64,7 @@ async def ready(registry: RegistryDep) -> Response:
 def _answers_probe(policy: OnnxPolicy) -> bool:
     try:
         policy.probe()
-    except Exception:  # any failure means not ready; the reason is in /readyz
+    except ModelLoadError:  # the reason is in /readyz
         return False
     return True
 
@@ -74,6 +77,7 @@ def _tensor_metadata(policy: OnnxPolicy) -> tuple[list[V2TensorMetadata], list[V
 
 @router.get("/models/{name}", response_model=V2ModelMetadata, responses=_ERRORS, summary="Model metadata")
 async def model_metadata(name: str, caller: CallerDep, registry: RegistryDep) -> V2ModelMetadata:
+    """The graph's tensors with their shapes (-1: the batch dimension); units are in GET /v1/models/{name}."""
     policy = registry.get(name, visible=caller.models)
     caller.require_model(policy.name)
     inputs, outputs = _tensor_metadata(policy)
@@ -84,6 +88,7 @@ async def model_metadata(name: str, caller: CallerDep, registry: RegistryDep) ->
 @router.get("/models/{name}/ready", response_model=V2ReadyResponse, responses={400: {"model": V2ReadyResponse}},
             summary="Model readiness (400 when not ready)")
 async def model_ready(name: str, caller: CallerDep, registry: RegistryDep) -> Response:
+    """200 when the model is loaded and answers its probe, 400 otherwise."""
     try:
         policy = registry.get(name)
     except (ModelNotFound, NoModelLoaded):
@@ -99,6 +104,7 @@ async def model_ready(name: str, caller: CallerDep, registry: RegistryDep) -> Re
                  "schema": {"$ref": "#/components/schemas/V2InferRequest"}}}}, "parameters": [API_KEY_PARAMETER]},
              summary="Inference on the graph's named input tensors")
 async def infer(name: str, request: Request) -> Response:
+    """Controls for a batch of the graph's named input tensors, clipped into the input bounds (JSON or binary)."""
     ctx = hot_context(request)
     body = await read_body(request, limit=ctx.settings.max_body_bytes)
     policy = ctx.registry.get(name, visible=ctx.caller.models)
