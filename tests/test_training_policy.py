@@ -179,3 +179,17 @@ def test_scaling_from_data_floors_constant_columns() -> None:
     np.testing.assert_allclose(scaling.output_center, [20.0, 21.0])
     np.testing.assert_allclose(scaling.output_scale, [y[:, 0].std(), 1e-3])
     np.testing.assert_allclose(scaling.disturbance_scale, [1e-3])
+
+
+def test_temperature_features_are_relative_to_the_current_measurement() -> None:
+    policy = make_policy(ny=2, nu=3, nd=1, horizon=6, past_window=4)
+    inputs = random_inputs(policy, 3)
+    shifted = dataclasses.replace(inputs, past_outputs=inputs.past_outputs + 1.5,
+                                  output_lower=inputs.output_lower + 1.5, output_upper=inputs.output_upper + 1.5)
+    with torch.no_grad():
+        a, b = policy.features(inputs), policy.features(shifted)
+    level = slice(3 * 2, 4 * 2)  # y_t, after the P - 1 = 3 relative past rows of ny = 2
+    torch.testing.assert_close(b[:, level] - a[:, level], torch.full((3, 2), 1.5 / 2.0))
+    others = torch.ones(a.shape[1], dtype=torch.bool)
+    others[level] = False
+    torch.testing.assert_close(a[:, others], b[:, others], atol=1e-5, rtol=0)

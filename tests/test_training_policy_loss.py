@@ -139,3 +139,30 @@ def test_rollout_refuses_a_model_of_other_dimensions() -> None:
         rollout(policy, ToyPlant(ny=3, past_window=4), random_inputs(policy, 2))
     with pytest.raises(ValueError, match=r"policy past_window=4 does not match the model's 5"):
         rollout(policy, ToyPlant(ny=2, past_window=5), random_inputs(policy, 2))
+
+
+def test_input_gain_scales_what_the_model_receives_not_the_controls() -> None:
+    plant = ToyPlant(ny=2, past_window=4).requires_grad_(False)
+    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
+    policy.input_min.copy_(torch.tensor([20.0, 0.0, 0.0]))
+    policy.input_span.copy_(torch.tensor([50.0, 0.2, 0.2]))
+    inputs = random_inputs(policy, 4)
+    inputs = PolicyInputs(inputs.past_outputs, inputs.output_lower, inputs.output_upper,
+                          input_lower=policy.input_min.expand(4, 6, 3),
+                          input_upper=torch.tensor([70.0, 0.2, 0.2]).expand(4, 6, 3),
+                          disturbance_forecast=inputs.disturbance_forecast)
+    gain = torch.tensor([[1.0, 1.0, 1.0], [1.0, 2.0, 2.0], [1.0, 0.0, 0.0], [0.5, 1.0, 1.0]])
+    with torch.no_grad():
+        nominal = rollout(policy, plant, inputs)
+        perturbed = rollout(policy, plant, inputs, input_gain=gain)
+        u = nominal.controls
+        applied = policy.input_min + gain[:, None, :] * (u - policy.input_min)
+        x = inputs.past_outputs[:, -1]
+        for k in range(6):
+            x = plant.step(x, applied[:, k], inputs.disturbance_forecast[:, k])
+    torch.testing.assert_close(perturbed.controls, nominal.controls)
+    torch.testing.assert_close(perturbed.outputs[:, -1], x)
+    torch.testing.assert_close(perturbed.outputs[0], nominal.outputs[0])
+    assert not torch.allclose(perturbed.outputs[1], nominal.outputs[1])
+    with pytest.raises(ValueError, match=r"input_gain has shape \(4, 2\), expected \(batch, nu\) = \(4, 3\)"):
+        rollout(policy, plant, inputs, input_gain=torch.ones(4, 2))

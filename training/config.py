@@ -182,6 +182,9 @@ class PolicyConfig:
     the band), so that plant-model mismatch does not take the real building out of [lower, upper]."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the sampled past outputs, K."""
+    input_gain_spread: float = 0.0
+    """Robust training on perturbed plants: each train sample's inputs act on the SSM with a gain drawn
+    log-uniformly in [1 / (1 + s), 1 + s] per input (around the actuator lower limit); 0 = the nominal SSM only."""
     anchored_share: float = 0.8
     """Share of samples whose past window is shifted, zone by zone, so that its last value lies ``anchor_range``
     above the first lower comfort bound: the closed loop's states (in or near the band), whose bounds are feasible.
@@ -220,6 +223,7 @@ class PolicyConfig:
         if not self.learning_rate > 0:
             raise ConfigError(f"PolicyConfig.learning_rate must be > 0, got {self.learning_rate!r}")
         nonnegative = ("energy_weight", "rate_weight", "output_weight", "input_weight", "comfort_margin",
+                       "input_gain_spread",
                        "past_noise", "past_offset", "zone_offset", "schedule_shift_hours")
         for name in nonnegative:
             if not getattr(self, name) >= 0:

@@ -54,9 +54,10 @@ def build_policy(dataset: Dataset, *, past_window: int, config: PolicyConfig) ->
 
 
 def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *, dataset: Dataset,
-                config: PolicyConfig) -> tuple[LossTerms, Rollout]:
-    """The DPC loss (weights from ``config``) of one rollout of ``policy`` through ``model`` on ``inputs``."""
-    result = rollout(policy, model, inputs)
+                config: PolicyConfig, input_gain: torch.Tensor | None = None) -> tuple[LossTerms, Rollout]:
+    """The DPC loss (weights from ``config``) of one rollout of ``policy`` through ``model`` on ``inputs``
+    (``input_gain``: see :func:`training.rollout.rollout`)."""
+    result = rollout(policy, model, inputs, input_gain=input_gain)
     terms = dpc_loss(result, inputs, input_min=dataset.input_min, input_max=dataset.input_max,
                      energy=config.energy, energy_weight=config.energy_weight, rate_weight=config.rate_weight,
                      output_weight=config.output_weight, input_weight=config.input_weight,
@@ -100,8 +101,13 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
     started = time.perf_counter()
     bar = tqdm(range(1, config.updates + 1), desc="DPC policy", unit="update", disable=not progress)
     for update in bar:
+        gain = None
+        if config.input_gain_spread > 0:  # a perturbed plant per sample: log-uniform gain of each input
+            spread = np.log1p(config.input_gain_spread)
+            gain = torch.as_tensor(np.exp(rng.uniform(-spread, spread, size=(config.batch_size, dataset.nu))),
+                                   dtype=torch.float32)
         terms, _ = policy_loss(policy, model, sampler.sample("train", config.batch_size, rng=rng), dataset=dataset,
-                               config=config)
+                               config=config, input_gain=gain)
         if not torch.isfinite(terms.total):
             raise FloatingPointError(f"DPC loss is not finite at update {update} ({terms.as_floats()}): the SSM's "
                                      f"predictions diverge for these inputs; check the artifact's metrics")

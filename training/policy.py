@@ -177,16 +177,25 @@ class DPCPolicy(nn.Module):
                 raise ValueError(f"policy input {name!r} has shape {actual}, expected (batch, time, dim) = {shape}")
 
     def features(self, inputs: PolicyInputs) -> Tensor:
-        """The normalised feature vector xi, (B, n_features)."""
-        def temperature(t: Tensor) -> Tensor:
-            return ((t - self.output_center) / self.output_scale).flatten(1)
+        """The normalised feature vector xi, (B, n_features).
+
+        Temperatures are given relative to the current measurement ``y_t = past_outputs[:, -1]`` (what a feedback
+        law needs: how far each zone is from its bounds and how it has been moving), plus ``y_t`` itself; all
+        divided by the per-zone output scale. Input bounds are scaled to the actuator range, disturbances
+        standardised.
+        """
+        now = inputs.past_outputs[:, -1:]
+
+        def relative(t: Tensor) -> Tensor:
+            return ((t - now) / self.output_scale).flatten(1)
 
         def input_bound(t: Tensor) -> Tensor:
             return ((t - self.input_min) / self.input_span - 0.5).flatten(1)
 
+        level = ((now - self.output_center) / self.output_scale).flatten(1)
         disturbances = ((inputs.disturbance_forecast - self.disturbance_center) / self.disturbance_scale).flatten(1)
-        return torch.cat([temperature(inputs.past_outputs), temperature(inputs.output_lower),
-                          temperature(inputs.output_upper), input_bound(inputs.input_lower),
+        return torch.cat([relative(inputs.past_outputs[:, :-1]), level, relative(inputs.output_lower),
+                          relative(inputs.output_upper), input_bound(inputs.input_lower),
                           input_bound(inputs.input_upper), disturbances], dim=1)
 
     def forward(self, past_outputs: Tensor, output_lower: Tensor, output_upper: Tensor, input_lower: Tensor,

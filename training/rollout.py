@@ -51,11 +51,15 @@ class Rollout:
     """(B, N + 1, nx) latent states x_t..x_{t+N}, states[:, 0] estimated by the observer from the past outputs."""
 
 
-def rollout(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs) -> Rollout:
+def rollout(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *,
+            input_gain: Tensor | None = None) -> Rollout:
     """Apply ``policy(inputs)`` to ``model`` from the state it observes in ``inputs.past_outputs``.
 
-    Gradients flow through the model into the policy; whether the model's own parameters get gradients depends
-    only on their ``requires_grad`` (DPC training freezes them).
+    ``input_gain`` (B, nu), optional: a perturbed plant for robust training; the model then receives
+    ``u_min + gain * (u - u_min)`` (``u_min`` = the policy's actuator lower limits) instead of ``u``, i.e. each input
+    acts more or less strongly than the model believes, while ``controls`` stay the policy's. Gradients flow through
+    the model into the policy; whether the model's own parameters get gradients depends only on their
+    ``requires_grad`` (DPC training freezes them).
     """
     if (policy.ny, policy.nu, policy.nd) != (model.ny, model.nu, model.nd):
         raise ValueError(f"policy dimensions (ny, nu, nd) = {(policy.ny, policy.nu, policy.nd)} do not match the "
@@ -63,10 +67,16 @@ def rollout(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs) -> 
     if policy.past_window != model.past_window:
         raise ValueError(f"policy past_window={policy.past_window} does not match the model's {model.past_window}")
     controls = policy.act(inputs)
+    applied = controls
+    if input_gain is not None:
+        if tuple(input_gain.shape) != (controls.shape[0], policy.nu):
+            raise ValueError(f"input_gain has shape {tuple(input_gain.shape)}, expected (batch, nu) = "
+                             f"{(controls.shape[0], policy.nu)}")
+        applied = policy.input_min + input_gain[:, None, :] * (controls - policy.input_min)
     x = model.observe(inputs.past_outputs)
     states, outputs = [x], []
     for k in range(policy.horizon):
-        x = model.step(x, controls[:, k], inputs.disturbance_forecast[:, k])
+        x = model.step(x, applied[:, k], inputs.disturbance_forecast[:, k])
         states.append(x)
         outputs.append(model.output(x))
     return Rollout(controls=controls, outputs=torch.stack(outputs, dim=1), states=torch.stack(states, dim=1))
