@@ -3,14 +3,15 @@
 
     .venv/bin/python benchmarks/soak.py --out reports/soak                     # synthetic paper-size policy, 10 min
     .venv/bin/python benchmarks/soak.py --model-dir artifacts --out reports/soak
-    .venv/bin/python benchmarks/soak.py --duration 60 --buildings 20 --out /tmp/soak   # a quick look
+    .venv/bin/python benchmarks/soak.py --duration 60 --out /tmp/soak                  # a quick look
 
 It starts ``python -m service`` (1 uvicorn worker, access log on, as deployed) on a free loopback port, waits for
 ``/readyz``, then runs the virtual buildings of :mod:`emulator.loadtest` on the built-in house, each sending one
 request per ``--step-interval`` seconds (fixed rate: ``buildings / step_interval`` requests per second). The
 server's resident memory (VmRSS from /proc) and CPU are sampled every ``--sample-s`` seconds.
 
-It prints, per minute of the run: requests, errors, latency p50/p99/max (as each building sees it), server RSS;
+It prints, per minute of the run: requests, errors, latency p50/p99/max (as each building sees it), the server's
+own p99 (the upper bound of its ``/metrics`` histogram bucket), server RSS;
 and the verdict on three criteria: zero errors (every answer 200, in bounds; none of the server's own counters in
 5xx), p99 stable (no minute's p99 above ``--p99-ratio`` x the median minute's p99), memory flat (RSS at the end
 within ``--rss-growth`` of the RSS after the first minute). Writes ``soak.json`` and ``soak.png`` to ``--out``;
@@ -52,18 +53,48 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-class Sampler(threading.Thread):
-    """(unix time s, RSS MB, CPU s) of the server process every ``period_s``."""
+def metrics_text(url: str) -> str:
+    """The server's /metrics."""
+    with urllib.request.urlopen(f"{url}/metrics", timeout=5.0) as response:
+        return response.read().decode()
 
-    def __init__(self, pid: int, *, period_s: float) -> None:
+
+def control_buckets(text: str) -> dict[float, float]:
+    """Cumulative counts of the server's own latency histogram for POST /v1/control, by upper bound ``le`` (s)."""
+    buckets: dict[float, float] = {}
+    for line in text.splitlines():
+        if line.startswith("dpc_http_request_duration_seconds_bucket{") and 'route="/v1/control"' in line:
+            le = line.split('le="', 1)[1].split('"', 1)[0]
+            bound = float("inf") if le == "+Inf" else float(le)
+            buckets[bound] = buckets.get(bound, 0.0) + float(line.rsplit(" ", 1)[1])
+    return buckets
+
+
+def bucket_quantile(before: dict[float, float], after: dict[float, float], q: float) -> float:
+    """The upper bound (s) of the histogram bucket holding quantile ``q`` of the observations between two scrapes."""
+    bounds = sorted(after)
+    delta = [after[b] - before.get(b, 0.0) for b in bounds]
+    if not delta or delta[-1] <= 0:
+        return float("nan")
+    return next(b for b, count in zip(bounds, delta, strict=True) if count >= q * delta[-1])
+
+
+class Sampler(threading.Thread):
+    """(unix time s, RSS MB, CPU s, /v1/control latency buckets) of the server every ``period_s``."""
+
+    def __init__(self, pid: int, url: str, *, period_s: float) -> None:
         super().__init__(daemon=True)
-        self.pid, self.period = pid, period_s
-        self.samples: list[tuple[float, float, float]] = []
+        self.pid, self.url, self.period = pid, url, period_s
+        self.samples: list[tuple[float, float, float, dict[float, float]]] = []
         self.halt = threading.Event()
+
+    def sample(self) -> None:
+        buckets = control_buckets(metrics_text(self.url))
+        self.samples.append((time.time(), page_rss_mb(self.pid), cpu_s(self.pid), buckets))
 
     def run(self) -> None:
         while not self.halt.is_set():
-            self.samples.append((time.time(), page_rss_mb(self.pid), cpu_s(self.pid)))
+            self.sample()
             self.halt.wait(self.period)
 
 
@@ -93,8 +124,7 @@ def start_service(model_dir: Path, log: Path) -> tuple[subprocess.Popen[bytes], 
 
 def server_statuses(url: str) -> dict[str, float]:
     """``dpc_http_requests_total`` summed by status, from the server's /metrics."""
-    with urllib.request.urlopen(f"{url}/metrics", timeout=5.0) as response:
-        text = response.read().decode()
+    text = metrics_text(url)
     totals: dict[str, float] = {}
     for line in text.splitlines():
         if line.startswith("dpc_http_requests_total{"):
@@ -141,23 +171,27 @@ def run_load(url: str, args: argparse.Namespace) -> Any:
     return asyncio.run(load())
 
 
-def per_minute(result: Any, samples: list[tuple[float, float, float]], started_unix: float) -> list[dict[str, Any]]:
-    """One row per minute of the run: requests, errors, latency p50/p99/max ms, server RSS MB at its end."""
+def per_minute(result: Any, samples: list[tuple[float, float, float, dict[float, float]]],
+               started_unix: float) -> list[dict[str, Any]]:
+    """One row per minute of the run: requests, errors, latency p50/p99/max ms as the buildings see it, the server's
+    own p99 (upper bound of its histogram bucket, ms), server RSS MB at the minute's end."""
     minute = (result.sent_at_s // 60.0).astype(int)
     ok = np.asarray([o == "ok" for o in result.outcome])
     rows = []
     for m in range(int(minute.max()) + 1 if minute.size else 0):
         sel = minute == m
         ms = result.latency_s[sel] * 1000.0
-        end = started_unix + 60.0 * (m + 1)
-        rss = min(samples, key=lambda s: abs(s[0] - end))[1]
+        first = min(samples, key=lambda s: abs(s[0] - (started_unix + 60.0 * m)))
+        last = min(samples, key=lambda s: abs(s[0] - (started_unix + 60.0 * (m + 1))))
         rows.append({"minute": m + 1, "requests": int(sel.sum()), "errors": int((~ok[sel]).sum()),
                      "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-                     "max_ms": float(ms.max()), "rss_mb": float(rss)})
+                     "max_ms": float(ms.max()), "server_p99_le_ms": 1000.0 * bucket_quantile(first[3], last[3], 0.99),
+                     "rss_mb": float(last[1])})
     return rows
 
 
-def plot(path: Path, rows: list[dict[str, Any]], samples: list[tuple[float, float, float]], t0: float) -> None:
+def plot(path: Path, rows: list[dict[str, Any]], samples: list[tuple[float, float, float, dict[float, float]]],
+         t0: float) -> None:
     """Per-minute latency percentiles and the server's RSS over time."""
     import matplotlib
 
@@ -168,6 +202,7 @@ def plot(path: Path, rows: list[dict[str, Any]], samples: list[tuple[float, floa
     minutes = [r["minute"] for r in rows]
     for key in ("p50_ms", "p99_ms", "max_ms"):
         top.plot(minutes, [r[key] for r in rows], marker="o", label=key.replace("_ms", ""))
+    top.plot(minutes, [r["server_p99_le_ms"] for r in rows], marker="s", ls="--", label="server p99 (bucket)")
     top.set_ylabel("latency per minute, ms")
     top.set_yscale("log")
     top.legend()
@@ -188,9 +223,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="directory with the policy to serve (default: a synthetic paper-size policy)")
     parser.add_argument("--out", type=Path, required=True, help="output directory (soak.json, soak.png, service.log)")
     parser.add_argument("--duration", type=float, default=600.0, help="load phase, s (default 600)")
-    parser.add_argument("--buildings", type=int, default=50, help="virtual buildings (default 50)")
+    parser.add_argument("--buildings", type=int, default=20, help="virtual buildings (default 20)")
     parser.add_argument("--step-interval", type=float, default=0.5,
-                        help="s between two requests of a building (default 0.5: 100 requests/s with 50 buildings)")
+                        help="s between two requests of a building (default 0.5: 40 requests/s with 20 buildings)")
     parser.add_argument("--max-connections", type=int, default=16, help="client connections (default 16)")
     parser.add_argument("--timeout-s", type=float, default=5.0, help="timeout of one call, s (default 5)")
     parser.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period, s (default 5)")
@@ -212,14 +247,14 @@ def main(argv: list[str] | None = None) -> int:
         write_synthetic_policy(model_dir)
     load_start = os.getloadavg()
     process, url = start_service(model_dir, args.out / "service.log")
-    sampler = Sampler(process.pid, period_s=args.sample_s)
+    sampler = Sampler(process.pid, url, period_s=args.sample_s)
     try:
         sampler.start()
         t0 = time.time()
         result = run_load(url, args)
         sampler.halt.set()
         sampler.join()
-        sampler.samples.append((time.time(), page_rss_mb(process.pid), cpu_s(process.pid)))
+        sampler.sample()
         statuses = server_statuses(url)
     finally:
         process.terminate()
@@ -248,15 +283,20 @@ def main(argv: list[str] | None = None) -> int:
                    "min_minute": float(p99s.min())},
         "p50_ms_overall": float(np.percentile(result.latency_s * 1000, 50)),
         "p99_ms_overall": float(np.percentile(result.latency_s * 1000, 99)),
+        "client_saturated": result.late_steps > 0.01 * result.requests,
         "per_minute": rows, "checks": checks, "loadavg_start": load_start, "loadavg_end": os.getloadavg(),
         "rss_samples": [(s[0] - t0, s[1]) for s in sampler.samples],
     }
     (args.out / "soak.json").write_text(json.dumps(summary, indent=2))
     plot(args.out / "soak.png", rows, sampler.samples, t0)
-    print(f"{'min':>3} {'requests':>8} {'errors':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'RSS MB':>7}")
+    print(f"{'min':>3} {'requests':>8} {'errors':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
+          f"{'server p99 <= ms':>16} {'RSS MB':>7}")
     for r in rows:
         print(f"{r['minute']:>3} {r['requests']:>8} {r['errors']:>6} {r['p50_ms']:>7.2f} {r['p99_ms']:>7.2f} "
-              f"{r['max_ms']:>7.1f} {r['rss_mb']:>7.1f}")
+              f"{r['max_ms']:>7.1f} {r['server_p99_le_ms']:>16g} {r['rss_mb']:>7.1f}")
+    if summary["client_saturated"]:
+        print(f"warning: {result.late_steps} of {result.requests} steps were late: the client could not keep the "
+              "rate, and its latencies include its own queueing (lower --buildings or raise --step-interval)")
     print(f"requests {result.requests} at {summary['rate_per_s']:.0f}/s, statuses {result.status_counts}, "
           f"errors {result.error_counts or 0}, outside bounds {result.outside_bounds}, server {statuses}")
     print(f"RSS start {rss_start:.1f} MB, after minute 1 {rss_after_1min:.1f} MB, end {rss_end:.1f} MB; "
