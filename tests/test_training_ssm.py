@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -16,7 +18,7 @@ SMALL = SysidConfig(latent_size=6, past_window=4, horizon=5, observer_hidden=(16
 
 def test_public_surface() -> None:
     assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear",
-                                          "Rollout", "mlp", "monotone_mlp"]
+                                          "Rollout", "SkipMLP", "mlp", "monotone_mlp"]
     assert sorted(ssm_module.A_PARAMETRIZATIONS) == ["perron_frobenius", "spectral"]
 
 
@@ -48,7 +50,9 @@ def test_eigenvalues_stay_in_band_for_random_parameters(parametrization: str, se
 def test_monotone_input_path_only_warms_for_random_parameters(seed: int) -> None:
     """A >= 0, f_u non-decreasing, C >= 0: raising any input never lowers any output at any step."""
     torch.manual_seed(seed)
-    model = NeuralSSM(ny=3, nu=4, nd=2, config=SysidConfig(latent_size=10, past_window=4, horizon=12))
+    config = SysidConfig(latent_size=10, past_window=4, horizon=12, a_parametrization="perron_frobenius",
+                         monotone_inputs=True)
+    model = NeuralSSM(ny=3, nu=4, nd=2, config=config)
     with torch.no_grad():
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 2.0)
@@ -64,11 +68,13 @@ def test_monotone_input_path_only_warms_for_random_parameters(seed: int) -> None
 
 def test_forward_is_observe_then_steps_then_output() -> None:
     torch.manual_seed(0)
-    model = NeuralSSM(ny=2, nu=3, nd=2, config=SMALL)
+    model = NeuralSSM(ny=2, nu=3, nd=2, config=SMALL).double()
     model.set_normalization(y_mean=np.array([20.0, 21.0]), y_scale=np.array([2.0, 2.0]),
                             u_mean=np.array([40.0, 0.05, 0.05]), u_scale=np.array([10.0, 0.03, 0.03]),
                             d_mean=np.array([3.0, 100.0]), d_scale=np.array([5.0, 200.0]))
-    y_past, u, d = 20 + torch.randn(3, 4, 2), 40 + torch.randn(3, 5, 3), torch.randn(3, 5, 2)
+    f64 = torch.float64
+    y_past, u, d = 20 + torch.randn(3, 4, 2, dtype=f64), 40 + torch.randn(3, 5, 3, dtype=f64), torch.randn(3, 5, 2,
+                                                                                                        dtype=f64)
     y = model(y_past, u, d)
     x = model.observe(y_past)
     manual = []
@@ -149,7 +155,7 @@ def test_default_size_is_about_the_papers_25k_parameters() -> None:
 @pytest.mark.parametrize(("field", "value", "message"), [
     ("lambda_max", 1.0, "0 <= lambda_min < lambda_max < 1"),
     ("a_parametrization", "free", "must be one of ['perron_frobenius', 'spectral'], got 'free'"),
-    ("a_parametrization", "spectral", "monotone_inputs=True needs a_parametrization='perron_frobenius'"),
+    ("monotone_inputs", True, "monotone_inputs=True needs a_parametrization='perron_frobenius'"),
     ("horizon", 0, "SysidConfig.horizon must be an integer >= 1, got 0"),
     ("input_hidden", [8], "SysidConfig.input_hidden must be a tuple of integers >= 1"),
 ], ids=["unstable-band", "parametrization", "monotone-needs-pf", "horizon", "hidden-list"])
@@ -157,3 +163,21 @@ def test_config_errors(field: str, value, message: str) -> None:
     with pytest.raises(ConfigError) as info:
         SysidConfig(**{field: value})
     assert message in str(info.value)
+
+
+@pytest.mark.parametrize("monotone", [False, True], ids=["free", "monotone"])
+def test_observer_projection_reproduces_the_current_output(monotone: bool) -> None:
+    parametrization = "perron_frobenius" if monotone else "spectral"
+    config = SysidConfig(latent_size=6, past_window=4, horizon=3, a_parametrization=parametrization,
+                         monotone_inputs=monotone)
+    torch.manual_seed(5)
+    model = NeuralSSM(ny=3, nu=2, nd=1, config=config).double()
+    y_past = 20 + 2 * torch.randn(7, 4, 3, dtype=torch.float64)
+    torch.testing.assert_close(model.output(model.observe(y_past)), y_past[:, -1], rtol=0, atol=1e-10)
+    unprojected = NeuralSSM(ny=3, nu=2, nd=1, config=dataclasses.replace(config, observer_projection=False))
+    assert not torch.allclose(unprojected.output(unprojected.observe(y_past.float())), y_past[:, -1].float(), atol=0.1)
+
+
+def test_projection_needs_enough_latent_states() -> None:
+    with pytest.raises(ValueError, match="observer_projection needs latent_size >= ny=6, got 4"):
+        NeuralSSM(ny=6, nu=2, nd=1, config=SysidConfig(latent_size=4))

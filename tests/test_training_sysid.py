@@ -17,6 +17,7 @@ from training.baselines import fit_arx, persistence
 from training.config import SysidConfig
 from training.data import Dataset, load_dataset, make_windows
 from training.evaluation import open_loop_errors, ssm_predictor
+from training.ssm import NeuralSSM
 from training.sysid import train_ssm
 
 TINY = SysidConfig(latent_size=8, past_window=8, horizon=8, observer_hidden=(32,), input_hidden=(16,),
@@ -170,3 +171,28 @@ def test_identified_gains_have_the_physical_sign(rc_dataset: Dataset) -> None:
     assert np.all(np.diag(response[:, 1:]) > np.abs(response[:, 1:][~np.eye(2, dtype=bool)]))
     torch.testing.assert_close(torch.tensor(np.array(gains["steady_state_k_per_unit"])[:, 1:].diagonal() > 0),
                                torch.tensor([True, True]))
+
+
+def test_step_response_gains_match_a_simulated_step() -> None:
+    """For a linear input path the linearised gains are exact: compare with stepping the model from steady state."""
+    from training.sysid import step_response_gains
+    config = SysidConfig(latent_size=5, past_window=2, horizon=6, input_hidden=(), input_products=False)
+    torch.manual_seed(4)
+    model = NeuralSSM(ny=2, nu=3, nd=1, config=config).double()
+    model.set_normalization(y_mean=np.array([20.0, 21.0]), y_scale=np.array([1.5, 1.5]), u_mean=np.zeros(3),
+                            u_scale=np.array([60.0, 0.02, 0.02]), d_mean=np.zeros(1), d_scale=np.ones(1))
+    u0 = torch.tensor([40.0, 0.01, 0.005], dtype=torch.float64)
+    gains = step_response_gains(model, u0[None], horizons=(6, 24)).detach()
+    d0 = torch.zeros(1, 1, dtype=torch.float64)
+    with torch.no_grad():
+        a = model.transition_matrix()
+        x_ss = torch.linalg.solve(torch.eye(5, dtype=torch.float64) - a, model.input_contribution(u0))
+        for j in range(3):
+            x = x_ss[None].clone()
+            stepped = u0.clone()
+            stepped[j] += model.u_scale[j]
+            for k in range(1, 25):
+                x = model.step(x, stepped[None], d0)
+                if k in (6, 24):
+                    change = (model.output(x) - model.output(x_ss[None]))[0] / model.y_scale
+                    torch.testing.assert_close(gains[0, (6, 24).index(k), :, j], change)

@@ -33,12 +33,13 @@ class SysidConfig:
     - c)), so the observed state reproduces the current output; the MLP only sets the unobserved directions."""
     input_hidden: tuple[int, ...] = (32, 32)
     """Hidden layer widths of the input map f_u (nu -> nx); empty tuple = linear."""
-    disturbance_hidden: tuple[int, ...] = (32, 32)
-    """Hidden layer widths of the disturbance map f_d (nd -> nx); empty tuple = linear."""
-    a_parametrization: str = "perron_frobenius"
+    disturbance_hidden: tuple[int, ...] = ()
+    """Hidden layer widths of the disturbance map f_d (nd -> nx); empty tuple = linear (the default: it extrapolates
+    to ambient temperatures outside the training range, where an MLP did worse on the dev split)."""
+    a_parametrization: str = "spectral"
     """How A is kept stable: 'spectral' (A = Q diag(s) Q^T, every eigenvalue in the band) or 'perron_frobenius'
     (non-negative A with row sums in the band, so the spectral radius is in the band)."""
-    monotone_inputs: bool = True
+    monotone_inputs: bool = False
     """Sign the input path like heating: f_u non-decreasing in every input (non-negative weights, tanh) and C >= 0;
     with the non-negative A of 'perron_frobenius' every input then raises every output. Needs 'perron_frobenius';
     turn off for inputs that cool."""
@@ -55,9 +56,14 @@ class SysidConfig:
     """Weight of the hinge penalty on input/disturbance contributions beyond ``contribution_bound``."""
     smoothness_weight: float = 0.01
     """Weight of the penalty on the mean squared latent change |x_{t+1} - x_t|^2 (normalised units)."""
+    gain_sign_weight: float = 10.0
+    """Weight of the penalty on negative linearised step-response gains from the inputs to the outputs after N and
+    4N steps (heating must not cool a zone); unused with ``monotone_inputs``, which rules them out by construction."""
+    gain_samples: int = 16
+    """Input vectors per batch at which the gain-sign penalty linearises f_u."""
     observer_weight: float = 1.0
     """Weight of the observer loss: MSE of output(observe(y_past)) against the current output y_t."""
-    epochs: int = 150
+    epochs: int = 60
     """Maximum number of passes over the training windows."""
     batch_size: int = 64
     """Windows per Adam step."""
@@ -65,7 +71,7 @@ class SysidConfig:
     """Adam learning rate (cosine-decayed to 5 % over ``epochs``)."""
     weight_decay: float = 0.0
     """Adam (decoupled, AdamW) weight decay."""
-    patience: int = 25
+    patience: int = 15
     """Early stopping: stop after this many epochs without a better dev loss; the best dev weights are kept."""
     window_stride: int = 1
     """Stride between the start times of consecutive training windows, steps."""
@@ -82,7 +88,7 @@ class SysidConfig:
 
     def __post_init__(self) -> None:
         positive_ints = ("latent_size", "past_window", "horizon", "epochs", "batch_size", "patience",
-                         "window_stride", "arx_lags", "threads")
+                         "window_stride", "arx_lags", "threads", "gain_samples")
         for name in positive_ints:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -106,7 +112,8 @@ class SysidConfig:
         for name in ("contribution_bound", "learning_rate", "max_minutes"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"SysidConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("contribution_weight", "smoothness_weight", "observer_weight", "weight_decay", "arx_ridge"):
+        for name in ("contribution_weight", "smoothness_weight", "observer_weight", "weight_decay", "arx_ridge",
+                     "gain_sign_weight"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"SysidConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 

@@ -26,7 +26,8 @@ from torch import Tensor, nn
 
 from training.config import SysidConfig
 
-__all__ = ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear", "Rollout", "mlp", "monotone_mlp"]
+__all__ = ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear", "Rollout", "SkipMLP", "mlp",
+           "monotone_mlp"]
 
 
 def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.0) -> nn.Sequential:
@@ -95,6 +96,21 @@ def _spread_logits(nx: int, lambda_min: float, lambda_max: float) -> Tensor:
     tau = torch.logspace(np.log10(-1.0 / np.log(lo)), np.log10(-1.0 / np.log(hi)), nx, dtype=torch.float64)
     frac = (torch.exp(-1.0 / tau) - lambda_min) / (lambda_max - lambda_min)
     return torch.log(frac / (1 - frac)).float()
+
+
+class SkipMLP(nn.Module):
+    """A linear map plus an MLP residual that starts small: linear extrapolation outside the training range, with
+    the MLP adding what the linear part misses (``hidden`` empty: linear only)."""
+
+    def __init__(self, n_in: int, hidden: tuple[int, ...], n_out: int, *, residual_scale: float = 0.1) -> None:
+        super().__init__()
+        self.linear = nn.Linear(n_in, n_out)
+        self.mlp = mlp(n_in, hidden, n_out, out_scale=residual_scale) if hidden else None
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(..., n_in) -> (..., n_out)."""
+        out = self.linear(x)
+        return out if self.mlp is None else out + self.mlp(x)
 
 
 class InputMap(nn.Module):
@@ -194,7 +210,7 @@ class NeuralSSM(nn.Module):
         self.nx, self.past_window, self.horizon = config.latent_size, config.past_window, config.horizon
         self.lambda_min, self.lambda_max = config.lambda_min, config.lambda_max
         nx = self.nx
-        self.observer = mlp(config.past_window * ny, config.observer_hidden, nx)
+        self.observer = SkipMLP(config.past_window * ny, config.observer_hidden, nx)
         self.transition = A_PARAMETRIZATIONS[config.a_parametrization](nx, config.lambda_min, config.lambda_max)
         self.monotone_inputs, self.input_products = config.monotone_inputs, config.input_products
         self.observer_projection = config.observer_projection

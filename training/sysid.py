@@ -5,7 +5,11 @@ Loss per batch of windows (all on normalised outputs, ``(y - mean) / scale``):
 * prediction: MSE over the N-step open-loop rollout;
 * observer (``observer_weight``): MSE of the output of the observed state against the current output;
 * contribution (``contribution_weight``): mean squared excess of |f_u(u)| and |f_d(d)| over ``contribution_bound``;
-* smoothness (``smoothness_weight``): mean squared latent change per step.
+* smoothness (``smoothness_weight``): mean squared latent change per step;
+* gain sign (``gain_sign_weight``): mean squared negative part of the step-response gains C S_K J_u(u) after
+  K = N and 4N steps (S_K = sum_{k<K} A^k, J_u the Jacobian of f_u at inputs sampled from the batch, per full
+  actuator range, normalised output units): heating must not cool any zone. Zero by construction, and skipped,
+  with ``monotone_inputs``.
 
 Adam(W) with a cosine learning-rate decay, early stopping on the dev prediction MSE (best weights kept), seeded.
 """
@@ -26,7 +30,8 @@ from training.config import SysidConfig
 from training.data import Dataset, Windows, check_windows, make_windows
 from training.ssm import NeuralSSM
 
-__all__ = ["Batch", "TrainResult", "fit_normalization", "sysid_loss", "to_batch", "train_ssm"]
+__all__ = ["Batch", "TrainResult", "fit_normalization", "prediction_mse", "step_response_gains", "sysid_loss",
+           "to_batch", "train_ssm"]
 
 
 @dataclass(frozen=True)
@@ -95,11 +100,34 @@ def sysid_loss(model: NeuralSSM, batch: Batch, config: SysidConfig) -> tuple[Ten
     contribution = (torch.relu(out.input_part.abs() - bound) ** 2).mean() + \
         (torch.relu(out.disturbance_part.abs() - bound) ** 2).mean()
     smooth = ((out.x[:, 1:] - out.x[:, :-1]) ** 2).mean()
+    if config.gain_sign_weight > 0 and not config.monotone_inputs:
+        flat = batch.u.reshape(-1, batch.u.shape[-1])
+        picks = torch.linspace(0, len(flat) - 1, config.gain_samples).long()
+        gains = step_response_gains(model, flat[picks], horizons=(config.horizon, 4 * config.horizon))
+        gain_sign = (torch.relu(-gains) ** 2).mean()
+    else:
+        gain_sign = torch.zeros(())
     total = (prediction + config.observer_weight * observer + config.contribution_weight * contribution
-             + config.smoothness_weight * smooth)
+             + config.smoothness_weight * smooth + config.gain_sign_weight * gain_sign)
     parts = {name: float(value.detach()) for name, value in
-             (("prediction", prediction), ("observer", observer), ("contribution", contribution), ("smooth", smooth))}
+             (("prediction", prediction), ("observer", observer), ("contribution", contribution), ("smooth", smooth),
+              ("gain_sign", gain_sign))}
     return total, parts
+
+
+def step_response_gains(model: NeuralSSM, u: Tensor, *, horizons: tuple[int, ...]) -> Tensor:
+    """Linearised step-response gains at inputs u (M, nu): (M, len(horizons), ny, nu).
+
+    Entry [m, h, i, j]: change of normalised output i after ``horizons[h]`` steps of a step of input j by its full
+    actuator range (u_scale), from steady state, linearised at u[m]: C S_K J_u(u[m]) u_scale_j.
+    """
+    a = model.transition_matrix()
+    eye = torch.eye(model.nx, dtype=a.dtype)
+    # S_K = sum_{k<K} A^k = (I - A)^-1 (I - A^K); I - A is invertible since every |eig(A)| <= lambda_max < 1
+    sums = torch.stack([torch.linalg.solve(eye - a, eye - torch.linalg.matrix_power(a, k)) for k in horizons])
+    response = model.output_map.weight @ sums  # (H, ny, nx)
+    jac = torch.func.vmap(torch.func.jacrev(model.input_contribution))(u)  # (M, nx, nu) per input unit
+    return torch.einsum("hyx,mxu->mhyu", response, jac) * model.u_scale
 
 
 def prediction_mse(model: NeuralSSM, batch: Batch, *, chunk: int = 4096) -> float:
