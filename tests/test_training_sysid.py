@@ -182,7 +182,10 @@ def test_step_response_gains_match_a_simulated_step() -> None:
     model.set_normalization(y_mean=np.array([20.0, 21.0]), y_scale=np.array([1.5, 1.5]), u_mean=np.zeros(3),
                             u_scale=np.array([60.0, 0.02, 0.02]), d_mean=np.zeros(1), d_scale=np.ones(1))
     u0 = torch.tensor([40.0, 0.01, 0.005], dtype=torch.float64)
-    gains = step_response_gains(model, u0[None], horizons=(6, 24)).detach()
+    gains = step_response_gains(model, u0[None], horizons=(6, 24, None)).detach()
+    steady = model.output_map.weight @ torch.linalg.solve(torch.eye(5, dtype=torch.float64) - model.transition_matrix(),
+                                                          torch.func.jacrev(model.input_contribution)(u0))
+    torch.testing.assert_close(gains[0, 2], (steady * model.u_scale).detach())
     d0 = torch.zeros(1, 1, dtype=torch.float64)
     with torch.no_grad():
         a = model.transition_matrix()

@@ -58,7 +58,8 @@ class SysidConfig:
     """Weight of the penalty on the mean squared latent change |x_{t+1} - x_t|^2 (normalised units)."""
     gain_sign_weight: float = 10.0
     """Weight of the penalty on negative linearised step-response gains from the inputs to the outputs after N and
-    4N steps (heating must not cool a zone); unused with ``monotone_inputs``, which rules them out by construction."""
+    4N steps and in steady state (heating must not cool a zone); unused with ``monotone_inputs``, which rules them
+    out by construction."""
     gain_samples: int = 16
     """Input vectors per batch at which the gain-sign penalty linearises f_u."""
     observer_weight: float = 1.0

@@ -7,9 +7,9 @@ Loss per batch of windows (all on normalised outputs, ``(y - mean) / scale``):
 * contribution (``contribution_weight``): mean squared excess of |f_u(u)| and |f_d(d)| over ``contribution_bound``;
 * smoothness (``smoothness_weight``): mean squared latent change per step;
 * gain sign (``gain_sign_weight``): mean squared negative part of the step-response gains C S_K J_u(u) after
-  K = N and 4N steps (S_K = sum_{k<K} A^k, J_u the Jacobian of f_u at inputs sampled from the batch, per full
-  actuator range, normalised output units): heating must not cool any zone. Zero by construction, and skipped,
-  with ``monotone_inputs``.
+  K = N and 4N steps and in steady state (S_K = sum_{k<K} A^k, J_u the Jacobian of f_u at inputs sampled from
+  the batch, per full actuator range, normalised output units): heating must not cool any zone. Zero by
+  construction, and skipped, with ``monotone_inputs``.
 
 Adam(W) with a cosine learning-rate decay, early stopping on the dev prediction MSE (best weights kept), seeded.
 """
@@ -103,7 +103,7 @@ def sysid_loss(model: NeuralSSM, batch: Batch, config: SysidConfig) -> tuple[Ten
     if config.gain_sign_weight > 0 and not config.monotone_inputs:
         flat = batch.u.reshape(-1, batch.u.shape[-1])
         picks = torch.linspace(0, len(flat) - 1, config.gain_samples).long()
-        gains = step_response_gains(model, flat[picks], horizons=(config.horizon, 4 * config.horizon))
+        gains = step_response_gains(model, flat[picks], horizons=(config.horizon, 4 * config.horizon, None))
         gain_sign = (torch.relu(-gains) ** 2).mean()
     else:
         gain_sign = torch.zeros(())
@@ -115,16 +115,17 @@ def sysid_loss(model: NeuralSSM, batch: Batch, config: SysidConfig) -> tuple[Ten
     return total, parts
 
 
-def step_response_gains(model: NeuralSSM, u: Tensor, *, horizons: tuple[int, ...]) -> Tensor:
+def step_response_gains(model: NeuralSSM, u: Tensor, *, horizons: tuple[int | None, ...]) -> Tensor:
     """Linearised step-response gains at inputs u (M, nu): (M, len(horizons), ny, nu).
 
-    Entry [m, h, i, j]: change of normalised output i after ``horizons[h]`` steps of a step of input j by its full
-    actuator range (u_scale), from steady state, linearised at u[m]: C S_K J_u(u[m]) u_scale_j.
+    Entry [m, h, i, j]: change of normalised output i after ``horizons[h]`` steps (None = steady state) of a step
+    of input j by its full actuator range (u_scale), from steady state, linearised at u[m]: C S_K J_u(u[m]) u_scale_j.
     """
     a = model.transition_matrix()
     eye = torch.eye(model.nx, dtype=a.dtype)
-    # S_K = sum_{k<K} A^k = (I - A)^-1 (I - A^K); I - A is invertible since every |eig(A)| <= lambda_max < 1
-    sums = torch.stack([torch.linalg.solve(eye - a, eye - torch.linalg.matrix_power(a, k)) for k in horizons])
+    # S_K = sum_{k<K} A^k = (I - A)^-1 (I - A^K), S_inf = (I - A)^-1; invertible since |eig(A)| <= lambda_max < 1
+    sums = torch.stack([torch.linalg.solve(eye - a, eye if k is None else eye - torch.linalg.matrix_power(a, k))
+                        for k in horizons])
     response = model.output_map.weight @ sums  # (H, ny, nx)
     jac = torch.func.vmap(torch.func.jacrev(model.input_contribution))(u)  # (M, nx, nu) per input unit
     return torch.einsum("hyx,mxu->mhyu", response, jac) * model.u_scale
