@@ -12,8 +12,9 @@ counted.
 Pacing: one simulated step (``ts`` s) maps to ``step_interval_s`` wall-clock seconds per building, buildings start
 at seeded offsets inside the first interval; or, with ``as_fast_as_possible``, a building sends its next request
 as soon as its answer arrived (closed-loop concurrency = number of buildings). The run stops by itself at
-``duration_s``, after ``max_requests``, or when a building's weather runs out. Requests in flight at the end finish
-(each within ``timeout_s``).
+``duration_s``, after ``max_requests``, or when a building's weather runs out: no HTTP call starts after
+``duration_s`` (a request still waiting for a connection then is dropped), the calls in flight finish (each within
+``timeout_s``).
 
 Targets: :func:`open_client` refuses anything but a loopback address unless ``allow_remote=True``.
 
@@ -60,6 +61,9 @@ __all__ = [
     "outside_bounds",
     "run_fleet",
 ]
+
+NOT_SENT = "not_sent"
+"""Outcome of a request whose turn for a connection (or batch call) came after the deadline: dropped, not logged."""
 
 BOUND_RTOL = 1e-6
 """Relative tolerance of the input-bound check: the service computes in float32, so a bound is met up to its
@@ -380,15 +384,19 @@ class _Sender:
     """POSTs one request per call to ``/v1/control``."""
 
     def __init__(self, http: httpx.AsyncClient, *, headers: dict[str, str], timeout_s: float,
-                 shape: tuple[int, int], tally: _Tally, max_in_flight: int) -> None:
+                 shape: tuple[int, int], tally: _Tally, max_in_flight: int, deadline: float) -> None:
         self.http, self.headers, self.timeout, self.shape, self.tally = http, headers, timeout_s, shape, tally
         self.slots = asyncio.Semaphore(max_in_flight)
+        self.deadline = deadline
 
     async def _post(self, path: str, body: bytes) -> tuple[httpx.Response | _Answer, float]:
-        """The response (or why there is none) and the duration of the HTTP call itself, s."""
-        self.tally.http_calls += 1
+        """The response (or why there is none) and the duration of the HTTP call itself, s. A call whose turn
+        comes after the deadline is not made (outcome ``NOT_SENT``)."""
         async with self.slots:
             started = time.perf_counter()
+            if started >= self.deadline:
+                return _Answer(NOT_SENT), 0.0
+            self.tally.http_calls += 1
             try:
                 response = await self.http.post(path, content=body, headers=self.headers, timeout=self.timeout)
             except httpx.HTTPError as exc:  # timeouts, refused connections, broken pipes: by type
@@ -418,9 +426,10 @@ class _BatchSender(_Sender):
     """Queues requests and POSTs them in groups of up to ``size`` to ``/v1/control/batch``."""
 
     def __init__(self, http: httpx.AsyncClient, *, headers: dict[str, str], timeout_s: float,
-                 shape: tuple[int, int], tally: _Tally, max_in_flight: int, size: int, wait_s: float) -> None:
+                 shape: tuple[int, int], tally: _Tally, max_in_flight: int, deadline: float, size: int,
+                 wait_s: float) -> None:
         super().__init__(http, headers=headers, timeout_s=timeout_s, shape=shape, tally=tally,
-                         max_in_flight=max_in_flight)
+                         max_in_flight=max_in_flight, deadline=deadline)
         self.size, self.wait_s = size, wait_s
         self.queue: asyncio.Queue[tuple[bytes, asyncio.Future[_Answer]]] = asyncio.Queue()
         self.calls: set[asyncio.Task[None]] = set()
@@ -495,6 +504,9 @@ async def _building_loop(vb: VirtualBuilding, fleet: Fleet, sender: _Sender, *, 
         started = time.perf_counter()
         answer = await sender.send(body)
         latency = time.perf_counter() - started
+        if answer.outcome == NOT_SENT:  # its turn for a connection came after the deadline: the run is over
+            tally.sent -= 1
+            return
         tally.sent_at.append(started - t0)
         tally.latency.append(latency)
         tally.http.append(answer.http_s)
@@ -545,21 +557,22 @@ async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig
         headers["X-API-Key"] = config.api_key
     shape = (fleet.template.info.horizon, fleet.template.info.nu)
     sender: _Sender
+    t0 = time.perf_counter()
+    deadline = t0 + config.duration_s
     if config.batch:
         sender = _BatchSender(http, headers=headers, timeout_s=config.timeout_s, shape=shape, tally=tally,
-                              max_in_flight=config.max_in_flight, size=config.batch_size,
+                              max_in_flight=config.max_in_flight, deadline=deadline, size=config.batch_size,
                               wait_s=config.batch_wait_ms / 1000.0)
     else:
         sender = _Sender(http, headers=headers, timeout_s=config.timeout_s, shape=shape, tally=tally,
-                         max_in_flight=config.max_in_flight)
+                         max_in_flight=config.max_in_flight, deadline=deadline)
     cpu0 = time.process_time()
-    started_unix = time.time()
-    t0 = time.perf_counter()
+    started_unix = time.time() - (time.perf_counter() - t0)
     bar = tqdm(total=int(config.duration_s), desc="load", unit="s", disable=not progress)
     ticker = asyncio.create_task(_ticker(bar, tally, t0, config.duration_s)) if progress else None
     try:
         await asyncio.gather(*(_building_loop(vb, fleet, sender, config=config, tally=tally, t0=t0,
-                                              deadline=t0 + config.duration_s) for vb in fleet.buildings))
+                                              deadline=deadline) for vb in fleet.buildings))
     finally:
         elapsed = time.perf_counter() - t0
         if ticker is not None:

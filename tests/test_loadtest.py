@@ -290,6 +290,23 @@ def test_calls_in_flight_are_capped_in_the_client(served: tuple[object, ControlC
     assert np.all(waited >= 0) and np.median(waited) > 0.004 and np.all(result.http_s >= 0.005)
 
 
+def test_no_call_starts_after_the_duration(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    fleet = fleet_of(template, 8)
+
+    async def handler(request: httpx.Request) -> httpx.Response:
+        await asyncio.sleep(0.05)
+        body = orjson.loads(request.content)
+        return _answer(body, np.asarray(body["input_lower"]))
+
+    config = LoadConfig(duration_s=0.3, as_fast_as_possible=True, max_in_flight=1)
+    result = run_mocked(fleet, config, handler)  # type: ignore[arg-type]
+    call_started = result.sent_at_s + result.latency_s - result.http_s
+    assert np.all(call_started < 0.3) and 3 <= result.requests <= 7  # one 50 ms call at a time for 0.3 s
+    assert result.http_calls == result.requests == sum(vb.steps for vb in fleet.buildings)
+    assert result.elapsed_s < 0.3 + 0.2  # the last call in flight, not the 7 buildings still waiting
+
+
 def test_answers_outside_the_requested_bounds_are_counted(served: tuple[object, ControlClient]) -> None:
     _, template = served
     fleet = fleet_of(template, 2)
