@@ -80,17 +80,18 @@ def bucket_quantile(before: dict[float, float], after: dict[float, float], q: fl
 
 
 class Sampler(threading.Thread):
-    """(unix time s, RSS MB, CPU s, /v1/control latency buckets) of the server every ``period_s``."""
+    """(unix time s, RSS MB, CPU s, /v1/control latency buckets, machine load average over 1 min) every
+    ``period_s``."""
 
     def __init__(self, pid: int, url: str, *, period_s: float) -> None:
         super().__init__(daemon=True)
         self.pid, self.url, self.period = pid, url, period_s
-        self.samples: list[tuple[float, float, float, dict[float, float]]] = []
+        self.samples: list[tuple[float, float, float, dict[float, float], float]] = []
         self.halt = threading.Event()
 
     def sample(self) -> None:
         buckets = control_buckets(metrics_text(self.url))
-        self.samples.append((time.time(), page_rss_mb(self.pid), cpu_s(self.pid), buckets))
+        self.samples.append((time.time(), page_rss_mb(self.pid), cpu_s(self.pid), buckets, os.getloadavg()[0]))
 
     def run(self) -> None:
         while not self.halt.is_set():
@@ -171,10 +172,11 @@ def run_load(url: str, args: argparse.Namespace) -> Any:
     return asyncio.run(load())
 
 
-def per_minute(result: Any, samples: list[tuple[float, float, float, dict[float, float]]],
+def per_minute(result: Any, samples: list[tuple[float, float, float, dict[float, float], float]],
                started_unix: float) -> list[dict[str, Any]]:
     """One row per minute of the run: requests, errors, latency p50/p99/max ms as the buildings see it, the server's
-    own p99 (upper bound of its histogram bucket, ms), server RSS MB at the minute's end."""
+    own p99 (upper bound of its histogram bucket, ms), the server's CPU per control request (ms: what the service
+    costs, whatever else runs on the machine), server RSS MB and the machine's load average at the minute's end."""
     minute = (result.sent_at_s // 60.0).astype(int)
     ok = np.asarray([o == "ok" for o in result.outcome])
     rows = []
@@ -183,15 +185,17 @@ def per_minute(result: Any, samples: list[tuple[float, float, float, dict[float,
         ms = result.latency_s[sel] * 1000.0
         first = min(samples, key=lambda s: abs(s[0] - (started_unix + 60.0 * m)))
         last = min(samples, key=lambda s: abs(s[0] - (started_unix + 60.0 * (m + 1))))
+        served = last[3].get(float("inf"), 0.0) - first[3].get(float("inf"), 0.0)
         rows.append({"minute": m + 1, "requests": int(sel.sum()), "errors": int((~ok[sel]).sum()),
                      "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
                      "max_ms": float(ms.max()), "server_p99_le_ms": 1000.0 * bucket_quantile(first[3], last[3], 0.99),
-                     "rss_mb": float(last[1])})
+                     "server_cpu_ms_per_request": 1000.0 * (last[2] - first[2]) / max(served, 1.0),
+                     "rss_mb": float(last[1]), "loadavg_1m": float(last[4])})
     return rows
 
 
-def plot(path: Path, rows: list[dict[str, Any]], samples: list[tuple[float, float, float, dict[float, float]]],
-         t0: float) -> None:
+def plot(path: Path, rows: list[dict[str, Any]],
+         samples: list[tuple[float, float, float, dict[float, float], float]], t0: float) -> None:
     """Per-minute latency percentiles and the server's RSS over time."""
     import matplotlib
 
@@ -290,10 +294,11 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "soak.json").write_text(json.dumps(summary, indent=2))
     plot(args.out / "soak.png", rows, sampler.samples, t0)
     print(f"{'min':>3} {'requests':>8} {'errors':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
-          f"{'server p99 <= ms':>16} {'RSS MB':>7}")
+          f"{'server p99 <= ms':>16} {'server CPU ms/req':>17} {'RSS MB':>7} {'load':>5}")
     for r in rows:
         print(f"{r['minute']:>3} {r['requests']:>8} {r['errors']:>6} {r['p50_ms']:>7.2f} {r['p99_ms']:>7.2f} "
-              f"{r['max_ms']:>7.1f} {r['server_p99_le_ms']:>16g} {r['rss_mb']:>7.1f}")
+              f"{r['max_ms']:>7.1f} {r['server_p99_le_ms']:>16g} {r['server_cpu_ms_per_request']:>17.2f} "
+              f"{r['rss_mb']:>7.1f} {r['loadavg_1m']:>5.1f}")
     if summary["client_saturated"]:
         print(f"warning: {result.late_steps} of {result.requests} steps were late: the client could not keep the "
               "rate, and its latencies include its own queueing (lower --buildings or raise --step-interval)")
