@@ -97,15 +97,18 @@ class ServiceProcess:
         self.signal(signal.SIGKILL)
         self.wait()
 
+    def _running(self) -> subprocess.Popen[bytes]:
+        if self.process is None:
+            raise RuntimeError("the service was never started; call start() first")
+        return self.process
+
     def signal(self, sig: signal.Signals) -> None:
         """Send ``sig`` to the process."""
-        assert self.process is not None
-        self.process.send_signal(sig)
+        self._running().send_signal(sig)
 
     def wait(self, timeout: float = 30.0) -> int:
         """Wait for the process to exit; its return code."""
-        assert self.process is not None
-        code = self.process.wait(timeout)
+        code = self._running().wait(timeout)
         if self._log is not None:
             self._log.close()
         return code
@@ -122,11 +125,13 @@ class ServiceProcess:
 
     def logs(self) -> list[dict[str, Any]]:
         """The JSON log lines written so far."""
-        assert self.log_path is not None
+        if self.log_path is None:
+            raise RuntimeError("this service writes no log file (log_path=None)")
         lines = self.log_path.read_text(errors="replace").splitlines()
         return [json.loads(line) for line in lines if line.startswith("{")]
 
     def log_tail(self) -> str:
+        """The last 2,000 characters of the log, for error messages."""
         return self.log_path.read_text(errors="replace")[-2000:] if self.log_path is not None else ""
 
     def __enter__(self) -> ServiceProcess:
@@ -392,16 +397,39 @@ def test_a_bad_model_dir_at_start_up_gives_a_clear_error(tmp_path: Path, bad: st
     assert errors[0]["model_dir"] == str(model_dir) and reason in errors[0]["error"], errors
 
 
-def test_an_unreadable_model_file_is_not_loaded_and_says_why(tmp_path: Path) -> None:
-    write_model(tmp_path / "models" / "policy.onnx").chmod(0o000)
-    service = ServiceProcess(tmp_path / "models", log_path=tmp_path / "service.log", prefix=without_dac_override())
+def _unreadable_file(path: Path) -> list[str]:
+    path.chmod(0o000)
+    return without_dac_override()
+
+
+def _truncated_file(path: Path) -> list[str]:
+    path.write_bytes(path.read_bytes()[:1000])  # what a copy onto a full disk leaves
+    return []
+
+
+BAD_FILES = {"unreadable": (_unreadable_file, "cannot read ", "Permission denied"),
+             "truncated": (_truncated_file, "", "is not a loadable ONNX graph")}
+
+
+@pytest.mark.parametrize("bad", list(BAD_FILES), ids=list(BAD_FILES))
+def test_a_bad_model_file_at_start_up_is_not_loaded_and_says_why(tmp_path: Path, bad: str) -> None:
+    make, start, reason = BAD_FILES[bad]
+    write_model(tmp_path / "models" / "other.onnx")
+    prefix = make(write_model(tmp_path / "models" / "policy.onnx"))
+    service = ServiceProcess(tmp_path / "models", log_path=tmp_path / "service.log", prefix=prefix)
     with service, httpx.Client(base_url=service.url) as http:
         ready = http.get("/readyz")
-    assert ready.status_code == 503
-    assert ready.json()["models"]["policy"].startswith("not loaded: model 'policy': cannot read ")
-    assert ready.json()["models"]["policy"].endswith("Permission denied")
+        served = http.post("/v1/control", json={**control_body(), "model": "other"})
+        refused = http.post("/v1/control", json={**control_body(), "model": "policy"})
+    assert ready.status_code == 200 and ready.json()["models"]["other"] == "ok"  # ready: one model answers
+    assert ready.json()["models"]["policy"].startswith(f"not loaded: model 'policy': {start}")
+    assert reason in ready.json()["models"]["policy"]
+    assert served.status_code == 200  # the good model next to it serves
+    assert refused.status_code == 404 and refused.json()["detail"] == "model 'policy' is not loaded; expected one " \
+        "of ['other']"
     errors = [e for e in service.logs() if e["level"] == "ERROR"]
     assert [(e["msg"], e["model"]) for e in errors] == [("model not loaded", "policy")]
+    assert reason in errors[0]["error"]
 
 
 def test_logs_on_a_full_disk_do_not_stop_the_service(tmp_path: Path) -> None:
