@@ -77,6 +77,9 @@ def format_table(runs: list[dict[str, Any]], *, reference: str = "mpc") -> str:
                        for i, (cell, w) in enumerate(zip(r, widths, strict=True)))
              for r in [headers, *rows]]
     lines.insert(1, "  ".join("-" * w for w in widths))
+    if ref is not None:
+        lines.append(f"ratios against run {ref['run']!r}; compute times come from separate runs (same-run figures: "
+                     "benchmarks/bench_controller_time.py)")
     return "\n".join(lines)
 
 
