@@ -179,12 +179,12 @@ def saturating(server_cores: float, client_cores: float, *, workers: int, busy_s
 
 
 def run_row(service: Service, *, workers: int, mode: str, buildings: int, duration: float, out: Path,
-            extra: list[str]) -> dict[str, Any]:
+            connections: int, extra: list[str]) -> dict[str, Any]:
     """One load-test run against ``service``; returns the row of the table."""
     report_dir = out / f"w{workers}-{mode}-b{buildings}"
     command = [sys.executable, "-m", "emulator", "loadtest", "--url", service.url, "--buildings", str(buildings),
                "--duration", str(duration), "--as-fast-as-possible", "--out", str(report_dir), "--no-progress",
-               "--max-connections", str(min(buildings, 16)), *extra]
+               "--max-connections", str(min(buildings, connections)), *extra]
     if mode == "batch":
         command += ["--batch", "--batch-size", "64"]
     load_avg = os.getloadavg()[0]
@@ -250,12 +250,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--modes", nargs="+", choices=("single", "batch"), default=["single", "batch"],
                         help="routes to load")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of load per row (default 10)")
+    parser.add_argument("--connections", type=int, default=8,
+                        help="client connections (= HTTP calls in flight) per row, at most one per building "
+                        "(default 8)")
     parser.add_argument("--out", type=Path, default=Path("reports/bench_loadtest"), help="reports and JSON here")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the service on the way out, as on Ctrl-C
-    if min(args.buildings) < 1 or min(args.workers) < 1 or args.duration <= 0:
-        parser.error(f"--buildings and --workers must be >= 1 and --duration > 0, got {args.buildings}, "
-                     f"{args.workers}, {args.duration}")
+    if min(args.buildings) < 1 or min(args.workers) < 1 or args.connections < 1 or args.duration <= 0:
+        parser.error(f"--buildings, --workers and --connections must be >= 1 and --duration > 0, got "
+                     f"{args.buildings}, {args.workers}, {args.connections}, {args.duration}")
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = args.model_dir
@@ -274,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
                 for mode in args.modes:
                     for buildings in args.buildings:
                         row = run_row(service, workers=workers, mode=mode, buildings=buildings,
-                                      duration=args.duration, out=args.out, extra=[])
+                                      duration=args.duration, out=args.out, connections=args.connections,
+                                      extra=[])
                         rows.append(row)
                         print(format_rows([row]).splitlines()[-1], flush=True)
     print()
@@ -283,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     for line in knees(rows):
         print(line)
     payload = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "cpu_count": os.cpu_count(),
-               "python": platform.python_version(), "policy": source, "duration_s": args.duration, "rows": rows,
+               "python": platform.python_version(), "policy": source, "duration_s": args.duration,
+               "connections": args.connections, "rows": rows,
                "knees": knees(rows)}
     (args.out / "bench_loadtest.json").write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
     return 0

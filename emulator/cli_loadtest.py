@@ -35,9 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-wait-ms", type=float, default=2.0,
                         help="longest wait for a batch to fill after its first request, ms (default 2)")
     parser.add_argument("--timeout-s", type=float, default=5.0, help="timeout of one HTTP call, s (default 5)")
-    parser.add_argument("--max-connections", type=int, default=16,
+    parser.add_argument("--max-connections", type=int, default=8,
                         help="connections to the service, and HTTP calls in flight at once; more buildings wait "
-                        "in the client (default 16)")
+                        "in the client (default 8: on 2 cores, more only queues inside the server)")
     parser.add_argument("--days", type=float, default=14.0,
                         help="simulated days of weather per building; a building stops when they run out "
                         "(default 14)")
