@@ -185,19 +185,20 @@ class PolicyConfig:
     """Q_y, weight of the squared violation of the (tightened) comfort bounds, per K^2 and zone."""
     input_weight: float = 20.0
     """Q_u, weight of the squared violation of the input bounds (inputs scaled to their range)."""
-    comfort_margin: float = 0.3
+    comfort_margin: float = 0.6
     """Constraint back-off, K: training penalises leaving [lower + margin, upper - margin] (capped at a third of
-    the band), so that plant-model mismatch does not take the real building out of [lower, upper]."""
+    the band), so that plant-model mismatch does not take the real building out of [lower, upper]. On the
+    built-in house 0.6 K cut the closed-loop discomfort about 5x against 0.3 K for about 6 % more energy."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the sampled past outputs, K."""
     input_gain_spread: float = 0.0
     """Robust training on perturbed plants: each train sample's inputs act on the SSM with a gain drawn
     log-uniformly in [1 / (1 + s), 1 + s] per input (around the actuator lower limit); 0 = the nominal SSM only."""
-    anchored_share: float = 0.8
+    anchored_share: float = 1.0
     """Share of samples whose past window is shifted, zone by zone, so that its last value lies ``anchor_range``
     above the first lower comfort bound: the closed loop's states (in or near the band), whose bounds are feasible.
     The other samples keep the dataset's level plus ``past_offset`` and ``zone_offset``."""
-    anchor_range: tuple[float, float] = (-1.0, 3.0)
+    anchor_range: tuple[float, float] = (0.0, 3.0)
     """Range of the current zone temperature of an anchored sample relative to the first lower bound, K."""
     past_offset: float = 1.0
     """Half-width of the uniform offset added to a whole past window (common to all zones), K."""
