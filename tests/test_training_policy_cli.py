@@ -1,0 +1,70 @@
+"""``python -m training policy`` end to end on a tiny SSM artifact: files, parity figure, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import onnxruntime as ort
+import pytest
+import torch
+
+from service.model_contract import decode_metadata
+from tests.test_training_policy import toy_dataset
+from training.__main__ import main
+from training.artifact import save_ssm
+from training.config import SysidConfig
+from training.ssm import NeuralSSM
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory):
+    data = toy_dataset(ny=2, steps=300)
+    config = SysidConfig(latent_size=4, past_window=4, horizon=4, observer_hidden=(8,), input_hidden=(8,),
+                         disturbance_hidden=(8,))
+    torch.manual_seed(0)
+    model = NeuralSSM(ny=data.ny, nu=data.nu, nd=data.nd, config=config)
+    directory = tmp_path_factory.mktemp("ssm")
+    digest = save_ssm(directory, model=model, config=config, dataset=data, metrics={"note": "untrained, for tests"})
+    return directory, digest
+
+
+def test_policy_command_writes_onnx_evaluation_and_plot(artifact, tmp_path, capsys) -> None:
+    directory, digest = artifact
+    out = tmp_path / "policy.onnx"
+    code = main(["policy", "--ssm", str(directory), "--out", str(out), "--updates", "6", "--horizon", "4",
+                 "--batch-size", "16", "--parity-samples", "200", "--no-progress"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["parity_max_abs_diff"] <= 1e-4 and summary["parameters"] > 0
+    metadata = decode_metadata(ort.InferenceSession(str(out)).get_modelmeta().custom_metadata_map)
+    assert metadata["ssm_sha256"] == digest and metadata["horizon"] == 4 and metadata["past_window"] == 4
+    assert metadata["training_settings"]["updates"] == 6 and metadata["training_settings"]["batch_size"] == 16
+    report = json.loads((tmp_path / "policy.evaluation.json").read_text())
+    assert report["evaluation"]["export"]["parity_samples"] == 200
+    assert report["evaluation"]["training"]["updates"] == 6
+    assert [h["update"] for h in report["history"]] == [0, 6]
+    assert (tmp_path / "policy.evaluation.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_missing_artifact_exits_2_naming_the_problem(tmp_path, capsys) -> None:
+    code = main(["policy", "--ssm", str(tmp_path / "nothing"), "--out", str(tmp_path / "p.onnx")])
+    assert code == 2
+    assert "error:" in capsys.readouterr().err
+    assert not (tmp_path / "p.onnx").exists()
+
+
+def test_bad_config_field_exits_2(artifact, tmp_path, capsys) -> None:
+    config = tmp_path / "policy.json"
+    config.write_text(json.dumps({"updates": 3, "learning_rat": 0.1}))
+    code = main(["policy", "--ssm", str(artifact[0]), "--out", str(tmp_path / "p.onnx"), "--config", str(config)])
+    assert code == 2
+    assert "PolicyConfig has no fields ['learning_rat']" in capsys.readouterr().err
+
+
+def test_help_lists_the_options(capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["policy", "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for option in ("--ssm", "--out", "--config", "--updates", "--energy", "--comfort-margin", "--parity-samples"):
+        assert option in text
