@@ -35,6 +35,13 @@ class ToyPlant(nn.Module):
     def output(self, x: torch.Tensor) -> torch.Tensor:
         return x
 
+    def forward(self, y_past: torch.Tensor, u: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        x, outputs = self.observe(y_past), []
+        for k in range(u.shape[1]):
+            x = self.step(x, u[:, k], d[:, k])
+            outputs.append(self.output(x))
+        return torch.stack(outputs, dim=1)
+
 
 def toy_dataset(ny: int = 2, steps: int = 600, seed: int = 0) -> Dataset:
     """A random-excitation dataset of ``steps`` rows at 900 s for ``ny`` zones, split in thirds."""

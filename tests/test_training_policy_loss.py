@@ -93,7 +93,7 @@ def test_rollout_matches_a_hand_written_simulation_of_the_toy_plant() -> None:
                           input_lower=policy.input_min.expand(5, 6, 3), input_upper=torch.tensor([70.0, 0.2, 0.2])
                           .expand(5, 6, 3), disturbance_forecast=inputs.disturbance_forecast)
     with torch.no_grad():
-        result = rollout(policy, plant, inputs)
+        result = rollout(policy, plant, inputs, stepwise=True)
         u = policy.act(inputs)
         x = inputs.past_outputs[:, -1]
         for k in range(6):
@@ -166,3 +166,22 @@ def test_input_gain_scales_what_the_model_receives_not_the_controls() -> None:
     assert not torch.allclose(perturbed.outputs[1], nominal.outputs[1])
     with pytest.raises(ValueError, match=r"input_gain has shape \(4, 2\), expected \(batch, nu\) = \(4, 3\)"):
         rollout(policy, plant, inputs, input_gain=torch.ones(4, 2))
+
+
+def test_batched_and_stepwise_rollouts_of_the_neural_ssm_agree() -> None:
+    from training.config import SysidConfig
+    from training.ssm import NeuralSSM
+
+    torch.manual_seed(0)
+    config = SysidConfig(latent_size=6, past_window=4, horizon=6, observer_hidden=(8,), input_hidden=(8,),
+                         disturbance_hidden=(8,))
+    model = NeuralSSM(ny=2, nu=3, nd=1, config=config).eval().requires_grad_(False)
+    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
+    inputs = random_inputs(policy, 7)
+    gain = torch.full((7, 3), 1.3)
+    with torch.no_grad():
+        batched = rollout(policy, model, inputs, input_gain=gain)
+        stepwise = rollout(policy, model, inputs, input_gain=gain, stepwise=True)
+    assert batched.states is None and stepwise.states.shape == (7, 7, 6)
+    torch.testing.assert_close(batched.outputs, stepwise.outputs, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(batched.controls, stepwise.controls)

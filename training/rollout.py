@@ -38,6 +38,11 @@ class StateSpaceModel(Protocol):
         """(B, nx) -> y (B, ny) degC."""
         ...
 
+    def __call__(self, y_past: Tensor, u: Tensor, d: Tensor) -> Tensor:
+        """y_past (B, P, ny), u (B, N, nu), d (B, N, nd) -> y (B, N, ny): the same as observe, then N times step
+        and output, in one batched call."""
+        ...
+
 
 @dataclass(frozen=True)
 class Rollout:
@@ -47,13 +52,19 @@ class Rollout:
     """(B, N, nu) the policy's input trajectory, physical units; controls[:, k] acts from t+k to t+k+1."""
     outputs: Tensor
     """(B, N, ny) predicted zone temperatures at t+1..t+N, degC (aligned with the comfort bounds)."""
-    states: Tensor
-    """(B, N + 1, nx) latent states x_t..x_{t+N}, states[:, 0] estimated by the observer from the past outputs."""
+    states: Tensor | None
+    """(B, N + 1, nx) latent states x_t..x_{t+N}, states[:, 0] estimated by the observer from the past outputs;
+    only from a ``stepwise`` rollout, else None."""
 
 
 def rollout(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *,
-            input_gain: Tensor | None = None) -> Rollout:
+            input_gain: Tensor | None = None, stepwise: bool = False) -> Rollout:
     """Apply ``policy(inputs)`` to ``model`` from the state it observes in ``inputs.past_outputs``.
+
+    ``stepwise=True`` writes the loop out (``observe``, then N times ``step`` and ``output``) and returns the
+    states too; the default hands the whole trajectory to the model's batched N-step prediction
+    ``model(y_past, u, d)``, the same outputs (tested) about 3x faster for the neural SSM, whose per-step call
+    rebuilds A and the input features.
 
     ``input_gain`` (B, nu), optional: a perturbed plant for robust training; the model then receives
     ``u_min + gain * (u - u_min)`` (``u_min`` = the policy's actuator lower limits) instead of ``u``, i.e. each input
@@ -73,6 +84,9 @@ def rollout(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *,
             raise ValueError(f"input_gain has shape {tuple(input_gain.shape)}, expected (batch, nu) = "
                              f"{(controls.shape[0], policy.nu)}")
         applied = policy.input_min + input_gain[:, None, :] * (controls - policy.input_min)
+    if not stepwise:
+        return Rollout(controls=controls, outputs=model(inputs.past_outputs, applied, inputs.disturbance_forecast),
+                       states=None)
     x = model.observe(inputs.past_outputs)
     states, outputs = [x], []
     for k in range(policy.horizon):
