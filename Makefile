@@ -37,7 +37,7 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 lint: $(STAMP)
-	$(BIN)/ruff check service training emulator tests benchmarks scripts
+	$(BIN)/ruff check service training emulator tests benchmarks scripts deploy
 
 data: $(DATA)
 ssm: $(SSM)
@@ -66,7 +66,7 @@ reports/mpc/kpis.json: $(STAMP) $(ENVELOPE) $(DISTURBANCES)
 	$(PY) -m emulator loop --controller mpc $(LOOP_ARGS) --out reports/mpc
 
 reports/comparison.txt: $(REPORTS)
-	$(PY) -m emulator compare reports/dpc reports/rbc reports/mpc | tee $@
+	$(PY) -m emulator compare reports/dpc reports/rbc reports/mpc --plot reports/comparison.png | tee $@
 
 clean:
 	rm -rf data artifacts reports
