@@ -165,8 +165,8 @@ class PolicyConfig:
     """Adam learning rate."""
     seed: int = 0
     """Seed of the policy initialisation and of every D_ctrl draw."""
-    threads: int = 2
-    """torch.set_num_threads during training."""
+    threads: int = 1
+    """torch.set_num_threads during training (1 thread: 27 s for 1,000 updates on the 2 shared cores, 2: 71 s)."""
     eval_every: int = 50
     """Evaluate the loss on the dev set every this many updates; the best dev weights are kept."""
     dev_size: int = 512
