@@ -199,3 +199,22 @@ def test_step_response_gains_match_a_simulated_step() -> None:
                 if k in (6, 24):
                     change = (model.output(x) - model.output(x_ss[None]))[0] / model.y_scale
                     torch.testing.assert_close(gains[0, (6, 24).index(k), :, j], change)
+
+
+@pytest.mark.slow
+def test_beats_persistence_and_arx_on_a_short_emulator_dataset(tmp_path: Path) -> None:
+    """45 days of the built-in house from ``python -m emulator generate``, default model and horizon."""
+    import dataclasses
+
+    from emulator.__main__ import main as emulator_main
+    from training.evaluation import evaluate
+    csv = tmp_path / "house.csv"
+    assert emulator_main(["generate", "--days", "45", "--seed", "2", "--out", str(csv), "--no-plot"]) == 0
+    dataset = load_dataset(csv)
+    config = dataclasses.replace(SysidConfig(), epochs=30, patience=30, threads=1)
+    result = train_ssm(dataset, config, progress=False)
+    metrics = evaluate(result.model, dataset, arx=fit_arx(dataset, lags=4))
+    models = metrics["models"]
+    assert models["neural_ssm"]["mae_mean_k"] < models["persistence"]["mae_mean_k"]
+    assert models["neural_ssm"]["mae_mean_k"] < models["arx"]["mae_mean_k"]
+    assert metrics["beats_baselines"] is True and metrics["eigenvalues"]["in_band"] is True
