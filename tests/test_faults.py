@@ -441,6 +441,45 @@ def test_logs_on_a_full_disk_do_not_stop_the_service(tmp_path: Path) -> None:
     assert [a.status_code for a in answers] == [200] * 20 and ready.status_code == 200
 
 
+# Keep-alive -------------------------------------------------------------------------------------------------------
+
+CLIENT_IDLE_S = 5.0
+"""httpx's default keep-alive expiry: a pooled connection idle for up to this long is reused."""
+
+
+def _get_healthz(sock: socket.socket) -> bytes:
+    """GET /healthz on an open connection; the status line, or b"" when the server had closed the connection."""
+    try:
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        data = b""
+        while b"\r\n\r\n" not in data:
+            chunk = sock.recv(4096)
+            if not chunk:
+                return b""
+            data += chunk
+    except (ConnectionResetError, BrokenPipeError):
+        return b""
+    head, body = data.split(b"\r\n\r\n", 1)
+    lengths = [line.split(b":")[1] for line in head.split(b"\r\n") if line.lower().startswith(b"content-length")]
+    length = int(lengths[0])
+    while len(body) < length:
+        body += sock.recv(4096)
+    return head.split(b"\r\n", 1)[0]
+
+
+def test_an_idle_keep_alive_connection_outlives_the_clients_idle_timeout(tmp_path: Path) -> None:
+    """Otherwise the server closes a pooled connection just as a client reuses it, and that request fails with a
+    ReadError without ever reaching the app (seen once in a 10-minute soak)."""
+    (tmp_path / "models").mkdir()
+    service = ServiceProcess(tmp_path / "models", log_path=tmp_path / "service.log")
+    with service, socket.create_connection(("127.0.0.1", service.port), timeout=10.0) as sock:
+        first = _get_healthz(sock)
+        time.sleep(CLIENT_IDLE_S + 1.0)
+        second = _get_healthz(sock)
+    assert first == b"HTTP/1.1 200 OK"
+    assert second == b"HTTP/1.1 200 OK"  # the connection was still open after the client's idle timeout
+
+
 # SIGTERM ------------------------------------------------------------------------------------------------------------
 
 def test_sigterm_lets_the_request_in_flight_finish(tmp_path: Path) -> None:
