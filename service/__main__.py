@@ -13,7 +13,7 @@ from pathlib import Path
 
 from service.settings import ENV_PREFIX
 
-__all__ = ["LOG_CONFIG", "build_parser", "main"]
+__all__ = ["KEEP_ALIVE_S", "LOG_CONFIG", "build_parser", "main"]
 
 LOG_CONFIG: dict[str, object] = {
     "version": 1,
@@ -26,6 +26,12 @@ LOG_CONFIG: dict[str, object] = {
     },
 }
 """uvicorn's own logs as JSON lines too; its access log is off (the service writes one with the request id)."""
+
+KEEP_ALIVE_S = 75
+"""Idle keep-alive connections are closed after this many seconds. It must exceed the idle timeout of the clients'
+connection pools (httpx: 5 s, the same as uvicorn's default, so a pooled connection could be closed by the server
+just as a client reused it, failing that request) and of proxies in front (nginx: 75 s). Give
+``--timeout-keep-alive`` the same when running ``uvicorn service.app:app`` directly."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn  # here, so that --help stays fast
 
     uvicorn.run("service.app:app", host=args.host, port=args.port, workers=args.workers, log_config=LOG_CONFIG,
-                access_log=False)
+                access_log=False, timeout_keep_alive=KEEP_ALIVE_S)
     return 0
 
 
