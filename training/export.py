@@ -1,13 +1,17 @@
 """Export of a trained :class:`~training.policy.DPCPolicy` to ``policy.onnx`` (contract: service/model_contract.py).
 
 The graph takes the six physical-unit feature tensors by name with a dynamic batch dimension and returns
-``controls`` (B, N, nu) in physical units; the normalisation and the sigmoid scaling are inside it. The contract's
-``metadata_props`` are written with :func:`service.model_contract.encode_metadata`, which validates them.
-:func:`check_parity` compares onnxruntime with torch on random feature sets.
+``controls`` (B, N, nu) in physical units; the normalisation and the sigmoid scaling are inside it. Inputs and
+output are float32 (the contract); inside, the graph computes in float64: in float32 the GEMMs of onnxruntime and
+torch sum in different orders, and the sigmoid scaling multiplies the difference by the input range (60 K of
+supply temperature), which reached 1.1e-4 on a trained policy. The contract's ``metadata_props`` are written
+with :func:`service.model_contract.encode_metadata`, which validates them. :func:`check_parity` compares
+onnxruntime with the same policy in torch (float64, rounded to float32) on random feature sets.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 import warnings
@@ -19,6 +23,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import torch
+from torch import Tensor, nn
 
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
 from training.data import Dataset
@@ -34,6 +39,33 @@ PARITY_TOLERANCE = 1e-4
 
 class ExportError(RuntimeError):
     """The exported graph does not reproduce the torch policy (parity) or could not be written."""
+
+
+class _Float32Activation(nn.Module):
+    """An activation evaluated in float32 inside a float64 graph (onnxruntime has no float64 Erf for GELU)."""
+
+    def __init__(self, activation: nn.Module) -> None:
+        super().__init__()
+        self.activation = activation
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.activation(x.float()).double()
+
+
+class _Float64Policy(nn.Module):
+    """A float64 copy of a policy with float32 inputs and output: what the ONNX graph computes (the activations
+    in float32, see :class:`_Float32Activation`)."""
+
+    def __init__(self, policy: DPCPolicy) -> None:
+        super().__init__()
+        self.policy = copy.deepcopy(policy).double().eval()
+        network = self.policy.network
+        for index, layer in enumerate(network):
+            if not isinstance(layer, nn.Linear):
+                network[index] = _Float32Activation(layer)
+
+    def forward(self, *tensors: Tensor) -> Tensor:
+        return self.policy(*(t.double() for t in tensors)).float()
 
 
 def policy_metadata(policy: DPCPolicy, *, dataset: Dataset, ssm_sha256: str, training_settings: Mapping[str, Any],
@@ -79,7 +111,7 @@ def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any])
     for key in ("past_window", "horizon", "ny", "nu", "nd"):
         if int(props[key]) != getattr(policy, key):
             raise ValueError(f"metadata {key!r} is {props[key]}, expected the policy's {getattr(policy, key)}")
-    policy = policy.eval()
+    graph = _Float64Policy(policy)
     example = random_policy_inputs(policy, 2, rng=np.random.default_rng(0)).as_tuple()
     dynamic = {name: {0: "batch"} for name in (*INPUT_TENSORS, OUTPUT_TENSOR)}
     buffer = io.BytesIO()
@@ -87,7 +119,7 @@ def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any])
         # torch 2.13 marks the TorchScript exporter deprecated; the torch.export-based one needs onnxscript, an
         # extra dependency that buys nothing for a plain MLP
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(policy, example, buffer, input_names=list(INPUT_TENSORS), output_names=[OUTPUT_TENSOR],
+        torch.onnx.export(graph, example, buffer, input_names=list(INPUT_TENSORS), output_names=[OUTPUT_TENSOR],
                           dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
     model = onnx.load_from_string(buffer.getvalue())
     # the exporter names the broadcast output's static dims symbolically; the contract fixes them to (N, nu)
@@ -123,11 +155,12 @@ def random_policy_inputs(policy: DPCPolicy, size: int, *, rng: np.random.Generat
 
 def check_parity(policy: DPCPolicy, path: Path, *, samples: int = 1000, seed: int = 0,
                  tolerance: float = PARITY_TOLERANCE) -> float:
-    """Max |onnxruntime - torch| over ``samples`` random feature sets (input units); raises :class:`ExportError`
-    if it exceeds ``tolerance`` or the graph's output has another shape than the policy's."""
+    """Max |onnxruntime - torch| over ``samples`` random feature sets (input units), torch computing like the
+    graph (float64, output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or the
+    graph's output has another shape than the policy's."""
     inputs = random_policy_inputs(policy, samples, rng=np.random.default_rng(seed))
     with torch.no_grad():
-        expected = policy.eval().act(inputs).numpy()
+        expected = _Float64Policy(policy)(*inputs.as_tuple()).numpy()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
     (actual,) = session.run([OUTPUT_TENSOR], feed)
