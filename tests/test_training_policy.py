@@ -4,6 +4,7 @@ dataset that the other policy tests import (small, fast, deterministic)."""
 from __future__ import annotations
 
 import dataclasses
+import importlib
 
 import numpy as np
 import pytest
@@ -11,7 +12,6 @@ import torch
 from torch import nn
 
 from service.model_contract import INPUT_TENSORS
-from training import policy as policy_module
 from training.data import Dataset
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
 
@@ -83,8 +83,25 @@ def random_inputs(policy: DPCPolicy, batch: int, seed: int = 0) -> PolicyInputs:
     )
 
 
-def test_public_surface() -> None:
-    assert sorted(policy_module.__all__) == ["ACTIVATIONS", "DPCPolicy", "FeatureScaling", "PolicyInputs"]
+PUBLIC = {
+    "training.policy": ["ACTIVATIONS", "DPCPolicy", "FeatureScaling", "PolicyInputs"],
+    "training.rollout": ["Rollout", "StateSpaceModel", "rollout"],
+    "training.losses": ["ENERGY_TERMS", "SPECIFIC_HEAT_WATER", "LossTerms", "dpc_loss", "energy_term",
+                        "heat_delivered", "tightened_bounds"],
+    "training.sampling": ["SCHEDULES", "ControlSampler", "occupied_mask"],
+    "training.dpc": ["PolicyTrainingResult", "build_policy", "evaluate_policy", "plot_evaluation", "policy_loss",
+                     "train_policy", "write_evaluation"],
+    "training.export": ["OPSET", "PARITY_TOLERANCE", "ExportError", "check_parity", "export_policy",
+                        "policy_metadata", "random_policy_inputs"],
+    "training.cli_policy": ["HELP", "add_arguments", "build_config", "report_paths", "run"],
+}
+
+
+@pytest.mark.parametrize("module_name", sorted(PUBLIC))
+def test_public_surface(module_name: str) -> None:
+    module = importlib.import_module(module_name)
+    assert sorted(module.__all__) == sorted(PUBLIC[module_name])
+    assert all(hasattr(module, name) for name in module.__all__)
 
 
 def test_policy_inputs_follow_the_onnx_contract_order() -> None:
