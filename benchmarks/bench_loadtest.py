@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import signal
@@ -182,8 +183,11 @@ def run_row(service: Service, *, workers: int, mode: str, buildings: int, durati
             connections: int, extra: list[str]) -> dict[str, Any]:
     """One load-test run against ``service``; returns the row of the table."""
     report_dir = out / f"w{workers}-{mode}-b{buildings}"
+    # enough weather that no building runs out before the duration at up to 2,000 req/s (a year at most)
+    days = min(365, max(14, math.ceil(duration * 2000.0 / buildings / 96.0)))
     command = [sys.executable, "-m", "emulator", "loadtest", "--url", service.url, "--buildings", str(buildings),
-               "--duration", str(duration), "--as-fast-as-possible", "--out", str(report_dir), "--no-progress",
+               "--duration", str(duration), "--days", str(days), "--as-fast-as-possible", "--out", str(report_dir),
+               "--no-progress",
                "--max-connections", str(min(buildings, connections)), *extra]
     if mode == "batch":
         command += ["--batch", "--batch-size", "64"]
