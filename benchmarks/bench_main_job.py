@@ -53,9 +53,12 @@ def make(workdir: Path, target: str, settings: list[str], log: Path) -> tuple[in
     venv = REPO / ".venv"
     command = ["make", "-f", str(REPO / "Makefile"), f"VENV={venv}", "-o", str(venv / ".installed-stamp"),
                *settings, target]
+    # the repository first on the path: from another directory, an editable install made before a package had its
+    # __init__.py resolves it as a namespace package (its __init__ never runs)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
     cpu0, wall0 = children_cpu_s(), time.perf_counter()
     with log.open("w") as out:
-        code = subprocess.call(command, cwd=workdir, stdout=out, stderr=subprocess.STDOUT)
+        code = subprocess.call(command, cwd=workdir, stdout=out, stderr=subprocess.STDOUT, env=env)
     return code, time.perf_counter() - wall0, children_cpu_s() - cpu0
 
 
