@@ -36,6 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offset-feedback", type=float, default=0.0, metavar="GAIN_PER_H",
                         help="dpc: shift each zone's comfort band sent to the service by the integral of its measured "
                         "violation, K per K h (offset-free feedback against plant-model mismatch; default 0 = off)")
+    parser.add_argument("--offset-track", type=float, default=None, metavar="K",
+                        help="dpc, with --offset-feedback: integrate the distance of each zone from lower bound + K "
+                        "(tracking integral action, frozen while a zone is far from that level) instead of the "
+                        "violation only")
     parser.add_argument("--days", type=float, default=14.0, help="simulated days (default 14)")
     parser.add_argument("--start", default="2026-01-10", help="start of the logged run, UTC (default 2026-01-10)")
     parser.add_argument("--warmup-days", type=float, default=1.0,
@@ -138,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
                     http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
                     measured_names=disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
                     ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key,
-                    offset_feedback=OffsetFeedback(gain_per_h=args.offset_feedback) if args.offset_feedback else None)
+                    offset_feedback=(OffsetFeedback(gain_per_h=args.offset_feedback, track_k=args.offset_track)
+                                     if args.offset_feedback else None))
             except ClientError as error:
                 print(f"error: the service at {args.url} cannot control this plant: {error}", file=sys.stderr)
                 return 2
@@ -175,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         extra["fallback_reasons"] = dict(controller.fallback_reasons)
         extra["service_clipped"] = controller.service_clipped
         extra["offset_feedback_gain_per_h"] = args.offset_feedback
+        extra["offset_track_k"] = args.offset_track
         extra["final_band_shift_k"] = [round(float(v), 3) for v in controller.shift_k]
     if args.controller == "mpc" and controller.solve_ms:
         extra["solve_ms_p50"] = float(np.percentile(controller.solve_ms, 50))

@@ -35,26 +35,42 @@ class ClientError(ValueError):
 
 @dataclass(frozen=True)
 class OffsetFeedback:
-    """Offset-free feedback around the policy: a per-zone integral of the measured comfort violation shifts the
-    comfort band sent to the service (a zone that stays too cold is asked for a higher band, one that stays too
-    warm for a lower one). It corrects a steady plant-model mismatch without retraining."""
+    """Offset-free feedback around the policy: a per-zone integral shifts the comfort band sent to the service
+    (a zone that stays too cold is asked for a higher band, one that stays too warm for a lower one). It corrects a
+    steady plant-model mismatch without retraining.
+
+    Two error signals: with ``track_k`` unset, the measured violation of the band (zero inside it; the shift
+    leaks away while the zone is inside). With ``track_k`` set, the distance of the zone from ``lower + track_k``
+    (integral action towards that level, which also takes back the heat a zone gets too much), integrated only
+    while the zone is within ``track_window_k`` of that level, so that a set-back, where the zone floats well above
+    its lower bound on purpose, does not wind the integral up."""
 
     gain_per_h: float = 1.0
     """Shift per K of violation per hour, K/(K h)."""
     max_shift_k: float = 2.0
     """Largest shift of a zone's band, K."""
     leak_h: float = 24.0
-    """While a zone is inside its band its shift decays with this time constant, h."""
+    """While a zone is inside its band its shift decays with this time constant, h (violation mode only)."""
+    track_k: float | None = None
+    """Tracking mode: the level above the lower bound each zone is steered to, K; None = violation mode."""
+    track_window_k: float = 1.5
+    """Tracking mode: integrate only while |lower + track_k - y| is at most this, K."""
 
     def __post_init__(self) -> None:
-        for name in ("gain_per_h", "max_shift_k", "leak_h"):
+        for name in ("gain_per_h", "max_shift_k", "leak_h", "track_window_k"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"OffsetFeedback.{name} must be a finite number > 0, got {value}")
+        if self.track_k is not None and not (np.isfinite(self.track_k) and self.track_k >= 0):
+            raise ValueError(f"OffsetFeedback.track_k must be a finite number >= 0 or None, got {self.track_k}")
 
     def update(self, shift: np.ndarray, y: np.ndarray, lower: np.ndarray, upper: np.ndarray, *,
                hours: float) -> np.ndarray:
         """The next shift (nz,) K from the current one, measured ``y`` (nz,) and the bounds now (nz,), degC."""
+        if self.track_k is not None:
+            error = lower + self.track_k - y
+            error = np.where(np.abs(error) <= self.track_window_k, error, 0.0)
+            return np.clip(shift + self.gain_per_h * hours * error, -self.max_shift_k, self.max_shift_k)
         error = np.maximum(lower - y, 0.0) - np.maximum(y - upper, 0.0)
         leak = np.where(error == 0.0, shift * hours / self.leak_h, 0.0)
         return np.clip(shift + self.gain_per_h * hours * error - leak, -self.max_shift_k, self.max_shift_k)

@@ -234,6 +234,22 @@ def test_offset_feedback_integrates_the_violation() -> None:
         OffsetFeedback(leak_h=0)
 
 
+def test_offset_feedback_tracking_mode_steers_towards_lower_plus_target() -> None:
+    from emulator.client import OffsetFeedback
+
+    fb = OffsetFeedback(gain_per_h=2.0, max_shift_k=1.0, track_k=0.5, track_window_k=1.5)
+    lower, upper = np.full(4, 21.0), np.full(4, 24.0)
+    # 0.5 K below the target, 1 K above it, on the target, 3.5 K above it (a set-back: outside the window)
+    y = np.array([21.0, 22.5, 21.5, 25.0])
+    shift = fb.update(np.zeros(4), y, lower, upper, hours=0.25)
+    np.testing.assert_allclose(shift, [0.25, -0.5, 0.0, 0.0])
+    for _ in range(8):  # 2 h more: clipped at max_shift_k, the set-back zone never winds up
+        shift = fb.update(shift, y, lower, upper, hours=0.25)
+    np.testing.assert_allclose(shift, [1.0, -1.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match=r"OffsetFeedback.track_k must be a finite number >= 0 or None, got -0.1"):
+        OffsetFeedback(track_k=-0.1)
+
+
 def test_offset_feedback_shifts_the_band_sent(tmp_path, plant) -> None:
     from emulator.client import OffsetFeedback
     from emulator.loop import Observation
