@@ -14,6 +14,10 @@ SYSID_DAYS   ?= 90
 LOOP_DAYS    ?= 14
 LOOP_START   ?= 2026-01-10
 SEED         ?= 0
+# Offset-free feedback of the DPC loop against plant-model mismatch (emulator/client.py OffsetFeedback): integral
+# action of 3 K per K h towards lower bound + 0.6 K (the policy's trained comfort back-off), chosen on a validation
+# fortnight (2026-02-01) that is neither the identification data nor the reported test weeks. Empty = plain DPC.
+DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.6
 
 DATA    := data/sysid.csv
 SSM     := artifacts/ssm/metrics.json
@@ -57,7 +61,7 @@ LOOP_ARGS := --days $(LOOP_DAYS) --start $(LOOP_START) --seed $(SEED) $(PLANT)
 
 reports/dpc/kpis.json: $(POLICY)
 	$(PY) scripts/with_service.py --model-dir artifacts --log reports/service.log -- \
-	    $(PY) -m emulator loop --controller dpc --url {url} --model policy $(LOOP_ARGS) --out reports/dpc
+	    $(PY) -m emulator loop --controller dpc --url {url} --model policy $(DPC_FEEDBACK) $(LOOP_ARGS) --out reports/dpc
 
 reports/rbc/kpis.json: $(STAMP) $(ENVELOPE) $(DISTURBANCES)
 	$(PY) -m emulator loop --controller rbc $(LOOP_ARGS) --out reports/rbc
