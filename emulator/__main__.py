@@ -30,9 +30,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parse ``argv`` and run the chosen command; returns the process exit code."""
-    args = build_parser().parse_args(argv)
-    return int(args._run(args))
+    """Parse ``argv`` and run the chosen command; returns the process exit code.
+
+    Bad input that a command raises as a ``ValueError`` (every error class of the package is one) or an
+    ``OSError`` (a missing or unreadable file) ends in one line on stderr and exit code 2, not a traceback.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args))
+    except (ValueError, OSError) as error:
+        print(f"{parser.prog} {args.command}: error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
