@@ -76,6 +76,16 @@ class OffsetFeedback:
         return np.clip(shift + self.gain_per_h * hours * error - leak, -self.max_shift_k, self.max_shift_k)
 
 
+def _bounds_ahead(bounds: np.ndarray, n: int) -> np.ndarray:
+    """The bound rows for the policy's predictions y_{t+1..t+N}: rows 1..N of the observation's bounds (row 0 is the
+    bound now), the last row repeated when the observation holds only N rows. (n, nz)."""
+    rows = np.asarray(bounds, dtype=float)
+    ahead = rows[1:n + 1]
+    if len(ahead) < n:
+        ahead = np.vstack([ahead, np.repeat(rows[-1:], n - len(ahead), axis=0)])
+    return ahead
+
+
 def _get_json(http: httpx.Client, url: str, headers: dict[str, str]) -> bytes:
     try:
         response = http.get(url, headers=headers)
@@ -174,17 +184,19 @@ class ControlClient:
                    timeout_s=timeout_s, retries=retries, api_key=api_key, offset_feedback=offset_feedback)
 
     def request(self, obs: Observation) -> ControlRequest:
-        """The request for this step: the last P rows of ``obs.history`` as past outputs, the comfort band (shifted
-        by the offset feedback, if any: updated once per step index)."""
+        """The request for this step: the last P rows of ``obs.history`` as past outputs, the comfort band for the
+        steps t+1..t+N that the policy's predictions are judged at (shifted by the offset feedback, if any: updated
+        once per step index), the disturbance forecast for the steps t..t+N-1 that the inputs act over."""
         n = self.info.horizon
         if len(obs.lower) < n or len(obs.forecast) < n:
             raise ValueError(f"the observation needs {n} rows of bounds and forecast, got {len(obs.lower)} "
                              f"and {len(obs.forecast)}")
-        lower, upper = np.asarray(obs.lower[:n], float), np.asarray(obs.upper[:n], float)
+        lower, upper = _bounds_ahead(obs.lower, n), _bounds_ahead(obs.upper, n)
         if self.offset_feedback is not None:
             if obs.k != self._last_k:
-                self.shift_k = self.offset_feedback.update(self.shift_k, np.asarray(obs.y, float), lower[0],
-                                                           upper[0], hours=self.info.sampling_time_s / 3600.0)
+                self.shift_k = self.offset_feedback.update(
+                    self.shift_k, np.asarray(obs.y, float), np.asarray(obs.lower[0], float),
+                    np.asarray(obs.upper[0], float), hours=self.info.sampling_time_s / 3600.0)
             self._last_k = obs.k
             lower, upper = lower + self.shift_k, upper + self.shift_k
         past = np.asarray(obs.history, float)[-self.info.past_window:]

@@ -46,9 +46,9 @@ class Observation:
     """Measured zone temperatures of the last steps (H, nz), degC, oldest first, last row = ``y``
     (H <= ``HISTORY_STEPS``; fewer at the start of a run, warm-up steps included)."""
     lower: np.ndarray
-    """Lower comfort bounds (N, nz), degC."""
+    """Lower comfort bounds (N + 1, nz), degC: row 0 = now, row i = after i steps (N rows are accepted too)."""
     upper: np.ndarray
-    """Upper comfort bounds (N, nz), degC."""
+    """Upper comfort bounds (N + 1, nz), degC, rows as ``lower``."""
     forecast: np.ndarray
     """Forecast of the measured disturbances (N, nm) in ``Disturbances.measured_names`` order (with error if set)."""
     state: np.ndarray
@@ -126,10 +126,11 @@ def run_loop(
     for k in bar:
         active = warmup if k < warmup_steps else controller
         window = slice(k, k + horizon)
+        bounds = slice(k, k + horizon + 1)  # row 0 = now, rows 1..N for the outputs after each of the N steps
         y_true = np.asarray(building.true_outputs, dtype=float)
         obs = Observation(
-            k=k - warmup_steps, time=times[k], y=y.copy(), history=np.array(history), lower=lower[window],
-            upper=upper[window],
+            k=k - warmup_steps, time=times[k], y=y.copy(), history=np.array(history), lower=lower[bounds],
+            upper=upper[bounds],
             forecast=forecast_with_error(measured[window], sigma_k=forecast_noise_k, column=0, rng=rng),
             state=np.array(building.state, dtype=float), disturbances=values[window],
         )

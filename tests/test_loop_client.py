@@ -234,6 +234,33 @@ def test_offset_feedback_integrates_the_violation() -> None:
         OffsetFeedback(leak_h=0)
 
 
+def test_the_bounds_sent_are_those_of_the_steps_after_now(plant) -> None:
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    sent: list[dict] = []
+
+    def record(request: httpx.Request) -> httpx.Response:
+        sent.append(json.loads(request.content))
+        controls = np.tile(hyd.u_min, (N, 1)).tolist()
+        return httpx.Response(200, json={"controls": controls, "model": {"name": "policy", "version": "1",
+                                         "sha256": "0"}, "clipped": 0, "request_id": "x"})
+
+    client, _ = _mock_client(plant, record)
+    dist = toy_disturbances(40)
+    # the band rises from 18 to 21 degC after 2 steps; row 0 is now, rows 1..N the steps the predictions are for
+    lower = np.vstack([np.full((2, 2), 18.0), np.full((N - 1, 2), 21.0)])
+    upper = np.full((N + 1, 2), 24.0)
+    y = np.array([20.0, 20.0])
+    client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=lower, upper=upper,
+                            forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+    np.testing.assert_allclose(np.array(sent[0]["output_lower"])[:, 0], [18.0] + [21.0] * (N - 1))
+    # with only N rows the last one is repeated
+    client.step(Observation(k=1, time=dist.times[1], y=y, history=y[None], lower=lower[:N], upper=upper[:N],
+                            forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+    np.testing.assert_allclose(np.array(sent[1]["output_lower"])[:, 0], [18.0] + [21.0] * (N - 2) + [21.0])
+
+
 def test_offset_feedback_tracking_mode_steers_towards_lower_plus_target() -> None:
     from emulator.client import OffsetFeedback
 
