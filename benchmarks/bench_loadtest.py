@@ -29,29 +29,21 @@ import math
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from scripts.with_service import ServiceStartError, free_port, wait_ready  # noqa: E402
+
 SATURATED = 0.85
 """Share of a resource's cores in use from which it counts as saturated."""
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def tree_cpu_s(pid: int) -> float:
@@ -133,18 +125,11 @@ class Service:
              "--port", str(self.port), "--workers", str(workers)], stdout=self.log, stderr=self.log, cwd=REPO)
 
     def __enter__(self) -> Service:
-        deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(f"the service exited with {self.process.returncode}; see {self.log.name}")
-            try:
-                with urllib.request.urlopen(f"{self.url}/readyz", timeout=1.0) as response:
-                    if response.status == 200:
-                        return self
-            except (urllib.error.URLError, ConnectionError, TimeoutError):
-                pass
-            time.sleep(0.3)
-        raise RuntimeError(f"{self.url}/readyz did not answer 200 within 120 s")
+        try:
+            wait_ready(f"{self.url}/readyz", self.process, timeout_s=120.0)
+        except ServiceStartError as error:
+            raise RuntimeError(f"{error}; see {self.log.name}") from None
+        return self
 
     def __exit__(self, *exc: object) -> None:
         self.process.terminate()

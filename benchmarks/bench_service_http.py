@@ -20,18 +20,20 @@ import argparse
 import asyncio
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 from fastapi import Request, Response
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from scripts.with_service import free_port, wait_ready  # noqa: E402
+
 TARGET_RATIO = 0.5
 TARGET_P99_MS = 15.0
 TARGET_BATCH_PER_S = 20_000.0
@@ -60,27 +62,6 @@ def serve(model_dir: Path, port: int, http: str) -> None:
         return Response(constant["body"], media_type="application/json")
 
     uvicorn.run(app, host="127.0.0.1", port=port, workers=1, access_log=False, log_level="warning", http=http)
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def _wait_ready(url: str, process: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError(f"server exited with {process.returncode}")
-        try:
-            with urllib.request.urlopen(url, timeout=1.0) as response:
-                if response.status == 200:
-                    return
-        except OSError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError(f"{url} not ready within {timeout_s} s")
 
 
 def _request(path: str, body: bytes, headers: dict[str, str] | None = None) -> bytes:
@@ -136,11 +117,11 @@ def _stop(process: subprocess.Popen[bytes]) -> None:
 
 def measure_rss(model_dir: Path, body: bytes) -> tuple[float, float]:
     """VmRSS and VmHWM (MB) of ``python -m service`` with the models of ``model_dir``, after 200 requests."""
-    port = _free_port()
+    port = free_port()
     process = subprocess.Popen([sys.executable, "-m", "service", "--model-dir", str(model_dir), "--port", str(port),
                                 "--workers", "1"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        _wait_ready(f"http://127.0.0.1:{port}/readyz", process)
+        wait_ready(f"http://127.0.0.1:{port}/readyz", process, timeout_s=60.0)
         asyncio.run(load(port, _request("/v1/control", body), clients=4, seconds=1.0))
         return _rss_mb(process.pid)
     finally:
@@ -148,7 +129,6 @@ def measure_rss(model_dir: Path, body: bytes) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    sys.path.insert(0, str(REPO))
     import orjson
 
     from tests.onnx_models import binary_infer_body, random_request, write_policy_onnx
@@ -165,13 +145,13 @@ def run(args: argparse.Namespace) -> int:
         body = orjson.dumps(random_request(**dims, seed=0))
         batch_bodies = [random_request(**dims, seed=s) for s in range(args.batch)]
         batch = orjson.dumps({"requests": batch_bodies})
-        port = _free_port()
+        port = free_port()
         env = {**os.environ, "PYTHONPATH": str(REPO)}
         server = subprocess.Popen([sys.executable, __file__, "--serve", str(model_dir), "--port", str(port),
                                    "--http", args.http],
                                   cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            _wait_ready(f"http://127.0.0.1:{port}/readyz", server)
+            wait_ready(f"http://127.0.0.1:{port}/readyz", server, timeout_s=60.0)
             binary, binary_headers = binary_infer_body(batch_bodies)
             requests = {"control": _request("/v1/control", body), "constant": _request("/bench/constant", body),
                         "batch": _request("/v1/control/batch", batch),

@@ -101,7 +101,7 @@ class Sampler(threading.Thread):
 
 def start_service(model_dir: Path, log: Path) -> tuple[subprocess.Popen[bytes], str]:
     """``python -m service`` on a free loopback port; returns (process, base URL) once ``/readyz`` answers 200."""
-    from benchmarks.bench_loadtest import free_port
+    from scripts.with_service import ServiceStartError, free_port, wait_ready
 
     port = free_port()
     url = f"http://127.0.0.1:{port}"
@@ -109,18 +109,12 @@ def start_service(model_dir: Path, log: Path) -> tuple[subprocess.Popen[bytes], 
     process = subprocess.Popen([sys.executable, "-m", "service", "--model-dir", str(model_dir), "--host",
                                 "127.0.0.1", "--port", str(port), "--workers", "1"],
                                cwd=REPO, env=env, stdout=log.open("ab"), stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 120.0
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError(f"the service exited with {process.returncode}; see {log}")
-        try:
-            with urllib.request.urlopen(f"{url}/readyz", timeout=1.0) as response:
-                if response.status == 200:
-                    return process, url
-        except (urllib.error.URLError, ConnectionError, TimeoutError):
-            time.sleep(0.2)
-    process.kill()
-    raise RuntimeError(f"{url}/readyz did not answer 200 within 120 s; see {log}")
+    try:
+        wait_ready(f"{url}/readyz", process, timeout_s=120.0)
+    except ServiceStartError as error:
+        process.kill()
+        raise RuntimeError(f"{error}; see {log}") from None
+    return process, url
 
 
 def server_statuses(url: str) -> dict[str, float]:
