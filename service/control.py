@@ -1,7 +1,12 @@
-"""From parsed control requests to the response payloads: parse the arrays, predict, shape the answer.
+"""From control request bodies to the response payloads: parse the arrays, predict, shape the answer.
 
 Shared by ``POST /v1/control`` (one request) and ``POST /v1/control/batch`` (many, one onnxruntime call per
 model). The routes stay thin; this module knows the ControlRequest fields and the ControlResponse fields.
+
+Each body is first tried on the fast path of ``service.rawbody`` (msgspec structure, numeric fields parsed as
+one flat text); a body it is not sure of goes the reference path of ``service.parsing`` (orjson objects, checked
+field by field), which also gives every error message. Both paths answer the same for the bodies the fast path
+accepts; the fast path declines before anything is predicted or counted.
 """
 
 from __future__ import annotations
@@ -11,34 +16,47 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from service.auth import Caller
 from service.errors import InvalidInput
 from service.metrics import Metrics
 from service.model_contract import INPUT_TENSORS
-from service.parsing import CONTROL_FIELDS, check_fields, stack_field, string_field
+from service.parsing import CONTROL_FIELDS, check_fields, may_hold_booleans, parse_object, stack_field, string_field
 from service.policy import OnnxPolicy, PolicyOutputs
+from service.rawbody import RawRequest, decode_batch, decode_request, stack_raw
 from service.registry import ModelRegistry
 
-__all__ = ["answer_batch", "answer_one", "predict_items"]
+__all__ = ["answer_batch", "answer_one", "predict_arrays", "predict_items"]
 
 logger = logging.getLogger("service.control")
 
+_MODEL_MAX = 256
+_REQUEST_ID_MAX = 128
 
-def predict_items(policy: OnnxPolicy, items: Sequence[Mapping[str, Any]], *, prefixes: Sequence[str],
-                  metrics: Metrics, strict: bool) -> PolicyOutputs:
-    """Stack the items' arrays (checked against ``policy.shapes``; element by element if ``strict``) and run one
-    batched prediction."""
-    arrays = {field: stack_field(items, field, policy.shapes[field], prefixes=prefixes, strict=strict,
-                                 default=policy.default_bounds.get(field)) for field in INPUT_TENSORS}
+
+def predict_arrays(policy: OnnxPolicy, arrays: Mapping[str, np.ndarray | None], *, prefixes: Sequence[str],
+                   metrics: Metrics) -> PolicyOutputs:
+    """One batched prediction on (B, time, dim) arrays of ``policy.shapes``, counted in ``metrics``; errors name
+    ``prefixes[row] + field``."""
     start = time.perf_counter()
     out = policy.predict(arrays, row_prefix=lambda row: prefixes[row])
-    fallbacks = int(out.fallback.sum())
-    metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start, trajectories=len(items),
+    fallbacks = int(np.count_nonzero(out.fallback))
+    metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start, trajectories=len(prefixes),
                               clipped=int(out.clipped.sum()), fallbacks=fallbacks)
     if fallbacks:
         logger.warning("network output not finite: answered with the fallback",
                        extra={"model": policy.name, "fallback": policy.fallback, "trajectories": fallbacks})
     return out
+
+
+def predict_items(policy: OnnxPolicy, items: Sequence[Mapping[str, Any]], *, prefixes: Sequence[str],
+                  metrics: Metrics, strict: bool) -> PolicyOutputs:
+    """Stack the parsed items' arrays (checked against ``policy.shapes``; element by element if ``strict``) and
+    run one batched prediction."""
+    arrays = {field: stack_field(items, field, policy.shapes[field], prefixes=prefixes, strict=strict,
+                                 default=policy.default_bounds.get(field)) for field in INPUT_TENSORS}
+    return predict_arrays(policy, arrays, prefixes=prefixes, metrics=metrics)
 
 
 def _payload(policy: OnnxPolicy, out: PolicyOutputs, row: int, request_id: str) -> dict[str, Any]:
@@ -52,13 +70,35 @@ def _payload(policy: OnnxPolicy, out: PolicyOutputs, row: int, request_id: str) 
 
 
 def _item_model(item: Mapping[str, Any], prefix: str) -> str | None:
-    return string_field(item, "model", prefix=prefix, max_length=256)
+    return string_field(item, "model", prefix=prefix, max_length=_MODEL_MAX)
 
 
-def answer_one(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Caller, metrics: Metrics,
-               request_id: str, state: dict[str, Any], strict: bool) -> dict[str, Any]:
-    """The ControlResponse payload (controls as a numpy array) for one ControlRequest object; ``strict``: check
-    every element's type (see :func:`service.parsing.may_hold_booleans`)."""
+def _within_limits(item: RawRequest) -> bool:
+    """Whether the string fields are within their length limits (else the reference path names the field)."""
+    return ((item.model is None or len(item.model) <= _MODEL_MAX)
+            and (item.request_id is None or len(item.request_id) <= _REQUEST_ID_MAX))
+
+
+def answer_one(body: bytes, *, registry: ModelRegistry, caller: Caller, metrics: Metrics, request_id: str,
+               state: dict[str, Any]) -> dict[str, Any]:
+    """The ControlResponse payload (controls as a numpy array) for one ControlRequest body."""
+    item = decode_request(body)
+    if item is not None and _within_limits(item):
+        policy = registry.get(item.model, visible=caller.models)
+        state["model"] = policy.name
+        caller.require_model(policy.name)
+        arrays = stack_raw([item], policy.shapes, policy.default_bounds)
+        if arrays is not None:
+            out = predict_arrays(policy, arrays, prefixes=("",), metrics=metrics)
+            return _payload(policy, out, 0, item.request_id or request_id)
+    return _answer_one_parsed(parse_object(body), registry=registry, caller=caller, metrics=metrics,
+                              request_id=request_id, state=state, strict=may_hold_booleans(body))
+
+
+def _answer_one_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Caller, metrics: Metrics,
+                       request_id: str, state: dict[str, Any], strict: bool) -> dict[str, Any]:
+    """The reference path of :func:`answer_one`; ``strict``: check every element's type (see
+    :func:`service.parsing.may_hold_booleans`)."""
     check_fields(obj, allowed=CONTROL_FIELDS)
     policy = registry.get(_item_model(obj, ""), visible=caller.models)
     state["model"] = policy.name
@@ -68,9 +108,53 @@ def answer_one(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Calle
     return _payload(policy, out, 0, own_id)
 
 
-def answer_batch(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Caller, metrics: Metrics,
-                 request_id: str, max_batch: int, state: dict[str, Any], strict: bool) -> dict[str, Any]:
-    """The BatchControlResponse payload for one BatchControlRequest object, in request order."""
+def answer_batch(body: bytes, *, registry: ModelRegistry, caller: Caller, metrics: Metrics, request_id: str,
+                 max_batch: int, state: dict[str, Any]) -> dict[str, Any]:
+    """The BatchControlResponse payload for one BatchControlRequest body, in request order."""
+    batch = decode_batch(body)
+    if batch is not None and 1 <= len(batch.requests) <= max_batch:
+        payload = _answer_batch_raw(batch.requests, registry=registry, caller=caller, metrics=metrics,
+                                    request_id=request_id, state=state)
+        if payload is not None:
+            return payload
+    return _answer_batch_parsed(parse_object(body), registry=registry, caller=caller, metrics=metrics,
+                                request_id=request_id, max_batch=max_batch, state=state,
+                                strict=may_hold_booleans(body))
+
+
+def _answer_batch_raw(items: Sequence[RawRequest], *, registry: ModelRegistry, caller: Caller, metrics: Metrics,
+                      request_id: str, state: dict[str, Any]) -> dict[str, Any] | None:
+    """The fast path of :func:`answer_batch`; None, before anything is predicted, if not sure of an item."""
+    groups: dict[str, list[int]] = {}
+    policies: dict[str, OnnxPolicy] = {}
+    ids: list[str] = []
+    for i, item in enumerate(items):
+        if not _within_limits(item):
+            return None
+        policy = registry.get(item.model, visible=caller.models)
+        caller.require_model(policy.name)
+        policies[policy.name] = policy
+        groups.setdefault(policy.name, []).append(i)
+        ids.append(item.request_id or f"{request_id}-{i}")
+    state["model"] = ",".join(sorted(groups))
+    stacked: list[tuple[OnnxPolicy, list[int], dict[str, np.ndarray | None]]] = []
+    for name, rows in groups.items():
+        policy = policies[name]
+        arrays = stack_raw([items[i] for i in rows], policy.shapes, policy.default_bounds)
+        if arrays is None:
+            return None
+        stacked.append((policy, rows, arrays))
+    responses: list[dict[str, Any] | None] = [None] * len(items)
+    for policy, rows, arrays in stacked:
+        out = predict_arrays(policy, arrays, prefixes=[f"requests[{i}]." for i in rows], metrics=metrics)
+        for k, i in enumerate(rows):
+            responses[i] = _payload(policy, out, k, ids[i])
+    return {"responses": responses}
+
+
+def _answer_batch_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Caller, metrics: Metrics,
+                         request_id: str, max_batch: int, state: dict[str, Any], strict: bool) -> dict[str, Any]:
+    """The reference path of :func:`answer_batch`."""
     check_fields(obj, allowed=frozenset({"requests"}))
     items = obj.get("requests")
     if not isinstance(items, list) or not 1 <= len(items) <= max_batch:

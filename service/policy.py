@@ -178,24 +178,39 @@ class OnnxPolicy:
                      row_prefix: Callable[[int], str]) -> dict[str, np.ndarray]:
         batch = inputs["past_outputs"].shape[0]  # type: ignore[union-attr]
         feed: dict[str, np.ndarray] = {}
-        with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused just below
-            for field in INPUT_TENSORS:
-                value = inputs.get(field)
-                if value is None:
-                    if field == "input_lower":
-                        value = np.broadcast_to(self.input_min, (batch, self.horizon, self.nu))
-                    elif field == "input_upper":
-                        value = np.broadcast_to(self.input_max, (batch, self.horizon, self.nu))
-                    else:
-                        raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
-                feed[field] = np.ascontiguousarray(value, dtype=np.float32)
-        if not np.isfinite(np.concatenate([feed[field].ravel() for field in INPUT_TENSORS])).all():  # one pass
+        for field in INPUT_TENSORS:
+            value = inputs.get(field)
+            if value is None:
+                if field == "input_lower":
+                    value = np.broadcast_to(self.input_min, (batch, self.horizon, self.nu))
+                elif field == "input_upper":
+                    value = np.broadcast_to(self.input_max, (batch, self.horizon, self.nu))
+                else:
+                    raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
+            if value.dtype != np.float32:
+                with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused just below
+                    value = value.astype(np.float32)
+            feed[field] = np.ascontiguousarray(value)
+        values = np.concatenate([feed[field].ravel() for field in INPUT_TENSORS])
+        if np.count_nonzero(np.isfinite(values)) != values.size:  # one pass over every input
             for field in INPUT_TENSORS:
                 finite = np.isfinite(feed[field])
                 if not finite.all():
                     row, t, j = np.argwhere(~finite)[0]
                     raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected a finite number, "
                                        f"got {feed[field][row, t, j]}")
+        lower = np.maximum(feed["input_lower"], self.input_min)
+        upper = np.minimum(feed["input_upper"], self.input_max)
+        # input_lower > input_upper implies lower > upper, so two comparisons clear the valid request
+        if np.count_nonzero(feed["output_lower"] > feed["output_upper"]) or np.count_nonzero(lower > upper):
+            self._refuse_bounds(feed, lower, upper, row_prefix=row_prefix)
+        feed["_lower"], feed["_upper"] = lower, upper
+        return feed
+
+    def _refuse_bounds(self, feed: Mapping[str, np.ndarray], lower: np.ndarray, upper: np.ndarray, *,
+                       row_prefix: Callable[[int], str]) -> None:
+        """Raise :class:`InvalidInput` for the first of: lower > upper (output, then input bounds), bounds that do
+        not meet the physical limits."""
         for lower_name, upper_name in _BOUND_PAIRS:
             bad = feed[lower_name] > feed[upper_name]
             if bad.any():
@@ -203,17 +218,11 @@ class OnnxPolicy:
                 raise InvalidInput(f"{row_prefix(int(row))}{lower_name}[{t}][{j}] = {feed[lower_name][row, t, j]:g} "
                                    f"is above {upper_name}[{t}][{j}] = {feed[upper_name][row, t, j]:g}; "
                                    "expected lower <= upper")
-        lower = np.maximum(feed["input_lower"], self.input_min)
-        upper = np.minimum(feed["input_upper"], self.input_max)
-        empty = lower > upper
-        if empty.any():
-            row, t, j = np.argwhere(empty)[0]
-            raise InvalidInput(
-                f"{row_prefix(int(row))}input_lower/input_upper[{t}][{j}] = [{feed['input_lower'][row, t, j]:g}, "
-                f"{feed['input_upper'][row, t, j]:g}] does not meet the model's physical limits "
-                f"[{self.input_min[j]:g}, {self.input_max[j]:g}] of {self.info.input_names[j]!r}")
-        feed["_lower"], feed["_upper"] = lower, upper
-        return feed
+        row, t, j = np.argwhere(lower > upper)[0]
+        raise InvalidInput(
+            f"{row_prefix(int(row))}input_lower/input_upper[{t}][{j}] = [{feed['input_lower'][row, t, j]:g}, "
+            f"{feed['input_upper'][row, t, j]:g}] does not meet the model's physical limits "
+            f"[{self.input_min[j]:g}, {self.input_max[j]:g}] of {self.info.input_names[j]!r}")
 
     def _run(self, feed: Mapping[str, np.ndarray]) -> np.ndarray:
         """One onnxruntime call: (B, N, nu) float32, exactly as the network computes it."""
@@ -221,11 +230,14 @@ class OnnxPolicy:
 
     def _post_process(self, raw: np.ndarray, feed: Mapping[str, np.ndarray]) -> PolicyOutputs:
         lower, upper = feed["_lower"], feed["_upper"]
-        finite = np.isfinite(raw).all(axis=(1, 2))
-        if finite.all():
+        batch = raw.shape[0]
+        if np.isfinite(np.add.reduce(raw, axis=None)):  # a NaN or an inf anywhere makes the sum non-finite
             controls = np.clip(raw, lower, upper)
-            clipped = np.count_nonzero(controls != raw, axis=(1, 2))
-            return PolicyOutputs(controls=controls, clipped=clipped, fallback=~finite)
+            moved = controls != raw
+            clipped = (np.array([np.count_nonzero(moved)]) if batch == 1
+                       else np.count_nonzero(moved.reshape(batch, -1), axis=1))
+            return PolicyOutputs(controls=controls, clipped=clipped, fallback=np.zeros(batch, dtype=bool))
+        finite = np.isfinite(raw).all(axis=(1, 2))  # here too when finite entries only overflowed the sum
         safe = FALLBACKS[self.fallback](lower, upper).astype(np.float32)
         raw_or_safe = np.where(finite[:, None, None], raw, safe)
         controls = np.clip(raw_or_safe, lower, upper)

@@ -1,6 +1,6 @@
 """The v1 API: control (one, batch), model metadata, reload. Thin: parse, delegate, encode.
 
-The control routes read the raw body (see ``service.parsing``) and answer orjson-encoded bytes; their request
+The control routes read the raw body (see ``service.control``) and answer orjson-encoded bytes; their request
 and response models are still the documented contract in the OpenAPI schema (``openapi_extra``,
 ``response_model``).
 """
@@ -16,7 +16,7 @@ from fastapi import APIRouter, Request, Response
 from service.control import answer_batch, answer_one
 from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
 from service.errors import ModelLoadError
-from service.parsing import may_hold_booleans, parse_object, read_body
+from service.parsing import read_body
 from service.policy import probe_inputs
 from service.schemas import (
     BatchControlResponse,
@@ -63,8 +63,8 @@ async def control(request: Request) -> Response:
     ctx = hot_context(request)
     body = await read_body(request, limit=ctx.settings.max_body_bytes)
     state = request.scope["state"]
-    payload = answer_one(parse_object(body), registry=ctx.registry, caller=ctx.caller, metrics=ctx.metrics,
-                         request_id=state["request_id"], state=state, strict=may_hold_booleans(body))
+    payload = answer_one(body, registry=ctx.registry, caller=ctx.caller, metrics=ctx.metrics,
+                         request_id=state["request_id"], state=state)
     return _encode(payload)
 
 
@@ -75,9 +75,8 @@ async def control_batch(request: Request) -> Response:
     ctx = hot_context(request)
     body = await read_body(request, limit=ctx.settings.max_body_bytes)
     state = request.scope["state"]
-    payload = answer_batch(parse_object(body), registry=ctx.registry, caller=ctx.caller, metrics=ctx.metrics,
-                           request_id=state["request_id"], max_batch=ctx.settings.max_batch, state=state,
-                           strict=may_hold_booleans(body))
+    payload = answer_batch(body, registry=ctx.registry, caller=ctx.caller, metrics=ctx.metrics,
+                           request_id=state["request_id"], max_batch=ctx.settings.max_batch, state=state)
     return _encode(payload)
 
 

@@ -1,0 +1,141 @@
+"""The control routes' fast path: JSON bodies to float32 arrays without a Python list per row.
+
+The reference path (``service.parsing``) decodes the whole body with orjson, which builds a Python list for every
+row and a float for every number, then converts each field with ``np.array``: for a batch of 64 requests that is
+70,000 floats, 12,000 lists and 4 ms. Here msgspec decodes the ControlRequest structure (field names, the string
+fields) and hands each numeric field back as its JSON text (``msgspec.Raw``) without parsing it. The numeric
+texts of all the requests are joined into one text and checked with two C-level byte scans:
+
+* after deleting number characters and whitespace, the brackets and commas left must be exactly those of the
+  expected shapes (``[[,,],[,,]]`` per field and request), so no row is ragged and no field is of another shape;
+* no other character may be left, so the numbers hold no string, object, ``true``, ``false`` or ``null``.
+
+The numbers are then parsed by one orjson call on the text as a flat JSON array and packed into a float64 buffer
+by ``struct`` (no ``np.array`` over nested lists), and cast to float32 once.
+
+The fast path never raises for a bad body: whatever it is not sure of (not JSON, an unknown field, a wrong type,
+a wrong shape, a non-number, a string over its length limit, a magnitude >= 2**53, where an integer's float64 and
+float32 roundings could differ, or anything not finite) makes it answer None, and the caller runs the reference
+path, which gives the precise error. For the bodies the fast path accepts, both paths give the same arrays: the
+numbers go through the same orjson number parser and are exact in float64 below 2**53.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Mapping, Sequence
+from functools import lru_cache
+
+import msgspec
+import numpy as np
+import orjson
+
+from service.model_contract import INPUT_TENSORS
+
+__all__ = ["RawBatch", "RawRequest", "decode_batch", "decode_request", "stack_raw"]
+
+_ABSENT = msgspec.Raw()
+_NULL = msgspec.Raw(b"null")
+_NUMBER_AND_SPACE = b"0123456789.eE+- \t\n\r"
+"""Characters deleted before the brackets and commas are compared with the expected pattern."""
+_BRACKETS_TO_SPACES = bytes.maketrans(b"[]", b"  ")
+_EXACT = float(2**53)
+"""Magnitudes below this are integers or floats that float64 holds exactly enough for one float32 rounding."""
+
+
+class RawRequest(msgspec.Struct, forbid_unknown_fields=True):
+    """A ControlRequest with its numeric fields as JSON text (empty when absent)."""
+
+    past_outputs: msgspec.Raw = _ABSENT
+    output_lower: msgspec.Raw = _ABSENT
+    output_upper: msgspec.Raw = _ABSENT
+    input_lower: msgspec.Raw = _ABSENT
+    input_upper: msgspec.Raw = _ABSENT
+    disturbance_forecast: msgspec.Raw = _ABSENT
+    model: str | None = None
+    request_id: str | None = None
+
+
+class RawBatch(msgspec.Struct, forbid_unknown_fields=True):
+    """A BatchControlRequest of :class:`RawRequest`."""
+
+    requests: list[RawRequest]
+
+
+_REQUEST_DECODER = msgspec.json.Decoder(RawRequest)
+_BATCH_DECODER = msgspec.json.Decoder(RawBatch)
+_DECODE_ERRORS = (msgspec.MsgspecError, ValueError, RecursionError)  # msgspec raises all three for bad bodies
+
+
+def decode_request(body: bytes) -> RawRequest | None:
+    """The body as a :class:`RawRequest`, or None if it is not one (the reference path says why)."""
+    try:
+        return _REQUEST_DECODER.decode(body)
+    except _DECODE_ERRORS:
+        return None
+
+
+def decode_batch(body: bytes) -> RawBatch | None:
+    """The body as a :class:`RawBatch`, or None if it is not one (the reference path says why)."""
+    try:
+        return _BATCH_DECODER.decode(body)
+    except _DECODE_ERRORS:
+        return None
+
+
+@lru_cache(maxsize=64)
+def _matrix_pattern(shape: tuple[int, int]) -> bytes:
+    """The brackets and commas of a JSON (time, dim) matrix: ``[[,,],[,,]]`` for (2, 3)."""
+    time_steps, dim = shape
+    return b"[" + b",".join([b"[" + b"," * (dim - 1) + b"]"] * time_steps) + b"]"
+
+
+@lru_cache(maxsize=64)
+def _packer(count: int) -> struct.Struct:
+    return struct.Struct(f"{count}d")
+
+
+def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]],
+              defaults: Mapping[str, np.ndarray]) -> dict[str, np.ndarray | None] | None:
+    """Every input field of ``items`` stacked into a float32 array (B, time, dim), or None if not sure.
+
+    ``shapes`` gives (time, dim) per field of ``INPUT_TENSORS``; ``defaults`` (time, dim) fills the items that
+    leave an optional field out; a field that every item leaves out is None (the policy applies its limits). A
+    required field left out, or anything else :func:`stack_raw` is not sure of, answers None.
+    """
+    texts: list[msgspec.Raw | bytes] = []
+    pattern: list[bytes] = []
+    present: list[str] = []
+    for field in INPUT_TENSORS:
+        raws = [getattr(item, field) for item in items]
+        absent = [i for i, raw in enumerate(raws) if not raw or raw == _NULL]
+        if absent:
+            default = defaults.get(field)
+            if default is None:
+                return None
+            if len(absent) == len(raws):
+                continue
+            fill = orjson.dumps(default.tolist())
+            for i in absent:
+                raws[i] = fill
+        texts += raws
+        pattern.append((_matrix_pattern(shapes[field]) + b",") * len(raws))
+        present.append(field)
+    text = b",".join(texts)
+    if text.translate(None, _NUMBER_AND_SPACE) != b"".join(pattern)[:-1]:
+        return None
+    try:
+        numbers = orjson.loads(b"[" + text.translate(_BRACKETS_TO_SPACES) + b"]")
+        flat = np.frombuffer(_packer(len(numbers)).pack(*numbers), dtype=np.float64)
+    except (orjson.JSONDecodeError, OverflowError, struct.error):
+        return None
+    if not (flat.size and flat.max() < _EXACT and flat.min() > -_EXACT):  # NaN fails both comparisons
+        return None
+    values = flat.astype(np.float32)
+    arrays: dict[str, np.ndarray | None] = dict.fromkeys(INPUT_TENSORS)
+    start = 0
+    for field in present:
+        size = len(items) * shapes[field][0] * shapes[field][1]
+        arrays[field] = values[start:start + size].reshape(len(items), *shapes[field])
+        start += size
+    return arrays if start == values.size else None

@@ -1,0 +1,195 @@
+"""The control routes' fast path (service/rawbody.py): the same arrays as the reference path, or it declines.
+
+The reference path (service/parsing.py, orjson objects checked field by field) stays the one that gives every
+error; these tests check that the fast path builds bit-identical arrays for the bodies it accepts, declines every
+body it is not sure of, and that a declined body is answered by the reference path and counted once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+import pytest
+
+from service.main import create_app
+from service.model_contract import INPUT_TENSORS
+from service.parsing import stack_field
+from service.rawbody import decode_batch, decode_request, stack_raw
+from service.settings import Settings
+from tests.onnx_models import random_request, write_policy_onnx
+from tests.test_service_inprocess import serve_in_process
+
+NY, NU, ND, P, N = 3, 2, 2, 5, 4
+SHAPES = {"past_outputs": (P, NY), "output_lower": (N, NY), "output_upper": (N, NY), "input_lower": (N, NU),
+          "input_upper": (N, NU), "disturbance_forecast": (N, ND)}
+DEFAULTS = {"input_lower": np.broadcast_to(np.float32([0.0, 20.0]), (N, NU)),
+            "input_upper": np.broadcast_to(np.float32([1.0, 70.0]), (N, NU))}
+
+
+def _body(seed: int = 0, **kwargs: Any) -> dict[str, Any]:
+    return random_request(ny=NY, nu=NU, nd=ND, past_window=P, horizon=N, seed=seed, **kwargs)
+
+
+def _reference(bodies: list[dict[str, Any]]) -> dict[str, np.ndarray | None]:
+    """The reference path's arrays, cast to float32 as the policy does."""
+    prefixes = [f"requests[{i}]." for i in range(len(bodies))]
+    arrays = {}
+    for field in INPUT_TENSORS:
+        stacked = stack_field(bodies, field, SHAPES[field], prefixes=prefixes, default=DEFAULTS.get(field))
+        arrays[field] = None if stacked is None else stacked.astype(np.float32)
+    return arrays
+
+
+def _fast(body: bytes, *, batch: bool = False) -> dict[str, np.ndarray | None] | None:
+    if batch:
+        decoded = decode_batch(body)
+        items = decoded.requests if decoded is not None else None
+    else:
+        item = decode_request(body)
+        items = [item] if item is not None else None
+    return None if items is None else stack_raw(items, SHAPES, DEFAULTS)
+
+
+def _assert_identical(fast: dict[str, np.ndarray | None] | None, reference: dict[str, np.ndarray | None]) -> None:
+    assert fast is not None
+    for field in INPUT_TENSORS:
+        expected = reference[field]
+        if expected is None:
+            assert fast[field] is None, field
+        else:
+            got = fast[field]
+            assert got is not None and got.dtype == np.float32 and got.shape == expected.shape, field
+            assert got.tobytes() == expected.tobytes(), field  # bit for bit, the sign of zero included
+
+
+def _set_cell(field: str, t: int, j: int, value: Any) -> Callable[[dict[str, Any]], None]:
+    def edit(body: dict[str, Any]) -> None:
+        body[field][t][j] = value
+    return edit
+
+
+def _integers(body: dict[str, Any]) -> None:
+    body["output_lower"] = [[20] * NY] * N
+    body["past_outputs"][0] = [21, -0, 2**52]
+
+
+ACCEPTED: dict[str, tuple[Callable[[dict[str, Any]], None] | None, Callable[[bytes], bytes]]] = {
+    "compact": (None, lambda raw: raw),
+    "indented": (None, lambda raw: orjson.dumps(orjson.loads(raw), option=orjson.OPT_INDENT_2)),
+    "spaces-everywhere": (None, lambda raw: raw.replace(b",", b" ,\t").replace(b"[", b"[\n ").replace(b"]", b" ]")),
+    "integers": (_integers, lambda raw: raw),
+    "exponents-and-signed-zero": (_set_cell("past_outputs", 1, 2, 0.0), lambda raw: raw.replace(
+        b"0.0", b"-0.0", 1).replace(b"20.0,", b"2.0E1,", 1).replace(b"23.0,", b"2300e-2,", 1)),
+    "no-input-bounds": (lambda body: [body.pop("input_lower"), body.pop("input_upper")], lambda raw: raw),
+    "null-input-bounds": (lambda body: body.update(input_lower=None, input_upper=None), lambda raw: raw),
+    "model-and-request-id": (lambda body: body.update(model="house", request_id="bms-1"), lambda raw: raw),
+}
+
+
+@pytest.mark.parametrize("edit, reformat", list(ACCEPTED.values()), ids=list(ACCEPTED))
+def test_fast_path_arrays_equal_the_reference_arrays(edit, reformat) -> None:
+    body = _body(seed=4)
+    if edit is not None:
+        edit(body)
+    raw = reformat(orjson.dumps(body))
+    _assert_identical(_fast(raw), _reference([orjson.loads(raw)]))
+
+
+def test_a_batch_mixing_given_and_left_out_bounds_gets_the_limits_for_those_left_out() -> None:
+    bodies = [_body(seed=1), _body(seed=2, with_input_bounds=False), _body(seed=3)]
+    bodies[2]["input_upper"] = None
+    raw = orjson.dumps({"requests": bodies})
+    fast = _fast(raw, batch=True)
+    _assert_identical(fast, _reference(orjson.loads(raw)["requests"]))
+    assert fast is not None and fast["input_upper"] is not None
+    np.testing.assert_array_equal(fast["input_lower"][1], DEFAULTS["input_lower"])
+    np.testing.assert_array_equal(fast["input_upper"][1:], np.broadcast_to(DEFAULTS["input_upper"], (2, N, NU)))
+
+
+def _drop(field: str) -> Callable[[dict[str, Any]], None]:
+    return lambda body: body.pop(field)
+
+
+def _ragged(body: dict[str, Any]) -> None:
+    body["past_outputs"][1].append(body["past_outputs"][0].pop())  # same count of numbers, one row longer
+
+
+DECLINED: dict[str, Callable[[dict[str, Any]], None]] = {
+    "string-number": _set_cell("past_outputs", 2, 1, "21.5"),
+    "boolean": _set_cell("output_upper", 0, 0, True),
+    "null-number": _set_cell("disturbance_forecast", 3, 1, None),
+    "nested-deeper": _set_cell("output_lower", 1, 1, [20.0]),
+    "object-number": _set_cell("input_lower", 0, 0, {"v": 0.1}),
+    "ragged-same-count": _ragged,
+    "row-missing": lambda body: body["output_lower"].pop(),
+    "required-field-missing": _drop("disturbance_forecast"),
+    "required-field-null": lambda body: body.update(past_outputs=None),
+    "unknown-field": lambda body: body.update(horizon=32),
+    "model-not-a-string": lambda body: body.update(model=7),
+    "two-to-the-53": _set_cell("past_outputs", 0, 0, 2**53),
+    "minus-huge-float": _set_cell("past_outputs", 0, 0, -1e300),
+    "flat-list": lambda body: body.update(past_outputs=sum(body["past_outputs"], [])),
+}
+
+
+@pytest.mark.parametrize("edit", list(DECLINED.values()), ids=list(DECLINED))
+def test_fast_path_declines_what_it_is_not_sure_of(edit) -> None:
+    body = _body(seed=5)
+    edit(body)
+    assert _fast(orjson.dumps(body)) is None
+    assert _fast(orjson.dumps({"requests": [_body(seed=6), body]}), batch=True) is None
+
+
+@pytest.mark.parametrize("raw", [b"{", b"[1]", b'{"past_outputs": [[1e400]]}', b'{"a": 1, "a": 2}',
+                                 '{"model": "\udc00"}'.encode("utf-8", "surrogatepass"), b'{"requests": {}}'],
+                         ids=["truncated", "array", "infinite-literal", "unknown-field", "bad-utf8", "not-a-list"])
+def test_undecodable_bodies_are_declined(raw: bytes) -> None:
+    assert _fast(raw) is None and _fast(raw, batch=True) is None
+
+
+@pytest.fixture
+def two_models(tmp_path: Path) -> Path:
+    write_policy_onnx(tmp_path / "a.onnx", ny=NY, nu=NU, nd=ND, past_window=P, horizon=N, gain=2.0)
+    write_policy_onnx(tmp_path / "b.onnx", ny=NY, nu=NU, nd=ND, past_window=P, horizon=N, seed=3)
+    return tmp_path
+
+
+def test_a_declined_body_is_answered_by_the_reference_path_and_counted_once(two_models: Path) -> None:
+    plain = [_body(seed=s, model="a" if s % 2 else "b") for s in range(4)]
+    huge = [dict(item) for item in plain]
+    huge[3] = {**plain[3], "past_outputs": [[2**60] * NY] + plain[3]["past_outputs"][1:]}  # model "a"
+    as_float = [dict(item) for item in huge]
+    as_float[3] = {**huge[3], "past_outputs": [[float(2**60)] * NY] + huge[3]["past_outputs"][1:]}
+    with serve_in_process(create_app(Settings(model_dir=two_models))) as client:
+        declined = client.post("/v1/control/batch", json={"requests": huge})
+        accepted = client.post("/v1/control/batch", json={"requests": as_float})
+        single = client.post("/v1/control", json=huge[3])
+        metrics = client.get("/metrics").text
+    assert declined.status_code == accepted.status_code == single.status_code == 200, declined.text
+    controls = [r["controls"] for r in accepted.json()["responses"]]
+    assert [r["controls"] for r in declined.json()["responses"]] == controls
+    assert single.json()["controls"] == accepted.json()["responses"][3]["controls"]
+    assert 'dpc_trajectories_total{model="a"} 5' in metrics and 'dpc_trajectories_total{model="b"} 4' in metrics
+
+
+def test_errors_of_declined_bodies_are_the_reference_messages(two_models: Path) -> None:
+    ragged = _body(seed=1, model="a")
+    _ragged(ragged)
+    infinite = orjson.dumps(_body(seed=2, model="b")).replace(b"[[", b"[[1e400,", 1)
+    with serve_in_process(create_app(Settings(model_dir=two_models))) as client:
+        batch = client.post("/v1/control/batch", json={"requests": [_body(seed=0, model="b"), ragged]})
+        literal = client.post("/v1/control", content=infinite)
+        metrics = client.get("/metrics").text
+    assert batch.status_code == 422
+    assert batch.json()["detail"] == (f"requests[1].past_outputs: expected shape ({P}, {NY}), got a ragged list "
+                                      f"of {P} rows (row 0: {NY - 1} entries)")
+    assert literal.status_code == 400
+    assert literal.json()["detail"] == ("body: malformed JSON (number is infinity when parsed as double: line 1 "
+                                        "column 19 (char 18))")
+    # as before the fast path: the reference path predicts model b's group before it finds item 1 ragged
+    assert [line for line in metrics.splitlines() if line.startswith("dpc_trajectories_total{")] == [
+        'dpc_trajectories_total{model="b"} 1']
