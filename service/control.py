@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -35,15 +35,24 @@ _MODEL_MAX = 256
 _REQUEST_ID_MAX = 128
 
 
-def predict_arrays(policy: OnnxPolicy, arrays: Mapping[str, np.ndarray | None], *, prefixes: Sequence[str],
-                   metrics: Metrics) -> PolicyOutputs:
+def _no_prefix(row: int) -> str:
+    return ""
+
+
+def _batch_prefix(rows: Sequence[int]) -> Callable[[int], str]:
+    """``requests[i].`` of the ``row``-th predicted item, built only for an error message."""
+    return lambda row: f"requests[{rows[row]}]."
+
+
+def predict_arrays(policy: OnnxPolicy, arrays: Mapping[str, np.ndarray | None], *,
+                   row_prefix: Callable[[int], str], metrics: Metrics) -> PolicyOutputs:
     """One batched prediction on (B, time, dim) arrays of ``policy.shapes``, counted in ``metrics``; errors name
-    ``prefixes[row] + field``."""
+    ``row_prefix(row) + field``."""
     start = time.perf_counter()
-    out = policy.predict(arrays, row_prefix=lambda row: prefixes[row])
+    out = policy.predict(arrays, row_prefix=row_prefix)
     fallbacks = int(np.count_nonzero(out.fallback))
-    metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start, trajectories=len(prefixes),
-                              clipped=int(out.clipped.sum()), fallbacks=fallbacks)
+    metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start,
+                              trajectories=len(out.fallback), clipped=int(out.clipped.sum()), fallbacks=fallbacks)
     if fallbacks:
         logger.warning("network output not finite: answered with the fallback",
                        extra={"model": policy.name, "fallback": policy.fallback, "trajectories": fallbacks})
@@ -56,7 +65,7 @@ def predict_items(policy: OnnxPolicy, items: Sequence[Mapping[str, Any]], *, pre
     run one batched prediction."""
     arrays = {field: stack_field(items, field, policy.shapes[field], prefixes=prefixes, strict=strict,
                                  default=policy.default_bounds.get(field)) for field in INPUT_TENSORS}
-    return predict_arrays(policy, arrays, prefixes=prefixes, metrics=metrics)
+    return predict_arrays(policy, arrays, row_prefix=lambda row: prefixes[row], metrics=metrics)
 
 
 def _payload(policy: OnnxPolicy, out: PolicyOutputs, row: int, request_id: str) -> dict[str, Any]:
@@ -89,7 +98,7 @@ def answer_one(body: bytes, *, registry: ModelRegistry, caller: Caller, metrics:
         caller.require_model(policy.name)
         arrays = stack_raw([item], policy.shapes, policy.default_bounds)
         if arrays is not None:
-            out = predict_arrays(policy, arrays, prefixes=("",), metrics=metrics)
+            out = predict_arrays(policy, arrays, row_prefix=_no_prefix, metrics=metrics)
             return _payload(policy, out, 0, item.request_id or request_id)
     return _answer_one_parsed(parse_object(body), registry=registry, caller=caller, metrics=metrics,
                               request_id=request_id, state=state, strict=may_hold_booleans(body))
@@ -146,7 +155,7 @@ def _answer_batch_raw(items: Sequence[RawRequest], *, registry: ModelRegistry, c
         stacked.append((policy, rows, arrays))
     responses: list[dict[str, Any] | None] = [None] * len(items)
     for policy, rows, arrays in stacked:
-        out = predict_arrays(policy, arrays, prefixes=[f"requests[{i}]." for i in rows], metrics=metrics)
+        out = predict_arrays(policy, arrays, row_prefix=_batch_prefix(rows), metrics=metrics)
         for k, i in enumerate(rows):
             responses[i] = _payload(policy, out, k, ids[i])
     return {"responses": responses}

@@ -8,13 +8,13 @@ dependency resolution was a third of their in-process time (benchmarks/bench_ser
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
 from fastapi import Depends, Header, Request
 
 from service.auth import API_KEY_HEADER, Caller, KeyStore
 from service.metrics import Metrics
+from service.parsing import scope_header
 from service.registry import ModelRegistry
 from service.settings import Settings
 
@@ -32,6 +32,7 @@ _KEY_DESCRIPTION = "API key (see service/auth.py); not needed when the service r
 API_KEY_PARAMETER: dict[str, Any] = {"name": API_KEY_HEADER, "in": "header", "required": False,
                                      "schema": {"type": "string"}, "description": _KEY_DESCRIPTION}
 """The OpenAPI parameter object of the ``X-API-Key`` header, for routes that read it without a dependency."""
+_KEY_NAME = API_KEY_HEADER.lower().encode("latin-1")
 
 
 async def get_registry(request: Request) -> ModelRegistry:
@@ -64,9 +65,8 @@ MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 CallerDep = Annotated[Caller, Depends(get_caller)]
 
 
-@dataclass(frozen=True)
-class HotContext:
-    """What a hot route needs, read straight from ``app.state``."""
+class HotContext(NamedTuple):
+    """What a hot route needs, read straight from ``app.state`` (a tuple: built on every request)."""
 
     registry: ModelRegistry
     """The models."""
@@ -81,5 +81,5 @@ class HotContext:
 def hot_context(request: Request) -> HotContext:
     """The registry, settings, metrics and the authenticated caller; raises NotAuthenticated (401)."""
     state = request.app.state
-    caller = state.keys.authenticate(request.headers.get(API_KEY_HEADER))
-    return HotContext(registry=state.registry, settings=state.settings, metrics=state.metrics, caller=caller)
+    caller = state.keys.authenticate(scope_header(request.scope, _KEY_NAME))
+    return HotContext(state.registry, state.settings, state.metrics, caller)

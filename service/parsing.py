@@ -25,6 +25,7 @@ __all__ = [
     "may_hold_booleans",
     "parse_object",
     "read_body",
+    "scope_header",
     "shape_of",
     "stack_field",
     "string_field",
@@ -36,9 +37,18 @@ CONTROL_FIELDS: frozenset[str] = frozenset({*INPUT_TENSORS, "model", "request_id
 """The fields of a ControlRequest."""
 
 
+def scope_header(scope: Mapping[str, Any], name: bytes) -> str | None:
+    """The first value of the header ``name`` (lower case, as ASGI servers give the names) in an ASGI scope, as
+    ``request.headers.get`` finds it, without building the ``Headers`` object."""
+    for key, value in scope["headers"]:
+        if key == name:
+            return value.decode("latin-1")
+    return None
+
+
 async def read_body(request: Request, *, limit: int) -> bytes:
     """The request body; raises :class:`PayloadTooLarge` as soon as it is over ``limit`` bytes."""
-    declared = request.headers.get("content-length")
+    declared = scope_header(request.scope, b"content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise PayloadTooLarge(f"body: expected at most {limit} bytes, got {int(declared)}")
     chunks: list[bytes] = []

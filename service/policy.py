@@ -232,7 +232,7 @@ class OnnxPolicy:
         lower, upper = feed["_lower"], feed["_upper"]
         batch = raw.shape[0]
         if np.isfinite(np.add.reduce(raw, axis=None)):  # a NaN or an inf anywhere makes the sum non-finite
-            controls = np.clip(raw, lower, upper)
+            controls = raw.clip(lower, upper)  # np.clip without its dispatch layers
             moved = controls != raw
             clipped = (np.array([np.count_nonzero(moved)]) if batch == 1
                        else np.count_nonzero(moved.reshape(batch, -1), axis=1))
@@ -240,7 +240,7 @@ class OnnxPolicy:
         finite = np.isfinite(raw).all(axis=(1, 2))  # here too when finite entries only overflowed the sum
         safe = FALLBACKS[self.fallback](lower, upper).astype(np.float32)
         raw_or_safe = np.where(finite[:, None, None], raw, safe)
-        controls = np.clip(raw_or_safe, lower, upper)
+        controls = raw_or_safe.clip(lower, upper)
         clipped = np.where(finite, np.count_nonzero(controls != raw_or_safe, axis=(1, 2)), 0)
         return PolicyOutputs(controls=controls, clipped=clipped, fallback=~finite)
 

@@ -73,17 +73,19 @@ class ModelRegistry:
         does not learn the names of other buildings' models.
         """
         models = self._models
+        if name is None:
+            if len(models) == 1:
+                return next(iter(models.values()))
+        else:
+            policy = models.get(name)
+            if policy is not None:
+                return policy
         if not models:
             raise NoModelLoaded("no model is loaded; see GET /readyz and the service log")
         listed = sorted(n for n in models if "*" in visible or n in visible)
         if name is None:
-            if len(models) == 1:
-                return next(iter(models.values()))
             raise ModelNotFound(f"model: required when several models are loaded, expected one of {listed}")
-        policy = models.get(name)
-        if policy is None:
-            raise ModelNotFound(f"model {name!r} is not loaded; expected one of {listed}")
-        return policy
+        raise ModelNotFound(f"model {name!r} is not loaded; expected one of {listed}")
 
     def reload(self, name: str) -> tuple[OnnxPolicy, OnnxPolicy | None]:
         """Load ``<model_dir>/<name>.onnx`` again, check and probe it, then swap it in; returns (new, old).

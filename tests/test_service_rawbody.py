@@ -193,3 +193,13 @@ def test_errors_of_declined_bodies_are_the_reference_messages(two_models: Path) 
     # as before the fast path: the reference path predicts model b's group before it finds item 1 ragged
     assert [line for line in metrics.splitlines() if line.startswith("dpc_trajectories_total{")] == [
         'dpc_trajectories_total{model="b"} 1']
+
+
+def test_a_fast_path_batch_error_names_the_index_in_the_request_not_in_its_model_group(two_models: Path) -> None:
+    items = [_body(seed=s, model="a" if s % 2 else "b") for s in range(6)]
+    items[5]["output_lower"][2][1] = 23.5  # model "a": the third item of its group; upper is 23 everywhere
+    with serve_in_process(create_app(Settings(model_dir=two_models))) as client:
+        response = client.post("/v1/control/batch", json={"requests": items})
+    assert response.status_code == 422
+    assert response.json()["detail"] == ("requests[5].output_lower[2][1] = 23.5 is above output_upper[2][1] = 23; "
+                                         "expected lower <= upper")
