@@ -136,13 +136,16 @@ def _answer_batch_raw(items: Sequence[RawRequest], *, registry: ModelRegistry, c
     """The fast path of :func:`answer_batch`; None, before anything is predicted, if not sure of an item."""
     groups: dict[str, list[int]] = {}
     policies: dict[str, OnnxPolicy] = {}
+    by_model: dict[str | None, OnnxPolicy] = {}  # each name looked up and authorised once per call
     ids: list[str] = []
     for i, item in enumerate(items):
         if not _within_limits(item):
             return None
-        policy = registry.get(item.model, visible=caller.models)
-        caller.require_model(policy.name)
-        policies[policy.name] = policy
+        policy = by_model.get(item.model)
+        if policy is None:
+            policy = by_model[item.model] = registry.get(item.model, visible=caller.models)
+            caller.require_model(policy.name)
+            policies[policy.name] = policy
         groups.setdefault(policy.name, []).append(i)
         ids.append(item.request_id or f"{request_id}-{i}")
     state["model"] = ",".join(sorted(groups))

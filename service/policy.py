@@ -25,6 +25,7 @@ from service.schemas import ModelInfo
 
 __all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "probe_inputs"]
 
+_FLOAT32 = np.dtype(np.float32)
 _BOUND_PAIRS: tuple[tuple[str, str], ...] = (("output_lower", "output_upper"), ("input_lower", "input_upper"))
 
 FALLBACKS: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
@@ -187,7 +188,7 @@ class OnnxPolicy:
                     value = np.broadcast_to(self.input_max, (batch, self.horizon, self.nu))
                 else:
                     raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
-            if value.dtype != np.float32:
+            if value.dtype is not _FLOAT32:  # the native float32 dtype is a singleton
                 with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused just below
                     value = value.astype(np.float32)
             feed[field] = np.ascontiguousarray(value)

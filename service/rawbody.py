@@ -38,7 +38,6 @@ _ABSENT = msgspec.Raw()
 _NULL = msgspec.Raw(b"null")
 _NUMBER_AND_SPACE = b"0123456789.eE+- \t\n\r"
 """Characters deleted before the brackets and commas are compared with the expected pattern."""
-_BRACKETS_TO_SPACES = bytes.maketrans(b"[]", b"  ")
 _EXACT = float(2**53)
 """Magnitudes below this are integers or floats that float64 holds exactly enough for one float32 rounding."""
 
@@ -83,11 +82,12 @@ def decode_batch(body: bytes) -> RawBatch | None:
         return None
 
 
-@lru_cache(maxsize=64)
-def _matrix_pattern(shape: tuple[int, int]) -> bytes:
-    """The brackets and commas of a JSON (time, dim) matrix: ``[[,,],[,,]]`` for (2, 3)."""
-    time_steps, dim = shape
-    return b"[" + b",".join([b"[" + b"," * (dim - 1) + b"]"] * time_steps) + b"]"
+@lru_cache(maxsize=16)  # each shorter than the body it checks (<= 1 MiB); callers keep to a few batch sizes
+def _delimiters(shapes: tuple[tuple[int, int], ...], batch: int) -> bytes:
+    """The brackets and commas of ``batch`` JSON matrices of each shape in turn, joined by commas:
+    ``[[,,],[,,]],[[,,],[,,]]`` for ((2, 3),) and a batch of 2."""
+    matrices = [b"[" + b",".join([b"[" + b"," * (dim - 1) + b"]"] * time_steps) + b"]" for time_steps, dim in shapes]
+    return b",".join(matrix for matrix in matrices for _ in range(batch))
 
 
 @lru_cache(maxsize=64)
@@ -103,39 +103,44 @@ def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]]
     leave an optional field out; a field that every item leaves out is None (the policy applies its limits). A
     required field left out, or anything else :func:`stack_raw` is not sure of, answers None.
     """
+    batch = len(items)
     texts: list[msgspec.Raw | bytes] = []
-    pattern: list[bytes] = []
     present: list[str] = []
     for field in INPUT_TENSORS:
-        raws = [getattr(item, field) for item in items]
-        absent = [i for i, raw in enumerate(raws) if not raw or raw == _NULL]
-        if absent:
+        raws: list[msgspec.Raw | bytes] = [getattr(item, field) for item in items]
+        if not all(raws) or _NULL in raws:  # an absent field is an empty Raw; null counts as absent
             default = defaults.get(field)
+            absent = [i for i, raw in enumerate(raws) if not raw or raw == _NULL]
             if default is None:
                 return None
-            if len(absent) == len(raws):
+            if len(absent) == batch:
                 continue
             fill = orjson.dumps(default.tolist())
             for i in absent:
                 raws[i] = fill
         texts += raws
-        pattern.append((_matrix_pattern(shapes[field]) + b",") * len(raws))
         present.append(field)
     text = b",".join(texts)
-    if text.translate(None, _NUMBER_AND_SPACE) != b"".join(pattern)[:-1]:
+    matrices = tuple(shapes[field] for field in present)
+    # a (T, D) matrix is 1 + 2T + TD brackets and commas around TD numbers, plus a comma joining it to the next:
+    # a shorter text cannot match, and the pattern built below is never longer than the body
+    if len(text) < batch * sum(2 + 2 * t + 2 * t * d for t, d in matrices) - 1:
         return None
-    try:
-        numbers = orjson.loads(b"[" + text.translate(_BRACKETS_TO_SPACES) + b"]")
+    if text.translate(None, _NUMBER_AND_SPACE) != _delimiters(matrices, batch):
+        return None
+    try:  # the brackets are checked: as spaces, the text is a flat JSON array of numbers
+        numbers = orjson.loads(b"".join((b"[", text.replace(b"[", b" ").replace(b"]", b" "), b"]")))
         flat = np.frombuffer(_packer(len(numbers)).pack(*numbers), dtype=np.float64)
     except (orjson.JSONDecodeError, OverflowError, struct.error):
         return None
-    if not (flat.size and flat.max() < _EXACT and flat.min() > -_EXACT):  # NaN fails both comparisons
+    if not (flat.max() < _EXACT and flat.min() > -_EXACT):  # NaN fails both comparisons
         return None
     values = flat.astype(np.float32)
     arrays: dict[str, np.ndarray | None] = dict.fromkeys(INPUT_TENSORS)
     start = 0
     for field in present:
-        size = len(items) * shapes[field][0] * shapes[field][1]
-        arrays[field] = values[start:start + size].reshape(len(items), *shapes[field])
-        start += size
-    return arrays if start == values.size else None
+        time_steps, dim = shapes[field]
+        end = start + batch * time_steps * dim
+        arrays[field] = values[start:end].reshape(batch, time_steps, dim)
+        start = end
+    return arrays

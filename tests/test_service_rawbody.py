@@ -203,3 +203,16 @@ def test_a_fast_path_batch_error_names_the_index_in_the_request_not_in_its_model
     assert response.status_code == 422
     assert response.json()["detail"] == ("requests[5].output_lower[2][1] = 23.5 is above output_upper[2][1] = 23; "
                                          "expected lower <= upper")
+
+
+def test_a_batch_too_short_for_its_shapes_is_declined_before_its_pattern_is_built() -> None:
+    from service.rawbody import _delimiters
+
+    tiny = {"past_outputs": [[0]], "output_lower": [[0]], "output_upper": [[0]], "disturbance_forecast": [[0]]}
+    _delimiters.cache_clear()
+    assert _fast(orjson.dumps({"requests": [tiny] * 50}), batch=True) is None
+    assert _delimiters.cache_info().currsize == 0
+    ones = {field: [[1] * dim] * time_steps for field, (time_steps, dim) in SHAPES.items()}
+    shortest = orjson.dumps({"requests": [ones] * 3})  # one digit per number: exactly the shortest text that fits
+    fast = _fast(shortest, batch=True)
+    assert fast is not None and all(np.all(array == 1.0) for array in fast.values() if array is not None)
