@@ -9,13 +9,18 @@ torch module in eager mode; or ``synthetic``: the ``mlp`` kind of tests/onnx_mod
 the same weights (no training package needed). Each figure is the median over ``--repeats`` calls of the whole
 ASGI app (routing, middleware, JSON access log to /dev/null, metrics), called directly without a socket:
 
-* ``route``: POST /v1/control, the fast path (orjson, numpy checks, onnxruntime, clip, orjson);
+* ``route``: POST /v1/control, the fast path (msgspec structure, the numbers as one flat text, numpy checks,
+  onnxruntime, clip, orjson);
+* ``replayed``: the same route with onnxruntime's answer replayed instead of computed: route - replayed is what
+  the onnxruntime call costs inside the running app (more than in a tight loop: its 1.3 MB of float64 weights and
+  its code are evicted between requests);
 * ``fastapi-default``: the same work behind FastAPI's default path (pydantic body, ``response_model``);
 * ``torch-eager-route``: the fast route with the torch twin in place of onnxruntime;
 * ``constant``: a route that reads the same body and answers a constant: the framework's own cost;
 * ``batch64``: POST /v1/control/batch with 64 requests, as trajectories per second;
 * ``v2-binary64``: the same 64 through POST /v2/models/policy/infer with the binary tensor data extension;
-* the parts on their own: JSON decode, array stacking, onnxruntime call, torch call, response encoding.
+* the parts on their own: the fast path's decode and number parsing, the reference path's orjson decode and
+  ``np.array`` stacking (for bodies the fast path declines), onnxruntime call, torch call, response encoding.
 
 This script imports torch (for the comparison); the service never does.
 """
@@ -43,7 +48,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from service.control import predict_items  # noqa: E402
 from service.main import create_app  # noqa: E402
 from service.model_contract import INPUT_TENSORS  # noqa: E402
+from service.parsing import stack_field  # noqa: E402
 from service.policy import OnnxPolicy  # noqa: E402
+from service.rawbody import decode_request, stack_raw  # noqa: E402
 from service.schemas import ControlRequest, ControlResponse  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from tests.onnx_models import binary_infer_body, mlp_parameters, random_request, write_policy_onnx  # noqa: E402
@@ -161,6 +168,16 @@ def torch_twin(policy: OnnxPolicy, hidden: tuple[int, ...], seed: int) -> Any:
     return Twin().eval()
 
 
+class ReplayPolicy(OnnxPolicy):
+    """The OnnxPolicy pipeline answering a stored network output instead of running onnxruntime."""
+
+    answer: np.ndarray | None = None
+
+    def _run(self, feed: Any) -> np.ndarray:
+        assert self.answer is not None
+        return self.answer.copy()
+
+
 class TorchPolicy(OnnxPolicy):
     """The OnnxPolicy pipeline with torch eager in place of onnxruntime."""
 
@@ -229,6 +246,9 @@ async def run(args: argparse.Namespace) -> int:
             torch_policy = TorchPolicy(name="policy", session=policy.session, metadata=policy.metadata,
                                        sha256=policy.sha256, path=path)
             torch_policy.twin = twin
+            replay_policy = ReplayPolicy(name="policy", session=policy.session, metadata=policy.metadata,
+                                         sha256=policy.sha256, path=path)
+            replay_policy.answer = policy._run(feed)
             onnx_out, torch_out = policy._run(feed), torch_policy._run(feed)
             parity = float(np.abs(onnx_out - torch_out).max())
 
@@ -236,11 +256,14 @@ async def run(args: argparse.Namespace) -> int:
 
             torch.set_num_threads(1)
             results: dict[str, float] = {}
-            rounds: dict[str, list[float]] = {k: [] for k in ("route", "constant", "fastapi-default",
+            rounds: dict[str, list[float]] = {k: [] for k in ("route", "constant", "replayed", "fastapi-default",
                                                               "torch-eager-route", "batch64", "v2-binary64")}
             for _ in range(args.rounds):  # interleaved, so that the machine's load hits every figure alike
                 rounds["route"] += await time_route(app, "/v1/control", body, args.repeats)
                 rounds["constant"] += await time_route(app, "/bench/constant", body, args.repeats)
+                app.state.registry._models["policy"] = replay_policy
+                rounds["replayed"] += await time_route(app, "/v1/control", body, args.repeats)
+                app.state.registry._models["policy"] = policy
                 rounds["fastapi-default"] += await time_route(app, "/bench/default", body, args.repeats)
                 app.state.registry._models["policy"] = torch_policy
                 rounds["torch-eager-route"] += await time_route(app, "/v1/control", body, args.repeats)
@@ -251,12 +274,17 @@ async def run(args: argparse.Namespace) -> int:
             results = {k: _us(v) for k, v in rounds.items()}
 
             parsed = orjson.loads(body)
-            from service.parsing import stack_field
+            raw = decode_request(body)
+            assert raw is not None and stack_raw([raw], policy.shapes, policy.default_bounds) is not None
 
             parts = {
-                "json-decode": _us(time_call(lambda: orjson.loads(body), args.repeats)),
-                "stack-arrays": _us(time_call(lambda: [stack_field([parsed], f, policy.shapes[f], prefixes=("",))
-                                                       for f in INPUT_TENSORS], args.repeats)),
+                "fast: msgspec structure": _us(time_call(lambda: decode_request(body), args.repeats)),
+                "fast: numbers to arrays": _us(time_call(
+                    lambda: stack_raw([raw], policy.shapes, policy.default_bounds), args.repeats)),
+                "reference: orjson decode": _us(time_call(lambda: orjson.loads(body), args.repeats)),
+                "reference: np.array stack": _us(time_call(
+                    lambda: [stack_field([parsed], f, policy.shapes[f], prefixes=("",)) for f in INPUT_TENSORS],
+                    args.repeats)),
                 "onnxruntime-call": _us(time_call(lambda: policy._run(feed), args.repeats)),
                 "torch-eager-call": _us(time_call(lambda: torch_policy._run(feed), args.repeats)),
                 "predict (pre+ort+post)": _us(time_call(lambda: policy.predict(feed), args.repeats)),
@@ -273,6 +301,8 @@ async def run(args: argparse.Namespace) -> int:
           f"target <= {TARGET_ROUTE_US:.0f} us  {'OK' if results['route'] <= TARGET_ROUTE_US else 'MISSED'}")
     print(f"  constant route reading the same body       {results['constant']:8.1f} us   "
           f"the route's own work = {results['route'] - results['constant']:.1f} us")
+    print(f"  same route, onnxruntime's answer replayed  {results['replayed']:8.1f} us   "
+          f"the onnxruntime call inside the app = {results['route'] - results['replayed']:.1f} us")
     print(f"  same work, FastAPI default path            {results['fastapi-default']:8.1f} us   "
           f"fast route is {results['fastapi-default'] / results['route']:.2f}x faster")
     print(f"  fast route with torch eager inference      {results['torch-eager-route']:8.1f} us   "

@@ -159,9 +159,17 @@ def _answer_batch_raw(items: Sequence[RawRequest], *, registry: ModelRegistry, c
     responses: list[dict[str, Any] | None] = [None] * len(items)
     for policy, rows, arrays in stacked:
         out = predict_arrays(policy, arrays, row_prefix=_batch_prefix(rows), metrics=metrics)
-        for k, i in enumerate(rows):
-            responses[i] = _payload(policy, out, k, ids[i])
+        _fill_responses(responses, policy, out, rows, ids)
     return {"responses": responses}
+
+
+def _fill_responses(responses: list[dict[str, Any] | None], policy: OnnxPolicy, out: PolicyOutputs,
+                    rows: Sequence[int], ids: Sequence[str]) -> None:
+    """The ControlResponse payloads of one model's rows, at their places in the batch."""
+    fallback = [policy.fallback if row_fell_back else None for row_fell_back in out.fallback.tolist()]
+    for i, controls, clipped, row_fallback in zip(rows, out.controls, out.clipped.tolist(), fallback, strict=True):
+        responses[i] = {"controls": controls, "model": policy.ref, "clipped": clipped, "fallback": row_fallback,
+                        "request_id": ids[i]}
 
 
 def _answer_batch_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, caller: Caller, metrics: Metrics,
@@ -191,6 +199,5 @@ def _answer_batch_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, cal
         policy = policies[name]
         out = predict_items(policy, [items[i] for i in rows], prefixes=[f"requests[{i}]." for i in rows],
                             metrics=metrics, strict=strict)
-        for k, i in enumerate(rows):
-            responses[i] = _payload(policy, out, k, ids[i])
+        _fill_responses(responses, policy, out, rows, ids)
     return {"responses": responses}
