@@ -87,6 +87,8 @@ ACCEPTED: dict[str, tuple[Callable[[dict[str, Any]], None] | None, Callable[[byt
     "no-input-bounds": (lambda body: [body.pop("input_lower"), body.pop("input_upper")], lambda raw: raw),
     "null-input-bounds": (lambda body: body.update(input_lower=None, input_upper=None), lambda raw: raw),
     "model-and-request-id": (lambda body: body.update(model="house", request_id="bms-1"), lambda raw: raw),
+    "duplicate-key-last-wins": (None, lambda raw: raw[:-1] + b',"past_outputs":' + orjson.dumps(
+        [[float(t + j) for j in range(NY)] for t in range(P)]) + b"}"),
 }
 
 
@@ -216,3 +218,15 @@ def test_a_batch_too_short_for_its_shapes_is_declined_before_its_pattern_is_buil
     shortest = orjson.dumps({"requests": [ones] * 3})  # one digit per number: exactly the shortest text that fits
     fast = _fast(shortest, batch=True)
     assert fast is not None and all(np.all(array == 1.0) for array in fast.values() if array is not None)
+
+
+def test_a_batch_item_over_a_string_limit_gets_the_reference_message(two_models: Path) -> None:
+    items = [_body(seed=s, model="a") for s in range(3)]
+    items[2]["request_id"] = "r" * 129
+    with serve_in_process(create_app(Settings(model_dir=two_models))) as client:
+        response = client.post("/v1/control/batch", json={"requests": items})
+        items[2]["request_id"] = "r" * 128
+        accepted = client.post("/v1/control/batch", json={"requests": items})
+    assert response.status_code == 422
+    assert response.json()["detail"] == "requests[2].request_id: expected at most 128 characters, got 129"
+    assert accepted.status_code == 200 and accepted.json()["responses"][2]["request_id"] == "r" * 128
