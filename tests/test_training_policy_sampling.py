@@ -141,3 +141,28 @@ def test_bad_split_and_size_are_refused() -> None:
 def test_policy_config_names_the_bad_field(field: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         PolicyConfig(**{field: value})
+
+
+@pytest.mark.parametrize("reference", ["occupied_lower", "horizon_lower"])
+def test_anchor_references_reach_from_the_low_to_the_high_reference(reference: str) -> None:
+    """'occupied_lower': from first lower + low to max(first lower, occupied lower) + high, so set-back samples
+    start up to the occupied level; 'horizon_lower': from the highest lower bound of the horizon + low."""
+    data = _indexed_dataset()
+    config = dataclasses.replace(QUIET, horizon=32, anchored_share=1.0, anchor_range=(-0.5, 1.0),
+                                 anchor_reference=reference)
+    batch = ControlSampler(data, past_window=4, horizon=32, config=config).sample("train", 3000,
+                                                                                 rng=np.random.default_rng(6))
+    now, lower = batch.past_outputs.numpy()[:, -1], batch.output_lower.numpy()
+    low = (lower.max(axis=1) if reference == "horizon_lower" else lower[:, 0]) - 0.5
+    assert np.all(now >= low - 1e-4)
+    occupied_ceiling = config.occupied_lower[1] + 1.0
+    assert np.all(now <= np.maximum(lower.max(axis=1), occupied_ceiling) + 1e-4)
+    # a set-back sample (first bound below every occupied bound) may start above first lower + 1 K
+    setback = lower[:, 0] < config.occupied_lower[0] - 0.1
+    assert setback.sum() > 100 and (now[setback] - lower[:, 0][setback] > 1.0 + 1e-3).mean() > 0.3
+
+
+def test_unknown_anchor_reference_lists_the_choices() -> None:
+    with pytest.raises(ConfigError, match=r"anchor_reference must be one of \['first_lower', 'occupied_lower', "
+                                          r"'horizon_lower'\], got 'last'"):
+        PolicyConfig(anchor_reference="last")

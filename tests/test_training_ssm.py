@@ -91,7 +91,7 @@ def test_linear_model_matches_exact_linear_system() -> None:
     """With linear maps the model is x+ = A x + B u + E d (centred), y = C x + c: compare to the closed form."""
     config = SysidConfig(latent_size=3, past_window=2, horizon=6, observer_hidden=(), input_hidden=(),
                          disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95, monotone_inputs=False,
-                         input_products=False)
+                         input_products=False, input_linear_terms=True)
     torch.manual_seed(1)
     model = NeuralSSM(ny=2, nu=1, nd=1, config=config).double()
     with torch.no_grad():
@@ -181,3 +181,26 @@ def test_observer_projection_reproduces_the_current_output(monotone: bool) -> No
 def test_projection_needs_enough_latent_states() -> None:
     with pytest.raises(ValueError, match="observer_projection needs latent_size >= ny=6, got 4"):
         NeuralSSM(ny=6, nu=2, nd=1, config=SysidConfig(latent_size=4))
+
+
+def test_radiator_products_follow_the_effectiveness_flow_law() -> None:
+    """s_0 * e(s_j), e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)): zero without flow or supply, one at the maximum,
+    concave and increasing in the flow; without the linear terms only the nu - 1 products remain."""
+    config = dataclasses.replace(SMALL, radiator_products=True, input_linear_terms=False)
+    model = NeuralSSM(ny=2, nu=3, nd=1, config=config).double()
+    k = 0.5
+    flows = torch.tensor([0.0, 0.1, 0.25, 0.5, 0.75, 1.0], dtype=torch.float64)
+    u = torch.stack([torch.ones_like(flows), flows, flows], dim=-1)  # scale 1, mean 0: s = u
+    features = model.input_features(u).detach()
+    assert features.shape == (6, 2)
+    expected = torch.where(flows > 0, flows * -torch.expm1(-k / flows.clamp(min=1e-9)), flows) / -np.expm1(-k)
+    torch.testing.assert_close(features[:, 0], expected)
+    assert features[0, 0] == 0.0 and features[-1, 0] == pytest.approx(1.0)
+    assert torch.all(features[1:, 0] > flows[1:] - 1e-12) and torch.all(torch.diff(features[:, 0]) > 0)
+    no_supply = model.input_features(torch.stack([torch.zeros_like(flows), flows, flows], dim=-1)).detach()
+    assert torch.all(no_supply == 0)
+    assert model.log_radiator_k.requires_grad and model.log_radiator_k.shape == (2,)
+    plain = NeuralSSM(ny=2, nu=3, nd=1, config=dataclasses.replace(SMALL, radiator_products=False,
+                                                                   input_linear_terms=True))
+    assert plain.log_radiator_k is None and plain.input_features(u.float()).shape == (6, 5)
+

@@ -38,6 +38,10 @@ DATA_FILE = "data.npz"
 PLOT_FILE = "prediction.png"
 
 
+_LEGACY_SYSID = {"radiator_products": False, "input_linear_terms": True}
+"""SysidConfig fields added after format version 1 first shipped, with the values older artifacts were built with."""
+
+
 class ArtifactError(ValueError):
     """The artifact directory is missing a file, has another format version or fails its weights hash."""
 
@@ -60,7 +64,7 @@ class SSMArtifact:
     @property
     def sysid_config(self) -> SysidConfig:
         """The SysidConfig the model was built and trained with."""
-        return config_from_mapping(SysidConfig, self.config["sysid"])
+        return config_from_mapping(SysidConfig, {**_LEGACY_SYSID, **self.config["sysid"]})
 
 
 def save_ssm(directory: Path, *, model: NeuralSSM, config: SysidConfig, dataset: Dataset,
@@ -114,7 +118,8 @@ def load_ssm(directory: Path) -> SSMArtifact:
     if digest != config["weights_sha256"]:
         raise ArtifactError(f"SSM artifact {directory}: {WEIGHTS_FILE} sha256 is {digest}, config.json expects "
                             f"{config['weights_sha256']}")
-    sysid = config_from_mapping(SysidConfig, config["sysid"])
+    # artifacts written before the radiator features existed used plain products next to the scaled inputs
+    sysid = config_from_mapping(SysidConfig, {**_LEGACY_SYSID, **config["sysid"]})
     model = NeuralSSM(ny=config["ny"], nu=config["nu"], nd=config["nd"], config=sysid)
     model.load_state_dict(torch.load(directory / WEIGHTS_FILE, weights_only=True))
     model.eval()

@@ -9,6 +9,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+ANCHOR_REFERENCES: tuple[str, ...] = ("first_lower", "occupied_lower", "horizon_lower")
+"""The choices of ``PolicyConfig.anchor_reference`` (see there and ``training.sampling``)."""
+
 __all__ = ["ConfigError", "PolicyConfig", "SysidConfig", "config_from_mapping", "load_config_json"]
 
 
@@ -46,6 +49,16 @@ class SysidConfig:
     input_products: bool = True
     """Append s_0 * s_j (j >= 1) to f_u's inputs, s = input scaled to [0, 1] on its actuator range: for hydronic
     heating (supply temperature first, then one flow per zone, docs/contracts.md) the heat is ~ flow x supply."""
+    radiator_products: bool = True
+    """With ``input_products``: shape each product like a radiator's heat, ``s_0 * e_j(s_j)`` with the
+    effectiveness-NTU flow law ``e(s) = s (1 - exp(-k / s)) / (1 - exp(-k))`` (heat saturates with flow; k > 0
+    learnt per zone, k = UA / (m_max c_p)), instead of ``s_0 * s_j``. On the built-in house this, with
+    ``input_linear_terms=False``, cut the 32-step MAE from 0.330 to 0.287 K and brought the 8-hour responses to
+    supply temperature, flows and heating off from 0.5-1.8x the plant's to 0.7-1.0x (docs/training.md)."""
+    input_linear_terms: bool = False
+    """With ``input_products``: give f_u the scaled inputs s themselves besides the products; False = heat enters
+    only through the products (no heat without both supply temperature and flow, as in a hydronic radiator).
+    Without ``input_products`` f_u always sees s."""
     lambda_min: float = 0.5
     """Lower end of the eigenvalue band of A (per step, 0 <= lambda_min < lambda_max)."""
     lambda_max: float = 0.9995
@@ -101,7 +114,8 @@ class SysidConfig:
         if self.a_parametrization not in ("spectral", "perron_frobenius"):
             raise ConfigError(f"SysidConfig.a_parametrization must be one of ['perron_frobenius', 'spectral'], "
                               f"got {self.a_parametrization!r}")
-        for name in ("monotone_inputs", "input_products", "observer_projection"):
+        for name in ("monotone_inputs", "input_products", "observer_projection", "radiator_products",
+                     "input_linear_terms"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"SysidConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if self.monotone_inputs and self.a_parametrization != "perron_frobenius":
@@ -199,7 +213,15 @@ class PolicyConfig:
     above the first lower comfort bound: the closed loop's states (in or near the band), whose bounds are feasible.
     The other samples keep the dataset's level plus ``past_offset`` and ``zone_offset``."""
     anchor_range: tuple[float, float] = (0.0, 3.0)
-    """Range of the current zone temperature of an anchored sample relative to the first lower bound, K."""
+    """Range of the current zone temperature of an anchored sample relative to the references of
+    ``anchor_reference``, K: from ``low reference + anchor_range[0]`` to ``high reference + anchor_range[1]``."""
+    anchor_reference: str = "first_lower"
+    """What anchored windows are placed relative to, one of ``ANCHOR_REFERENCES`` (low reference / high reference):
+    'first_lower' (the lower bound of the first predicted step, both ends), 'occupied_lower' (first lower / the
+    higher of it and the zone's occupied lower bound: during a set-back the closed loop's zones are still near the
+    occupied level, several K above the set-back bound) or 'horizon_lower' (the highest lower bound over the
+    horizon / the higher of it and the occupied lower bound: a zone starts near the band it will have to meet, so
+    that samples are feasible and hopeless violations do not dominate the loss)."""
     past_offset: float = 1.0
     """Half-width of the uniform offset added to a whole past window (common to all zones), K."""
     zone_offset: float = 0.5
@@ -244,6 +266,9 @@ class PolicyConfig:
         for name in ("occupied_width", "unoccupied_width"):
             if not getattr(self, name)[0] > 0:
                 raise ConfigError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if self.anchor_reference not in ANCHOR_REFERENCES:
+            raise ConfigError(f"PolicyConfig.anchor_reference must be one of {list(ANCHOR_REFERENCES)}, "
+                              f"got {self.anchor_reference!r}")
         if not 0.0 <= self.anchored_share <= 1.0:
             raise ConfigError(f"PolicyConfig.anchored_share must be in [0, 1], got {self.anchored_share}")
         if not 0.0 <= self.full_input_range_share <= 1.0:

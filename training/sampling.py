@@ -3,9 +3,11 @@
 One sample at a time t of a split is:
 
 * past outputs ``y[t-P+1..t]`` of the dataset plus white noise (``PolicyConfig.past_noise``), shifted: for a share
-  ``anchored_share``, zone by zone so that the last value lies ``anchor_range`` K above the first lower comfort
-  bound (the states of the closed loop, in or near the band, so the bounds are feasible and violations teach the
-  policy something); for the others by a uniform offset common to all zones plus one per zone (``past_offset``,
+  ``anchored_share``, zone by zone so that the last value lies uniformly between ``reference + anchor_range[0]``
+  and ``reference + anchor_range[1]``, the references being the first lower comfort bound, or the highest lower
+  bound of the horizon, and the zone's occupied lower bound (``PolicyConfig.anchor_reference``): the states of the
+  closed loop, in or near the band or coasting through a set-back, so that the bounds are feasible and violations
+  teach the policy something; for the others by a uniform offset common to all zones plus one per zone (``past_offset``,
   ``zone_offset``), states the excitation did not visit;
 * disturbance forecast ``d[t..t+N-1]`` of the dataset (the real weather at those times);
 * comfort bounds for steps t+1..t+N from a randomised occupancy schedule per zone: a template of ``SCHEDULES``
@@ -70,28 +72,34 @@ class ControlSampler:
         t = rng.choice(self._starts[split], size=size)
         ahead = t[:, None] + np.arange(self.horizon)[None, :]
         disturbances = self.dataset.d[ahead]
-        lower, upper = self._comfort_bounds(self._hours[ahead + 1], rng)
-        past = self._past_outputs(t, lower[:, 0], rng)
+        lower, upper, occupied_lower = self._comfort_bounds(self._hours[ahead + 1], rng)
+        low_ref = lower.max(axis=1) if self.config.anchor_reference == "horizon_lower" else lower[:, 0]
+        high_ref = low_ref if self.config.anchor_reference == "first_lower" else np.maximum(low_ref, occupied_lower)
+        past = self._past_outputs(t, low_ref, high_ref, rng)
         input_lower, input_upper = self._input_bounds(size, rng)
         arrays = (past, lower, upper, input_lower, input_upper, disturbances)
         return PolicyInputs(*(torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32) for a in arrays))
 
-    def _past_outputs(self, t: np.ndarray, first_lower: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Past windows (B, P, ny) ending at rows ``t`` (B,), anchored or offset, plus noise; ``first_lower``
-        (B, ny) is the lower comfort bound of the first predicted step, degC."""
+    def _past_outputs(self, t: np.ndarray, low_ref: np.ndarray, high_ref: np.ndarray,
+                      rng: np.random.Generator) -> np.ndarray:
+        """Past windows (B, P, ny) ending at rows ``t`` (B,), anchored or offset, plus noise; ``low_ref`` and
+        ``high_ref`` (B, ny) are the anchoring references (``PolicyConfig.anchor_reference``), degC."""
         c, ny = self.config, self.dataset.ny
         batch = len(t)
         rows = t[:, None] + np.arange(-self.past_window + 1, 1)[None, :]
         past = self.dataset.y[rows]
         offset = (rng.uniform(-c.past_offset, c.past_offset, size=(batch, 1, 1))
                   + rng.uniform(-c.zone_offset, c.zone_offset, size=(batch, 1, ny)))
-        anchor = first_lower[:, None, :] + rng.uniform(*c.anchor_range, size=(batch, 1, ny)) - past[:, -1:, :]
+        low, high = low_ref + c.anchor_range[0], high_ref + c.anchor_range[1]
+        anchor = (low + rng.random(size=(batch, ny)) * (high - low))[:, None, :] - past[:, -1:, :]
         anchored = rng.random(size=(batch, 1, 1)) < c.anchored_share
         past = past + np.where(anchored, anchor, offset)
         return past + rng.normal(0.0, c.past_noise, size=past.shape)
 
-    def _comfort_bounds(self, hours: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper bounds (B, N, ny) degC at ``hours`` (B, N) of the day, one schedule per sample and zone."""
+    def _comfort_bounds(self, hours: np.ndarray,
+                        rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Lower and upper bounds (B, N, ny) degC at ``hours`` (B, N) of the day, one schedule per sample and zone,
+        and the occupied lower bound (B, ny) of each schedule, degC."""
         c, ny = self.config, self.dataset.ny
         batch = hours.shape[0]
         templates = list(SCHEDULES.values())
@@ -105,7 +113,7 @@ class ControlSampler:
         occ_hi = occ_lo + rng.uniform(*c.occupied_width, size=(batch, 1, ny))
         un_lo = np.minimum(rng.uniform(*c.unoccupied_lower, size=(batch, 1, ny)), occ_lo)
         un_hi = np.maximum(un_lo + rng.uniform(*c.unoccupied_width, size=(batch, 1, ny)), occ_hi)
-        return np.where(occupied, occ_lo, un_lo), np.where(occupied, occ_hi, un_hi)
+        return np.where(occupied, occ_lo, un_lo), np.where(occupied, occ_hi, un_hi), occ_lo[:, 0, :]
 
     def _input_bounds(self, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper input bounds (B, N, nu) inside the actuator limits."""

@@ -216,7 +216,11 @@ class NeuralSSM(nn.Module):
         self.observer_projection = config.observer_projection
         if config.observer_projection and config.latent_size < ny:
             raise ValueError(f"observer_projection needs latent_size >= ny={ny}, got {config.latent_size}")
-        n_features = nu + (nu - 1 if config.input_products else 0)
+        self.input_linear_terms = config.input_linear_terms or not config.input_products
+        n_features = (nu if self.input_linear_terms else 0) + (nu - 1 if config.input_products else 0)
+        # log k of the radiator flow law per flow input, k = UA / (m_max c_p) ~ 0.5 for a radiator sized 70/50/20
+        self.log_radiator_k = (nn.Parameter(torch.full((nu - 1,), float(np.log(0.5))))
+                               if config.input_products and config.radiator_products else None)
         self.input_map = InputMap(n_features, config.input_hidden, nx, monotone=config.monotone_inputs)
         # monotone: non-negative A, f_u non-decreasing, C >= 0, so every input raises every output
         self.output_map = NonNegativeLinear(nx, ny) if config.monotone_inputs else nn.Linear(nx, ny)
@@ -264,7 +268,8 @@ class NeuralSSM(nn.Module):
         return self.output_map(x) * self.y_scale + self.y_mean
 
     def input_features(self, u: Tensor) -> Tensor:
-        """phi(u): u (..., nu) -> (..., nu [+ nu - 1]) = s = (u - u_mean) / u_scale, then s_0+ * s_j+ for j >= 1.
+        """phi(u): u (..., nu) -> (..., nu [+ nu - 1]) = s = (u - u_mean) / u_scale (unless ``input_linear_terms``
+        is off), then s_0+ * s_j+ for j >= 1 (s_0+ * e_j(s_j+) with ``radiator_products``, see SysidConfig).
 
         ``fit_normalization`` sets u_mean/u_scale to the actuator range, so s is in [0, 1] and the products (supply
         temperature x flow, i.e. heat) are non-decreasing in both inputs on the actuator box.
@@ -273,7 +278,13 @@ class NeuralSSM(nn.Module):
         if not self.input_products:
             return s
         positive = torch.relu(s)  # below the actuator minimum a product would turn decreasing
-        return torch.cat([s, positive[..., :1] * positive[..., 1:]], dim=-1)
+        flows = positive[..., 1:]
+        if self.log_radiator_k is not None:  # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)), e(0) = 0, e(1) = 1, concave
+            k = self.log_radiator_k.exp()
+            safe = flows.clamp(min=1e-6)
+            flows = torch.where(flows > 1e-6, safe * -torch.expm1(-k / safe), flows) / -torch.expm1(-k)
+        products = positive[..., :1] * flows
+        return torch.cat([s, products], dim=-1) if self.input_linear_terms else products
 
     def input_contribution(self, u: Tensor) -> Tensor:
         """f_u(u): u (..., nu) in input units -> (..., nx); zero at u = u_mean (heating off, see fit_normalization)."""
