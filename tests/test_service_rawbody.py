@@ -230,3 +230,11 @@ def test_a_batch_item_over_a_string_limit_gets_the_reference_message(two_models:
     assert response.status_code == 422
     assert response.json()["detail"] == "requests[2].request_id: expected at most 128 characters, got 129"
     assert accepted.status_code == 200 and accepted.json()["responses"][2]["request_id"] == "r" * 128
+
+
+def test_the_raw_request_has_exactly_the_control_request_fields() -> None:
+    from service.parsing import CONTROL_FIELDS
+    from service.rawbody import RawRequest
+    from service.schemas import ControlRequest
+
+    assert set(RawRequest.__struct_fields__) == CONTROL_FIELDS == set(ControlRequest.model_fields)
