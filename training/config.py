@@ -176,7 +176,10 @@ class PolicyConfig:
     batch_size: int = 256
     """Samples of D_ctrl per update, drawn fresh from the train split each update."""
     learning_rate: float = 1e-3
-    """Adam learning rate."""
+    """Adam learning rate (at the first update)."""
+    final_learning_rate_share: float = 1.0
+    """Cosine decay of the learning rate over the updates down to ``learning_rate`` x this share (in (0, 1];
+    1 = constant)."""
     seed: int = 0
     """Seed of the policy initialisation and of every D_ctrl draw."""
     threads: int = 1
@@ -205,6 +208,18 @@ class PolicyConfig:
     built-in house 0.6 K cut the closed-loop discomfort about 5x against 0.3 K for about 6 % more energy."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the sampled past outputs, K."""
+    closed_loop_share: float = 0.5
+    """Share of each training batch taken from on-policy states: the inputs the current policy meets in closed loop
+    on the SSM (``training.closed_loop``), 0 = synthetic samples only. On the built-in house, validation fortnight,
+    the plain policy's discomfort fell from 15.0 to 0.02 K h per zone (docs/benchmarks.md, "Closed loop")."""
+    closed_loop_steps: int = 96
+    """Length of each closed-loop rollout on the SSM, steps (96 = one day at 15 min)."""
+    closed_loop_pool: int = 2048
+    """On-policy states generated per refresh (one per rollout)."""
+    closed_loop_refresh: int = 50
+    """Regenerate the pool with the current policy every this many updates."""
+    closed_loop_start: int = 200
+    """First update that uses on-policy states (the untrained policy's states teach little)."""
     input_gain_spread: float = 0.0
     """Robust training on perturbed plants: each train sample's inputs act on the SSM with a gain drawn
     log-uniformly in [1 / (1 + s), 1 + s] per input (around the actuator lower limit); 0 = the nominal SSM only."""
@@ -242,7 +257,8 @@ class PolicyConfig:
     """Largest fraction of the actuator range cut from each end of a narrowed input bound."""
 
     def __post_init__(self) -> None:
-        positive_ints = ("horizon", "updates", "batch_size", "threads", "eval_every", "dev_size", "test_size")
+        positive_ints = ("horizon", "updates", "batch_size", "threads", "eval_every", "dev_size", "test_size",
+                         "closed_loop_steps", "closed_loop_pool", "closed_loop_refresh")
         for name in positive_ints:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -269,6 +285,13 @@ class PolicyConfig:
         if self.anchor_reference not in ANCHOR_REFERENCES:
             raise ConfigError(f"PolicyConfig.anchor_reference must be one of {list(ANCHOR_REFERENCES)}, "
                               f"got {self.anchor_reference!r}")
+        if not 0.0 <= self.closed_loop_share <= 1.0:
+            raise ConfigError(f"PolicyConfig.closed_loop_share must be in [0, 1], got {self.closed_loop_share!r}")
+        if not isinstance(self.closed_loop_start, int) or self.closed_loop_start < 0:
+            raise ConfigError(f"PolicyConfig.closed_loop_start must be an integer >= 0, got {self.closed_loop_start!r}")
+        if not 0.0 < self.final_learning_rate_share <= 1.0:
+            raise ConfigError(f"PolicyConfig.final_learning_rate_share must be in (0, 1], got "
+                              f"{self.final_learning_rate_share!r}")
         if not 0.0 <= self.anchored_share <= 1.0:
             raise ConfigError(f"PolicyConfig.anchored_share must be in [0, 1], got {self.anchored_share}")
         if not 0.0 <= self.full_input_range_share <= 1.0:

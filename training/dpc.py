@@ -15,6 +15,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from training.closed_loop import closed_loop_states
 from training.config import PolicyConfig
 from training.data import Dataset
 from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
@@ -88,10 +89,30 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
     dev = sampler.sample("dev", config.dev_size, rng=np.random.default_rng([config.seed, 1]))
     test = sampler.sample("test", config.test_size, rng=np.random.default_rng([config.seed, 2]))
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimizer, T_max=config.updates, eta_min=config.learning_rate * config.final_learning_rate_share)
 
     def dev_terms() -> dict[str, float]:
         with torch.no_grad():
             return policy_loss(policy, model, dev, dataset=dataset, config=config)[0].as_floats()
+
+    on_policy = round(config.closed_loop_share * config.batch_size) if config.closed_loop_share > 0 else 0
+    pool: list[PolicyInputs] = []
+
+    def draw(update: int) -> PolicyInputs:
+        """A training batch: synthetic samples, and on-policy states once ``closed_loop_start`` is reached."""
+        if on_policy == 0 or update < config.closed_loop_start:
+            return sampler.sample("train", config.batch_size, rng=rng)
+        if not pool or (update - config.closed_loop_start) % config.closed_loop_refresh == 0:
+            pool[:] = [closed_loop_states(policy, model, sampler, "train", config.closed_loop_pool,
+                                          steps=config.closed_loop_steps, rng=rng)]
+        rows = torch.as_tensor(rng.integers(config.closed_loop_pool, size=on_policy))
+        states = [t[rows] for t in pool[0].as_tuple()]
+        synthetic = sampler.sample("train", config.batch_size - on_policy, rng=rng).as_tuple() \
+            if on_policy < config.batch_size else None
+        if synthetic is None:
+            return PolicyInputs(*states)
+        return PolicyInputs(*(torch.cat([a, b]) for a, b in zip(states, synthetic, strict=True)))
 
     best = dev_terms()["total"]
     best_state, best_update = copy.deepcopy(policy.state_dict()), 0
@@ -106,14 +127,14 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
             spread = np.log1p(config.input_gain_spread)
             gain = torch.as_tensor(np.exp(rng.uniform(-spread, spread, size=(config.batch_size, dataset.nu))),
                                    dtype=torch.float32)
-        terms, _ = policy_loss(policy, model, sampler.sample("train", config.batch_size, rng=rng), dataset=dataset,
-                               config=config, input_gain=gain)
+        terms, _ = policy_loss(policy, model, draw(update), dataset=dataset, config=config, input_gain=gain)
         if not torch.isfinite(terms.total):
             raise FloatingPointError(f"DPC loss is not finite at update {update} ({terms.as_floats()}): the SSM's "
                                      f"predictions diverge for these inputs; check the artifact's metrics")
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
         optimizer.step()
+        schedule.step()
         running.append(float(terms.total.detach()))
         if update % config.eval_every == 0 or update == config.updates:
             dev_now = dev_terms()

@@ -72,13 +72,24 @@ class ControlSampler:
         t = rng.choice(self._starts[split], size=size)
         ahead = t[:, None] + np.arange(self.horizon)[None, :]
         disturbances = self.dataset.d[ahead]
-        lower, upper, occupied_lower = self._comfort_bounds(self._hours[ahead + 1], rng)
-        low_ref = lower.max(axis=1) if self.config.anchor_reference == "horizon_lower" else lower[:, 0]
-        high_ref = low_ref if self.config.anchor_reference == "first_lower" else np.maximum(low_ref, occupied_lower)
-        past = self._past_outputs(t, low_ref, high_ref, rng)
-        input_lower, input_upper = self._input_bounds(size, rng)
+        lower, upper, occupied_lower = self.comfort_bounds(self.hours_of(ahead + 1), rng)
+        past = self.past_outputs(t, lower, occupied_lower, rng)
+        input_lower, input_upper = self.input_bounds(size, rng)
         arrays = (past, lower, upper, input_lower, input_upper, disturbances)
         return PolicyInputs(*(torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32) for a in arrays))
+
+    def hours_of(self, rows: np.ndarray) -> np.ndarray:
+        """Hour of the day (UTC, [0, 24)) of dataset rows (any shape)."""
+        return self._hours[rows]
+
+    def past_outputs(self, t: np.ndarray, lower: np.ndarray, occupied_lower: np.ndarray,
+                     rng: np.random.Generator) -> np.ndarray:
+        """Past windows (B, P, ny) ending at rows ``t`` (B,), anchored (``anchor_reference``) against the comfort
+        bounds ``lower`` (B, >= N, ny) of the predictions and the occupied lower bound (B, ny), or offset; degC."""
+        ahead = lower[:, :self.horizon]
+        low_ref = ahead.max(axis=1) if self.config.anchor_reference == "horizon_lower" else ahead[:, 0]
+        high_ref = low_ref if self.config.anchor_reference == "first_lower" else np.maximum(low_ref, occupied_lower)
+        return self._past_outputs(t, low_ref, high_ref, rng)
 
     def _past_outputs(self, t: np.ndarray, low_ref: np.ndarray, high_ref: np.ndarray,
                       rng: np.random.Generator) -> np.ndarray:
@@ -96,9 +107,9 @@ class ControlSampler:
         past = past + np.where(anchored, anchor, offset)
         return past + rng.normal(0.0, c.past_noise, size=past.shape)
 
-    def _comfort_bounds(self, hours: np.ndarray,
+    def comfort_bounds(self, hours: np.ndarray,
                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Lower and upper bounds (B, N, ny) degC at ``hours`` (B, N) of the day, one schedule per sample and zone,
+        """Lower and upper bounds (B, T, ny) degC at ``hours`` (B, T) of the day, one schedule per sample and zone,
         and the occupied lower bound (B, ny) of each schedule, degC."""
         c, ny = self.config, self.dataset.ny
         batch = hours.shape[0]
@@ -115,7 +126,7 @@ class ControlSampler:
         un_hi = np.maximum(un_lo + rng.uniform(*c.unoccupied_width, size=(batch, 1, ny)), occ_hi)
         return np.where(occupied, occ_lo, un_lo), np.where(occupied, occ_hi, un_hi), occ_lo[:, 0, :]
 
-    def _input_bounds(self, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def input_bounds(self, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper input bounds (B, N, nu) inside the actuator limits."""
         c = self.config
         u_min, u_max = self.dataset.input_min, self.dataset.input_max

@@ -1,0 +1,74 @@
+"""On-policy D_ctrl: the states the policy itself drives the SSM into, from receding-horizon rollouts on the model.
+
+The synthetic samples of ``training.sampling`` place the past window near the first comfort bound; in the real
+closed loop the zones are where the policy put them (coasting through a set-back, pre-heated before occupancy,
+held just above the band). :func:`closed_loop_states` runs the current policy in closed loop on the frozen SSM,
+as the building will (apply row 0 of the trajectory, step the model, measure with noise, repeat), and returns the
+policy inputs met on the way, which ``train_policy`` mixes into its batches (``PolicyConfig.closed_loop_share``).
+
+One rollout per sample: a start row of the split, a comfort schedule drawn as in ``ControlSampler`` over the
+whole run, the dataset's disturbances, input bounds as in ``ControlSampler``. Everything here is the model's own
+world: no plant data beyond the identification dataset is used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from training.policy import DPCPolicy, PolicyInputs
+from training.rollout import StateSpaceModel
+from training.sampling import ControlSampler
+
+__all__ = ["closed_loop_states"]
+
+
+@torch.no_grad()
+def closed_loop_states(policy: DPCPolicy, model: StateSpaceModel, sampler: ControlSampler, split: str, size: int,
+                       *, steps: int, rng: np.random.Generator, noise_k: float = 0.05) -> PolicyInputs:
+    """``size`` policy inputs (float32, physical units) met by ``policy`` in closed loop on ``model``.
+
+    ``size`` rollouts of ``steps`` receding-horizon steps each start from ``sampler``'s samples of ``split``; each
+    contributes the inputs of one step drawn uniformly from 1..steps (so the pool covers the whole run). The
+    measured outputs are the model's plus white noise of ``noise_k`` K.
+    """
+    if steps < 1:
+        raise ValueError(f"closed-loop steps must be >= 1, got {steps}")
+    horizon, past_window = sampler.horizon, sampler.past_window
+    dataset = sampler.dataset
+    start, stop = dataset.split[split]
+    starts = np.arange(start + past_window - 1, stop - horizon - steps, dtype=np.int64)
+    if len(starts) == 0:
+        raise ValueError(f"split {split!r} has {stop - start} rows, too few for closed-loop rollouts of {steps} "
+                         f"steps with P = {past_window}, N = {horizon}")
+    t0 = rng.choice(starts, size=size)
+    rows = t0[:, None] + np.arange(steps + horizon)[None, :]
+    lower, upper, occupied_lower = sampler.comfort_bounds(sampler.hours_of(rows + 1), rng)  # for y at rows + 1
+    past = sampler.past_outputs(t0, lower, occupied_lower, rng)
+    input_lower, input_upper = sampler.input_bounds(size, rng)
+    d = torch.as_tensor(dataset.d[rows], dtype=torch.float32)
+    lower_t, upper_t = (torch.as_tensor(a, dtype=torch.float32) for a in (lower, upper))
+    input_lower_t, input_upper_t = (torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
+                                    for a in (input_lower, input_upper))
+    history = torch.as_tensor(past, dtype=torch.float32)  # (B, P, ny), grows by one row per step
+    pick = rng.integers(1, steps + 1, size=size)
+    picked: list[list[torch.Tensor]] = [[] for _ in range(6)]
+    order = np.argsort(pick, kind="stable")
+    x = model.observe(history)
+    generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
+    for k in range(steps + 1):
+        window = history[:, -past_window:]
+        inputs = PolicyInputs(window, lower_t[:, k:k + horizon], upper_t[:, k:k + horizon], input_lower_t,
+                              input_upper_t, d[:, k:k + horizon])
+        due = np.flatnonzero(pick == k)
+        for field, tensor in zip(picked, inputs.as_tuple(), strict=True):
+            if len(due):
+                field.append(tensor[due])
+        if k == steps:
+            break
+        u = policy.act(inputs)[:, 0]
+        x = model.step(x, u, d[:, k])
+        measured = model.output(x) + noise_k * torch.randn(x.shape[0], history.shape[-1], generator=generator)
+        history = torch.cat([history[:, 1:], measured[:, None]], dim=1)
+    stacked = [torch.cat(field)[np.argsort(order)] for field in picked]
+    return PolicyInputs(*(t.contiguous() for t in stacked))
