@@ -54,7 +54,7 @@ class SysidConfig:
     effectiveness-NTU flow law ``e(s) = s (1 - exp(-k / s)) / (1 - exp(-k))`` (heat saturates with flow; k > 0
     learnt per zone, k = UA / (m_max c_p)), instead of ``s_0 * s_j``. On the built-in house this, with
     ``input_linear_terms=False``, cut the 32-step MAE from 0.330 to 0.287 K and brought the 8-hour responses to
-    supply temperature, flows and heating off from 0.5-1.8x the plant's to 0.7-1.0x (docs/training.md)."""
+    supply temperature, flows and heating off from 0.5-1.8x the plant's to 0.67-1.02x (docs/training.md)."""
     input_linear_terms: bool = False
     """With ``input_products``: give f_u the scaled inputs s themselves besides the products; False = heat enters
     only through the products (no heat without both supply temperature and flow, as in a hydronic radiator).

@@ -1,0 +1,102 @@
+#!/usr/bin/env python3
+"""Model fidelity where the policy needs it: the SSM's 8-hour responses to input steps against the plant's.
+
+    python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm
+    python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm --start 2026-01-15 --supply 45 --flow-share 0.3
+
+The built-in house (noise-free) is heated for ``--warmup-days`` with a constant input (supply ``--supply`` degC,
+every flow at ``--flow-share`` of its maximum) under the built-in weather from ``--start``. From that winter state
+both the plant and the SSM (observer fed with the plant's last P outputs, the same measured disturbances) are
+stepped N = horizon steps with: the same input (reference), the supply temperature at ``--step-supply``, each
+zone's flow at its maximum, and every flow off. Printed: the change of each zone's temperature after N steps
+against the reference, plant / SSM, and their ratio (1 = the model gets the effect right). An SSM that puts the
+heat in the wrong inputs fits the data and still misleads the policy; this shows it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from emulator.building import Building  # noqa: E402
+from emulator.disturbances import builtin_disturbances  # noqa: E402
+from emulator.house import builtin_house  # noqa: E402
+from emulator.hydronics import Hydronics  # noqa: E402
+from training.artifact import load_ssm  # noqa: E402
+
+
+def responses(ssm_dir: Path, *, start: str, warmup_days: float, supply: float, flow_share: float,
+              step_supply: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{case: (plant change (ny,), SSM change (ny,))} after N steps, K."""
+    envelope = builtin_house()
+    hydronics = Hydronics.for_envelope(envelope)
+    model = load_ssm(ssm_dir).model
+    n, p = model.horizon, model.past_window
+    warm = int(round(warmup_days * 86_400 / envelope.ts))
+    weather = builtin_disturbances(envelope, start=pd.Timestamp(start), steps=warm + n)
+    base = np.r_[supply, flow_share * hydronics.m_max]
+
+    def plant(tail: np.ndarray) -> np.ndarray:
+        building = Building(envelope, hydronics, noise_sigma_k=0.0)
+        outputs = [building.step(base, weather.values[k]) for k in range(warm)]
+        outputs += [building.step(tail[k], weather.values[warm + k]) for k in range(n)]
+        return np.asarray(outputs)
+
+    reference = np.tile(base, (n, 1))
+    plant_reference = plant(reference)
+    past = torch.as_tensor(plant_reference[warm - p:warm][None], dtype=torch.float32)
+    forecast = torch.as_tensor(weather.measured[warm:warm + n][None], dtype=torch.float32)
+
+    def ssm(tail: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return model(past, torch.as_tensor(tail[None], dtype=torch.float32), forecast).numpy()[0, -1]
+
+    ssm_reference = ssm(reference)
+    cases = {f"supply {supply:g} -> {step_supply:g} degC": (0, step_supply)}
+    cases.update({f"flow {zone} -> max": (j + 1, hydronics.m_max[j]) for j, zone in enumerate(envelope.zone_names)})
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name, (column, value) in cases.items():
+        tail = reference.copy()
+        tail[:, column] = value
+        out[name] = (plant(tail)[-1] - plant_reference[-1], ssm(tail) - ssm_reference)
+    off = reference.copy()
+    off[:, 1:] = 0.0
+    out["every flow off"] = (plant(off)[-1] - plant_reference[-1], ssm(off) - ssm_reference)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ssm", type=Path, required=True, help="SSM artifact directory of the built-in house")
+    parser.add_argument("--start", default="2026-02-01", help="weather start, UTC (default 2026-02-01)")
+    parser.add_argument("--warmup-days", type=float, default=3.0, help="days at the constant input (default 3)")
+    parser.add_argument("--supply", type=float, default=50.0, help="reference supply temperature, degC (default 50)")
+    parser.add_argument("--flow-share", type=float, default=0.4, help="reference flows, share of max (default 0.4)")
+    parser.add_argument("--step-supply", type=float, default=70.0, help="stepped supply temperature (default 70)")
+    args = parser.parse_args(argv)
+    figures = responses(args.ssm, start=args.start, warmup_days=args.warmup_days, supply=args.supply,
+                        flow_share=args.flow_share, step_supply=args.step_supply)
+    print(f"8-hour responses, K, plant / SSM ({args.ssm}); own zone for a flow step, every zone otherwise")
+    for name, (plant, model) in figures.items():
+        if name.startswith("flow "):
+            j = list(figures).index(name) - 1
+            cross = np.abs(np.delete(model, j)).max()
+            print(f"  {name:28s} own zone {plant[j]:6.3f} / {model[j]:6.3f} (ratio {model[j] / plant[j]:4.2f}), "
+                  f"largest SSM cross-effect {cross:5.3f} (plant {np.abs(np.delete(plant, j)).max():5.3f})")
+        else:
+            ratio = model / plant
+            print(f"  {name:28s} plant {np.round(plant, 2)}  SSM {np.round(model, 2)}  ratio "
+                  f"{ratio.min():4.2f}-{ratio.max():4.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
