@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -19,6 +20,7 @@ from training.export import (
     PARITY_TOLERANCE,
     ExportError,
     check_parity,
+    export_checked,
     export_policy,
     policy_metadata,
     random_policy_inputs,
@@ -44,6 +46,38 @@ def test_onnxruntime_matches_torch_on_1000_random_feature_sets(exported) -> None
     policy, _, path, _ = exported
     difference = check_parity(policy, path, samples=1000, seed=0)
     assert 0 <= difference <= PARITY_TOLERANCE
+
+
+def test_float64_graph_matches_torch_in_float64(exported, tmp_path: Path) -> None:
+    policy, _, _, metadata = exported
+    path = tmp_path / "policy64.onnx"
+    export_policy(policy, path, metadata=metadata, precision="float64")
+    difference = check_parity(policy, path, samples=1000, seed=0, precision="float64")
+    assert 0 <= difference <= PARITY_TOLERANCE
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [node.type for node in session.get_inputs()] == ["tensor(float)"] * 6  # the contract either way
+
+
+def test_export_checked_falls_back_to_float64_when_float32_misses_the_tolerance(exported, tmp_path: Path) -> None:
+    policy, _, _, metadata = exported
+    path = tmp_path / "checked.onnx"
+    export_policy(policy, path, metadata=metadata, precision="float32")
+    error32 = check_parity(policy, path, samples=200, seed=3, tolerance=1.0)
+    export_policy(policy, path, metadata=metadata, precision="float64")
+    error64 = check_parity(policy, path, samples=200, seed=3, tolerance=1.0, precision="float64")
+    assert error64 < error32  # float64 inside is the more faithful graph
+    assert export_checked(policy, path, metadata=metadata, samples=200, seed=3) == ("float32", error32)
+    between = (error32 + error64) / 2
+    assert export_checked(policy, path, metadata=metadata, samples=200, seed=3, tolerance=between) == (
+        "float64", error64)
+    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| = .* on 200 random feature sets"):
+        export_checked(policy, path, metadata=metadata, samples=200, seed=3, tolerance=error64 / 2)
+
+
+def test_unknown_precision_lists_the_choices(exported, tmp_path: Path) -> None:
+    policy, _, _, metadata = exported
+    with pytest.raises(ValueError, match=r"precision must be one of \['float32', 'float64'\], got 'half'"):
+        export_policy(policy, tmp_path / "x.onnx", metadata=metadata, precision="half")
 
 
 def test_parity_check_detects_another_policy(exported) -> None:

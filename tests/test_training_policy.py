@@ -91,8 +91,9 @@ PUBLIC = {
     "training.sampling": ["SCHEDULES", "ControlSampler", "occupied_mask"],
     "training.dpc": ["PolicyTrainingResult", "build_policy", "evaluate_policy", "plot_evaluation", "policy_loss",
                      "train_policy", "write_evaluation"],
-    "training.export": ["OPSET", "PARITY_TOLERANCE", "ExportError", "check_parity", "export_policy",
-                        "policy_metadata", "random_policy_inputs"],
+    "training.export": ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_parity", "export_checked",
+                        "export_policy", "policy_metadata", "random_policy_inputs"],
+    "training.closed_loop": ["closed_loop_states"],
     "training.cli_policy": ["HELP", "add_arguments", "build_config", "report_paths", "run"],
 }
 

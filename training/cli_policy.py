@@ -13,7 +13,7 @@ from training.artifact import ArtifactError, load_ssm
 from training.config import ConfigError, PolicyConfig, load_config_json
 from training.data import DatasetError, check_windows
 from training.dpc import plot_evaluation, train_policy, write_evaluation
-from training.export import check_parity, export_policy, policy_metadata
+from training.export import export_checked, policy_metadata
 from training.losses import ENERGY_TERMS
 
 __all__ = ["HELP", "add_arguments", "build_config", "report_paths", "run"]
@@ -77,13 +77,14 @@ def run(args: argparse.Namespace) -> int:
     metadata = policy_metadata(result.policy, dataset=artifact.dataset, ssm_sha256=artifact.sha256,
                                training_settings=settings)
     try:
-        export_policy(result.policy, args.out, metadata=metadata)
+        precision, parity = export_checked(result.policy, args.out, metadata=metadata, samples=args.parity_samples,
+                                           seed=config.seed)
     except (MetadataError, ValueError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
-    parity = check_parity(result.policy, args.out, samples=args.parity_samples, seed=config.seed)
     result.evaluation["export"] = {"path": str(args.out), "model_version": metadata["model_version"],
-                                   "parity_max_abs_diff": parity, "parity_samples": args.parity_samples}
+                                   "graph_precision": precision, "parity_max_abs_diff": parity,
+                                   "parity_samples": args.parity_samples}
     json_path, png_path = report_paths(args.out)
     write_evaluation(result, json_path)
     plot_evaluation(result.policy, artifact.model, result.test_inputs, png_path, dataset=artifact.dataset)
@@ -93,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         "parameters": result.policy.parameter_count(), "training_seconds": round(result.seconds, 1),
         "best_update": result.best_update, "test_output_violation_mean_k": round(ev["output_violation_k"]["mean"], 4),
         "test_output_violation_max_k": round(ev["output_violation_k"]["max"], 4),
-        "test_energy": round(ev["loss"]["energy"], 5), "parity_max_abs_diff": parity,
+        "test_energy": round(ev["loss"]["energy"], 5), "graph_precision": precision, "parity_max_abs_diff": parity,
         "evaluation": str(json_path), "plot": str(png_path),
     }) + "\n")
     return 0

@@ -2,11 +2,14 @@
 
 The graph takes the six physical-unit feature tensors by name with a dynamic batch dimension and returns
 ``controls`` (B, N, nu) in physical units; the normalisation and the sigmoid scaling are inside it. Inputs and
-output are float32 (the contract); inside, the graph computes in float64: in float32 the GEMMs of onnxruntime and
-torch sum in different orders, and the sigmoid scaling multiplies the difference by the input range (60 K of
-supply temperature), which reached 1.1e-4 on a trained policy. The contract's ``metadata_props`` are written
-with :func:`service.model_contract.encode_metadata`, which validates them. :func:`check_parity` compares
-onnxruntime with the same policy in torch (float64, rounded to float32) on random feature sets.
+output are float32 (the contract). Inside, the graph computes in ``float32`` (the default: half the onnxruntime
+time of the float64 graph, 40 vs 86 us per request for the built-in house's policy) or in ``float64``: in float32
+the GEMMs of onnxruntime and torch sum in different orders, and the sigmoid scaling multiplies the difference by
+the input range (60 K of supply temperature); on trained policies that was 4.6e-5 to 1.1e-4 against the 1e-4
+tolerance, in float64 about 1e-5. :func:`export_checked` therefore writes float32 and falls back to float64 when
+the float32 graph misses the tolerance. The contract's ``metadata_props`` are written with
+:func:`service.model_contract.encode_metadata`, which validates them. :func:`check_parity` compares onnxruntime
+with the same policy in torch, computing in the graph's precision, on random feature sets.
 """
 
 from __future__ import annotations
@@ -29,12 +32,14 @@ from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION,
 from training.data import Dataset
 from training.policy import DPCPolicy, PolicyInputs
 
-__all__ = ["OPSET", "PARITY_TOLERANCE", "ExportError", "check_parity", "export_policy", "policy_metadata",
-           "random_policy_inputs"]
+__all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_parity", "export_checked",
+           "export_policy", "policy_metadata", "random_policy_inputs"]
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4
 """Largest accepted |onnxruntime - torch| of any control, input units."""
+PRECISIONS = ("float32", "float64")
+"""What the graph computes in (its inputs and output are float32 either way)."""
 
 
 class ExportError(RuntimeError):
@@ -66,6 +71,13 @@ class _Float64Policy(nn.Module):
 
     def forward(self, *tensors: Tensor) -> Tensor:
         return self.policy(*(t.double() for t in tensors)).float()
+
+
+def _graph_module(policy: DPCPolicy, precision: str) -> nn.Module:
+    """The module the graph of ``precision`` computes (``ValueError`` listing ``PRECISIONS`` if unknown)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    return _Float64Policy(policy) if precision == "float64" else copy.deepcopy(policy).float().eval()
 
 
 def policy_metadata(policy: DPCPolicy, *, dataset: Dataset, ssm_sha256: str, training_settings: Mapping[str, Any],
@@ -101,8 +113,9 @@ def policy_metadata(policy: DPCPolicy, *, dataset: Dataset, ssm_sha256: str, tra
     }
 
 
-def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any]) -> None:
-    """Write ``policy`` as an ONNX graph with ``metadata`` (see :func:`policy_metadata`) to ``path``.
+def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any], precision: str = "float32") -> None:
+    """Write ``policy`` as an ONNX graph computing in ``precision`` with ``metadata`` (see :func:`policy_metadata`)
+    to ``path``.
 
     Raises :class:`service.model_contract.MetadataError` naming an incomplete or inconsistent metadata key, and
     ``ValueError`` if the metadata's dimensions are not the policy's.
@@ -111,7 +124,7 @@ def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any])
     for key in ("past_window", "horizon", "ny", "nu", "nd"):
         if int(props[key]) != getattr(policy, key):
             raise ValueError(f"metadata {key!r} is {props[key]}, expected the policy's {getattr(policy, key)}")
-    graph = _Float64Policy(policy)
+    graph = _graph_module(policy, precision)
     example = random_policy_inputs(policy, 2, rng=np.random.default_rng(0)).as_tuple()
     dynamic = {name: {0: "batch"} for name in (*INPUT_TENSORS, OUTPUT_TENSOR)}
     buffer = io.BytesIO()
@@ -154,13 +167,13 @@ def random_policy_inputs(policy: DPCPolicy, size: int, *, rng: np.random.Generat
 
 
 def check_parity(policy: DPCPolicy, path: Path, *, samples: int = 1000, seed: int = 0,
-                 tolerance: float = PARITY_TOLERANCE) -> float:
+                 tolerance: float = PARITY_TOLERANCE, precision: str = "float32") -> float:
     """Max |onnxruntime - torch| over ``samples`` random feature sets (input units), torch computing like the
-    graph (float64, output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or the
-    graph's output has another shape than the policy's."""
+    graph (in ``precision``, output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or
+    the graph's output has another shape than the policy's."""
     inputs = random_policy_inputs(policy, samples, rng=np.random.default_rng(seed))
     with torch.no_grad():
-        expected = _Float64Policy(policy)(*inputs.as_tuple()).numpy()
+        expected = _graph_module(policy, precision)(*inputs.as_tuple()).float().numpy()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
     (actual,) = session.run([OUTPUT_TENSOR], feed)
@@ -172,3 +185,20 @@ def check_parity(policy: DPCPolicy, path: Path, *, samples: int = 1000, seed: in
         raise ExportError(f"{path}: max |onnxruntime - torch| = {difference:.3g} on {samples} random feature sets, "
                           f"expected <= {tolerance:g}")
     return difference
+
+
+def export_checked(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any], samples: int = 1000, seed: int = 0,
+                   tolerance: float = PARITY_TOLERANCE) -> tuple[str, float]:
+    """Export in float32 and check parity; if that misses ``tolerance``, export in float64 instead and check again.
+
+    Returns (precision written, max |onnxruntime - torch|); raises :class:`ExportError` if float64 misses too.
+    """
+    for precision in PRECISIONS:
+        export_policy(policy, path, metadata=metadata, precision=precision)
+        try:
+            return precision, check_parity(policy, path, samples=samples, seed=seed, tolerance=tolerance,
+                                           precision=precision)
+        except ExportError:
+            if precision == PRECISIONS[-1]:
+                raise
+    raise AssertionError("unreachable")  # pragma: no cover
