@@ -93,7 +93,7 @@ PUBLIC = {
                      "train_policy", "write_evaluation"],
     "training.export": ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_parity", "export_checked",
                         "export_policy", "policy_metadata", "random_policy_inputs"],
-    "training.closed_loop": ["closed_loop_states"],
+    "training.closed_loop": ["closed_loop_states", "rollout_starts"],
     "training.cli_policy": ["HELP", "add_arguments", "build_config", "report_paths", "run"],
 }
 

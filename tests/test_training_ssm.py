@@ -187,19 +187,22 @@ def test_radiator_products_follow_the_effectiveness_flow_law() -> None:
     """s_0 * e(s_j), e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)): zero without flow or supply, one at the maximum,
     concave and increasing in the flow; without the linear terms only the nu - 1 products remain."""
     config = dataclasses.replace(SMALL, radiator_products=True, input_linear_terms=False)
-    model = NeuralSSM(ny=2, nu=3, nd=1, config=config).double()
-    k = 0.5
+    model = NeuralSSM(ny=2, nu=3, nd=1, config=config).double()  # k starts at 0.5
     flows = torch.tensor([0.0, 0.1, 0.25, 0.5, 0.75, 1.0], dtype=torch.float64)
     u = torch.stack([torch.ones_like(flows), flows, flows], dim=-1)  # scale 1, mean 0: s = u
     features = model.input_features(u).detach()
     assert features.shape == (6, 2)
-    expected = torch.where(flows > 0, flows * -torch.expm1(-k / flows.clamp(min=1e-9)), flows) / -np.expm1(-k)
-    torch.testing.assert_close(features[:, 0], expected)
+    # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)), worked out by hand for k = 0.5
+    expected = torch.tensor([0.0, 0.25244, 0.54939, 0.80327, 0.92749, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(features[:, 0], expected, atol=5e-5, rtol=0)
     assert features[0, 0] == 0.0 and features[-1, 0] == pytest.approx(1.0)
     assert torch.all(features[1:, 0] > flows[1:] - 1e-12) and torch.all(torch.diff(features[:, 0]) > 0)
     no_supply = model.input_features(torch.stack([torch.zeros_like(flows), flows, flows], dim=-1)).detach()
     assert torch.all(no_supply == 0)
     assert model.log_radiator_k.requires_grad and model.log_radiator_k.shape == (2,)
+    at_rest = torch.tensor([[1.0, 0.0, 1e-7]], dtype=torch.float64, requires_grad=True)  # no flow, a trickle
+    model.input_features(at_rest).sum().backward()
+    assert torch.isfinite(at_rest.grad).all() and torch.isfinite(model.log_radiator_k.grad).all()
     plain = NeuralSSM(ny=2, nu=3, nd=1, config=dataclasses.replace(SMALL, radiator_products=False,
                                                                    input_linear_terms=True))
     assert plain.log_radiator_k is None and plain.input_features(u.float()).shape == (6, 5)

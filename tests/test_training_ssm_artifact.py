@@ -89,3 +89,26 @@ def test_missing_file_is_named(saved) -> None:
     (directory / "data.npz").unlink()
     with pytest.raises(ArtifactError, match="missing data.npz"):
         load_ssm(directory)
+
+
+def test_artifact_from_before_the_radiator_features_loads_with_the_old_features(tmp_path: Path) -> None:
+    """config.json of an older artifact has no radiator_products / input_linear_terms: it was built with the
+    scaled inputs plus plain products, and loads (strictly) as such, predicting as saved."""
+    import dataclasses
+
+    dataset = load_dataset(write_rc_dataset(tmp_path / "rc.csv", zones=2, days=1.5))
+    old = dataclasses.replace(CONFIG, radiator_products=False, input_linear_terms=True)
+    torch.manual_seed(0)
+    model = NeuralSSM(ny=dataset.ny, nu=dataset.nu, nd=dataset.nd, config=old)
+    save_ssm(tmp_path / "ssm", model=model, config=old, dataset=dataset, metrics={})
+    path = tmp_path / "ssm" / "config.json"
+    description = json.loads(path.read_text())
+    for key in ("radiator_products", "input_linear_terms"):
+        del description["sysid"][key]
+    path.write_text(json.dumps(description))
+    artifact = load_ssm(tmp_path / "ssm")
+    assert artifact.sysid_config == old and artifact.model.log_radiator_k is None
+    w = make_windows(dataset, "test", past_window=6, horizon=4)
+    args = (torch.from_numpy(w.y_past), torch.from_numpy(w.u), torch.from_numpy(w.d))
+    with torch.no_grad():
+        torch.testing.assert_close(artifact.model(*args), model.eval()(*args), rtol=0, atol=0)

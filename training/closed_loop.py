@@ -16,11 +16,23 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from training.data import DatasetError, window_starts
 from training.policy import DPCPolicy, PolicyInputs
 from training.rollout import StateSpaceModel
 from training.sampling import ControlSampler
 
-__all__ = ["closed_loop_states"]
+__all__ = ["closed_loop_states", "rollout_starts"]
+
+
+def rollout_starts(sampler: ControlSampler, split: str, *, steps: int) -> np.ndarray:
+    """Rows of ``split`` a rollout of ``steps`` steps can start at (its windows and bounds stay inside the split);
+    raises ``ValueError`` naming the split's size when there are none."""
+    if steps < 1:
+        raise ValueError(f"closed-loop steps must be >= 1, got {steps}")
+    try:
+        return window_starts(sampler.dataset, split, past_window=sampler.past_window, horizon=sampler.horizon + steps)
+    except DatasetError as error:
+        raise ValueError(f"closed-loop rollouts of {steps} steps: {error}") from None
 
 
 @torch.no_grad()
@@ -32,16 +44,9 @@ def closed_loop_states(policy: DPCPolicy, model: StateSpaceModel, sampler: Contr
     contributes the inputs of one step drawn uniformly from 1..steps (so the pool covers the whole run). The
     measured outputs are the model's plus white noise of ``noise_k`` K.
     """
-    if steps < 1:
-        raise ValueError(f"closed-loop steps must be >= 1, got {steps}")
-    horizon, past_window = sampler.horizon, sampler.past_window
+    horizon = sampler.horizon
     dataset = sampler.dataset
-    start, stop = dataset.split[split]
-    starts = np.arange(start + past_window - 1, stop - horizon - steps, dtype=np.int64)
-    if len(starts) == 0:
-        raise ValueError(f"split {split!r} has {stop - start} rows, too few for closed-loop rollouts of {steps} "
-                         f"steps with P = {past_window}, N = {horizon}")
-    t0 = rng.choice(starts, size=size)
+    t0 = rng.choice(rollout_starts(sampler, split, steps=steps), size=size)
     rows = t0[:, None] + np.arange(steps + horizon)[None, :]
     lower, upper, occupied_lower = sampler.comfort_bounds(sampler.hours_of(rows + 1), rng)  # for y at rows + 1
     past = sampler.past_outputs(t0, lower, occupied_lower, rng)
@@ -50,14 +55,12 @@ def closed_loop_states(policy: DPCPolicy, model: StateSpaceModel, sampler: Contr
     lower_t, upper_t = (torch.as_tensor(a, dtype=torch.float32) for a in (lower, upper))
     input_lower_t, input_upper_t = (torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
                                     for a in (input_lower, input_upper))
-    history = torch.as_tensor(past, dtype=torch.float32)  # (B, P, ny), grows by one row per step
+    window = torch.as_tensor(past, dtype=torch.float32)  # (B, P, ny): slides by one measurement per step
     pick = rng.integers(1, steps + 1, size=size)
     picked: list[list[torch.Tensor]] = [[] for _ in range(6)]
-    order = np.argsort(pick, kind="stable")
-    x = model.observe(history)
+    x = model.observe(window)
     generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
     for k in range(steps + 1):
-        window = history[:, -past_window:]
         inputs = PolicyInputs(window, lower_t[:, k:k + horizon], upper_t[:, k:k + horizon], input_lower_t,
                               input_upper_t, d[:, k:k + horizon])
         due = np.flatnonzero(pick == k)
@@ -68,7 +71,6 @@ def closed_loop_states(policy: DPCPolicy, model: StateSpaceModel, sampler: Contr
             break
         u = policy.act(inputs)[:, 0]
         x = model.step(x, u, d[:, k])
-        measured = model.output(x) + noise_k * torch.randn(x.shape[0], history.shape[-1], generator=generator)
-        history = torch.cat([history[:, 1:], measured[:, None]], dim=1)
-    stacked = [torch.cat(field)[np.argsort(order)] for field in picked]
-    return PolicyInputs(*(t.contiguous() for t in stacked))
+        measured = model.output(x) + noise_k * torch.randn(x.shape[0], window.shape[-1], generator=generator)
+        window = torch.cat([window[:, 1:], measured[:, None]], dim=1)
+    return PolicyInputs(*(torch.cat(field).contiguous() for field in picked))  # grouped by step; draws are random

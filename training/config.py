@@ -211,7 +211,8 @@ class PolicyConfig:
     closed_loop_share: float = 0.5
     """Share of each training batch taken from on-policy states: the inputs the current policy meets in closed loop
     on the SSM (``training.closed_loop``), 0 = synthetic samples only. On the built-in house, validation fortnight,
-    the plain policy's discomfort fell from 15.0 to 0.02 K h per zone (docs/benchmarks.md, "Closed loop")."""
+    the plain policy's discomfort fell from 15.0 to 0.02 K h per zone and its energy rose from 800.8 to 886.5 kWh
+    (it holds the zones warmer; the loop's feedback takes that back: docs/benchmarks.md, "Closed loop")."""
     closed_loop_steps: int = 96
     """Length of each closed-loop rollout on the SSM, steps (96 = one day at 15 min)."""
     closed_loop_pool: int = 2048
@@ -287,7 +288,8 @@ class PolicyConfig:
                               f"got {self.anchor_reference!r}")
         if not 0.0 <= self.closed_loop_share <= 1.0:
             raise ConfigError(f"PolicyConfig.closed_loop_share must be in [0, 1], got {self.closed_loop_share!r}")
-        if not isinstance(self.closed_loop_start, int) or self.closed_loop_start < 0:
+        if (not isinstance(self.closed_loop_start, int) or isinstance(self.closed_loop_start, bool)
+                or self.closed_loop_start < 0):
             raise ConfigError(f"PolicyConfig.closed_loop_start must be an integer >= 0, got {self.closed_loop_start!r}")
         if not 0.0 < self.final_learning_rate_share <= 1.0:
             raise ConfigError(f"PolicyConfig.final_learning_rate_share must be in (0, 1], got "

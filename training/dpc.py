@@ -15,7 +15,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from training.closed_loop import closed_loop_states
+from training.closed_loop import closed_loop_states, rollout_starts
 from training.config import PolicyConfig
 from training.data import Dataset
 from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
@@ -96,14 +96,17 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
         with torch.no_grad():
             return policy_loss(policy, model, dev, dataset=dataset, config=config)[0].as_floats()
 
-    on_policy = round(config.closed_loop_share * config.batch_size) if config.closed_loop_share > 0 else 0
+    on_policy = round(config.closed_loop_share * config.batch_size)
+    if on_policy and config.closed_loop_start < config.updates:  # fail before any work if the split is too short
+        rollout_starts(sampler, "train", steps=config.closed_loop_steps)
     pool: list[PolicyInputs] = []
 
     def draw(update: int) -> PolicyInputs:
         """A training batch: synthetic samples, and on-policy states once ``closed_loop_start`` is reached."""
         if on_policy == 0 or update < config.closed_loop_start:
             return sampler.sample("train", config.batch_size, rng=rng)
-        if not pool or (update - config.closed_loop_start) % config.closed_loop_refresh == 0:
+        if not pool or ((update - config.closed_loop_start) % config.closed_loop_refresh == 0
+                        and update < config.updates):
             pool[:] = [closed_loop_states(policy, model, sampler, "train", config.closed_loop_pool,
                                           steps=config.closed_loop_steps, rng=rng)]
         rows = torch.as_tensor(rng.integers(config.closed_loop_pool, size=on_policy))

@@ -216,11 +216,12 @@ class NeuralSSM(nn.Module):
         self.observer_projection = config.observer_projection
         if config.observer_projection and config.latent_size < ny:
             raise ValueError(f"observer_projection needs latent_size >= ny={ny}, got {config.latent_size}")
-        self.input_linear_terms = config.input_linear_terms or not config.input_products
+        # products need a supply temperature and at least one flow; without them f_u sees the scaled inputs
+        self.input_linear_terms = config.input_linear_terms or not config.input_products or nu < 2
         n_features = (nu if self.input_linear_terms else 0) + (nu - 1 if config.input_products else 0)
         # log k of the radiator flow law per flow input, k = UA / (m_max c_p) ~ 0.5 for a radiator sized 70/50/20
         self.log_radiator_k = (nn.Parameter(torch.full((nu - 1,), float(np.log(0.5))))
-                               if config.input_products and config.radiator_products else None)
+                               if config.input_products and config.radiator_products and nu >= 2 else None)
         self.input_map = InputMap(n_features, config.input_hidden, nx, monotone=config.monotone_inputs)
         # monotone: non-negative A, f_u non-decreasing, C >= 0, so every input raises every output
         self.output_map = NonNegativeLinear(nx, ny) if config.monotone_inputs else nn.Linear(nx, ny)
@@ -268,8 +269,9 @@ class NeuralSSM(nn.Module):
         return self.output_map(x) * self.y_scale + self.y_mean
 
     def input_features(self, u: Tensor) -> Tensor:
-        """phi(u): u (..., nu) -> (..., nu [+ nu - 1]) = s = (u - u_mean) / u_scale (unless ``input_linear_terms``
-        is off), then s_0+ * s_j+ for j >= 1 (s_0+ * e_j(s_j+) with ``radiator_products``, see SysidConfig).
+        """phi(u): u (..., nu) -> (..., n_features): s = (u - u_mean) / u_scale (unless ``input_linear_terms`` is
+        off), then the nu - 1 products s_0+ * s_j+ for j >= 1 (s_0+ * e_j(s_j+) with ``radiator_products``, see
+        SysidConfig): (..., nu - 1) with the defaults.
 
         ``fit_normalization`` sets u_mean/u_scale to the actuator range, so s is in [0, 1] and the products (supply
         temperature x flow, i.e. heat) are non-decreasing in both inputs on the actuator box.
@@ -280,7 +282,7 @@ class NeuralSSM(nn.Module):
         positive = torch.relu(s)  # below the actuator minimum a product would turn decreasing
         flows = positive[..., 1:]
         if self.log_radiator_k is not None:  # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)), e(0) = 0, e(1) = 1, concave
-            k = self.log_radiator_k.exp()
+            k = self.log_radiator_k.clamp(min=-4.6, max=3.0).exp()  # 0.01..20: radiators are ~0.1..3
             safe = flows.clamp(min=1e-6)
             flows = torch.where(flows > 1e-6, safe * -torch.expm1(-k / safe), flows) / -torch.expm1(-k)
         products = positive[..., :1] * flows
