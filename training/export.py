@@ -193,12 +193,11 @@ def export_checked(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any]
 
     Returns (precision written, max |onnxruntime - torch|); raises :class:`ExportError` if float64 misses too.
     """
-    for precision in PRECISIONS:
-        export_policy(policy, path, metadata=metadata, precision=precision)
-        try:
-            return precision, check_parity(policy, path, samples=samples, seed=seed, tolerance=tolerance,
-                                           precision=precision)
-        except ExportError:
-            if precision == PRECISIONS[-1]:
-                raise
-    raise AssertionError("unreachable")  # pragma: no cover
+    export_policy(policy, path, metadata=metadata, precision="float32")
+    try:
+        return "float32", check_parity(policy, path, samples=samples, seed=seed, tolerance=tolerance,
+                                       precision="float32")
+    except ExportError:
+        export_policy(policy, path, metadata=metadata, precision="float64")
+        return "float64", check_parity(policy, path, samples=samples, seed=seed, tolerance=tolerance,
+                                       precision="float64")
