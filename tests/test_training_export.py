@@ -48,6 +48,32 @@ def test_onnxruntime_matches_torch_on_1000_random_feature_sets(exported) -> None
     assert 0 <= difference <= PARITY_TOLERANCE
 
 
+def test_float32_graph_folds_the_normalisation_into_the_first_layer(exported, tmp_path: Path) -> None:
+    policy, _, path, metadata = exported
+    folded = onnx.load(str(path))
+    export_policy(policy, tmp_path / "policy64.onnx", metadata=metadata, precision="float64")
+    unfolded = onnx.load(str(tmp_path / "policy64.onnx"))
+    ops = [node.op_type for node in folded.graph.node if node.op_type != "Constant"]
+    assert len(ops) < len([n for n in unfolded.graph.node if n.op_type not in ("Constant", "Cast")]) - 15
+    assert "Slice" not in ops and ops.count("Sub") == 2  # only x - centre and upper - lower are left
+    first = next(node for node in folded.graph.node if node.op_type == "Gemm")
+    weight = next(t for t in folded.graph.initializer if t.name in first.input and len(t.dims) == 2)
+    assert sorted(weight.dims) == sorted([32, policy.n_features])  # raw inputs in, first hidden layer out
+
+
+@pytest.mark.parametrize("stretch", [0.0, 0.1])
+def test_folded_graph_matches_the_unfolded_policy_with_either_output_map(stretch: float, tmp_path: Path) -> None:
+    data = toy_dataset(ny=3)
+    torch.manual_seed(2)
+    policy = build_policy(data, past_window=5, config=dataclasses.replace(CONFIG, output_stretch=stretch))
+    with torch.no_grad():
+        policy.network[-1].weight.mul_(30.0)
+    metadata = policy_metadata(policy, dataset=data, ssm_sha256="ab" * 32, training_settings=CONFIG.to_dict())
+    path = tmp_path / "policy.onnx"
+    export_policy(policy, path, metadata=metadata)
+    assert check_parity(policy, path, samples=1000, seed=1) <= PARITY_TOLERANCE
+
+
 def test_float64_graph_matches_torch_in_float64(exported, tmp_path: Path) -> None:
     policy, _, _, metadata = exported
     path = tmp_path / "policy64.onnx"

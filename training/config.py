@@ -171,6 +171,9 @@ class PolicyConfig:
     """Hidden layer widths of the policy MLP (the paper: 4 x 100)."""
     activation: str = "gelu"
     """Hidden activation, one of ``training.policy.ACTIVATIONS``."""
+    output_stretch: float = 0.0
+    """e in [0, 0.5] of the output map ``clip((1 + 2 e) sigmoid(z) - e, 0, 1)`` between the input bounds
+    (``training.policy.DPCPolicy``): 0 is the plain sigmoid, > 0 lets the policy reach a bound exactly."""
     updates: int = 1000
     """Number of Adam updates (gradient steps)."""
     batch_size: int = 256
@@ -291,6 +294,8 @@ class PolicyConfig:
         if (not isinstance(self.closed_loop_start, int) or isinstance(self.closed_loop_start, bool)
                 or self.closed_loop_start < 0):
             raise ConfigError(f"PolicyConfig.closed_loop_start must be an integer >= 0, got {self.closed_loop_start!r}")
+        if not 0.0 <= self.output_stretch <= 0.5:
+            raise ConfigError(f"PolicyConfig.output_stretch must be in [0, 0.5], got {self.output_stretch!r}")
         if not 0.0 < self.final_learning_rate_share <= 1.0:
             raise ConfigError(f"PolicyConfig.final_learning_rate_share must be in (0, 1], got "
                               f"{self.final_learning_rate_share!r}")

@@ -51,7 +51,8 @@ def build_policy(dataset: Dataset, *, past_window: int, config: PolicyConfig) ->
     scaling = FeatureScaling.from_data(dataset.y[start:stop], dataset.d[start:stop], input_min=dataset.input_min,
                                        input_max=dataset.input_max)
     return DPCPolicy(past_window=past_window, horizon=config.horizon, ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
-                     scaling=scaling, hidden=config.hidden, activation=config.activation)
+                     scaling=scaling, hidden=config.hidden, activation=config.activation,
+                     output_stretch=config.output_stretch)
 
 
 def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *, dataset: Dataset,

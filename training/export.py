@@ -2,14 +2,17 @@
 
 The graph takes the six physical-unit feature tensors by name with a dynamic batch dimension and returns
 ``controls`` (B, N, nu) in physical units; the normalisation and the sigmoid scaling are inside it. Inputs and
-output are float32 (the contract). Inside, the graph computes in ``float32`` (the default: half the onnxruntime
-time of the float64 graph, 40 vs 86 us per request for the built-in house's policy) or in ``float64``: in float32
-the GEMMs of onnxruntime and torch sum in different orders, and the sigmoid scaling multiplies the difference by
-the input range (60 K of supply temperature); on trained policies that was 4.6e-5 to 1.1e-4 against the 1e-4
-tolerance, in float64 about 1e-5. :func:`export_checked` therefore writes float32 and falls back to float64 when
-the float32 graph misses the tolerance. The contract's ``metadata_props`` are written with
-:func:`service.model_contract.encode_metadata`, which validates them. :func:`check_parity` compares onnxruntime
-with the same policy in torch, computing in the graph's precision, on random feature sets.
+output are float32 (the contract). Inside, the graph computes in ``float32`` (the default) or in ``float64``.
+
+The float32 graph folds the feature normalisation into the first layer (:class:`_FoldedPolicy`): about 25 nodes
+instead of 80, and 45-60 % of the unfolded graph's onnxruntime time in a side-by-side run (the float64 graph takes
+about twice the unfolded float32 one). In float32 the GEMMs of onnxruntime and torch sum in different orders, and
+the sigmoid scaling multiplies the difference by the input range (60 K of supply temperature); on trained policies
+that was 4.6e-5 to 1.1e-4 against the 1e-4 tolerance, in float64 about 1e-5. :func:`export_checked` therefore
+writes float32 and falls back to float64 when the float32 graph misses the tolerance. The contract's
+``metadata_props`` are written with :func:`service.model_contract.encode_metadata`, which validates them.
+:func:`check_parity` compares onnxruntime with the policy itself in torch (unfolded, in the graph's precision) on
+random feature sets, so it checks the folding too.
 """
 
 from __future__ import annotations
@@ -73,10 +76,57 @@ class _Float64Policy(nn.Module):
         return self.policy(*(t.double() for t in tensors)).float()
 
 
+class _FoldedPolicy(nn.Module):
+    """What the float32 graph computes: the policy with its feature normalisation folded into the first layer.
+
+    The features are affine in the six inputs: ``features(x) = J (x - c) + features(c)`` for the inputs x
+    flattened and concatenated (B, n_in) and any point c. Followed by the first layer ``W xi + b``, that is one
+    layer ``(W J)(x - c) + (W features(c) + b)``, computed here once in float64. c holds the normalisation centres
+    (zone temperatures: the outputs' centre; input bounds: the middle of the actuator range; disturbances: their
+    centre), so that the float32 sums add deviations of a few scales rather than absolute temperatures. The graph
+    shrinks from about 80 nodes to about 25.
+    """
+
+    def __init__(self, policy: DPCPolicy) -> None:
+        super().__init__()
+        reference = copy.deepcopy(policy).double().eval()
+        n, ny, nu = policy.horizon, policy.ny, policy.nu
+        self.shapes = ((policy.past_window, ny), (n, ny), (n, ny), (n, nu), (n, nu), (n, policy.nd))
+        centres = (*[reference.output_center] * 3, *[reference.input_min + 0.5 * reference.input_span] * 2,
+                   reference.disturbance_center)
+        center = torch.cat([c.repeat(time_steps) for c, (time_steps, _) in zip(centres, self.shapes, strict=True)])
+        first = reference.network[0]
+        with torch.no_grad():
+            base = self._features(reference, center[None])  # (1, F)
+            jacobian = self._features(reference, center + torch.eye(center.numel(), dtype=torch.float64)) - base
+            layer = nn.Linear(center.numel(), first.out_features, dtype=torch.float64)
+            layer.weight.copy_(first.weight @ jacobian.T)
+            layer.bias.copy_(first.weight @ base[0] + first.bias)
+        self.register_buffer("center", center.float())
+        self.network = nn.Sequential(layer, *reference.network[1:]).float()
+        self.output_map = copy.deepcopy(policy).float().eval()
+        """Only its :meth:`DPCPolicy.controls` is used (the graph holds no other of its weights)."""
+
+    def _features(self, policy: DPCPolicy, flat: Tensor) -> Tensor:
+        parts = torch.split(flat, [t * d for t, d in self.shapes], dim=1)
+        return policy.features(PolicyInputs(*(p.reshape(-1, *shape) for p, shape in zip(parts, self.shapes,
+                                                                                            strict=True))))
+
+    def forward(self, *tensors: Tensor) -> Tensor:
+        flat = torch.cat([t.flatten(1) for t in tensors], dim=1) - self.center
+        return self.output_map.controls(self.network(flat), tensors[3], tensors[4])
+
+
 def _graph_module(policy: DPCPolicy, precision: str) -> nn.Module:
     """The module the graph of ``precision`` computes (``ValueError`` listing ``PRECISIONS`` if unknown)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    return _Float64Policy(policy) if precision == "float64" else _FoldedPolicy(policy).eval()
+
+
+def _reference_module(policy: DPCPolicy, precision: str) -> nn.Module:
+    """What parity compares the graph of ``precision`` with: the policy itself, in float32 or in float64 with the
+    float64 graph's float32 activations (so the float32 check covers the folding too)."""
     return _Float64Policy(policy) if precision == "float64" else copy.deepcopy(policy).float().eval()
 
 
@@ -168,12 +218,12 @@ def random_policy_inputs(policy: DPCPolicy, size: int, *, rng: np.random.Generat
 
 def check_parity(policy: DPCPolicy, path: Path, *, samples: int = 1000, seed: int = 0,
                  tolerance: float = PARITY_TOLERANCE, precision: str = "float32") -> float:
-    """Max |onnxruntime - torch| over ``samples`` random feature sets (input units), torch computing like the
-    graph (in ``precision``, output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or
+    """Max |onnxruntime - torch| over ``samples`` random feature sets (input units), torch computing the policy
+    in ``precision`` (unfolded; output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or
     the graph's output has another shape than the policy's."""
     inputs = random_policy_inputs(policy, samples, rng=np.random.default_rng(seed))
     with torch.no_grad():
-        expected = _graph_module(policy, precision)(*inputs.as_tuple()).float().numpy()
+        expected = _reference_module(policy, precision)(*inputs.as_tuple()).float().numpy()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
     (actual,) = session.run([OUTPUT_TENSOR], feed)

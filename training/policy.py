@@ -114,18 +114,24 @@ def _buffer(values: np.ndarray) -> Tensor:
 class DPCPolicy(nn.Module):
     """``U_f = pi(xi)``: MLP on the normalised features, output ``(B, N, nu)`` in physical input units.
 
-    ``u = input_lower + sigmoid(z) * (input_upper - input_lower)`` with ``z`` the network output, so every input
-    lies between the requested bounds (when ``input_lower <= input_upper``).
+    ``u = input_lower + s(z) * (input_upper - input_lower)`` with ``z`` the network output and
+    ``s(z) = clip((1 + 2 e) sigmoid(z) - e, 0, 1)``, ``e = output_stretch``, so every input lies between the
+    requested bounds (when ``input_lower <= input_upper``). With ``e = 0`` this is the plain sigmoid, which reaches
+    a bound only as ``z -> +-inf``: a valve is never quite shut. With ``e > 0`` both bounds are reached at a
+    finite ``z`` (``|z| >= log((1 + e) / e)``).
     """
 
     def __init__(self, *, past_window: int, horizon: int, ny: int, nu: int, nd: int, scaling: FeatureScaling,
-                 hidden: Sequence[int] = (100, 100, 100, 100), activation: str = "gelu") -> None:
+                 hidden: Sequence[int] = (100, 100, 100, 100), activation: str = "gelu",
+                 output_stretch: float = 0.0) -> None:
         super().__init__()
         for name, value in (("past_window", past_window), ("horizon", horizon), ("ny", ny), ("nu", nu), ("nd", nd)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"DPCPolicy {name} must be an integer >= 1, got {value!r}")
         if activation not in ACTIVATIONS:
             raise ValueError(f"DPCPolicy activation {activation!r} is unknown; expected one of {sorted(ACTIVATIONS)}")
+        if not 0.0 <= output_stretch <= 0.5:
+            raise ValueError(f"DPCPolicy output_stretch must be in [0, 0.5], got {output_stretch!r}")
         expected = {"output_center": ny, "disturbance_center": nd, "input_min": nu}
         for name, size in expected.items():
             if np.shape(getattr(scaling, name)) != (size,):
@@ -134,6 +140,7 @@ class DPCPolicy(nn.Module):
         self.past_window, self.horizon, self.ny, self.nu, self.nd = past_window, horizon, ny, nu, nd
         self.hidden = tuple(int(h) for h in hidden)
         self.activation = activation
+        self.output_stretch = float(output_stretch)
         span = np.maximum(np.asarray(scaling.input_max) - np.asarray(scaling.input_min), 1e-6)
         self.register_buffer("output_center", _buffer(scaling.output_center))
         self.register_buffer("output_scale", _buffer(scaling.output_scale))
@@ -205,8 +212,14 @@ class DPCPolicy(nn.Module):
                               disturbance_forecast)
         if not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):
             self.check_inputs(inputs)
-        z = self.network(self.features(inputs)).reshape(-1, self.horizon, self.nu)
-        return input_lower + torch.sigmoid(z) * (input_upper - input_lower)
+        return self.controls(self.network(self.features(inputs)), input_lower, input_upper)
+
+    def controls(self, z: Tensor, input_lower: Tensor, input_upper: Tensor) -> Tensor:
+        """The output map: network output ``z`` (B, N * nu) to controls (B, N, nu) between the input bounds."""
+        share = torch.sigmoid(z.reshape(-1, self.horizon, self.nu))
+        if self.output_stretch > 0.0:
+            share = ((1.0 + 2.0 * self.output_stretch) * share - self.output_stretch).clamp(0.0, 1.0)
+        return input_lower + share * (input_upper - input_lower)
 
     def act(self, inputs: PolicyInputs) -> Tensor:
         """``forward`` on a :class:`PolicyInputs`: controls (B, N, nu)."""
