@@ -45,11 +45,11 @@ def _batch_prefix(rows: Sequence[int]) -> Callable[[int], str]:
 
 
 def predict_arrays(policy: OnnxPolicy, arrays: Mapping[str, np.ndarray | None], *,
-                   row_prefix: Callable[[int], str], metrics: Metrics) -> PolicyOutputs:
+                   row_prefix: Callable[[int], str], metrics: Metrics, known_finite: bool = False) -> PolicyOutputs:
     """One batched prediction on (B, time, dim) arrays of ``policy.shapes``, counted in ``metrics``; errors name
-    ``row_prefix(row) + field``."""
+    ``row_prefix(row) + field``; ``known_finite``: see :meth:`OnnxPolicy.predict`."""
     start = time.perf_counter()
-    out = policy.predict(arrays, row_prefix=row_prefix)
+    out = policy.predict(arrays, row_prefix=row_prefix, known_finite=known_finite)
     fallbacks = int(np.count_nonzero(out.fallback))
     metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start,
                               trajectories=len(out.fallback), clipped=int(out.clipped.sum()), fallbacks=fallbacks)
@@ -98,7 +98,7 @@ def answer_one(body: bytes, *, registry: ModelRegistry, caller: Caller, metrics:
         caller.require_model(policy.name)
         arrays = stack_raw([item], policy.shapes, policy.default_bounds)
         if arrays is not None:
-            out = predict_arrays(policy, arrays, row_prefix=_no_prefix, metrics=metrics)
+            out = predict_arrays(policy, arrays, row_prefix=_no_prefix, metrics=metrics, known_finite=True)
             return _payload(policy, out, 0, item.request_id or request_id)
     return _answer_one_parsed(parse_object(body), registry=registry, caller=caller, metrics=metrics,
                               request_id=request_id, state=state, strict=may_hold_booleans(body))
@@ -158,7 +158,7 @@ def _answer_batch_raw(items: Sequence[RawRequest], *, registry: ModelRegistry, c
         stacked.append((policy, rows, arrays))
     responses: list[dict[str, Any] | None] = [None] * len(items)
     for policy, rows, arrays in stacked:
-        out = predict_arrays(policy, arrays, row_prefix=_batch_prefix(rows), metrics=metrics)
+        out = predict_arrays(policy, arrays, row_prefix=_batch_prefix(rows), metrics=metrics, known_finite=True)
         _fill_responses(responses, policy, out, rows, ids)
     return {"responses": responses}
 

@@ -163,20 +163,21 @@ class OnnxPolicy:
             raise ModelLoadError(f"model {self.name!r}: probe output is not finite "
                                  f"({int((~np.isfinite(out)).sum())} of {out.size} entries)")
 
-    def predict(self, inputs: Mapping[str, np.ndarray | None], *,
-                row_prefix: Callable[[int], str] = _no_prefix) -> PolicyOutputs:
+    def predict(self, inputs: Mapping[str, np.ndarray | None], *, row_prefix: Callable[[int], str] = _no_prefix,
+                known_finite: bool = False) -> PolicyOutputs:
         """Controls for a batch.
 
         ``inputs`` maps each name of ``INPUT_TENSORS`` to an array (B, time, dim) already of the shapes in
         :attr:`shapes`; ``input_lower``/``input_upper`` may be None (the physical limits). Raises
         :class:`InvalidInput` naming the field (prefixed by ``row_prefix(row)``) for non-finite values or
-        lower > upper.
+        lower > upper. ``known_finite``: the caller has checked that every given value is finite (the fast path's
+        range check does), so that pass over the inputs is skipped.
         """
-        feed = self._pre_process(inputs, row_prefix=row_prefix)
+        feed = self._pre_process(inputs, row_prefix=row_prefix, known_finite=known_finite)
         return self._post_process(self._run(feed), feed)
 
-    def _pre_process(self, inputs: Mapping[str, np.ndarray | None], *,
-                     row_prefix: Callable[[int], str]) -> dict[str, np.ndarray]:
+    def _pre_process(self, inputs: Mapping[str, np.ndarray | None], *, row_prefix: Callable[[int], str],
+                     known_finite: bool) -> dict[str, np.ndarray]:
         batch = inputs["past_outputs"].shape[0]  # type: ignore[union-attr]
         feed: dict[str, np.ndarray] = {}
         for field in INPUT_TENSORS:
@@ -192,8 +193,7 @@ class OnnxPolicy:
                 with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused just below
                     value = value.astype(np.float32)
             feed[field] = np.ascontiguousarray(value)
-        values = np.concatenate([feed[field].ravel() for field in INPUT_TENSORS])
-        if np.count_nonzero(np.isfinite(values)) != values.size:  # one pass over every input
+        if not known_finite and not self._all_finite(feed):
             for field in INPUT_TENSORS:
                 finite = np.isfinite(feed[field])
                 if not finite.all():
@@ -207,6 +207,11 @@ class OnnxPolicy:
             self._refuse_bounds(feed, lower, upper, row_prefix=row_prefix)
         feed["_lower"], feed["_upper"] = lower, upper
         return feed
+
+    @staticmethod
+    def _all_finite(feed: Mapping[str, np.ndarray]) -> bool:
+        values = np.concatenate([feed[field].ravel() for field in INPUT_TENSORS])
+        return np.count_nonzero(np.isfinite(values)) == values.size  # one pass over every input
 
     def _refuse_bounds(self, feed: Mapping[str, np.ndarray], lower: np.ndarray, upper: np.ndarray, *,
                        row_prefix: Callable[[int], str]) -> None:
