@@ -15,9 +15,10 @@ LOOP_DAYS    ?= 14
 LOOP_START   ?= 2026-01-10
 SEED         ?= 0
 # Offset-free feedback of the DPC loop against plant-model mismatch (emulator/client.py OffsetFeedback): integral
-# action of 3 K per K h towards lower bound + 0.2 K, chosen on a validation fortnight (2026-02-01) that is neither
-# the identification data nor the reported test weeks (docs/benchmarks.md, "Closed loop"). Empty = plain DPC.
-DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.2
+# action of 3 K per K h towards lower bound + 0.15 K, chosen for the 5-policy ensemble on a validation fortnight
+# (2026-02-01) that is neither the identification data nor the reported test weeks (docs/benchmarks.md,
+# "Closed loop"). Empty = plain DPC.
+DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.15
 
 DATA    := data/sysid.csv
 SSM     := artifacts/ssm/metrics.json

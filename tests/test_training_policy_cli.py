@@ -42,6 +42,8 @@ def test_policy_command_writes_onnx_evaluation_and_plot(artifact, tmp_path, caps
     report = json.loads((tmp_path / "policy.evaluation.json").read_text())
     assert report["evaluation"]["export"]["parity_samples"] == 200
     assert report["evaluation"]["training"]["updates"] == 6
+    assert [m["seed"] for m in report["evaluation"]["training"]["members"]] == [0, 1, 2, 3, 4]  # default ensemble
+    assert metadata["training_settings"]["ensemble"] == 5
     assert [h["update"] for h in report["history"]] == [0, 6]
     assert (tmp_path / "policy.evaluation.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -66,5 +68,6 @@ def test_help_lists_the_options(capsys) -> None:
         main(["policy", "--help"])
     assert exit_info.value.code == 0
     text = capsys.readouterr().out
-    for option in ("--ssm", "--out", "--config", "--updates", "--energy", "--comfort-margin", "--parity-samples"):
+    for option in ("--ssm", "--out", "--config", "--updates", "--ensemble", "--energy", "--comfort-margin",
+                   "--parity-samples"):
         assert option in text

@@ -12,7 +12,7 @@ from service.model_contract import MetadataError
 from training.artifact import ArtifactError, load_ssm
 from training.config import ConfigError, PolicyConfig, load_config_json
 from training.data import DatasetError, check_windows
-from training.dpc import plot_evaluation, train_policy, write_evaluation
+from training.dpc import plot_evaluation, train_ensemble, write_evaluation
 from training.export import export_checked, policy_metadata
 from training.losses import ENERGY_TERMS
 
@@ -24,6 +24,7 @@ HELP = "Learn the DPC policy through the frozen SSM artifact; write policy.onnx,
 _OVERRIDES: dict[str, str] = {
     "updates": "updates", "batch_size": "batch_size", "seed": "seed", "learning_rate": "learning_rate",
     "energy": "energy", "comfort_margin": "comfort_margin", "threads": "threads", "horizon": "horizon",
+    "ensemble": "ensemble",
 }
 
 
@@ -36,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--updates", type=int, help=f"Adam updates (default {defaults.updates})")
     parser.add_argument("--batch-size", type=int, help=f"samples per update (default {defaults.batch_size})")
     parser.add_argument("--seed", type=int, help=f"random seed (default {defaults.seed})")
+    parser.add_argument("--ensemble", type=int, help=f"policies trained with seeds seed, seed + 1, ..., served as the "
+                        f"mean of their trajectories (default {defaults.ensemble})")
     parser.add_argument("--learning-rate", type=float, help=f"Adam learning rate (default {defaults.learning_rate})")
     parser.add_argument("--energy", choices=sorted(ENERGY_TERMS), help=f"energy term (default {defaults.energy})")
     parser.add_argument("--comfort-margin", type=float,
@@ -71,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     except (ArtifactError, DatasetError, ConfigError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
-    result = train_policy(artifact.model, artifact.dataset, config=config, progress=not args.no_progress)
+    result = train_ensemble(artifact.model, artifact.dataset, config=config, progress=not args.no_progress)
     settings = {**config.to_dict(), "training_seconds": round(result.seconds, 2), "best_update": result.best_update,
                 "parameter_count": result.policy.parameter_count()}
     metadata = policy_metadata(result.policy, dataset=artifact.dataset, ssm_sha256=artifact.sha256,

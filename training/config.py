@@ -185,6 +185,11 @@ class PolicyConfig:
     1 = constant)."""
     seed: int = 0
     """Seed of the policy initialisation and of every D_ctrl draw."""
+    ensemble: int = 5
+    """Policies trained alike with seeds ``seed``, ``seed + 1``, ...; the exported graph answers the mean of their
+    trajectories (``training.ensemble``). On the built-in house's validation fortnight 5 policies gave the energy
+    of the best of 3 single seeds at its discomfort (796.7 kWh, 0.87 K h per zone; single seeds 796.7-822.9 kWh,
+    0.87-1.24 K h per zone, docs/benchmarks.md), for 5x the training and inference time."""
     threads: int = 1
     """torch.set_num_threads during training (1 thread: 27 s for 1,000 updates on the 2 shared cores, 2: 71 s)."""
     eval_every: int = 50
@@ -294,6 +299,8 @@ class PolicyConfig:
         if (not isinstance(self.closed_loop_start, int) or isinstance(self.closed_loop_start, bool)
                 or self.closed_loop_start < 0):
             raise ConfigError(f"PolicyConfig.closed_loop_start must be an integer >= 0, got {self.closed_loop_start!r}")
+        if not isinstance(self.ensemble, int) or self.ensemble < 1:
+            raise ConfigError(f"PolicyConfig.ensemble must be an integer >= 1, got {self.ensemble!r}")
         if not 0.0 <= self.output_stretch <= 0.5:
             raise ConfigError(f"PolicyConfig.output_stretch must be in [0, 0.5], got {self.output_stretch!r}")
         if not 0.0 < self.final_learning_rate_share <= 1.0:

@@ -4,6 +4,7 @@ evaluation (the paper's Fig. 2: closed loop on the learned model, on the test se
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -18,20 +19,21 @@ from tqdm import tqdm
 from training.closed_loop import closed_loop_states, rollout_starts
 from training.config import PolicyConfig
 from training.data import Dataset
+from training.ensemble import PolicyEnsemble
 from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
 from training.rollout import Rollout, StateSpaceModel, rollout
 from training.sampling import ControlSampler
 
 __all__ = ["PolicyTrainingResult", "build_policy", "evaluate_policy", "plot_evaluation", "policy_loss",
-           "train_policy", "write_evaluation"]
+           "train_ensemble", "train_policy", "write_evaluation"]
 
 
 @dataclass(frozen=True)
 class PolicyTrainingResult:
     """A trained policy (eval mode, the weights of the best dev loss) with its training record."""
 
-    policy: DPCPolicy
+    policy: DPCPolicy | PolicyEnsemble
     history: list[dict[str, float | None]]
     """One entry per dev evaluation: 'update', 'train_loss' (mean since the last entry; None at update 0) and the
     dev loss terms ('dev_total', 'dev_energy', ...)."""
@@ -43,6 +45,8 @@ class PolicyTrainingResult:
     """Wall-clock time of the training loop, s."""
     test_inputs: PolicyInputs
     """The test set of D_ctrl the evaluation ran on."""
+    members: tuple[PolicyTrainingResult, ...] = ()
+    """For an ensemble: each member's own training result (history, best update, evaluation), in seed order."""
 
 
 def build_policy(dataset: Dataset, *, past_window: int, config: PolicyConfig) -> DPCPolicy:
@@ -159,8 +163,32 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
                                 seconds=seconds, test_inputs=test)
 
 
-def evaluate_policy(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *, dataset: Dataset,
-                    config: PolicyConfig) -> dict[str, Any]:
+def train_ensemble(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
+                   progress: bool = True) -> PolicyTrainingResult:
+    """``config.ensemble`` policies trained by :func:`train_policy` with seeds ``config.seed``, ``config.seed + 1``,
+    ...; their :class:`PolicyEnsemble` evaluated on the first member's test set. With ``ensemble == 1``, the one
+    policy. ``history`` and ``best_update`` are the first member's, ``seconds`` the sum."""
+    if config.ensemble == 1:
+        return train_policy(model, dataset, config=config, progress=progress)
+    members = tuple(train_policy(model, dataset, config=dataclasses.replace(config, seed=config.seed + k),
+                                 progress=progress) for k in range(config.ensemble))
+    first = members[0]
+    ensemble = PolicyEnsemble([member.policy for member in members]).eval()  # type: ignore[misc]
+    evaluation = evaluate_policy(ensemble, model, first.test_inputs, dataset=dataset, config=config)
+    seconds = sum(member.seconds for member in members)
+    evaluation["training"] = {"updates": config.updates, "batch_size": config.batch_size, "seconds": seconds,
+                              "best_update": first.best_update, "parameter_count": ensemble.parameter_count(),
+                              "members": [{"seed": config.seed + k, **member.evaluation["training"],
+                                           "output_violation_k": member.evaluation["output_violation_k"],
+                                           "loss": member.evaluation["loss"]}
+                                          for k, member in enumerate(members)]}
+    return PolicyTrainingResult(policy=ensemble, history=first.history, evaluation=evaluation,
+                                best_update=first.best_update, seconds=seconds, test_inputs=first.test_inputs,
+                                members=members)
+
+
+def evaluate_policy(policy: DPCPolicy | PolicyEnsemble, model: StateSpaceModel, inputs: PolicyInputs, *,
+                    dataset: Dataset, config: PolicyConfig) -> dict[str, Any]:
     """Nominal closed-loop statistics on the learned model for ``inputs`` (B samples).
 
     Output violations are measured against the requested comfort bounds (not the tightened ones), K; input
@@ -197,7 +225,7 @@ def write_evaluation(result: PolicyTrainingResult, path: Path) -> None:
     Path(path).write_text(json.dumps({"evaluation": result.evaluation, "history": result.history}, indent=2) + "\n")
 
 
-def plot_evaluation(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, path: Path, *,
+def plot_evaluation(policy: DPCPolicy | PolicyEnsemble, model: StateSpaceModel, inputs: PolicyInputs, path: Path, *,
                     dataset: Dataset, samples: int = 3) -> None:
     """PNG: for the first ``samples`` samples, predicted zone temperatures with their comfort bounds (left) and
     the input trajectory (right: flows, supply temperature on a second axis when present)."""

@@ -33,6 +33,7 @@ from torch import Tensor, nn
 
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
 from training.data import Dataset
+from training.ensemble import PolicyEnsemble, members_of
 from training.policy import DPCPolicy, PolicyInputs
 
 __all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_parity", "export_checked",
@@ -117,21 +118,40 @@ class _FoldedPolicy(nn.Module):
         return self.output_map.controls(self.network(flat), tensors[3], tensors[4])
 
 
-def _graph_module(policy: DPCPolicy, precision: str) -> nn.Module:
+class _Mean(nn.Module):
+    """The mean of several modules' outputs (an ensemble's graph); one module is passed through."""
+
+    def __init__(self, modules: list[nn.Module]) -> None:
+        super().__init__()
+        self.parts = nn.ModuleList(modules)
+
+    def forward(self, *tensors: Tensor) -> Tensor:
+        if len(self.parts) == 1:
+            return self.parts[0](*tensors)
+        total = self.parts[0](*tensors)
+        for part in self.parts[1:]:
+            total = total + part(*tensors)
+        return total / len(self.parts)
+
+
+def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
     """The module the graph of ``precision`` computes (``ValueError`` listing ``PRECISIONS`` if unknown)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-    return _Float64Policy(policy) if precision == "float64" else _FoldedPolicy(policy).eval()
+    build = _Float64Policy if precision == "float64" else _FoldedPolicy
+    return _Mean([build(member) for member in members_of(policy)]).eval()
 
 
-def _reference_module(policy: DPCPolicy, precision: str) -> nn.Module:
+def _reference_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
     """What parity compares the graph of ``precision`` with: the policy itself, in float32 or in float64 with the
     float64 graph's float32 activations (so the float32 check covers the folding too)."""
-    return _Float64Policy(policy) if precision == "float64" else copy.deepcopy(policy).float().eval()
+    if precision == "float64":
+        return _Mean([_Float64Policy(member) for member in members_of(policy)]).eval()
+    return _Mean([copy.deepcopy(member).float().eval() for member in members_of(policy)]).eval()
 
 
-def policy_metadata(policy: DPCPolicy, *, dataset: Dataset, ssm_sha256: str, training_settings: Mapping[str, Any],
-                    model_version: str | None = None) -> dict[str, Any]:
+def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, dataset: Dataset, ssm_sha256: str,
+                    training_settings: Mapping[str, Any], model_version: str | None = None) -> dict[str, Any]:
     """The contract values of ``policy``: dimensions, names and units from ``dataset``, the SSM's weights hash and
     the training settings. ``model_version`` defaults to ``"dpc-"`` + the first 12 hex digits of the sha256 of the
     policy's parameters (deterministic for a given training)."""
@@ -163,7 +183,8 @@ def policy_metadata(policy: DPCPolicy, *, dataset: Dataset, ssm_sha256: str, tra
     }
 
 
-def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any], precision: str = "float32") -> None:
+def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: Mapping[str, Any],
+                  precision: str = "float32") -> None:
     """Write ``policy`` as an ONNX graph computing in ``precision`` with ``metadata`` (see :func:`policy_metadata`)
     to ``path``.
 
@@ -199,7 +220,7 @@ def export_policy(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any],
     onnx.save(model, str(path))
 
 
-def random_policy_inputs(policy: DPCPolicy, size: int, *, rng: np.random.Generator) -> PolicyInputs:
+def random_policy_inputs(policy: DPCPolicy | PolicyEnsemble, size: int, *, rng: np.random.Generator) -> PolicyInputs:
     """``size`` random, physically plausible feature sets for ``policy`` (float32): temperatures and disturbances
     within +-3 of the policy's normalisation scales around its centers, lower <= upper for every bound."""
     p, n, ny, nu, nd = policy.past_window, policy.horizon, policy.ny, policy.nu, policy.nd
@@ -216,7 +237,7 @@ def random_policy_inputs(policy: DPCPolicy, size: int, *, rng: np.random.Generat
     return PolicyInputs(*(torch.as_tensor(a, dtype=torch.float32) for a in arrays))
 
 
-def check_parity(policy: DPCPolicy, path: Path, *, samples: int = 1000, seed: int = 0,
+def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, samples: int = 1000, seed: int = 0,
                  tolerance: float = PARITY_TOLERANCE, precision: str = "float32") -> float:
     """Max |onnxruntime - torch| over ``samples`` random feature sets (input units), torch computing the policy
     in ``precision`` (unfolded; output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or
@@ -237,8 +258,8 @@ def check_parity(policy: DPCPolicy, path: Path, *, samples: int = 1000, seed: in
     return difference
 
 
-def export_checked(policy: DPCPolicy, path: Path, *, metadata: Mapping[str, Any], samples: int = 1000, seed: int = 0,
-                   tolerance: float = PARITY_TOLERANCE) -> tuple[str, float]:
+def export_checked(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: Mapping[str, Any],
+                   samples: int = 1000, seed: int = 0, tolerance: float = PARITY_TOLERANCE) -> tuple[str, float]:
     """Export in float32 and check parity; if that misses ``tolerance``, export in float64 instead and check again.
 
     Returns (precision written, max |onnxruntime - torch|); raises :class:`ExportError` if float64 misses too.

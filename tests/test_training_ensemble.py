@@ -1,0 +1,90 @@
+"""Policy ensembles: the mean of the members' trajectories, inside the bounds, trained by seed, exported as one."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
+from tests.test_training_policy import ToyPlant, make_policy, random_inputs, toy_dataset
+from training.config import ConfigError, PolicyConfig
+from training.dpc import train_ensemble
+from training.ensemble import PolicyEnsemble, members_of
+from training.export import PARITY_TOLERANCE, check_parity, export_checked, policy_metadata
+
+
+def _members(count: int = 3) -> list:
+    members = [make_policy(seed=seed) for seed in range(count)]
+    with torch.no_grad():  # outputs that differ and saturate: the mean is not any one member
+        for member in members:
+            member.network[-1].weight.mul_(50.0)
+    return members
+
+
+def test_ensemble_is_the_mean_of_its_members_and_stays_inside_the_bounds() -> None:
+    members = _members()
+    ensemble = PolicyEnsemble(members)
+    inputs = random_inputs(members[0], 32)
+    with torch.no_grad():
+        each = torch.stack([member.act(inputs) for member in members])
+        mean = ensemble.act(inputs)
+    torch.testing.assert_close(mean, each.mean(dim=0))
+    assert not torch.allclose(each[0], each[1])
+    assert torch.all(mean >= inputs.input_lower) and torch.all(mean <= inputs.input_upper)
+    assert ensemble.parameter_count() == 3 * members[0].parameter_count()
+    assert (ensemble.horizon, ensemble.nu) == (members[0].horizon, members[0].nu)
+    torch.testing.assert_close(ensemble.input_min, members[0].input_min)
+    assert members_of(ensemble) == members and members_of(members[0]) == [members[0]]
+
+
+def test_members_of_other_dimensions_are_refused_naming_the_dimension() -> None:
+    with pytest.raises(ValueError, match=r"member 1 has horizon=5, expected 6 as member 0"):
+        PolicyEnsemble([make_policy(horizon=6), make_policy(horizon=5)])
+    with pytest.raises(ValueError, match="at least one member"):
+        PolicyEnsemble([])
+
+
+def test_ensemble_exports_as_one_graph_that_matches_the_mean(tmp_path: Path) -> None:
+    data = toy_dataset(ny=2)
+    members = [make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1, seed=seed) for seed in range(3)]
+    ensemble = PolicyEnsemble(members).eval()
+    metadata = policy_metadata(ensemble, dataset=data, ssm_sha256="cd" * 32, training_settings={"ensemble": 3})
+    path = tmp_path / "ensemble.onnx"
+    precision, parity = export_checked(ensemble, path, metadata=metadata, samples=500)
+    assert precision == "float32" and parity <= PARITY_TOLERANCE
+    inputs = random_inputs(members[0], 8, seed=3)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {name: t.numpy() for name, t in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
+    with torch.no_grad():
+        expected = torch.stack([member.act(inputs) for member in members]).mean(dim=0).numpy()
+    np.testing.assert_allclose(session.run([OUTPUT_TENSOR], feed)[0], expected, atol=PARITY_TOLERANCE, rtol=0)
+    with pytest.raises(Exception, match="max"):  # one member alone is another policy
+        check_parity(members[0], path, samples=100)
+
+
+def test_train_ensemble_trains_one_member_per_seed_and_evaluates_their_mean() -> None:
+    data = toy_dataset(ny=2, steps=300)
+    config = PolicyConfig(horizon=4, hidden=(8,), updates=4, batch_size=8, dev_size=16, test_size=16, eval_every=2,
+                          closed_loop_share=0.0, ensemble=2, seed=5)
+    result = train_ensemble(ToyPlant(ny=2, past_window=4), data, config=config, progress=False)
+    assert isinstance(result.policy, PolicyEnsemble) and len(result.members) == 2
+    first, second = (member.policy for member in result.members)
+    assert not torch.allclose(first.network[0].weight, second.network[0].weight)  # seeds 5 and 6
+    solo = train_ensemble(ToyPlant(ny=2, past_window=4), data, config=dataclasses.replace(config, ensemble=1),
+                          progress=False)
+    torch.testing.assert_close(solo.policy.network[0].weight, first.network[0].weight)  # member 0 = seed 5 alone
+    members = result.evaluation["training"]["members"]
+    assert [m["seed"] for m in members] == [5, 6] and result.seconds == pytest.approx(sum(m["seconds"]
+                                                                                        for m in members))
+    assert result.evaluation["training"]["parameter_count"] == 2 * first.parameter_count()
+
+
+@pytest.mark.parametrize("value", [0, -1, 2.5])
+def test_ensemble_size_must_be_a_positive_integer(value) -> None:
+    with pytest.raises(ConfigError, match=rf"PolicyConfig.ensemble must be an integer >= 1, got {value}"):
+        PolicyConfig(ensemble=value)
