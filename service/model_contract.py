@@ -22,6 +22,7 @@ not clip: the service clips into the request's input bounds.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -129,6 +130,8 @@ def decode_metadata(props: Mapping[str, str]) -> dict[str, Any]:
     if not isinstance(out["training_settings"], dict):
         raise MetadataError("metadata 'training_settings' must be a JSON object")
     for lo, hi, name in zip(out["input_min"], out["input_max"], out["input_names"], strict=True):
-        if not (isinstance(lo, int | float) and isinstance(hi, int | float) and lo <= hi):
-            raise MetadataError(f"metadata input limits for {name!r} must be numbers with min <= max, got {lo}, {hi}")
+        if not (isinstance(lo, int | float) and isinstance(hi, int | float) and math.isfinite(lo)
+                and math.isfinite(hi) and lo <= hi):
+            raise MetadataError(f"metadata input limits for {name!r} must be finite numbers with min <= max, "
+                                f"got {lo}, {hi}")
     return out

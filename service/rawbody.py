@@ -94,15 +94,12 @@ def _delimiters(shapes: tuple[tuple[int, int], ...], batch: int) -> bytes:
 
 def _parse_numbers(text: bytes) -> np.ndarray | None:
     """The numbers of ``text``, a JSON array of (nested arrays of) numbers, flattened in order: (n,) float64; None
-    if simdjson refuses it (a number out of float64's range or another value)."""
-    parser = simdjson.Parser()  # one per call: a parser is not reentrant, and making one costs ~1 us
+    if simdjson refuses it (a float out of float64's range: ValueError; an integer beyond 64 bits: RuntimeError;
+    any other value: TypeError), and the reference path answers."""
+    parser = simdjson.Parser()  # one per call: a parser holds its last document and is not reentrant
     try:
-        document = parser.parse(text)
-        try:
-            return np.frombuffer(document.as_buffer(of_type="d"), dtype=np.float64)
-        finally:
-            del document  # the parser may be freed only when no element of it is referenced
-    except (ValueError, TypeError):
+        return np.frombuffer(parser.parse(text).as_buffer(of_type="d"), dtype=np.float64)  # as_buffer copies
+    except (ValueError, TypeError, RuntimeError):
         return None
 
 

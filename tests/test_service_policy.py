@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -91,6 +93,19 @@ def test_load_reads_identity_and_metadata(tmp_path: Path) -> None:
 def test_load_of_a_missing_file_names_it(tmp_path: Path) -> None:
     with pytest.raises(ModelLoadError, match=r"model 'gone': cannot read .*gone.onnx: No such file"):
         OnnxPolicy.load(tmp_path / "gone.onnx")
+
+
+def test_a_model_with_infinite_input_limits_is_refused_naming_the_input(tmp_path: Path) -> None:
+    # the limits fill left-out input bounds, which the fast path does not check again for finiteness
+    path = tmp_path / "p.onnx"
+    write_policy_onnx(path, ny=2, nu=3, nd=1, past_window=4, horizon=3)
+    model = onnx.load(str(path))
+    limits = next(p for p in model.metadata_props if p.key == "input_max")
+    limits.value = json.dumps([80.0, float("inf"), 0.1])  # what a writer that skips encode_metadata could store
+    onnx.save(model, str(path))
+    with pytest.raises(ModelLoadError, match=r"input limits for 'input_1' must be finite numbers with "
+                                             r"min <= max, got 0.0, inf"):
+        OnnxPolicy.load(path)
 
 
 def test_non_finite_input_names_the_batch_row_and_cell(tmp_path: Path) -> None:

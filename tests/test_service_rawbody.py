@@ -178,6 +178,27 @@ def test_a_declined_body_is_answered_by_the_reference_path_and_counted_once(two_
     assert 'dpc_trajectories_total{model="a"} 5' in metrics and 'dpc_trajectories_total{model="b"} 4' in metrics
 
 
+@pytest.mark.parametrize(("integer", "status"), [(b"123456789012345678901234567890", 200),
+                                                  (b"-9223372036854775809", 200), (b"9" * 400, 400)],
+                         ids=["30-digits", "below-int64", "400-digits-infinite"])
+def test_integers_beyond_64_bits_are_declined_and_answered_by_the_reference_path(integer: bytes, status: int,
+                                                                                 two_models: Path) -> None:
+    body = _body(seed=3, model="a")
+    body["past_outputs"][0][0] = 0.125  # a unique token to replace with the integer's digits
+    raw = orjson.dumps(body).replace(b"0.125", integer, 1)
+    assert _fast(raw) is None
+    assert _fast(b'{"requests": [' + raw + b"]}", batch=True) is None
+    with serve_in_process(create_app(Settings(model_dir=two_models))) as client:
+        single = client.post("/v1/control", content=raw)
+        batch = client.post("/v1/control/batch", content=b'{"requests": [' + raw + b"]}")
+    # the reference path reads the integer as a float (orjson), or refuses it when that float is infinite
+    assert single.status_code == batch.status_code == status, single.text
+    if status == 200:
+        assert single.json()["controls"] == batch.json()["responses"][0]["controls"]
+    else:
+        assert single.json()["detail"].startswith("body: malformed JSON (number is infinity when parsed as double")
+
+
 def test_errors_of_declined_bodies_are_the_reference_messages(two_models: Path) -> None:
     ragged = _body(seed=1, model="a")
     _ragged(ragged)
