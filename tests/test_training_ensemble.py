@@ -15,7 +15,8 @@ from tests.test_training_policy import ToyPlant, make_policy, random_inputs, toy
 from training.config import ConfigError, PolicyConfig
 from training.dpc import train_ensemble
 from training.ensemble import PolicyEnsemble, members_of
-from training.export import PARITY_TOLERANCE, check_parity, export_checked, policy_metadata
+from training.export import PARITY_TOLERANCE, ExportError, check_parity, export_checked, policy_metadata
+from training.policy import DPCPolicy, FeatureScaling
 
 
 def _members(count: int = 3) -> list:
@@ -63,7 +64,7 @@ def test_ensemble_exports_as_one_graph_that_matches_the_mean(tmp_path: Path) -> 
     with torch.no_grad():
         expected = torch.stack([member.act(inputs) for member in members]).mean(dim=0).numpy()
     np.testing.assert_allclose(session.run([OUTPUT_TENSOR], feed)[0], expected, atol=PARITY_TOLERANCE, rtol=0)
-    with pytest.raises(Exception, match="max"):  # one member alone is another policy
+    with pytest.raises(ExportError, match="max"):  # one member alone is another policy
         check_parity(members[0], path, samples=100)
 
 
@@ -82,9 +83,25 @@ def test_train_ensemble_trains_one_member_per_seed_and_evaluates_their_mean() ->
     assert [m["seed"] for m in members] == [5, 6] and result.seconds == pytest.approx(sum(m["seconds"]
                                                                                         for m in members))
     assert result.evaluation["training"]["parameter_count"] == 2 * first.parameter_count()
+    assert solo.evaluation["training"]["members"][0]["seed"] == 5 and solo.members == ()  # the same shape of JSON
+    # every member is judged on the ensemble's test set: member 0's figures are its own evaluation's
+    assert members[0]["loss"] == result.members[0].evaluation["loss"]
 
 
-@pytest.mark.parametrize("value", [0, -1, 2.5])
+def test_members_may_differ_in_width_activation_and_scaling(tmp_path: Path) -> None:
+    data = toy_dataset(ny=2)
+    wide = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1, hidden=(24, 8), seed=1)
+    other_scaling = FeatureScaling(output_center=np.array([18.0, 23.0]), output_scale=np.array([0.5, 4.0]),
+                                   disturbance_center=np.array([-3.0]), disturbance_scale=np.array([2.0]),
+                                   input_min=np.zeros(3), input_max=np.array([1.0, 1.5, 2.0]))
+    tanh = DPCPolicy(past_window=4, horizon=6, ny=2, nu=3, nd=1, scaling=other_scaling, hidden=(16,),
+                     activation="tanh", output_stretch=0.1)
+    ensemble = PolicyEnsemble([make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1), wide, tanh]).eval()
+    metadata = policy_metadata(ensemble, dataset=data, ssm_sha256="cd" * 32, training_settings={})
+    assert export_checked(ensemble, tmp_path / "mixed.onnx", metadata=metadata, samples=500)[1] <= PARITY_TOLERANCE
+
+
+@pytest.mark.parametrize("value", [0, -1, 2.5, True])
 def test_ensemble_size_must_be_a_positive_integer(value) -> None:
     with pytest.raises(ConfigError, match=rf"PolicyConfig.ensemble must be an integer >= 1, got {value}"):
         PolicyConfig(ensemble=value)

@@ -299,9 +299,9 @@ class PolicyConfig:
         if (not isinstance(self.closed_loop_start, int) or isinstance(self.closed_loop_start, bool)
                 or self.closed_loop_start < 0):
             raise ConfigError(f"PolicyConfig.closed_loop_start must be an integer >= 0, got {self.closed_loop_start!r}")
-        if not isinstance(self.ensemble, int) or self.ensemble < 1:
+        if not isinstance(self.ensemble, int) or isinstance(self.ensemble, bool) or self.ensemble < 1:
             raise ConfigError(f"PolicyConfig.ensemble must be an integer >= 1, got {self.ensemble!r}")
-        if not 0.0 <= self.output_stretch <= 0.5:
+        if not isinstance(self.output_stretch, int | float) or not 0.0 <= self.output_stretch <= 0.5:
             raise ConfigError(f"PolicyConfig.output_stretch must be in [0, 0.5], got {self.output_stretch!r}")
         if not 0.0 < self.final_learning_rate_share <= 1.0:
             raise ConfigError(f"PolicyConfig.final_learning_rate_share must be in (0, 1], got "

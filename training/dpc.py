@@ -166,25 +166,27 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
 def train_ensemble(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
                    progress: bool = True) -> PolicyTrainingResult:
     """``config.ensemble`` policies trained by :func:`train_policy` with seeds ``config.seed``, ``config.seed + 1``,
-    ...; their :class:`PolicyEnsemble` evaluated on the first member's test set. With ``ensemble == 1``, the one
-    policy. ``history`` and ``best_update`` are the first member's, ``seconds`` the sum."""
-    if config.ensemble == 1:
-        return train_policy(model, dataset, config=config, progress=progress)
+    ...; their :class:`PolicyEnsemble` (the one policy when ``ensemble == 1``) and every member evaluated on the
+    first member's test set, the members' figures under ``evaluation["training"]["members"]``. ``history`` and
+    ``best_update`` are the first member's, ``seconds`` the sum."""
     members = tuple(train_policy(model, dataset, config=dataclasses.replace(config, seed=config.seed + k),
                                  progress=progress) for k in range(config.ensemble))
     first = members[0]
-    ensemble = PolicyEnsemble([member.policy for member in members]).eval()  # type: ignore[misc]
-    evaluation = evaluate_policy(ensemble, model, first.test_inputs, dataset=dataset, config=config)
+    policy = first.policy if len(members) == 1 else PolicyEnsemble([m.policy for m in members]).eval()
+    evaluation = evaluate_policy(policy, model, first.test_inputs, dataset=dataset, config=config)
+    rows = []
+    for k, member in enumerate(members):
+        own = member.evaluation if k == 0 else evaluate_policy(member.policy, model, first.test_inputs,
+                                                               dataset=dataset, config=config)
+        rows.append({"seed": config.seed + k, **member.evaluation["training"],
+                     "output_violation_k": own["output_violation_k"], "loss": own["loss"]})
     seconds = sum(member.seconds for member in members)
     evaluation["training"] = {"updates": config.updates, "batch_size": config.batch_size, "seconds": seconds,
-                              "best_update": first.best_update, "parameter_count": ensemble.parameter_count(),
-                              "members": [{"seed": config.seed + k, **member.evaluation["training"],
-                                           "output_violation_k": member.evaluation["output_violation_k"],
-                                           "loss": member.evaluation["loss"]}
-                                          for k, member in enumerate(members)]}
-    return PolicyTrainingResult(policy=ensemble, history=first.history, evaluation=evaluation,
+                              "best_update": first.best_update, "parameter_count": policy.parameter_count(),
+                              "members": rows}
+    return PolicyTrainingResult(policy=policy, history=first.history, evaluation=evaluation,
                                 best_update=first.best_update, seconds=seconds, test_inputs=first.test_inputs,
-                                members=members)
+                                members=members if len(members) > 1 else ())
 
 
 def evaluate_policy(policy: DPCPolicy | PolicyEnsemble, model: StateSpaceModel, inputs: PolicyInputs, *,

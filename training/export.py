@@ -1,4 +1,5 @@
-"""Export of a trained :class:`~training.policy.DPCPolicy` to ``policy.onnx`` (contract: service/model_contract.py).
+"""Export of a trained policy (a :class:`~training.policy.DPCPolicy` or a :class:`~training.ensemble.PolicyEnsemble`)
+to ``policy.onnx`` (contract: service/model_contract.py).
 
 The graph takes the six physical-unit feature tensors by name with a dynamic batch dimension and returns
 ``controls`` (B, N, nu) in physical units; the normalisation and the sigmoid scaling are inside it. Inputs and
@@ -222,9 +223,11 @@ def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: M
 
 def random_policy_inputs(policy: DPCPolicy | PolicyEnsemble, size: int, *, rng: np.random.Generator) -> PolicyInputs:
     """``size`` random, physically plausible feature sets for ``policy`` (float32): temperatures and disturbances
-    within +-3 of the policy's normalisation scales around its centers, lower <= upper for every bound."""
+    within +-3 of the policy's normalisation scales around its centers (temperatures at least +-5 K, so that a zone
+    whose training data hardly varied is still checked at the offsets a building meets), lower <= upper for every
+    bound."""
     p, n, ny, nu, nd = policy.past_window, policy.horizon, policy.ny, policy.nu, policy.nd
-    y_c, y_s = policy.output_center.numpy(), policy.output_scale.numpy()
+    y_c, y_s = policy.output_center.numpy(), np.maximum(policy.output_scale.numpy(), 5.0 / 3.0)
     d_c, d_s = policy.disturbance_center.numpy(), policy.disturbance_scale.numpy()
     u_min, span = policy.input_min.numpy(), policy.input_span.numpy()
     past = y_c + y_s * rng.uniform(-3, 3, size=(size, p, ny))
