@@ -6,9 +6,10 @@
 One server process serves the app of ``create_app()`` plus ``POST /bench/constant``, which reads the same body and
 answers a constant, pre-encoded response of the same size (the ceiling for any route of this framework and server).
 Rounds alternate between the endpoints, so the machine's load hits each alike. Printed: requests/s, p50 and p99
-latency per endpoint, the ratio control/constant, trajectories/s of the batch route (64 per request) and of the
-same 64 through the Open Inference Protocol's binary tensor extension, and the
-resident memory (VmRSS, VmHWM) of ``python -m service`` itself with one model after traffic.
+latency and the server process's CPU time per request (from /proc) per endpoint, the ratio control/constant,
+trajectories/s of the batch route (64 per request), also per second of server CPU, and of the same 64 through the
+Open Inference Protocol's binary tensor extension, and the resident memory (VmRSS, VmHWM) of ``python -m service``
+itself with one model after traffic.
 
 The load generator is a lean asyncio HTTP/1.1 client in this process (pre-built requests, no HTTP library), on the
 same machine as the server: on 2 cores, client and server share the CPU.
@@ -106,6 +107,12 @@ def _rss_mb(pid: int) -> tuple[float, float]:
     return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far, s (its threads included)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _stop(process: subprocess.Popen[bytes]) -> None:
     process.send_signal(signal.SIGTERM)
     try:
@@ -158,10 +165,13 @@ def run(args: argparse.Namespace) -> int:
                         "binary": _request("/v2/models/policy/infer", binary, binary_headers)}
             asyncio.run(load(port, requests["control"], clients=args.clients, seconds=1.0))  # warm-up
             results: dict[str, list[list[float]]] = {name: [] for name in requests}
+            server_cpu: dict[str, float] = dict.fromkeys(requests, 0.0)
             for _ in range(args.rounds):
                 for name, request in requests.items():
+                    before = _cpu_seconds(server.pid)
                     results[name].append(asyncio.run(load(port, request, clients=args.clients,
                                                           seconds=args.seconds)))
+                    server_cpu[name] += _cpu_seconds(server.pid) - before
         finally:
             _stop(server)
         rss, hwm = measure_rss(model_dir, body)
@@ -173,6 +183,10 @@ def run(args: argparse.Namespace) -> int:
         merged = sorted(x for r in results[name] for x in r)
         return merged[min(len(merged) - 1, int(q * len(merged)))] * 1e3
 
+    def cpu_ms(name: str) -> float:
+        """The server's CPU time per answered request, ms."""
+        return server_cpu[name] / max(1, sum(len(r) for r in results[name])) * 1e3
+
     ratio = rate("control") / rate("constant")
     batch_per_s = rate("batch") * args.batch
     binary_per_s = rate("binary") * args.batch
@@ -183,13 +197,16 @@ def run(args: argparse.Namespace) -> int:
     for name, label in (("control", "POST /v1/control"), ("constant", "POST /bench/constant (reads body)"),
                         ("batch", f"POST /v1/control/batch x{args.batch}"),
                         ("binary", f"POST /v2/.../infer binary, B={args.batch}")):
-        print(f"  {label:<36} {rate(name):8.0f} req/s   p50 {pct(name, 0.5):6.2f} ms   p99 {pct(name, 0.99):6.2f} ms")
+        print(f"  {label:<36} {rate(name):8.0f} req/s   p50 {pct(name, 0.5):6.2f} ms   p99 {pct(name, 0.99):6.2f} ms"
+              f"   server CPU {cpu_ms(name):6.3f} ms/request")
     print(f"  control / constant throughput          {ratio:8.2f}     target >= {TARGET_RATIO:.2f}  "
           f"{'OK' if ratio >= TARGET_RATIO else 'MISSED'}")
     print(f"  control p99                            {pct('control', 0.99):8.2f} ms  target <= {TARGET_P99_MS:.0f} ms  "
           f"{'OK' if pct('control', 0.99) <= TARGET_P99_MS else 'MISSED'}")
     print(f"  batch route                            {batch_per_s:8.0f} trajectories/s  target >= "
           f"{TARGET_BATCH_PER_S:,.0f}  {'OK' if batch_per_s >= TARGET_BATCH_PER_S else 'MISSED'}")
+    print(f"  batch route per server CPU-second      {args.batch / (cpu_ms('batch') * 1e-3):8.0f} trajectories "
+          "(capacity of one worker's core, the load generator's share of the 2 cores excluded)")
     print(f"  v2 infer, binary tensors               {binary_per_s:8.0f} trajectories/s")
     print(f"  python -m service, 1 worker, 1 model   VmRSS {rss:6.1f} MB, peak VmHWM {hwm:6.1f} MB  target <= "
           f"{TARGET_RSS_MB:.0f} MB  {'OK' if hwm <= TARGET_RSS_MB else 'MISSED'}")
