@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -15,7 +16,14 @@ from tests.test_training_policy import ToyPlant, make_policy, random_inputs, toy
 from training.config import ConfigError, PolicyConfig
 from training.dpc import train_ensemble
 from training.ensemble import PolicyEnsemble, members_of
-from training.export import PARITY_TOLERANCE, ExportError, check_parity, export_checked, policy_metadata
+from training.export import (
+    PARITY_TOLERANCE,
+    ExportError,
+    _StackedEnsemble,
+    check_parity,
+    export_checked,
+    policy_metadata,
+)
 from training.policy import DPCPolicy, FeatureScaling
 
 
@@ -50,7 +58,8 @@ def test_members_of_other_dimensions_are_refused_naming_the_dimension() -> None:
         PolicyEnsemble([])
 
 
-def test_ensemble_exports_as_one_graph_that_matches_the_mean(tmp_path: Path) -> None:
+def test_ensemble_exports_as_one_graph_that_matches_the_mean(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     data = toy_dataset(ny=2)
     members = [make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1, seed=seed) for seed in range(3)]
     ensemble = PolicyEnsemble(members).eval()
@@ -66,6 +75,10 @@ def test_ensemble_exports_as_one_graph_that_matches_the_mean(tmp_path: Path) -> 
     np.testing.assert_allclose(session.run([OUTPUT_TENSOR], feed)[0], expected, atol=PARITY_TOLERANCE, rtol=0)
     with pytest.raises(ExportError, match="max"):  # one member alone is another policy
         check_parity(members[0], path, samples=100)
+    monkeypatch.setattr(_StackedEnsemble, "fits", staticmethod(lambda members: False))
+    export_checked(ensemble, tmp_path / "side_by_side.onnx", metadata=metadata, samples=10)
+    stacked, side_by_side = (len(onnx.load(str(p)).graph.node) for p in (path, tmp_path / "side_by_side.onnx"))
+    assert stacked < 0.75 * side_by_side  # one network over the member axis, not three graphs and their mean
 
 
 def test_train_ensemble_trains_one_member_per_seed_and_evaluates_their_mean() -> None:

@@ -13,7 +13,9 @@ that was 4.6e-5 to 1.1e-4 against the 1e-4 tolerance, in float64 about 1e-5. :fu
 writes float32 and falls back to float64 when the float32 graph misses the tolerance. The contract's
 ``metadata_props`` are written with :func:`service.model_contract.encode_metadata`, which validates them.
 :func:`check_parity` compares onnxruntime with the policy itself in torch (unfolded, in the graph's precision) on
-random feature sets, so it checks the folding too.
+random feature sets, so it checks the folding too. An ensemble's members are stacked into one network over a
+member axis when they have equal widths, activation and output map (:class:`_StackedEnsemble`), else their
+graphs are side by side with their mean.
 """
 
 from __future__ import annotations
@@ -135,12 +137,68 @@ class _Mean(nn.Module):
         return total / len(self.parts)
 
 
+class _StackedEnsemble(nn.Module):
+    """The float32 graph of an ensemble whose members have the same widths, activation and output map: the folded
+    members as one network. Their first layers side by side are one GEMM (n_in -> K h1); the other layers are
+    batched matrix products over the member axis (K, B, width); the output map is affine in the sigmoid share,
+    so the mean of the members' controls is the output map of their mean share. About 25 nodes for any K
+    instead of K times 25."""
+
+    def __init__(self, members: list[DPCPolicy]) -> None:
+        super().__init__()
+        folded = [_FoldedPolicy(member) for member in members]
+        center = folded[0].center.double()
+        firsts = [f.network[0] for f in folded]
+        with torch.no_grad():  # each member's own centre moved into its bias: W (x - c0) + b + W (c0 - c_k)
+            weight = torch.cat([layer.weight.double() for layer in firsts])
+            bias = torch.cat([layer.bias.double() + layer.weight.double() @ (center - f.center.double())
+                              for layer, f in zip(firsts, folded, strict=True)])
+        self.register_buffer("center", center.float())
+        self.first = nn.Linear(weight.shape[1], weight.shape[0])
+        with torch.no_grad():
+            self.first.weight.copy_(weight.float())
+            self.first.bias.copy_(bias.float())
+        linears = [[layer for layer in f.network if isinstance(layer, nn.Linear)][1:] for f in folded]
+        self.weights = nn.ParameterList([nn.Parameter(torch.stack([ls[i].weight.T for ls in linears]).float(),
+                                                      requires_grad=False) for i in range(len(linears[0]))])
+        """Per later layer: (K, in, out)."""
+        self.biases = nn.ParameterList([nn.Parameter(torch.stack([ls[i].bias[None] for ls in linears]).float(),
+                                                     requires_grad=False) for i in range(len(linears[0]))])
+        """Per later layer: (K, 1, out)."""
+        self.activation = copy.deepcopy(members[0].network[1])
+        self.members = len(members)
+        self.output_map = folded[0].output_map
+
+    @staticmethod
+    def fits(members: list[DPCPolicy]) -> bool:
+        """Whether ``members`` can be stacked: equal widths, activation and output map."""
+        first = members[0]
+        return all((m.hidden, m.activation, m.output_stretch) == (first.hidden, first.activation, first.output_stretch)
+                   for m in members)
+
+    def forward(self, *tensors: Tensor) -> Tensor:
+        flat = torch.cat([t.flatten(1) for t in tensors], dim=1) - self.center
+        hidden = self.activation(self.first(flat))  # (B, K h1)
+        hidden = hidden.reshape(hidden.shape[0], self.members, -1).transpose(0, 1)  # (K, B, h1)
+        for index, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            hidden = torch.matmul(hidden, weight) + bias
+            if index < len(self.weights) - 1:
+                hidden = self.activation(hidden)
+        share = self.output_map.share(hidden.reshape(-1, hidden.shape[-1]))  # (K B, N, nu)
+        share = share.reshape(self.members, -1, *share.shape[1:]).mean(dim=0)
+        return tensors[3] + share * (tensors[4] - tensors[3])
+
+
 def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
     """The module the graph of ``precision`` computes (``ValueError`` listing ``PRECISIONS`` if unknown)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-    build = _Float64Policy if precision == "float64" else _FoldedPolicy
-    return _Mean([build(member) for member in members_of(policy)]).eval()
+    members = members_of(policy)
+    if precision == "float64":
+        return _Mean([_Float64Policy(member) for member in members]).eval()
+    if len(members) > 1 and _StackedEnsemble.fits(members):
+        return _StackedEnsemble(members).eval()
+    return _Mean([_FoldedPolicy(member) for member in members]).eval()
 
 
 def _reference_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:

@@ -216,10 +216,14 @@ class DPCPolicy(nn.Module):
 
     def controls(self, z: Tensor, input_lower: Tensor, input_upper: Tensor) -> Tensor:
         """The output map: network output ``z`` (B, N * nu) to controls (B, N, nu) between the input bounds."""
+        return input_lower + self.share(z) * (input_upper - input_lower)
+
+    def share(self, z: Tensor) -> Tensor:
+        """Where each control lies between its bounds, (B, N, nu) in [0, 1], for network output ``z`` (B, N * nu)."""
         share = torch.sigmoid(z.reshape(-1, self.horizon, self.nu))
         if self.output_stretch > 0.0:
             share = ((1.0 + 2.0 * self.output_stretch) * share - self.output_stretch).clamp(0.0, 1.0)
-        return input_lower + share * (input_upper - input_lower)
+        return share
 
     def act(self, inputs: PolicyInputs) -> Tensor:
         """``forward`` on a :class:`PolicyInputs`: controls (B, N, nu)."""
