@@ -21,12 +21,24 @@ __all__ = ["PolicyEnsemble", "members_of"]
 _DIMENSIONS = ("past_window", "horizon", "ny", "nu", "nd")
 
 
+def _of_first_member(name: str) -> property:
+    """A read-only attribute that is the first member's ``name`` (a normalisation buffer)."""
+    return property(lambda self: getattr(self.members[0], name), doc=f"The first member's ``{name}``.")
+
+
 class PolicyEnsemble(nn.Module):
     """``U_f = mean_k pi_k(xi)`` over members of equal dimensions; (B, N, nu) in physical input units.
 
     Dimensions and normalisation constants (``output_center``, ``input_min``, ...) are those of the first member;
     the members may differ in width, activation and scaling.
     """
+
+    output_center = _of_first_member("output_center")
+    output_scale = _of_first_member("output_scale")
+    disturbance_center = _of_first_member("disturbance_center")
+    disturbance_scale = _of_first_member("disturbance_scale")
+    input_min = _of_first_member("input_min")
+    input_span = _of_first_member("input_span")
 
     def __init__(self, members: Sequence[DPCPolicy]) -> None:
         super().__init__()
@@ -40,30 +52,6 @@ class PolicyEnsemble(nn.Module):
                                      f"{getattr(first, name)} as member 0")
         self.members = nn.ModuleList(members)
         self.past_window, self.horizon, self.ny, self.nu, self.nd = (getattr(first, name) for name in _DIMENSIONS)
-
-    @property
-    def output_center(self) -> Tensor:
-        return self.members[0].output_center
-
-    @property
-    def output_scale(self) -> Tensor:
-        return self.members[0].output_scale
-
-    @property
-    def disturbance_center(self) -> Tensor:
-        return self.members[0].disturbance_center
-
-    @property
-    def disturbance_scale(self) -> Tensor:
-        return self.members[0].disturbance_scale
-
-    @property
-    def input_min(self) -> Tensor:
-        return self.members[0].input_min
-
-    @property
-    def input_span(self) -> Tensor:
-        return self.members[0].input_span
 
     def forward(self, *tensors: Tensor) -> Tensor:
         """Controls (B, N, nu): the members' mean; arguments as :class:`~training.policy.PolicyInputs`."""
