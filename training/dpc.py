@@ -71,13 +71,13 @@ def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs,
     return terms, result
 
 
-def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
-                 progress: bool = True) -> PolicyTrainingResult:
+def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, progress: bool = True,
+                 label: str = "DPC policy") -> PolicyTrainingResult:
     """Train a DPC policy through ``model`` (an SSM with observe/step/output, physical units).
 
     The model's parameters are frozen here (``requires_grad_(False)``, eval mode): only the policy learns. Fresh
     train samples are drawn every update; the dev set (fixed) is evaluated every ``config.eval_every`` updates and
-    the best dev weights are kept.
+    the best dev weights are kept. ``label`` names the progress bar.
     """
     energy_term(config.energy)  # fail before any work on an unknown energy term
     if dataset.ny + 1 != dataset.nu and config.energy == "heat":
@@ -128,7 +128,7 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
                                         **{f"dev_{k}": v for k, v in dev_terms().items()}}]
     running: list[float] = []
     started = time.perf_counter()
-    bar = tqdm(range(1, config.updates + 1), desc="DPC policy", unit="update", disable=not progress)
+    bar = tqdm(range(1, config.updates + 1), desc=label, unit="update", disable=not progress)
     for update in bar:
         gain = None
         if config.input_gain_spread > 0:  # a perturbed plant per sample: log-uniform gain of each input
@@ -169,8 +169,10 @@ def train_ensemble(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
     ...; their :class:`PolicyEnsemble` (the one policy when ``ensemble == 1``) and every member evaluated on the
     first member's test set, the members' figures under ``evaluation["training"]["members"]``. ``history`` and
     ``best_update`` are the first member's, ``seconds`` the sum."""
+    count = config.ensemble
     members = tuple(train_policy(model, dataset, config=dataclasses.replace(config, seed=config.seed + k),
-                                 progress=progress) for k in range(config.ensemble))
+                                 progress=progress, label=f"DPC policy {k + 1}/{count}" if count > 1 else "DPC policy")
+                    for k in range(count))
     first = members[0]
     policy = first.policy if len(members) == 1 else PolicyEnsemble([m.policy for m in members]).eval()
     evaluation = evaluate_policy(policy, model, first.test_inputs, dataset=dataset, config=config)
