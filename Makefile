@@ -19,6 +19,8 @@ SEED         ?= 0
 # (2026-02-01) that is neither the identification data nor the reported test weeks (docs/benchmarks.md,
 # "Closed loop"). Empty = plain DPC.
 DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.15
+# Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster).
+POLICY_ARGS  ?=
 
 DATA    := data/sysid.csv
 SSM     := artifacts/ssm/metrics.json
@@ -56,7 +58,7 @@ $(SSM): $(DATA)
 	$(PY) -m training sysid --data $(DATA) --seed $(SEED) --out artifacts/ssm
 
 $(POLICY): $(SSM)
-	$(PY) -m training policy --ssm artifacts/ssm --seed $(SEED) --out $@
+	$(PY) -m training policy --ssm artifacts/ssm --seed $(SEED) $(POLICY_ARGS) --out $@
 
 LOOP_ARGS := --days $(LOOP_DAYS) --start $(LOOP_START) --seed $(SEED) $(PLANT)
 
