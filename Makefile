@@ -19,7 +19,8 @@ SEED         ?= 0
 # (2026-02-01) that is neither the identification data nor the reported test weeks (docs/benchmarks.md,
 # "Closed loop"). Empty = plain DPC.
 DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.15
-# Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster).
+# Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster);
+# make does not see a changed option: delete artifacts/policy.onnx to train again with it.
 POLICY_ARGS  ?=
 
 DATA    := data/sysid.csv
