@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 
 import httpx
 import numpy as np
@@ -234,19 +235,24 @@ def test_offset_feedback_integrates_the_violation() -> None:
         OffsetFeedback(leak_h=0)
 
 
+def _recorder(u_min: np.ndarray, sent: list[dict]) -> Callable[[httpx.Request], httpx.Response]:
+    """A service double: records each request body in ``sent`` and answers the lower input limits on every step."""
+
+    def record(request: httpx.Request) -> httpx.Response:
+        sent.append(json.loads(request.content))
+        controls = np.tile(u_min, (N, 1)).tolist()
+        return httpx.Response(200, json={"controls": controls, "model": {"name": "policy", "version": "1",
+                                         "sha256": "0"}, "clipped": 0, "request_id": "x"})
+
+    return record
+
+
 def test_the_bounds_sent_are_those_of_the_steps_after_now(plant) -> None:
     from emulator.loop import Observation
 
     env, hyd, _ = plant
     sent: list[dict] = []
-
-    def record(request: httpx.Request) -> httpx.Response:
-        sent.append(json.loads(request.content))
-        controls = np.tile(hyd.u_min, (N, 1)).tolist()
-        return httpx.Response(200, json={"controls": controls, "model": {"name": "policy", "version": "1",
-                                         "sha256": "0"}, "clipped": 0, "request_id": "x"})
-
-    client, _ = _mock_client(plant, record)
+    client, _ = _mock_client(plant, _recorder(hyd.u_min, sent))
     dist = toy_disturbances(40)
     # the band rises from 18 to 21 degC after 2 steps; row 0 is now, rows 1..N the steps the predictions are for
     lower = np.vstack([np.full((2, 2), 18.0), np.full((N - 1, 2), 21.0)])
@@ -283,14 +289,7 @@ def test_offset_feedback_shifts_the_band_sent(tmp_path, plant) -> None:
 
     env, hyd, _ = plant
     sent: list[dict] = []
-
-    def record(request: httpx.Request) -> httpx.Response:
-        sent.append(json.loads(request.content))
-        controls = np.tile(hyd.u_min, (N, 1)).tolist()
-        return httpx.Response(200, json={"controls": controls, "model": {"name": "policy", "version": "1",
-                                         "sha256": "0"}, "clipped": 0, "request_id": "x"})
-
-    client, _ = _mock_client(plant, record, offset_feedback=OffsetFeedback(gain_per_h=2.0))
+    client, _ = _mock_client(plant, _recorder(hyd.u_min, sent), offset_feedback=OffsetFeedback(gain_per_h=2.0))
     dist = toy_disturbances(40)
     lower, upper = np.full((N, 2), 21.0), np.full((N, 2), 24.0)
     y = np.array([20.0, 22.0])
