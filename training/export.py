@@ -109,7 +109,8 @@ class _FoldedPolicy(nn.Module):
         self.register_buffer("center", center.float())
         self.network = nn.Sequential(layer, *reference.network[1:]).float()
         self.output_map = copy.deepcopy(policy).float().eval()
-        """Only its :meth:`DPCPolicy.controls` is used (the graph holds no other of its weights)."""
+        """Only its output map (:meth:`DPCPolicy.controls`, :meth:`DPCPolicy.share`) is used; the graph holds none of
+        its weights."""
 
     def _features(self, policy: DPCPolicy, flat: Tensor) -> Tensor:
         parts = torch.split(flat, [t * d for t, d in self.shapes], dim=1)
@@ -202,11 +203,12 @@ def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Modu
 
 
 def _reference_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
-    """What parity compares the graph of ``precision`` with: the policy itself, in float32 or in float64 with the
-    float64 graph's float32 activations (so the float32 check covers the folding too)."""
+    """What parity compares the graph of ``precision`` with: the policy itself (an ensemble's own mean), in float32,
+    or in float64 with the float64 graph's float32 activations (so the float32 check covers the folding and the
+    stacking too)."""
     if precision == "float64":
         return _Mean([_Float64Policy(member) for member in members_of(policy)]).eval()
-    return _Mean([copy.deepcopy(member).float().eval() for member in members_of(policy)]).eval()
+    return copy.deepcopy(policy).float().eval()
 
 
 def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, dataset: Dataset, ssm_sha256: str,
