@@ -86,9 +86,9 @@ def random_inputs(policy: DPCPolicy, batch: int, seed: int = 0) -> PolicyInputs:
 
 PUBLIC = {
     "training.policy": ["ACTIVATIONS", "DPCPolicy", "FeatureScaling", "PolicyInputs"],
-    "training.rollout": ["Rollout", "StateSpaceModel", "rollout"],
+    "training.rollout": ["Rollout", "StateSpaceModel", "reachable_outputs", "rollout"],
     "training.losses": ["ENERGY_TERMS", "SPECIFIC_HEAT_WATER", "LossTerms", "dpc_loss", "energy_term",
-                        "heat_delivered", "tightened_bounds"],
+                        "heat_delivered", "reachable_bounds", "tightened_bounds"],
     "training.sampling": ["SCHEDULES", "ControlSampler", "occupied_mask"],
     "training.dpc": ["PolicyTrainingResult", "build_policy", "evaluate_policy", "plot_evaluation", "policy_loss",
                      "train_ensemble", "train_policy", "write_evaluation"],

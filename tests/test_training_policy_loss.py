@@ -7,9 +7,16 @@ import pytest
 import torch
 
 from tests.test_training_policy import ToyPlant, make_policy, random_inputs
-from training.losses import SPECIFIC_HEAT_WATER, dpc_loss, energy_term, heat_delivered, tightened_bounds
+from training.losses import (
+    SPECIFIC_HEAT_WATER,
+    dpc_loss,
+    energy_term,
+    heat_delivered,
+    reachable_bounds,
+    tightened_bounds,
+)
 from training.policy import PolicyInputs
-from training.rollout import Rollout, rollout
+from training.rollout import Rollout, reachable_outputs, rollout
 
 
 def _inputs(*, y_now: float, lower: float, upper: float, n: int = 2, ny: int = 1, nu: int = 2) -> PolicyInputs:
@@ -65,6 +72,44 @@ def test_loss_terms_match_hand_computation() -> None:
     assert values["output_violation"] == pytest.approx(output, rel=1e-4)
     assert values["input_violation"] == pytest.approx(input_violation, rel=1e-5)
     assert values["total"] == pytest.approx(2 * energy + 3 * rate + 5 * output + 7 * input_violation, rel=1e-4)
+
+
+def test_reachable_bounds_widen_the_band_only_where_it_cannot_be_met() -> None:
+    lower, upper = torch.tensor([21.0, 21.0, 21.0]), torch.tensor([24.0, 24.0, 24.0])
+    warmest = torch.tensor([20.2, 22.0, 26.0])  # zone 0 cannot reach 21 even with full heating
+    coolest = torch.tensor([19.0, 24.5, 20.0])  # zone 1 stays above 24 with the heating off
+    lo, hi = reachable_bounds(lower, upper, warmest=warmest, coolest=coolest)
+    torch.testing.assert_close(lo, torch.tensor([20.2, 21.0, 21.0]))
+    torch.testing.assert_close(hi, torch.tensor([24.0, 24.5, 24.0]))
+
+
+def test_loss_with_reachable_bounds_penalises_only_the_avoidable_part_of_a_violation() -> None:
+    inputs = _inputs(y_now=18.0, lower=21.0, upper=23.0)
+    result = Rollout(controls=torch.zeros(1, 2, 2), outputs=torch.tensor([[[19.0], [19.5]]]), states=None)
+    warmest = torch.tensor([[[19.5], [20.5]]])  # full heating: 19.5, then 20.5 degC, below the band at both steps
+    limits = {"input_min": np.zeros(2), "input_max": np.ones(2), "energy": "input", "comfort_margin": 0.0}
+    plain = dpc_loss(result, inputs, **limits).as_floats()["output_violation"]
+    reachable = dpc_loss(result, inputs, reachable=(warmest, torch.full((1, 2, 1), 15.0)), **limits)
+    assert plain == pytest.approx(np.mean([2.0 ** 2, 1.5 ** 2]))
+    assert reachable.as_floats()["output_violation"] == pytest.approx(np.mean([0.5 ** 2, 1.0 ** 2]))
+
+
+def test_reachable_outputs_bracket_every_trajectory_inside_the_input_bounds() -> None:
+    plant, policy = ToyPlant(ny=2, past_window=4), make_policy(horizon=6)
+    g = torch.Generator().manual_seed(3)
+    lower = torch.cat([20 + 10 * torch.rand(16, 6, 1, generator=g), 0.05 * torch.rand(16, 6, 2, generator=g)], -1)
+    upper = lower + torch.cat([20 + 20 * torch.rand(16, 6, 1, generator=g), 0.1 * torch.rand(16, 6, 2, generator=g)],
+                              -1)
+    inputs = PolicyInputs(past_outputs=19 + 3 * torch.rand(16, 4, 2, generator=g), output_lower=torch.zeros(16, 6, 2),
+                          output_upper=torch.zeros(16, 6, 2), input_lower=lower, input_upper=upper,
+                          disturbance_forecast=5 * torch.randn(16, 6, 1, generator=g))
+    warmest, coolest = reachable_outputs(policy, plant, inputs)
+    assert not warmest.requires_grad
+    assert torch.all(warmest > coolest + 1e-3)
+    for seed in range(4):  # random trajectories inside the bounds stay between the extremes
+        share = torch.rand(lower.shape, generator=torch.Generator().manual_seed(seed))
+        y = plant(inputs.past_outputs, lower + share * (upper - lower), inputs.disturbance_forecast).detach()
+        assert torch.all(y <= warmest + 1e-5) and torch.all(y >= coolest - 1e-5)
 
 
 def test_input_energy_is_the_papers_squared_scaled_inputs() -> None:
@@ -185,3 +230,10 @@ def test_batched_and_stepwise_rollouts_of_the_neural_ssm_agree() -> None:
     assert batched.states is None and stepwise.states.shape == (7, 7, 6)
     torch.testing.assert_close(batched.outputs, stepwise.outputs, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(batched.controls, stepwise.controls)
+
+
+def test_reachable_bounds_setting_must_be_a_boolean() -> None:
+    from training.config import ConfigError, PolicyConfig
+
+    with pytest.raises(ConfigError, match="PolicyConfig.reachable_bounds must be true or false, got 'yes'"):
+        PolicyConfig(reachable_bounds="yes")  # type: ignore[arg-type]

@@ -214,6 +214,10 @@ class PolicyConfig:
     """Constraint back-off, K: training penalises leaving [lower + margin, upper - margin] (capped at a third of
     the band), so that plant-model mismatch does not take the real building out of [lower, upper]. On the
     built-in house 0.6 K cut the closed-loop discomfort about 5x against 0.3 K for about 6 % more energy."""
+    reachable_bounds: bool = False
+    """Penalise only avoidable comfort violations: the (tightened) band is widened, step by step, to the model's
+    outputs with every input at its upper bound (a sample too cold for full heating) or at its lower bound (too warm
+    with the heating off), ``training.losses.reachable_bounds``; costs two extra SSM predictions per batch."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the sampled past outputs, K."""
     closed_loop_share: float = 0.5
@@ -299,6 +303,8 @@ class PolicyConfig:
         if (not isinstance(self.closed_loop_start, int) or isinstance(self.closed_loop_start, bool)
                 or self.closed_loop_start < 0):
             raise ConfigError(f"PolicyConfig.closed_loop_start must be an integer >= 0, got {self.closed_loop_start!r}")
+        if not isinstance(self.reachable_bounds, bool):
+            raise ConfigError(f"PolicyConfig.reachable_bounds must be true or false, got {self.reachable_bounds!r}")
         if not isinstance(self.ensemble, int) or isinstance(self.ensemble, bool) or self.ensemble < 1:
             raise ConfigError(f"PolicyConfig.ensemble must be an integer >= 1, got {self.ensemble!r}")
         if not isinstance(self.output_stretch, int | float) or not 0.0 <= self.output_stretch <= 0.5:

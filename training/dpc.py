@@ -22,7 +22,7 @@ from training.data import Dataset
 from training.ensemble import PolicyEnsemble
 from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
-from training.rollout import Rollout, StateSpaceModel, rollout
+from training.rollout import Rollout, StateSpaceModel, reachable_outputs, rollout
 from training.sampling import ControlSampler
 
 __all__ = ["PolicyTrainingResult", "build_policy", "evaluate_policy", "plot_evaluation", "policy_loss",
@@ -64,10 +64,11 @@ def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs,
     """The DPC loss (weights from ``config``) of one rollout of ``policy`` through ``model`` on ``inputs``
     (``input_gain``: see :func:`training.rollout.rollout`)."""
     result = rollout(policy, model, inputs, input_gain=input_gain)
+    reachable = reachable_outputs(policy, model, inputs, input_gain=input_gain) if config.reachable_bounds else None
     terms = dpc_loss(result, inputs, input_min=dataset.input_min, input_max=dataset.input_max,
                      energy=config.energy, energy_weight=config.energy_weight, rate_weight=config.rate_weight,
                      output_weight=config.output_weight, input_weight=config.input_weight,
-                     comfort_margin=config.comfort_margin)
+                     comfort_margin=config.comfort_margin, reachable=reachable)
     return terms, result
 
 

@@ -14,7 +14,7 @@ from torch import Tensor
 
 from training.policy import DPCPolicy, PolicyInputs
 
-__all__ = ["Rollout", "StateSpaceModel", "rollout"]
+__all__ = ["Rollout", "StateSpaceModel", "reachable_outputs", "rollout"]
 
 
 class StateSpaceModel(Protocol):
@@ -78,12 +78,7 @@ def rollout(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *,
     if policy.past_window != model.past_window:
         raise ValueError(f"policy past_window={policy.past_window} does not match the model's {model.past_window}")
     controls = policy.act(inputs)
-    applied = controls
-    if input_gain is not None:
-        if tuple(input_gain.shape) != (controls.shape[0], policy.nu):
-            raise ValueError(f"input_gain has shape {tuple(input_gain.shape)}, expected (batch, nu) = "
-                             f"{(controls.shape[0], policy.nu)}")
-        applied = policy.input_min + input_gain[:, None, :] * (controls - policy.input_min)
+    applied = _perturbed(policy, controls, input_gain)
     if not stepwise:
         return Rollout(controls=controls, outputs=model(inputs.past_outputs, applied, inputs.disturbance_forecast),
                        states=None)
@@ -94,3 +89,26 @@ def rollout(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *,
         states.append(x)
         outputs.append(model.output(x))
     return Rollout(controls=controls, outputs=torch.stack(outputs, dim=1), states=torch.stack(states, dim=1))
+
+
+@torch.no_grad()
+def reachable_outputs(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *,
+                      input_gain: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """(warmest, coolest) outputs (B, N, ny) degC of ``model`` from the state it observes in ``inputs``, with every
+    input held at ``inputs.input_upper`` and at ``inputs.input_lower`` (the same ``input_gain`` as :func:`rollout`).
+
+    For a building whose every input adds heat these bound what any input trajectory inside the bounds can reach;
+    no gradients (the loss uses them as bounds)."""
+    extremes = [model(inputs.past_outputs, _perturbed(policy, bound, input_gain), inputs.disturbance_forecast)
+                for bound in (inputs.input_upper, inputs.input_lower)]
+    return extremes[0], extremes[1]
+
+
+def _perturbed(policy: DPCPolicy, controls: Tensor, input_gain: Tensor | None) -> Tensor:
+    """What the model receives for ``controls`` (B, N, nu): ``u_min + gain * (u - u_min)``, or ``controls``."""
+    if input_gain is None:
+        return controls
+    if tuple(input_gain.shape) != (controls.shape[0], policy.nu):
+        raise ValueError(f"input_gain has shape {tuple(input_gain.shape)}, expected (batch, nu) = "
+                         f"{(controls.shape[0], policy.nu)}")
+    return policy.input_min + input_gain[:, None, :] * (controls - policy.input_min)
