@@ -3,14 +3,17 @@
 
     python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm
     python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm --start 2026-01-15 --supply 45 --flow-share 0.3
+    python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm --steps 96 192   # 24 and 48 hours
 
 The built-in house (noise-free) is heated for ``--warmup-days`` with a constant input (supply ``--supply`` degC,
 every flow at ``--flow-share`` of its maximum) under the built-in weather from ``--start``. From that winter state
 both the plant and the SSM (observer fed with the plant's last P outputs, the same measured disturbances) are
-stepped N = horizon steps with: the same input (reference), the supply temperature at ``--step-supply``, each
-zone's flow at its maximum, and every flow off. Printed: the change of each zone's temperature after N steps
-against the reference, plant / SSM, and their ratio (1 = the model gets the effect right). An SSM that puts the
-heat in the wrong inputs fits the data and still misleads the policy; this shows it.
+stepped ``--steps`` steps (default: the SSM's training horizon N) with: the same input (reference), the supply
+temperature at ``--step-supply``, each zone's flow at its maximum, and every flow off. Printed: the change of each
+zone's temperature after those steps against the reference, plant / SSM, and their ratio (1 = the model gets the
+effect right). An SSM that puts the heat in the wrong inputs fits the data and still misleads the policy; this
+shows it. Beyond the training horizon it shows whether heat stored in the thermal mass comes back, which decides
+the closed loop that runs for days.
 """
 
 from __future__ import annotations
@@ -33,12 +36,13 @@ from training.artifact import load_ssm  # noqa: E402
 
 
 def responses(ssm_dir: Path, *, start: str, warmup_days: float, supply: float, flow_share: float,
-              step_supply: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{case: (plant change (ny,), SSM change (ny,))} after N steps, K."""
+              step_supply: float, steps: int | None = None) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], int]:
+    """{case: (plant change (ny,), SSM change (ny,))} after ``steps`` steps (default: the SSM's horizon), K, and
+    the number of steps."""
     envelope = builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
     model = load_ssm(ssm_dir).model
-    n, p = model.horizon, model.past_window
+    n, p = steps or model.horizon, model.past_window
     warm = int(round(warmup_days * 86_400 / envelope.ts))
     weather = builtin_disturbances(envelope, start=pd.Timestamp(start), steps=warm + n)
     base = np.r_[supply, flow_share * hydronics.m_max]
@@ -69,7 +73,7 @@ def responses(ssm_dir: Path, *, start: str, warmup_days: float, supply: float, f
     off = reference.copy()
     off[:, 1:] = 0.0
     out["every flow off"] = (plant(off)[-1] - plant_reference[-1], ssm(off) - ssm_reference)
-    return out
+    return out, n
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,10 +85,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--supply", type=float, default=50.0, help="reference supply temperature, degC (default 50)")
     parser.add_argument("--flow-share", type=float, default=0.4, help="reference flows, share of max (default 0.4)")
     parser.add_argument("--step-supply", type=float, default=70.0, help="stepped supply temperature (default 70)")
+    parser.add_argument("--steps", type=int, nargs="+", metavar="STEPS",
+                        help="response lengths, steps (default: the SSM's training horizon)")
     args = parser.parse_args(argv)
-    figures = responses(args.ssm, start=args.start, warmup_days=args.warmup_days, supply=args.supply,
-                        flow_share=args.flow_share, step_supply=args.step_supply)
-    print(f"8-hour responses, K, plant / SSM ({args.ssm}); own zone for a flow step, every zone otherwise")
+    for steps in args.steps or [None]:
+        if steps is not None and steps < 1:
+            parser.error(f"--steps must be >= 1, got {steps}")
+        figures, n = responses(args.ssm, start=args.start, warmup_days=args.warmup_days, supply=args.supply,
+                            flow_share=args.flow_share, step_supply=args.step_supply, steps=steps)
+        report(figures, ssm=args.ssm, hours=n * builtin_house().ts / 3600.0)
+    return 0
+
+
+def report(figures: dict[str, tuple[np.ndarray, np.ndarray]], *, ssm: Path, hours: float) -> None:
+    """Print the responses of :func:`responses` after ``hours``."""
+    print(f"{hours:g}-hour responses, K, plant / SSM ({ssm}); own zone for a flow step, every zone otherwise")
     for name, (plant, model) in figures.items():
         if name.startswith("flow "):
             j = list(figures).index(name) - 1
@@ -95,7 +110,6 @@ def main(argv: list[str] | None = None) -> int:
             ratio = model / plant
             print(f"  {name:28s} plant {np.round(plant, 2)}  SSM {np.round(model, 2)}  ratio "
                   f"{ratio.min():4.2f}-{ratio.max():4.2f}")
-    return 0
 
 
 if __name__ == "__main__":
