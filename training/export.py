@@ -80,6 +80,11 @@ class _Float64Policy(nn.Module):
         return self.policy(*(t.double() for t in tensors)).float()
 
 
+def _deviations(tensors: tuple[Tensor, ...], center: Tensor) -> Tensor:
+    """The six graph inputs flattened and concatenated, minus the folding centre: (B, n_in)."""
+    return torch.cat([t.flatten(1) for t in tensors], dim=1) - center
+
+
 class _FoldedPolicy(nn.Module):
     """What the float32 graph computes: the policy with its feature normalisation folded into the first layer.
 
@@ -118,7 +123,7 @@ class _FoldedPolicy(nn.Module):
                                                                                             strict=True))))
 
     def forward(self, *tensors: Tensor) -> Tensor:
-        flat = torch.cat([t.flatten(1) for t in tensors], dim=1) - self.center
+        flat = _deviations(tensors, self.center)
         return self.output_map.controls(self.network(flat), tensors[3], tensors[4])
 
 
@@ -178,7 +183,7 @@ class _StackedEnsemble(nn.Module):
                    for m in members)
 
     def forward(self, *tensors: Tensor) -> Tensor:
-        flat = torch.cat([t.flatten(1) for t in tensors], dim=1) - self.center
+        flat = _deviations(tensors, self.center)
         hidden = self.activation(self.first(flat))  # (B, K h1)
         hidden = hidden.reshape(hidden.shape[0], self.members, -1).transpose(0, 1)  # (K, B, h1)
         for index, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
@@ -187,7 +192,7 @@ class _StackedEnsemble(nn.Module):
                 hidden = self.activation(hidden)
         share = self.output_map.share(hidden.reshape(-1, hidden.shape[-1]))  # (K B, N, nu)
         share = share.reshape(self.members, -1, *share.shape[1:]).mean(dim=0)
-        return tensors[3] + share * (tensors[4] - tensors[3])
+        return self.output_map.between(share, tensors[3], tensors[4])
 
 
 def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:

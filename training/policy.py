@@ -216,7 +216,12 @@ class DPCPolicy(nn.Module):
 
     def controls(self, z: Tensor, input_lower: Tensor, input_upper: Tensor) -> Tensor:
         """The output map: network output ``z`` (B, N * nu) to controls (B, N, nu) between the input bounds."""
-        return input_lower + self.share(z) * (input_upper - input_lower)
+        return self.between(self.share(z), input_lower, input_upper)
+
+    @staticmethod
+    def between(share: Tensor, input_lower: Tensor, input_upper: Tensor) -> Tensor:
+        """Controls (B, N, nu) at ``share`` (B, N, nu) in [0, 1] of the way from the lower to the upper bound."""
+        return input_lower + share * (input_upper - input_lower)
 
     def share(self, z: Tensor) -> Tensor:
         """Where each control lies between its bounds, (B, N, nu) in [0, 1], for network output ``z`` (B, N * nu)."""
