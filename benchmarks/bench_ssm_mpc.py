@@ -1,0 +1,187 @@
+#!/usr/bin/env python3
+"""The explicit policy's ceiling: an online MPC through the same learned SSM, in the plant's closed loop.
+
+    python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --out reports/ssm_mpc
+    python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --margin 0.3 --feedback violation --out reports/ssm_mpc_v
+    python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --days 1 --out /tmp/ssm_mpc    # a quick look
+
+A DPC policy is trained to minimise the DPC loss through the frozen SSM on average over sampled situations. This
+controller minimises the very same loss (``training.losses.dpc_loss``: heat, input rate, squared violations of
+the band tightened by ``--margin``) through the very same SSM for the one situation at hand, at every step:
+``--iterations`` Adam steps on the N x nu input trajectory (inputs kept inside the actuator box by a sigmoid),
+warm-started from the previous step's solution shifted by one step (300 steps at the first one). Its first input
+is applied to the built-in house, exactly as the DPC loop applies the policy's (``emulator.loop.run_loop``, the
+same RBC warm-up, weather, comfort schedule, sensor noise and seed as ``python -m emulator loop``).
+
+What it tells: if this controller does much better on the plant than the policy, the policy is far from optimal
+on its own model and better policy training pays; if not, the gap to the oracle MPC is the model's (plant-model
+mismatch), and only a better model closes it. ``--feedback`` adds the loop client's offset feedback around it
+(``emulator.client.OffsetFeedback``: ``track`` = integral action towards lower + ``--track``, ``violation`` =
+integral of the measured band violation). Writes ``trajectory.csv``, ``kpis.json`` and ``plot.png`` to ``--out``
+(the loop's formats, so ``python -m emulator compare`` reads them). About 0.2-0.3 s per step on one core: a
+fortnight takes 5-6 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from emulator.building import Building  # noqa: E402
+from emulator.cli_loop import weather_timezone  # noqa: E402
+from emulator.client import OffsetFeedback  # noqa: E402
+from emulator.comfort import ComfortConfig, comfort_bounds  # noqa: E402
+from emulator.disturbances import builtin_disturbances  # noqa: E402
+from emulator.house import builtin_house  # noqa: E402
+from emulator.hydronics import Hydronics  # noqa: E402
+from emulator.loop import Observation, run_loop  # noqa: E402
+from emulator.rbc import RuleBasedController  # noqa: E402
+from emulator.report import (  # noqa: E402
+    TrajectoryWriter,
+    kpis_from_trajectory,
+    plot_trajectory,
+    read_trajectory,
+    trajectory_columns,
+    write_kpis,
+)
+from training.artifact import load_ssm  # noqa: E402
+from training.losses import dpc_loss  # noqa: E402
+from training.policy import PolicyInputs  # noqa: E402
+from training.rollout import Rollout  # noqa: E402
+
+FEEDBACK = ("none", "track", "violation")
+FIRST_ITERATIONS = 300
+"""Adam steps at the first control step (no warm start yet)."""
+
+
+class SsmMpc:
+    """Receding-horizon minimisation of the DPC loss through a frozen SSM; the loop's ``Controller`` protocol."""
+
+    name = "ssm_mpc"
+
+    def __init__(self, ssm_dir: Path, *, horizon: int, margin: float, iterations: int, learning_rate: float,
+                 feedback: OffsetFeedback | None) -> None:
+        artifact = load_ssm(ssm_dir)
+        self.model, self.dataset = artifact.model, artifact.dataset
+        self.horizon, self.past_window = horizon, int(self.model.past_window)
+        self.margin, self.iterations, self.learning_rate = margin, iterations, learning_rate
+        self.feedback = feedback
+        self.shift_k = np.zeros(self.dataset.ny)
+        n = self.horizon
+        self.u_lower = torch.as_tensor(np.tile(self.dataset.input_min, (1, n, 1)), dtype=torch.float32)
+        self.u_upper = torch.as_tensor(np.tile(self.dataset.input_max, (1, n, 1)), dtype=torch.float32)
+        self.logits: torch.Tensor | None = None  # (1, N, nu) the last solution, before the sigmoid
+        self.last_fallback = False
+
+    def step(self, obs: Observation) -> np.ndarray:
+        """The optimised input trajectory (N, nu) for this observation; row 0 applies now."""
+        n, p = self.horizon, self.past_window
+        if self.feedback is not None:
+            self.shift_k = self.feedback.update(self.shift_k, obs.y, obs.lower[0], obs.upper[0],
+                                                hours=self.dataset.sampling_time_s / 3600.0)
+        lower = np.asarray(obs.lower, float)[1:n + 1] + self.shift_k
+        upper = np.asarray(obs.upper, float)[1:n + 1] + self.shift_k
+        past = np.asarray(obs.history, float)[-p:]
+        if len(past) < p:
+            past = np.vstack([np.repeat(past[:1], p - len(past), axis=0), past])
+
+        def batch(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(a)[None], dtype=torch.float32)
+
+        inputs = PolicyInputs(batch(past), batch(lower), batch(upper), self.u_lower, self.u_upper,
+                              batch(np.asarray(obs.forecast, float)[:n]))
+        if self.logits is None:
+            start, iterations = torch.zeros_like(self.u_lower), FIRST_ITERATIONS
+        else:
+            start, iterations = torch.cat([self.logits[:, 1:], self.logits[:, -1:]], dim=1), self.iterations
+        logits = start.clone().requires_grad_(True)
+        optimizer = torch.optim.Adam([logits], lr=self.learning_rate)
+        for _ in range(iterations):
+            controls = self._controls(logits)
+            outputs = self.model(inputs.past_outputs, controls, inputs.disturbance_forecast)
+            loss = dpc_loss(Rollout(controls=controls, outputs=outputs, states=None), inputs,
+                            input_min=self.dataset.input_min, input_max=self.dataset.input_max,
+                            comfort_margin=self.margin).total
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        self.logits = logits.detach()
+        return self._controls(self.logits)[0].detach().numpy().astype(float)
+
+    def _controls(self, logits: torch.Tensor) -> torch.Tensor:
+        return self.u_lower + torch.sigmoid(logits) * (self.u_upper - self.u_lower)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    parser.add_argument("--ssm", type=Path, default=Path("artifacts/ssm"), help="SSM artifact directory")
+    parser.add_argument("--out", type=Path, required=True, help="output directory of the loop's report")
+    parser.add_argument("--start", default="2026-02-01", help="first logged step, UTC (default: the validation "
+                        "fortnight of docs/benchmarks.md, 2026-02-01)")
+    parser.add_argument("--days", type=float, default=14.0, help="days to run (default 14)")
+    parser.add_argument("--warmup-days", type=float, default=1.0, help="RBC warm-up before the run, days (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise and internal gains (default 0)")
+    parser.add_argument("--horizon", type=int, default=32, help="MPC horizon N, steps (default 32, the policy's)")
+    parser.add_argument("--margin", type=float, default=0.6, help="comfort back-off of the loss, K (default 0.6, "
+                        "the policy's comfort_margin)")
+    parser.add_argument("--iterations", type=int, default=60, help="Adam steps per control step (default 60)")
+    parser.add_argument("--learning-rate", type=float, default=0.1, help="Adam step size on the logits (default 0.1)")
+    parser.add_argument("--feedback", choices=FEEDBACK, default="none", help="offset feedback around the controller")
+    parser.add_argument("--gain", type=float, default=3.0, help="feedback gain, K per K h (default 3)")
+    parser.add_argument("--track", type=float, default=0.15, help="track mode: level above the lower bound, K")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.days <= 0 or args.warmup_days < 0 or args.iterations < 1 or args.margin < 0 \
+            or args.horizon < 1:
+        parser.error("--days must be > 0, --warmup-days >= 0, --iterations and --horizon >= 1, --margin >= 0")
+    torch.set_num_threads(args.threads)
+    feedback = {"none": None,
+                "track": OffsetFeedback(gain_per_h=args.gain, track_k=args.track),
+                "violation": OffsetFeedback(gain_per_h=args.gain)}[args.feedback]
+    controller = SsmMpc(args.ssm, horizon=args.horizon, margin=args.margin, iterations=args.iterations,
+                        learning_rate=args.learning_rate, feedback=feedback)
+    envelope = builtin_house()
+    hydronics = Hydronics.for_envelope(envelope)
+    steps = int(round(args.days * 86_400 / envelope.ts))
+    warmup = int(round(args.warmup_days * 86_400 / envelope.ts))
+    start = pd.Timestamp(args.start)
+    start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
+    first = start - pd.Timedelta(seconds=warmup * envelope.ts)
+    weather = builtin_disturbances(envelope, start=first, steps=warmup + steps + controller.horizon, seed=args.seed)
+    comfort = ComfortConfig(timezone=weather_timezone(dict(weather.source)))
+    lower, upper = comfort_bounds(envelope.zone_names, weather.times, config=comfort)
+    building = Building(envelope, hydronics, noise_sigma_k=0.05, seed=args.seed)
+    columns = trajectory_columns(envelope.zone_names, hydronics.input_names, hydronics.input_units,
+                                 weather.measured_names, weather.measured_units)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with TrajectoryWriter(args.out / "trajectory.csv", columns) as writer:
+        run_loop(building, weather, controller, writer, lower=lower, upper=upper, steps=steps,
+                 horizon=controller.horizon, u_min=hydronics.u_min, u_max=hydronics.u_max,
+                 warmup=RuleBasedController(hydronics, ts=envelope.ts, ambient_column=0), warmup_steps=warmup,
+                 seed=args.seed, progress=not args.no_progress)
+    frame = read_trajectory(args.out / "trajectory.csv")
+    kpis = kpis_from_trajectory(frame, ts=envelope.ts)
+    payload = write_kpis(args.out / "kpis.json", kpis, complete=True, start=start.isoformat(), days=args.days,
+                         warmup_days=args.warmup_days, seed=args.seed, horizon=controller.horizon,
+                         forecast_noise_k=0.0, zones=list(envelope.zone_names), comfort_timezone=comfort.timezone,
+                         controller="ssm_mpc", ssm=str(args.ssm), margin_k=args.margin, iterations=args.iterations,
+                         feedback=args.feedback, final_band_shift_k=[round(float(v), 3) for v in controller.shift_k])
+    plot_trajectory(frame, args.out / "plot.png", title=f"MPC through the SSM: {kpis.energy_kwh:.1f} kWh, "
+                    f"{kpis.discomfort_kh_per_zone:.2f} K h/zone")
+    print(json.dumps({key: payload[key] for key in ("energy_kwh", "discomfort_kh_per_zone", "max_violation_k",
+                                                    "compute_ms_p50", "final_band_shift_k")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
