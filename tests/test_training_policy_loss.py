@@ -237,3 +237,45 @@ def test_reachable_bounds_setting_must_be_a_boolean() -> None:
 
     with pytest.raises(ConfigError, match="PolicyConfig.reachable_bounds must be true or false, got 'yes'"):
         PolicyConfig(reachable_bounds="yes")  # type: ignore[arg-type]
+
+
+def test_per_sample_losses_are_each_samples_own_loss_and_average_to_the_total() -> None:
+    g = torch.Generator().manual_seed(5)
+    inputs = PolicyInputs(past_outputs=20 + torch.rand(4, 3, 1, generator=g), output_lower=torch.full((4, 3, 1), 21.0),
+                          output_upper=torch.full((4, 3, 1), 23.0), input_lower=torch.zeros(4, 3, 2),
+                          input_upper=torch.ones(4, 3, 2), disturbance_forecast=torch.zeros(4, 3, 1))
+    result = Rollout(controls=torch.rand(4, 3, 2, generator=g), outputs=19 + 5 * torch.rand(4, 3, 1, generator=g),
+                     states=None)
+    options = {"input_min": np.zeros(2), "input_max": np.ones(2), "comfort_margin": 0.3}
+    terms = dpc_loss(result, inputs, **options)
+    assert terms.per_sample.shape == (4,)
+    torch.testing.assert_close(terms.per_sample.mean(), terms.total)
+    for i in range(4):
+        alone = dpc_loss(Rollout(controls=result.controls[i:i + 1], outputs=result.outputs[i:i + 1], states=None),
+                         inputs.select(slice(i, i + 1)), **options)
+        torch.testing.assert_close(terms.per_sample[i], alone.total)
+
+
+def test_log_balance_trains_on_the_mean_log_of_the_per_sample_losses() -> None:
+    from training.config import PolicyConfig
+    from training.dpc import _training_objective
+    from training.losses import LossTerms
+
+    per_sample = torch.tensor([0.09, 99.0])
+    zero = torch.tensor(0.0)
+    terms = LossTerms(total=per_sample.mean(), energy=zero, input_rate=zero, output_violation=zero,
+                      input_violation=zero, per_sample=per_sample)
+    assert float(_training_objective(terms, PolicyConfig())) == pytest.approx(49.545)
+    balanced = _training_objective(terms, PolicyConfig(sample_balance="log", log_floor=1.0))
+    assert float(balanced) == pytest.approx((np.log(1.09) + np.log(100.0)) / 2)
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("sample_balance", "median", r"PolicyConfig.sample_balance must be one of \['mean', 'log'\], got 'median'"),
+    ("log_floor", 0.0, "PolicyConfig.log_floor must be > 0, got 0.0"),
+], ids=["unknown-balance", "zero-floor"])
+def test_sample_balance_settings_are_checked(field: str, value: object, message: str) -> None:
+    from training.config import ConfigError, PolicyConfig
+
+    with pytest.raises(ConfigError, match=message):
+        PolicyConfig(**{field: value})  # type: ignore[arg-type]

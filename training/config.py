@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 ANCHOR_REFERENCES: tuple[str, ...] = ("first_lower", "occupied_lower", "horizon_lower")
+SAMPLE_BALANCES: tuple[str, ...] = ("mean", "log")
 """The choices of ``PolicyConfig.anchor_reference`` (see there and ``training.sampling``)."""
 
 __all__ = ["ConfigError", "PolicyConfig", "SysidConfig", "config_from_mapping", "load_config_json"]
@@ -214,6 +215,15 @@ class PolicyConfig:
     """Constraint back-off, K: training penalises leaving [lower + margin, upper - margin] (capped at a third of
     the band), so that plant-model mismatch does not take the real building out of [lower, upper]. On the
     built-in house 0.6 K cut the closed-loop discomfort about 5x against 0.3 K for about 6 % more energy."""
+    sample_balance: str = "mean"
+    """How a batch's per-sample losses L_i make the training objective, one of ``SAMPLE_BALANCES``: 'mean' (their
+    mean, the paper's) or 'log' (the mean of ``log(L_i + log_floor)``: each sample's gradient is divided by its own
+    loss, so that the many cheap samples, a zone inside its band that should coast, are not drowned by the few
+    expensive ones, a zone far below a band it cannot reach; every sample's own optimum is unchanged, only how
+    the network's capacity is shared between samples). Dev selection uses the same objective."""
+    log_floor: float = 0.01
+    """'log' balance: added to each sample's loss before the logarithm (the scale below which samples count as
+    solved), in the loss's units."""
     reachable_bounds: bool = False
     """Penalise only avoidable comfort violations: the (tightened) band is widened, step by step, to the model's
     outputs with every input at its upper bound (a sample too cold for full heating) or at its lower bound (too warm
@@ -295,6 +305,11 @@ class PolicyConfig:
         for name in ("occupied_width", "unoccupied_width"):
             if not getattr(self, name)[0] > 0:
                 raise ConfigError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if self.sample_balance not in SAMPLE_BALANCES:
+            raise ConfigError(f"PolicyConfig.sample_balance must be one of {list(SAMPLE_BALANCES)}, "
+                              f"got {self.sample_balance!r}")
+        if not (isinstance(self.log_floor, int | float) and self.log_floor > 0):
+            raise ConfigError(f"PolicyConfig.log_floor must be > 0, got {self.log_floor!r}")
         if self.anchor_reference not in ANCHOR_REFERENCES:
             raise ConfigError(f"PolicyConfig.anchor_reference must be one of {list(ANCHOR_REFERENCES)}, "
                               f"got {self.anchor_reference!r}")

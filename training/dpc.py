@@ -72,6 +72,13 @@ def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs,
     return terms, result
 
 
+def _training_objective(terms: LossTerms, config: PolicyConfig) -> torch.Tensor:
+    """The scalar a policy is trained on: the mean loss, or the mean log-loss (``PolicyConfig.sample_balance``)."""
+    if config.sample_balance == "log":
+        return torch.log(terms.per_sample + config.log_floor).mean()
+    return terms.total
+
+
 def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, progress: bool = True,
                  label: str = "DPC policy") -> PolicyTrainingResult:
     """Train a DPC policy through ``model`` (an SSM with observe/step/output, physical units).
@@ -100,7 +107,8 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
 
     def dev_terms() -> dict[str, float]:
         with torch.no_grad():
-            return policy_loss(policy, model, dev, dataset=dataset, config=config)[0].as_floats()
+            terms = policy_loss(policy, model, dev, dataset=dataset, config=config)[0]
+            return {**terms.as_floats(), "objective": float(_training_objective(terms, config))}
 
     on_policy = round(config.closed_loop_share * config.batch_size)
     if on_policy and config.closed_loop_start < config.updates:  # fail before any work if the split is too short
@@ -123,7 +131,7 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
             return PolicyInputs(*states)
         return PolicyInputs(*(torch.cat([a, b]) for a, b in zip(states, synthetic, strict=True)))
 
-    best = dev_terms()["total"]
+    best = dev_terms()["objective"]
     best_state, best_update = copy.deepcopy(policy.state_dict()), 0
     history: list[dict[str, float | None]] = [{"update": 0, "train_loss": None,
                                         **{f"dev_{k}": v for k, v in dev_terms().items()}}]
@@ -137,21 +145,22 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
             gain = torch.as_tensor(np.exp(rng.uniform(-spread, spread, size=(config.batch_size, dataset.nu))),
                                    dtype=torch.float32)
         terms, _ = policy_loss(policy, model, draw(update), dataset=dataset, config=config, input_gain=gain)
-        if not torch.isfinite(terms.total):
+        objective = _training_objective(terms, config)
+        if not torch.isfinite(objective):
             raise FloatingPointError(f"DPC loss is not finite at update {update} ({terms.as_floats()}): the SSM's "
                                      f"predictions diverge for these inputs; check the artifact's metrics")
         optimizer.zero_grad(set_to_none=True)
-        terms.total.backward()
+        objective.backward()
         optimizer.step()
         schedule.step()
-        running.append(float(terms.total.detach()))
+        running.append(float(objective.detach()))
         if update % config.eval_every == 0 or update == config.updates:
             dev_now = dev_terms()
             history.append({"update": update, "train_loss": float(np.mean(running)),
                             **{f"dev_{k}": v for k, v in dev_now.items()}})
             running = []
-            if dev_now["total"] < best:
-                best, best_state, best_update = dev_now["total"], copy.deepcopy(policy.state_dict()), update
+            if dev_now["objective"] < best:
+                best, best_state, best_update = dev_now["objective"], copy.deepcopy(policy.state_dict()), update
             bar.set_postfix(train=f"{history[-1]['train_loss']:.4g}", dev=f"{dev_now['total']:.4g}")
     seconds = time.perf_counter() - started
     policy.load_state_dict(best_state)

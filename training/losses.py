@@ -45,6 +45,8 @@ class LossTerms:
     input_rate: Tensor
     output_violation: Tensor
     input_violation: Tensor
+    per_sample: Tensor
+    """(B,) the weighted total of each sample; its mean is ``total``."""
 
     def as_floats(self) -> dict[str, float]:
         """Every term as a Python float, keyed by field name."""
@@ -117,19 +119,18 @@ def dpc_loss(result: Rollout, inputs: PolicyInputs, *, input_min: np.ndarray | T
     energy_per_step = energy_term(energy)(result, inputs, u_min, u_max)
     scaled = result.controls / span
     changes = scaled.diff(dim=1)  # (B, N - 1, nu); empty for N = 1
-    rate = (changes ** 2).sum() / max(changes.shape[0] * changes.shape[1], 1)
     lower, upper = tightened_bounds(inputs.output_lower, inputs.output_upper, comfort_margin)
     if reachable is not None:
         lower, upper = reachable_bounds(lower, upper, warmest=reachable[0], coolest=reachable[1])
     output_violation = (torch.relu(lower - result.outputs) ** 2 + torch.relu(result.outputs - upper) ** 2)
     input_violation = (torch.relu(inputs.input_lower - result.controls) / span) ** 2 + (
         torch.relu(result.controls - inputs.input_upper) / span) ** 2
-    terms = {
-        "energy": energy_per_step.mean(),
-        "input_rate": rate,
-        "output_violation": output_violation.sum(dim=-1).mean(),
-        "input_violation": input_violation.sum(dim=-1).mean(),
+    per_sample = {
+        "energy": energy_per_step.mean(dim=1),
+        "input_rate": (changes ** 2).sum(dim=(1, 2)) / max(changes.shape[1], 1),
+        "output_violation": output_violation.sum(dim=-1).mean(dim=1),
+        "input_violation": input_violation.sum(dim=-1).mean(dim=1),
     }
-    total = (energy_weight * terms["energy"] + rate_weight * terms["input_rate"]
-             + output_weight * terms["output_violation"] + input_weight * terms["input_violation"])
-    return LossTerms(total=total, **terms)
+    weighted = (energy_weight * per_sample["energy"] + rate_weight * per_sample["input_rate"]
+                + output_weight * per_sample["output_violation"] + input_weight * per_sample["input_violation"])
+    return LossTerms(total=weighted.mean(), per_sample=weighted, **{k: v.mean() for k, v in per_sample.items()})
