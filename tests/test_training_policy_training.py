@@ -101,6 +101,16 @@ def test_input_energy_variant_trains_too() -> None:
     assert sampler.sample("test", 3, rng=np.random.default_rng(0)).batch_size == 3
 
 
+def test_log_balance_trains_on_its_objective_and_selects_by_it() -> None:
+    config = dataclasses.replace(SMALL, sample_balance="log", log_floor=0.1, updates=60, eval_every=20)
+    result = train_policy(ToyPlant(ny=2, past_window=4), toy_dataset(ny=2), config=config, progress=False)
+    objective = [entry["dev_objective"] for entry in result.history]
+    assert objective[-1] < objective[0]
+    assert result.best_update == result.history[int(np.argmin(objective))]["update"]
+    for entry in result.history:  # the log-balance objective is below the log of the mean loss (Jensen)
+        assert entry["dev_objective"] <= np.log(entry["dev_total"] + 0.1) + 1e-6
+
+
 class _DivergingPlant(ToyPlant):
     def step(self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         return x * 1e30

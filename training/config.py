@@ -10,8 +10,9 @@ from pathlib import Path
 from typing import Any
 
 ANCHOR_REFERENCES: tuple[str, ...] = ("first_lower", "occupied_lower", "horizon_lower")
-SAMPLE_BALANCES: tuple[str, ...] = ("mean", "log")
 """The choices of ``PolicyConfig.anchor_reference`` (see there and ``training.sampling``)."""
+SAMPLE_BALANCES: tuple[str, ...] = ("mean", "log")
+"""The choices of ``PolicyConfig.sample_balance`` (see there and ``training.dpc``)."""
 
 __all__ = ["ConfigError", "PolicyConfig", "SysidConfig", "config_from_mapping", "load_config_json"]
 

@@ -161,7 +161,7 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
             running = []
             if dev_now["objective"] < best:
                 best, best_state, best_update = dev_now["objective"], copy.deepcopy(policy.state_dict()), update
-            bar.set_postfix(train=f"{history[-1]['train_loss']:.4g}", dev=f"{dev_now['total']:.4g}")
+            bar.set_postfix(train=f"{history[-1]['train_loss']:.4g}", dev=f"{dev_now['objective']:.4g}")
     seconds = time.perf_counter() - started
     policy.load_state_dict(best_state)
     policy.eval()
