@@ -131,6 +131,17 @@ def dpc_loss(result: Rollout, inputs: PolicyInputs, *, input_min: np.ndarray | T
         "output_violation": output_violation.sum(dim=-1).mean(dim=1),
         "input_violation": input_violation.sum(dim=-1).mean(dim=1),
     }
-    weighted = (energy_weight * per_sample["energy"] + rate_weight * per_sample["input_rate"]
-                + output_weight * per_sample["output_violation"] + input_weight * per_sample["input_violation"])
-    return LossTerms(total=weighted.mean(), per_sample=weighted, **{k: v.mean() for k, v in per_sample.items()})
+    terms = {
+        "energy": energy_per_step.mean(),
+        "input_rate": (changes ** 2).sum() / max(changes.shape[0] * changes.shape[1], 1),
+        "output_violation": output_violation.sum(dim=-1).mean(),
+        "input_violation": input_violation.sum(dim=-1).mean(),
+    }
+
+    def weighted(t: dict[str, Tensor]) -> Tensor:
+        return (energy_weight * t["energy"] + rate_weight * t["input_rate"]
+                + output_weight * t["output_violation"] + input_weight * t["input_violation"])
+
+    # the total from the batch means (not the mean of per_sample, equal up to rounding), so that training on it
+    # reproduces earlier runs bit for bit
+    return LossTerms(total=weighted(terms), per_sample=weighted(per_sample), **terms)
