@@ -10,9 +10,10 @@ texts of all the requests are joined into one text and checked with two C-level 
   expected shapes (``[[,,],[,,]]`` per field and request), so no row is ragged and no field is of another shape;
 * no other character may be left, so the numbers hold no string, object, ``true``, ``false`` or ``null``.
 
-The numbers are then parsed by one simdjson call on the text as one JSON array, straight into a float64 buffer
-(``as_buffer`` flattens the nested rows without a Python object per number: 14 ns per number against 33 ns for
-orjson's Python floats packed by ``struct``), and cast to float32 once.
+The numbers are then parsed by simdjson, in chunks of about 32 kB of text (each a JSON array, so that the parser's
+document stays in cache), straight into a float64 buffer (``as_buffer`` flattens the nested rows without a Python
+object per number: 14 ns per number against 33 ns for orjson's Python floats packed by ``struct``), and cast to
+float32 once.
 
 The fast path never raises for a bad body: whatever it is not sure of (not JSON, an unknown field, a wrong type,
 a wrong shape, a non-number, a string over its length limit, a magnitude >= 2**53, where an integer's float64 and
@@ -92,15 +93,34 @@ def _delimiters(shapes: tuple[tuple[int, int], ...], batch: int) -> bytes:
     return b",".join(matrix for matrix in matrices for _ in range(batch))
 
 
-def _parse_numbers(text: bytes) -> np.ndarray | None:
-    """The numbers of ``text``, a JSON array of (nested arrays of) numbers, flattened in order: (n,) float64; None
-    if simdjson refuses it (a float out of float64's range: ValueError; an integer beyond 64 bits: RuntimeError;
-    any other value: TypeError), and the reference path answers."""
+_PARSE_CHUNK_BYTES = 32_768
+"""Numeric text handed to one simdjson parse, so that its document (about 16 bytes per number) stays in the core's
+cache: for a batch of 64 requests (450 kB of numeric text) ``stack_raw`` took 3.2 ms with one parse and 1.6 ms
+in 16-32 kB chunks in a tight loop (2.3 ms in 64-128 kB chunks), and the batch route over HTTP, where 8
+connections' bodies compete for the cache, answered 12,700-16,400 trajectories/s against 9,700-11,000 with one
+parse, side by side (docs/benchmarks.md, "Service"); a single request is one chunk either way."""
+
+
+def _parse_numbers(texts: Sequence[bytes]) -> np.ndarray | None:
+    """The numbers of ``texts``, each a JSON array of (nested arrays of) numbers, flattened in order: (n,) float64;
+    None if simdjson refuses one (a float out of float64's range: ValueError; an integer beyond 64 bits:
+    RuntimeError; any other value: TypeError), and the reference path answers. Parsed in chunks of about
+    ``_PARSE_CHUNK_BYTES`` of text."""
     parser = simdjson.Parser()  # one per call: a parser holds its last document and is not reentrant
-    try:
-        return np.frombuffer(parser.parse(text).as_buffer(of_type="d"), dtype=np.float64)  # as_buffer copies
-    except (ValueError, TypeError, RuntimeError):
-        return None
+    parts: list[np.ndarray] = []
+    start = 0
+    while start < len(texts):
+        stop, size = start, 0
+        while stop < len(texts) and (stop == start or size + len(texts[stop]) <= _PARSE_CHUNK_BYTES):
+            size += len(texts[stop]) + 1
+            stop += 1
+        chunk = b"".join((b"[", b",".join(texts[start:stop]), b"]"))
+        try:
+            parts.append(np.frombuffer(parser.parse(chunk).as_buffer(of_type="d"), dtype=np.float64))  # a copy
+        except (ValueError, TypeError, RuntimeError):
+            return None
+        start = stop
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]],
@@ -137,7 +157,7 @@ def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]]
         return None
     if text.translate(None, _NUMBER_AND_SPACE) != _delimiters(matrices, batch):
         return None
-    flat = _parse_numbers(b"".join((b"[", text, b"]")))
+    flat = _parse_numbers(texts)  # type: ignore[arg-type]  # msgspec.Raw is a buffer, like bytes
     if flat is None or flat.size != batch * sum(t * d for t, d in matrices):
         return None
     if not (flat.max() < _EXACT and flat.min() > -_EXACT):  # NaN fails both comparisons

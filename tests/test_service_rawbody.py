@@ -228,6 +228,24 @@ def test_a_fast_path_batch_error_names_the_index_in_the_request_not_in_its_model
                                          "expected lower <= upper")
 
 
+@pytest.mark.parametrize("chunk_bytes", [64, 700, 1 << 20], ids=["a-field-per-chunk", "some-fields", "one-chunk"])
+def test_numbers_parsed_in_chunks_equal_the_reference_and_a_bad_one_in_a_late_chunk_declines(
+        chunk_bytes: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.rawbody
+
+    monkeypatch.setattr(service.rawbody, "_PARSE_CHUNK_BYTES", chunk_bytes)
+    bodies = [_body(seed=seed) for seed in range(40)]
+    raw = orjson.dumps({"requests": bodies})
+    _assert_identical(_fast(raw, batch=True), _reference(bodies))
+    # a float beyond float64's range in the last request's last field: declined, so the reference path answers
+    last = raw.rindex(b'"disturbance_forecast":[[') + len(b'"disturbance_forecast":[[')
+    overflow = raw[:last] + b"1e999" + raw[raw.index(b",", last):]
+    assert _fast(overflow, batch=True) is None
+    assert service.rawbody._parse_numbers([b"[1,2]", b"[[3.5]]", b"[1e999]"]) is None
+    numbers = service.rawbody._parse_numbers([b"[1,2]", b"[[3.5],[-0.0]]", b"[4]"])
+    assert numbers is not None and numbers.tolist() == [1.0, 2.0, 3.5, -0.0, 4.0]
+
+
 def test_a_batch_too_short_for_its_shapes_is_declined_before_its_pattern_is_built() -> None:
     from service.rawbody import _delimiters
 
