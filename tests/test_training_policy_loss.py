@@ -34,6 +34,44 @@ def test_heat_proxy_is_flow_times_cp_times_positive_temperature_lift() -> None:
     torch.testing.assert_close(heat, expected)
 
 
+def test_radiator_heat_is_the_proxy_times_the_effectiveness_ntu_law() -> None:
+    # zone 0: k = 0.5 at full flow (m = m_max = 0.2 kg/s), effectiveness 1 - exp(-0.5); zone 1: a quarter of its
+    # maximum flow, NTU = 2 * 0.1 / 0.025 = 8, effectiveness ~1; a closed valve carries no heat
+    controls = torch.tensor([[[50.0, 0.2, 0.025], [50.0, 0.0, 0.1]]])
+    zones = torch.tensor([[[20.0, 30.0], [20.0, 30.0]]])
+    k, flow_max = torch.tensor([0.5, 2.0]), torch.tensor([0.2, 0.1])
+    heat = heat_delivered(controls, zones, radiators=(k, flow_max))
+    expected = torch.tensor([[[0.2 * SPECIFIC_HEAT_WATER * 30.0 * (1 - np.exp(-0.5)),
+                               0.025 * SPECIFIC_HEAT_WATER * 20.0 * (1 - np.exp(-8.0))],
+                              [0.0, 0.1 * SPECIFIC_HEAT_WATER * 20.0 * (1 - np.exp(-2.0))]]], dtype=torch.float32)
+    torch.testing.assert_close(heat, expected)
+    # never more than the proxy, and the gap grows with the flow: large flows return warm water
+    proxy = heat_delivered(controls, zones)
+    assert torch.all(heat <= proxy)
+    flows = torch.linspace(0.01, 0.2, 20)
+    share = [float(heat_delivered(torch.tensor([[[50.0, m]]]), torch.tensor([[[20.0]]]),
+                                  radiators=(k[:1], flow_max[:1])) / (m * SPECIFIC_HEAT_WATER * 30.0)) for m in flows]
+    assert all(a > b for a, b in zip(share, share[1:], strict=False))
+
+
+def test_radiator_energy_prices_the_radiators_heat_and_needs_their_constants() -> None:
+    inputs = _inputs(y_now=20.0, lower=15.0, upper=30.0)
+    controls = torch.tensor([[[45.0, 0.1], [70.0, 0.2]]])
+    result = Rollout(controls=controls, outputs=torch.tensor([[[20.5], [21.0]]]), states=torch.zeros(1, 3, 1))
+    u_min, u_max = np.array([20.0, 0.0]), np.array([70.0, 0.2])
+    terms = dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="radiator",
+                     radiator_k=torch.tensor([0.5]))
+    reference = SPECIFIC_HEAT_WATER * 0.2 * 50.0
+    heat = [0.1 * SPECIFIC_HEAT_WATER * 25.0 * (1 - np.exp(-1.0)),  # half the flow: NTU = 0.5 * 0.2 / 0.1
+            0.2 * SPECIFIC_HEAT_WATER * 49.5 * (1 - np.exp(-0.5))]
+    assert terms.as_floats()["energy"] == pytest.approx(np.mean(heat) / reference, rel=1e-5)
+    with pytest.raises(ValueError, match=r"energy='radiator' needs the radiator constants k of the SSM"):
+        dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="radiator")
+    with pytest.raises(ValueError, match=r"one radiator constant per flow input: expected shape \(1,\), got \(2,\)"):
+        dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="radiator",
+                 radiator_k=torch.tensor([0.5, 0.5]))
+
+
 def test_heat_proxy_needs_one_flow_per_zone() -> None:
     with pytest.raises(ValueError, match=r"expected nu = ny \+ 1 = 3, got nu = 2; use energy='input'"):
         heat_delivered(torch.ones(1, 2, 2), torch.ones(1, 2, 2))
@@ -124,7 +162,8 @@ def test_input_energy_is_the_papers_squared_scaled_inputs() -> None:
 
 
 def test_unknown_energy_term_lists_the_valid_ones() -> None:
-    with pytest.raises(ValueError, match=r"energy term 'gas' is unknown; expected one of \['heat', 'input'\]"):
+    with pytest.raises(ValueError,
+                       match=r"energy term 'gas' is unknown; expected one of \['heat', 'input', 'radiator'\]"):
         energy_term("gas")
 
 

@@ -92,6 +92,22 @@ def test_evaluation_plot_is_a_png(trained, tmp_path) -> None:
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
 
 
+class _RadiatorPlant(ToyPlant):
+    """The toy plant with radiator constants, as ``NeuralSSM.radiator_constants`` gives them."""
+
+    def radiator_constants(self) -> torch.Tensor:
+        return torch.full((self.ny,), 0.5)
+
+
+def test_radiator_energy_trains_through_a_model_with_radiator_constants_only() -> None:
+    data = toy_dataset(ny=2)
+    config = dataclasses.replace(SMALL, energy="radiator", updates=60, eval_every=30)
+    result = train_policy(_RadiatorPlant(ny=2, past_window=4), data, config=config, progress=False)
+    assert result.history[-1]["dev_total"] < result.history[0]["dev_total"]
+    with pytest.raises(ValueError, match=r"energy='radiator' needs an SSM with radiator constants .* has none"):
+        train_policy(ToyPlant(ny=2, past_window=4), data, config=config, progress=False)
+
+
 def test_input_energy_variant_trains_too() -> None:
     data = toy_dataset(ny=2)
     config = dataclasses.replace(SMALL, energy="input", updates=60, eval_every=30)

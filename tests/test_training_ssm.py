@@ -206,4 +206,6 @@ def test_radiator_products_follow_the_effectiveness_flow_law() -> None:
     plain = NeuralSSM(ny=2, nu=3, nd=1, config=dataclasses.replace(SMALL, radiator_products=False,
                                                                    input_linear_terms=True))
     assert plain.log_radiator_k is None and plain.input_features(u.float()).shape == (6, 5)
+    assert plain.radiator_constants() is None
+    torch.testing.assert_close(model.radiator_constants(), torch.full((2,), 0.5, dtype=torch.float64))
 

@@ -202,8 +202,10 @@ class PolicyConfig:
     """Samples in the fixed test set (dataset's test split) of the nominal evaluation."""
     energy: str = "heat"
     """Energy term, one of ``training.losses.ENERGY_TERMS``: 'heat' (delivered heat proxy sum_i m_i c_p
-    (T_supply - y_i)^+, relative to the largest deliverable heat; needs u = [T_supply, m_1..m_ny]) or 'input' (the
-    paper's squared inputs, each scaled to its actuator range)."""
+    (T_supply - y_i)^+, relative to the largest deliverable heat; needs u = [T_supply, m_1..m_ny]), 'radiator' (the
+    same times each radiator's effectiveness 1 - exp(-k_i m_max_i / m_i) with the SSM's learnt k_i: the heat
+    the radiators deliver; needs an SSM identified with ``radiator_products``) or 'input' (the paper's squared
+    inputs, each scaled to its actuator range)."""
     energy_weight: float = 1.0
     """Q_umin, weight of the energy term."""
     rate_weight: float = 0.1

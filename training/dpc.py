@@ -68,8 +68,15 @@ def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs,
     terms = dpc_loss(result, inputs, input_min=dataset.input_min, input_max=dataset.input_max,
                      energy=config.energy, energy_weight=config.energy_weight, rate_weight=config.rate_weight,
                      output_weight=config.output_weight, input_weight=config.input_weight,
-                     comfort_margin=config.comfort_margin, reachable=reachable)
+                     comfort_margin=config.comfort_margin, reachable=reachable,
+                     radiator_k=_radiator_k(model) if config.energy == "radiator" else None)
     return terms, result
+
+
+def _radiator_k(model: StateSpaceModel) -> torch.Tensor | None:
+    """The model's radiator constants (``NeuralSSM.radiator_constants``), None if it has none."""
+    constants = getattr(model, "radiator_constants", None)
+    return None if constants is None else constants()
 
 
 def _training_objective(terms: LossTerms, config: PolicyConfig) -> torch.Tensor:
@@ -88,9 +95,12 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
     the best dev weights are kept. ``label`` names the progress bar.
     """
     energy_term(config.energy)  # fail before any work on an unknown energy term
-    if dataset.ny + 1 != dataset.nu and config.energy == "heat":
-        raise ValueError(f"PolicyConfig.energy='heat' needs inputs [supply temperature, one flow per zone]: "
-                         f"nu = ny + 1 = {dataset.ny + 1}, got nu = {dataset.nu}; use energy='input'")
+    if dataset.ny + 1 != dataset.nu and config.energy in ("heat", "radiator"):
+        raise ValueError(f"PolicyConfig.energy={config.energy!r} needs inputs [supply temperature, one flow per "
+                         f"zone]: nu = ny + 1 = {dataset.ny + 1}, got nu = {dataset.nu}; use energy='input'")
+    if config.energy == "radiator" and _radiator_k(model) is None:
+        raise ValueError("PolicyConfig.energy='radiator' needs an SSM with radiator constants (identified with "
+                         "SysidConfig.radiator_products=True); this model has none; use energy='heat'")
     model.eval()
     model.requires_grad_(False)
     torch.set_num_threads(config.threads)

@@ -282,11 +282,18 @@ class NeuralSSM(nn.Module):
         positive = torch.relu(s)  # below the actuator minimum a product would turn decreasing
         flows = positive[..., 1:]
         if self.log_radiator_k is not None:  # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)), e(0) = 0, e(1) = 1, concave
-            k = self.log_radiator_k.clamp(min=-4.6, max=3.0).exp()  # 0.01..20: radiators are ~0.1..3
+            k = self.radiator_constants()
             safe = flows.clamp(min=1e-6)
             flows = torch.where(flows > 1e-6, safe * -torch.expm1(-k / safe), flows) / -torch.expm1(-k)
         products = positive[..., :1] * flows
         return torch.cat([s, products], dim=-1) if self.input_linear_terms else products
+
+    def radiator_constants(self) -> Tensor | None:
+        """k (nu - 1,) of each zone's radiator flow law, k = UA / (m_max c_p), learnt with ``radiator_products``
+        (clamped to 0.01..20; radiators are ~0.1..3), else None."""
+        if self.log_radiator_k is None:
+            return None
+        return self.log_radiator_k.clamp(min=-4.6, max=3.0).exp()
 
     def input_contribution(self, u: Tensor) -> Tensor:
         """f_u(u): u (..., nu) in input units -> (..., nx); zero at u = u_mean (heating off, see fit_normalization)."""
