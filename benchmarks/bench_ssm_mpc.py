@@ -35,23 +35,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from emulator.building import Building  # noqa: E402
 from emulator.cli_loop import weather_timezone  # noqa: E402
 from emulator.client import OffsetFeedback  # noqa: E402
-from emulator.comfort import ComfortConfig, comfort_bounds  # noqa: E402
+from emulator.comfort import ComfortConfig  # noqa: E402
 from emulator.disturbances import builtin_disturbances  # noqa: E402
 from emulator.house import builtin_house  # noqa: E402
 from emulator.hydronics import Hydronics  # noqa: E402
-from emulator.loop import Observation, run_loop  # noqa: E402
-from emulator.rbc import RuleBasedController  # noqa: E402
-from emulator.report import (  # noqa: E402
-    TrajectoryWriter,
-    kpis_from_trajectory,
-    plot_trajectory,
-    read_trajectory,
-    trajectory_columns,
-    write_kpis,
-)
+from emulator.loop import Observation  # noqa: E402
+from emulator.run_report import LoopPlant, run_and_report, steps_in  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import dpc_loss  # noqa: E402
 from training.policy import PolicyInputs  # noqa: E402
@@ -151,33 +142,19 @@ def main(argv: list[str] | None = None) -> int:
     controller = SsmMpc(args.ssm, horizon=args.horizon, margin=args.margin, iterations=args.iterations,
                         learning_rate=args.learning_rate, feedback=feedback)
     envelope = builtin_house()
-    hydronics = Hydronics.for_envelope(envelope)
-    steps = int(round(args.days * 86_400 / envelope.ts))
-    warmup = int(round(args.warmup_days * 86_400 / envelope.ts))
     start = pd.Timestamp(args.start)
     start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
-    first = start - pd.Timedelta(seconds=warmup * envelope.ts)
-    weather = builtin_disturbances(envelope, start=first, steps=warmup + steps + controller.horizon, seed=args.seed)
-    comfort = ComfortConfig(timezone=weather_timezone(dict(weather.source)))
-    lower, upper = comfort_bounds(envelope.zone_names, weather.times, config=comfort)
-    building = Building(envelope, hydronics, noise_sigma_k=0.05, seed=args.seed)
-    columns = trajectory_columns(envelope.zone_names, hydronics.input_names, hydronics.input_units,
-                                 weather.measured_names, weather.measured_units)
-    args.out.mkdir(parents=True, exist_ok=True)
-    with TrajectoryWriter(args.out / "trajectory.csv", columns) as writer:
-        run_loop(building, weather, controller, writer, lower=lower, upper=upper, steps=steps,
-                 horizon=controller.horizon, u_min=hydronics.u_min, u_max=hydronics.u_max,
-                 warmup=RuleBasedController(hydronics, ts=envelope.ts, ambient_column=0), warmup_steps=warmup,
-                 seed=args.seed, progress=not args.no_progress)
-    frame = read_trajectory(args.out / "trajectory.csv")
-    kpis = kpis_from_trajectory(frame, ts=envelope.ts)
-    payload = write_kpis(args.out / "kpis.json", kpis, complete=True, start=start.isoformat(), days=args.days,
-                         warmup_days=args.warmup_days, seed=args.seed, horizon=controller.horizon,
-                         forecast_noise_k=0.0, zones=list(envelope.zone_names), comfort_timezone=comfort.timezone,
-                         controller="ssm_mpc", ssm=str(args.ssm), margin_k=args.margin, iterations=args.iterations,
-                         feedback=args.feedback, final_band_shift_k=[round(float(v), 3) for v in controller.shift_k])
-    plot_trajectory(frame, args.out / "plot.png", title=f"MPC through the SSM: {kpis.energy_kwh:.1f} kWh, "
-                    f"{kpis.discomfort_kh_per_zone:.2f} K h/zone")
+    warmup, steps = steps_in(args.warmup_days, envelope.ts), steps_in(args.days, envelope.ts)
+    weather = builtin_disturbances(envelope, start=start - pd.Timedelta(seconds=warmup * envelope.ts),
+                                   steps=warmup + steps + controller.horizon, seed=args.seed)
+    plant = LoopPlant(envelope=envelope, hydronics=Hydronics.for_envelope(envelope), disturbances=weather,
+                      comfort=ComfortConfig(timezone=weather_timezone(dict(weather.source))), start=start,
+                      days=args.days, warmup_days=args.warmup_days, seed=args.seed)
+    report = run_and_report(controller, plant, args.out, horizon=controller.horizon, title="MPC through the SSM",
+                            progress=not args.no_progress, controller="ssm_mpc", ssm=str(args.ssm),
+                            margin_k=args.margin, iterations=args.iterations, feedback=args.feedback,
+                            details=lambda: {"final_band_shift_k": [round(float(v), 3) for v in controller.shift_k]})
+    payload = report.payload
     print(json.dumps({key: payload[key] for key in ("energy_kwh", "discomfort_kh_per_zone", "max_violation_k",
                                                     "compute_ms_p50", "final_band_shift_k")}))
     return 0

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from emulator.comfort import PROFILES, ComfortConfig, comfort_bounds
+from emulator.comfort import PROFILES, ComfortConfig
 
 if TYPE_CHECKING:
     from emulator.disturbances import Disturbances
@@ -97,50 +97,46 @@ def run(args: argparse.Namespace) -> int:
     interrupted (the report of the steps so far is still written)."""
     import httpx
 
-    from emulator.building import Building
     from emulator.client import ClientError, ControlClient, OffsetFeedback
     from emulator.envelope import load_envelope
     from emulator.house import builtin_house
     from emulator.hydronics import Hydronics
-    from emulator.loop import run_loop
     from emulator.mpc import MpcConfig, OracleMpc
-    from emulator.rbc import RuleBasedController
-    from emulator.report import (
-        TrajectoryWriter,
-        kpis_from_trajectory,
-        plot_trajectory,
-        read_trajectory,
-        trajectory_columns,
-        write_kpis,
-    )
+    from emulator.run_report import LoopPlant, run_and_report, steps_in
 
     if args.days <= 0:
         raise ValueError(f"--days must be > 0, got {args.days}")
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
+    if args.warmup_days < 0:
+        raise ValueError(f"--warmup-days must be >= 0, got {args.warmup_days}")
     comfort_from_args(args)  # fail early on bad comfort options
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
-    steps = int(round(args.days * 86400.0 / envelope.ts))
-    if args.warmup_days < 0:
-        raise ValueError(f"--warmup-days must be >= 0, got {args.warmup_days}")
-    warmup_steps = int(round(args.warmup_days * 86400.0 / envelope.ts))
-    rbc = RuleBasedController(hydronics, ts=envelope.ts, ambient_column=0)
-    http = None
-    extra: dict[str, object] = {"controller": args.controller}
-    horizon = args.horizon
-    if args.controller == "dpc":
-        http = httpx.Client(base_url=args.url, timeout=args.timeout_s)
-    try:
-        start = pd.Timestamp(args.start)
-        start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
+    start = pd.Timestamp(args.start)
+    start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
+
+    def plant_for(horizon: int) -> LoopPlant:
+        """The plant with disturbances from the warm-up's start to ``horizon`` rows past the last step."""
+        warmup_steps = steps_in(args.warmup_days, envelope.ts)
         first = start - pd.Timedelta(seconds=warmup_steps * envelope.ts)
-        disturbances = _disturbances(args, envelope, first, warmup_steps + steps + horizon)
+        disturbances = _disturbances(args, envelope, first, warmup_steps + steps_in(args.days, envelope.ts) + horizon)
+        return LoopPlant(envelope=envelope, hydronics=hydronics, disturbances=disturbances,
+                         comfort=comfort_from_args(args, timezone=weather_timezone(dict(disturbances.source))),
+                         start=start, days=args.days, warmup_days=args.warmup_days,
+                         noise_sigma_k=args.noise_sigma_k, seed=args.seed)
+
+    horizon = args.horizon
+    plant = plant_for(horizon)
+    rbc = plant.rule_based()
+    http = httpx.Client(base_url=args.url, timeout=args.timeout_s) if args.controller == "dpc" else None
+    extra: dict[str, object] = {"controller": args.controller}
+    try:
         if args.controller == "dpc":
             try:
                 controller = ControlClient.connect(
                     http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
-                    measured_names=disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
+                    measured_names=plant.disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
                     ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key,
                     offset_feedback=(OffsetFeedback(gain_per_h=args.offset_feedback, track_k=args.offset_track)
                                      if args.offset_feedback else None))
@@ -148,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"error: the service at {args.url} cannot control this plant: {error}", file=sys.stderr)
                 return 2
             if controller.info.horizon > horizon:
-                disturbances = _disturbances(args, envelope, first, warmup_steps + steps + controller.info.horizon)
+                plant = plant_for(controller.info.horizon)
             horizon = controller.info.horizon
             extra["model"] = {"name": controller.info.name, "version": controller.info.version,
                               "sha256": controller.info.sha256}
@@ -156,45 +152,32 @@ def run(args: argparse.Namespace) -> int:
             controller = OracleMpc(envelope, hydronics, fallback=rbc, config=MpcConfig(horizon=horizon))
         else:
             controller = rbc
-        comfort = comfort_from_args(args, timezone=weather_timezone(dict(disturbances.source)))
-        lower, upper = comfort_bounds(envelope.zone_names, disturbances.times, config=comfort)
-        building = Building(envelope, hydronics, noise_sigma_k=args.noise_sigma_k, seed=args.seed)
-        columns = trajectory_columns(envelope.zone_names, hydronics.input_names, hydronics.input_units,
-                                     disturbances.measured_names, disturbances.measured_units)
-        args.out.mkdir(parents=True, exist_ok=True)
-        complete = True
-        with TrajectoryWriter(args.out / "trajectory.csv", columns) as writer:
-            try:
-                run_loop(building, disturbances, controller, writer, lower=lower, upper=upper, steps=steps,
-                         horizon=horizon, u_min=hydronics.u_min, u_max=hydronics.u_max, warmup=rbc,
-                         warmup_steps=warmup_steps,
-                         forecast_noise_k=args.forecast_noise_k, seed=args.seed, progress=not args.no_progress)
-            except KeyboardInterrupt:
-                complete = False
+        report = run_and_report(controller, plant, args.out, horizon=horizon, title=args.controller, warmup=rbc,
+                                forecast_noise_k=args.forecast_noise_k, progress=not args.no_progress,
+                                details=lambda: _controller_details(args, controller), **extra)
     finally:
         if http is not None:
             http.close()
-    frame = read_trajectory(args.out / "trajectory.csv")
-    kpis = kpis_from_trajectory(frame, ts=envelope.ts)
-    if args.controller == "dpc":
-        extra["fallback_reasons"] = dict(controller.fallback_reasons)
-        extra["service_clipped"] = controller.service_clipped
-        extra["offset_feedback_gain_per_h"] = args.offset_feedback
-        extra["offset_track_k"] = args.offset_track
-        extra["final_band_shift_k"] = [round(float(v), 3) for v in controller.shift_k]
-    if args.controller == "mpc" and controller.solve_ms:
-        extra["solve_ms_p50"] = float(np.percentile(controller.solve_ms, 50))
-        extra["solve_ms_p99"] = float(np.percentile(controller.solve_ms, 99))
-    payload = write_kpis(args.out / "kpis.json", kpis, complete=complete, start=start.isoformat(), days=args.days,
-                         warmup_days=args.warmup_days,
-                         seed=args.seed, horizon=horizon, forecast_noise_k=args.forecast_noise_k,
-                         zones=list(envelope.zone_names), comfort_timezone=comfort.timezone, **extra)
-    if len(frame):
-        plot_trajectory(frame, args.out / "plot.png", title=f"{args.controller}: {kpis.energy_kwh:.1f} kWh, "
-                        f"{kpis.discomfort_kh_per_zone:.2f} K h/zone, {kpis.steps} steps")
+    payload = report.payload
     print(json.dumps({k: payload[k] for k in ("controller", "energy_kwh", "discomfort_kh_per_zone",
                                               "max_violation_k", "fallback_steps", "compute_ms_p50", "complete")}))
-    return 0 if complete else 130
+    return 0 if report.complete else 130
+
+
+def _controller_details(args: argparse.Namespace, controller: object) -> dict[str, object]:
+    """What ``kpis.json`` records of the controller after its run: the DPC client's fallback reasons, clipped
+    entries and band shift, the MPC's solve times."""
+    from emulator.client import ControlClient
+    from emulator.mpc import OracleMpc
+
+    if isinstance(controller, ControlClient):
+        return {"fallback_reasons": dict(controller.fallback_reasons), "service_clipped": controller.service_clipped,
+                "offset_feedback_gain_per_h": args.offset_feedback, "offset_track_k": args.offset_track,
+                "final_band_shift_k": [round(float(v), 3) for v in controller.shift_k]}
+    if isinstance(controller, OracleMpc) and controller.solve_ms:
+        return {"solve_ms_p50": float(np.percentile(controller.solve_ms, 50)),
+                "solve_ms_p99": float(np.percentile(controller.solve_ms, 99))}
+    return {}
 
 
 def _disturbances(args: argparse.Namespace, envelope: Envelope, start: pd.Timestamp, steps: int) -> Disturbances:

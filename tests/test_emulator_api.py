@@ -11,7 +11,8 @@ import pytest
 from emulator.envelope import Envelope, EnvelopeError
 
 MODULES = ["emulator.envelope", "emulator.house", "emulator.hydronics", "emulator.weather", "emulator.disturbances",
-           "emulator.building", "emulator.dataset", "emulator.plots_dataset", "emulator.cli_generate"]
+           "emulator.building", "emulator.dataset", "emulator.plots_dataset", "emulator.cli_generate",
+           "emulator.run_report", "emulator.cli_loop"]
 
 
 @pytest.mark.parametrize("name", MODULES, ids=MODULES)

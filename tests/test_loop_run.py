@@ -134,3 +134,39 @@ def test_unreachable_service_is_a_clear_error(tmp_path, capsys) -> None:
     assert cli_loop.run(args) == 2
     assert "error: the service at http://127.0.0.1:9 cannot control this plant: GET /v1/models failed: ConnectError" \
         in capsys.readouterr().err
+
+
+class _CountingRbc(RuleBasedController):
+    """The rule-based controller, counting its steps (the warm-up's and the run's, if it runs both)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.calls = 0
+
+    def step(self, obs):
+        self.calls += 1
+        return super().step(obs)
+
+
+def test_run_and_report_writes_the_report_of_a_controller_brought_by_the_caller(tmp_path) -> None:
+    import pandas as pd
+
+    from emulator.comfort import ComfortConfig
+    from emulator.run_report import LoopPlant, run_and_report
+
+    env, hyd, _ = toy_plant(("living", "bedroom"))
+    plant = LoopPlant(envelope=env, hydronics=hyd, disturbances=toy_disturbances(24 + 32 + 16), comfort=ComfortConfig(),
+                      start=pd.Timestamp("2026-01-12T06:00:00+00:00"), days=8 / 24, warmup_days=6 / 24, seed=3)
+    assert (plant.steps, plant.warmup_steps) == (32, 24)
+    controller = _CountingRbc(hyd, ts=env.ts, ambient_column=0)
+    report = run_and_report(controller, plant, tmp_path / "out", horizon=16, title="own", warmup=controller,
+                            controller="own", details=lambda: {"calls": controller.calls})
+    kpis = json.loads((tmp_path / "out" / "kpis.json").read_text())
+    assert kpis == report.payload and report.complete and kpis["complete"] is True
+    assert kpis["steps"] == 32 and kpis["calls"] == 24 + 32  # details are read after the run, warm-up included
+    assert kpis["controller"] == "own" and kpis["seed"] == 3 and kpis["days"] == pytest.approx(8 / 24)
+    assert kpis["start"] == "2026-01-12T06:00:00+00:00" and kpis["horizon"] == 16
+    frame = read_trajectory(tmp_path / "out" / "trajectory.csv")
+    assert len(frame) == 32 and str(frame.index[0]) == "2026-01-12 06:00:00+00:00"
+    assert report.kpis.energy_kwh == pytest.approx(frame["aux:boiler_gas_power[W]"].sum() * 0.25 / 1000.0)
+    assert (tmp_path / "out" / "plot.png").stat().st_size > 10_000

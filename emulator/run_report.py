@@ -1,0 +1,127 @@
+"""One closed-loop run of a controller on a plant, written as a report directory.
+
+``run_and_report`` is what ``python -m emulator loop`` and the benchmarks that bring their own controller share:
+the building with its sensor noise, the loop with its rule-based warm-up (``emulator.loop.run_loop``), and the
+report: ``trajectory.csv`` (every step, flushed as it goes), ``kpis.json`` and ``plot.png``
+(``emulator.report``). An interruption (KeyboardInterrupt) ends the run early; the report of the steps so far is
+still written, marked ``"complete": false``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from emulator.building import Building
+from emulator.comfort import ComfortConfig, comfort_bounds
+from emulator.disturbances import Disturbances
+from emulator.envelope import Envelope
+from emulator.hydronics import Hydronics
+from emulator.loop import Controller, run_loop
+from emulator.rbc import RuleBasedController
+from emulator.report import (
+    Kpis,
+    TrajectoryWriter,
+    kpis_from_trajectory,
+    plot_trajectory,
+    read_trajectory,
+    trajectory_columns,
+    write_kpis,
+)
+
+__all__ = ["LoopPlant", "RunReport", "run_and_report", "steps_in"]
+
+
+def steps_in(days: float, ts: float) -> int:
+    """Steps of ``ts`` seconds in ``days`` days, rounded."""
+    return int(round(days * 86_400.0 / ts))
+
+
+@dataclass(frozen=True)
+class LoopPlant:
+    """Everything of a closed-loop run but the controller."""
+
+    envelope: Envelope
+    hydronics: Hydronics
+    disturbances: Disturbances
+    """Rows from the start of the warm-up: at least ``warmup_steps + steps + horizon``."""
+    comfort: ComfortConfig
+    start: pd.Timestamp
+    """First logged step, UTC (the warm-up ends here)."""
+    days: float
+    """Logged days."""
+    warmup_days: float
+    """Unlogged days before ``start``, run by the rule-based controller."""
+    noise_sigma_k: float = 0.05
+    """Sensor noise std, K."""
+    seed: int = 0
+    """Seed of the sensor noise and the forecast error."""
+
+    @property
+    def steps(self) -> int:
+        """Logged closed-loop steps."""
+        return steps_in(self.days, self.envelope.ts)
+
+    @property
+    def warmup_steps(self) -> int:
+        """Warm-up steps."""
+        return steps_in(self.warmup_days, self.envelope.ts)
+
+    def rule_based(self) -> RuleBasedController:
+        """The plant's rule-based controller (the warm-up's, and the DPC client's fallback)."""
+        return RuleBasedController(self.hydronics, ts=self.envelope.ts, ambient_column=0)
+
+
+@dataclass(frozen=True)
+class RunReport:
+    """What :func:`run_and_report` wrote."""
+
+    kpis: Kpis
+    payload: dict[str, Any]
+    """The contents of ``kpis.json``."""
+    complete: bool
+    """False when the run was interrupted."""
+
+
+def run_and_report(controller: Controller, plant: LoopPlant, out: Path, /, *, horizon: int, title: str,
+                   warmup: Controller | None = None, forecast_noise_k: float = 0.0, progress: bool = True,
+                   details: Callable[[], Mapping[str, Any]] = dict, **extra: Any) -> RunReport:
+    """Run ``controller`` in closed loop on ``plant`` and write ``out``/{trajectory.csv, kpis.json, plot.png}.
+
+    ``horizon``: rows of bounds and forecast per observation (the controller's N); ``title`` heads the plot (the
+    energy, discomfort and steps are appended); ``warmup`` runs the warm-up (default: a fresh
+    :meth:`LoopPlant.rule_based`; pass the controller's own rule-based fallback to let it carry its state over);
+    ``extra``, and what ``details()`` returns after the run (the
+    controller's own record: fallback reasons, solve times, ...), go into ``kpis.json`` beside the KPIs and the
+    run's settings (start, days, warm-up, seed, horizon, forecast noise, zones, comfort time zone).
+    """
+    envelope, hydronics, disturbances = plant.envelope, plant.hydronics, plant.disturbances
+    lower, upper = comfort_bounds(envelope.zone_names, disturbances.times, config=plant.comfort)
+    building = Building(envelope, hydronics, noise_sigma_k=plant.noise_sigma_k, seed=plant.seed)
+    columns = trajectory_columns(envelope.zone_names, hydronics.input_names, hydronics.input_units,
+                                 disturbances.measured_names, disturbances.measured_units)
+    out.mkdir(parents=True, exist_ok=True)
+    complete = True
+    with TrajectoryWriter(out / "trajectory.csv", columns) as writer:
+        try:
+            run_loop(building, disturbances, controller, writer, lower=lower, upper=upper, steps=plant.steps,
+                     horizon=horizon, u_min=hydronics.u_min, u_max=hydronics.u_max,
+                     warmup=warmup if warmup is not None else plant.rule_based(),
+                     warmup_steps=plant.warmup_steps, forecast_noise_k=forecast_noise_k, seed=plant.seed,
+                     progress=progress)
+        except KeyboardInterrupt:
+            complete = False
+    frame = read_trajectory(out / "trajectory.csv")
+    kpis = kpis_from_trajectory(frame, ts=envelope.ts)
+    payload = write_kpis(out / "kpis.json", kpis, complete=complete, start=plant.start.isoformat(), days=plant.days,
+                         warmup_days=plant.warmup_days, seed=plant.seed, horizon=horizon,
+                         forecast_noise_k=forecast_noise_k, zones=list(envelope.zone_names),
+                         comfort_timezone=plant.comfort.timezone, **extra, **details())
+    if len(frame):
+        plot_trajectory(frame, out / "plot.png", title=f"{title}: {kpis.energy_kwh:.1f} kWh, "
+                        f"{kpis.discomfort_kh_per_zone:.2f} K h/zone, {kpis.steps} steps")
+    return RunReport(kpis=kpis, payload=payload, complete=complete)
