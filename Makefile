@@ -1,6 +1,7 @@
 # The two commands a newcomer needs:  `make demo` (the whole pipeline on the built-in house) and `make test`.
 # Every stage is a file target, so re-running skips the stages whose outputs are up to date.
-# Another building: make demo ENVELOPE=my_envelope.npz DISTURBANCES=my_disturbances.csv
+# Another building: make demo ENVELOPE=my_envelope.npz DISTURBANCES=my_disturbances.csv LOOP_START=<a time of the
+# CSV after the identification's 90 days from its first row> (docs/emulator.md, "Disturbance files")
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin

@@ -30,8 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--days", type=float, default=90.0, help="days to simulate (default 90 = 8640 rows)")
     parser.add_argument("--seed", type=int, default=0, help="seed of excitation, gains and sensor noise")
     parser.add_argument("--out", type=Path, default=Path("data/sysid.csv"), help="dataset CSV to write")
-    parser.add_argument("--start", default=DEFAULT_START,
-                        help=f"first timestamp, UTC (default {DEFAULT_START}); typical-year weather is mapped onto it")
+    parser.add_argument("--start", default=None,
+                        help=f"first timestamp, UTC (default {DEFAULT_START}; typical-year weather is mapped onto it; "
+                        "with a --disturbances CSV: its row at this time, default its first row)")
     parser.add_argument("--envelope", type=Path, default=None, help="own envelope .npz (default: the built-in house)")
     parser.add_argument("--disturbances", type=Path, default=None,
                         help="disturbance .npz (key D) or CSV for --envelope (default: built-in weather and gains)")
@@ -44,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Generate, write and plot; returns 0, or 2 with the reason on stderr for a bad file or option."""
     try:
-        start = pd.Timestamp(args.start)
+        start = pd.Timestamp(args.start if args.start is not None else DEFAULT_START)
     except ValueError:
         print(f"error: --start must be an ISO 8601 timestamp, got {args.start!r}", file=sys.stderr)
         return 2
@@ -57,8 +58,10 @@ def run(args: argparse.Namespace) -> int:
             disturbances = builtin_disturbances(envelope, start=start, steps=steps, weather=args.weather,
                                                 seed=args.seed)  # the dataset needs no forecast rows
         else:
+            # a CSV carries its own times: from its first row unless --start picks one; an .npz is placed at start
+            from_file = args.start is None and args.disturbances.suffix.lower() != ".npz"
             disturbances = load_disturbances(args.disturbances, envelope, steps=steps, horizon=FORECAST_HORIZON,
-                                             start=start)
+                                             start=None if from_file else start)
         hydronics = Hydronics.for_envelope(envelope)
         building = Building(envelope, hydronics, noise_sigma_k=args.noise, seed=args.seed)
         config = ExcitationConfig()

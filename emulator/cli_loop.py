@@ -182,8 +182,12 @@ def _controller_details(args: argparse.Namespace, controller: object) -> dict[st
 
 def _disturbances(args: argparse.Namespace, envelope: Envelope, start: pd.Timestamp, steps: int) -> Disturbances:
     """``steps`` rows of disturbances from ``--disturbances`` or the built-in weather (``--weather``)."""
-    from emulator.disturbances import builtin_disturbances, load_disturbances
+    from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 
     if args.disturbances is not None:
-        return load_disturbances(args.disturbances, envelope, steps=steps, start=start)
+        try:
+            return load_disturbances(args.disturbances, envelope, steps=steps, start=start)
+        except DisturbanceError as error:
+            raise DisturbanceError(f"{error}; the loop reads its disturbances from --start minus --warmup-days "
+                                   f"({start.isoformat()}) on") from None
     return builtin_disturbances(envelope, start=start, steps=steps, weather=args.weather, seed=args.seed)

@@ -7,8 +7,9 @@ occupancy-based internal gains, for any envelope whose disturbance names come fr
 facing south and north), ``internal_gains_<zone>`` (W; schedule by room kind, randomised per day with ``seed``).
 
 File source (:func:`load_disturbances`): an ``.npz`` with key ``D`` (T, nd) at the emulator's step, or a CSV with a
-``time`` column and one column per disturbance name. Row 0 is the first simulated step; the series must hold
-``steps + horizon`` rows. Temperature-valued columns are converted K -> degC if the envelope came in K.
+``time`` column and one column per disturbance name. A CSV's rows are taken from the one at ``start`` (from its
+first row if no start is given); an ``.npz`` has no times, its row 0 is placed at ``start``. The series must hold
+``steps + horizon`` rows from there. Temperature-valued columns are converted K -> degC if the envelope came in K.
 
 Errors: :class:`DisturbanceError` (a ``ValueError``) naming the file, key or column and what was expected.
 """
@@ -199,21 +200,40 @@ def _read_table(path: Path, envelope: Envelope) -> tuple[np.ndarray, pd.Datetime
     return values, times
 
 
+def _utc(stamp: pd.Timestamp | str) -> pd.Timestamp:
+    """``stamp`` as a UTC timestamp (naive = UTC)."""
+    stamp = pd.Timestamp(stamp)
+    return stamp.tz_localize("UTC") if stamp.tzinfo is None else stamp.tz_convert("UTC")
+
+
 def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: int = 0,
-                      start: pd.Timestamp = DEFAULT_START) -> Disturbances:
+                      start: pd.Timestamp | str | None = None) -> Disturbances:
     """Read ``steps + horizon`` rows of disturbances for ``envelope`` from an ``.npz`` (key ``D``) or a CSV.
 
-    CSV rows carry their own ``time``; ``.npz`` rows are placed from ``start`` (UTC) at the envelope's step.
+    CSV rows carry their own ``time``: the rows from the one at ``start`` (UTC) are read, from the first row if
+    ``start`` is None. ``.npz`` rows are placed from ``start`` (default ``DEFAULT_START``) at the envelope's step.
     Measured: the ambient temperature column only, degC. Raises :class:`DisturbanceError` for a missing key or
-    column, a wrong shape, NaN, or too few rows (the message says how many are needed).
+    column, a wrong shape, NaN, a ``start`` that is not a row of the CSV (the message gives the rows' span), or
+    too few rows (the message says how many are needed).
     """
     path = Path(path)
     needed = steps + horizon
     raw, times = _read_table(path, envelope)
-    if raw.shape[0] < needed:
-        raise DisturbanceError(f"disturbance file {path.name!r} has {raw.shape[0]} rows, needs at least {needed} "
-                               f"({steps} simulated steps + {horizon} forecast steps of {envelope.ts:g} s)")
-    values = raw[:needed].copy()
+    first = 0
+    if times is not None and start is not None and len(times):
+        stamp = _utc(start)
+        rows = np.flatnonzero(times == stamp)
+        if not len(rows):
+            raise DisturbanceError(f"disturbance CSV {path.name!r} has no row at {stamp.isoformat()}; its rows run "
+                                   f"from {times[0].isoformat()} to {times[-1].isoformat()} every {envelope.ts:g} s"
+                                   f" (choose a start inside them)")
+        first = int(rows[0])
+    if raw.shape[0] - first < needed:
+        since = f" from {times[first].isoformat()}" if times is not None and first else ""
+        raise DisturbanceError(f"disturbance file {path.name!r} has {raw.shape[0] - first} rows{since}, needs at "
+                               f"least {needed} ({steps} simulated steps + {horizon} forecast steps of "
+                               f"{envelope.ts:g} s)")
+    values = raw[first:first + needed].copy()
     bad = ~np.isfinite(values)
     if bad.any():
         row, column = np.argwhere(bad)[0]
@@ -222,11 +242,10 @@ def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: in
     if envelope.source_temperature_unit == "K":
         values[:, list(envelope.temperature_disturbances)] -= KELVIN_OFFSET
     if times is None:
-        stamp = pd.Timestamp(start)
-        stamp = stamp.tz_localize("UTC") if stamp.tzinfo is None else stamp.tz_convert("UTC")
-        times = pd.date_range(stamp, periods=needed, freq=pd.Timedelta(seconds=envelope.ts))
+        times = pd.date_range(_utc(DEFAULT_START if start is None else start), periods=needed,
+                              freq=pd.Timedelta(seconds=envelope.ts))
     else:
-        times = times[:needed]
+        times = times[first:first + needed]
     measured = values[:, [envelope.ambient_index]]
     return Disturbances(times=times, values=values, measured_names=("ambient_temperature",),
                         measured_units=("degC",), measured=measured,

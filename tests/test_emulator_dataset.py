@@ -103,6 +103,20 @@ def test_generate_on_own_envelope_and_disturbances(tmp_path: Path) -> None:
     assert np.all(frame["d:ambient_temperature[degC]"] == 2.0)
     np.savez(tmp_path / "d.npz", D=d[:100])
     assert main(args) == 2
+    assert frame["time"].iloc[0] == "2026-10-11T00:00:00+00:00"  # an .npz is placed at the default start
+    # a CSV carries its own times: from its first row, or from the row at --start
+    times = pd.date_range("2026-03-01", periods=2 * steps, freq="15min", tz="UTC")
+    csv = pd.DataFrame(np.repeat(d[:1], 2 * steps, axis=0), columns=list(house.disturbance_names))
+    csv["ambient_temperature"] = np.arange(2 * steps, dtype=float)
+    csv.insert(0, "time", [t.isoformat() for t in times])
+    csv.to_csv(tmp_path / "d.csv", index=False)
+    csv_args = [*args[:-2], str(tmp_path / "d.csv"), "--no-plot"]
+    assert main(csv_args) == 0
+    frame = pd.read_csv(out)
+    assert frame["time"].iloc[0] == times[0].isoformat() and frame["d:ambient_temperature[degC]"].iloc[0] == 0.0
+    assert main([*csv_args, "--start", times[40].isoformat()]) == 0
+    frame = pd.read_csv(out)
+    assert frame["time"].iloc[0] == times[40].isoformat() and frame["d:ambient_temperature[degC]"].iloc[0] == 40.0
 
 
 def test_generate_refuses_a_short_disturbance_file_naming_the_rows(tmp_path: Path,

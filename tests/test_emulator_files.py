@@ -92,6 +92,23 @@ def test_disturbance_csv_by_name(tmp_path: Path, house: Envelope) -> None:
     assert read.times[0] == times[0] and read.steps == 42
 
 
+def test_disturbance_csv_is_read_from_the_row_at_start(tmp_path: Path, house: Envelope) -> None:
+    d = _weather(house, 0)  # 32 rows
+    times = pd.date_range("2026-02-01", periods=len(d), freq="15min", tz="UTC")
+    frame = pd.DataFrame(d, columns=list(house.disturbance_names))
+    frame.insert(0, "time", [t.isoformat() for t in times])
+    frame.to_csv(tmp_path / "d.csv", index=False)
+    read = load_disturbances(tmp_path / "d.csv", house, steps=8, horizon=4, start="2026-02-01T03:00:00+00:00")
+    assert read.times[0] == times[12] and read.steps == 12
+    np.testing.assert_allclose(read.values, d[12:24])
+    np.testing.assert_allclose(read.measured[:, 0], d[12:24, house.ambient_index])
+    with pytest.raises(DisturbanceError, match=r"'d.csv' has no row at 2026-01-31T00:00:00\+00:00; its rows run from "
+                       r"2026-02-01T00:00:00\+00:00 to 2026-02-01T07:45:00\+00:00 every 900 s"):
+        load_disturbances(tmp_path / "d.csv", house, steps=8, start="2026-01-31")
+    with pytest.raises(DisturbanceError, match=r"has 8 rows from 2026-02-01T06:00:00\+00:00, needs at least 12"):
+        load_disturbances(tmp_path / "d.csv", house, steps=8, horizon=4, start=times[24])
+
+
 BAD_ENVELOPES = {
     "missing_key": (dict(q_max=None), r"missing keys \['q_max'\]"),
     "wrong_shape": (dict(C=np.zeros((3, 4))), r"key 'C' must have shape \(nz, nx\) = \(6, 65\), got \(3, 4\)"),

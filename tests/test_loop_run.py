@@ -170,3 +170,26 @@ def test_run_and_report_writes_the_report_of_a_controller_brought_by_the_caller(
     assert len(frame) == 32 and str(frame.index[0]) == "2026-01-12 06:00:00+00:00"
     assert report.kpis.energy_kwh == pytest.approx(frame["aux:boiler_gas_power[W]"].sum() * 0.25 / 1000.0)
     assert (tmp_path / "out" / "plot.png").stat().st_size > 10_000
+
+
+def test_loop_reads_a_disturbance_csv_from_its_start(tmp_path) -> None:
+    """A CSV carries its own times: the loop runs on the rows from --start minus the warm-up, not on its first."""
+    import pandas as pd
+
+    envelope, _ = _files(tmp_path)
+    weather = toy_disturbances(400, start="2026-01-01")
+    csv = tmp_path / "weather.csv"
+    pd.DataFrame({"time": [t.isoformat() for t in weather.times],
+                  "ambient_temperature": weather.values[:, 0]}).to_csv(csv, index=False)
+    parser = argparse.ArgumentParser()
+    cli_loop.add_arguments(parser)
+    base = ["--controller", "rbc", "--envelope", str(envelope), "--disturbances", str(csv), "--days", "0.5",
+            "--warmup-days", "0.25", "--no-progress", "--out", str(tmp_path / "out")]
+    assert cli_loop.run(parser.parse_args([*base, "--start", "2026-01-02T06:00:00+00:00"])) == 0
+    frame = read_trajectory(tmp_path / "out" / "trajectory.csv")
+    assert str(frame.index[0]) == "2026-01-02 06:00:00+00:00" and len(frame) == 48
+    row = 24 * 4 + 6 * 4  # the CSV's row at 2026-01-02 06:00
+    np.testing.assert_allclose(frame["d:ambient_temperature[degC]"].to_numpy(), weather.values[row:row + 48, 0])
+    with pytest.raises(ValueError, match=r"no row at 2025-12-31T18:00:00\+00:00; its rows run from "
+                       r"2026-01-01T00:00:00\+00:00 .*from --start minus --warmup-days"):
+        cli_loop.run(parser.parse_args([*base, "--start", "2026-01-01T00:00:00+00:00"]))
