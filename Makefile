@@ -20,9 +20,11 @@ SEED         ?= 0
 # (2026-02-01) that is neither the identification data nor the reported test weeks (docs/benchmarks.md,
 # "Closed loop"). Empty = plain DPC.
 DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.15
-# Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster);
-# make does not see a changed option: delete artifacts/policy.onnx to train again with it.
+# Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster), and of
+# `python -m training sysid`, e.g. SYSID_ARGS="--window 96"; make does not see a changed option: delete
+# artifacts/policy.onnx (or artifacts/ssm) to train again with it.
 POLICY_ARGS  ?=
+SYSID_ARGS   ?=
 
 DATA    := data/sysid.csv
 SSM     := artifacts/ssm/metrics.json
@@ -57,7 +59,7 @@ $(DATA): $(STAMP) $(ENVELOPE) $(DISTURBANCES)
 	$(PY) -m emulator generate --days $(SYSID_DAYS) --seed $(SEED) $(PLANT) --out $@
 
 $(SSM): $(DATA)
-	$(PY) -m training sysid --data $(DATA) --seed $(SEED) --out artifacts/ssm
+	$(PY) -m training sysid --data $(DATA) --seed $(SEED) $(SYSID_ARGS) --out artifacts/ssm
 
 $(POLICY): $(SSM)
 	$(PY) -m training policy --ssm artifacts/ssm --seed $(SEED) $(POLICY_ARGS) --out $@
