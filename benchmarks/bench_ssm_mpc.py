@@ -4,6 +4,8 @@
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --out reports/ssm_mpc
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --margin 0.3 --feedback violation --out reports/ssm_mpc_v
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --days 1 --out /tmp/ssm_mpc    # a quick look
+    python benchmarks/bench_ssm_mpc.py --ssm DIR --envelope house.npz --disturbances weather.csv --start 2027-01-20 \
+        --margin 0.6 --feedback track --out /tmp/ssm_mpc_own                             # another building
 
 A DPC policy is trained to minimise the DPC loss through the frozen SSM on average over sampled situations. This
 controller minimises the very same loss (``training.losses.dpc_loss``: heat, input rate, squared violations of
@@ -38,7 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emulator.cli_loop import weather_timezone  # noqa: E402
 from emulator.client import OffsetFeedback  # noqa: E402
 from emulator.comfort import ComfortConfig  # noqa: E402
-from emulator.disturbances import builtin_disturbances  # noqa: E402
+from emulator.disturbances import builtin_disturbances, load_disturbances  # noqa: E402
+from emulator.envelope import load_envelope  # noqa: E402
 from emulator.house import builtin_house  # noqa: E402
 from emulator.hydronics import Hydronics  # noqa: E402
 from emulator.loop import Observation  # noqa: E402
@@ -121,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--days", type=float, default=14.0, help="days to run (default 14)")
     parser.add_argument("--warmup-days", type=float, default=1.0, help="RBC warm-up before the run, days (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise and internal gains (default 0)")
+    parser.add_argument("--envelope", type=Path, default=None, help="own envelope .npz (default: the built-in house)")
+    parser.add_argument("--disturbances", type=Path, default=None,
+                        help="disturbance .npz/.csv for --envelope (a CSV is read from --start minus the warm-up)")
     parser.add_argument("--horizon", type=int, default=32, help="MPC horizon N, steps (default 32, the policy's)")
     parser.add_argument("--margin", type=float, default=0.6, help="comfort back-off of the loss, K (default 0.6, "
                         "the policy's comfort_margin)")
@@ -141,12 +147,15 @@ def main(argv: list[str] | None = None) -> int:
                 "violation": OffsetFeedback(gain_per_h=args.gain)}[args.feedback]
     controller = SsmMpc(args.ssm, horizon=args.horizon, margin=args.margin, iterations=args.iterations,
                         learning_rate=args.learning_rate, feedback=feedback)
-    envelope = builtin_house()
+    if (args.envelope is None) != (args.disturbances is None):
+        parser.error("--envelope and --disturbances go together")
+    envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)
     start = pd.Timestamp(args.start)
     start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
     warmup, steps = steps_in(args.warmup_days, envelope.ts), steps_in(args.days, envelope.ts)
-    weather = builtin_disturbances(envelope, start=start - pd.Timedelta(seconds=warmup * envelope.ts),
-                                   steps=warmup + steps + controller.horizon, seed=args.seed)
+    first, rows = start - pd.Timedelta(seconds=warmup * envelope.ts), warmup + steps + controller.horizon
+    weather = (builtin_disturbances(envelope, start=first, steps=rows, seed=args.seed) if args.disturbances is None
+               else load_disturbances(args.disturbances, envelope, steps=rows, start=first))
     plant = LoopPlant(envelope=envelope, hydronics=Hydronics.for_envelope(envelope), disturbances=weather,
                       comfort=ComfortConfig(timezone=weather_timezone(dict(weather.source))), start=start,
                       days=args.days, warmup_days=args.warmup_days, seed=args.seed)
