@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emulator.cli_loop import weather_timezone  # noqa: E402
 from emulator.client import OffsetFeedback  # noqa: E402
 from emulator.comfort import ComfortConfig  # noqa: E402
-from emulator.disturbances import builtin_disturbances, load_disturbances  # noqa: E402
+from emulator.disturbances import builtin_disturbances, load_disturbances, utc_timestamp  # noqa: E402
 from emulator.envelope import load_envelope  # noqa: E402
 from emulator.house import builtin_house  # noqa: E402
 from emulator.hydronics import Hydronics  # noqa: E402
@@ -150,8 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     if (args.envelope is None) != (args.disturbances is None):
         parser.error("--envelope and --disturbances go together")
     envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)
-    start = pd.Timestamp(args.start)
-    start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
+    start = utc_timestamp(args.start)
     warmup, steps = steps_in(args.warmup_days, envelope.ts), steps_in(args.days, envelope.ts)
     first, rows = start - pd.Timedelta(seconds=warmup * envelope.ts), warmup + steps + controller.horizon
     weather = (builtin_disturbances(envelope, start=first, steps=rows, seed=args.seed) if args.disturbances is None

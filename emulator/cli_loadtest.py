@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     from emulator.cli_loop import weather_timezone
     from emulator.client import ControlClient
     from emulator.comfort import ComfortConfig
-    from emulator.disturbances import Disturbances, builtin_disturbances, load_disturbances
+    from emulator.disturbances import Disturbances, builtin_disturbances, load_disturbances, utc_timestamp
     from emulator.envelope import load_envelope
     from emulator.house import builtin_house
     from emulator.hydronics import Hydronics
@@ -93,8 +93,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
-    start = pd.Timestamp(args.start)
-    start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
+    start = utc_timestamp(args.start)
     warmup_steps = int(round(args.warmup_h * 3600.0 / envelope.ts))
     first = start - pd.Timedelta(seconds=warmup_steps * envelope.ts)
     steps = warmup_steps + int(round(args.days * 86400.0 / envelope.ts))

@@ -98,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
     import httpx
 
     from emulator.client import ClientError, ControlClient, OffsetFeedback
+    from emulator.disturbances import utc_timestamp
     from emulator.envelope import load_envelope
     from emulator.house import builtin_house
     from emulator.hydronics import Hydronics
@@ -113,8 +114,7 @@ def run(args: argparse.Namespace) -> int:
     comfort_from_args(args)  # fail early on bad comfort options
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
-    start = pd.Timestamp(args.start)
-    start = start.tz_localize("UTC") if start.tz is None else start.tz_convert("UTC")
+    start = utc_timestamp(args.start)
 
     def plant_for(horizon: int) -> LoopPlant:
         """The plant with disturbances from the warm-up's start to ``horizon`` rows past the last step."""

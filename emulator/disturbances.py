@@ -36,6 +36,7 @@ __all__ = [
     "Disturbances",
     "builtin_disturbances",
     "load_disturbances",
+    "utc_timestamp",
 ]
 
 DEFAULT_START = pd.Timestamp("2026-01-01T00:00:00Z")
@@ -100,6 +101,12 @@ def _internal_gains(zone: str, local: pd.DatetimeIndex, rng: np.random.Generator
     return base * scale
 
 
+def utc_timestamp(stamp: pd.Timestamp | str) -> pd.Timestamp:
+    """``stamp`` (a timestamp or ISO 8601 text) as a UTC timestamp; a naive one is taken as UTC."""
+    stamp = pd.Timestamp(stamp)
+    return stamp.tz_localize("UTC") if stamp.tzinfo is None else stamp.tz_convert("UTC")
+
+
 def builtin_disturbances(envelope: Envelope, *, start: pd.Timestamp, steps: int, weather: Path | None = None,
                          seed: int = 0, horizon: int = 0) -> Disturbances:
     """Weather + internal gains for ``steps + horizon`` rows from ``start`` (UTC) at the envelope's step.
@@ -109,9 +116,7 @@ def builtin_disturbances(envelope: Envelope, *, start: pd.Timestamp, steps: int,
     """
     if steps < 1 or horizon < 0:
         raise DisturbanceError(f"steps must be >= 1 and horizon >= 0, got steps={steps}, horizon={horizon}")
-    start = pd.Timestamp(start)
-    start = start.tz_localize("UTC") if start.tzinfo is None else start.tz_convert("UTC")
-    times = pd.date_range(start, periods=steps + horizon, freq=pd.Timedelta(seconds=envelope.ts))
+    times = pd.date_range(utc_timestamp(start), periods=steps + horizon, freq=pd.Timedelta(seconds=envelope.ts))
     wx = read_weather(weather)
     frame, source_times = weather_on_calendar(wx, times)
     solar = solar_position(wx, times)
@@ -200,12 +205,6 @@ def _read_table(path: Path, envelope: Envelope) -> tuple[np.ndarray, pd.Datetime
     return values, times
 
 
-def _utc(stamp: pd.Timestamp | str) -> pd.Timestamp:
-    """``stamp`` as a UTC timestamp (naive = UTC)."""
-    stamp = pd.Timestamp(stamp)
-    return stamp.tz_localize("UTC") if stamp.tzinfo is None else stamp.tz_convert("UTC")
-
-
 def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: int = 0,
                       start: pd.Timestamp | str | None = None) -> Disturbances:
     """Read ``steps + horizon`` rows of disturbances for ``envelope`` from an ``.npz`` (key ``D``) or a CSV.
@@ -221,7 +220,7 @@ def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: in
     raw, times = _read_table(path, envelope)
     first = 0
     if times is not None and start is not None and len(times):
-        stamp = _utc(start)
+        stamp = utc_timestamp(start)
         rows = np.flatnonzero(times == stamp)
         if not len(rows):
             raise DisturbanceError(f"disturbance CSV {path.name!r} has no row at {stamp.isoformat()}; its rows run "
@@ -242,7 +241,7 @@ def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: in
     if envelope.source_temperature_unit == "K":
         values[:, list(envelope.temperature_disturbances)] -= KELVIN_OFFSET
     if times is None:
-        times = pd.date_range(_utc(DEFAULT_START if start is None else start), periods=needed,
+        times = pd.date_range(utc_timestamp(DEFAULT_START if start is None else start), periods=needed,
                               freq=pd.Timedelta(seconds=envelope.ts))
     else:
         times = times[first:first + needed]
