@@ -41,7 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--days", type=float, default=14.0,
                         help="simulated days of weather per building; a building stops when they run out "
                         "(default 14)")
-    parser.add_argument("--start", default="2026-01-10", help="start of the load phase, UTC (default 2026-01-10)")
+    parser.add_argument("--start", default="2026-01-10",
+                        help="start of the load phase, UTC (default 2026-01-10); a --disturbances CSV is read from its "
+                        "row at --start minus the warm-up")
     parser.add_argument("--warmup-h", type=float, default=24.0,
                         help="simulated hours on the rule-based controller before the load (default 24)")
     parser.add_argument("--schedule-shift-h", type=float, default=2.0,

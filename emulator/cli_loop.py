@@ -41,7 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(tracking integral action, frozen while a zone is far from that level) instead of the "
                         "violation only")
     parser.add_argument("--days", type=float, default=14.0, help="simulated days (default 14)")
-    parser.add_argument("--start", default="2026-01-10", help="start of the logged run, UTC (default 2026-01-10)")
+    parser.add_argument("--start", default="2026-01-10",
+                        help="start of the logged run, UTC (default 2026-01-10); a --disturbances CSV is read from "
+                        "its row at --start minus --warmup-days")
     parser.add_argument("--warmup-days", type=float, default=1.0,
                         help="days before --start run with the rule-based controller and not logged, so that every "
                         "controller starts from the same settled state and history (default 1)")
