@@ -4,6 +4,7 @@ and stopped, the three loops, the comparison; then a second ``make demo`` that r
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -29,10 +30,13 @@ def test_make_demo_runs_the_pipeline_on_an_own_building_and_then_skips_every_sta
     (tmp_path / "scripts").symlink_to(ROOT / "scripts")
     (tmp_path / "pyproject.toml").symlink_to(ROOT / "pyproject.toml")  # the install stamp's prerequisite
     (tmp_path / "stamp").touch()
-    make = ["make", "-f", str(ROOT / "Makefile"), "demo", f"PY={sys.executable}", f"STAMP={tmp_path / 'stamp'}",
+    make = ["make", "--no-print-directory", "-f", str(ROOT / "Makefile"), "demo", f"PY={sys.executable}",
+            f"STAMP={tmp_path / 'stamp'}",
             "ENVELOPE=house.npz", "DISTURBANCES=weather.csv", "SYSID_DAYS=6", "SYSID_ARGS=--epochs 3 --no-progress",
             "POLICY_ARGS=--updates 30 --ensemble 1 --no-progress", "LOOP_DAYS=0.5", "LOOP_START=2026-03-09"]
-    first = subprocess.run(make, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    # run as a make of its own, also under `make test` (no "Entering directory" lines, no inherited flags)
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS")}
+    first = subprocess.run(make, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-3000:]
     assert "scripts/with_service.py --model-dir artifacts" in first.stdout  # the DPC loop went over HTTP
     table = (tmp_path / "reports" / "comparison.txt").read_text().splitlines()
@@ -48,6 +52,6 @@ def test_make_demo_runs_the_pipeline_on_an_own_building_and_then_skips_every_sta
     data = pd.read_csv(tmp_path / "data" / "sysid.csv", usecols=["time"])
     assert data["time"].iloc[0] == "2026-03-01T00:00:00+00:00" and len(data) == 6 * 96
     assert (tmp_path / "artifacts" / "policy.onnx").stat().st_size > 10_000
-    again = subprocess.run(make, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    again = subprocess.run(make, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and " -m " not in again.stdout  # nothing re-run, the table printed again
     assert again.stdout.strip().splitlines()[2:5] == table[2:5]
