@@ -10,12 +10,14 @@ policy's N x nu trajectory (onnxruntime, the exported graph) and the trajectory 
 (``training.losses.dpc_loss`` through the frozen SSM, back-off ``--margin``; ``--iterations`` Adam steps on the
 inputs kept in the actuator box by a sigmoid, started from the policy's) are scored through the SSM.
 
-Printed: both losses term by term, their ratio, the delivered heat (the ``heat`` proxy, kW), and for the states at
-a set-back's start (every zone's lower bound below the next occupied level for the first two hours) how far above
-the lower bound each keeps the zones along the horizon. A ratio near 1 says the policy is as good as its model
-allows and only a better model helps; a ratio well below 1 says better policy training would pay on this building.
-The comfort band is the logged one: the loop's offset feedback, if any, shifted the band the policy saw, so the
-policy's figures here are for the unshifted band. No plant is simulated; the SSM's belief is what is compared.
+Printed: both losses term by term, their ratio, the delivered heat (the ``heat`` proxy, kW), how much the policy's
+answer changes when the band of every situation is replaced by the run's occupied band or its set-back band, and
+for the states at a set-back's start (every zone's lower bound at least 1 K below the highest one ahead for the
+first two hours) how far above the lower bound each keeps the zones along the horizon. A ratio near 1 says the
+policy is as good as its model allows and only a better model helps; a ratio well below 1 says better policy
+training would pay on this building. The comfort band is the logged one: the loop's offset feedback, if any,
+shifted the band the policy saw, so the policy's figures here are for the unshifted band. No plant is simulated:
+the SSM's belief is what is compared.
 """
 
 from __future__ import annotations
@@ -64,6 +66,24 @@ def situations(frame: pd.DataFrame, *, zones: list[str], disturbances: list[str]
         input_lower=torch.empty(0), input_upper=torch.empty(0),
         disturbance_forecast=f32([d[k:k + horizon] for k in rows]))
     return inputs, rows
+
+
+def band_sensitivity(session: ort.InferenceSession, inputs: PolicyInputs, input_max: np.ndarray) -> None:
+    """Print how much the policy's answer depends on the comfort band: the same situations with the run's highest
+    band (its occupied level) and its lowest (the set-back) over the whole horizon, mean supply temperature and
+    mean flow share of the maximum over the horizon."""
+    lower, upper = inputs.output_lower, inputs.output_upper
+    occupied = (torch.full_like(lower, float(lower.max())), torch.full_like(upper, float(upper.min())))
+    setback = (torch.full_like(lower, float(lower.min())), torch.full_like(upper, float(upper.max())))
+    bands = {"logged band": (lower, upper), "occupied all 8 h": occupied, "set-back all 8 h": setback}
+    for name, (low, high) in bands.items():
+        tensors = PolicyInputs(inputs.past_outputs, low, high, inputs.input_lower, inputs.input_upper,
+                               inputs.disturbance_forecast).as_tuple()
+        feed = dict(zip(INPUT_TENSORS, (t.numpy() for t in tensors), strict=True))
+        controls = session.run([OUTPUT_TENSOR], feed)[0]
+        share = (controls[..., 1:] / np.maximum(input_max[1:], 1e-12)).mean()
+        print(f"  policy with the {name:17s} [{float(low.min()):.1f}, {float(high.max()):.1f}] degC: supply "
+              f"{controls[..., 0].mean():.1f} degC, flows {share:.2f} of their maximum")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:8s} {values}  heat {float(heat) / 1000:.2f} kW")
     print(f"  loss optimum / policy = {float(best_terms.total) / float(policy_terms.total):.3f}, "
           f"heat optimum / policy = {float(best_heat) / float(policy_heat):.3f}")
+    band_sensitivity(session, inputs, dataset.input_max)
     if setback.any():
         for name, y in (("policy", policy_y), ("optimum", best_y)):
             above = (y - inputs.output_lower)[setback].mean(dim=(0, 2)).numpy()
