@@ -33,7 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR  # noqa: E402
+from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import LossTerms, dpc_loss, heat_delivered  # noqa: E402
 from training.policy import PolicyInputs  # noqa: E402
@@ -43,10 +43,10 @@ STEPS_SHOWN = (1, 4, 8, 16, 32)
 """Horizon steps at which the set-back states' distance above the lower bound is printed."""
 
 
-def situations(frame: pd.DataFrame, *, zones: list[str], disturbances: list[str], past: int, horizon: int,
-               every: int) -> tuple[PolicyInputs, np.ndarray]:
-    """The situations at every ``every``-th row of a loop's trajectory with a full past and horizon:
-    PolicyInputs (B, ...) with the physical input limits as bounds filled in later, and the rows (B,)."""
+def situations(frame: pd.DataFrame, *, zones: list[str], disturbances: list[str], input_min: np.ndarray,
+               input_max: np.ndarray, past: int, horizon: int, every: int) -> PolicyInputs:
+    """The situations at every ``every``-th row of a loop's trajectory with a full past and horizon, as
+    PolicyInputs (B, ...) with the physical input limits ``input_min``/``input_max`` (nu,) as input bounds."""
     y = frame[[f"y:{z}[degC]" for z in zones]].to_numpy()
     lower = frame[[f"lower:{z}[degC]" for z in zones]].to_numpy()
     upper = frame[[f"upper:{z}[degC]" for z in zones]].to_numpy()
@@ -59,13 +59,13 @@ def situations(frame: pd.DataFrame, *, zones: list[str], disturbances: list[str]
     def f32(blocks: list[np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(np.stack(blocks), dtype=torch.float32)
 
-    inputs = PolicyInputs(
+    return PolicyInputs(
         past_outputs=f32([y[k - past + 1:k + 1] for k in rows]),
         output_lower=f32([lower[k + 1:k + 1 + horizon] for k in rows]),
         output_upper=f32([upper[k + 1:k + 1 + horizon] for k in rows]),
-        input_lower=torch.empty(0), input_upper=torch.empty(0),
+        input_lower=f32([np.tile(input_min, (horizon, 1))] * len(rows)),
+        input_upper=f32([np.tile(input_max, (horizon, 1))] * len(rows)),
         disturbance_forecast=f32([d[k:k + horizon] for k in rows]))
-    return inputs, rows
 
 
 def band_sensitivity(session: ort.InferenceSession, inputs: PolicyInputs, input_max: np.ndarray) -> None:
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     model.eval()
     model.requires_grad_(False)
     session = ort.InferenceSession(str(args.policy), providers=["CPUExecutionProvider"])
-    horizon = int(session.get_inputs()[1].shape[1])
+    horizon = int(decode_metadata(session.get_modelmeta().custom_metadata_map)["horizon"])
     frame = pd.read_csv(args.run / "trajectory.csv")
     zones = list(dataset.output_names)
     columns = {c.split(":", 1)[1].split("[", 1)[0]: c for c in frame.columns if c.startswith("d:")}
@@ -117,13 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"error: the run logs no disturbances {missing} of the SSM's "
                          f"{list(dataset.disturbance_names)}")
     every = max(1, int(round(args.every_hours * 3600.0 / dataset.sampling_time_s)))
-    inputs, rows = situations(frame, zones=zones, disturbances=[columns[n] for n in dataset.disturbance_names],
-                              past=int(model.past_window), horizon=horizon, every=every)
-    batch = len(rows)
-    low = torch.as_tensor(np.tile(dataset.input_min, (batch, horizon, 1)), dtype=torch.float32)
-    high = torch.as_tensor(np.tile(dataset.input_max, (batch, horizon, 1)), dtype=torch.float32)
-    inputs = PolicyInputs(inputs.past_outputs, inputs.output_lower, inputs.output_upper, low, high,
-                          inputs.disturbance_forecast)
+    inputs = situations(frame, zones=zones, disturbances=[columns[n] for n in dataset.disturbance_names],
+                        input_min=dataset.input_min, input_max=dataset.input_max, past=int(model.past_window),
+                        horizon=horizon, every=every)
+    batch, low, high = inputs.batch_size, inputs.input_lower, inputs.input_upper
     feed = dict(zip(INPUT_TENSORS, (t.numpy() for t in inputs.as_tuple()), strict=True))
     plan = torch.as_tensor(session.run([OUTPUT_TENSOR], feed)[0])
 
