@@ -95,9 +95,9 @@ def run_and_report(controller: Controller, plant: LoopPlant, out: Path, /, *, ho
     ``horizon``: rows of bounds and forecast per observation (the controller's N); ``title`` heads the plot (the
     energy, discomfort and steps are appended); ``warmup`` runs the warm-up (default: a fresh
     :meth:`LoopPlant.rule_based`; pass the controller's own rule-based fallback to let it carry its state over);
-    ``extra``, and what ``details()`` returns after the run (the
-    controller's own record: fallback reasons, solve times, ...), go into ``kpis.json`` beside the KPIs and the
-    run's settings (start, days, warm-up, seed, horizon, forecast noise, zones, comfort time zone).
+    ``extra``, and what ``details()`` returns after the run (the controller's own record: fallback reasons, solve
+    times, ...), go into ``kpis.json`` beside the KPIs and the run's settings (start, days, warm-up, seed, horizon,
+    forecast noise, zones, comfort time zone).
     """
     envelope, hydronics, disturbances = plant.envelope, plant.hydronics, plant.disturbances
     lower, upper = comfort_bounds(envelope.zone_names, disturbances.times, config=plant.comfort)
