@@ -17,12 +17,11 @@ from emulator.hydronics import Hydronics, HydronicsError
 from emulator.plots_dataset import plot_dataset
 from emulator.weather import WeatherError
 
-__all__ = ["DEFAULT_START", "FORECAST_HORIZON", "HELP", "add_arguments", "run"]
+__all__ = ["DEFAULT_START", "HELP", "add_arguments", "run"]
 
 HELP = "generate a system-identification dataset (excitation + thermostat + heating off) with plot and sidecar"
 # Default: 90 days from Oct 11 end on Jan 8, so the closed-loop test weeks from Jan 10 are weather never seen here.
 DEFAULT_START = "2026-10-11T00:00:00+00:00"
-FORECAST_HORIZON = 32  # rows a disturbance file must hold beyond the simulated period (the controllers' horizon)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             # a CSV carries its own times: from its first row unless --start picks one; an .npz is placed at start
             from_file = args.start is None and args.disturbances.suffix.lower() != ".npz"
-            disturbances = load_disturbances(args.disturbances, envelope, steps=steps, horizon=FORECAST_HORIZON,
+            disturbances = load_disturbances(args.disturbances, envelope, steps=steps,  # no forecast rows either
                                              start=None if from_file else start)
         hydronics = Hydronics.for_envelope(envelope)
         building = Building(envelope, hydronics, noise_sigma_k=args.noise, seed=args.seed)

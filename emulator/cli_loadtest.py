@@ -95,7 +95,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
-    start = utc_timestamp(args.start)
+    try:
+        start = utc_timestamp(args.start)
+    except ValueError as error:
+        raise ValueError(f"--start: {error}") from None
     warmup_steps = int(round(args.warmup_h * 3600.0 / envelope.ts))
     first = start - pd.Timedelta(seconds=warmup_steps * envelope.ts)
     steps = warmup_steps + int(round(args.days * 86400.0 / envelope.ts))

@@ -116,19 +116,24 @@ def run(args: argparse.Namespace) -> int:
     comfort_from_args(args)  # fail early on bad comfort options
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
-    start = utc_timestamp(args.start)
+    try:
+        start = utc_timestamp(args.start)
+    except ValueError as error:
+        raise ValueError(f"--start: {error}") from None
 
     def plant_for(horizon: int) -> LoopPlant:
         """The plant with disturbances from the warm-up's start to ``horizon`` rows past the last step."""
         warmup_steps = steps_in(args.warmup_days, envelope.ts)
         first = start - pd.Timedelta(seconds=warmup_steps * envelope.ts)
-        disturbances = _disturbances(args, envelope, first, warmup_steps + steps_in(args.days, envelope.ts) + horizon)
+        disturbances = _disturbances(args, envelope, first, warmup_steps + steps_in(args.days, envelope.ts),
+                                     horizon=horizon)
         return LoopPlant(envelope=envelope, hydronics=hydronics, disturbances=disturbances,
                          comfort=comfort_from_args(args, timezone=weather_timezone(dict(disturbances.source))),
                          start=start, days=args.days, warmup_days=args.warmup_days,
                          noise_sigma_k=args.noise_sigma_k, seed=args.seed)
 
-    horizon = args.horizon
+    # dpc: the forecast rows follow the served model's horizon, known once connected (--horizon is the MPC's)
+    horizon = 0 if args.controller == "dpc" else args.horizon
     plant = plant_for(horizon)
     rbc = plant.rule_based()
     http = httpx.Client(base_url=args.url, timeout=args.timeout_s) if args.controller == "dpc" else None
@@ -145,9 +150,8 @@ def run(args: argparse.Namespace) -> int:
             except ClientError as error:
                 print(f"error: the service at {args.url} cannot control this plant: {error}", file=sys.stderr)
                 return 2
-            if controller.info.horizon > horizon:
-                plant = plant_for(controller.info.horizon)
             horizon = controller.info.horizon
+            plant = plant_for(horizon)
             extra["model"] = {"name": controller.info.name, "version": controller.info.version,
                               "sha256": controller.info.sha256}
         elif args.controller == "mpc":
@@ -182,14 +186,17 @@ def _controller_details(args: argparse.Namespace, controller: object) -> dict[st
     return {}
 
 
-def _disturbances(args: argparse.Namespace, envelope: Envelope, start: pd.Timestamp, steps: int) -> Disturbances:
-    """``steps`` rows of disturbances from ``--disturbances`` or the built-in weather (``--weather``)."""
+def _disturbances(args: argparse.Namespace, envelope: Envelope, start: pd.Timestamp, steps: int, *,
+                  horizon: int) -> Disturbances:
+    """``steps`` simulated (warm-up included) plus ``horizon`` forecast rows of disturbances from ``--disturbances``
+    or the built-in weather (``--weather``)."""
     from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 
     if args.disturbances is not None:
         try:
-            return load_disturbances(args.disturbances, envelope, steps=steps, start=start)
+            return load_disturbances(args.disturbances, envelope, steps=steps, horizon=horizon, start=start)
         except DisturbanceError as error:
             raise DisturbanceError(f"{error}; the loop reads its disturbances from --start minus --warmup-days "
                                    f"({start.isoformat()}) on") from None
-    return builtin_disturbances(envelope, start=start, steps=steps, weather=args.weather, seed=args.seed)
+    return builtin_disturbances(envelope, start=start, steps=steps, horizon=horizon, weather=args.weather,
+                                seed=args.seed)

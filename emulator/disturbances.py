@@ -102,9 +102,13 @@ def _internal_gains(zone: str, local: pd.DatetimeIndex, rng: np.random.Generator
 
 
 def utc_timestamp(stamp: pd.Timestamp | str) -> pd.Timestamp:
-    """``stamp`` (a timestamp or ISO 8601 text) as a UTC timestamp; a naive one is taken as UTC."""
-    stamp = pd.Timestamp(stamp)
-    return stamp.tz_localize("UTC") if stamp.tzinfo is None else stamp.tz_convert("UTC")
+    """``stamp`` (a timestamp or ISO 8601 text) as a UTC timestamp; a naive one is taken as UTC.
+
+    Raises ``ValueError`` for text that is not a time, empty text included (pandas would give NaT)."""
+    parsed = pd.Timestamp(stamp)
+    if parsed is pd.NaT:
+        raise ValueError(f"expected an ISO 8601 time such as 2026-01-10T00:00:00+00:00, got {stamp!r}")
+    return parsed.tz_localize("UTC") if parsed.tzinfo is None else parsed.tz_convert("UTC")
 
 
 def builtin_disturbances(envelope: Envelope, *, start: pd.Timestamp, steps: int, weather: Path | None = None,
@@ -194,6 +198,10 @@ def _read_table(path: Path, envelope: Envelope) -> tuple[np.ndarray, pd.Datetime
     except (ValueError, TypeError) as exc:
         raise DisturbanceError(f"disturbance CSV {path.name!r}: column 'time' is not ISO 8601 timestamps ({exc})") \
             from None
+    if times.hasnans:
+        row = int(np.flatnonzero(times.isna())[0])
+        raise DisturbanceError(f"disturbance CSV {path.name!r}: column 'time' is empty at row {row}; expected an ISO "
+                               f"8601 timestamp in every row")
     step = (times[1:] - times[:-1]).total_seconds().to_numpy()
     if len(step) and not np.allclose(step, envelope.ts):
         raise DisturbanceError(f"disturbance CSV {path.name!r}: column 'time' must step by {envelope.ts} s, got steps "
@@ -236,8 +244,9 @@ def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: in
     bad = ~np.isfinite(values)
     if bad.any():
         row, column = np.argwhere(bad)[0]
+        at = f" ({times[first + row].isoformat()})" if times is not None else ""
         raise DisturbanceError(f"disturbance file {path.name!r}: column {envelope.disturbance_names[column]!r} has "
-                               f"NaN/inf at row {row}; expected finite values")
+                               f"NaN/inf at row {first + row}{at} of the file; expected finite values")
     if envelope.source_temperature_unit == "K":
         values[:, list(envelope.temperature_disturbances)] -= KELVIN_OFFSET
     if times is None:

@@ -132,8 +132,15 @@ def kpis_from_trajectory(frame: pd.DataFrame, *, ts: float) -> Kpis:
 
 
 def write_kpis(path: Path, kpis: Kpis, **extra: Any) -> dict[str, Any]:
-    """Write ``kpis.json``: the KPIs plus ``extra`` run information (controller, complete, ...); returns it."""
-    payload = {**kpis.to_dict(), **extra}
+    """Write ``kpis.json``: the KPIs plus ``extra`` run information (controller, complete, ...); returns it.
+
+    Raises ``ValueError`` (and writes nothing) if an ``extra`` key is a KPI's name."""
+    values = kpis.to_dict()
+    clash = sorted(values.keys() & extra.keys())
+    if clash:
+        raise ValueError(f"kpis.json: run information {clash} would overwrite the KPIs of the same name; expected "
+                         f"other names")
+    payload = {**values, **extra}
     Path(path).write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return payload
 

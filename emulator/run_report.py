@@ -61,6 +61,13 @@ class LoopPlant:
     seed: int = 0
     """Seed of the sensor noise and the forecast error."""
 
+    def __post_init__(self) -> None:
+        times = self.disturbances.times
+        if len(times) > self.warmup_steps and times[self.warmup_steps] != self.start:
+            raise ValueError(f"LoopPlant: the disturbances' row after the {self.warmup_steps} warm-up steps is at "
+                             f"{times[self.warmup_steps].isoformat()}, expected start {self.start.isoformat()} (read "
+                             f"them from start minus the warm-up)")
+
     @property
     def steps(self) -> int:
         """Logged closed-loop steps."""
@@ -99,6 +106,12 @@ def run_and_report(controller: Controller, plant: LoopPlant, out: Path, /, *, ho
     times, ...), go into ``kpis.json`` beside the KPIs and the run's settings (start, days, warm-up, seed, horizon,
     forecast noise, zones, comfort time zone).
     """
+    settings = {"complete", "start", "days", "warmup_days", "seed", "horizon", "forecast_noise_k", "zones",
+                "comfort_timezone"}
+    clash = sorted(settings & extra.keys())
+    if clash:
+        raise ValueError(f"run_and_report: extra {clash} would overwrite the run's own settings in kpis.json; expected "
+                         f"other names")
     envelope, hydronics, disturbances = plant.envelope, plant.hydronics, plant.disturbances
     lower, upper = comfort_bounds(envelope.zone_names, disturbances.times, config=plant.comfort)
     building = Building(envelope, hydronics, noise_sigma_k=plant.noise_sigma_k, seed=plant.seed)
@@ -117,11 +130,17 @@ def run_and_report(controller: Controller, plant: LoopPlant, out: Path, /, *, ho
             complete = False
     frame = read_trajectory(out / "trajectory.csv")
     kpis = kpis_from_trajectory(frame, ts=envelope.ts)
+    record = dict(details())
+    clash = sorted((settings | extra.keys()) & record.keys())  # kept out, so that the report is still written
     payload = write_kpis(out / "kpis.json", kpis, complete=complete, start=plant.start.isoformat(), days=plant.days,
                          warmup_days=plant.warmup_days, seed=plant.seed, horizon=horizon,
                          forecast_noise_k=forecast_noise_k, zones=list(envelope.zone_names),
-                         comfort_timezone=plant.comfort.timezone, **extra, **details())
+                         comfort_timezone=plant.comfort.timezone, **extra,
+                         **{key: value for key, value in record.items() if key not in clash})
     if len(frame):
         plot_trajectory(frame, out / "plot.png", title=f"{title}: {kpis.energy_kwh:.1f} kWh, "
                         f"{kpis.discomfort_kh_per_zone:.2f} K h/zone, {kpis.steps} steps")
+    if clash:
+        raise ValueError(f"run_and_report: details() returned {clash}, names kpis.json already has; they were left "
+                         f"out of {out / 'kpis.json'}")
     return RunReport(kpis=kpis, payload=payload, complete=complete)

@@ -101,7 +101,7 @@ def test_generate_on_own_envelope_and_disturbances(tmp_path: Path) -> None:
     frame = pd.read_csv(out)
     assert len(frame) == 96 and [c for c in frame.columns if c.startswith("d:")] == ["d:ambient_temperature[degC]"]
     assert np.all(frame["d:ambient_temperature[degC]"] == 2.0)
-    np.savez(tmp_path / "d.npz", D=d[:100])
+    np.savez(tmp_path / "d.npz", D=d[:95])  # one row short of the simulated day
     assert main(args) == 2
     assert frame["time"].iloc[0] == "2026-10-11T00:00:00+00:00"  # an .npz is placed at the default start
     # a CSV carries its own times: from its first row, or from the row at --start
@@ -127,7 +127,11 @@ def test_generate_refuses_a_short_disturbance_file_naming_the_rows(tmp_path: Pat
     code = main(["generate", "--days", "1", "--out", str(tmp_path / "x.csv"), "--envelope", str(tmp_path / "env.npz"),
                  "--disturbances", str(tmp_path / "d.npz")])
     assert code == 2
-    assert "has 50 rows, needs at least 128 (96 simulated steps + 32 forecast steps" in capsys.readouterr().err
+    assert "has 50 rows, needs at least 96 (96 simulated steps + 0 forecast steps" in capsys.readouterr().err
+    np.savez(tmp_path / "d.npz", D=np.zeros((96, house.nd)))  # exactly the simulated steps: a dataset has no forecast
+    assert main(["generate", "--days", "1", "--out", str(tmp_path / "x.csv"), "--envelope", str(tmp_path / "env.npz"),
+                 "--disturbances", str(tmp_path / "d.npz"), "--no-plot"]) == 0
+    assert len(pd.read_csv(tmp_path / "x.csv")) == 96
 
 
 def test_bad_excitation_config_is_refused() -> None:

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from emulator.building import Building
-from emulator.disturbances import DisturbanceError, load_disturbances
+from emulator.disturbances import DisturbanceError, load_disturbances, utc_timestamp
 from emulator.envelope import KELVIN_OFFSET, Envelope, EnvelopeError, load_envelope, save_envelope
 from emulator.house import HouseNetwork, builtin_house, house_network
 from emulator.hydronics import Hydronics
@@ -107,6 +107,30 @@ def test_disturbance_csv_is_read_from_the_row_at_start(tmp_path: Path, house: En
         load_disturbances(tmp_path / "d.csv", house, steps=8, start="2026-01-31")
     with pytest.raises(DisturbanceError, match=r"has 8 rows from 2026-02-01T06:00:00\+00:00, needs at least 12"):
         load_disturbances(tmp_path / "d.csv", house, steps=8, horizon=4, start=times[24])
+
+
+def test_disturbance_csv_errors_name_the_file_row(tmp_path: Path, house: Envelope) -> None:
+    d = _weather(house, 0)  # 32 rows
+    d[20, 4] = np.nan
+    times = pd.date_range("2026-02-01", periods=len(d), freq="15min", tz="UTC")
+    frame = pd.DataFrame(d, columns=list(house.disturbance_names))
+    frame.insert(0, "time", [t.isoformat() for t in times])
+    frame.to_csv(tmp_path / "d.csv", index=False)
+    with pytest.raises(DisturbanceError, match=r"column 'solar_south' has NaN/inf at row 20 "
+                       r"\(2026-02-01T05:00:00\+00:00\) of the file"):  # from the file's first row, not --start
+        load_disturbances(tmp_path / "d.csv", house, steps=8, start=times[16])
+    frame.loc[5, "time"] = ""
+    frame.to_csv(tmp_path / "blank.csv", index=False)
+    with pytest.raises(DisturbanceError, match=r"'blank.csv': column 'time' is empty at row 5; expected an ISO 8601"):
+        load_disturbances(tmp_path / "blank.csv", house, steps=8)
+
+
+@pytest.mark.parametrize("text", ["", "2026-13-01", "soon"], ids=["empty", "month-13", "word"])
+def test_utc_timestamp_refuses_what_is_not_a_time(text: str) -> None:
+    with pytest.raises(ValueError):
+        utc_timestamp(text)
+    assert utc_timestamp("2026-01-10T01:00:00+01:00") == pd.Timestamp("2026-01-10T00:00:00", tz="UTC")
+    assert utc_timestamp("2026-01-10") == pd.Timestamp("2026-01-10T00:00:00", tz="UTC")
 
 
 BAD_ENVELOPES = {

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from emulator import cli_compare, cli_loop
+from emulator.disturbances import DisturbanceError
 from emulator.envelope import save_envelope
 from emulator.loop import LoopError, run_loop
 from emulator.rbc import RuleBasedController
@@ -123,6 +124,19 @@ def test_bad_profile_option_names_the_flag(tmp_path) -> None:
         cli_loop.run(_args(tmp_path, "--controller", "rbc", "--profile", "living"))
 
 
+@pytest.mark.parametrize("start", ["", "2026-13-01"], ids=["empty", "month-13"])
+def test_bad_start_names_the_flag(tmp_path, start: str) -> None:
+    with pytest.raises(ValueError, match=r"^--start: "):
+        cli_loop.run(_args(tmp_path, "--controller", "rbc", "--start", start))
+
+
+def test_too_short_disturbances_give_the_simulated_and_forecast_rows(tmp_path) -> None:
+    # 0.25 warm-up day + 4 days = 408 simulated steps of 900 s, and the MPC's 16 forecast steps
+    with pytest.raises(DisturbanceError, match=r"has 400 rows, needs at least 424 \(408 simulated steps \+ 16 "
+                       r"forecast steps of 900 s\); the loop reads its disturbances from --start minus"):
+        cli_loop.run(_args(tmp_path, "--controller", "mpc", "--horizon", "16", "--days", "4"))
+
+
 def test_weather_timezone_from_the_station_offset() -> None:
     assert cli_loop.weather_timezone({"weather_station": {"utc_offset_h": -5.0}}) == "UTC-05:00"
     assert cli_loop.weather_timezone({"weather_station": {"utc_offset_h": 5.5}}) == "UTC+05:30"
@@ -170,6 +184,33 @@ def test_run_and_report_writes_the_report_of_a_controller_brought_by_the_caller(
     assert len(frame) == 32 and str(frame.index[0]) == "2026-01-12 06:00:00+00:00"
     assert report.kpis.energy_kwh == pytest.approx(frame["aux:boiler_gas_power[W]"].sum() * 0.25 / 1000.0)
     assert (tmp_path / "out" / "plot.png").stat().st_size > 10_000
+
+
+def test_run_and_report_refuses_a_misplaced_start_and_clashing_names(tmp_path) -> None:
+    import pandas as pd
+
+    from emulator.comfort import ComfortConfig
+    from emulator.report import write_kpis
+    from emulator.run_report import LoopPlant, run_and_report
+
+    env, hyd, _ = toy_plant(("living", "bedroom"))
+    settings = {"envelope": env, "hydronics": hyd, "disturbances": toy_disturbances(24 + 32 + 16),
+                "comfort": ComfortConfig(), "days": 8 / 24, "warmup_days": 6 / 24}
+    with pytest.raises(ValueError, match=r"the disturbances' row after the 24 warm-up steps is at "
+                       r"2026-01-12T06:00:00\+00:00, expected start 2026-01-12T07:00:00\+00:00"):
+        LoopPlant(**settings, start=pd.Timestamp("2026-01-12T07:00:00+00:00"))
+    plant = LoopPlant(**settings, start=pd.Timestamp("2026-01-12T06:00:00+00:00"))
+    with pytest.raises(ValueError, match=r"extra \['seed'\] would overwrite the run's own settings"):
+        run_and_report(plant.rule_based(), plant, tmp_path / "a", horizon=16, title="x", seed=1)
+    assert not (tmp_path / "a").exists()  # refused before the run
+    with pytest.raises(ValueError, match=r"details\(\) returned \['horizon'\], names kpis.json already has"):
+        run_and_report(plant.rule_based(), plant, tmp_path / "b", horizon=16, title="x", details=lambda: {"horizon": 0})
+    kpis = json.loads((tmp_path / "b" / "kpis.json").read_text())  # the report is still written, without the clash
+    assert kpis["horizon"] == 16 and kpis["steps"] == 32
+    with pytest.raises(ValueError, match=r"run information \['energy_kwh'\] would overwrite the KPIs"):
+        write_kpis(tmp_path / "c.json", kpis_from_trajectory(read_trajectory(tmp_path / "b" / "trajectory.csv"),
+                                                            ts=env.ts), energy_kwh=0.0)
+    assert not (tmp_path / "c.json").exists()
 
 
 def test_loop_reads_a_disturbance_csv_from_its_start(tmp_path) -> None:
