@@ -33,6 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from emulator.report import read_trajectory  # noqa: E402
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import LossTerms, dpc_loss, heat_delivered  # noqa: E402
@@ -51,10 +52,10 @@ def situations(frame: pd.DataFrame, *, zones: list[str], disturbances: list[str]
     lower = frame[[f"lower:{z}[degC]" for z in zones]].to_numpy()
     upper = frame[[f"upper:{z}[degC]" for z in zones]].to_numpy()
     d = frame[disturbances].to_numpy()
-    rows = np.arange(past - 1, len(frame) - horizon - 1, every)
+    rows = np.arange(past - 1, len(frame) - horizon, every)  # row k needs rows k - past + 1 .. k + horizon
     if not len(rows):
-        raise SystemExit(f"error: the run has {len(frame)} steps, fewer than the {past + horizon + 1} a situation "
-                         f"needs")
+        raise ValueError(f"the run has {len(frame)} steps, fewer than the {past + horizon} a situation needs "
+                         f"({past} past, {horizon} ahead)")
 
     def f32(blocks: list[np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(np.stack(blocks), dtype=torch.float32)
@@ -68,14 +69,16 @@ def situations(frame: pd.DataFrame, *, zones: list[str], disturbances: list[str]
         disturbance_forecast=f32([d[k:k + horizon] for k in rows]))
 
 
-def band_sensitivity(session: ort.InferenceSession, inputs: PolicyInputs, input_max: np.ndarray) -> None:
-    """Print how much the policy's answer depends on the comfort band: the same situations with the run's highest
-    band (its occupied level) and its lowest (the set-back) over the whole horizon, mean supply temperature and
-    mean flow share of the maximum over the horizon."""
+def band_sensitivity(session: ort.InferenceSession, inputs: PolicyInputs, input_max: np.ndarray, *,
+                     hours: float) -> None:
+    """Print how much the policy's answer depends on the comfort band: the same situations with each zone's
+    narrowest band of the run (its occupied level) and its widest (the set-back) over the whole horizon of
+    ``hours``, mean supply temperature and mean flow share of the maximum over the horizon."""
     lower, upper = inputs.output_lower, inputs.output_upper
-    occupied = (torch.full_like(lower, float(lower.max())), torch.full_like(upper, float(upper.min())))
-    setback = (torch.full_like(lower, float(lower.min())), torch.full_like(upper, float(upper.max())))
-    bands = {"logged band": (lower, upper), "occupied all 8 h": occupied, "set-back all 8 h": setback}
+    occupied = (lower.amax(dim=(0, 1)).expand_as(lower), upper.amin(dim=(0, 1)).expand_as(upper))
+    setback = (lower.amin(dim=(0, 1)).expand_as(lower), upper.amax(dim=(0, 1)).expand_as(upper))
+    bands = {"logged band": (lower, upper), f"occupied all {hours:g} h": occupied,
+             f"set-back all {hours:g} h": setback}
     for name, (low, high) in bands.items():
         tensors = PolicyInputs(inputs.past_outputs, low, high, inputs.input_lower, inputs.input_upper,
                                inputs.disturbance_forecast).as_tuple()
@@ -109,17 +112,20 @@ def main(argv: list[str] | None = None) -> int:
     model.requires_grad_(False)
     session = ort.InferenceSession(str(args.policy), providers=["CPUExecutionProvider"])
     horizon = int(decode_metadata(session.get_modelmeta().custom_metadata_map)["horizon"])
-    frame = pd.read_csv(args.run / "trajectory.csv")
+    frame = read_trajectory(args.run / "trajectory.csv")
     zones = list(dataset.output_names)
     columns = {c.split(":", 1)[1].split("[", 1)[0]: c for c in frame.columns if c.startswith("d:")}
     missing = [name for name in dataset.disturbance_names if name not in columns]
     if missing:
-        raise SystemExit(f"error: the run logs no disturbances {missing} of the SSM's "
-                         f"{list(dataset.disturbance_names)}")
+        parser.error(f"--run {args.run}: the run logs no disturbances {missing} of the SSM's "
+                     f"{list(dataset.disturbance_names)}")
     every = max(1, int(round(args.every_hours * 3600.0 / dataset.sampling_time_s)))
-    inputs = situations(frame, zones=zones, disturbances=[columns[n] for n in dataset.disturbance_names],
-                        input_min=dataset.input_min, input_max=dataset.input_max, past=int(model.past_window),
-                        horizon=horizon, every=every)
+    try:
+        inputs = situations(frame, zones=zones, disturbances=[columns[n] for n in dataset.disturbance_names],
+                            input_min=dataset.input_min, input_max=dataset.input_max, past=int(model.past_window),
+                            horizon=horizon, every=every)
+    except ValueError as error:
+        parser.error(f"--run {args.run}: {error}")
     batch, low, high = inputs.batch_size, inputs.input_lower, inputs.input_upper
     feed = dict(zip(INPUT_TENSORS, (t.numpy() for t in inputs.as_tuple()), strict=True))
     plan = torch.as_tensor(session.run([OUTPUT_TENSOR], feed)[0])
@@ -144,15 +150,16 @@ def main(argv: list[str] | None = None) -> int:
         policy_terms, policy_heat, policy_y = score(plan)
         best_terms, best_heat, best_y = score(best)
     occupied = inputs.output_lower.amax(dim=1, keepdim=True)  # (B, 1, ny) the highest lower bound ahead
-    setback = (inputs.output_lower[:, :8] < occupied - 1.0).all(dim=2).all(dim=1)
+    first_hours = max(1, int(round(2 * 3600.0 / dataset.sampling_time_s)))  # the set-back's first two hours
+    setback = (inputs.output_lower[:, :first_hours] < occupied - 1.0).all(dim=2).all(dim=1)
     print(f"{batch} situations of {args.run / 'trajectory.csv'} (every {args.every_hours:g} h), SSM {args.ssm}, "
           f"policy {args.policy}, back-off {args.margin} K, optimum: {args.iterations} Adam steps")
     for name, terms, heat in (("policy", policy_terms, policy_heat), ("optimum", best_terms, best_heat)):
         values = "  ".join(f"{k} {v:.4f}" for k, v in terms.as_floats().items())
         print(f"  {name:8s} {values}  heat {float(heat) / 1000:.2f} kW")
     print(f"  loss optimum / policy = {float(best_terms.total) / float(policy_terms.total):.3f}, "
-          f"heat optimum / policy = {float(best_heat) / float(policy_heat):.3f}")
-    band_sensitivity(session, inputs, dataset.input_max)
+          f"heat optimum / policy = {float(best_heat) / max(float(policy_heat), 1e-12):.3f}")
+    band_sensitivity(session, inputs, dataset.input_max, hours=horizon * dataset.sampling_time_s / 3600.0)
     if setback.any():
         for name, y in (("policy", policy_y), ("optimum", best_y)):
             above = (y - inputs.output_lower)[setback].mean(dim=(0, 2)).numpy()

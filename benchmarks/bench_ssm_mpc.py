@@ -150,11 +150,15 @@ def main(argv: list[str] | None = None) -> int:
     if (args.envelope is None) != (args.disturbances is None):
         parser.error("--envelope and --disturbances go together")
     envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)
-    start = utc_timestamp(args.start)
+    try:
+        start = utc_timestamp(args.start)
+    except ValueError as error:
+        parser.error(f"--start: {error}")
     warmup, steps = steps_in(args.warmup_days, envelope.ts), steps_in(args.days, envelope.ts)
-    first, rows = start - pd.Timedelta(seconds=warmup * envelope.ts), warmup + steps + controller.horizon
-    weather = (builtin_disturbances(envelope, start=first, steps=rows, seed=args.seed) if args.disturbances is None
-               else load_disturbances(args.disturbances, envelope, steps=rows, start=first))
+    first, rows = start - pd.Timedelta(seconds=warmup * envelope.ts), warmup + steps
+    weather = (builtin_disturbances(envelope, start=first, steps=rows, horizon=controller.horizon, seed=args.seed)
+               if args.disturbances is None else
+               load_disturbances(args.disturbances, envelope, steps=rows, horizon=controller.horizon, start=first))
     plant = LoopPlant(envelope=envelope, hydronics=Hydronics.for_envelope(envelope), disturbances=weather,
                       comfort=ComfortConfig(timezone=weather_timezone(dict(weather.source))), start=start,
                       days=args.days, warmup_days=args.warmup_days, seed=args.seed)

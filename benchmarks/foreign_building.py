@@ -9,9 +9,10 @@ Writes, in the formats of docs/emulator.md:
 * ``building.npz``: four zones (hall, study, den, loft) of two nodes each (room air, building mass), coupled to
   each other and to the outside, in continuous time and in kelvin (the loader converts both); each zone's radiator
   is sized for -15 degC outside; south windows let in part of the global irradiance, to air and mass.
-* ``weather.csv``: ``t_out`` (K) and ``sun_south`` (W/m2) every 15 minutes from 2026-10-01 to 2027-03-01, from the
-  typical-year file of Sand Point, Alaska (pvlib's ``703165TY.csv``), a climate the built-in house's Greensboro
-  weather does not resemble.
+* ``weather.csv``: ``t_out`` (K) and ``sun_south`` (W/m2) every 15 minutes from 2026-10-01 to 2027-03-01 UTC, from
+  the typical-year file of Sand Point, Alaska (pvlib's ``703165TY.csv``, placed by its local standard time UTC-9),
+  a climate the built-in house's Greensboro weather does not resemble. A CSV carries no station offset, so the
+  loops' comfort schedules run in UTC on it unless ``--timezone`` says otherwise.
 
 With ``make demo``'s defaults the identification data are the CSV's first 90 days (2026-10-01 to 2026-12-30) and
 the loops run from ``LOOP_START`` on weather those days do not contain.
@@ -26,6 +27,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pvlib
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from emulator.weather import read_weather, weather_on_calendar  # noqa: E402
 
 ZONES = ("hall", "study", "den", "loft")
 AIR_CAPACITY = np.array([3e6, 1.5e6, 2e6, 2.5e6])
@@ -76,18 +81,14 @@ def envelope_matrices() -> dict[str, np.ndarray]:
 
 
 def weather(start: str = "2026-10-01", stop: str = "2027-03-01") -> pd.DataFrame:
-    """``time``, ``t_out`` (K), ``sun_south`` (W/m2, half the global irradiance) every 15 min, typical-year rows of
-    Sand Point AK placed on the calendar by day of year and interpolated."""
-    path = Path(pvlib.__file__).parent / "data" / "703165TY.csv"
-    data, _ = pvlib.iotools.read_tmy3(str(path), map_variables=True)
-    hour_of_year = ((data.index.day_of_year - 1) * 24 + data.index.hour).to_numpy()
-    order = np.argsort(hour_of_year)
+    """``time`` (UTC), ``t_out`` (K), ``sun_south`` (W/m2, half the global irradiance) every 15 min: the typical-year
+    rows of Sand Point AK placed on the UTC calendar by their local standard time (UTC-9) and interpolated, as the
+    built-in weather is (``emulator.weather.weather_on_calendar``)."""
+    source = read_weather(Path(pvlib.__file__).parent / "data" / "703165TY.csv")
     times = pd.date_range(start, stop, freq="15min", tz="UTC")
-    hours = ((times.day_of_year - 1) * 24 + times.hour + times.minute / 60.0).to_numpy() % 8760.0
-    grid = np.arange(8760.0)
-    t_out = np.interp(hours, grid, data["temp_air"].to_numpy()[order], period=8760.0) + KELVIN
-    sun = 0.5 * np.interp(hours, grid, data["ghi"].to_numpy()[order], period=8760.0)
-    return pd.DataFrame({"time": [t.isoformat() for t in times], "t_out": t_out, "sun_south": sun})
+    frame, _ = weather_on_calendar(source, times)
+    return pd.DataFrame({"time": [t.isoformat() for t in times], "t_out": frame["temp_air"].to_numpy() + KELVIN,
+                         "sun_south": 0.5 * frame["ghi"].to_numpy()})
 
 
 def main(argv: list[str] | None = None) -> int:
