@@ -118,6 +118,8 @@ def decode_metadata(props: Mapping[str, str]) -> dict[str, Any]:
             out[key] = float(props[key])
         except ValueError:
             raise MetadataError(f"metadata {key!r} must be a number, got {props[key]!r}") from None
+        if not (math.isfinite(out[key]) and out[key] > 0):
+            raise MetadataError(f"metadata {key!r} must be a finite number > 0, got {props[key]!r}")
     for key in LIST_KEYS + JSON_OBJECT_KEYS:
         try:
             out[key] = json.loads(props[key])
@@ -127,11 +129,18 @@ def decode_metadata(props: Mapping[str, str]) -> dict[str, Any]:
         value = out[key]
         if not isinstance(value, list) or len(value) != out[dim]:
             raise MetadataError(f"metadata {key!r} must be a list of {dim}={out[dim]} entries, got {value!r}")
+    for key in _LIST_LENGTH:
+        if key not in ("input_min", "input_max") and not all(isinstance(v, str) for v in out[key]):
+            raise MetadataError(f"metadata {key!r} must be a list of strings, got {out[key]!r}")
     if not isinstance(out["training_settings"], dict):
         raise MetadataError("metadata 'training_settings' must be a JSON object")
     for lo, hi, name in zip(out["input_min"], out["input_max"], out["input_names"], strict=True):
-        if not (isinstance(lo, int | float) and isinstance(hi, int | float) and math.isfinite(lo)
-                and math.isfinite(hi) and lo <= hi):
+        if not (_is_number(lo) and _is_number(hi) and math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise MetadataError(f"metadata input limits for {name!r} must be finite numbers with min <= max, "
                                 f"got {lo}, {hi}")
     return out
+
+
+def _is_number(value: Any) -> bool:
+    """A JSON number (not a boolean, which Python counts as an int)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)

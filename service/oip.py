@@ -92,7 +92,7 @@ def _tensor(index: int, tensor: Any, policy: OnnxPolicy, *, strict: bool, binary
             raise InvalidInput(f"{name}.parameters.binary_data_size: expected {expected} bytes for {datatype} "
                                f"{shape}, got {size!r} (binary data left: {len(binary) - offset} bytes)")
         data = np.frombuffer(binary[offset:offset + size], dtype=_DATATYPES[datatype])
-        return name, data.reshape(shape).astype(np.float32), size
+        return name, data.reshape(shape), size  # FP64 stays float64: the policy rounds the input bounds inwards
     try:
         data = np.array(tensor.get("data"))
     except (ValueError, TypeError):
@@ -101,8 +101,7 @@ def _tensor(index: int, tensor: Any, policy: OnnxPolicy, *, strict: bool, binary
         raise InvalidInput(f"{name}.data: expected numbers, got {_KINDS.get(data.dtype.kind, 'booleans')}")
     if data.size != count:
         raise InvalidInput(f"{name}.data: expected {count} values for shape {shape}, got {data.size}")
-    with np.errstate(over="ignore"):  # too big for float32: inf, refused by the finiteness check
-        return name, data.reshape(shape).astype(np.float32), 0
+    return name, data.reshape(shape), 0  # float64 or int: the policy casts to float32 and refuses what overflows
 
 
 def _wants_binary(obj: Mapping[str, Any]) -> bool:

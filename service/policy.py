@@ -18,12 +18,13 @@ from typing import Any
 
 import numpy as np
 import onnxruntime as ort
+from pydantic import ValidationError
 
 from service.errors import InvalidInput, ModelLoadError
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, MetadataError, decode_metadata
 from service.schemas import ModelInfo
 
-__all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "probe_inputs"]
+__all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "float32_inside", "probe_inputs"]
 
 _FLOAT32 = np.dtype(np.float32)
 _BOUND_PAIRS: tuple[tuple[str, str], ...] = (("output_lower", "output_upper"), ("input_lower", "input_upper"))
@@ -52,6 +53,46 @@ def _no_prefix(row: int) -> str:
     return ""
 
 
+def float32_inside(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 bounds as float32 bounds that lie inside them, elementwise, same shape: the smallest float32 >=
+    ``lower`` and the largest float32 <= ``upper``, so that a control clipped into them in float32 (the graph's
+    precision and the answer's) is inside the bounds as given. Where no float32 lies between them (``lower`` <=
+    ``upper`` less than a float32 step apart) both are the float32 nearest to ``lower``. Non-finite values, values
+    beyond float32's range and ``lower > upper`` pass through (as inf or unchanged) to be refused by the caller."""
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float32: inf, refused by the caller
+        nearest_lower, hi = lower.astype(np.float32), upper.astype(np.float32)
+    up, down = np.float32(np.inf), np.float32(-np.inf)
+    finite_lower = np.isfinite(nearest_lower)
+    lo = np.where(finite_lower & (nearest_lower < lower), np.nextafter(nearest_lower, up), nearest_lower)
+    hi = np.where(np.isfinite(hi) & (hi > upper), np.nextafter(hi, down), hi)
+    crossed = (lo > hi) & (lower <= upper) & finite_lower
+    if crossed.any():
+        lo, hi = np.where(crossed, nearest_lower, lo), np.where(crossed, nearest_lower, hi)
+    return lo, hi
+
+
+def _inside_as_given(controls: np.ndarray, feed: Mapping[str, np.ndarray]) -> np.ndarray:
+    """``controls`` (B, N, nu) float32 clipped into the float32 bounds, each moved one float32 step inwards where
+    that bound (the float32 nearest to the request's number) lies outside the number as given
+    (``feed["_input_lower_as_given"]``/``["_input_upper_as_given"]``, present when the bounds came in float64):
+    two comparisons in the usual case. Where no float32 lies between the two bounds the control ends at the
+    float32 nearest to the lower one, as in :func:`float32_inside`. Modifies and returns ``controls``."""
+    lower, upper = feed.get("_input_lower_as_given"), feed.get("_input_upper_as_given")
+    if lower is not None:
+        below = controls < lower
+        if below.any():
+            controls[below] = np.nextafter(controls[below], np.float32(np.inf))
+    if upper is not None:
+        above = controls > upper
+        if above.any():
+            controls[above] = np.nextafter(controls[above], np.float32(-np.inf))
+            if lower is not None:  # pushed below the lower bound: no float32 between the two
+                narrow = above & (controls < lower)
+                if narrow.any():
+                    controls[narrow] = np.broadcast_to(lower, controls.shape)[narrow].astype(np.float32)
+    return controls
+
+
 class OnnxPolicy:
     """A loaded ``policy.onnx``: its session (reused, thread-safe), its decoded metadata and file identity.
 
@@ -74,8 +115,9 @@ class OnnxPolicy:
         self.ny: int = metadata["ny"]
         self.nu: int = metadata["nu"]
         self.nd: int = metadata["nd"]
-        self.input_min = np.asarray(metadata["input_min"], dtype=np.float32)
-        self.input_max = np.asarray(metadata["input_max"], dtype=np.float32)
+        self.input_min, self.input_max = float32_inside(np.asarray(metadata["input_min"], dtype=np.float64),
+                                                        np.asarray(metadata["input_max"], dtype=np.float64))
+        """(nu,) float32 physical limits, rounded inwards (:func:`float32_inside`)."""
         self.shapes: dict[str, tuple[int, int]] = {
             "past_outputs": (self.past_window, self.ny),
             "output_lower": (self.horizon, self.ny),
@@ -123,8 +165,11 @@ class OnnxPolicy:
             metadata = decode_metadata(session.get_modelmeta().custom_metadata_map)
         except MetadataError as error:
             raise ModelLoadError(f"model {name!r}: {error}") from None
-        policy = cls(name=name, session=session, metadata=metadata, sha256=hashlib.sha256(raw).hexdigest(),
-                     path=path, fallback=fallback)
+        try:
+            policy = cls(name=name, session=session, metadata=metadata, sha256=hashlib.sha256(raw).hexdigest(),
+                         path=path, fallback=fallback)
+        except ValidationError as error:  # metadata that decode_metadata let through and ModelInfo refuses
+            raise ModelLoadError(f"model {name!r}: metadata does not describe a model: {str(error)[:300]}") from None
         policy._check_graph()
         policy.probe()
         return policy
@@ -180,6 +225,7 @@ class OnnxPolicy:
                      known_finite: bool) -> dict[str, np.ndarray]:
         batch = inputs["past_outputs"].shape[0]  # type: ignore[union-attr]
         feed: dict[str, np.ndarray] = {}
+        given_inputs = inputs
         for field in INPUT_TENSORS:
             value = inputs.get(field)
             if value is None:
@@ -198,14 +244,21 @@ class OnnxPolicy:
                 finite = np.isfinite(feed[field])
                 if not finite.all():
                     row, t, j = np.argwhere(~finite)[0]
-                    raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected a finite number, "
-                                       f"got {feed[field][row, t, j]}")
+                    given = given_inputs.get(field)
+                    value = feed[field][row, t, j] if given is None else given[row, t, j]
+                    expected = ("a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value)
+                                else "a finite number")
+                    raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected {expected}, got {value}")
         lower = np.maximum(feed["input_lower"], self.input_min)
         upper = np.minimum(feed["input_upper"], self.input_max)
         # input_lower > input_upper implies lower > upper, so two comparisons clear the valid request
         if np.count_nonzero(feed["output_lower"] > feed["output_upper"]) or np.count_nonzero(lower > upper):
             self._refuse_bounds(feed, lower, upper, row_prefix=row_prefix)
         feed["_lower"], feed["_upper"] = lower, upper
+        for field in ("input_lower", "input_upper"):  # bounds float32 may not hold: checked again after the clip
+            given = inputs.get(field)
+            if given is not None and given.dtype is not _FLOAT32:
+                feed[f"_{field}_as_given"] = given
         return feed
 
     @staticmethod
@@ -238,7 +291,7 @@ class OnnxPolicy:
         lower, upper = feed["_lower"], feed["_upper"]
         batch = raw.shape[0]
         if np.isfinite(np.add.reduce(raw, axis=None)):  # a NaN or an inf anywhere makes the sum non-finite
-            controls = raw.clip(lower, upper)  # np.clip without its dispatch layers
+            controls = _inside_as_given(raw.clip(lower, upper), feed)  # np.clip without its dispatch layers
             moved = controls != raw
             clipped = (np.array([np.count_nonzero(moved)]) if batch == 1
                        else np.count_nonzero(moved.reshape(batch, -1), axis=1))
@@ -246,7 +299,7 @@ class OnnxPolicy:
         finite = np.isfinite(raw).all(axis=(1, 2))  # here too when finite entries only overflowed the sum
         safe = FALLBACKS[self.fallback](lower, upper).astype(np.float32)
         raw_or_safe = np.where(finite[:, None, None], raw, safe)
-        controls = raw_or_safe.clip(lower, upper)
+        controls = _inside_as_given(raw_or_safe.clip(lower, upper), feed)
         clipped = np.where(finite, np.count_nonzero(controls != raw_or_safe, axis=(1, 2)), 0)
         return PolicyOutputs(controls=controls, clipped=clipped, fallback=~finite)
 

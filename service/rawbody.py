@@ -35,7 +35,7 @@ import simdjson
 
 from service.model_contract import INPUT_TENSORS
 
-__all__ = ["RawBatch", "RawRequest", "decode_batch", "decode_request", "stack_raw"]
+__all__ = ["FLOAT64_FIELDS", "RawBatch", "RawRequest", "decode_batch", "decode_request", "stack_raw"]
 
 _ABSENT = msgspec.Raw()
 _NULL = msgspec.Raw(b"null")
@@ -123,10 +123,15 @@ def _parse_numbers(texts: Sequence[bytes]) -> np.ndarray | None:
     return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
+FLOAT64_FIELDS = frozenset({"input_lower", "input_upper"})
+"""Fields handed on in float64: the policy rounds the input bounds inwards to float32 itself
+(``service.policy.float32_inside``), so that the answer stays inside the bounds as sent."""
+
+
 def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]],
               defaults: Mapping[str, np.ndarray]) -> dict[str, np.ndarray | None] | None:
-    """Every input field of ``items`` stacked into a float32 array (B, time, dim) of finite values (magnitudes
-    below 2**53), or None if not sure.
+    """Every input field of ``items`` stacked into an array (B, time, dim) of finite values (magnitudes below
+    2**53): float32, the input bounds float64 (:data:`FLOAT64_FIELDS`); or None if not sure.
 
     ``shapes`` gives (time, dim) per field of ``INPUT_TENSORS``; ``defaults`` (time, dim) fills the items that
     leave an optional field out; a field that every item leaves out is None (the policy applies its limits). A
@@ -168,6 +173,7 @@ def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]]
     for field in present:
         time_steps, dim = shapes[field]
         end = start + batch * time_steps * dim
-        arrays[field] = values[start:end].reshape(batch, time_steps, dim)
+        source = flat if field in FLOAT64_FIELDS else values
+        arrays[field] = source[start:end].reshape(batch, time_steps, dim)
         start = end
     return arrays

@@ -94,7 +94,9 @@ class ControlResponse(BaseModel):
 
     controls: Matrix = Field(
         description="Control trajectory, input units, shape (N, nu); row 0 is the action to apply now. Every entry "
-        "lies inside [input_lower, input_upper] (and the model's physical limits).",
+        "lies inside [input_lower, input_upper] as sent (and the model's physical limits). The numbers are float32, "
+        "written as the shortest text that reads back as the same float32; where no float32 lies between the two "
+        "bounds, the entry is the float32 nearest to the lower one.",
     )
     model: ModelRef = Field(description="The model that answered.")
     clipped: int = Field(ge=0, description="Number of entries of the network's output clipped into the input bounds.")

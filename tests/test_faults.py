@@ -181,6 +181,12 @@ CORRUPTIONS = {
     "metadata-missing-key": (_from_builder(metadata_overrides={"horizon": None}), "missing keys ['horizon']"),
     "metadata-bad-schema": (_from_builder(metadata_overrides={"dpc_schema_version": "99"}),
                             "'dpc_schema_version' is '99'"),
+    "metadata-numeric-names": (_from_builder(metadata_overrides={"output_names": "[1, 2]"}),
+                               "'output_names' must be a list of strings, got [1, 2]"),
+    "metadata-nan-sampling-time": (_from_builder(metadata_overrides={"sampling_time_s": "nan"}),
+                                   "'sampling_time_s' must be a finite number > 0, got 'nan'"),
+    "metadata-boolean-limit": (_from_builder(metadata_overrides={"input_min": "[true, 0.0]"}),
+                               "input limits for 'input_0' must be finite numbers"),
 }
 
 
@@ -407,8 +413,14 @@ def _truncated_file(path: Path) -> list[str]:
     return []
 
 
+def _numeric_names_file(path: Path) -> list[str]:
+    write_model(path, metadata_overrides={"output_names": "[1, 2]"})  # loads in onnxruntime, wrong in its metadata
+    return []
+
+
 BAD_FILES = {"unreadable": (_unreadable_file, "cannot read ", "Permission denied"),
-             "truncated": (_truncated_file, "", "is not a loadable ONNX graph")}
+             "truncated": (_truncated_file, "", "is not a loadable ONNX graph"),
+             "numeric-names": (_numeric_names_file, "", "'output_names' must be a list of strings")}
 
 
 @pytest.mark.parametrize("bad", list(BAD_FILES), ids=list(BAD_FILES))

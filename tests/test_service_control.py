@@ -85,6 +85,22 @@ def test_bounds_beyond_the_physical_limits_are_narrowed_to_them(tmp_path: Path) 
     assert controls.min() >= 0.0 and controls.max() <= 1.0 and controls.max() - controls.min() > 0.5
 
 
+def test_controls_stay_inside_bounds_float32_cannot_hold(tmp_path: Path) -> None:
+    """0.2000000049 and 0.5999999951 have no float32: the nearest ones, 0.2 and 0.6, lie outside them. The answer's
+    numbers (float32, the shortest text that reads back as the same float32) must still lie inside."""
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1, gain=50.0)  # limits [0, 1], saturating outputs
+    bodies = [random_request(ny=2, nu=1, nd=1, seed=seed) for seed in range(4)]
+    for body in bodies:
+        body["input_lower"], body["input_upper"] = [[0.2000000049]] * 32, [[0.5999999951]] * 32
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        single = [client.post("/v1/control", json=body).json() for body in bodies]
+        batch = client.post("/v1/control/batch", json={"requests": bodies}).json()["responses"]
+    for answer in [*single, *batch]:
+        controls = np.asarray(answer["controls"], dtype=np.float32).astype(np.float64)
+        assert answer["clipped"] > 0  # some reach a bound
+        assert controls.min() >= 0.2000000049 and controls.max() <= 0.5999999951
+
+
 @pytest.mark.parametrize("fallback", ["midpoint", "lower", "upper"])
 def test_non_finite_network_output_answers_the_documented_fallback(tmp_path: Path, fallback: str) -> None:
     write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=2, nd=1, kind="nan_if_negative_past")

@@ -80,7 +80,9 @@ BAD_BODIES = [
     ("boolean", _set_cell("disturbance_forecast", 0, 0, True), 422,
      "disturbance_forecast[0][0]: expected a number, got a boolean"),
     ("overflows-float32", _set_cell("past_outputs", 30, 2, 1e39), 422,
-     "past_outputs[30][2]: expected a finite number, got inf"),
+     "past_outputs[30][2]: expected a number within float32's range (|x| <= 3.4e38), got 1e+39"),
+    ("bound-overflows-float32", _set_cell("input_upper", 3, 1, -1e39), 422,
+     "input_upper[3][1]: expected a number within float32's range (|x| <= 3.4e38), got -1e+39"),
     ("missing", lambda body: body.pop("output_upper"), 422,
      "output_upper: required, expected shape (32, 3), got nothing"),
     ("unknown-field", _set("disturbances", []), 422, "disturbances: unknown field; expected only ["),
@@ -142,9 +144,10 @@ def test_body_over_the_limit_without_content_length_is_a_413(client: httpx.Clien
 
 
 BAD_BATCHES = [
-    ("not-a-list", {"requests": {}}, "requests: expected a list of 1 to 1024 ControlRequest objects, got dict"),
+    ("not-a-list", {"requests": {}}, "requests: expected a list of 1 to 1024 ControlRequest objects, got an object"),
     ("empty", {"requests": []}, "requests: expected a list of 1 to 1024 ControlRequest objects, got 0 entries"),
-    ("item-not-object", {"requests": [1]}, "requests[0]: expected a ControlRequest object, got int"),
+    ("item-not-object", {"requests": [1]}, "requests[0]: expected a ControlRequest object, got a number"),
+    ("item-null", {"requests": [None]}, "requests[0]: expected a ControlRequest object, got null"),
     ("extra-key", {"requests": [{}], "model": "policy"}, "model: unknown field; expected only ['requests']"),
 ]
 

@@ -161,7 +161,7 @@ def test_module_surfaces_are_small() -> None:
 
     assert service.main.__all__ == ["create_app"]
     assert service.settings.__all__ == ["ENV_PREFIX", "Settings"]
-    assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "probe_inputs"}
+    assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "float32_inside", "probe_inputs"}
     for module in (service.auth, service.errors, service.metrics, service.rawbody, service.registry, service.schemas):
         assert all(hasattr(module, name) for name in module.__all__), module.__name__
 

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from service.errors import InvalidInput, ModelLoadError
 from service.model_contract import INPUT_TENSORS
-from service.policy import FALLBACKS, OnnxPolicy, probe_inputs
+from service.policy import FALLBACKS, OnnxPolicy, float32_inside, probe_inputs
 from service.schemas import FALLBACK_NAMES
 from tests.onnx_models import write_policy_onnx
 
@@ -116,3 +116,40 @@ def test_non_finite_input_names_the_batch_row_and_cell(tmp_path: Path) -> None:
     with pytest.raises(InvalidInput, match=r"^row 2: disturbance_forecast\[4\]\[0\]: expected a finite number, "
                                            r"got nan$"):
         policy.predict(inputs, row_prefix=lambda row: f"row {row}: ")
+
+
+@pytest.mark.parametrize(("lower", "upper"), [(0.2000000049, 0.5999999951), (0.1999999951, 0.6000000049),
+                                              (-60.00000001, 80.00000001), (0.25, 0.75)],
+                         ids=["inexact-inside", "inexact-outside", "negative", "exact"])
+def test_float32_inside_gives_the_closest_float32_bounds_inside(lower: float, upper: float) -> None:
+    lo, hi = float32_inside(np.array([lower]), np.array([upper]))
+    assert lo.dtype == hi.dtype == np.float32
+    assert lower <= float(lo[0]) and float(np.nextafter(lo[0], np.float32(-np.inf))) < lower  # the smallest above
+    assert float(hi[0]) <= upper and float(np.nextafter(hi[0], np.float32(np.inf))) > upper  # the largest below
+
+
+def test_float32_inside_of_a_band_narrower_than_float32_is_the_nearest_float32() -> None:
+    lo, hi = float32_inside(np.array([0.2000000049]), np.array([0.2000000050]))
+    assert lo[0] == hi[0] == np.float32(0.2000000049)
+
+
+def test_float32_inside_passes_what_is_refused_later_through() -> None:
+    lo, hi = float32_inside(np.array([1e39, 0.5, np.nan]), np.array([2e39, 0.4, 1.0]))
+    assert np.isinf(lo[0]) and np.isinf(hi[0])  # beyond float32: inf, refused as not finite
+    assert lo[1] > hi[1]  # lower > upper stays so, refused with both values
+    assert np.isnan(lo[2]) and hi[2] == np.float32(1.0)
+
+
+def test_answers_stay_inside_bounds_float32_cannot_hold(tmp_path: Path) -> None:
+    path = write_policy_onnx(tmp_path / "p.onnx", ny=1, nu=2, nd=1, past_window=2, horizon=3, kind="affine",
+                             gain=50.0, input_min=[0.0, 0.0], input_max=[1.0, 1.0])
+    policy = OnnxPolicy.load(path)
+    rng = np.random.default_rng(0)
+    lower = np.full((4, 3, 2), 0.2000000049)  # float32: 0.2 is below it, 0.6 above the upper bound
+    upper = np.full((4, 3, 2), 0.5999999951)
+    out = policy.predict({"past_outputs": rng.uniform(-50, 50, (4, 2, 1)), "output_lower": np.zeros((4, 3, 1)),
+                          "output_upper": np.ones((4, 3, 1)), "input_lower": lower, "input_upper": upper,
+                          "disturbance_forecast": rng.uniform(-50, 50, (4, 3, 1))})
+    controls = out.controls.astype(np.float64)
+    assert out.clipped.sum() > 0  # the network's answers reach both bounds
+    assert np.all(controls >= lower) and np.all(controls <= upper)

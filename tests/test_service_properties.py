@@ -100,20 +100,25 @@ def requests(draw: st.DrawFn, model: Model) -> dict[str, Any]:
 
 
 def effective_bounds(model: Model, body: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """The bounds every control must lie in, float32 (the policy's precision): request bounds and limits."""
-    lo, hi = np.asarray(model.input_min, np.float32), np.asarray(model.input_max, np.float32)
-    lower = np.asarray(body.get("input_lower", np.broadcast_to(lo, (model.horizon, model.nu))), np.float32)
-    upper = np.asarray(body.get("input_upper", np.broadcast_to(hi, (model.horizon, model.nu))), np.float32)
+    """The bounds every control must lie in, float64, as the caller wrote them: request bounds and limits."""
+    lo, hi = np.asarray(model.input_min, np.float64), np.asarray(model.input_max, np.float64)
+    lower = np.asarray(body.get("input_lower", np.broadcast_to(lo, (model.horizon, model.nu))), np.float64)
+    upper = np.asarray(body.get("input_upper", np.broadcast_to(hi, (model.horizon, model.nu))), np.float64)
     return np.maximum(lower, lo), np.minimum(upper, hi)
 
 
 def check_answer(model: Model, body: dict[str, Any], answer: dict[str, Any]) -> None:
-    """The answer's controls are (N, nu), finite, inside the effective bounds; its counts are consistent."""
-    controls = np.asarray(answer["controls"], dtype=np.float32)  # float32 on the wire: compare at that precision
+    """The answer's controls are (N, nu), finite, inside the effective bounds as written (float64; where no float32
+    lies between them, the float32 nearest to the lower one); its counts are consistent."""
+    controls = np.asarray(answer["controls"], dtype=np.float32).astype(np.float64)  # float32 text on the wire
     lower, upper = effective_bounds(model, body)
     assert controls.shape == (model.horizon, model.nu)
     assert np.isfinite(controls).all()
-    assert np.all(controls >= lower) and np.all(controls <= upper), (controls, lower, upper)
+    nearest = lower.astype(np.float32)
+    smallest_above = np.where(nearest < lower, np.nextafter(nearest, np.float32(np.inf)), nearest)
+    no_float32 = smallest_above > upper  # the band is narrower than float32 can resolve there
+    inside = (controls >= lower) & (controls <= upper)
+    assert np.all(inside | (no_float32 & (controls == nearest))), (controls, lower, upper)
     assert 0 <= answer["clipped"] <= model.horizon * model.nu
     assert answer["model"]["name"] == model.name
     cold = np.min(np.asarray(body["past_outputs"], np.float32)) < 0  # as the network sees it: -1e-300 is -0.0
@@ -203,7 +208,7 @@ def malformed(draw: st.DrawFn) -> tuple[str, bytes, int, str]:
         text = f"{field}[{t}][{j}]: expected a number"
     elif kind == "overflow":
         body[field][t][j] = draw(st.sampled_from((1e39, -1e39, 1e308, -1.7e308)))
-        text = f"{field}[{t}][{j}]: expected a finite number"
+        text = f"{field}[{t}][{j}]: expected a number within float32's range (|x| <= 3.4e38), got "
     elif kind == "swap":
         lower_name, upper_name = draw(st.sampled_from((("output_lower", "output_upper"),
                                                        ("input_lower", "input_upper"))))

@@ -18,7 +18,7 @@ import pytest
 from service.main import create_app
 from service.model_contract import INPUT_TENSORS
 from service.parsing import stack_field
-from service.rawbody import decode_batch, decode_request, stack_raw
+from service.rawbody import FLOAT64_FIELDS, decode_batch, decode_request, stack_raw
 from service.settings import Settings
 from tests.onnx_models import random_request, write_policy_onnx
 from tests.test_service_inprocess import serve_in_process
@@ -35,12 +35,14 @@ def _body(seed: int = 0, **kwargs: Any) -> dict[str, Any]:
 
 
 def _reference(bodies: list[dict[str, Any]]) -> dict[str, np.ndarray | None]:
-    """The reference path's arrays, cast to float32 as the policy does."""
+    """The reference path's arrays in the fast path's dtypes: float32, the input bounds float64 (the policy rounds
+    those inwards itself)."""
     prefixes = [f"requests[{i}]." for i in range(len(bodies))]
     arrays = {}
     for field in INPUT_TENSORS:
         stacked = stack_field(bodies, field, SHAPES[field], prefixes=prefixes, default=DEFAULTS.get(field))
-        arrays[field] = None if stacked is None else stacked.astype(np.float32)
+        dtype = np.float64 if field in FLOAT64_FIELDS else np.float32
+        arrays[field] = None if stacked is None else stacked.astype(dtype)
     return arrays
 
 
@@ -62,7 +64,7 @@ def _assert_identical(fast: dict[str, np.ndarray | None] | None, reference: dict
             assert fast[field] is None, field
         else:
             got = fast[field]
-            assert got is not None and got.dtype == np.float32 and got.shape == expected.shape, field
+            assert got is not None and got.dtype == expected.dtype and got.shape == expected.shape, field
             assert got.tobytes() == expected.tobytes(), field  # bit for bit, the sign of zero included
 
 
