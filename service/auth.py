@@ -81,15 +81,16 @@ def _parse_entry(index: int, entry: Any, source: str) -> ApiKey:
     unknown = set(entry) - {"name", "key", "sha256", "models", "admin"}
     if unknown:
         raise KeysFileError(f"{where}: unknown fields {sorted(unknown)}; expected name, key or sha256, models, admin")
-    name = entry.get("name", f"key-{index}")
+    name = entry.get("name", f"{source}: key {index}")  # unique across sources, so that two files' keys never clash
     if not isinstance(name, str) or not name:
         raise KeysFileError(f"{where}.name: expected a non-empty string, got {name!r}")
     if ("key" in entry) == ("sha256" in entry):
         raise KeysFileError(f"{where}: expected exactly one of 'key' or 'sha256'")
     if "key" in entry:
         key = entry["key"]
-        if not isinstance(key, str) or len(key) < 8:
-            raise KeysFileError(f"{where}.key: expected a string of at least 8 characters")
+        if not isinstance(key, str) or len(key) < 8 or not (key.isascii() and key.isprintable()):
+            raise KeysFileError(f"{where}.key: expected a string of at least 8 printable ASCII characters (an HTTP "
+                                f"header carries no other)")
         digest = hashlib.sha256(key.encode()).digest()
     else:
         try:
@@ -126,6 +127,12 @@ class KeyStore:
         names = [key.name for key in self.keys]
         if len(set(names)) != len(names):
             raise KeysFileError(f"key names must be unique, got {names}")
+        holders: dict[bytes, str] = {}
+        for key in self.keys:
+            if key.sha256 in holders:  # one key, two rights: which applies would depend on the order
+                raise KeysFileError(f"keys {holders[key.sha256]!r} and {key.name!r} are the same key; expected each "
+                                    f"key once")
+            holders[key.sha256] = key.name
 
     @classmethod
     def from_sources(cls, *, keys_file: Path | None, keys_text: str | None) -> KeyStore:

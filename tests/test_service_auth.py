@@ -92,6 +92,15 @@ def test_keys_from_the_environment_text(tmp_path: Path, monkeypatch: pytest.Monk
         assert _control(client, "a", None).status_code == 401
 
 
+def test_unnamed_keys_of_a_file_and_the_environment_do_not_clash(tmp_path: Path) -> None:
+    (tmp_path / "keys.json").write_text(json.dumps({"keys": [{"key": "file-key-123", "models": ["a"]}]}))
+    store = KeyStore.from_sources(keys_file=tmp_path / "keys.json",
+                                  keys_text=json.dumps({"keys": [{"key": "env-key-123", "models": ["a"]}]}))
+    names = [key.name for key in store.keys]
+    assert names == [f"api_keys_file {tmp_path / 'keys.json'}: key 0", "DPC_API_KEYS: key 0"]
+    assert store.authenticate("env-key-123").name == "DPC_API_KEYS: key 0"
+
+
 def test_open_mode_warns_and_lets_everyone_in(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     write_policy_onnx(tmp_path / "a.onnx", ny=2, nu=1, nd=1)
     with caplog.at_level("WARNING"), serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
@@ -121,6 +130,8 @@ BAD_KEYS = [
      "test: keys[0].admin: expected true or false, got 'yes'"),
     ("unknown-field", '{"keys": [{"key": "abcdefgh", "models": ["*"], "role": "x"}]}',
      "test: keys[0]: unknown fields ['role']"),
+    ("non-ascii-key", '{"keys": [{"key": "schl\u00fcssel-123", "models": ["*"]}]}',
+     "test: keys[0].key: expected a string of at least 8 printable ASCII characters"),
 ]
 
 
@@ -136,5 +147,9 @@ def test_duplicate_names_and_unreadable_file_are_refused(tmp_path: Path) -> None
                                  {"name": "x", "key": "ijklmnop", "models": ["*"]}]})
     with pytest.raises(KeysFileError, match=r"key names must be unique, got \['x', 'x'\]"):
         KeyStore.from_sources(keys_file=None, keys_text=twice)
+    same = json.dumps({"keys": [{"name": "reader", "key": "abcdefgh", "models": ["a"]},
+                                {"name": "ops", "key": "abcdefgh", "models": ["*"], "admin": True}]})
+    with pytest.raises(KeysFileError, match=r"keys 'reader' and 'ops' are the same key; expected each key once"):
+        KeyStore.from_sources(keys_file=None, keys_text=same)
     with pytest.raises(KeysFileError, match="api_keys_file .*missing.json: cannot read it"):
         create_app(Settings(model_dir=tmp_path, api_keys_file=tmp_path / "missing.json"))
