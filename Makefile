@@ -32,6 +32,8 @@ POLICY  := artifacts/policy.onnx
 REPORTS := reports/dpc/kpis.json reports/rbc/kpis.json reports/mpc/kpis.json
 
 .PHONY: demo test install lint data ssm policy loop clean
+# a stage that fails (or a loop that ends early) leaves no up-to-date-looking output for the next run to skip
+.DELETE_ON_ERROR:
 
 demo: reports/comparison.txt
 	@cat reports/comparison.txt

@@ -96,8 +96,11 @@ def test_export_checked_falls_back_to_float64_when_float32_misses_the_tolerance(
     between = (error32 + error64) / 2
     assert export_checked(policy, path, metadata=metadata, samples=200, seed=3, tolerance=between) == (
         "float64", error64)
+    before = path.read_bytes()
     with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| = .* on 200 random feature sets"):
         export_checked(policy, path, metadata=metadata, samples=200, seed=3, tolerance=error64 / 2)
+    assert path.read_bytes() == before  # a failed export leaves the previous graph as it was
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checked.onnx"]  # and no partial file behind
 
 
 def test_unknown_precision_lists_the_choices(exported, tmp_path: Path) -> None:

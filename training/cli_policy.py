@@ -13,7 +13,7 @@ from training.artifact import ArtifactError, load_ssm
 from training.config import ConfigError, PolicyConfig, load_config_json
 from training.data import DatasetError, check_windows
 from training.dpc import plot_evaluation, train_ensemble, write_evaluation
-from training.export import export_checked, policy_metadata
+from training.export import ExportError, export_checked, policy_metadata
 from training.losses import ENERGY_TERMS
 
 __all__ = ["HELP", "add_arguments", "build_config", "report_paths", "run"]
@@ -82,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         precision, parity = export_checked(result.policy, args.out, metadata=metadata, samples=args.parity_samples,
                                            seed=config.seed)
-    except (MetadataError, ValueError) as exc:
-        sys.stderr.write(f"error: {exc}\n")
+    except (MetadataError, ValueError, ExportError) as exc:
+        sys.stderr.write(f"error: {exc} ({args.out} left as it was)\n")
         return 2
     result.evaluation["export"] = {"path": str(args.out), "model_version": metadata["model_version"],
                                    "graph_precision": precision, "parity_max_abs_diff": parity,

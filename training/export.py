@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import io
+import os
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -330,13 +331,24 @@ def export_checked(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: 
                    samples: int = 1000, seed: int = 0, tolerance: float = PARITY_TOLERANCE) -> tuple[str, float]:
     """Export in float32 and check parity; if that misses ``tolerance``, export in float64 instead and check again.
 
+    The graph is written and checked beside ``path`` under a name the service does not load (``.NAME.partial``)
+    and moved onto ``path`` only once it passed, in one rename: a service reloading from that directory never sees
+    a half-written or failing graph, and a failed export leaves the previous file as it was.
+
     Returns (precision written, max |onnxruntime - torch|); raises :class:`ExportError` if float64 misses too.
     """
-    export_policy(policy, path, metadata=metadata, precision="float32")
+    path = Path(path)
+    partial = path.with_name(f".{path.name}.partial")
     try:
-        return "float32", check_parity(policy, path, samples=samples, seed=seed, tolerance=tolerance,
-                                       precision="float32")
-    except ExportError:
-        export_policy(policy, path, metadata=metadata, precision="float64")
-        return "float64", check_parity(policy, path, samples=samples, seed=seed, tolerance=tolerance,
-                                       precision="float64")
+        export_policy(policy, partial, metadata=metadata, precision="float32")
+        try:
+            result = "float32", check_parity(policy, partial, samples=samples, seed=seed, tolerance=tolerance,
+                                             precision="float32")
+        except ExportError:
+            export_policy(policy, partial, metadata=metadata, precision="float64")
+            result = "float64", check_parity(policy, partial, samples=samples, seed=seed, tolerance=tolerance,
+                                             precision="float64")
+        os.replace(partial, path)
+        return result
+    finally:
+        partial.unlink(missing_ok=True)
