@@ -149,8 +149,11 @@ def _set(column: str, value_where):
      "column 'y:zone1[degC]' has 1 NaN/non-numeric/infinite values (first at row 17"),
     (_set("time", lambda f: f["time"].where(f.index != 40, "2026-01-01T10:07:00+00:00")),
      "irregular sampling: 'time' step at row 40"),
-    (_set("time", lambda f: "yesterday"), "column 'time' is not ISO 8601"),
-], ids=["no-time", "no-disturbance", "no-output", "bad-name", "bad-unit", "nan", "irregular", "bad-time"])
+    (_set("time", lambda f: "yesterday"), "column 'time' at row 0 is 'yesterday', without a UTC offset"),
+    (_set("time", lambda f: f["time"].str.replace("+00:00", "", regex=False)),
+     "column 'time' at row 0 is '2026-01-01T00:00:00', without a UTC offset; expected ISO 8601 with one"),
+], ids=["no-time", "no-disturbance", "no-output", "bad-name", "bad-unit", "nan", "irregular", "bad-time",
+        "naive-time"])
 def test_bad_dataset_errors_name_the_problem(rc_csv: Path, edit, message: str) -> None:
     _corrupt(rc_csv, edit)
     with pytest.raises(DatasetError) as info:
@@ -160,10 +163,19 @@ def test_bad_dataset_errors_name_the_problem(rc_csv: Path, edit, message: str) -
 
 @pytest.mark.parametrize(("meta_edit", "message"), [
     ({"sampling_time_s": 600}, "sampling interval of 'time' is 900 s but meta 'sampling_time_s' is 600 s"),
-    ({"input_min": [0.0, 0.0]}, "meta 'input_min' must be a list of nu=3 numbers"),
+    ({"sampling_time_s": "900"}, "meta 'sampling_time_s' must be a number of seconds, got '900'"),
+    ({"input_min": [0.0, 0.0]}, "meta 'input_min' must be a list of nu=3 finite numbers"),
+    ({"input_max": [70.0, None, 1.0]}, "meta 'input_max' must be a list of nu=3 finite numbers (one per 'u:' "
+                                       "column), got [70.0, None, 1.0]"),
+    ({"input_min": [0.0, float("nan"), 0.0]}, "meta 'input_min' must be a list of nu=3 finite numbers"),
     ({"input_min": [80.0, 0.0, 0.0]}, "input_min 80.0 > input_max 70.0"),
     ({"split": {"train": [0, 96], "dev": [96, 192], "test": [192, 999]}}, "meta split 'test' must be [start, stop]"),
-], ids=["wrong-interval", "limits-length", "limits-order", "split-range"])
+    ({"split": {"train": [0, 30], "dev": [0, 30], "test": [0, 30]}}, "meta split 'train' [0, 30] and 'dev' [0, 30] "
+                                                                     "overlap; expected disjoint row ranges"),
+    ({"split": {"train": [False, True], "dev": [96, 192], "test": [192, 288]}},
+     "meta split 'train' must be [start, stop]"),
+], ids=["wrong-interval", "interval-text", "limits-length", "limits-null", "limits-nan", "limits-order", "split-range",
+        "split-overlap", "split-booleans"])
 def test_bad_sidecar_errors_name_the_field(rc_csv: Path, meta_edit: dict, message: str) -> None:
     meta_path = data_module.meta_path_for(rc_csv)
     meta = json.loads(meta_path.read_text()) | meta_edit

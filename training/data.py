@@ -132,9 +132,13 @@ def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str =
         bad = int(np.flatnonzero(steps != dt)[0]) + 1 if dt > 0 else 1
         raise DatasetError(f"{name}: irregular sampling: 'time' step at row {bad} is {steps[bad - 1]:g} s, "
                            f"expected the constant {dt:g} s of the first step (strictly increasing, no gaps)")
-    if "sampling_time_s" in meta and float(meta["sampling_time_s"]) != dt:
-        raise DatasetError(f"{name}: sampling interval of 'time' is {dt:g} s but meta 'sampling_time_s' is "
-                           f"{float(meta['sampling_time_s']):g} s")
+    if "sampling_time_s" in meta:
+        stated = meta["sampling_time_s"]
+        if not _is_finite_number(stated):
+            raise DatasetError(f"{name}: meta 'sampling_time_s' must be a number of seconds, got {stated!r}")
+        if float(stated) != dt:
+            raise DatasetError(f"{name}: sampling interval of 'time' is {dt:g} s but meta 'sampling_time_s' is "
+                               f"{float(stated):g} s")
 
     arrays = {kind: _numeric(frame, [c for c, _, _ in columns[kind]], name) for kind in ("y", "u", "d")}
     nu = arrays["u"].shape[1]
@@ -211,6 +215,12 @@ def _read_meta(path: Path) -> dict[str, Any]:
 
 
 def _parse_times(column: pd.Series, name: str) -> np.ndarray:
+    text = column.astype(str)
+    naive = ~text.str.contains(r"(?:Z|[+-]\d\d:?\d\d)$", regex=True) & column.notna()
+    if naive.any():
+        row = int(np.flatnonzero(naive.to_numpy())[0])
+        raise DatasetError(f"{name}: column 'time' at row {row} is {text.iloc[row]!r}, without a UTC offset; "
+                           f"expected ISO 8601 with one, e.g. 2026-01-01T00:15:00+00:00")
     try:
         parsed = pd.to_datetime(column, utc=True, format="ISO8601")
     except (ValueError, TypeError) as exc:
@@ -240,9 +250,9 @@ def _input_limits(meta: dict[str, Any], u: np.ndarray, nu: int, name: str) -> tu
     limits = []
     for key in ("input_min", "input_max"):
         value = meta.get(key)
-        if not isinstance(value, list) or len(value) != nu:
-            raise DatasetError(f"{name}: meta {key!r} must be a list of nu={nu} numbers (one per 'u:' column), "
-                               f"got {value!r}")
+        if not isinstance(value, list) or len(value) != nu or not all(_is_finite_number(v) for v in value):
+            raise DatasetError(f"{name}: meta {key!r} must be a list of nu={nu} finite numbers (one per 'u:' "
+                               f"column), got {value!r}")
         limits.append(np.asarray(value, dtype=float))
     lo, hi = limits
     if np.any(lo > hi):
@@ -261,8 +271,20 @@ def _split(meta: dict[str, Any], n: int, name: str) -> dict[str, tuple[int, int]
     for key in SPLITS:
         value = raw[key]
         if (not isinstance(value, list | tuple) or len(value) != 2
-                or not all(isinstance(v, int) for v in value) or not 0 <= value[0] < value[1] <= n):
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+                or not 0 <= value[0] < value[1] <= n):
             raise DatasetError(f"{name}: meta split {key!r} must be [start, stop] with 0 <= start < stop <= {n} "
                                f"rows, got {value!r}")
         split[key] = (int(value[0]), int(value[1]))
+    ranges = sorted(split.items(), key=lambda item: item[1])
+    for (first, (_, stop)), (second, (start, _)) in zip(ranges[:-1], ranges[1:], strict=True):
+        if start < stop:
+            raise DatasetError(f"{name}: meta split {first!r} {list(split[first])} and {second!r} "
+                               f"{list(split[second])} overlap; expected disjoint row ranges (no window may serve two "
+                               f"splits)")
     return split
+
+
+def _is_finite_number(value: Any) -> bool:
+    """A JSON number that is finite (not a boolean, not null, not text)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and bool(np.isfinite(value))
