@@ -22,7 +22,15 @@ from service.auth import Caller
 from service.errors import InvalidInput
 from service.metrics import Metrics
 from service.model_contract import INPUT_TENSORS
-from service.parsing import CONTROL_FIELDS, check_fields, may_hold_booleans, parse_object, stack_field, string_field
+from service.parsing import (
+    CONTROL_FIELDS,
+    check_fields,
+    json_type,
+    may_hold_booleans,
+    parse_object,
+    stack_field,
+    string_field,
+)
 from service.policy import OnnxPolicy, PolicyOutputs
 from service.rawbody import RawRequest, decode_batch, decode_request, stack_raw
 from service.registry import ModelRegistry
@@ -178,7 +186,7 @@ def _answer_batch_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, cal
     check_fields(obj, allowed=frozenset({"requests"}))
     items = obj.get("requests")
     if not isinstance(items, list) or not 1 <= len(items) <= max_batch:
-        got = f"{len(items)} entries" if isinstance(items, list) else type(items).__name__
+        got = f"{len(items)} entries" if isinstance(items, list) else json_type(items)
         raise InvalidInput(f"requests: expected a list of 1 to {max_batch} ControlRequest objects, got {got}")
     groups: dict[str, list[int]] = {}
     policies: dict[str, OnnxPolicy] = {}
@@ -186,7 +194,7 @@ def _answer_batch_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, cal
     for i, item in enumerate(items):
         prefix = f"requests[{i}]."
         if not isinstance(item, dict):
-            raise InvalidInput(f"requests[{i}]: expected a ControlRequest object, got {type(item).__name__}")
+            raise InvalidInput(f"requests[{i}]: expected a ControlRequest object, got {json_type(item)}")
         check_fields(item, allowed=CONTROL_FIELDS, prefix=prefix)
         policy = registry.get(_item_model(item, prefix), visible=caller.models)
         caller.require_model(policy.name)

@@ -22,6 +22,7 @@ __all__ = [
     "CONTROL_FIELDS",
     "OPTIONAL_TENSORS",
     "check_fields",
+    "json_type",
     "may_hold_booleans",
     "parse_object",
     "read_body",
@@ -68,11 +69,12 @@ def parse_object(body: bytes) -> dict[str, Any]:
     except orjson.JSONDecodeError as error:
         raise BadRequest(f"body: malformed JSON ({error})") from None
     if not isinstance(value, dict):
-        raise BadRequest(f"body: expected a JSON object, got {_json_type(value)}")
+        raise BadRequest(f"body: expected a JSON object, got {json_type(value)}")
     return value
 
 
-def _json_type(value: Any) -> str:
+def json_type(value: Any) -> str:
+    """What a decoded JSON value is, for error messages: 'an object', 'an array', 'a string', 'null', ..."""
     names = {dict: "an object", list: "an array", str: "a string", bool: "a boolean", int: "a number",
              float: "a number", type(None): "null"}
     return names.get(type(value), type(value).__name__)
@@ -84,7 +86,7 @@ def string_field(obj: Mapping[str, Any], field: str, *, prefix: str = "", max_le
     if value is None:
         return None
     if not isinstance(value, str):
-        raise InvalidInput(f"{prefix}{field}: expected a string, got {_json_type(value)}")
+        raise InvalidInput(f"{prefix}{field}: expected a string, got {json_type(value)}")
     if len(value) > max_length:
         raise InvalidInput(f"{prefix}{field}: expected at most {max_length} characters, got {len(value)}")
     return value
@@ -100,7 +102,7 @@ def check_fields(obj: Mapping[str, Any], *, allowed: frozenset[str], prefix: str
 def shape_of(value: Any) -> str:
     """The shape of a nested list as text, e.g. ``(31, 6)``, or why it has none (ragged, not a list)."""
     if not isinstance(value, list):
-        return _json_type(value)
+        return json_type(value)
     if not value or not isinstance(value[0], list):
         return f"({len(value)},)"
     lengths = {len(row) if isinstance(row, list) else -1 for row in value}
@@ -116,11 +118,11 @@ def _check_matrix(value: Any, label: str, shape: tuple[int, int]) -> np.ndarray:
         raise InvalidInput(f"{label}: {expected}, got {shape_of(value)}")
     for t, row in enumerate(value):
         if not isinstance(row, list) or len(row) != shape[1]:
-            got = f"{len(row)} entries" if isinstance(row, list) else _json_type(row)
+            got = f"{len(row)} entries" if isinstance(row, list) else json_type(row)
             raise InvalidInput(f"{label}: {expected}, got {shape_of(value)} (row {t}: {got})")
         for j, item in enumerate(row):
             if isinstance(item, bool) or not isinstance(item, int | float):
-                raise InvalidInput(f"{label}[{t}][{j}]: expected a number, got {_json_type(item)}")
+                raise InvalidInput(f"{label}[{t}][{j}]: expected a number, got {json_type(item)}")
     return np.asarray(value, dtype=np.float64)
 
 
