@@ -34,13 +34,12 @@ from service.parsing import (
 from service.policy import OnnxPolicy, PolicyOutputs
 from service.rawbody import RawRequest, decode_batch, decode_request, stack_raw
 from service.registry import ModelRegistry
+from service.schemas import MODEL_NAME_MAX, REQUEST_ID_MAX
 
 __all__ = ["answer_batch", "answer_one", "predict_arrays", "predict_items"]
 
 logger = logging.getLogger("service.control")
 
-_MODEL_MAX = 256
-_REQUEST_ID_MAX = 128
 
 
 def _no_prefix(row: int) -> str:
@@ -87,13 +86,13 @@ def _payload(policy: OnnxPolicy, out: PolicyOutputs, row: int, request_id: str) 
 
 
 def _item_model(item: Mapping[str, Any], prefix: str) -> str | None:
-    return string_field(item, "model", prefix=prefix, max_length=_MODEL_MAX)
+    return string_field(item, "model", prefix=prefix, max_length=MODEL_NAME_MAX)
 
 
 def _within_limits(item: RawRequest) -> bool:
     """Whether the string fields are within their length limits (else the reference path names the field)."""
-    return ((item.model is None or len(item.model) <= _MODEL_MAX)
-            and (item.request_id is None or len(item.request_id) <= _REQUEST_ID_MAX))
+    return ((item.model is None or len(item.model) <= MODEL_NAME_MAX)
+            and (item.request_id is None or len(item.request_id) <= REQUEST_ID_MAX))
 
 
 def answer_one(body: bytes, *, registry: ModelRegistry, caller: Caller, metrics: Metrics, request_id: str,
@@ -120,7 +119,7 @@ def _answer_one_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, calle
     policy = registry.get(_item_model(obj, ""), visible=caller.models)
     state["model"] = policy.name
     caller.require_model(policy.name)
-    own_id = string_field(obj, "request_id") or request_id
+    own_id = string_field(obj, "request_id", max_length=REQUEST_ID_MAX) or request_id
     out = predict_items(policy, [obj], prefixes=("",), metrics=metrics, strict=strict)
     return _payload(policy, out, 0, own_id)
 
@@ -200,7 +199,7 @@ def _answer_batch_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, cal
         caller.require_model(policy.name)
         policies[policy.name] = policy
         groups.setdefault(policy.name, []).append(i)
-        ids.append(string_field(item, "request_id", prefix=prefix) or f"{request_id}-{i}")
+        ids.append(string_field(item, "request_id", prefix=prefix, max_length=REQUEST_ID_MAX) or f"{request_id}-{i}")
     state["model"] = ",".join(sorted(groups))
     responses: list[dict[str, Any] | None] = [None] * len(items)
     for name, rows in groups.items():

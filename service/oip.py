@@ -26,6 +26,7 @@ from service.errors import BadRequest, InvalidInput
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
 from service.parsing import OPTIONAL_TENSORS, check_fields, may_hold_booleans, parse_object, string_field
 from service.policy import OnnxPolicy, PolicyOutputs
+from service.schemas import REQUEST_ID_MAX
 
 __all__ = ["HEADER_LENGTH", "InferRequest", "encode_response", "parse_infer_request"]
 
@@ -143,7 +144,8 @@ def parse_infer_request(body: bytes, *, header_length: str | None, policy: OnnxP
     batch = {n: a.shape[0] for n, a in arrays.items() if a is not None}
     if len(set(batch.values())) != 1:
         raise InvalidInput(f"inputs: expected one batch size B for every tensor, got {batch}")
-    return InferRequest(request_id=string_field(obj, "id"), arrays=arrays, binary_output=_wants_binary(obj))
+    return InferRequest(request_id=string_field(obj, "id", max_length=REQUEST_ID_MAX), arrays=arrays,
+                        binary_output=_wants_binary(obj))
 
 
 def encode_response(policy: OnnxPolicy, out: PolicyOutputs, *, request_id: str,

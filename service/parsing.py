@@ -80,7 +80,7 @@ def json_type(value: Any) -> str:
     return names.get(type(value), type(value).__name__)
 
 
-def string_field(obj: Mapping[str, Any], field: str, *, prefix: str = "", max_length: int = 128) -> str | None:
+def string_field(obj: Mapping[str, Any], field: str, *, max_length: int, prefix: str = "") -> str | None:
     """``obj[field]`` if a string of at most ``max_length`` characters, None if absent or null."""
     value = obj.get(field)
     if value is None:

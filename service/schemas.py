@@ -14,8 +14,15 @@ from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
 
+MODEL_NAME_MAX = 256
+"""Longest ``model`` name a request may give, characters."""
+REQUEST_ID_MAX = 128
+"""Longest ``request_id`` a request may give, characters."""
+
 __all__ = [
     "FALLBACK_NAMES",
+    "MODEL_NAME_MAX",
+    "REQUEST_ID_MAX",
     "BatchControlRequest",
     "BatchControlResponse",
     "ControlRequest",
@@ -52,6 +59,7 @@ class ControlRequest(BaseModel):
 
     model: str | None = Field(
         default=None,
+        max_length=MODEL_NAME_MAX,
         description="Name of the policy (file stem of its .onnx); may be omitted when exactly one model is loaded.",
         examples=["policy"],
     )
@@ -76,7 +84,7 @@ class ControlRequest(BaseModel):
     )
     request_id: str | None = Field(
         default=None,
-        max_length=128,
+        max_length=REQUEST_ID_MAX,
         description="Caller's id, echoed in the response and the logs; default: the X-Request-ID header or a new id.",
     )
 
