@@ -93,7 +93,7 @@ def _tensor(index: int, tensor: Any, policy: OnnxPolicy, *, strict: bool, binary
             raise InvalidInput(f"{name}.parameters.binary_data_size: expected {expected} bytes for {datatype} "
                                f"{shape}, got {size!r} (binary data left: {len(binary) - offset} bytes)")
         data = np.frombuffer(binary[offset:offset + size], dtype=_DATATYPES[datatype])
-        return name, data.reshape(shape), size  # FP64 stays float64: the policy rounds the input bounds inwards
+        return name, data.reshape(shape), size  # FP64 stays float64: the policy meets the bounds as sent
     try:
         data = np.array(tensor.get("data"))
     except (ValueError, TypeError):

@@ -225,7 +225,6 @@ class OnnxPolicy:
                      known_finite: bool) -> dict[str, np.ndarray]:
         batch = inputs["past_outputs"].shape[0]  # type: ignore[union-attr]
         feed: dict[str, np.ndarray] = {}
-        given_inputs = inputs
         for field in INPUT_TENSORS:
             value = inputs.get(field)
             if value is None:
@@ -244,7 +243,7 @@ class OnnxPolicy:
                 finite = np.isfinite(feed[field])
                 if not finite.all():
                     row, t, j = np.argwhere(~finite)[0]
-                    given = given_inputs.get(field)
+                    given = inputs.get(field)
                     value = feed[field][row, t, j] if given is None else given[row, t, j]
                     expected = ("a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value)
                                 else "a finite number")

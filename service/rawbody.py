@@ -124,8 +124,8 @@ def _parse_numbers(texts: Sequence[bytes]) -> np.ndarray | None:
 
 
 FLOAT64_FIELDS = frozenset({"input_lower", "input_upper"})
-"""Fields handed on in float64: the policy rounds the input bounds inwards to float32 itself
-(``service.policy.float32_inside``), so that the answer stays inside the bounds as sent."""
+"""Fields handed on in float64: the policy checks its float32 controls against the input bounds as sent (a bound
+float32 cannot hold, such as 0.2000000049, would otherwise be met only as its nearest float32, 0.2)."""
 
 
 def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]],
