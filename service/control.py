@@ -150,7 +150,8 @@ def _answer_batch_raw(items: Sequence[RawRequest], *, registry: ModelRegistry, c
             return None
         policy = by_model.get(item.model)
         if policy is None:
-            policy = by_model[item.model] = registry.get(item.model, visible=caller.models)
+            policy = by_model[item.model] = registry.get(item.model, visible=caller.models,
+                                                         field=f"requests[{i}].model")
             caller.require_model(policy.name)
             policies[policy.name] = policy
         groups.setdefault(policy.name, []).append(i)
@@ -195,7 +196,7 @@ def _answer_batch_parsed(obj: Mapping[str, Any], *, registry: ModelRegistry, cal
         if not isinstance(item, dict):
             raise InvalidInput(f"requests[{i}]: expected a ControlRequest object, got {json_type(item)}")
         check_fields(item, allowed=CONTROL_FIELDS, prefix=prefix)
-        policy = registry.get(_item_model(item, prefix), visible=caller.models)
+        policy = registry.get(_item_model(item, prefix), visible=caller.models, field=f"{prefix}model")
         caller.require_model(policy.name)
         policies[policy.name] = policy
         groups.setdefault(policy.name, []).append(i)

@@ -65,12 +65,13 @@ class ModelRegistry:
         models = dict(self._models)
         return [models[name] for name in sorted(models)]
 
-    def get(self, name: str | None, *, visible: frozenset[str] = frozenset({"*"})) -> OnnxPolicy:
+    def get(self, name: str | None, *, visible: frozenset[str] = frozenset({"*"}), field: str = "model") -> OnnxPolicy:
         """The policy called ``name``; None picks the only one loaded.
 
         Raises :class:`NoModelLoaded` (none loaded), :class:`ModelNotFound` (unknown name, or None with several);
-        its message lists only the models in ``visible`` (the caller's model names, ``"*"``: all), so that a key
-        does not learn the names of other buildings' models.
+        its message names ``field`` (where the name came from, e.g. ``requests[3].model``) and lists only the models
+        in ``visible`` (the caller's model names, ``"*"``: all), so that a key does not learn the names of other
+        buildings' models.
         """
         models = self._models
         if name is None:
@@ -84,8 +85,8 @@ class ModelRegistry:
             raise NoModelLoaded("no model is loaded; see GET /readyz and the service log")
         listed = sorted(n for n in models if "*" in visible or n in visible)
         if name is None:
-            raise ModelNotFound(f"model: required when several models are loaded, expected one of {listed}")
-        raise ModelNotFound(f"model {name!r} is not loaded; expected one of {listed}")
+            raise ModelNotFound(f"{field}: required when several models are loaded, expected one of {listed}")
+        raise ModelNotFound(f"{field} {name!r} is not loaded; expected one of {listed}")
 
     def reload(self, name: str) -> tuple[OnnxPolicy, OnnxPolicy | None]:
         """Load ``<model_dir>/<name>.onnx`` again, check and probe it, then swap it in; returns (new, old).

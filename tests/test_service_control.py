@@ -146,6 +146,23 @@ def test_model_may_be_omitted_only_when_one_is_loaded(tmp_path: Path) -> None:
     assert unknown.json()["detail"] == "model 'c' is not loaded; expected one of ['a', 'b']"
 
 
+@pytest.mark.parametrize("path", ["fast", "reference"])
+def test_an_unknown_or_missing_model_in_a_batch_names_its_item(tmp_path: Path, path: str) -> None:
+    write_policy_onnx(tmp_path / "a.onnx", ny=2, nu=1, nd=1)
+    write_policy_onnx(tmp_path / "b.onnx", ny=2, nu=1, nd=1, seed=1)
+    body = random_request(ny=2, nu=1, nd=1)
+    if path == "reference":  # a magnitude the fast path is not sure of (>= 2**53) sends the body down the other
+        body["past_outputs"][0][0] = 1e16
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        unknown = client.post("/v1/control/batch", json={"requests": [{**body, "model": "a"}, {**body, "model": "c"}]})
+        missing = client.post("/v1/control/batch", json={"requests": [{**body, "model": "a"}, body]})
+    assert unknown.status_code == 404
+    assert unknown.json()["detail"] == "requests[1].model 'c' is not loaded; expected one of ['a', 'b']"
+    assert missing.status_code == 404
+    assert missing.json()["detail"] == "requests[1].model: required when several models are loaded, expected one " \
+        "of ['a', 'b']"
+
+
 def test_batch_answers_in_order_with_one_call_per_model(tmp_path: Path) -> None:
     path_a = write_policy_onnx(tmp_path / "a.onnx", ny=3, nu=2, nd=2, gain=2.0)
     path_b = write_policy_onnx(tmp_path / "b.onnx", ny=2, nu=1, nd=1, seed=5)
