@@ -67,6 +67,9 @@ def parse_object(body: bytes) -> dict[str, Any]:
     try:
         value = orjson.loads(body)
     except orjson.JSONDecodeError as error:
+        if error.msg.startswith("number is infinity"):  # valid JSON grammar, but no float64 holds it (1e400)
+            raise BadRequest(f"body: the number at character {error.pos} is beyond float64's range (|x| <= "
+                             f"1.8e308); expected finite numbers") from None
         raise BadRequest(f"body: malformed JSON ({error})") from None
     if not isinstance(value, dict):
         raise BadRequest(f"body: expected a JSON object, got {json_type(value)}")
@@ -100,15 +103,19 @@ def check_fields(obj: Mapping[str, Any], *, allowed: frozenset[str], prefix: str
 
 
 def shape_of(value: Any) -> str:
-    """The shape of a nested list as text, e.g. ``(31, 6)``, or why it has none (ragged, not a list)."""
+    """The shape of a nested list as text, e.g. ``(31, 6)`` or ``(4, 1, 1)``, or why it has none (ragged, not a
+    list)."""
     if not isinstance(value, list):
         return json_type(value)
-    if not value or not isinstance(value[0], list):
-        return f"({len(value)},)"
-    lengths = {len(row) if isinstance(row, list) else -1 for row in value}
-    if lengths == {len(value[0])}:
-        return f"({len(value)}, {len(value[0])})"
-    return f"a ragged list of {len(value)} rows"
+    dims, level = [len(value)], value
+    while level and isinstance(level[0], list):
+        lengths = {len(row) if isinstance(row, list) else -1 for row in level}
+        if len(lengths) != 1:
+            return f"a ragged list of {len(value)} rows" if len(dims) == 1 else \
+                f"a ragged list below shape ({', '.join(map(str, dims))})"
+        dims.append(lengths.pop())
+        level = [item for row in level for item in row]
+    return f"({dims[0]},)" if len(dims) == 1 else f"({', '.join(map(str, dims))})"
 
 
 def _check_matrix(value: Any, label: str, shape: tuple[int, int]) -> np.ndarray:

@@ -73,6 +73,9 @@ BAD_BODIES = [
     ("wide-forecast", _set("disturbance_forecast", [[0.0] * 3] * 32), 422,
      "disturbance_forecast: expected shape (32, 2), got (32, 3)"),
     ("scalar", _set("output_lower", 20.0), 422, "output_lower: expected shape (32, 3), got a number"),
+    ("three-d", _set("past_outputs", [[[21.0] * 3]] * 4), 422, "past_outputs: expected shape (32, 3), got (4, 1, 3)"),
+    ("three-d-rows", _set("past_outputs", [[[21.0]] * 3] * 32), 422,
+     "past_outputs[0][0]: expected a number, got an array"),
     ("string", _set_cell("past_outputs", 3, 1, "warm"), 422, "past_outputs[3][1]: expected a number, got a string"),
     ("numeric-string", _set_cell("past_outputs", 0, 0, "21.5"), 422,
      "past_outputs[0][0]: expected a number, got a string"),
@@ -111,7 +114,7 @@ def test_bad_body_is_refused_with_its_field_named(client: httpx.Client, edit, st
 RAW_BODIES = [
     ("malformed", b'{"past_outputs": [[1, 2', 400, "body: malformed JSON ("),
     ("nan-literal", b'{"past_outputs": [[NaN]]}', 400, "body: malformed JSON ("),
-    ("infinity", b'{"past_outputs": [[1e999]]}', 400, "body: malformed JSON ("),
+    ("infinity", b'{"past_outputs": [[1e999]]}', 400, "body: the number at character 19 is beyond float64's range"),
     ("array", b"[1, 2, 3]", 400, "body: expected a JSON object, got an array"),
     ("empty", b"", 400, "body: malformed JSON ("),
 ]

@@ -198,7 +198,7 @@ def test_integers_beyond_64_bits_are_declined_and_answered_by_the_reference_path
     if status == 200:
         assert single.json()["controls"] == batch.json()["responses"][0]["controls"]
     else:
-        assert single.json()["detail"].startswith("body: malformed JSON (number is infinity when parsed as double")
+        assert single.json()["detail"].endswith("is beyond float64's range (|x| <= 1.8e308); expected finite numbers")
 
 
 def test_errors_of_declined_bodies_are_the_reference_messages(two_models: Path) -> None:
@@ -213,8 +213,8 @@ def test_errors_of_declined_bodies_are_the_reference_messages(two_models: Path) 
     assert batch.json()["detail"] == (f"requests[1].past_outputs: expected shape ({P}, {NY}), got a ragged list "
                                       f"of {P} rows (row 0: {NY - 1} entries)")
     assert literal.status_code == 400
-    assert literal.json()["detail"] == ("body: malformed JSON (number is infinity when parsed as double: line 1 "
-                                        "column 19 (char 18))")
+    assert literal.json()["detail"] == ("body: the number at character 18 is beyond float64's range (|x| <= "
+                                        "1.8e308); expected finite numbers")
     # as before the fast path: the reference path predicts model b's group before it finds item 1 ragged
     assert [line for line in metrics.splitlines() if line.startswith("dpc_trajectories_total{")] == [
         'dpc_trajectories_total{model="b"} 1']
