@@ -14,6 +14,7 @@ import torch
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
 from tests.test_training_policy import ToyPlant, make_policy, random_inputs, toy_dataset
 from training.config import ConfigError, PolicyConfig
+from training.data import Dataset
 from training.dpc import train_ensemble
 from training.ensemble import PolicyEnsemble, members_of
 from training.export import (
@@ -58,9 +59,14 @@ def test_members_of_other_dimensions_are_refused_naming_the_dimension() -> None:
         PolicyEnsemble([])
 
 
+def _dataset_of_make_policy() -> Dataset:
+    """The toy dataset with the input limits ``make_policy`` trains for (the metadata must state those)."""
+    return dataclasses.replace(toy_dataset(ny=2), input_min=np.zeros(3), input_max=np.array([1.0, 1.5, 2.0]))
+
+
 def test_ensemble_exports_as_one_graph_that_matches_the_mean(tmp_path: Path,
                                                             monkeypatch: pytest.MonkeyPatch) -> None:
-    data = toy_dataset(ny=2)
+    data = _dataset_of_make_policy()
     members = [make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1, seed=seed) for seed in range(3)]
     ensemble = PolicyEnsemble(members).eval()
     metadata = policy_metadata(ensemble, dataset=data, ssm_sha256="cd" * 32, training_settings={"ensemble": 3})
@@ -102,7 +108,7 @@ def test_train_ensemble_trains_one_member_per_seed_and_evaluates_their_mean() ->
 
 
 def test_members_may_differ_in_width_activation_and_scaling(tmp_path: Path) -> None:
-    data = toy_dataset(ny=2)
+    data = _dataset_of_make_policy()
     wide = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1, hidden=(24, 8), seed=1)
     other_scaling = FeatureScaling(output_center=np.array([18.0, 23.0]), output_scale=np.array([0.5, 4.0]),
                                    disturbance_center=np.array([-3.0]), disturbance_scale=np.array([2.0]),

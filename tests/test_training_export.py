@@ -197,3 +197,11 @@ def test_the_service_loads_the_export_and_answers_like_torch(exported) -> None:
         expected = policy.act(inputs).numpy()
     np.testing.assert_allclose(answer.controls, expected, atol=PARITY_TOLERANCE)
     assert not answer.fallback.any()
+
+
+def test_metadata_refuses_a_dataset_with_other_input_limits(exported) -> None:
+    policy, data, _, _ = exported
+    other = dataclasses.replace(data, input_max=data.input_max * 2.0)
+    with pytest.raises(ValueError, match=r"policy_metadata: the policy was trained for input limits .* the dataset "
+                       r"states .*; expected the dataset it was trained on"):
+        policy_metadata(policy, dataset=other, ssm_sha256="ab" * 32, training_settings={})

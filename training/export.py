@@ -221,7 +221,16 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, dataset: Dataset, ssm
                     training_settings: Mapping[str, Any], model_version: str | None = None) -> dict[str, Any]:
     """The contract values of ``policy``: dimensions, names and units from ``dataset``, the SSM's weights hash and
     the training settings. ``model_version`` defaults to ``"dpc-"`` + the first 12 hex digits of the sha256 of the
-    policy's parameters (deterministic for a given training)."""
+    policy's parameters (deterministic for a given training). Raises ``ValueError`` if the policy was trained for
+    other input limits than ``dataset`` states (the service would clip and default to the wrong ones)."""
+    for member in members_of(policy):
+        trained_min = member.input_min.numpy().astype(np.float64)
+        trained_max = trained_min + member.input_span.numpy().astype(np.float64)
+        if not (np.allclose(trained_min, dataset.input_min, rtol=1e-5, atol=1e-5)
+                and np.allclose(trained_max, dataset.input_max, rtol=1e-5, atol=1e-5)):
+            raise ValueError(f"policy_metadata: the policy was trained for input limits {trained_min.tolist()} to "
+                             f"{trained_max.tolist()}, the dataset states {dataset.input_min.tolist()} to "
+                             f"{dataset.input_max.tolist()}; expected the dataset it was trained on")
     if model_version is None:
         digest = hashlib.sha256()
         for name, tensor in sorted(policy.state_dict().items()):
