@@ -267,11 +267,11 @@ def test_hostile_request_gets_its_status_and_message(client: httpx.Client, case:
         assert error_text(response) != "internal error"
     if case.status == 200 and case.path == "/v1/control":
         body = case.body if isinstance(case.body, dict) else json.loads(case.body or b"{}")
-        # the policy computes in float32: the bounds hold at that precision (see docs/reliability.md)
-        controls = np.asarray(response.json()["controls"], dtype=np.float32)
+        # float32 text on the wire; inside the bounds as sent (float64), see docs/reliability.md
+        controls = np.asarray(response.json()["controls"], dtype=np.float32).astype(np.float64)
         assert controls.shape == (N, DIMS[body["model"]][1]) and np.isfinite(controls).all()
-        lower = np.maximum(np.asarray(body["input_lower"], np.float32), np.float32(0.0))
-        upper = np.minimum(np.asarray(body["input_upper"], np.float32), np.float32(1.0))
+        lower = np.maximum(np.asarray(body["input_lower"], np.float64), 0.0)
+        upper = np.minimum(np.asarray(body["input_upper"], np.float64), 1.0)
         assert np.all(controls >= lower) and np.all(controls <= upper)
 
 
