@@ -14,6 +14,10 @@ PLANT        := $(if $(ENVELOPE),--envelope $(ENVELOPE) --disturbances $(DISTURB
 SYSID_DAYS   ?= 90
 LOOP_DAYS    ?= 14
 LOOP_START   ?= 2026-01-10
+# Extra options of all three `python -m emulator loop` runs, e.g. LOOP_OPTIONS="--timezone UTC-09:00" when a
+# disturbance CSV (which carries no station offset) is in another zone than the occupants' UTC schedule assumes,
+# or "--occupied 20 23"; make does not see a changed option: delete reports/ to run the loops again.
+LOOP_OPTIONS ?=
 SEED         ?= 0
 # Offset-free feedback of the DPC loop against plant-model mismatch (emulator/client.py OffsetFeedback): integral
 # action of 3 K per K h towards lower bound + 0.15 K, chosen for the 5-policy ensemble on a validation fortnight
@@ -66,7 +70,7 @@ $(SSM): $(DATA)
 $(POLICY): $(SSM)
 	$(PY) -m training policy --ssm artifacts/ssm --seed $(SEED) $(POLICY_ARGS) --out $@
 
-LOOP_ARGS := --days $(LOOP_DAYS) --start $(LOOP_START) --seed $(SEED) $(PLANT)
+LOOP_ARGS := --days $(LOOP_DAYS) --start $(LOOP_START) --seed $(SEED) $(PLANT) $(LOOP_OPTIONS)
 
 reports/dpc/kpis.json: $(POLICY)
 	$(PY) scripts/with_service.py --model-dir artifacts --log reports/service.log -- \
