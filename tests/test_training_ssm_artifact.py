@@ -112,3 +112,83 @@ def test_artifact_from_before_the_radiator_features_loads_with_the_old_features(
     args = (torch.from_numpy(w.y_past), torch.from_numpy(w.u), torch.from_numpy(w.d))
     with torch.no_grad():
         torch.testing.assert_close(artifact.model(*args), model.eval()(*args), rtol=0, atol=0)
+
+
+def test_failed_save_leaves_the_existing_artifact_whole(saved) -> None:
+    """Files are written into a staging directory and moved into place together: a save that fails half-way
+    (here in the plot) keeps the previous artifact loadable and leaves no staging directory behind."""
+    directory, model, dataset, digest = saved
+    other = SysidConfig(**{**CONFIG.to_dict(), "observer_hidden": (12,), "input_hidden": (6,),
+                           "disturbance_hidden": (), "seed": 7})
+    torch.manual_seed(7)
+    changed = NeuralSSM(ny=dataset.ny, nu=dataset.nu, nd=dataset.nd, config=other)
+
+    def failing_plot(path: Path) -> None:
+        path.write_bytes(b"half a plot")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        save_ssm(directory, model=changed, config=other, dataset=dataset, metrics={"mae_k": 9.0},
+                 plot=failing_plot)
+    artifact = load_ssm(directory)
+    assert artifact.sha256 == digest and artifact.metrics == {"mae_k": 0.25}
+    assert not (directory / "prediction.png").exists()
+    assert sorted(p.name for p in directory.parent.iterdir()) == ["rc.csv", "rc.meta.json", "ssm"]
+
+
+def test_save_replaces_the_whole_artifact(saved) -> None:
+    directory, model, dataset, _ = saved
+    (directory / "stale.txt").write_text("from an earlier run")
+    digest = save_ssm(directory, model=model, config=CONFIG, dataset=dataset, metrics={"mae_k": float("nan")},
+                      plot=lambda path: path.write_bytes(b"png"))
+    assert sorted(p.name for p in directory.iterdir()) == ["config.json", "data.npz", "metrics.json",
+                                                           "prediction.png", "weights.pt"]
+    assert load_ssm(directory).sha256 == digest
+    assert json.loads((directory / "metrics.json").read_text()) == {"mae_k": None}  # JSON has no NaN
+
+
+def test_data_of_another_artifact_is_refused(saved, tmp_path: Path) -> None:
+    """data.npz is hashed into config.json: another dataset next to these weights is not accepted."""
+    directory, model, _, _ = saved
+    other = load_dataset(write_rc_dataset(tmp_path / "other.csv", zones=2, days=1.5, seed=9))
+    save_ssm(tmp_path / "other", model=model, config=CONFIG, dataset=other, metrics={})
+    (directory / "data.npz").write_bytes((tmp_path / "other" / "data.npz").read_bytes())
+    with pytest.raises(ArtifactError, match="data.npz is not the dataset these weights were identified from"):
+        load_ssm(directory)
+
+
+def test_dataset_that_contradicts_config_is_refused(saved) -> None:
+    """Also without the hash (artifacts written before it): the dataset must be the one config.json describes."""
+    directory = saved[0]
+    path = directory / "config.json"
+    config = json.loads(path.read_text())
+    del config["data_sha256"]
+    path.write_text(json.dumps(config | {"sampling_time_s": 1800.0}))
+    with pytest.raises(ArtifactError, match=r"data.npz has sampling_time_s 900.0, config.json 1800.0"):
+        load_ssm(directory)
+
+
+@pytest.mark.parametrize(("damage", "message"), [
+    ("config_not_json", r"config.json is not readable JSON"),
+    ("config_without_sysid", r"config.json lacks \['sysid'\]"),
+    ("config_other_latent_size", r"weights.pt does not fit config.json"),
+    ("metrics_not_json", r"metrics.json is not readable JSON"),
+    ("data_not_npz", r"data.npz is not a readable dataset archive"),
+], ids=lambda v: v if "_" in v and " " not in v else "")
+def test_damaged_file_is_named(saved, damage: str, message: str) -> None:
+    directory = saved[0]
+    path = directory / "config.json"
+    config = json.loads(path.read_text())
+    if damage == "config_not_json":
+        path.write_text("{\n  'format_version': 1")
+    elif damage == "config_without_sysid":
+        path.write_text(json.dumps({k: v for k, v in config.items() if k != "sysid"}))
+    elif damage == "config_other_latent_size":
+        path.write_text(json.dumps(config | {"sysid": config["sysid"] | {"latent_size": 7}}))
+    elif damage == "metrics_not_json":
+        (directory / "metrics.json").write_text("{")
+    else:
+        (directory / "data.npz").write_bytes(b"garbage")
+        path.write_text(json.dumps({k: v for k, v in config.items() if k != "data_sha256"}))
+    with pytest.raises(ArtifactError, match=message):
+        load_ssm(directory)

@@ -218,3 +218,24 @@ def test_beats_persistence_and_arx_on_a_short_emulator_dataset(tmp_path: Path) -
     assert models["neural_ssm"]["mae_mean_k"] < models["persistence"]["mae_mean_k"]
     assert models["neural_ssm"]["mae_mean_k"] < models["arx"]["mae_mean_k"]
     assert metrics["beats_baselines"] is True and metrics["eigenvalues"]["in_band"] is True
+
+
+def test_diverging_training_is_an_error_and_leaves_the_artifact_alone(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture) -> None:
+    """A learning rate that makes the loss NaN must not save the initial weights as if trained (NaN < best is
+    never true) nor touch an artifact already at --out."""
+    from training.__main__ import main
+
+    csv = write_rc_dataset(tmp_path / "rc.csv", zones=2, days=4.0, seed=5)
+    config = tmp_path / "sysid.json"
+    config.write_text(json.dumps(TINY.to_dict() | {"epochs": 3}))
+    out = tmp_path / "ssm"
+    out.mkdir()
+    (out / "weights.pt").write_bytes(b"the good artifact")
+    code = main(["sysid", "--data", str(csv), "--out", str(out), "--config", str(config), "--learning-rate", "1e30",
+                 "--no-progress"])
+    assert code == 2
+    assert "SSM training diverged at epoch 1" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["weights.pt"]
+    assert (out / "weights.pt").read_bytes() == b"the good artifact"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rc.csv", "rc.meta.json", "ssm", "sysid.json"]

@@ -30,14 +30,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the chosen command; returns the process exit code.
 
-    Bad input that a command raises as a ``ValueError`` (every error class of the package is one) or an
-    ``OSError`` (a missing or unreadable file) ends in one line on stderr and exit code 2, not a traceback.
+    Bad input that a command raises as a ``ValueError`` (every error class of the package is one), an ``OSError``
+    (a missing or unreadable file) or a ``FloatingPointError`` (training diverged: a loss not finite) ends in one
+    line on stderr and exit code 2, not a traceback; nothing is written then.
     """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args._run(args))
-    except (ValueError, OSError) as error:
+    except (ValueError, OSError, FloatingPointError) as error:
         print(f"{parser.prog} {args.command}: error: {error}", file=sys.stderr)
         return 2
 

@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from training.artifact import PLOT_FILE, save_ssm
+from training.artifact import save_ssm
 from training.baselines import fit_arx
 from training.config import ConfigError, SysidConfig, load_config_json
 from training.data import DatasetError, check_windows, load_dataset
@@ -70,8 +70,8 @@ def run(args: argparse.Namespace) -> int:
     metrics["training"] = {"seconds": result.seconds, "epochs": len(result.history), "best_epoch": result.best_epoch,
                            "stop_reason": result.stop_reason, "threads": config.threads,
                            "history": result.history}
-    digest = save_ssm(args.out, model=result.model, config=config, dataset=dataset, metrics=metrics)
-    plot_predictions(args.out / PLOT_FILE, result.model, dataset, arx=arx)
+    digest = save_ssm(args.out, model=result.model, config=config, dataset=dataset, metrics=metrics,
+                      plot=lambda path: plot_predictions(path, result.model, dataset, arx=arx))
     sys.stdout.write(format_report(metrics) + "\n")
     sys.stdout.write(json.dumps({"artifact": str(args.out), "weights_sha256": digest,
                                  "parameters": metrics["parameter_count"],

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Mapping
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,36 @@ __all__ = ["ConfigError", "PolicyConfig", "SysidConfig", "config_from_mapping", 
 
 class ConfigError(ValueError):
     """A configuration field has a value of the wrong type or outside its range; the message names the field."""
+
+
+def _is_integer(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+_FIELD_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "int": ("an integer", _is_integer),
+    "float": ("a finite number", _is_real),
+    "bool": ("true or false", lambda v: isinstance(v, bool)),
+    "str": ("a string", lambda v: isinstance(v, str)),
+    "tuple[int, ...]": ("a list of integers", lambda v: isinstance(v, tuple) and all(map(_is_integer, v))),
+    "tuple[float, float]": ("a list of two finite numbers",
+                            lambda v: isinstance(v, tuple) and len(v) == 2 and all(map(_is_real, v))),
+}
+"""A field's declared type -> (what the message expects, the check), for every type the configs use."""
+
+
+def _check_field_types(config: Any) -> None:
+    """Raise :class:`ConfigError` for the first field whose value is not of its declared type (a JSON config can
+    hold a string, null or a boolean anywhere; booleans are not numbers here, infinities and NaN not numbers)."""
+    for f in dataclasses.fields(config):
+        expected, check = _FIELD_TYPES[str(f.type)]
+        value = getattr(config, f.name)
+        if not check(value):
+            raise ConfigError(f"{type(config).__name__}.{f.name} must be {expected}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -103,6 +134,7 @@ class SysidConfig:
     """Wall-clock budget for the training loop, minutes; training stops early at the end of the epoch past it."""
 
     def __post_init__(self) -> None:
+        _check_field_types(self)
         positive_ints = ("latent_size", "past_window", "horizon", "epochs", "batch_size", "patience",
                          "window_stride", "arx_lags", "threads", "gain_samples")
         for name in positive_ints:
@@ -283,6 +315,7 @@ class PolicyConfig:
     """Largest fraction of the actuator range cut from each end of a narrowed input bound."""
 
     def __post_init__(self) -> None:
+        _check_field_types(self)
         positive_ints = ("horizon", "updates", "batch_size", "threads", "eval_every", "dev_size", "test_size",
                          "closed_loop_steps", "closed_loop_pool", "closed_loop_refresh")
         for name in positive_ints:

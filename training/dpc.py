@@ -158,7 +158,8 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
         objective = _training_objective(terms, config)
         if not torch.isfinite(objective):
             raise FloatingPointError(f"DPC loss is not finite at update {update} ({terms.as_floats()}): the SSM's "
-                                     f"predictions diverge for these inputs; check the artifact's metrics")
+                                     f"predictions diverge for these inputs (check the artifact's metrics), or the "
+                                     f"loss weights or learning_rate ({config.learning_rate:g}) are too large")
         optimizer.zero_grad(set_to_none=True)
         objective.backward()
         optimizer.step()

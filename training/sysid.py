@@ -144,7 +144,8 @@ def prediction_mse(model: NeuralSSM, batch: Batch, *, chunk: int = 4096) -> floa
 def train_ssm(dataset: Dataset, config: SysidConfig, *, progress: bool = True) -> TrainResult:
     """Build, normalise and train a :class:`NeuralSSM` on ``dataset`` (train split; early stopping on dev).
 
-    Raises :class:`training.data.DatasetError` if a split is too short for ``past_window + horizon`` samples.
+    Raises :class:`training.data.DatasetError` if a split is too short for ``past_window + horizon`` samples, and
+    ``FloatingPointError`` if the loss stops being finite (training diverged; nothing is returned to be saved).
     """
     check_windows(dataset, past_window=config.past_window, horizon=config.horizon)
     threads = torch.get_num_threads()
@@ -187,6 +188,10 @@ def _train(dataset: Dataset, config: SysidConfig, *, progress: bool) -> TrainRes
             totals += np.array([float(loss.detach()), parts["prediction"]]) * len(batch)
         model.eval()
         dev_mse = prediction_mse(model, dev)
+        if not (np.isfinite(totals).all() and np.isfinite(dev_mse)):
+            raise FloatingPointError(f"SSM training diverged at epoch {epoch}: train loss {totals[0] / len(train):g}, "
+                                     f"dev prediction MSE {dev_mse:g} (not finite); lower learning_rate "
+                                     f"({config.learning_rate:g}) or check the dataset's scales")
         record = {"epoch": epoch, "train_loss": totals[0] / len(train), "train_prediction": totals[1] / len(train),
                   "dev_prediction": dev_mse}
         history.append(record)
