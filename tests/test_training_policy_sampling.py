@@ -136,8 +136,15 @@ def test_bad_split_and_size_are_refused() -> None:
     ("input_narrowing", 0.5, r"PolicyConfig.input_narrowing must be in \[0, 0.5\), got 0.5"),
     ("anchored_share", 1.5, r"PolicyConfig.anchored_share must be in \[0, 1\], got 1.5"),
     ("anchor_range", (1.0, -1.0), r"PolicyConfig.anchor_range must be a \(low, high\) pair"),
+    ("anchor_range", (0, None),
+     r"PolicyConfig.anchor_range must be a pair of finite numbers \(\[low, high\] in JSON\), got \(0, None\)"),
+    ("hidden", (True, True), r"PolicyConfig.hidden must be a tuple of integers \(a list in JSON\), got \(True, True\)"),
+    ("past_noise", True, r"PolicyConfig.past_noise must be a finite number, got True"),
+    ("energy_weight", float("inf"), r"PolicyConfig.energy_weight must be a finite number, got inf"),
+    ("comfort_margin", "0.6", r"PolicyConfig.comfort_margin must be a finite number, got '0.6'"),
+    ("activation", None, r"PolicyConfig.activation must be a string, got None"),
 ], ids=["reversed-range", "zero-width", "no-updates", "negative-margin", "narrowing-too-large", "share-above-one",
-        "reversed-anchor"])
+        "reversed-anchor", "anchor-null", "hidden-bools", "noise-bool", "weight-inf", "margin-text", "activation-null"])
 def test_policy_config_names_the_bad_field(field: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         PolicyConfig(**{field: value})

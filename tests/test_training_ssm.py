@@ -157,8 +157,12 @@ def test_default_size_is_about_the_papers_25k_parameters() -> None:
     ("a_parametrization", "free", "must be one of ['perron_frobenius', 'spectral'], got 'free'"),
     ("monotone_inputs", True, "monotone_inputs=True needs a_parametrization='perron_frobenius'"),
     ("horizon", 0, "SysidConfig.horizon must be an integer >= 1, got 0"),
-    ("input_hidden", [8], "SysidConfig.input_hidden must be a tuple of integers >= 1"),
-], ids=["unstable-band", "parametrization", "monotone-needs-pf", "horizon", "hidden-list"])
+    ("input_hidden", [8], "SysidConfig.input_hidden must be a tuple of integers (a list in JSON), got [8]"),
+    ("learning_rate", "0.01", "SysidConfig.learning_rate must be a finite number, got '0.01'"),
+    ("contribution_bound", True, "SysidConfig.contribution_bound must be a finite number, got True"),
+    ("lambda_max", float("inf"), "SysidConfig.lambda_max must be a finite number, got inf"),
+], ids=["unstable-band", "parametrization", "monotone-needs-pf", "horizon", "hidden-list", "rate-text",
+                      "bound-bool", "lambda-inf"])
 def test_config_errors(field: str, value, message: str) -> None:
     with pytest.raises(ConfigError) as info:
         SysidConfig(**{field: value})

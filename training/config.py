@@ -35,8 +35,9 @@ _FIELD_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "float": ("a finite number", _is_real),
     "bool": ("true or false", lambda v: isinstance(v, bool)),
     "str": ("a string", lambda v: isinstance(v, str)),
-    "tuple[int, ...]": ("a list of integers", lambda v: isinstance(v, tuple) and all(map(_is_integer, v))),
-    "tuple[float, float]": ("a list of two finite numbers",
+    "tuple[int, ...]": ("a tuple of integers (a list in JSON)",
+                        lambda v: isinstance(v, tuple) and all(map(_is_integer, v))),
+    "tuple[float, float]": ("a pair of finite numbers ([low, high] in JSON)",
                             lambda v: isinstance(v, tuple) and len(v) == 2 and all(map(_is_real, v))),
 }
 """A field's declared type -> (what the message expects, the check), for every type the configs use."""
