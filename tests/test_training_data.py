@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -168,14 +169,17 @@ def test_bad_dataset_errors_name_the_problem(rc_csv: Path, edit, message: str) -
     ({"input_max": [70.0, None, 1.0]}, "meta 'input_max' must be a list of nu=3 finite numbers (one per 'u:' "
                                        "column), got [70.0, None, 1.0]"),
     ({"input_min": [0.0, float("nan"), 0.0]}, "meta 'input_min' must be a list of nu=3 finite numbers"),
-    ({"input_min": [80.0, 0.0, 0.0]}, "input_min 80.0 > input_max 70.0"),
+    ({"input_min": [80.0, 0.0, 0.0]}, "input_min 80.0 >= input_max 70.0; expected input_min < input_max"),
+    ({"input_min": [70.0, 0.0, 0.0]}, "input_min 70.0 >= input_max 70.0"),
     ({"split": {"train": [0, 96], "dev": [96, 192], "test": [192, 999]}}, "meta split 'test' must be [start, stop]"),
     ({"split": {"train": [0, 30], "dev": [0, 30], "test": [0, 30]}}, "meta split 'train' [0, 30] and 'dev' [0, 30] "
                                                                      "overlap; expected disjoint row ranges"),
     ({"split": {"train": [False, True], "dev": [96, 192], "test": [192, 288]}},
      "meta split 'train' must be [start, stop]"),
-], ids=["wrong-interval", "interval-text", "limits-length", "limits-null", "limits-nan", "limits-order", "split-range",
-        "split-overlap", "split-booleans"])
+    ({"input_max": [45.0, 0.1, 0.1]}, "outside the meta input limits [20, 45]; expected applied inputs within the "
+                                      "actuator limits"),
+], ids=["wrong-interval", "interval-text", "limits-length", "limits-null", "limits-nan", "limits-order", "limits-equal",
+        "split-range", "split-overlap", "split-booleans", "input-outside-limits"])
 def test_bad_sidecar_errors_name_the_field(rc_csv: Path, meta_edit: dict, message: str) -> None:
     meta_path = data_module.meta_path_for(rc_csv)
     meta = json.loads(meta_path.read_text()) | meta_edit
@@ -183,6 +187,18 @@ def test_bad_sidecar_errors_name_the_field(rc_csv: Path, meta_edit: dict, messag
     with pytest.raises(DatasetError) as info:
         load_dataset(rc_csv)
     assert message in str(info.value)
+
+
+@pytest.mark.parametrize("column", ["y:zone0[degC]", "u:mass_flow_zone1[kg/s]", "d:global_horizontal_irradiance[W/m2]"])
+def test_column_constant_over_the_train_split_is_refused(rc_csv: Path, column: str) -> None:
+    frame = pd.read_csv(rc_csv)
+    train_stop = data_module.load_dataset(rc_csv).split["train"][1]
+    frame.loc[: train_stop - 1, column] = frame.loc[0, column]
+    frame.to_csv(rc_csv, index=False)
+    ds = load_dataset(rc_csv)  # a valid file: the check is about what can be learnt from it
+    with pytest.raises(DatasetError, match=rf"dataset column '{re.escape(column)}' is constant \(.*\) over the "
+                                           rf"train split, rows 0 to {train_stop - 1}; expected it to vary there"):
+        data_module.check_varies(ds)
 
 
 def test_too_few_samples_for_horizon(rc_csv: Path) -> None:

@@ -239,3 +239,17 @@ def test_diverging_training_is_an_error_and_leaves_the_artifact_alone(tmp_path: 
     assert sorted(p.name for p in out.iterdir()) == ["weights.pt"]
     assert (out / "weights.pt").read_bytes() == b"the good artifact"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rc.csv", "rc.meta.json", "ssm", "sysid.json"]
+
+
+def test_cli_refuses_an_input_that_never_moves_in_the_train_split(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture) -> None:
+    import pandas as pd
+
+    csv = write_rc_dataset(tmp_path / "rc.csv", zones=2, days=4.0, seed=5)
+    frame = pd.read_csv(csv)
+    frame["u:mass_flow_zone1[kg/s]"] = 0.0
+    frame.to_csv(csv, index=False)
+    assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--no-progress"]) == 2
+    assert ("dataset column 'u:mass_flow_zone1[kg/s]' is constant (0) over the train split"
+            in capsys.readouterr().err)
+    assert not (tmp_path / "ssm").exists()

@@ -11,7 +11,7 @@ from pathlib import Path
 from training.artifact import save_ssm
 from training.baselines import fit_arx
 from training.config import ConfigError, SysidConfig, load_config_json
-from training.data import DatasetError, check_windows, load_dataset
+from training.data import DatasetError, check_varies, check_windows, load_dataset
 from training.evaluation import evaluate, format_report, plot_predictions
 from training.sysid import train_ssm
 
@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         config = build_config(args)
         dataset = load_dataset(args.data)
         check_windows(dataset, past_window=config.past_window, horizon=config.horizon)
+        check_varies(dataset)
     except (DatasetError, ConfigError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2

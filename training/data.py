@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-__all__ = ["KINDS", "Dataset", "DatasetError", "Windows", "check_windows", "load_dataset", "make_windows",
-           "meta_path_for", "window_starts"]
+__all__ = ["KINDS", "Dataset", "DatasetError", "Windows", "check_varies", "check_windows", "load_dataset",
+           "make_windows", "meta_path_for", "window_starts"]
 
 KINDS: tuple[str, ...] = ("y", "u", "d", "aux")
 SPLITS: tuple[str, ...] = ("train", "dev", "test")
@@ -143,6 +143,7 @@ def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str =
     arrays = {kind: _numeric(frame, [c for c, _, _ in columns[kind]], name) for kind in ("y", "u", "d")}
     nu = arrays["u"].shape[1]
     input_min, input_max = _input_limits(meta, arrays["u"], nu, name)
+    _check_inputs_within_limits(frame, arrays["u"], [c for c, _, _ in columns["u"]], input_min, input_max, name)
     split = _split(meta, n, name)
     source = {k: v for k, v in meta.items() if k not in ("sampling_time_s", "input_min", "input_max", "split")}
     return Dataset(
@@ -192,6 +193,23 @@ def check_windows(dataset: Dataset, *, past_window: int, horizon: int, splits: t
         if stop - start < needed:
             raise DatasetError(f"dataset split {split!r} has {stop - start} samples, too few for the horizon: expected"
                                f" at least past_window + horizon = {past_window} + {horizon} = {needed}")
+
+
+def check_varies(dataset: Dataset, *, split: str = "train") -> None:
+    """Raise :class:`DatasetError` naming the first output, input or disturbance column that is constant over
+    ``split``: the model cannot learn the effect of (or on) a column that never moves there."""
+    start, stop = dataset.split[split]
+    for kind, values, names, units in (("y", dataset.y, dataset.output_names, dataset.output_units),
+                                       ("u", dataset.u, dataset.input_names, dataset.input_units),
+                                       ("d", dataset.d, dataset.disturbance_names, dataset.disturbance_units)):
+        part = values[start:stop]
+        constant = part.max(axis=0) == part.min(axis=0)
+        if constant.any():
+            j = int(np.flatnonzero(constant)[0])
+            raise DatasetError(f"dataset column '{kind}:{names[j]}[{units[j]}]' is constant ({part[0, j]:g}) over "
+                               f"the {split} split, rows {start} to {stop - 1}; expected it to vary there (an input "
+                               f"never moved, a sensor stuck or a disturbance that never changes cannot be "
+                               f"identified)")
 
 
 def make_windows(dataset: Dataset, split: str, *, past_window: int, horizon: int, stride: int = 1) -> Windows:
@@ -255,10 +273,24 @@ def _input_limits(meta: dict[str, Any], u: np.ndarray, nu: int, name: str) -> tu
                                f"column), got {value!r}")
         limits.append(np.asarray(value, dtype=float))
     lo, hi = limits
-    if np.any(lo > hi):
-        j = int(np.flatnonzero(lo > hi)[0])
-        raise DatasetError(f"{name}: meta input limits of input {j} have input_min {lo[j]} > input_max {hi[j]}")
+    if np.any(lo >= hi):
+        j = int(np.flatnonzero(lo >= hi)[0])
+        raise DatasetError(f"{name}: meta input limits of input {j} have input_min {lo[j]} >= input_max {hi[j]}; "
+                           f"expected input_min < input_max (an actuator range)")
     return lo, hi
+
+
+def _check_inputs_within_limits(frame: pd.DataFrame, u: np.ndarray, columns: list[str], lo: np.ndarray,
+                                hi: np.ndarray, name: str) -> None:
+    """Applied inputs must lie inside the actuator limits (up to rounding in the file: 1e-6 of the range)."""
+    slack = 1e-6 * (hi - lo)
+    outside = (u < lo - slack) | (u > hi + slack)
+    if outside.any():
+        row, j = (int(v) for v in np.argwhere(outside)[0])
+        raise DatasetError(f"{name}: column {columns[j]!r} is {u[row, j]:g} at row {row} "
+                           f"({frame['time'].iloc[row]}), outside the meta input limits [{lo[j]:g}, {hi[j]:g}]; "
+                           f"expected applied inputs within the actuator limits "
+                           f"({int(outside[:, j].sum())} rows outside)")
 
 
 def _split(meta: dict[str, Any], n: int, name: str) -> dict[str, tuple[int, int]]:

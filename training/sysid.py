@@ -27,7 +27,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from training.config import SysidConfig
-from training.data import Dataset, Windows, check_windows, make_windows
+from training.data import Dataset, Windows, check_varies, check_windows, make_windows
 from training.ssm import NeuralSSM
 
 __all__ = ["Batch", "TrainResult", "fit_normalization", "prediction_mse", "step_response_gains", "sysid_loss",
@@ -144,10 +144,12 @@ def prediction_mse(model: NeuralSSM, batch: Batch, *, chunk: int = 4096) -> floa
 def train_ssm(dataset: Dataset, config: SysidConfig, *, progress: bool = True) -> TrainResult:
     """Build, normalise and train a :class:`NeuralSSM` on ``dataset`` (train split; early stopping on dev).
 
-    Raises :class:`training.data.DatasetError` if a split is too short for ``past_window + horizon`` samples, and
+    Raises :class:`training.data.DatasetError` if a split is too short for ``past_window + horizon`` samples or a
+    column is constant over the train split (:func:`training.data.check_varies`), and
     ``FloatingPointError`` if the loss stops being finite (training diverged; nothing is returned to be saved).
     """
     check_windows(dataset, past_window=config.past_window, horizon=config.horizon)
+    check_varies(dataset)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
