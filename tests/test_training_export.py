@@ -97,7 +97,7 @@ def test_export_checked_falls_back_to_float64_when_float32_misses_the_tolerance(
     assert export_checked(policy, path, metadata=metadata, samples=200, seed=3, tolerance=between) == (
         "float64", error64)
     before = path.read_bytes()
-    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| = .* on 200 random feature sets"):
+    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| / max\(1, input range\) = .* on 200 random"):
         export_checked(policy, path, metadata=metadata, samples=200, seed=3, tolerance=error64 / 2)
     assert path.read_bytes() == before  # a failed export leaves the previous graph as it was
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checked.onnx"]  # and no partial file behind
@@ -113,7 +113,8 @@ def test_parity_check_detects_another_policy(exported) -> None:
     policy, data, path, _ = exported
     torch.manual_seed(1)
     other = build_policy(data, past_window=5, config=CONFIG)
-    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| = .* on 50 random feature sets, expected <="):
+    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| / max\(1, input range\) = .* on 50 random "
+                                          r"feature sets, expected <="):
         check_parity(other, path, samples=50)
 
 
@@ -205,3 +206,29 @@ def test_metadata_refuses_a_dataset_with_other_input_limits(exported) -> None:
     with pytest.raises(ValueError, match=r"policy_metadata: the policy was trained for input limits .* the dataset "
                        r"states .*; expected the dataset it was trained on"):
         policy_metadata(policy, dataset=other, ssm_sha256="ab" * 32, training_settings={})
+
+
+def test_an_input_in_watts_passes_parity_in_float32(tmp_path: Path) -> None:
+    """float32 resolves 2.4e-4 W at 2,633 W: an absolute 1e-4 failed a perfect graph, in both precisions. The
+    tolerance is relative to the actuator range above a range of 1."""
+    base = toy_dataset(ny=2)
+    u = base.u.copy()
+    u[:, 0] = np.linspace(0.0, 2633.0, len(u))
+    data = dataclasses.replace(base, u=u, input_names=("heater_power", *base.input_names[1:]),
+                               input_units=("W", *base.input_units[1:]), input_min=np.array([0.0, 0.0, 0.0]),
+                               input_max=np.array([2633.0, 0.2, 0.2]))
+    torch.manual_seed(0)
+    policy = build_policy(data, past_window=5, config=CONFIG)
+    with torch.no_grad():
+        policy.network[-1].weight.mul_(30.0)
+    metadata = policy_metadata(policy, dataset=data, ssm_sha256="ab" * 32, training_settings=CONFIG.to_dict())
+    precision, difference = export_checked(policy, tmp_path / "watts.onnx", metadata=metadata, samples=500)
+    assert precision == "float32" and difference <= PARITY_TOLERANCE
+    session = ort.InferenceSession(str(tmp_path / "watts.onnx"), providers=["CPUExecutionProvider"])
+    inputs = random_policy_inputs(policy, 200, rng=np.random.default_rng(1))
+    (onnx_out,) = session.run([OUTPUT_TENSOR], {n: t.numpy() for n, t in zip(INPUT_TENSORS, inputs.as_tuple(),
+                                                                              strict=True)})
+    with torch.no_grad():
+        torch_out = policy(*inputs.as_tuple()).numpy()
+    assert np.abs(onnx_out - torch_out)[..., 0].max() <= 2633.0 * PARITY_TOLERANCE
+    assert np.abs(onnx_out - torch_out)[..., 1:].max() <= PARITY_TOLERANCE

@@ -45,7 +45,9 @@ __all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_pari
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4
-"""Largest accepted |onnxruntime - torch| of any control, input units."""
+"""Largest accepted |onnxruntime - torch| of any control, in input units for an input whose actuator range is at
+most 1, else as a share of that range (float32 itself resolves only 1.2e-4 above 1024: an input in W must not
+fail a perfect graph)."""
 PRECISIONS = ("float32", "float64")
 """What the graph computes in (its inputs and output are float32 either way)."""
 
@@ -317,9 +319,10 @@ def random_policy_inputs(policy: DPCPolicy | PolicyEnsemble, size: int, *, rng: 
 
 def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, samples: int = 1000, seed: int = 0,
                  tolerance: float = PARITY_TOLERANCE, precision: str = "float32") -> float:
-    """Max |onnxruntime - torch| over ``samples`` random feature sets (input units), torch computing the policy
-    in ``precision`` (unfolded; output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or
-    the graph's output has another shape than the policy's."""
+    """Max |onnxruntime - torch| / max(1, actuator range) over ``samples`` random feature sets (input units for
+    ranges up to 1, see :data:`PARITY_TOLERANCE`), torch computing the policy in ``precision`` (unfolded; output
+    rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or the graph's output has another
+    shape than the policy's."""
     inputs = random_policy_inputs(policy, samples, rng=np.random.default_rng(seed))
     with torch.no_grad():
         expected = _reference_module(policy, precision)(*inputs.as_tuple()).float().numpy()
@@ -329,10 +332,11 @@ def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, samples: int
     if actual.shape != expected.shape:
         raise ExportError(f"{path}: ONNX output {OUTPUT_TENSOR!r} has shape {actual.shape}, expected "
                           f"{expected.shape}")
-    difference = float(np.max(np.abs(actual - expected)))
+    scale = np.maximum(policy.input_span.numpy(), 1.0)  # (nu,)
+    difference = float(np.max(np.abs(actual - expected) / scale))
     if not difference <= tolerance:
-        raise ExportError(f"{path}: max |onnxruntime - torch| = {difference:.3g} on {samples} random feature sets, "
-                          f"expected <= {tolerance:g}")
+        raise ExportError(f"{path}: max |onnxruntime - torch| / max(1, input range) = {difference:.3g} on {samples} "
+                          f"random feature sets, expected <= {tolerance:g}")
     return difference
 
 
