@@ -75,7 +75,16 @@ def test_heat_energy_needs_supply_temperature_and_one_flow_per_zone() -> None:
     data = dataclasses.replace(data, u=data.u[:, :2], input_names=data.input_names[:2],
                                input_units=data.input_units[:2], input_min=data.input_min[:2],
                                input_max=data.input_max[:2])
-    with pytest.raises(ValueError, match=r"PolicyConfig.energy='heat' needs .* nu = ny \+ 1 = 3, got nu = 2"):
+    with pytest.raises(ValueError, match=r"PolicyConfig.energy='heat' needs .* nu = ny \+ 1 = 3 inputs expected, got "
+                                         r"nu = 2"):
+        train_policy(ToyPlant(ny=2, past_window=4), data, config=SMALL, progress=False)
+
+
+def test_heat_energy_needs_the_hydronic_units() -> None:
+    """Three inputs for two zones, but a heater in W first: the heat term would be meaningless."""
+    data = dataclasses.replace(toy_dataset(ny=2), input_units=("W", "kg/s", "kg/s"))
+    with pytest.raises(ValueError, match=r"PolicyConfig.energy='heat' needs .*input units \['degC', 'kg/s', 'kg/s'\] "
+                                         r"expected, got \['W', 'kg/s', 'kg/s'\].*; use energy='input'"):
         train_policy(ToyPlant(ny=2, past_window=4), data, config=SMALL, progress=False)
 
 

@@ -253,3 +253,22 @@ def test_cli_refuses_an_input_that_never_moves_in_the_train_split(tmp_path: Path
     assert ("dataset column 'u:mass_flow_zone1[kg/s]' is constant (0) over the train split"
             in capsys.readouterr().err)
     assert not (tmp_path / "ssm").exists()
+
+
+def test_cli_refuses_radiator_physics_for_other_actuators(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The default f_u multiplies supply temperature and flow: with a heater in W first it could never learn that
+    one input alone heats. Asked to, it names the layout and the setting; with the setting off it trains."""
+    import pandas as pd
+
+    csv = write_rc_dataset(tmp_path / "rc.csv", zones=2, days=4.0, seed=5)
+    frame = pd.read_csv(csv).rename(columns={"u:supply_temperature[degC]": "u:heater_power[W]"})
+    frame.to_csv(csv, index=False)
+    assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "SysidConfig.input_products (radiator physics: heat ~ supply temperature x flow) needs" in err
+    assert "input units ['degC', 'kg/s', 'kg/s'] expected, got ['W', 'kg/s', 'kg/s']" in err
+    assert 'set "input_products": false in --config' in err
+    config = tmp_path / "generic.json"
+    config.write_text(json.dumps(TINY.to_dict() | {"epochs": 2, "input_products": False}))
+    assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--config", str(config), "--no-progress"]) == 0
+    assert load_ssm(tmp_path / "ssm").dataset.input_units == ("W", "kg/s", "kg/s")

@@ -13,7 +13,7 @@ from training.baselines import fit_arx
 from training.config import ConfigError, SysidConfig, load_config_json
 from training.data import DatasetError, check_varies, check_windows, load_dataset
 from training.evaluation import evaluate, format_report, plot_predictions
-from training.sysid import train_ssm
+from training.sysid import check_input_layout, train_ssm
 
 __all__ = ["HELP", "add_arguments", "build_config", "run"]
 
@@ -62,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         dataset = load_dataset(args.data)
         check_windows(dataset, past_window=config.past_window, horizon=config.horizon)
         check_varies(dataset)
+        check_input_layout(dataset, config)
     except (DatasetError, ConfigError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2

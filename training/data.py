@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-__all__ = ["KINDS", "Dataset", "DatasetError", "Windows", "check_varies", "check_windows", "load_dataset",
-           "make_windows", "meta_path_for", "window_starts"]
+__all__ = ["KINDS", "Dataset", "DatasetError", "Windows", "check_varies", "check_windows", "hydronic_layout_problem",
+           "load_dataset", "make_windows", "meta_path_for", "window_starts"]
 
 KINDS: tuple[str, ...] = ("y", "u", "d", "aux")
 SPLITS: tuple[str, ...] = ("train", "dev", "test")
@@ -210,6 +210,19 @@ def check_varies(dataset: Dataset, *, split: str = "train") -> None:
                                f"the {split} split, rows {start} to {stop - 1}; expected it to vary there (an input "
                                f"never moved, a sensor stuck or a disturbance that never changes cannot be "
                                f"identified)")
+
+
+def hydronic_layout_problem(dataset: Dataset) -> str | None:
+    """Why the inputs are not the contract's hydronic layout (docs/contracts.md section 1: supply temperature in
+    degC first, then one mass flow per zone in kg/s), or None if they are. What assumes that layout (the SSM's
+    radiator products, the 'heat' energy term) asks this first."""
+    units = list(dataset.input_units)
+    if dataset.nu != dataset.ny + 1:
+        return f"nu = ny + 1 = {dataset.ny + 1} inputs expected, got nu = {dataset.nu} with units {units}"
+    if units[0] != "degC" or any(unit != "kg/s" for unit in units[1:]):
+        return (f"input units ['degC', {', '.join(repr('kg/s') for _ in units[1:])}] expected, got {units} "
+                f"(inputs {list(dataset.input_names)})")
+    return None
 
 
 def make_windows(dataset: Dataset, split: str, *, past_window: int, horizon: int, stride: int = 1) -> Windows:

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from training.closed_loop import closed_loop_states, rollout_starts
 from training.config import PolicyConfig
-from training.data import Dataset
+from training.data import Dataset, hydronic_layout_problem
 from training.ensemble import PolicyEnsemble
 from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
@@ -95,9 +95,10 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
     the best dev weights are kept. ``label`` names the progress bar.
     """
     energy_term(config.energy)  # fail before any work on an unknown energy term
-    if dataset.ny + 1 != dataset.nu and config.energy in ("heat", "radiator"):
+    layout = hydronic_layout_problem(dataset) if config.energy in ("heat", "radiator") else None
+    if layout is not None:
         raise ValueError(f"PolicyConfig.energy={config.energy!r} needs inputs [supply temperature, one flow per "
-                         f"zone]: nu = ny + 1 = {dataset.ny + 1}, got nu = {dataset.nu}; use energy='input'")
+                         f"zone]: {layout}; use energy='input'")
     if config.energy == "radiator" and _radiator_k(model) is None:
         raise ValueError("PolicyConfig.energy='radiator' needs an SSM with radiator constants (identified with "
                          "SysidConfig.radiator_products=True); this model has none; use energy='heat'")

@@ -27,7 +27,15 @@ from torch import Tensor
 from tqdm import tqdm
 
 from training.config import SysidConfig
-from training.data import Dataset, Windows, check_varies, check_windows, make_windows
+from training.data import (
+    Dataset,
+    DatasetError,
+    Windows,
+    check_varies,
+    check_windows,
+    hydronic_layout_problem,
+    make_windows,
+)
 from training.ssm import NeuralSSM
 
 __all__ = ["Batch", "TrainResult", "fit_normalization", "prediction_mse", "step_response_gains", "sysid_loss",
@@ -141,6 +149,16 @@ def prediction_mse(model: NeuralSSM, batch: Batch, *, chunk: int = 4096) -> floa
     return total / (len(batch) * batch.y_next.shape[1] * batch.y_next.shape[2])
 
 
+def check_input_layout(dataset: Dataset, config: SysidConfig) -> None:
+    """Raise :class:`training.data.DatasetError` if ``config.input_products`` (heat ~ supply temperature x flow,
+    the radiator physics) is on and the inputs are not the hydronic layout it is built for."""
+    problem = hydronic_layout_problem(dataset) if config.input_products else None
+    if problem is not None:
+        raise DatasetError(f"SysidConfig.input_products (radiator physics: heat ~ supply temperature x flow) needs "
+                           f"the hydronic inputs of docs/contracts.md section 1: {problem}; for other actuators "
+                           f'set "input_products": false in --config')
+
+
 def train_ssm(dataset: Dataset, config: SysidConfig, *, progress: bool = True) -> TrainResult:
     """Build, normalise and train a :class:`NeuralSSM` on ``dataset`` (train split; early stopping on dev).
 
@@ -150,6 +168,7 @@ def train_ssm(dataset: Dataset, config: SysidConfig, *, progress: bool = True) -
     """
     check_windows(dataset, past_window=config.past_window, horizon=config.horizon)
     check_varies(dataset)
+    check_input_layout(dataset, config)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
