@@ -189,6 +189,15 @@ def test_bad_sidecar_errors_name_the_field(rc_csv: Path, meta_edit: dict, messag
     assert message in str(info.value)
 
 
+def test_two_columns_of_one_name_are_refused(rc_csv: Path) -> None:
+    frame = pd.read_csv(rc_csv)
+    frame["u:mass_flow_zone1[l/h]"] = frame["u:mass_flow_zone1[kg/s]"] * 3600
+    frame.to_csv(rc_csv, index=False)
+    with pytest.raises(DatasetError, match=r"columns 'u:mass_flow_zone1\[kg/s\]' and 'u:mass_flow_zone1\[l/h\]' share "
+                                           r"the name 'mass_flow_zone1'; expected one column per 'u' name"):
+        load_dataset(rc_csv)
+
+
 @pytest.mark.parametrize("column", ["y:zone0[degC]", "u:mass_flow_zone1[kg/s]", "d:global_horizontal_irradiance[W/m2]"])
 def test_column_constant_over_the_train_split_is_refused(rc_csv: Path, column: str) -> None:
     frame = pd.read_csv(rc_csv)

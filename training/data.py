@@ -118,6 +118,13 @@ def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str =
         if not columns[kind]:
             raise DatasetError(f"{name}: no '{kind}:' columns ({meaning}); expected at least one, e.g. "
                                f"'{kind}:<name>[<unit>]'")
+    for kind in ("y", "u", "d"):
+        seen: dict[str, str] = {}
+        for column, column_name, _ in columns[kind]:
+            if column_name in seen:
+                raise DatasetError(f"{name}: columns {seen[column_name]!r} and {column!r} share the name "
+                                   f"{column_name!r}; expected one column per {kind!r} name")
+            seen[column_name] = column
     for column, _, unit in columns["y"]:
         if unit != "degC":
             raise DatasetError(f"{name}: output column {column!r} has unit {unit!r}, expected 'degC'")
