@@ -16,7 +16,7 @@ LOOP_DAYS    ?= 14
 LOOP_START   ?= 2026-01-10
 # Extra options of all three `python -m emulator loop` runs, e.g. LOOP_OPTIONS="--timezone UTC-09:00" when a
 # disturbance CSV (which carries no station offset) is in another zone than the occupants' UTC schedule assumes,
-# or "--occupied 20 23"; make does not see a changed option: delete reports/ to run the loops again.
+# or "--occupied 20 23".
 LOOP_OPTIONS ?=
 SEED         ?= 0
 # Offset-free feedback of the DPC loop against plant-model mismatch (emulator/client.py OffsetFeedback): integral
@@ -25,10 +25,21 @@ SEED         ?= 0
 # "Closed loop"). Empty = plain DPC.
 DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.15
 # Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster), and of
-# `python -m training sysid`, e.g. SYSID_ARGS="--window 96"; make does not see a changed option: delete
-# artifacts/policy.onnx (or artifacts/ssm) to train again with it.
+# `python -m training sysid`, e.g. SYSID_ARGS="--window 96".
 POLICY_ARGS  ?=
 SYSID_ARGS   ?=
+
+# Each stage also depends on a file in $(SETTINGS) that holds the variables it runs with and is rewritten only when
+# one of them changed, so a changed ENVELOPE, SEED, LOOP_START, POLICY_ARGS, ... re-runs exactly the stages it
+# affects (and those after them). $(call settings,STAGE,VARIABLE NAMES) expands to that file's path.
+# Under `make -n` a changed setting is not written; the stage then depends on a missing, always-remade file.
+SETTINGS := .make-settings
+DRY_RUN  := $(findstring n,$(filter-out --%,$(firstword -$(MAKEFLAGS))))
+_same     = $(and $(findstring $(1),$(2)),$(findstring $(2),$(1)))
+_values   = v:$(foreach name,$(1),$(name)=$($(name));)
+settings  = $(shell mkdir -p $(SETTINGS))$(if $(call _same,$(call _values,$(2)),$(file <$(SETTINGS)/$(1))),$\
+            $(SETTINGS)/$(1),$(if $(DRY_RUN),$(SETTINGS)/$(1).changed,$\
+            $(file >$(SETTINGS)/$(1),$(call _values,$(2)))$(SETTINGS)/$(1)))
 
 DATA    := data/sysid.csv
 SSM     := artifacts/ssm/metrics.json
@@ -38,6 +49,8 @@ REPORTS := reports/dpc/kpis.json reports/rbc/kpis.json reports/mpc/kpis.json
 .PHONY: demo test install lint data ssm policy loop clean
 # a stage that fails (or a loop that ends early) leaves no up-to-date-looking output for the next run to skip
 .DELETE_ON_ERROR:
+
+$(SETTINGS)/%.changed: ;
 
 demo: reports/comparison.txt
 	@cat reports/comparison.txt
@@ -61,29 +74,31 @@ ssm: $(SSM)
 policy: $(POLICY)
 loop: $(REPORTS)
 
-$(DATA): $(STAMP) $(ENVELOPE) $(DISTURBANCES)
+# the install is an order-only prerequisite: a re-install (say, a changed pyproject.toml) re-runs no stage
+$(DATA): $(ENVELOPE) $(DISTURBANCES) $(call settings,data,SYSID_DAYS SEED ENVELOPE DISTURBANCES) | $(STAMP)
 	$(PY) -m emulator generate --days $(SYSID_DAYS) --seed $(SEED) $(PLANT) --out $@
 
-$(SSM): $(DATA)
+$(SSM): $(DATA) $(call settings,ssm,SEED SYSID_ARGS)
 	$(PY) -m training sysid --data $(DATA) --seed $(SEED) $(SYSID_ARGS) --out artifacts/ssm
 
-$(POLICY): $(SSM)
+$(POLICY): $(SSM) $(call settings,policy,SEED POLICY_ARGS)
 	$(PY) -m training policy --ssm artifacts/ssm --seed $(SEED) $(POLICY_ARGS) --out $@
 
 LOOP_ARGS := --days $(LOOP_DAYS) --start $(LOOP_START) --seed $(SEED) $(PLANT) $(LOOP_OPTIONS)
 
-reports/dpc/kpis.json: $(POLICY)
+reports/dpc/kpis.json: $(POLICY) $(call settings,dpc,LOOP_ARGS DPC_FEEDBACK)
 	$(PY) scripts/with_service.py --model-dir artifacts --log reports/service.log -- \
 	    $(PY) -m emulator loop --controller dpc --url {url} --model policy $(DPC_FEEDBACK) $(LOOP_ARGS) --out reports/dpc
 
-reports/rbc/kpis.json: $(STAMP) $(ENVELOPE) $(DISTURBANCES)
+reports/rbc/kpis.json: $(ENVELOPE) $(DISTURBANCES) $(call settings,rbc,LOOP_ARGS) | $(STAMP)
 	$(PY) -m emulator loop --controller rbc $(LOOP_ARGS) --out reports/rbc
 
-reports/mpc/kpis.json: $(STAMP) $(ENVELOPE) $(DISTURBANCES)
+reports/mpc/kpis.json: $(ENVELOPE) $(DISTURBANCES) $(call settings,mpc,LOOP_ARGS) | $(STAMP)
 	$(PY) -m emulator loop --controller mpc $(LOOP_ARGS) --out reports/mpc
 
+# into the file, not through a pipe (whose status would be tee's): a failing compare leaves no comparison.txt
 reports/comparison.txt: $(REPORTS)
-	$(PY) -m emulator compare reports/dpc reports/rbc reports/mpc --plot reports/comparison.png | tee $@
+	$(PY) -m emulator compare reports/dpc reports/rbc reports/mpc --plot reports/comparison.png > $@
 
 clean:
-	rm -rf data artifacts reports
+	rm -rf data artifacts reports $(SETTINGS)

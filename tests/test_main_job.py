@@ -55,3 +55,22 @@ def test_make_demo_runs_the_pipeline_on_an_own_building_and_then_skips_every_sta
     again = subprocess.run(make, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and " -m " not in again.stdout  # nothing re-run, the table printed again
     assert again.stdout.strip().splitlines()[2:5] == table[2:5]
+    # a changed variable re-runs exactly the stages it affects (make -n: what would run)
+    def would_run(**changed: str) -> str:
+        argv = [a for a in make if a.split("=")[0] not in changed] + [f"{k}={v}" for k, v in changed.items()]
+        dry = subprocess.run([*argv, "-n"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+        assert dry.returncode == 0, dry.stderr[-2000:]
+        return dry.stdout
+
+    stages = {"generate": " -m emulator generate", "sysid": " -m training sysid", "policy": " -m training policy",
+              "dpc": "--controller dpc", "rbc": "--controller rbc", "mpc": "--controller mpc",
+              "compare": " -m emulator compare"}
+
+    def stages_of(output: str) -> list[str]:
+        return [name for name, marker in stages.items() if marker in output]
+
+    assert stages_of(would_run(LOOP_DAYS="0.25")) == ["dpc", "rbc", "mpc", "compare"]
+    assert stages_of(would_run(POLICY_ARGS="--updates 31 --ensemble 1 --no-progress")) == ["policy", "dpc", "compare"]
+    assert stages_of(would_run(SEED="1")) == list(stages)
+    (tmp_path / "stamp").touch()  # a re-install
+    assert stages_of(would_run()) == []
