@@ -34,7 +34,9 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def wait_ready(url: str, process: subprocess.Popen[bytes], *, timeout_s: float) -> None:
-    """Poll ``url`` until it answers 200; raise :class:`ServiceStartError` on exit or timeout."""
+    """Poll ``url`` (``/readyz``) until it answers 200; raise :class:`ServiceStartError` if the process exits, if
+    it answers another status (the service answers only once its models are loaded, so that is final: the message
+    holds the answer, which says why per model) or on timeout."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
@@ -43,6 +45,9 @@ def wait_ready(url: str, process: subprocess.Popen[bytes], *, timeout_s: float) 
             with urllib.request.urlopen(url, timeout=1.0) as response:
                 if response.status == 200:
                     return
+        except urllib.error.HTTPError as error:
+            body = error.read().decode("utf-8", "replace")[:2000]
+            raise ServiceStartError(f"the service started but {url} answered {error.code}: {body}") from None
         except (urllib.error.URLError, ConnectionError, TimeoutError):
             pass
         time.sleep(0.2)
@@ -54,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model-dir", type=Path, required=True, help="directory of *.onnx policies to serve")
     parser.add_argument("--host", default="127.0.0.1", help="loopback address to bind (default 127.0.0.1)")
     parser.add_argument("--workers", type=int, default=1, help="uvicorn worker processes (default 1)")
-    parser.add_argument("--ready-timeout", type=float, default=60.0, help="seconds to wait for /readyz")
+    parser.add_argument("--ready-timeout", type=float, default=60.0, help="seconds to wait for /readyz (default 60)")
     parser.add_argument("--log", type=Path, default=None, help="file for the service's log (default: stderr)")
     parser.add_argument("command", nargs=argparse.REMAINDER, help="-- then the command; {url} is substituted")
     args = parser.parse_args(argv)
@@ -76,8 +81,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"service ready at {url} (pid {service.pid})", file=sys.stderr)
         return subprocess.call([part.replace("{url}", url) for part in command])
     except ServiceStartError as error:
-        print(f"error: {error}", file=sys.stderr)
+        where = f"; the service's log: {args.log}" if args.log else ""
+        print(f"error: {error}{where}", file=sys.stderr)
         return 1
+    except OSError as error:  # the command cannot be run
+        print(f"error: cannot run {command[0]!r}: {error.strerror}", file=sys.stderr)
+        return 127
     finally:
         service.send_signal(signal.SIGTERM)
         try:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from service.settings import ENV_PREFIX
 
-__all__ = ["KEEP_ALIVE_S", "LOG_CONFIG", "build_parser", "main"]
+__all__ = ["KEEP_ALIVE_S", "LOG_CONFIG", "build_parser", "main", "settings_problem"]
 
 LOG_CONFIG: dict[str, object] = {
     "version": 1,
@@ -51,15 +51,46 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def settings_problem() -> str | None:
+    """What is wrong with the ``DPC_*`` settings and the API keys they point to, or None: checked once here, before
+    uvicorn starts workers that would each fail at start-up and be restarted without end."""
+    from pydantic import ValidationError
+
+    from service.auth import KeysFileError, KeyStore
+    from service.settings import Settings
+
+    try:
+        settings = Settings()
+    except ValidationError as error:
+        problems = []
+        for e in error.errors():
+            got = f" (got {e.get('input')!r})" if repr(e.get("input")) not in e["msg"] else ""
+            problems.append(f"{ENV_PREFIX}{str(e['loc'][0]).upper()}: {e['msg']}{got}")
+        return "; ".join(problems)
+    try:
+        KeyStore.from_sources(keys_file=settings.api_keys_file, keys_text=settings.api_keys)
+    except (KeysFileError, OSError) as error:
+        return str(error)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Parse ``argv``, export the settings to the environment and run uvicorn until it stops."""
-    args = build_parser().parse_args(argv)
+    """Parse ``argv``, export the settings to the environment, check them and run uvicorn until it stops; returns
+    2 with a one-line message for bad settings."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.workers < 1:
-        build_parser().error(f"--workers must be >= 1, got {args.workers}")
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    if not 1 <= args.port <= 65535:
+        parser.error(f"--port must be a TCP port from 1 to 65535, got {args.port}")
     for option, value in (("MODEL_DIR", args.model_dir), ("API_KEYS_FILE", args.api_keys_file),
                           ("LOG_LEVEL", args.log_level)):
         if value is not None:
             os.environ[ENV_PREFIX + option] = str(value)
+    problem = settings_problem()
+    if problem is not None:
+        print(f"{parser.prog}: error: {problem}", file=sys.stderr)
+        return 2
     import uvicorn  # here, so that --help stays fast
 
     uvicorn.run("service.app:app", host=args.host, port=args.port, workers=args.workers, log_config=LOG_CONFIG,

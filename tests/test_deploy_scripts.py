@@ -156,3 +156,41 @@ def test_build_image_help_names_every_option() -> None:
     for option in ("--target", "--tag", "--model", "--no-verify", "--layers", "--rebuild-base", "--root", "--mirror",
                    "--build-arg", "--pip-cert", "--pip-find-links"):
         assert option in result.stdout
+
+
+WITH_SERVICE = ROOT / "scripts" / "with_service.py"
+
+
+def test_with_service_runs_the_command_against_the_started_service(tmp_path: Path) -> None:
+    from tests.onnx_models import write_policy_onnx
+
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    probe = ("import sys, urllib.request; "
+             "print(urllib.request.urlopen(sys.argv[1] + '/v1/models/policy').status)")
+    done = subprocess.run([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
+                           str(tmp_path / "service.log"), "--", sys.executable, "-c", probe, "{url}"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 0 and done.stdout.strip() == "200", done.stderr
+    assert '"msg":"service stopping"' in (tmp_path / "service.log").read_text()
+
+
+def test_with_service_says_why_the_service_is_not_ready_at_once(tmp_path: Path) -> None:
+    """An empty model directory: /readyz answers 503 once the service is up; that is final, so the script says
+    why (the answer) and where the log is, instead of waiting out --ready-timeout."""
+    done = subprocess.run([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--ready-timeout", "50",
+                           "--log", str(tmp_path / "service.log"), "--", "true"],
+                          capture_output=True, text=True, timeout=40, cwd=ROOT)
+    assert done.returncode == 1
+    assert "readyz answered 503: " in done.stderr and f"no model loaded from {tmp_path}" in done.stderr
+    assert f"the service's log: {tmp_path / 'service.log'}" in done.stderr
+
+
+def test_with_service_names_a_command_it_cannot_run(tmp_path: Path) -> None:
+    from tests.onnx_models import write_policy_onnx
+
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    done = subprocess.run([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
+                           str(tmp_path / "service.log"), "--", "no-such-command-here", "{url}"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 127
+    assert "error: cannot run 'no-such-command-here': No such file or directory" in done.stderr

@@ -198,3 +198,34 @@ def test_command_line_help_and_checks(capsys: pytest.CaptureFixture[str]) -> Non
     with pytest.raises(SystemExit) as stop:
         main(["--workers", "0"])
     assert stop.value.code == 2 and "--workers must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        main(["--port", "99999"])
+    assert stop.value.code == 2 and "--port must be a TCP port from 1 to 65535, got 99999" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("env", "message"), [
+    ({"DPC_FALLBACK": "foo"}, "DPC_FALLBACK: Input should be 'midpoint', 'lower' or 'upper' (got 'foo')"),
+    ({"DPC_MAX_BATCH": "0"}, "DPC_MAX_BATCH: Input should be greater than or equal to 1 (got '0')"),
+    ({"DPC_LOG_LEVEL": "bogus"}, "DPC_LOG_LEVEL: Value error, log_level must be one of ['DEBUG', 'INFO', 'WARNING', "
+                                 "'ERROR', 'CRITICAL'], got 'bogus'"),
+    ({"DPC_API_KEYS_FILE": "/nonexistent/keys.json"}, "api_keys_file /nonexistent/keys.json: cannot read it"),
+    ({"DPC_API_KEYS": "[{\"key\": 1}]"}, "DPC_API_KEYS"),
+], ids=["fallback", "batch", "log-level", "keys-file", "keys-text"])
+def test_bad_settings_stop_the_command_before_uvicorn_starts_workers(env: dict[str, str], message: str,
+                                                                      monkeypatch: pytest.MonkeyPatch,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """With several workers uvicorn restarts a worker that fails at start-up without end: the command checks the
+    settings once, before, and exits 2 naming the variable."""
+    import uvicorn
+
+    from service.__main__ import main
+
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("uvicorn must not start with bad settings")
+
+    monkeypatch.setattr(uvicorn, "run", never)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    assert main(["--workers", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("python -m service: error: ") and message in err and err[-1] == "\n" and err.count("\n") == 1
