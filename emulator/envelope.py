@@ -21,6 +21,7 @@ temperature offset of every state and every temperature-valued disturbance is a 
 
 from __future__ import annotations
 
+import re
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,14 @@ __all__ = [
 KELVIN_OFFSET = 273.15
 _REQUIRED_KEYS = ("A", "B", "E", "C", "continuous", "temperature_unit", "ambient_index", "q_max")
 _TS_TOLERANCE_S = 1e-6
+_NETWORK_TOLERANCE = 1e-3
+"""Largest |row sum| of (A - I) plus the temperature columns of E accepted for a degC envelope (a thermal network
+has 0; a file in K needs 1e-6 to be converted exactly); discrete matrices taken for continuous ones give ~1."""
+_MAX_RISE_K = 500.0
+"""Largest accepted steady-state rise of a zone over the outdoor temperature with every zone heated at q_max, K:
+far above any building, far below what a unit error (kW for W, B per kJ) gives."""
+_NAME = re.compile(r"[^\[\]:,\s](?:[^\[\]:,]*[^\[\]:,\s])?")
+"""A zone name: non-empty, no brackets, colons or commas (it names dataset columns), no surrounding spaces."""
 
 
 class EnvelopeError(ValueError):
@@ -135,9 +144,30 @@ def _validate(env: Envelope) -> None:
         raise EnvelopeError(f"temperature_disturbances must be column indices in [0, {nd}), got {bad}")
     if env.source_temperature_unit not in ("C", "K"):
         raise EnvelopeError(f"temperature_unit must be 'C' or 'K', got {env.source_temperature_unit!r}")
+    bad_names = [n for n in env.zone_names if not _NAME.fullmatch(n)]
+    if bad_names:
+        raise EnvelopeError(f"zone_names must be non-empty and free of '[', ']', ':', ',' and surrounding spaces "
+                            f"(they name dataset columns 'y:<zone>[degC]'), got {bad_names}")
     radius = float(np.max(np.abs(np.linalg.eigvals(env.A))))
     if radius >= 1.0:
         raise EnvelopeError(f"A must be stable (spectral radius < 1 in discrete time), got {radius:.6g}")
+    _check_offset_invariant(env.A, env.E, env.temperature_disturbances, tolerance=_NETWORK_TOLERANCE)
+    cooling = env.B < -1e-12 * np.max(np.abs(env.B))  # noqa: SIM300 - B below a rounding-size negative
+    if cooling.any():
+        row, zone = (int(v) for v in np.argwhere(cooling)[0])
+        raise EnvelopeError(f"B must be >= 0 (heat into a zone warms, never cools, a state), got B[{row}, {zone}] = "
+                            f"{env.B[row, zone]:.3g} for zone {env.zone_names[zone]!r}")
+    gain = env.C @ np.linalg.solve(np.eye(env.nx) - env.A, env.B)  # (nz, nz) steady-state K per W
+    weak = [env.zone_names[i] for i in range(nz) if not gain[i, i] > 0]
+    if weak:
+        raise EnvelopeError(f"heating a zone must warm it at steady state (C (I - A)^-1 B has a positive diagonal); "
+                            f"it does not for {weak}: check B and C (a zero row of C, a zero column of B)")
+    rise = gain @ env.q_max
+    worst = int(np.argmax(rise))
+    if rise[worst] > _MAX_RISE_K:
+        raise EnvelopeError(f"q_max heats zone {env.zone_names[worst]!r} {rise[worst]:.3g} K above the outdoor "
+                            f"temperature at steady state (every zone at q_max); expected < {_MAX_RISE_K:g} K: is "
+                            f"q_max in W and B per W?")
 
 
 def discretize(a: np.ndarray, b: np.ndarray, *, ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -187,6 +217,15 @@ def _matrix(raw: dict[str, Any], key: str) -> np.ndarray:
     return value
 
 
+def _scalar(raw: dict[str, Any], key: str, kinds: str, expected: str) -> Any:
+    """The 0-d value of ``key`` as a Python scalar, its dtype kind one of ``kinds`` (numpy's letters)."""
+    value = np.asarray(raw[key])
+    if value.shape != () or value.dtype.kind not in kinds:
+        raise EnvelopeError(f"key {key!r} must be {expected}, got {value.tolist()!r} (shape {value.shape}, dtype "
+                            f"{value.dtype})")
+    return value.item()
+
+
 def _names(raw: dict[str, Any], key: str, count: int, default_prefix: str) -> tuple[str, ...]:
     if key not in raw:
         return tuple(f"{default_prefix}{i}" for i in range(count))
@@ -218,11 +257,14 @@ def load_envelope(path: Path, *, ts: float = 900.0) -> Envelope:
     nz, nd = b.shape[1], e.shape[1]
     if c.shape != (nz, nx):
         raise EnvelopeError(f"key 'C' must have shape (nz, nx) = ({nz}, {nx}), got {c.shape}")
-    unit = str(np.asarray(raw["temperature_unit"]).item())
+    if nx == 0 or nz == 0 or nd == 0:
+        raise EnvelopeError(f"keys 'A', 'B', 'E' must have at least one state, zone and disturbance, got nx={nx}, "
+                            f"nz={nz}, nd={nd}")
+    unit = str(_scalar(raw, "temperature_unit", "US", "'C' or 'K'"))
     if unit not in ("C", "K"):
         raise EnvelopeError(f"key 'temperature_unit' must be 'C' or 'K', got {unit!r}")
-    continuous = np.asarray(raw["continuous"])
-    if continuous.shape != () or continuous.dtype.kind not in "bi":
+    continuous = _scalar(raw, "continuous", "biu", "a boolean scalar")
+    if continuous not in (True, False, 0, 1):
         raise EnvelopeError(f"key 'continuous' must be a boolean scalar, got {continuous!r}")
     if bool(continuous):
         worst = float(np.max(np.linalg.eigvals(a).real))
@@ -234,20 +276,24 @@ def load_envelope(path: Path, *, ts: float = 900.0) -> Envelope:
     else:
         if "ts" not in raw:
             raise EnvelopeError("key 'ts' is required when 'continuous' is false (the matrices' sampling time, s)")
-        file_ts = float(_matrix(raw, "ts"))
+        file_ts = float(_scalar(raw, "ts", "iuf", "a number of seconds"))
         if abs(file_ts - ts) > _TS_TOLERANCE_S:
             raise EnvelopeError(f"key 'ts' must equal the emulator's sampling time {ts} s, got {file_ts} s")
         radius = float(np.max(np.abs(np.linalg.eigvals(a))))
         if radius >= 1.0:
             raise EnvelopeError(f"key 'A' must be stable (discrete time: spectral radius < 1), got {radius:.6g}")
-    ambient_index = int(_matrix(raw, "ambient_index"))
+    ambient_index = int(_scalar(raw, "ambient_index", "iu", "an integer column index"))
     if not 0 <= ambient_index < nd:
         raise EnvelopeError(f"key 'ambient_index' must be in [0, {nd}), got {ambient_index}")
     q_max = _matrix(raw, "q_max")
     if q_max.shape != (nz,):
         raise EnvelopeError(f"key 'q_max' must have shape (nz,) = ({nz},), got {q_max.shape}")
     if "temperature_disturbances" in raw:
-        temps = tuple(int(i) for i in np.atleast_1d(_matrix(raw, "temperature_disturbances")).tolist())
+        given = np.asarray(raw["temperature_disturbances"])
+        if given.ndim > 1 or given.dtype.kind not in "iu":
+            raise EnvelopeError(f"key 'temperature_disturbances' must be integer column indices, got "
+                                f"{given.tolist()!r} (dtype {given.dtype})")
+        temps = tuple(int(i) for i in np.atleast_1d(given).tolist())
         if ambient_index not in temps:
             raise EnvelopeError(f"key 'temperature_disturbances' must include ambient_index={ambient_index}, "
                                 f"got {list(temps)}")
@@ -264,7 +310,8 @@ def load_envelope(path: Path, *, ts: float = 900.0) -> Envelope:
     else:
         x0 = np.full(nx, 20.0)
     if unit == "K":
-        _check_offset_invariant(a, e, temps)
+        _check_offset_invariant(a, e, temps, tolerance=1e-6,
+                                why="temperature_unit 'K' can only be converted to degC for a thermal network")
     return Envelope(
         A=a, B=b, E=e, C=c, ts=float(ts),
         zone_names=_names(raw, "zone_names", nz, "zone_"),
@@ -274,13 +321,16 @@ def load_envelope(path: Path, *, ts: float = 900.0) -> Envelope:
     )
 
 
-def _check_offset_invariant(a: np.ndarray, e: np.ndarray, temps: tuple[int, ...]) -> None:
-    """Converting K -> degC is exact iff ``(A - I) 1 + E[:, temps] 1 = 0`` (shifting every temperature is steady)."""
+def _check_offset_invariant(a: np.ndarray, e: np.ndarray, temps: tuple[int, ...], *, tolerance: float,
+                            why: str = "an envelope must be a thermal network") -> None:
+    """``(A - I) 1 + E[:, temps] 1 = 0``: with every temperature-valued disturbance at T and no heat, every state
+    at T is steady (the house settles to the outdoor temperature); converting K -> degC is exact only then."""
     residual = (a - np.eye(a.shape[0])) @ np.ones(a.shape[0]) + e[:, list(temps)].sum(axis=1)
     worst = float(np.max(np.abs(residual)))
-    if worst > 1e-6:
+    if worst > tolerance:
         raise EnvelopeError(
-            "temperature_unit 'K' can only be converted to degC for a thermal network: rows of (A - I) plus the "
-            f"temperature-valued columns of E {list(temps)} must sum to 0, max |row sum| is {worst:.3g}; list every "
-            "temperature-valued disturbance column in key 'temperature_disturbances'"
+            f"{why}: rows of (A - I) plus the temperature-valued columns of E {list(temps)} must sum to 0 (with the "
+            f"heating off the zones settle to the outdoor temperature), max |row sum| is {worst:.3g}, expected <= "
+            f"{tolerance:g}; list every temperature-valued disturbance column in key 'temperature_disturbances', "
+            "and give 'continuous' as the matrices are (discrete ones taken for continuous ones fail this)"
         )

@@ -25,7 +25,7 @@ def test_all_lists_the_public_definitions(name: str) -> None:
 
 
 def _small(**override: object) -> Envelope:
-    fields: dict[str, object] = dict(A=np.diag([0.9, 0.8]), B=np.array([[0.1], [0.0]]), E=np.array([[0.1], [0.2]]),
+    fields: dict[str, object] = dict(A=np.diag([0.9, 0.8]), B=np.array([[1e-3], [0.0]]), E=np.array([[0.1], [0.2]]),
                                      C=np.array([[1.0, 0.0]]), ts=900.0, zone_names=("room",),
                                      disturbance_names=("ambient_temperature",), ambient_index=0,
                                      q_max=np.array([1000.0]), x0=np.full(2, 20.0))

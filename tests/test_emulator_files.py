@@ -144,19 +144,51 @@ BAD_ENVELOPES = {
     "names": (dict(zone_names=np.array(["a", "b"])), r"key 'zone_names' must hold 6 names, got 2"),
     "ts_missing": (dict(continuous=False), r"key 'ts' is required when 'continuous' is false"),
     "ts_mismatch": (dict(continuous=False, ts=600.0), r"key 'ts' must equal the emulator's sampling time 900.0 s"),
+    "ts_list": (dict(continuous=False, ts=np.array([900.0, 900.0])), r"key 'ts' must be a number of seconds, got "
+                                                                      r"\[900.0, 900.0\]"),
+    "ambient_index_float": (dict(ambient_index=0.7), r"key 'ambient_index' must be an integer column index, got 0.7"),
+    "ambient_index_list": (dict(ambient_index=np.array([0, 1])), r"key 'ambient_index' must be an integer column"),
+    "temperature_float": (dict(temperature_disturbances=np.array([0, 1.5])),
+                          r"key 'temperature_disturbances' must be integer column indices, got \[0.0, 1.5\]"),
+    "unit_list": (dict(temperature_unit=np.array(["C", "K"])), r"key 'temperature_unit' must be 'C' or 'K', got "
+                                                               r"\['C', 'K'\]"),
+    "continuous_5": (dict(continuous=5), r"key 'continuous' must be a boolean scalar, got 5"),
+    "empty": (dict(A=np.zeros((0, 0)), B=np.zeros((0, 6)), E=np.zeros((0, 13)), C=np.zeros((6, 0)),
+                   x0=np.zeros(0)), r"at least one state, zone and disturbance, got nx=0"),
+    "zone_name_colon": (dict(zone_names=np.array(["a:b[x]", "b", "c", "d", "e", "f"])),
+                        r"zone_names must be non-empty and free of .*got \['a:b\[x\]'\]"),
+    "zone_name_empty": (dict(zone_names=np.array(["", "b", "c", "d", "e", "f"])), r"zone_names must be non-empty"),
+    "discrete_as_continuous": (dict(continuous=False, ts=900.0), r"an envelope must be a thermal network: .* max "
+                                                                 r"\|row sum\| is"),
+    "negative_B": (dict(B="negative"), r"B must be >= 0 \(heat into a zone warms, never cools, a state\)"),
+    "zero_C_row": (dict(C="zero_row"), r"heating a zone must warm it at steady state .* for \['living'\]"),
+    "huge_q_max": (dict(q_max=np.full(6, 1e30)), r"q_max heats zone .*e\+28 K above the outdoor temperature at "
+                                                 r"steady state .* is q_max in W and B per W\?"),
 }
+
+
+def _marker(override: dict[str, object], key: str) -> str | None:
+    """The text that stands for a key built from the network in the test (None for a given value)."""
+    value = override.get(key)
+    return value if isinstance(value, str) else None
 
 
 @pytest.mark.parametrize("case", list(BAD_ENVELOPES), ids=list(BAD_ENVELOPES))
 def test_bad_envelope_file_is_refused_with_its_message(tmp_path: Path, network: HouseNetwork, case: str) -> None:
     override, message = BAD_ENVELOPES[case]
     override = dict(override)
-    if override.get("B") == "nan":
+    if _marker(override, "B") == "nan":
         b = network.b.copy()
         b[0, 0] = np.nan
         override["B"] = b
-    if override.get("A") == "unstable":
+    if _marker(override, "A") == "unstable":
         override["A"] = network.a + np.eye(network.a.shape[0]) * 1e-2
+    if _marker(override, "B") == "negative":
+        override["B"] = -network.b
+    if _marker(override, "C") == "zero_row":
+        c = network.c.copy()
+        c[0] = 0.0
+        override["C"] = c
     with pytest.raises(EnvelopeError, match=message):
         load_envelope(_continuous_file(tmp_path / "bad.npz", network, **override))
 

@@ -128,6 +128,7 @@ def test_builtin_disturbances_columns_and_gains(house: Envelope, tmy: Weather) -
 def test_builtin_disturbances_refuse_unknown_columns(house: Envelope) -> None:
     envelope = Envelope(A=house.A, B=house.B, E=house.E, C=house.C, ts=house.ts, zone_names=house.zone_names,
                         disturbance_names=("ambient_temperature", "wind_speed", *house.disturbance_names[2:]),
-                        ambient_index=0, q_max=house.q_max, x0=house.x0)
+                        ambient_index=0, q_max=house.q_max, x0=house.x0,
+                        temperature_disturbances=house.temperature_disturbances)
     with pytest.raises(DisturbanceError, match="cannot produce column 'wind_speed'"):
         builtin_disturbances(envelope, start=pd.Timestamp("2026-01-01T00:00Z"), steps=4)
