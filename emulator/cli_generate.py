@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from emulator.building import Building, BuildingError
+from emulator.cli_types import nonnegative_float, nonnegative_int, positive_float
 from emulator.dataset import DatasetError, ExcitationConfig, excitation_settings, generate_dataset, write_dataset
 from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 from emulator.envelope import EnvelopeError, load_envelope
@@ -26,8 +27,8 @@ DEFAULT_START = "2026-10-11T00:00:00+00:00"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of the generate command."""
-    parser.add_argument("--days", type=float, default=90.0, help="days to simulate (default 90 = 8640 rows)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of excitation, gains and sensor noise")
+    parser.add_argument("--days", type=positive_float, default=90.0, help="days to simulate (default 90 = 8640 rows)")
+    parser.add_argument("--seed", type=nonnegative_int, default=0, help="seed of excitation, gains and sensor noise")
     parser.add_argument("--out", type=Path, default=Path("data/sysid.csv"), help="dataset CSV to write")
     parser.add_argument("--start", default=None,
                         help=f"first timestamp, UTC (default {DEFAULT_START}; typical-year weather is mapped onto it; "
@@ -37,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="disturbance .npz (key D) or CSV for --envelope (default: built-in weather and gains)")
     parser.add_argument("--weather", type=Path, default=None,
                         help="TMY3 .csv or EPW .epw file (default: pvlib's 723170TYA.CSV, Greensboro NC)")
-    parser.add_argument("--noise", type=float, default=0.05, help="sensor noise standard deviation, K (default 0.05)")
+    parser.add_argument("--noise", type=nonnegative_float, default=0.05,
+                        help="sensor noise standard deviation, K (default 0.05)")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG")
 
 

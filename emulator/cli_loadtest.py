@@ -8,6 +8,8 @@ import json
 import os
 from pathlib import Path
 
+from emulator.cli_types import nonnegative_float, nonnegative_int, positive_float, positive_int
+
 __all__ = ["HELP", "add_arguments", "run"]
 
 HELP = ("Load-test the service: N virtual buildings, each closing its own loop over HTTP at once (loopback "
@@ -22,38 +24,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="served model name (default: the only one loaded)")
     parser.add_argument("--api-key", default=os.environ.get("DPC_API_KEY"),
                         help="X-API-Key for the service (default: $DPC_API_KEY)")
-    parser.add_argument("--buildings", type=int, default=10, help="virtual buildings (default 10)")
-    parser.add_argument("--duration", type=float, default=60.0, help="wall-clock budget, s (default 60)")
-    parser.add_argument("--max-requests", type=int, default=1_000_000,
+    parser.add_argument("--buildings", type=positive_int, default=10, help="virtual buildings (default 10)")
+    parser.add_argument("--duration", type=positive_float, default=60.0, help="wall-clock budget, s (default 60)")
+    parser.add_argument("--max-requests", type=positive_int, default=1_000_000,
                         help="budget of requests over the fleet (default 1000000)")
-    parser.add_argument("--step-interval", type=float, default=1.0,
+    parser.add_argument("--step-interval", type=nonnegative_float, default=1.0,
                         help="wall-clock seconds per simulated step of each building (fixed rate; default 1)")
     parser.add_argument("--as-fast-as-possible", action="store_true",
                         help="each building sends its next request as soon as its answer arrived")
     parser.add_argument("--batch", action="store_true", help="send the requests through POST /v1/control/batch")
-    parser.add_argument("--batch-size", type=int, default=64, help="most requests per batch call (default 64)")
-    parser.add_argument("--batch-wait-ms", type=float, default=2.0,
+    parser.add_argument("--batch-size", type=positive_int, default=64, help="most requests per batch call (default 64)")
+    parser.add_argument("--batch-wait-ms", type=nonnegative_float, default=2.0,
                         help="longest wait for a batch to fill after its first request, ms (default 2)")
-    parser.add_argument("--timeout-s", type=float, default=5.0, help="timeout of one HTTP call, s (default 5)")
-    parser.add_argument("--max-connections", type=int, default=8,
+    parser.add_argument("--timeout-s", type=positive_float, default=5.0, help="timeout of one HTTP call, s (default 5)")
+    parser.add_argument("--max-connections", type=positive_int, default=8,
                         help="connections to the service, and HTTP calls in flight at once; more buildings wait "
                         "in the client (default 8: on 2 cores, more only queues inside the server)")
-    parser.add_argument("--days", type=float, default=14.0,
+    parser.add_argument("--days", type=positive_float, default=14.0,
                         help="simulated days of weather per building; a building stops when they run out "
                         "(default 14)")
     parser.add_argument("--start", default="2026-01-10",
                         help="start of the load phase, UTC (default 2026-01-10); a --disturbances CSV is read from its "
                         "row at --start minus the warm-up")
-    parser.add_argument("--warmup-h", type=float, default=24.0,
+    parser.add_argument("--warmup-h", type=nonnegative_float, default=24.0,
                         help="simulated hours on the rule-based controller before the load (default 24)")
-    parser.add_argument("--schedule-shift-h", type=float, default=2.0,
+    parser.add_argument("--schedule-shift-h", type=nonnegative_float, default=2.0,
                         help="each building's occupancy is shifted by a seeded draw in [-x, x] h (default 2)")
     parser.add_argument("--envelope", type=Path, default=None, help="envelope .npz (default: the built-in house)")
     parser.add_argument("--disturbances", type=Path, default=None,
                         help="disturbance file .npz/.csv for --envelope (default: built-in weather)")
     parser.add_argument("--weather", type=Path, default=None, help="EPW/TMY3 file for the built-in disturbances")
-    parser.add_argument("--seed", type=int, default=0, help="seed of noise, schedule shifts and start offsets")
-    parser.add_argument("--noise-sigma-k", type=float, default=0.05, help="sensor noise std, K (default 0.05)")
+    parser.add_argument("--seed", type=nonnegative_int, default=0,
+                        help="seed of noise, schedule shifts and start offsets")
+    parser.add_argument("--noise-sigma-k", type=nonnegative_float, default=0.05,
+                        help="sensor noise std, K (default 0.05)")
     parser.add_argument("--out", type=Path, required=True, help="output directory of the report")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -12,6 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
+from emulator.cli_types import finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int
 from emulator.comfort import PROFILES, ComfortConfig
 
 if TYPE_CHECKING:
@@ -31,34 +33,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="served model name (dpc; default: the only one loaded)")
     parser.add_argument("--api-key", default=os.environ.get("DPC_API_KEY"),
                         help="X-API-Key for the service (dpc; default: $DPC_API_KEY)")
-    parser.add_argument("--timeout-s", type=float, default=2.0, help="per-attempt HTTP timeout, s (default 2)")
-    parser.add_argument("--retries", type=int, default=1, help="retries per step before the RBC fallback (default 1)")
-    parser.add_argument("--offset-feedback", type=float, default=0.0, metavar="GAIN_PER_H",
+    parser.add_argument("--timeout-s", type=positive_float, default=2.0, help="per-attempt HTTP timeout, s (default 2)")
+    parser.add_argument("--retries", type=nonnegative_int, default=1,
+                        help="retries per step before the RBC fallback (default 1)")
+    parser.add_argument("--offset-feedback", type=nonnegative_float, default=0.0, metavar="GAIN_PER_H",
                         help="dpc: shift each zone's comfort band sent to the service by the integral of its measured "
                         "violation, K per K h (offset-free feedback against plant-model mismatch; default 0 = off)")
-    parser.add_argument("--offset-track", type=float, default=None, metavar="K",
+    parser.add_argument("--offset-track", type=finite_float, default=None, metavar="K",
                         help="dpc, with --offset-feedback: integrate the distance of each zone from lower bound + K "
                         "(tracking integral action, frozen while a zone is far from that level) instead of the "
                         "violation only")
-    parser.add_argument("--days", type=float, default=14.0, help="simulated days (default 14)")
+    parser.add_argument("--days", type=positive_float, default=14.0, help="simulated days (default 14)")
     parser.add_argument("--start", default="2026-01-10",
                         help="start of the logged run, UTC (default 2026-01-10); a --disturbances CSV is read from "
                         "its row at --start minus --warmup-days")
-    parser.add_argument("--warmup-days", type=float, default=1.0,
+    parser.add_argument("--warmup-days", type=nonnegative_float, default=1.0,
                         help="days before --start run with the rule-based controller and not logged, so that every "
                         "controller starts from the same settled state and history (default 1)")
     parser.add_argument("--envelope", type=Path, default=None, help="envelope .npz (default: the built-in house)")
     parser.add_argument("--disturbances", type=Path, default=None,
                         help="disturbance file .npz/.csv for --envelope (default: built-in weather)")
     parser.add_argument("--weather", type=Path, default=None, help="EPW/TMY3 file for the built-in disturbances")
-    parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise, gains and forecast error")
-    parser.add_argument("--noise-sigma-k", type=float, default=0.05, help="sensor noise std, K (default 0.05)")
-    parser.add_argument("--forecast-noise-k", type=float, default=0.0,
+    parser.add_argument("--seed", type=nonnegative_int, default=0,
+                        help="seed of sensor noise, gains and forecast error")
+    parser.add_argument("--noise-sigma-k", type=nonnegative_float, default=0.05,
+                        help="sensor noise std, K (default 0.05)")
+    parser.add_argument("--forecast-noise-k", type=nonnegative_float, default=0.0,
                         help="ambient forecast error std at the end of the horizon, K (random walk; default 0)")
-    parser.add_argument("--horizon", type=int, default=32, help="MPC horizon, steps (dpc: the model's; default 32)")
-    parser.add_argument("--occupied", type=float, nargs=2, default=(21.0, 24.0), metavar=("LO", "HI"),
+    parser.add_argument("--horizon", type=positive_int, default=32,
+                        help="MPC horizon, steps (dpc: the model's; default 32)")
+    parser.add_argument("--occupied", type=finite_float, nargs=2, default=(21.0, 24.0), metavar=("LO", "HI"),
                         help="comfort band while occupied, degC (default 21 24)")
-    parser.add_argument("--unoccupied", type=float, nargs=2, default=(17.0, 26.0), metavar=("LO", "HI"),
+    parser.add_argument("--unoccupied", type=finite_float, nargs=2, default=(17.0, 26.0), metavar=("LO", "HI"),
                         help="comfort band while unoccupied, degC (default 17 26)")
     parser.add_argument("--timezone", default="weather",
                         help="time zone of the occupancy schedule, e.g. Europe/Berlin or UTC-05:00 (default: the "
@@ -109,12 +115,23 @@ def run(args: argparse.Namespace) -> int:
 
     if args.days <= 0:
         raise ValueError(f"--days must be > 0, got {args.days}")
+    if args.offset_track is not None and not args.offset_feedback:
+        raise ValueError("--offset-track needs --offset-feedback (the gain of the feedback that tracks it)")
+    if args.offset_feedback and args.controller != "dpc":
+        raise ValueError(f"--offset-feedback shifts the band sent to the service: --controller dpc only, got "
+                         f"{args.controller!r}")
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
     if args.warmup_days < 0:
         raise ValueError(f"--warmup-days must be >= 0, got {args.warmup_days}")
     comfort_from_args(args)  # fail early on bad comfort options
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
+    if steps_in(args.days, envelope.ts) < 1:
+        raise ValueError(f"--days {args.days:g} is less than one step of {envelope.ts:g} s; expected at least one")
+    unknown = sorted({zone for zone, _ in comfort_from_args(args).overrides} - set(envelope.zone_names))
+    if unknown:
+        raise ValueError(f"--profile names zones {unknown} that the envelope does not have; its zones are "
+                         f"{list(envelope.zone_names)}")
     hydronics = Hydronics.for_envelope(envelope)
     try:
         start = utc_timestamp(args.start)
@@ -158,9 +175,14 @@ def run(args: argparse.Namespace) -> int:
             controller = OracleMpc(envelope, hydronics, fallback=rbc, config=MpcConfig(horizon=horizon))
         else:
             controller = rbc
-        report = run_and_report(controller, plant, args.out, horizon=horizon, title=args.controller, warmup=rbc,
-                                forecast_noise_k=args.forecast_noise_k, progress=not args.no_progress,
-                                details=lambda: _controller_details(args, controller), **extra)
+        previous = signal.signal(signal.SIGTERM, _interrupt)  # a stopped run writes its report, as on Ctrl-C
+        try:
+            report = run_and_report(controller, plant, args.out, horizon=horizon, title=args.controller,
+                                    warmup=rbc, forecast_noise_k=args.forecast_noise_k,
+                                    progress=not args.no_progress,
+                                    details=lambda: _controller_details(args, controller), **extra)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     finally:
         if http is not None:
             http.close()
@@ -168,6 +190,11 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps({k: payload[k] for k in ("controller", "energy_kwh", "discomfort_kh_per_zone",
                                               "max_violation_k", "fallback_steps", "compute_ms_p50", "complete")}))
     return 0 if report.complete else 130
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGTERM as KeyboardInterrupt: the loop ends early and the report of the steps so far is written."""
+    raise KeyboardInterrupt
 
 
 def _controller_details(args: argparse.Namespace, controller: object) -> dict[str, object]:

@@ -3,8 +3,9 @@
 ``run_and_report`` is what ``python -m emulator loop`` and the benchmarks that bring their own controller share:
 the building with its sensor noise, the loop with its rule-based warm-up (``emulator.loop.run_loop``), and the
 report: ``trajectory.csv`` (every step, flushed as it goes), ``kpis.json`` and ``plot.png``
-(``emulator.report``). An interruption (KeyboardInterrupt) ends the run early; the report of the steps so far is
-still written, marked ``"complete": false``.
+(``emulator.report``). An interruption (KeyboardInterrupt; the loop command maps SIGTERM to it) ends the run early;
+the report of the steps so far is still written, marked ``"complete": false``. A previous run's ``kpis.json`` and
+``plot.png`` in the directory are removed first, so they never stand beside another run's trajectory.
 """
 
 from __future__ import annotations
@@ -118,6 +119,8 @@ def run_and_report(controller: Controller, plant: LoopPlant, out: Path, /, *, ho
     columns = trajectory_columns(envelope.zone_names, hydronics.input_names, hydronics.input_units,
                                  disturbances.measured_names, disturbances.measured_units)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in ("kpis.json", "plot.png"):  # a previous run's: never beside this run's trajectory
+        (out / stale).unlink(missing_ok=True)
     complete = True
     with TrajectoryWriter(out / "trajectory.csv", columns) as writer:
         try:

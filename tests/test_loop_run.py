@@ -114,6 +114,73 @@ def test_controller_with_a_bad_answer_is_refused(tmp_path) -> None:
                  horizon=8, u_min=hyd.u_min, u_max=hyd.u_max, progress=False)
 
 
+def test_terminated_run_writes_its_report_like_an_interrupted_one(tmp_path, monkeypatch) -> None:
+    """SIGTERM (a stopped container, a killed make) ends the run as Ctrl-C does: the report of the steps so far,
+    marked incomplete; the previous run's kpis.json and plot.png in that directory never stay beside the new log."""
+    import os
+    import signal
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "kpis.json").write_text('{"controller": "mpc", "complete": true, "steps": 288}')
+    (out / "plot.png").write_bytes(b"the previous run's plot")
+    calls = {"n": 0}
+    step = RuleBasedController.step
+
+    def terminated(self, obs):
+        calls["n"] += 1
+        if calls["n"] == 24 + 10:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return step(self, obs)
+
+    monkeypatch.setattr(RuleBasedController, "step", terminated)
+    before = signal.getsignal(signal.SIGTERM)
+    assert cli_loop.run(_args(tmp_path, "--controller", "rbc")) == 130
+    assert signal.getsignal(signal.SIGTERM) is before
+    kpis = json.loads((out / "kpis.json").read_text())
+    assert kpis["complete"] is False and kpis["controller"] == "rbc" and kpis["steps"] in (9, 10)
+    assert (out / "plot.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_failing_run_leaves_no_previous_kpis_beside_its_log(tmp_path, monkeypatch) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "kpis.json").write_text('{"controller": "mpc", "complete": true}')
+
+    def broken(self, obs):
+        raise RuntimeError("controller bug")
+
+    monkeypatch.setattr(RuleBasedController, "step", broken)
+    with pytest.raises(RuntimeError, match="controller bug"):
+        cli_loop.run(_args(tmp_path, "--controller", "rbc"))
+    assert not (out / "kpis.json").exists() and (out / "trajectory.csv").exists()
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (("--days", "0.001"), r"--days 0.001 is less than one step of 900 s"),
+    (("--offset-track", "0.2"), r"--offset-track needs --offset-feedback"),
+    (("--offset-feedback", "3"), r"--offset-feedback shifts the band sent to the service: --controller dpc only"),
+    (("--profile", "attic=never"), r"--profile names zones \['attic'\] that the envelope does not have; its zones "
+                                   r"are \['living', 'bedroom', 'office'\]"),
+], ids=["too-short", "track-alone", "feedback-rbc", "unknown-zone"])
+def test_options_that_would_do_nothing_are_refused(tmp_path, extra: tuple[str, ...], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        cli_loop.run(_args(tmp_path, "--controller", "rbc", *extra))
+
+
+@pytest.mark.parametrize(("option", "value", "expected"), [
+    ("--days", "inf", "a finite number > 0"), ("--days", "nan", "a finite number > 0"),
+    ("--seed", "-1", "an integer >= 0"), ("--horizon", "0", "an integer >= 1"),
+    ("--noise-sigma-k", "inf", "a finite number >= 0"), ("--forecast-noise-k", "-0.1", "a finite number >= 0"),
+])
+def test_numeric_options_are_checked_by_the_parser(tmp_path, capsys, option: str, value: str, expected: str) -> None:
+    parser = argparse.ArgumentParser(prog="loop")
+    cli_loop.add_arguments(parser)
+    with pytest.raises(SystemExit):
+        parser.parse_args([option, value, "--out", str(tmp_path)])
+    assert f"argument {option}: expected {expected}, got '{value}'" in capsys.readouterr().err
+
+
 def test_missing_trajectory_is_a_clear_error(tmp_path) -> None:
     with pytest.raises(ReportError, match="trajectory file .* does not exist"):
         read_trajectory(tmp_path / "nothing.csv")
