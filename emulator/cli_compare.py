@@ -43,10 +43,19 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
         file = path / "kpis.json" if path.is_dir() else path
         if not file.is_file():
             raise FileNotFoundError(f"no kpis.json in {path}; expected a run directory of 'python -m emulator loop'")
-        data = json.loads(file.read_text(encoding="utf-8"))
+        try:
+            data = json.loads(file.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise ValueError(f"{file} is not readable JSON ({error}); expected the kpis.json of "
+                             f"'python -m emulator loop'") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{file} must hold a JSON object of KPIs, got {type(data).__name__}")
         missing = [key for key in COLUMNS if key not in data]
         if missing:
             raise ValueError(f"{file} is missing KPIs {missing}")
+        bad = [key for key in COLUMNS if isinstance(data[key], bool) or not isinstance(data[key], int | float)]
+        if bad:
+            raise ValueError(f"{file}: KPIs {bad} must be numbers, got {[data[key] for key in bad]}")
         runs.append({"run": file.parent.name, **data})
     return runs
 
@@ -113,6 +122,8 @@ def _plot(runs: list[dict[str, Any]], dirs: list[Path], path: Path) -> None:
         if not file.is_file():
             continue
         frame = read_trajectory(file)
+        if frame.empty:  # a run stopped before its first logged step
+            continue
         hours = (frame.index - frame.index[0]).total_seconds().to_numpy() / 3600.0
         step_h = hours[1] - hours[0] if len(hours) > 1 else 0.25
         energy_ax.plot(frame.index, frame["aux:boiler_gas_power[W]"].cumsum() * step_h / 1000.0, label=name)

@@ -93,6 +93,20 @@ def test_compare_refuses_a_directory_without_kpis(tmp_path) -> None:
         load_runs([tmp_path])
 
 
+@pytest.mark.parametrize(("text", "message"), [
+    ("{broken", r"kpis.json is not readable JSON \(Expecting property name"),
+    ("[1, 2]", r"kpis.json must hold a JSON object of KPIs, got list"),
+    ("null-energy", r"kpis.json: KPIs \['energy_kwh'\] must be numbers, got \[None\]"),
+], ids=["not-json", "list", "null-energy"])
+def test_compare_names_the_broken_kpis_file(tmp_path, text: str, message: str) -> None:
+    (tmp_path / "dpc").mkdir()
+    if text == "null-energy":
+        text = json.dumps(_kpis(110.0, 0.5, 2.0, "dpc") | {"energy_kwh": None})
+    (tmp_path / "dpc" / "kpis.json").write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_runs([tmp_path / "dpc"])
+
+
 @pytest.mark.parametrize(
     ("module", "names"),
     [
@@ -122,3 +136,21 @@ def test_forecast_error_is_zero_now_and_grows_to_sigma() -> None:
     assert np.all(errors[:, 0, 0] == 0.0) and np.all(errors[:, :, 1] == 0.0)
     assert errors[:, -1, 0].std() == pytest.approx(1.0, rel=0.05)
     assert errors[:, 8, 0].std() == pytest.approx(np.sqrt(8 / 31), rel=0.1)
+
+
+def test_compare_plots_beside_a_run_stopped_before_its_first_step(tmp_path) -> None:
+    import argparse
+
+    from emulator import cli_compare
+    from emulator.report import trajectory_columns
+
+    for name in ("dpc", "mpc"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "kpis.json").write_text(json.dumps(_kpis(100.0, 0.5, 2.0, name)))
+        (tmp_path / name / "trajectory.csv").write_text(
+            ",".join(trajectory_columns(["a"], ["supply", "flow_a"], ["degC", "kg/s"], ["ambient"], ["degC"])) + "\n")
+    parser = argparse.ArgumentParser()
+    cli_compare.add_arguments(parser)
+    args = parser.parse_args([str(tmp_path / "dpc"), str(tmp_path / "mpc"), "--plot", str(tmp_path / "cmp.png")])
+    assert cli_compare.run(args) == 0
+    assert (tmp_path / "cmp.png").read_bytes()[:4] == b"\x89PNG"
