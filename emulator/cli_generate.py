@@ -50,6 +50,13 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         print(f"error: --start must be an ISO 8601 timestamp, got {args.start!r}", file=sys.stderr)
         return 2
+    inputs = [path for path in (args.envelope, args.disturbances, args.weather) if path is not None]
+    written = [args.out, args.out.with_suffix(".png"), args.out.with_name(args.out.stem + ".meta.json")]
+    clash = [str(path) for path in inputs if any(path.resolve() == out.resolve() for out in written)]
+    if clash:
+        print(f"error: --out {args.out} would overwrite the input {clash[0]}; expected another path",
+              file=sys.stderr)
+        return 2
     try:
         envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)
         steps = int(round(args.days * 86400.0 / envelope.ts))

@@ -213,6 +213,27 @@ def _read_table(path: Path, envelope: Envelope) -> tuple[np.ndarray, pd.Datetime
     return values, times
 
 
+OUTDOOR_RANGE_C: tuple[float, float] = (-90.0, 60.0)
+"""Temperatures a temperature-valued disturbance (outdoor air, ground) may take, degC: beyond the records on
+Earth; a value outside is a unit mix-up (a file in K for an envelope in degC) or a missing-value code."""
+
+
+def _check_temperatures(values: np.ndarray, envelope: Envelope, path: Path, *, first: int,
+                        times: pd.DatetimeIndex | None) -> None:
+    """Raise :class:`DisturbanceError` naming the first temperature-valued value outside :data:`OUTDOOR_RANGE_C`."""
+    low, high = OUTDOOR_RANGE_C
+    for column in envelope.temperature_disturbances:
+        outside = (values[:, column] < low) | (values[:, column] > high)
+        if outside.any():
+            row = int(np.flatnonzero(outside)[0])
+            at = f" ({times[first + row].isoformat()})" if times is not None else ""
+            unit = "K" if envelope.source_temperature_unit == "K" else "degC"
+            raise DisturbanceError(
+                f"disturbance file {path.name!r}: column {envelope.disturbance_names[column]!r} is "
+                f"{values[row, column]:g} degC at row {first + row}{at} of the file ({int(outside.sum())} rows "
+                f"outside {low:g} to {high:g} degC); expected temperatures in {unit}, the envelope's unit")
+
+
 def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: int = 0,
                       start: pd.Timestamp | str | None = None) -> Disturbances:
     """Read ``steps + horizon`` rows of disturbances for ``envelope`` from an ``.npz`` (key ``D``) or a CSV.
@@ -249,6 +270,7 @@ def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: in
                                f"NaN/inf at row {first + row}{at} of the file; expected finite values")
     if envelope.source_temperature_unit == "K":
         values[:, list(envelope.temperature_disturbances)] -= KELVIN_OFFSET
+    _check_temperatures(values, envelope, path, first=first, times=times)
     if times is None:
         times = pd.date_range(utc_timestamp(DEFAULT_START if start is None else start), periods=needed,
                               freq=pd.Timedelta(seconds=envelope.ts))

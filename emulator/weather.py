@@ -28,6 +28,10 @@ __all__ = [
 
 DEFAULT_WEATHER = Path(pvlib.__file__).parent / "data" / "723170TYA.CSV"
 _COLUMNS = ("temp_air", "ghi", "dni", "dhi")
+_RANGES: dict[str, tuple[float, float]] = {"temp_air": (-90.0, 60.0), "ghi": (0.0, 1500.0), "dni": (0.0, 1500.0),
+                                          "dhi": (0.0, 1500.0)}
+"""Physical range of each column (degC, W/m2: beyond records and the solar constant); EPW's missing-value codes
+(99.9, 9999) lie outside."""
 _YEAR_S = 365 * 86400
 
 
@@ -74,8 +78,16 @@ def read_weather(path: Path | None = None) -> Weather:
         raise WeatherError(f"weather file {path.name!r} lacks columns {missing}; expected {list(_COLUMNS)}")
     hourly = data.loc[:, list(_COLUMNS)].astype(float)
     for column in _COLUMNS:
-        if not np.all(np.isfinite(hourly[column].to_numpy())):
+        values = hourly[column].to_numpy()
+        if not np.all(np.isfinite(values)):
             raise WeatherError(f"weather file {path.name!r}: column {column!r} has NaN or inf values")
+        low, high = _RANGES[column]
+        outside = (values < low) | (values > high)
+        if outside.any():
+            row = int(np.flatnonzero(outside)[0])
+            raise WeatherError(f"weather file {path.name!r}: column {column!r} is {values[row]:g} at "
+                               f"{hourly.index[row]} ({int(outside.sum())} hours outside {low:g} to {high:g}); EPW "
+                               f"marks missing values so (99.9 degC, 9999 W/m2): fill them in before use")
     if len(hourly) < 24 * 364:
         raise WeatherError(f"weather file {path.name!r} must hold a full year of hourly rows, got {len(hourly)}")
     return Weather(path=path, latitude=float(meta["latitude"]), longitude=float(meta["longitude"]),

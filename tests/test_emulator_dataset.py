@@ -107,7 +107,7 @@ def test_generate_on_own_envelope_and_disturbances(tmp_path: Path) -> None:
     # a CSV carries its own times: from its first row, or from the row at --start
     times = pd.date_range("2026-03-01", periods=2 * steps, freq="15min", tz="UTC")
     csv = pd.DataFrame(np.repeat(d[:1], 2 * steps, axis=0), columns=list(house.disturbance_names))
-    csv["ambient_temperature"] = np.arange(2 * steps, dtype=float)
+    csv["ambient_temperature"] = np.arange(2 * steps, dtype=float) / 8.0  # row r at r / 8 degC
     csv.insert(0, "time", [t.isoformat() for t in times])
     csv.to_csv(tmp_path / "d.csv", index=False)
     csv_args = [*args[:-2], str(tmp_path / "d.csv"), "--no-plot"]
@@ -116,7 +116,7 @@ def test_generate_on_own_envelope_and_disturbances(tmp_path: Path) -> None:
     assert frame["time"].iloc[0] == times[0].isoformat() and frame["d:ambient_temperature[degC]"].iloc[0] == 0.0
     assert main([*csv_args, "--start", times[40].isoformat()]) == 0
     frame = pd.read_csv(out)
-    assert frame["time"].iloc[0] == times[40].isoformat() and frame["d:ambient_temperature[degC]"].iloc[0] == 40.0
+    assert frame["time"].iloc[0] == times[40].isoformat() and frame["d:ambient_temperature[degC]"].iloc[0] == 5.0
 
 
 def test_generate_refuses_a_short_disturbance_file_naming_the_rows(tmp_path: Path,
@@ -148,3 +148,34 @@ def test_generate_is_deterministic_per_seed(tmp_path: Path) -> None:
         assert main(["generate", "--days", "1", "--seed", str(seed), "--out", str(out), "--no-plot"]) == 0
         frames.append(out.read_text())
     assert frames[0] == frames[1] and frames[0] != frames[2]
+
+
+def test_generate_refuses_a_disturbance_file_in_another_unit(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """A CSV in K beside an envelope in degC gave a house at 240 degC, rc 0."""
+    house = builtin_house(exterior_layers=1, interior_layers=1)
+    save_envelope(house, tmp_path / "env.npz")
+    times = pd.date_range("2026-03-01", periods=200, freq="15min", tz="UTC")
+    csv = pd.DataFrame(np.zeros((200, house.nd)), columns=list(house.disturbance_names))
+    csv["ambient_temperature"], csv["ground_temperature"] = 278.15, 283.15
+    csv.insert(0, "time", [t.isoformat() for t in times])
+    csv.to_csv(tmp_path / "d.csv", index=False)
+    assert main(["generate", "--days", "1", "--out", str(tmp_path / "x.csv"), "--envelope", str(tmp_path / "env.npz"),
+                 "--disturbances", str(tmp_path / "d.csv"), "--no-plot"]) == 2
+    assert ("column 'ambient_temperature' is 278.15 degC at row 0 (2026-03-01T00:00:00+00:00) of the file (96 rows "
+            "outside -90 to 60 degC); expected temperatures in degC, the envelope's unit") in capsys.readouterr().err
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_generate_refuses_to_overwrite_its_own_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    house = builtin_house(exterior_layers=1, interior_layers=1)
+    save_envelope(house, tmp_path / "env.npz")
+    times = pd.date_range("2026-03-01", periods=200, freq="15min", tz="UTC")
+    csv = pd.DataFrame(np.zeros((200, house.nd)), columns=list(house.disturbance_names))
+    csv.insert(0, "time", [t.isoformat() for t in times])
+    csv.to_csv(tmp_path / "weather.csv", index=False)
+    before = (tmp_path / "weather.csv").read_bytes()
+    assert main(["generate", "--days", "1", "--out", str(tmp_path / "weather.csv"), "--envelope",
+                 str(tmp_path / "env.npz"), "--disturbances", str(tmp_path / "weather.csv"), "--no-plot"]) == 2
+    assert f"--out {tmp_path / 'weather.csv'} would overwrite the input" in capsys.readouterr().err
+    assert (tmp_path / "weather.csv").read_bytes() == before

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -132,3 +133,14 @@ def test_builtin_disturbances_refuse_unknown_columns(house: Envelope) -> None:
                         temperature_disturbances=house.temperature_disturbances)
     with pytest.raises(DisturbanceError, match="cannot produce column 'wind_speed'"):
         builtin_disturbances(envelope, start=pd.Timestamp("2026-01-01T00:00Z"), steps=4)
+
+
+@pytest.mark.parametrize(("column", "code"), [("temp_air", 99.9), ("dni", 9999.0)], ids=["temperature", "dni"])
+def test_epw_missing_value_codes_are_refused(tmp_path: Path, tmy: Weather, column: str, code: float) -> None:
+    """EPW writes 99.9 degC and 9999 W/m2 for missing values; read as data they made a 99.9 degC dataset."""
+    hourly = tmy.hourly.copy()
+    hourly.iloc[100, hourly.columns.get_loc(column)] = code
+    path = _write_epw(dataclasses.replace(tmy, hourly=hourly), tmp_path / "gaps.epw")
+    with pytest.raises(WeatherError, match=rf"column '{column}' is {code:g} at .* \(1 hours outside .*\); EPW marks "
+                                           r"missing values so \(99.9 degC, 9999 W/m2\): fill them in before use"):
+        read_weather(path)
