@@ -28,6 +28,9 @@ DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.15
 # `python -m training sysid`, e.g. SYSID_ARGS="--window 96".
 POLICY_ARGS  ?=
 SYSID_ARGS   ?=
+# Extra options of `python -m emulator generate`, e.g. GENERATE_ARGS="--weather station.epw" (give the loops the
+# same file: LOOP_OPTIONS="--weather station.epw") or "--utc-offset-h 1" for a disturbance CSV.
+GENERATE_ARGS ?=
 
 # Each stage also depends on a file in $(SETTINGS) that holds the variables it runs with and is rewritten only when
 # one of them changed, so a changed ENVELOPE, SEED, LOOP_START, POLICY_ARGS, ... re-runs exactly the stages it
@@ -75,8 +78,8 @@ policy: $(POLICY)
 loop: $(REPORTS)
 
 # the install is an order-only prerequisite: a re-install (say, a changed pyproject.toml) re-runs no stage
-$(DATA): $(ENVELOPE) $(DISTURBANCES) $(call settings,data,SYSID_DAYS SEED ENVELOPE DISTURBANCES) | $(STAMP)
-	$(PY) -m emulator generate --days $(SYSID_DAYS) --seed $(SEED) $(PLANT) --out $@
+$(DATA): $(ENVELOPE) $(DISTURBANCES) $(call settings,data,SYSID_DAYS SEED ENVELOPE DISTURBANCES GENERATE_ARGS) | $(STAMP)
+	$(PY) -m emulator generate --days $(SYSID_DAYS) --seed $(SEED) $(PLANT) $(GENERATE_ARGS) --out $@
 
 $(SSM): $(DATA) $(call settings,ssm,SEED SYSID_ARGS)
 	$(PY) -m training sysid --data $(DATA) --seed $(SEED) $(SYSID_ARGS) --out artifacts/ssm

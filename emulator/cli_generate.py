@@ -9,7 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from emulator.building import Building, BuildingError
-from emulator.cli_types import nonnegative_float, nonnegative_int, positive_float
+from emulator.cli_types import finite_float, nonnegative_float, nonnegative_int, positive_float
 from emulator.dataset import DatasetError, ExcitationConfig, excitation_settings, generate_dataset, write_dataset
 from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 from emulator.envelope import EnvelopeError, load_envelope
@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="TMY3 .csv or EPW .epw file (default: pvlib's 723170TYA.CSV, Greensboro NC)")
     parser.add_argument("--noise", type=nonnegative_float, default=0.05,
                         help="sensor noise standard deviation, K (default 0.05)")
+    parser.add_argument("--utc-offset-h", type=finite_float, default=None,
+                        help="local time minus UTC, h, of the excitation's night set-back (default: the weather "
+                             "station's; 0 for a --disturbances file, which carries no offset)")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG")
 
 
@@ -73,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
         hydronics = Hydronics.for_envelope(envelope)
         building = Building(envelope, hydronics, noise_sigma_k=args.noise, seed=args.seed)
         config = ExcitationConfig()
-        offset = float(disturbances.source.get("weather_station", {}).get("utc_offset_h", 0.0))
+        offset = (args.utc_offset_h if args.utc_offset_h is not None
+                  else float(disturbances.source.get("weather_station", {}).get("utc_offset_h", 0.0)))
         frame = generate_dataset(building, disturbances, steps=steps, config=config, seed=args.seed,
                                  utc_offset_h=offset)
         source = {
@@ -85,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
             "start": disturbances.times[0].isoformat(),
             "disturbances": dict(disturbances.source),
             "excitation": excitation_settings(config),
+            "set_back_utc_offset_h": offset,
             "clipped_entries": building.clipped_entries,
             "row_semantics": "y at time t_k; u applied over [t_k, t_k + ts); d at t_k",
         }

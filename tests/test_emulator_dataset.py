@@ -179,3 +179,15 @@ def test_generate_refuses_to_overwrite_its_own_input(tmp_path: Path, capsys: pyt
                  str(tmp_path / "env.npz"), "--disturbances", str(tmp_path / "weather.csv"), "--no-plot"]) == 2
     assert f"--out {tmp_path / 'weather.csv'} would overwrite the input" in capsys.readouterr().err
     assert (tmp_path / "weather.csv").read_bytes() == before
+
+
+def test_generate_places_the_set_back_at_the_given_utc_offset(tmp_path: Path) -> None:
+    house = builtin_house(exterior_layers=1, interior_layers=1)
+    save_envelope(house, tmp_path / "env.npz")
+    np.savez(tmp_path / "d.npz", D=np.zeros((200, house.nd)))
+    args = ["generate", "--days", "1", "--out", str(tmp_path / "x.csv"), "--envelope", str(tmp_path / "env.npz"),
+            "--disturbances", str(tmp_path / "d.npz"), "--no-plot"]
+    assert main(args) == 0
+    assert json.loads((tmp_path / "x.meta.json").read_text())["source"]["set_back_utc_offset_h"] == 0.0
+    assert main([*args, "--utc-offset-h", "9"]) == 0
+    assert json.loads((tmp_path / "x.meta.json").read_text())["source"]["set_back_utc_offset_h"] == 9.0
