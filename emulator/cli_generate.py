@@ -53,6 +53,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         print(f"error: --start must be an ISO 8601 timestamp, got {args.start!r}", file=sys.stderr)
         return 2
+    if args.disturbances is not None and args.weather is not None:
+        print("error: --weather feeds the built-in disturbances; --disturbances brings its own: give one of them",
+              file=sys.stderr)
+        return 2
     inputs = [path for path in (args.envelope, args.disturbances, args.weather) if path is not None]
     written = [args.out, args.out.with_suffix(".png"), args.out.with_name(args.out.stem + ".meta.json")]
     clash = [str(path) for path in inputs if any(path.resolve() == out.resolve() for out in written)]

@@ -97,6 +97,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--days must be > 0, got {args.days}")
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
+    if args.disturbances is not None and args.weather is not None:
+        raise ValueError("--weather feeds the built-in disturbances; --disturbances brings its own: give one of them")
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
     try:

@@ -122,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
                          f"{args.controller!r}")
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
+    if args.disturbances is not None and args.weather is not None:
+        raise ValueError("--weather feeds the built-in disturbances; --disturbances brings its own: give one of them")
     if args.warmup_days < 0:
         raise ValueError(f"--warmup-days must be >= 0, got {args.warmup_days}")
     comfort_from_args(args)  # fail early on bad comfort options

@@ -212,8 +212,9 @@ class VirtualBuilding:
     def observation(self, disturbances: Disturbances, horizon: int) -> Observation:
         """What the controller gets now: bounds and forecast for the next ``horizon`` steps, the history."""
         window = slice(self.k, self.k + horizon)
+        bounds = slice(self.k, self.k + horizon + 1)  # as emulator.loop: row 0 = now, rows 1..N after each step
         return Observation(k=self.k, time=disturbances.times[self.k], y=self.y.copy(), history=np.array(self.history),
-                           lower=self.lower[window], upper=self.upper[window], forecast=disturbances.measured[window],
+                           lower=self.lower[bounds], upper=self.upper[bounds], forecast=disturbances.measured[window],
                            state=self.building.state, disturbances=disturbances.values[window])
 
     def advance(self, u_cmd: np.ndarray, d: np.ndarray) -> None:

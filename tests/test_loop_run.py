@@ -162,7 +162,8 @@ def test_a_failing_run_leaves_no_previous_kpis_beside_its_log(tmp_path, monkeypa
     (("--offset-feedback", "3"), r"--offset-feedback shifts the band sent to the service: --controller dpc only"),
     (("--profile", "attic=never"), r"--profile names zones \['attic'\] that the envelope does not have; its zones "
                                    r"are \['living', 'bedroom', 'office'\]"),
-], ids=["too-short", "track-alone", "feedback-rbc", "unknown-zone"])
+    (("--weather", "x.epw"), r"--weather feeds the built-in disturbances; --disturbances brings its own"),
+], ids=["too-short", "track-alone", "feedback-rbc", "unknown-zone", "weather-and-disturbances"])
 def test_options_that_would_do_nothing_are_refused(tmp_path, extra: tuple[str, ...], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         cli_loop.run(_args(tmp_path, "--controller", "rbc", *extra))
