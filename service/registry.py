@@ -12,7 +12,7 @@ import os
 import threading
 from pathlib import Path
 
-from service.errors import ModelLoadError, ModelNotFound, NoModelLoaded
+from service.errors import InvalidInput, ModelLoadError, ModelNotFound, NoModelLoaded
 from service.policy import OnnxPolicy
 
 __all__ = ["ModelRegistry"]
@@ -68,7 +68,8 @@ class ModelRegistry:
     def get(self, name: str | None, *, visible: frozenset[str] = frozenset({"*"}), field: str = "model") -> OnnxPolicy:
         """The policy called ``name``; None picks the only one loaded.
 
-        Raises :class:`NoModelLoaded` (none loaded), :class:`ModelNotFound` (unknown name, or None with several);
+        Raises :class:`NoModelLoaded` (none loaded), :class:`ModelNotFound` (unknown name) or :class:`InvalidInput`
+        (None with several loaded: the field is required then);
         its message names ``field`` (where the name came from, e.g. ``requests[3].model``) and lists only the models
         in ``visible`` (the caller's model names, ``"*"``: all), so that a key does not learn the names of other
         buildings' models.
@@ -85,7 +86,7 @@ class ModelRegistry:
             raise NoModelLoaded("no model is loaded; see GET /readyz and the service log")
         listed = sorted(n for n in models if "*" in visible or n in visible)
         if name is None:
-            raise ModelNotFound(f"{field}: required when several models are loaded, expected one of {listed}")
+            raise InvalidInput(f"{field}: required when several models are loaded, expected one of {listed}")
         raise ModelNotFound(f"{field} {name!r} is not loaded; expected one of {listed}")
 
     def reload(self, name: str) -> tuple[OnnxPolicy, OnnxPolicy | None]:

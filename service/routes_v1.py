@@ -116,8 +116,10 @@ async def reload_model(name: str, request: Request, caller: CallerDep, registry:
     caller.require_admin()
     caller.require_model(name)  # an admin key limited to some models reloads only those
     request.scope["state"]["model"] = name
+    serving = name in {policy.name for policy in registry.all()}
     try:
         new, old = await anyio.to_thread.run_sync(registry.reload, name)
     except ModelLoadError as error:
-        raise ModelLoadError(f"reload refused, the loaded model keeps serving: {error}") from None
+        keeps = "the loaded model keeps serving" if serving else "no model of that name was loaded"
+        raise ModelLoadError(f"reload refused, {keeps}: {error}") from None
     return ReloadResponse(model=new.info, previous_sha256=old.sha256 if old else None)

@@ -146,7 +146,7 @@ CASES: list[Case] = [
     Case("bounds-outside-physical", "POST", "/v1/control", 422, "does not meet the model's physical limits [0, 1]",
          body=body_for(input_lower=[[2.0, 0.0]] * N, input_upper=[[3.0, 1.0]] * N)),
     # empty and missing
-    Case("empty-object-two-models", "POST", "/v1/control", 404, "model: required when several models are loaded",
+    Case("empty-object-two-models", "POST", "/v1/control", 422, "model: required when several models are loaded",
          body={}),
     Case("only-model", "POST", "/v1/control", 422, "past_outputs: required, expected shape (4, 2), got nothing",
          body={"model": "house_a"}),
@@ -166,7 +166,7 @@ CASES: list[Case] = [
     # model names
     Case("unknown-model", "POST", "/v1/control", 404, "model 'house_c' is not loaded",
          body=body_for(a, model="house_c")),
-    Case("model-omitted-two-loaded", "POST", "/v1/control", 404, "model: required when several models are loaded",
+    Case("model-omitted-two-loaded", "POST", "/v1/control", 422, "model: required when several models are loaded",
          body=body_for(None)),
     Case("model-empty-string", "POST", "/v1/control", 404, "model '' is not loaded", body=body_for(a, model="")),
     Case("model-file-name", "POST", "/v1/control", 404, "model 'house_a.onnx' is not loaded",

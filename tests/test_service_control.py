@@ -139,7 +139,7 @@ def test_model_may_be_omitted_only_when_one_is_loaded(tmp_path: Path) -> None:
         ambiguous = client.post("/v1/control", json=body)
         chosen = client.post("/v1/control", json={**body, "model": "b"})
         unknown = client.post("/v1/control", json={**body, "model": "c"})
-    assert ambiguous.status_code == 404
+    assert ambiguous.status_code == 422
     assert ambiguous.json()["detail"] == "model: required when several models are loaded, expected one of ['a', 'b']"
     assert chosen.status_code == 200 and chosen.json()["model"]["name"] == "b"
     assert unknown.status_code == 404
@@ -158,7 +158,7 @@ def test_an_unknown_or_missing_model_in_a_batch_names_its_item(tmp_path: Path, p
         missing = client.post("/v1/control/batch", json={"requests": [{**body, "model": "a"}, body]})
     assert unknown.status_code == 404
     assert unknown.json()["detail"] == "requests[1].model 'c' is not loaded; expected one of ['a', 'b']"
-    assert missing.status_code == 404
+    assert missing.status_code == 422
     assert missing.json()["detail"] == "requests[1].model: required when several models are loaded, expected one " \
         "of ['a', 'b']"
 

@@ -47,6 +47,15 @@ def test_reload_loads_a_file_added_after_start(tmp_path: Path) -> None:
     assert names == ["a", "b"]
 
 
+def test_reload_of_a_bad_file_that_never_loaded_says_nothing_keeps_serving(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "a.onnx", **DIMS)
+    (tmp_path / "b.onnx").write_bytes(b"not a graph")
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        refused = client.post("/v1/models/b/reload")
+    assert refused.status_code == 422
+    assert refused.json()["detail"].startswith("reload refused, no model of that name was loaded: model 'b': ")
+
+
 def _garbage(path: Path) -> None:
     path.write_bytes(b"this is not an onnx file")
 
