@@ -28,8 +28,10 @@ DEFAULT_START = "2026-10-11T00:00:00+00:00"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of the generate command."""
     parser.add_argument("--days", type=positive_float, default=90.0, help="days to simulate (default 90 = 8640 rows)")
-    parser.add_argument("--seed", type=nonnegative_int, default=0, help="seed of excitation, gains and sensor noise")
-    parser.add_argument("--out", type=Path, default=Path("data/sysid.csv"), help="dataset CSV to write")
+    parser.add_argument("--seed", type=nonnegative_int, default=0,
+                        help="seed of excitation, gains and sensor noise (default 0)")
+    parser.add_argument("--out", type=Path, default=Path("data/sysid.csv"),
+                        help="dataset CSV to write, with .meta.json and .png beside it (default data/sysid.csv)")
     parser.add_argument("--start", default=None,
                         help=f"first timestamp, UTC (default {DEFAULT_START}; typical-year weather is mapped onto it; "
                         "with a --disturbances CSV: its row at this time, default its first row)")

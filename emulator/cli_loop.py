@@ -29,7 +29,8 @@ CONTROLLERS: tuple[str, ...] = ("dpc", "rbc", "mpc")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``loop``."""
     parser.add_argument("--controller", choices=CONTROLLERS, default="dpc", help="which controller (default: dpc)")
-    parser.add_argument("--url", default="http://127.0.0.1:8000", help="service base URL (dpc)")
+    parser.add_argument("--url", default="http://127.0.0.1:8000",
+                        help="service base URL (dpc; default http://127.0.0.1:8000)")
     parser.add_argument("--model", default=None, help="served model name (dpc; default: the only one loaded)")
     parser.add_argument("--api-key", default=os.environ.get("DPC_API_KEY"),
                         help="X-API-Key for the service (dpc; default: $DPC_API_KEY)")
@@ -42,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offset-track", type=finite_float, default=None, metavar="K",
                         help="dpc, with --offset-feedback: integrate the distance of each zone from lower bound + K "
                         "(tracking integral action, frozen while a zone is far from that level) instead of the "
-                        "violation only")
+                        "violation only (default: none)")
     parser.add_argument("--days", type=positive_float, default=14.0, help="simulated days (default 14)")
     parser.add_argument("--start", default="2026-01-10",
                         help="start of the logged run, UTC (default 2026-01-10); a --disturbances CSV is read from "
@@ -53,9 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--envelope", type=Path, default=None, help="envelope .npz (default: the built-in house)")
     parser.add_argument("--disturbances", type=Path, default=None,
                         help="disturbance file .npz/.csv for --envelope (default: built-in weather)")
-    parser.add_argument("--weather", type=Path, default=None, help="EPW/TMY3 file for the built-in disturbances")
+    parser.add_argument("--weather", type=Path, default=None,
+                        help="EPW/TMY3 file for the built-in disturbances (default: pvlib's Greensboro TMY3)")
     parser.add_argument("--seed", type=nonnegative_int, default=0,
-                        help="seed of sensor noise, gains and forecast error")
+                        help="seed of sensor noise, gains and forecast error (default 0)")
     parser.add_argument("--noise-sigma-k", type=nonnegative_float, default=0.05,
                         help="sensor noise std, K (default 0.05)")
     parser.add_argument("--forecast-noise-k", type=nonnegative_float, default=0.0,
