@@ -88,7 +88,8 @@ def test_each_rollout_gives_one_state_from_its_own_run() -> None:
 
 
 def test_too_short_a_split_names_the_sizes() -> None:
-    with pytest.raises(ValueError, match=r"closed-loop rollouts of 400 steps: dataset split 'train' has 300 "
+    with pytest.raises(ValueError, match=r"closed-loop rollouts of 400 steps \(PolicyConfig.closed_loop_steps; set "
+                                         r"closed_loop_share 0 to train without them\): dataset split 'train' has 300 "
                                          r"samples, too few for the horizon: expected at least past_window \+ "
                                          r"horizon = 4 \+ 406"):
         closed_loop_states(UpperPolicy(), DecayModel(), _sampler(), "train", 4, steps=400,

@@ -32,7 +32,8 @@ def rollout_starts(sampler: ControlSampler, split: str, *, steps: int) -> np.nda
     try:
         return window_starts(sampler.dataset, split, past_window=sampler.past_window, horizon=sampler.horizon + steps)
     except DatasetError as error:
-        raise ValueError(f"closed-loop rollouts of {steps} steps: {error}") from None
+        raise ValueError(f"closed-loop rollouts of {steps} steps (PolicyConfig.closed_loop_steps; set "
+                         f"closed_loop_share 0 to train without them): {error}") from None
 
 
 @torch.no_grad()
