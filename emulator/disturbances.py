@@ -87,13 +87,17 @@ def _gain_kind(zone: str) -> str:
     return "room"
 
 
-def _internal_gains(zone: str, local: pd.DatetimeIndex, rng: np.random.Generator) -> np.ndarray:
-    """(T,) W: the room kind's profile, shifted by up to +-1 h and scaled by a random factor per day."""
+def _internal_gains(zone: str, local: pd.DatetimeIndex, *, seed: int, column: int) -> np.ndarray:
+    """(T,) W: the room kind's profile, shifted by up to +-1 h and scaled by a random factor per day.
+
+    Day d's shift and scale depend only on (``seed``, ``column``, d), not on how many rows are built: runs with
+    other forecast horizons (more rows past the end) see the same gains on their common rows."""
     profile = np.asarray(GAIN_PROFILES[_gain_kind(zone)], dtype=float)
     days = (local.normalize() - local.normalize()[0]).days.to_numpy()
     n_days = int(days.max()) + 1
-    shift_h = rng.uniform(-1.0, 1.0, n_days)[days]
-    scale = rng.lognormal(0.0, 0.2, n_days)[days]
+    # one stream per quantity: a longer draw extends it and leaves its first days as they were
+    shift_h = np.random.default_rng([seed, column, 0]).uniform(-1.0, 1.0, n_days)[days]
+    scale = np.random.default_rng([seed, column, 1]).lognormal(0.0, 0.2, n_days)[days]
     hour = (local.hour.to_numpy() + local.minute.to_numpy() / 60.0 + shift_h) % 24.0
     base = np.interp(hour, np.arange(25), np.concatenate([profile, profile[:1]]))
     weekend = (local.day_of_week.to_numpy() >= 5) & (local.hour.to_numpy() >= 9) & (local.hour.to_numpy() < 17)
@@ -125,9 +129,8 @@ def builtin_disturbances(envelope: Envelope, *, start: pd.Timestamp, steps: int,
     frame, source_times = weather_on_calendar(wx, times)
     solar = solar_position(wx, times)
     local = (times + pd.Timedelta(hours=wx.utc_offset_h)).tz_localize(None)
-    rng = np.random.default_rng(seed)
     columns: dict[str, np.ndarray] = {}
-    for name in envelope.disturbance_names:
+    for column, name in enumerate(envelope.disturbance_names):
         if name == "ambient_temperature":
             columns[name] = frame["temp_air"].to_numpy()
         elif name == "ground_temperature":
@@ -139,7 +142,7 @@ def builtin_disturbances(envelope: Envelope, *, start: pd.Timestamp, steps: int,
             columns[name] = 0.5 * (plane_irradiance(frame, solar, tilt_deg=ROOF_PITCH_DEG, azimuth_deg=180.0)
                                    + plane_irradiance(frame, solar, tilt_deg=ROOF_PITCH_DEG, azimuth_deg=0.0))
         elif name.startswith("internal_gains_"):
-            columns[name] = _internal_gains(name.removeprefix("internal_gains_"), local, rng)
+            columns[name] = _internal_gains(name.removeprefix("internal_gains_"), local, seed=seed, column=column)
         else:
             raise DisturbanceError(
                 f"built-in disturbances cannot produce column {name!r}; known: ambient_temperature, "

@@ -126,6 +126,17 @@ def test_builtin_disturbances_columns_and_gains(house: Envelope, tmy: Weather) -
     assert dist.source["weather_first_source_time"] == "1988-01-05T01:00:00-05:00"  # the hour 00:00-01:00
 
 
+@pytest.mark.parametrize("horizon", [0, 16, 48, 96], ids=lambda h: f"horizon-{h}")
+def test_builtin_gains_do_not_depend_on_the_rows_built_past_the_end(house: Envelope, horizon: int) -> None:
+    """A run with another forecast horizon builds more rows past its end; its common rows, gains included, must
+    be the same weather (they used to be drawn anew whenever the extra rows crossed a local midnight)."""
+    start = pd.Timestamp("2026-01-09T00:00Z")
+    base = builtin_disturbances(house, start=start, steps=96 * 15, horizon=32, seed=0)
+    other = builtin_disturbances(house, start=start, steps=96 * 15, horizon=horizon, seed=0)
+    common = min(base.steps, other.steps)
+    np.testing.assert_array_equal(other.values[:common], base.values[:common])
+
+
 def test_builtin_disturbances_refuse_unknown_columns(house: Envelope) -> None:
     envelope = Envelope(A=house.A, B=house.B, E=house.E, C=house.C, ts=house.ts, zone_names=house.zone_names,
                         disturbance_names=("ambient_temperature", "wind_speed", *house.disturbance_names[2:]),
