@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pydantic
 
-from emulator.loop import Observation
+from emulator.loop import Observation, bounds_ahead
 from emulator.rbc import RuleBasedController
 from service.schemas import ControlRequest, ControlResponse, ModelInfo, ModelList
 
@@ -74,16 +74,6 @@ class OffsetFeedback:
         error = np.maximum(lower - y, 0.0) - np.maximum(y - upper, 0.0)
         leak = np.where(error == 0.0, shift * hours / self.leak_h, 0.0)
         return np.clip(shift + self.gain_per_h * hours * error - leak, -self.max_shift_k, self.max_shift_k)
-
-
-def _bounds_ahead(bounds: np.ndarray, n: int) -> np.ndarray:
-    """The bound rows for the policy's predictions y_{t+1..t+N}: rows 1..N of the observation's bounds (row 0 is the
-    bound now), the last row repeated when the observation holds only N rows. (n, nz)."""
-    rows = np.asarray(bounds, dtype=float)
-    ahead = rows[1:n + 1]
-    if len(ahead) < n:
-        ahead = np.vstack([ahead, np.repeat(rows[-1:], n - len(ahead), axis=0)])
-    return ahead
 
 
 def _get_json(http: httpx.Client, url: str, headers: dict[str, str]) -> bytes:
@@ -191,7 +181,7 @@ class ControlClient:
         if len(obs.lower) < n or len(obs.forecast) < n:
             raise ValueError(f"the observation needs {n} rows of bounds and forecast, got {len(obs.lower)} "
                              f"and {len(obs.forecast)}")
-        lower, upper = _bounds_ahead(obs.lower, n), _bounds_ahead(obs.upper, n)
+        lower, upper = bounds_ahead(obs.lower, n), bounds_ahead(obs.upper, n)
         if self.offset_feedback is not None:
             if obs.k != self._last_k:
                 self.shift_k = self.offset_feedback.update(

@@ -22,7 +22,8 @@ if TYPE_CHECKING:
     from emulator.disturbances import Disturbances
     from emulator.report import TrajectoryWriter
 
-__all__ = ["HISTORY_STEPS", "Controller", "LoopError", "Observation", "forecast_with_error", "run_loop"]
+__all__ = ["HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead", "forecast_with_error",
+           "run_loop"]
 
 HISTORY_STEPS = 672
 """Rows of measured history an observation carries (a week at 15 min)."""
@@ -55,6 +56,16 @@ class Observation:
     """True plant state (nx,); only the oracle MPC may use it."""
     disturbances: np.ndarray
     """True disturbance rows (N, nd) the envelope's E multiplies; only the oracle MPC may use them."""
+
+
+def bounds_ahead(bounds: np.ndarray, n: int) -> np.ndarray:
+    """The bound rows for the predicted outputs y_{k+1..k+n}: rows 1..n of an observation's ``lower`` or ``upper``
+    (row 0 is the bound now), the last row repeated when the observation holds fewer. (n, nz)."""
+    rows = np.asarray(bounds, dtype=float)
+    ahead = rows[1:n + 1]
+    if len(ahead) < n:
+        ahead = np.vstack([ahead, np.repeat(rows[-1:], n - len(ahead), axis=0)])
+    return ahead
 
 
 class Controller(Protocol):

@@ -28,7 +28,7 @@ import numpy as np
 
 from emulator.envelope import Envelope
 from emulator.hydronics import Hydronics
-from emulator.loop import Observation
+from emulator.loop import Observation, bounds_ahead
 from emulator.rbc import RuleBasedController
 
 __all__ = ["MpcConfig", "OracleMpc", "heat_to_inputs"]
@@ -161,9 +161,8 @@ class OracleMpc:
                              f"{len(obs.disturbances)} and {len(obs.lower)}")
         t_zone = env.C @ np.asarray(obs.state, dtype=float)
         cap = self.hydronics.heat(np.asarray(self.hydronics.u_max, float), t_zone)
-        # The output after step i is judged against the bound of time k + i + 1 (the last row is repeated).
-        lower = np.vstack([obs.lower[1:n], obs.lower[n - 1:n]])
-        upper = np.vstack([obs.upper[1:n], obs.upper[n - 1:n]])
+        # the output after step i is judged against the bound of time k + i + 1, as the policy's is
+        lower, upper = bounds_ahead(obs.lower, n), bounds_ahead(obs.upper, n)
         self._y_free.value = self.free_response(obs.state, obs.disturbances[:n]).ravel()
         self._lower.value = (lower + cfg.margin_k).ravel()
         self._upper.value = (upper - cfg.margin_k).ravel()

@@ -111,8 +111,8 @@ def test_compare_names_the_broken_kpis_file(tmp_path, text: str, message: str) -
     ("module", "names"),
     [
         ("emulator.client", {"ClientError", "ControlClient", "OffsetFeedback"}),
-        ("emulator.loop", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "forecast_with_error",
-                           "run_loop"}),
+        ("emulator.loop", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead",
+                           "forecast_with_error", "run_loop"}),
         ("emulator.rbc", {"RbcConfig", "RuleBasedController"}),
         ("emulator.mpc", {"MpcConfig", "OracleMpc", "heat_to_inputs"}),
         ("emulator.report", {"ReportError", "TrajectoryWriter", "kpis_from_trajectory", "plot_trajectory",

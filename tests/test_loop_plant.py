@@ -73,9 +73,9 @@ def toy_plant(zone_names: tuple[str, ...] = ("living", "bedroom"), *, noise_sigm
 
 def _observation(env: Envelope, dist: Disturbances, building: Building, k: int, lower, upper, n: int = 32):
     y = building.true_outputs
-    return Observation(k=k, time=dist.times[k], y=y.copy(), history=y[None, :].copy(), lower=lower[k:k + n],
-                       upper=upper[k:k + n], forecast=dist.measured[k:k + n], state=building.state.copy(),
-                       disturbances=dist.values[k:k + n])
+    return Observation(k=k, time=dist.times[k], y=y.copy(), history=y[None, :].copy(), lower=lower[k:k + n + 1],
+                       upper=upper[k:k + n + 1], forecast=dist.measured[k:k + n], state=building.state.copy(),
+                       disturbances=dist.values[k:k + n])  # bounds: row 0 = now, rows 1..n, as emulator.loop
 
 
 def _closed_loop(controller, zone_names, steps: int):
@@ -173,6 +173,22 @@ def test_mpc_falls_back_when_the_solver_fails(monkeypatch) -> None:
     monkeypatch.setattr(mpc, "solve", broken)
     u = mpc.step(_observation(env, dist, building, 0, lower, upper, n=8))
     assert mpc.last_fallback and u.shape == (1, hyd.nu)
+
+
+def test_mpc_judges_each_predicted_output_against_the_bound_of_its_time() -> None:
+    """The output after step i is compared with bound row i + 1, up to row N: a band rising at the last row of the
+    observation (k + N) reaches the MPC's last constraint, as it reaches the policy's."""
+    env, hyd, building = toy_plant()
+    dist = toy_disturbances(40)
+    n = 8
+    lower = np.full((40, env.nz), 17.0)
+    lower[n] = 21.0
+    upper = np.full((40, env.nz), 26.0)
+    mpc = OracleMpc(env, hyd, fallback=RuleBasedController(hyd, ts=env.ts), config=MpcConfig(horizon=n))
+    mpc.step(_observation(env, dist, building, 0, lower, upper, n=n))
+    constraint = np.asarray(mpc._lower.value).reshape(n, env.nz) - mpc.config.margin_k
+    np.testing.assert_allclose(constraint[-1], 21.0)
+    np.testing.assert_allclose(constraint[:-1], 17.0)
 
 
 def test_mpc_config_refuses_an_unknown_solver() -> None:
