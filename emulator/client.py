@@ -12,6 +12,7 @@ with its own safe fallback, that step is controlled by the rule-based controller
 from __future__ import annotations
 
 import collections
+import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -117,8 +118,10 @@ class ControlClient:
                 f"{list(measured_names)} (missing: {missing}, not used by the model: {extra})"
             )
         self.http, self.info, self.fallback = http, info, fallback
-        self.timeout = httpx.Timeout(timeout_s)
+        self.timeout_s = float(timeout_s)
         self.retries = int(retries)
+        self.step_budget_s = self.timeout_s * (self.retries + 1)
+        """The most a step waits for the service, all attempts together, s; then it falls back."""
         self.headers = {"X-API-Key": api_key} if api_key else {}
         self._columns = [list(measured_names).index(name) for name in info.disturbance_names]
         n = info.horizon
@@ -176,14 +179,16 @@ class ControlClient:
     def request(self, obs: Observation) -> ControlRequest:
         """The request for this step: the last P rows of ``obs.history`` as past outputs, the comfort band for the
         steps t+1..t+N that the policy's predictions are judged at (shifted by the offset feedback, if any: updated
-        once per step index), the disturbance forecast for the steps t..t+N-1 that the inputs act over."""
+        once per step index, not after a step that fell back), the disturbance forecast for the steps t..t+N-1 that
+        the inputs act over."""
         n = self.info.horizon
         if len(obs.lower) < n or len(obs.forecast) < n:
             raise ValueError(f"the observation needs {n} rows of bounds and forecast, got {len(obs.lower)} "
                              f"and {len(obs.forecast)}")
         lower, upper = bounds_ahead(obs.lower, n), bounds_ahead(obs.upper, n)
         if self.offset_feedback is not None:
-            if obs.k != self._last_k:
+            # frozen after a fallback step: the zones then answered the rule-based controller, not the shifted band
+            if obs.k != self._last_k and not self.last_fallback:
                 self.shift_k = self.offset_feedback.update(
                     self.shift_k, np.asarray(obs.y, float), np.asarray(obs.lower[0], float),
                     np.asarray(obs.upper[0], float), hours=self.info.sampling_time_s / 3600.0)
@@ -204,26 +209,33 @@ class ControlClient:
         )
 
     def _post(self, body: bytes) -> tuple[np.ndarray | None, str]:
-        """POST with bounded retry; returns (controls or None, reason of failure)."""
+        """POST with bounded retry within :attr:`step_budget_s`; returns (controls or None, reason of failure).
+
+        Each attempt gets ``timeout_s`` or what is left of the budget; the answer is read as a stream and dropped
+        once the budget is spent, so a server that trickles its answer cannot hold the step (httpx's read timeout
+        alone counts between chunks)."""
+        deadline = time.monotonic() + self.step_budget_s
         reason = ""
         for _ in range(self.retries + 1):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None, reason or "timeout"
             try:
-                response = self.http.post("/v1/control", content=body, timeout=self.timeout,
-                                          headers={**self.headers, "Content-Type": "application/json"})
-            except httpx.TimeoutException:
-                reason = "timeout"
+                status, content = self._attempt(body, timeout_s=min(self.timeout_s, left), deadline=deadline)
+            except httpx.TimeoutException as exc:
+                reason, self.last_error = "timeout", f"{type(exc).__name__}: {exc}"[:300]
                 continue
             except httpx.HTTPError as exc:
-                reason = f"transport:{type(exc).__name__}"
+                reason, self.last_error = f"transport:{type(exc).__name__}", f"{exc}"[:300]
                 continue
-            if response.status_code != 200:
-                reason = f"http_{response.status_code}"
-                self.last_error = response.text[:300]
-                if response.status_code in RETRY_STATUS:
+            if status != 200:
+                reason = f"http_{status}"
+                self.last_error = content[:300].decode("utf-8", "replace")
+                if status in RETRY_STATUS:
                     continue
                 return None, reason
             try:
-                answer = ControlResponse.model_validate_json(response.content)
+                answer = ControlResponse.model_validate_json(content)
             except pydantic.ValidationError as exc:
                 self.last_error = str(exc)[:300]
                 return None, "bad_response"
@@ -236,6 +248,18 @@ class ControlClient:
             self.service_clipped += answer.clipped
             return controls, ""
         return None, reason
+
+    def _attempt(self, body: bytes, *, timeout_s: float, deadline: float) -> tuple[int, bytes]:
+        """One POST: (status, body); raises ``httpx.ReadTimeout`` when ``deadline`` passes while reading."""
+        headers = {**self.headers, "Content-Type": "application/json"}
+        with self.http.stream("POST", "/v1/control", content=body, timeout=httpx.Timeout(timeout_s),
+                              headers=headers) as response:
+            chunks = []
+            for chunk in response.iter_bytes():
+                chunks.append(chunk)
+                if time.monotonic() > deadline:
+                    raise httpx.ReadTimeout("the step's time budget ran out while the answer was arriving")
+            return response.status_code, b"".join(chunks)
 
     def step(self, obs: Observation) -> np.ndarray:
         """The control trajectory u_traj (N, nu) from the service, or (1, nu) from the fallback; row 0 applies now."""

@@ -300,3 +300,61 @@ def test_offset_feedback_shifts_the_band_sent(tmp_path, plant) -> None:
     np.testing.assert_allclose(np.array(sent[0]["output_lower"])[0], [21.5, 21.0])
     np.testing.assert_allclose(np.array(sent[1]["output_lower"])[:, 0], 22.0)
     np.testing.assert_allclose(np.array(sent[1]["output_upper"])[:, 0], 25.0)
+
+
+def test_offset_feedback_is_frozen_after_a_step_that_fell_back(plant) -> None:
+    """While the rule-based fallback is in control the zones answer it, not the shifted band: the integral must
+    not wind up on those errors and be handed back to the policy saturated."""
+    from emulator.client import OffsetFeedback
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    sent: list[dict] = []
+    record = _recorder(hyd.u_min, sent)
+    failing = {"steps": {1, 2, 3}}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if json.loads(request.content)["request_id"].split("-")[0] in {f"k{k}" for k in failing["steps"]}:
+            raise httpx.ConnectError("down", request=request)
+        return record(request)
+
+    client, _ = _mock_client(plant, handler, retries=0, offset_feedback=OffsetFeedback(gain_per_h=2.0))
+    dist = toy_disturbances(40)
+    lower, upper = np.full((N, 2), 21.0), np.full((N, 2), 24.0)
+    y = np.array([20.0, 22.0])  # zone 0 one K too cold throughout: +0.5 K per integrated step
+    shifts = []
+    for k in range(6):
+        client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=lower, upper=upper,
+                                forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+        shifts.append(float(client.shift_k[0]))
+    # steps 0 and 1 integrate (step 1 follows an answered step, then fails); 2-4 follow fallbacks: frozen
+    assert shifts == [0.5, 1.0, 1.0, 1.0, 1.0, 1.5]
+    assert client.fallback_steps == 3
+
+
+def test_a_trickling_answer_cannot_hold_the_step_past_its_budget(plant) -> None:
+    """httpx's read timeout counts between chunks: a service sending its answer byte by byte held a step for
+    14 s with timeout 2 s. The step's budget, timeout_s x (retries + 1), bounds all attempts together."""
+    import time
+
+    from emulator.loop import Observation
+
+    class Trickle(httpx.SyncByteStream):
+        def __iter__(self):
+            for _ in range(100):
+                time.sleep(0.05)
+                yield b" "
+
+    client, calls = _mock_client(plant, lambda request: httpx.Response(200, stream=Trickle()), retries=1,
+                                 timeout_s=0.2)
+    env, _, _ = plant
+    dist = toy_disturbances(40)
+    lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
+    y = np.array([21.5, 22.0])
+    started = time.monotonic()
+    client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=lower, upper=upper,
+                            forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+    took = time.monotonic() - started
+    assert client.last_fallback and client.fallback_reasons == {"timeout": 1}
+    assert client.step_budget_s == pytest.approx(0.4) and took < 0.4 + 0.2  # one chunk past the budget at most
+    assert len(calls) == 1  # the budget was spent on the first attempt
