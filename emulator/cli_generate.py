@@ -95,11 +95,11 @@ def run(args: argparse.Namespace) -> int:
             "start": disturbances.times[0].isoformat(),
             "disturbances": dict(disturbances.source),
             "excitation": excitation_settings(config),
-            "set_back_utc_offset_h": offset,
             "clipped_entries": building.clipped_entries,
             "row_semantics": "y at time t_k; u applied over [t_k, t_k + ts); d at t_k",
         }
-        sidecar = write_dataset(frame, args.out, building=building, seed=args.seed, source=source)
+        sidecar = write_dataset(frame, args.out, building=building, seed=args.seed, source=source,
+                                utc_offset_h=offset)
     except (EnvelopeError, DisturbanceError, WeatherError, DatasetError, HydronicsError, BuildingError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

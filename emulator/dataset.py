@@ -234,8 +234,9 @@ def generate_dataset(building: Building, disturbances: Disturbances, *, steps: i
 
 
 def write_dataset(frame: pd.DataFrame, path: Path, *, building: Building, seed: int,
-                  source: dict[str, Any]) -> Path:
-    """Write ``frame`` as ``path`` (CSV) and its sidecar ``<stem>.meta.json``; returns the sidecar path."""
+                  source: dict[str, Any], utc_offset_h: float = 0.0) -> Path:
+    """Write ``frame`` as ``path`` (CSV) and its sidecar ``<stem>.meta.json``; returns the sidecar path.
+    ``utc_offset_h``: the occupants' local time minus UTC, h (docs/contracts.md section 1)."""
     path = Path(path)
     if path.suffix.lower() != ".csv":
         raise DatasetError(f"out must be a .csv path, got {str(path)!r}")
@@ -249,6 +250,7 @@ def write_dataset(frame: pd.DataFrame, path: Path, *, building: Building, seed: 
         "input_max": hyd.u_max.tolist(),
         "noise_sigma_k": building.noise_sigma_k,
         "seed": seed,
+        "utc_offset_h": float(utc_offset_h),
         "split": split_rows(n),
         "source": source,
     }

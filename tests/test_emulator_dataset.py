@@ -188,6 +188,6 @@ def test_generate_places_the_set_back_at_the_given_utc_offset(tmp_path: Path) ->
     args = ["generate", "--days", "1", "--out", str(tmp_path / "x.csv"), "--envelope", str(tmp_path / "env.npz"),
             "--disturbances", str(tmp_path / "d.npz"), "--no-plot"]
     assert main(args) == 0
-    assert json.loads((tmp_path / "x.meta.json").read_text())["source"]["set_back_utc_offset_h"] == 0.0
+    assert json.loads((tmp_path / "x.meta.json").read_text())["utc_offset_h"] == 0.0
     assert main([*args, "--utc-offset-h", "9"]) == 0
-    assert json.loads((tmp_path / "x.meta.json").read_text())["source"]["set_back_utc_offset_h"] == 9.0
+    assert json.loads((tmp_path / "x.meta.json").read_text())["utc_offset_h"] == 9.0

@@ -178,8 +178,11 @@ def test_bad_dataset_errors_name_the_problem(rc_csv: Path, edit, message: str) -
      "meta split 'train' must be [start, stop]"),
     ({"input_max": [45.0, 0.1, 0.1]}, "outside the meta input limits [20, 45]; expected applied inputs within the "
                                       "actuator limits"),
+    ({"utc_offset_h": "-5"}, "meta 'utc_offset_h' must be a number of hours in [-14, 14] (local time minus UTC), "
+                             "got '-5'"),
+    ({"utc_offset_h": 30}, "meta 'utc_offset_h' must be a number of hours in [-14, 14]"),
 ], ids=["wrong-interval", "interval-text", "limits-length", "limits-null", "limits-nan", "limits-order", "limits-equal",
-        "split-range", "split-overlap", "split-booleans", "input-outside-limits"])
+        "split-range", "split-overlap", "split-booleans", "input-outside-limits", "offset-text", "offset-range"])
 def test_bad_sidecar_errors_name_the_field(rc_csv: Path, meta_edit: dict, message: str) -> None:
     meta_path = data_module.meta_path_for(rc_csv)
     meta = json.loads(meta_path.read_text()) | meta_edit
@@ -187,6 +190,14 @@ def test_bad_sidecar_errors_name_the_field(rc_csv: Path, meta_edit: dict, messag
     with pytest.raises(DatasetError) as info:
         load_dataset(rc_csv)
     assert message in str(info.value)
+
+
+def test_the_occupants_utc_offset_comes_from_the_sidecar(rc_csv: Path) -> None:
+    assert load_dataset(rc_csv).utc_offset_h == 0.0
+    meta_path = data_module.meta_path_for(rc_csv)
+    meta_path.write_text(json.dumps(json.loads(meta_path.read_text()) | {"utc_offset_h": -5}))
+    ds = load_dataset(rc_csv)
+    assert ds.utc_offset_h == -5.0 and "utc_offset_h" not in ds.source
 
 
 def test_two_columns_of_one_name_are_refused(rc_csv: Path) -> None:

@@ -173,3 +173,13 @@ def test_unknown_anchor_reference_lists_the_choices() -> None:
     with pytest.raises(ConfigError, match=r"anchor_reference must be one of \['first_lower', 'occupied_lower', "
                                           r"'horizon_lower'\], got 'last'"):
         PolicyConfig(anchor_reference="last")
+
+
+@pytest.mark.parametrize("offset", [0.0, -5.0, 9.5])
+def test_schedules_are_read_in_the_occupants_local_time(offset: float) -> None:
+    """The loop builds its schedules in the occupants' time zone (the weather station's, UTC-5 for the built-in
+    house); training read them in UTC, 5 h off the loop's pairing of occupancy and weather."""
+    data = dataclasses.replace(toy_dataset(ny=2, steps=900), utc_offset_h=offset)
+    sampler = ControlSampler(data, past_window=4, horizon=8, config=QUIET)
+    utc = (data.times.astype("datetime64[s]").astype(np.int64) % 86_400) / 3600.0
+    np.testing.assert_allclose(sampler.hours_of(np.arange(len(data))), (utc + offset) % 24.0)

@@ -66,6 +66,11 @@ def test_dataset_round_trip(saved) -> None:
     assert loaded.split == dataset.split
     assert loaded.disturbance_units == ("degC", "W/m2")
     assert loaded.source == dataset.source
+    import dataclasses
+
+    shifted = dataclasses.replace(dataset, utc_offset_h=-5.0)
+    save_ssm(directory, model=load_ssm(directory).model, config=CONFIG, dataset=shifted, metrics={})
+    assert load_ssm(directory).dataset.utc_offset_h == -5.0
 
 
 def test_tampered_weights_are_refused(saved) -> None:

@@ -240,7 +240,7 @@ def _save_dataset(path: Path, dataset: Dataset) -> None:
         input_min=dataset.input_min, input_max=dataset.input_max,
         sampling_time_s=np.array(dataset.sampling_time_s),
         split_names=np.array(list(dataset.split)), split=np.array(list(dataset.split.values()), dtype=np.int64),
-        source=np.array(json.dumps(dataset.source)),
+        source=np.array(json.dumps(dataset.source)), utc_offset_h=np.array(dataset.utc_offset_h),
     )
 
 
@@ -263,4 +263,5 @@ def _read_dataset(path: Path) -> Dataset:
             input_min=z["input_min"], input_max=z["input_max"], sampling_time_s=float(z["sampling_time_s"]),
             split={str(k): (int(a), int(b)) for k, (a, b) in zip(z["split_names"], z["split"], strict=True)},
             source=json.loads(str(z["source"])),
+            utc_offset_h=float(z["utc_offset_h"]) if "utc_offset_h" in z.files else 0.0,  # absent before 2026-12-14
         )

@@ -60,6 +60,9 @@ class Dataset:
     """Row ranges [start, stop) of 'train', 'dev' and 'test'."""
     source: dict[str, Any] = field(default_factory=dict)
     """Free-form provenance from the sidecar (seed, noise level, generator settings); may be empty."""
+    utc_offset_h: float = 0.0
+    """The occupants' local (standard) time minus UTC, h, from the sidecar's ``utc_offset_h`` (0 without): where
+    their day begins, for the comfort schedules of policy training."""
 
     @property
     def ny(self) -> int:
@@ -152,7 +155,12 @@ def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str =
     input_min, input_max = _input_limits(meta, arrays["u"], nu, name)
     _check_inputs_within_limits(frame, arrays["u"], [c for c, _, _ in columns["u"]], input_min, input_max, name)
     split = _split(meta, n, name)
-    source = {k: v for k, v in meta.items() if k not in ("sampling_time_s", "input_min", "input_max", "split")}
+    utc_offset_h = meta.get("utc_offset_h", 0.0)
+    if not (_is_finite_number(utc_offset_h) and -14.0 <= utc_offset_h <= 14.0):
+        raise DatasetError(f"{name}: meta 'utc_offset_h' must be a number of hours in [-14, 14] (local time minus "
+                           f"UTC), got {utc_offset_h!r}")
+    source = {k: v for k, v in meta.items()
+              if k not in ("sampling_time_s", "input_min", "input_max", "split", "utc_offset_h")}
     return Dataset(
         times=times.astype("datetime64[s]"),
         y=arrays["y"], u=arrays["u"], d=arrays["d"],
@@ -160,6 +168,7 @@ def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str =
         input_names=tuple(c[1] for c in columns["u"]), input_units=tuple(c[2] for c in columns["u"]),
         disturbance_names=tuple(c[1] for c in columns["d"]), disturbance_units=tuple(c[2] for c in columns["d"]),
         input_min=input_min, input_max=input_max, sampling_time_s=dt, split=split, source=source,
+        utc_offset_h=float(utc_offset_h),
     )
 
 

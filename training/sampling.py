@@ -11,8 +11,9 @@ One sample at a time t of a split is:
   ``zone_offset``), states the excitation did not visit;
 * disturbance forecast ``d[t..t+N-1]`` of the dataset (the real weather at those times);
 * comfort bounds for steps t+1..t+N from a randomised occupancy schedule per zone: a template of ``SCHEDULES``
-  (local hours), shifted by up to ``schedule_shift_hours``, read at the dataset's time stamps, with occupied and
-  unoccupied bands drawn from ``occupied_lower``/``occupied_width`` and ``unoccupied_lower``/``unoccupied_width``;
+  (the occupants' local hours: UTC plus the dataset's ``utc_offset_h``), shifted by up to ``schedule_shift_hours``,
+  read at the dataset's time stamps, with occupied and unoccupied bands drawn from ``occupied_lower``/
+  ``occupied_width`` and ``unoccupied_lower``/``unoccupied_width``;
 * input bounds: the actuator range for a share ``full_input_range_share`` of the samples, else each end moved
   inward by up to ``input_narrowing`` of the range (constant over the horizon).
 
@@ -61,7 +62,7 @@ class ControlSampler:
         self._starts = {split: window_starts(dataset, split, past_window=past_window, horizon=horizon)
                         for split in ("train", "dev", "test")}
         seconds = dataset.times.astype("datetime64[s]").astype(np.int64)
-        self._hours = (seconds % _SECONDS_PER_DAY) / 3600.0
+        self._hours = ((seconds % _SECONDS_PER_DAY) / 3600.0 + dataset.utc_offset_h) % 24.0  # the occupants' hour
 
     def sample(self, split: str, size: int, *, rng: np.random.Generator) -> PolicyInputs:
         """``size`` samples from windows of ``split`` ('train', 'dev' or 'test'), drawn with ``rng``."""
