@@ -97,7 +97,7 @@ def test_export_checked_falls_back_to_float64_when_float32_misses_the_tolerance(
     assert export_checked(policy, path, metadata=metadata, samples=200, seed=3, tolerance=between) == (
         "float64", error64)
     before = path.read_bytes()
-    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| / max\(1, input range\) = .* on 200 random"):
+    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| / input range = .* on 200 random"):
         export_checked(policy, path, metadata=metadata, samples=200, seed=3, tolerance=error64 / 2)
     assert path.read_bytes() == before  # a failed export leaves the previous graph as it was
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checked.onnx"]  # and no partial file behind
@@ -113,7 +113,7 @@ def test_parity_check_detects_another_policy(exported) -> None:
     policy, data, path, _ = exported
     torch.manual_seed(1)
     other = build_policy(data, past_window=5, config=CONFIG)
-    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| / max\(1, input range\) = .* on 50 random "
+    with pytest.raises(ExportError, match=r"max \|onnxruntime - torch\| / input range = .* on 50 random "
                                           r"feature sets, expected <="):
         check_parity(other, path, samples=50)
 
@@ -210,7 +210,7 @@ def test_metadata_refuses_a_dataset_with_other_input_limits(exported) -> None:
 
 def test_an_input_in_watts_passes_parity_in_float32(tmp_path: Path) -> None:
     """float32 resolves 2.4e-4 W at 2,633 W: an absolute 1e-4 failed a perfect graph, in both precisions. The
-    tolerance is relative to the actuator range above a range of 1."""
+    tolerance is relative to each input's actuator range."""
     base = toy_dataset(ny=2)
     u = base.u.copy()
     u[:, 0] = np.linspace(0.0, 2633.0, len(u))
@@ -231,4 +231,22 @@ def test_an_input_in_watts_passes_parity_in_float32(tmp_path: Path) -> None:
     with torch.no_grad():
         torch_out = policy(*inputs.as_tuple()).numpy()
     assert np.abs(onnx_out - torch_out)[..., 0].max() <= 2633.0 * PARITY_TOLERANCE
-    assert np.abs(onnx_out - torch_out)[..., 1:].max() <= PARITY_TOLERANCE
+    assert np.abs(onnx_out - torch_out)[..., 1:].max() <= 0.2 * PARITY_TOLERANCE
+
+
+def test_parity_catches_flows_off_by_a_small_share_of_their_range(exported) -> None:
+    """Flows off by a few 1e-4 of their 0.2 kg/s range stay under an absolute 1e-4 kg/s, which let them pass;
+    relative to the range the graph is refused."""
+    import copy
+
+    policy, _, path, _ = exported
+    wrong = copy.deepcopy(policy)
+    flows = torch.arange(policy.horizon * policy.nu) % policy.nu != 0  # every entry but the supply temperature's
+    with torch.no_grad():
+        wrong.network[-1].bias[flows] += 0.002
+    inputs = random_policy_inputs(policy, 200, rng=np.random.default_rng(0))
+    with torch.no_grad():
+        shift = (wrong(*inputs.as_tuple()) - policy(*inputs.as_tuple())).abs().amax(dim=(0, 1)).numpy()
+    assert shift[0] == 0 and 2e-5 < shift[1:].max() < 1e-4  # absolute: under the old bound
+    with pytest.raises(ExportError, match=r"/ input range = .* expected <= 0.0001"):
+        check_parity(wrong, path, samples=200)

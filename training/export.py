@@ -45,9 +45,9 @@ __all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_pari
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4
-"""Largest accepted |onnxruntime - torch| of any control, in input units for an input whose actuator range is at
-most 1, else as a share of that range (float32 itself resolves only 1.2e-4 above 1024: an input in W must not
-fail a perfect graph)."""
+"""Largest accepted |onnxruntime - torch| of any control as a share of its input's actuator range: 6 mK of a
+20-80 degC supply, 1e-6 kg/s of a 0.01 kg/s flow (an absolute 1e-4 let a flow be 1 % wrong, and failed every graph
+of an input in W, which float32 resolves only to 2.4e-4 at 2,633 W). Trained graphs agree to about 1e-6."""
 PRECISIONS = ("float32", "float64")
 """What the graph computes in (its inputs and output are float32 either way)."""
 
@@ -319,10 +319,10 @@ def random_policy_inputs(policy: DPCPolicy | PolicyEnsemble, size: int, *, rng: 
 
 def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, samples: int = 1000, seed: int = 0,
                  tolerance: float = PARITY_TOLERANCE, precision: str = "float32") -> float:
-    """Max |onnxruntime - torch| / max(1, actuator range) over ``samples`` random feature sets (input units for
-    ranges up to 1, see :data:`PARITY_TOLERANCE`), torch computing the policy in ``precision`` (unfolded; output
-    rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or the graph's output has another
-    shape than the policy's."""
+    """Max |onnxruntime - torch| / actuator range over ``samples`` random feature sets (see
+    :data:`PARITY_TOLERANCE`), torch computing the policy in ``precision`` (unfolded; output rounded to float32);
+    raises :class:`ExportError` if it exceeds ``tolerance`` or the graph's output has another shape than the
+    policy's."""
     inputs = random_policy_inputs(policy, samples, rng=np.random.default_rng(seed))
     with torch.no_grad():
         expected = _reference_module(policy, precision)(*inputs.as_tuple()).float().numpy()
@@ -332,11 +332,10 @@ def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, samples: int
     if actual.shape != expected.shape:
         raise ExportError(f"{path}: ONNX output {OUTPUT_TENSOR!r} has shape {actual.shape}, expected "
                           f"{expected.shape}")
-    scale = np.maximum(policy.input_span.numpy(), 1.0)  # (nu,)
-    difference = float(np.max(np.abs(actual - expected) / scale))
+    difference = float(np.max(np.abs(actual - expected) / policy.input_span.numpy()))  # spans (nu,) > 0
     if not difference <= tolerance:
-        raise ExportError(f"{path}: max |onnxruntime - torch| / max(1, input range) = {difference:.3g} on {samples} "
-                          f"random feature sets, expected <= {tolerance:g}")
+        raise ExportError(f"{path}: max |onnxruntime - torch| / input range = {difference:.3g} on {samples} random "
+                          f"feature sets, expected <= {tolerance:g}")
     return difference
 
 

@@ -220,8 +220,10 @@ class DPCPolicy(nn.Module):
 
     @staticmethod
     def between(share: Tensor, input_lower: Tensor, input_upper: Tensor) -> Tensor:
-        """Controls (B, N, nu) at ``share`` (B, N, nu) in [0, 1] of the way from the lower to the upper bound."""
-        return input_lower + share * (input_upper - input_lower)
+        """Controls (B, N, nu) at ``share`` (B, N, nu) in [0, 1] of the way from the lower to the upper bound, held
+        inside the bounds (at share 1, ``lower + (upper - lower)`` can round one float32 step above ``upper``)."""
+        controls = input_lower + share * (input_upper - input_lower)
+        return torch.minimum(torch.maximum(controls, input_lower), input_upper)
 
     def share(self, z: Tensor) -> Tensor:
         """Where each control lies between its bounds, (B, N, nu) in [0, 1], for network output ``z`` (B, N * nu)."""

@@ -1,14 +1,15 @@
 """The physics-constrained neural state-space model (Hammerstein structure of Drgona et al.).
 
     x_t     = f_o(y_{t-P+1..t})                  observer, MLP over the past window
-    x_{t+1} = A x_t + f_u(u_t) + f_d(d_t)        A stable by construction, eigenvalues in [lambda_min, lambda_max]
+    x_{t+1} = A x_t + f_u(u_t) + f_d(d_t)        A stable by construction: spectral radius in [lambda_min, lambda_max]
     y_t     = C x_t + c                          linear output map
 
-With ``monotone_inputs`` (the default) the input path is signed like heating: A >= 0 (Perron-Frobenius), f_u
+With ``monotone_inputs`` (off by default) the input path is signed like heating: A >= 0 (Perron-Frobenius), f_u
 non-decreasing in every input and C >= 0, so (I - A)^-1 = sum A^k >= 0 and every input can only raise every
 output, at every horizon and in steady state; RC networks are exactly such positive systems.
 
-f_u and f_d are centred (zero at the mean training input and disturbance). This loses nothing: a constant drive b
+f_u and f_d are centred (f_u zero with the heating off, at the actuator lower limits; f_d zero at the mean
+training disturbance). This loses nothing: a constant drive b
 is the same model as a shifted latent state and output bias c, since (I - A) is invertible. It keeps the initial
 model from drifting through the slow modes of A (a gain of up to 1 / (1 - lambda_max) on any offset).
 
@@ -150,16 +151,18 @@ class _SpectralA(nn.Module):
         self.logit = nn.Parameter(_spread_logits(nx, lambda_min, lambda_max))
 
     def forward(self) -> Tensor:
-        q = torch.linalg.matrix_exp(self.skew - self.skew.T)
-        s = self.lambda_min + (self.lambda_max - self.lambda_min) * torch.sigmoid(self.logit)
-        return (q * s) @ q.T
+        # Q in float64: in float32 matrix_exp loses orthogonality for large skew entries and |eig| left the band
+        q = torch.linalg.matrix_exp((self.skew - self.skew.T).double())
+        s = self.lambda_min + (self.lambda_max - self.lambda_min) * torch.sigmoid(self.logit.double())
+        return ((q * s) @ q.T).to(self.skew.dtype)
 
 
 class _PerronFrobeniusA(nn.Module):
     """A_ij = r_i softmax(M_i)_j with r_i = lambda_min + (lambda_max - lambda_min) sigmoid(p_i).
 
     Non-negative with row sums r_i, so by Perron-Frobenius the spectral radius lies in [min r, max r], inside the
-    band; the other eigenvalues lie in the disc of that radius.
+    band; the other eigenvalues lie in the disc of that radius (they may be complex or negative and below
+    lambda_min: only the spectral radius is held in the band, which is what strict stability needs).
     """
 
     def __init__(self, nx: int, lambda_min: float, lambda_max: float) -> None:
