@@ -2,7 +2,9 @@
 
 Conventions: row k of the log holds the zone temperatures at the start of step k and the gas power burnt during
 step k, so every integral is a left Riemann sum with step ``ts``. Comfort KPIs use the true (noise-free) zone air
-temperatures, not the noisy measurements the controller saw.
+temperatures, not the noisy measurements the controller saw. A known one-step edge of that convention: row 0's
+temperatures are the warm-up's result (the same for every controller) and the temperatures after the last step,
+the result of the last action, are not scored; over a 14-day run that is 1 of 1,344 steps.
 """
 
 from __future__ import annotations
