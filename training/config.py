@@ -15,7 +15,8 @@ ANCHOR_REFERENCES: tuple[str, ...] = ("first_lower", "occupied_lower", "horizon_
 SAMPLE_BALANCES: tuple[str, ...] = ("mean", "log")
 """The choices of ``PolicyConfig.sample_balance`` (see there and ``training.dpc``)."""
 
-__all__ = ["ConfigError", "PolicyConfig", "SysidConfig", "config_from_mapping", "load_config_json"]
+__all__ = ["ConfigError", "PolicyConfig", "SysidConfig", "config_from_mapping", "is_finite_number",
+           "load_config_json"]
 
 
 class ConfigError(ValueError):
@@ -26,19 +27,20 @@ def _is_integer(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def _is_real(value: Any) -> bool:
+def is_finite_number(value: Any) -> bool:
+    """A finite int or float, not a boolean (JSON's true is no number here), not None or text."""
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 _FIELD_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "int": ("an integer", _is_integer),
-    "float": ("a finite number", _is_real),
+    "float": ("a finite number", is_finite_number),
     "bool": ("true or false", lambda v: isinstance(v, bool)),
     "str": ("a string", lambda v: isinstance(v, str)),
     "tuple[int, ...]": ("a tuple of integers (a list in JSON)",
                         lambda v: isinstance(v, tuple) and all(map(_is_integer, v))),
     "tuple[float, float]": ("a pair of finite numbers ([low, high] in JSON)",
-                            lambda v: isinstance(v, tuple) and len(v) == 2 and all(map(_is_real, v))),
+                            lambda v: isinstance(v, tuple) and len(v) == 2 and all(map(is_finite_number, v))),
 }
 """A field's declared type -> (what the message expects, the check), for every type the configs use."""
 

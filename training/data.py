@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from training.config import is_finite_number
+
 __all__ = ["KINDS", "Dataset", "DatasetError", "Windows", "check_varies", "check_windows", "hydronic_layout_problem",
            "load_dataset", "make_windows", "meta_path_for", "window_starts"]
 
@@ -144,7 +146,7 @@ def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str =
                            f"expected the constant {dt:g} s of the first step (strictly increasing, no gaps)")
     if "sampling_time_s" in meta:
         stated = meta["sampling_time_s"]
-        if not _is_finite_number(stated):
+        if not is_finite_number(stated):
             raise DatasetError(f"{name}: meta 'sampling_time_s' must be a number of seconds, got {stated!r}")
         if float(stated) != dt:
             raise DatasetError(f"{name}: sampling interval of 'time' is {dt:g} s but meta 'sampling_time_s' is "
@@ -156,7 +158,7 @@ def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str =
     _check_inputs_within_limits(frame, arrays["u"], [c for c, _, _ in columns["u"]], input_min, input_max, name)
     split = _split(meta, n, name)
     utc_offset_h = meta.get("utc_offset_h", 0.0)
-    if not (_is_finite_number(utc_offset_h) and -14.0 <= utc_offset_h <= 14.0):
+    if not (is_finite_number(utc_offset_h) and -14.0 <= utc_offset_h <= 14.0):
         raise DatasetError(f"{name}: meta 'utc_offset_h' must be a number of hours in [-14, 14] (local time minus "
                            f"UTC), got {utc_offset_h!r}")
     source = {k: v for k, v in meta.items()
@@ -297,7 +299,7 @@ def _input_limits(meta: dict[str, Any], u: np.ndarray, nu: int, name: str) -> tu
     limits = []
     for key in ("input_min", "input_max"):
         value = meta.get(key)
-        if not isinstance(value, list) or len(value) != nu or not all(_is_finite_number(v) for v in value):
+        if not isinstance(value, list) or len(value) != nu or not all(is_finite_number(v) for v in value):
             raise DatasetError(f"{name}: meta {key!r} must be a list of nu={nu} finite numbers (one per 'u:' "
                                f"column), got {value!r}")
         limits.append(np.asarray(value, dtype=float))
@@ -344,8 +346,3 @@ def _split(meta: dict[str, Any], n: int, name: str) -> dict[str, tuple[int, int]
                                f"{list(split[second])} overlap; expected disjoint row ranges (no window may serve two "
                                f"splits)")
     return split
-
-
-def _is_finite_number(value: Any) -> bool:
-    """A JSON number that is finite (not a boolean, not null, not text)."""
-    return isinstance(value, int | float) and not isinstance(value, bool) and bool(np.isfinite(value))
