@@ -143,11 +143,9 @@ def test_failed_save_leaves_the_existing_artifact_whole(saved) -> None:
 
 def test_save_replaces_the_whole_artifact(saved) -> None:
     directory, model, dataset, _ = saved
-    (directory / "stale.txt").write_text("from an earlier run")
-    digest = save_ssm(directory, model=model, config=CONFIG, dataset=dataset, metrics={"mae_k": float("nan")},
-                      plot=lambda path: path.write_bytes(b"png"))
-    assert sorted(p.name for p in directory.iterdir()) == ["config.json", "data.npz", "metrics.json",
-                                                           "prediction.png", "weights.pt"]
+    (directory / "prediction.png").write_bytes(b"an earlier run's plot")
+    digest = save_ssm(directory, model=model, config=CONFIG, dataset=dataset, metrics={"mae_k": float("nan")})
+    assert sorted(p.name for p in directory.iterdir()) == ["config.json", "data.npz", "metrics.json", "weights.pt"]
     assert load_ssm(directory).sha256 == digest
     assert json.loads((directory / "metrics.json").read_text()) == {"mae_k": None}  # JSON has no NaN
 
@@ -197,3 +195,21 @@ def test_damaged_file_is_named(saved, damage: str, message: str) -> None:
         path.write_text(json.dumps({k: v for k, v in config.items() if k != "data_sha256"}))
     with pytest.raises(ArtifactError, match=message):
         load_ssm(directory)
+
+
+def test_a_directory_holding_other_files_is_refused_before_anything_is_lost(saved, tmp_path: Path) -> None:
+    """save_ssm replaces the whole directory: --out artifacts (beside policy.onnx) would have deleted the models."""
+    from training.artifact import check_target
+
+    _, model, dataset, _ = saved
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "policy.onnx").write_bytes(b"a served model")
+    with pytest.raises(ArtifactError, match=r"holds other files \['policy.onnx'\], which writing the artifact would "
+                                            r"delete"):
+        check_target(models)
+    with pytest.raises(ArtifactError, match="holds other files"):
+        save_ssm(models, model=model, config=CONFIG, dataset=dataset, metrics={})
+    assert (models / "policy.onnx").read_bytes() == b"a served model"
+    check_target(tmp_path / "new")  # a new directory, and an earlier artifact, are fine
+    check_target(saved[0])

@@ -32,7 +32,7 @@ from training.config import SysidConfig, config_from_mapping
 from training.data import Dataset
 from training.ssm import NeuralSSM
 
-__all__ = ["FORMAT_VERSION", "ArtifactError", "SSMArtifact", "load_ssm", "save_ssm"]
+__all__ = ["FORMAT_VERSION", "ArtifactError", "SSMArtifact", "check_target", "load_ssm", "save_ssm"]
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "weights.pt"
@@ -72,6 +72,25 @@ class SSMArtifact:
         return config_from_mapping(SysidConfig, {**_LEGACY_SYSID, **self.config["sysid"]})
 
 
+ARTIFACT_FILES = frozenset({WEIGHTS_FILE, CONFIG_FILE, METRICS_FILE, DATA_FILE, PLOT_FILE})
+
+
+def check_target(directory: Path) -> None:
+    """Raise :class:`ArtifactError` unless ``directory`` may be written as an artifact: new, empty, or an earlier
+    artifact (only its files): :func:`save_ssm` replaces the whole directory, so anything else in it would be lost."""
+    directory = Path(directory)
+    if not directory.exists():
+        if directory.resolve().name == "":
+            raise ArtifactError(f"SSM artifact {directory}: expected a directory that can be named, got the root")
+        return
+    if not directory.is_dir():
+        raise ArtifactError(f"SSM artifact {directory}: exists and is not a directory")
+    foreign = sorted(p.name for p in directory.iterdir() if p.name not in ARTIFACT_FILES)
+    if foreign:
+        raise ArtifactError(f"SSM artifact {directory}: holds other files {foreign[:5]}, which writing the artifact "
+                            f"would delete; expected a new or empty directory, or an earlier SSM artifact")
+
+
 def save_ssm(directory: Path, *, model: NeuralSSM, config: SysidConfig, dataset: Dataset,
              metrics: Mapping[str, Any], plot: Callable[[Path], None] | None = None) -> str:
     """Write weights, config.json, metrics.json and data.npz (and, by ``plot(path)``, prediction.png) as the
@@ -80,9 +99,8 @@ def save_ssm(directory: Path, *, model: NeuralSSM, config: SysidConfig, dataset:
     All files are written into a staging directory beside ``directory`` and moved into place together at the end,
     so an interrupted or failing save leaves an existing artifact as it was, never a mix of old and new files.
     """
-    directory = Path(directory)
-    if directory.exists() and not directory.is_dir():
-        raise ArtifactError(f"SSM artifact {directory}: exists and is not a directory")
+    directory = Path(directory).resolve()  # "." has no name to stage beside
+    check_target(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
     staging = directory.with_name(f".{directory.name}.partial")
     shutil.rmtree(staging, ignore_errors=True)

@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from training.artifact import save_ssm
+from training.artifact import ArtifactError, check_target, save_ssm
 from training.baselines import fit_arx
 from training.config import ConfigError, SysidConfig, load_config_json
 from training.data import DatasetError, check_varies, check_windows, load_dataset
@@ -63,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
         check_windows(dataset, past_window=config.past_window, horizon=config.horizon)
         check_varies(dataset)
         check_input_layout(dataset, config)
-    except (DatasetError, ConfigError) as exc:
+        check_target(args.out)  # before the training, not after it
+    except (DatasetError, ConfigError, ArtifactError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
     result = train_ssm(dataset, config, progress=not args.no_progress)
