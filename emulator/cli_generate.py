@@ -9,7 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from emulator.building import Building, BuildingError
-from emulator.cli_types import finite_float, nonnegative_float, nonnegative_int, positive_float
+from emulator.cli_types import nonnegative_float, nonnegative_int, positive_float, utc_offset_hours
 from emulator.dataset import DatasetError, ExcitationConfig, excitation_settings, generate_dataset, write_dataset
 from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 from emulator.envelope import EnvelopeError, load_envelope
@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="TMY3 .csv or EPW .epw file (default: pvlib's 723170TYA.CSV, Greensboro NC)")
     parser.add_argument("--noise", type=nonnegative_float, default=0.05,
                         help="sensor noise standard deviation, K (default 0.05)")
-    parser.add_argument("--utc-offset-h", type=finite_float, default=None,
+    parser.add_argument("--utc-offset-h", type=utc_offset_hours, default=None,
                         help="local time minus UTC, h, of the excitation's night set-back (default: the weather "
                              "station's; 0 for a --disturbances file, which carries no offset)")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG")

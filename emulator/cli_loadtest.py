@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=positive_float, default=60.0, help="wall-clock budget, s (default 60)")
     parser.add_argument("--max-requests", type=positive_int, default=1_000_000,
                         help="budget of requests over the fleet (default 1000000)")
-    parser.add_argument("--step-interval", type=nonnegative_float, default=1.0,
+    parser.add_argument("--step-interval", type=positive_float, default=1.0,
                         help="wall-clock seconds per simulated step of each building (fixed rate; default 1)")
     parser.add_argument("--as-fast-as-possible", action="store_true",
                         help="each building sends its next request as soon as its answer arrived")

@@ -7,7 +7,7 @@ import argparse
 import math
 from collections.abc import Callable
 
-__all__ = ["finite_float", "nonnegative_float", "nonnegative_int", "positive_float", "positive_int"]
+__all__ = ["finite_float", "nonnegative_float", "nonnegative_int", "positive_float", "positive_int", "utc_offset_hours"]
 
 
 def _number(kind: type, test: Callable[[float], bool], expected: str) -> Callable[[str], float]:
@@ -29,3 +29,4 @@ positive_float = _number(float, lambda v: v > 0, "a finite number > 0")
 nonnegative_float = _number(float, lambda v: v >= 0, "a finite number >= 0")
 positive_int = _number(int, lambda v: v >= 1, "an integer >= 1")
 nonnegative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+utc_offset_hours = _number(float, lambda v: -14.0 <= v <= 14.0, "a number of hours from -14 to 14")

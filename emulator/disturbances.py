@@ -217,15 +217,16 @@ def _read_table(path: Path, envelope: Envelope) -> tuple[np.ndarray, pd.Datetime
 
 
 OUTDOOR_RANGE_C: tuple[float, float] = (-90.0, 60.0)
-"""Temperatures a temperature-valued disturbance (outdoor air, ground) may take, degC: beyond the records on
-Earth; a value outside is a unit mix-up (a file in K for an envelope in degC) or a missing-value code."""
+"""Temperatures the outdoor air may take, degC: beyond the records on Earth; a value outside is a unit mix-up (a
+file in K for an envelope in degC) or a missing-value code. Other temperature-valued columns (a hot-water tank, a
+supply-air temperature) are not bounded."""
 
 
 def _check_temperatures(values: np.ndarray, envelope: Envelope, path: Path, *, first: int,
                         times: pd.DatetimeIndex | None) -> None:
-    """Raise :class:`DisturbanceError` naming the first temperature-valued value outside :data:`OUTDOOR_RANGE_C`."""
+    """Raise :class:`DisturbanceError` naming the first outdoor temperature outside :data:`OUTDOOR_RANGE_C`."""
     low, high = OUTDOOR_RANGE_C
-    for column in envelope.temperature_disturbances:
+    for column in (envelope.ambient_index,):
         outside = (values[:, column] < low) | (values[:, column] > high)
         if outside.any():
             row = int(np.flatnonzero(outside)[0])

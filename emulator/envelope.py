@@ -44,7 +44,7 @@ _REQUIRED_KEYS = ("A", "B", "E", "C", "continuous", "temperature_unit", "ambient
 _TS_TOLERANCE_S = 1e-6
 _NETWORK_TOLERANCE = 1e-3
 """Largest |row sum| of (A - I) plus the temperature columns of E accepted for a degC envelope (a thermal network
-has 0; a file in K needs 1e-6 to be converted exactly); discrete matrices taken for continuous ones give ~1."""
+has 0; a file in K needs 1e-6 to be converted exactly); continuous matrices labelled discrete give ~1."""
 _MAX_RISE_K = 500.0
 """Largest accepted steady-state rise of a zone over the outdoor temperature with every zone heated at q_max, K:
 far above any building, far below what a unit error (kW for W, B per kJ) gives."""
@@ -152,7 +152,7 @@ def _validate(env: Envelope) -> None:
     if radius >= 1.0:
         raise EnvelopeError(f"A must be stable (spectral radius < 1 in discrete time), got {radius:.6g}")
     _check_offset_invariant(env.A, env.E, env.temperature_disturbances, tolerance=_NETWORK_TOLERANCE)
-    cooling = env.B < -1e-12 * np.max(np.abs(env.B))  # noqa: SIM300 - B below a rounding-size negative
+    cooling = env.B < -1e-9 * np.max(np.abs(env.B))  # noqa: SIM300 - negatives beyond an exporter's rounding
     if cooling.any():
         row, zone = (int(v) for v in np.argwhere(cooling)[0])
         raise EnvelopeError(f"B must be >= 0 (heat into a zone warms, never cools, a state), got B[{row}, {zone}] = "
@@ -332,5 +332,5 @@ def _check_offset_invariant(a: np.ndarray, e: np.ndarray, temps: tuple[int, ...]
             f"{why}: rows of (A - I) plus the temperature-valued columns of E {list(temps)} must sum to 0 (with the "
             f"heating off the zones settle to the outdoor temperature), max |row sum| is {worst:.3g}, expected <= "
             f"{tolerance:g}; list every temperature-valued disturbance column in key 'temperature_disturbances', "
-            "and give 'continuous' as the matrices are (discrete ones taken for continuous ones fail this)"
+            "and give 'continuous' as the matrices are (continuous ones labelled discrete fail this)"
         )

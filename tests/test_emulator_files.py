@@ -158,7 +158,7 @@ BAD_ENVELOPES = {
     "zone_name_colon": (dict(zone_names=np.array(["a:b[x]", "b", "c", "d", "e", "f"])),
                         r"zone_names must be non-empty and free of .*got \['a:b\[x\]'\]"),
     "zone_name_empty": (dict(zone_names=np.array(["", "b", "c", "d", "e", "f"])), r"zone_names must be non-empty"),
-    "discrete_as_continuous": (dict(continuous=False, ts=900.0), r"an envelope must be a thermal network: .* max "
+    "continuous_labelled_discrete": (dict(continuous=False, ts=900.0), r"an envelope must be a thermal network: .* max "
                                                                  r"\|row sum\| is"),
     "negative_B": (dict(B="negative"), r"B must be >= 0 \(heat into a zone warms, never cools, a state\)"),
     "zero_C_row": (dict(C="zero_row"), r"heating a zone must warm it at steady state .* for \['living'\]"),
@@ -241,3 +241,24 @@ def test_bad_disturbance_files(tmp_path: Path, house: Envelope) -> None:
     frame.drop(columns=["solar_roof"]).to_csv(tmp_path / "nocol.csv", index=False)
     with pytest.raises(DisturbanceError, match=r"lacks columns \['solar_roof'\]"):
         load_disturbances(tmp_path / "nocol.csv", house, steps=10)
+
+
+def test_rounding_noise_in_B_and_a_hot_water_column_load(tmp_path: Path, house: Envelope) -> None:
+    """An exporter's rounding (B at -1e-10 of its largest entry) is not a cooling radiator, and a temperature
+    column that is not the outdoor air (a 65 degC tank) is not bounded like the weather."""
+    from emulator.disturbances import load_disturbances
+
+    b = house.B.copy()
+    b[b == 0.0] = -1e-10 * np.abs(house.B).max()
+    path = tmp_path / "noisy.npz"
+    save_envelope(house, path)
+    keys = dict(np.load(path))
+    keys["B"] = b
+    np.savez(path, **keys)
+    loaded = load_envelope(path)
+    np.testing.assert_array_equal(loaded.B, b)
+    ground = house.disturbance_names.index("ground_temperature")
+    d = np.zeros((200, house.nd))
+    d[:, house.ambient_index], d[:, ground] = 5.0, 65.0
+    np.savez(tmp_path / "d.npz", D=d)
+    assert load_disturbances(tmp_path / "d.npz", house, steps=100).values[0, ground] == 65.0
