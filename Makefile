@@ -35,9 +35,11 @@ GENERATE_ARGS ?=
 # Each stage also depends on a file in $(SETTINGS) that holds the variables it runs with and is rewritten only when
 # one of them changed, so a changed ENVELOPE, SEED, LOOP_START, POLICY_ARGS, ... re-runs exactly the stages it
 # affects (and those after them). $(call settings,STAGE,VARIABLE NAMES) expands to that file's path.
-# Under `make -n` a changed setting is not written; the stage then depends on a missing, always-remade file.
+# Under `make -n` a changed setting is not written; the stage then depends on a missing, always-remade file. Goals
+# that run no stage (test, lint, install, clean) write none either, so `make test` between two runs changes nothing.
 SETTINGS := .make-settings
-DRY_RUN  := $(findstring n,$(filter-out --%,$(firstword -$(MAKEFLAGS))))
+DRY_RUN  := $(findstring n,$(filter-out --%,$(firstword -$(MAKEFLAGS))))$\
+            $(if $(filter-out test lint install clean,$(or $(MAKECMDGOALS),demo)),,n)
 _same     = $(and $(findstring $(1),$(2)),$(findstring $(2),$(1)))
 _values   = v:$(foreach name,$(1),$(name)=$($(name));)
 settings  = $(shell mkdir -p $(SETTINGS))$(if $(call _same,$(call _values,$(2)),$(file <$(SETTINGS)/$(1))),$\

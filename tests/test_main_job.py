@@ -74,3 +74,8 @@ def test_make_demo_runs_the_pipeline_on_an_own_building_and_then_skips_every_sta
     assert stages_of(would_run(SEED="1")) == list(stages)
     (tmp_path / "stamp").touch()  # a re-install
     assert stages_of(would_run()) == []
+    # a goal that runs no stage writes no settings: after it, the demo's stages are still up to date
+    lint = subprocess.run([*[a for a in make if a != "demo"], "lint", f"BIN={Path(sys.executable).parent}",
+                           "SEED=9"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert lint.returncode in (0, 2)  # ruff finds nothing to lint here, or fails: either way no stage ran
+    assert stages_of(would_run()) == []
