@@ -255,6 +255,17 @@ def test_cli_refuses_an_input_that_never_moves_in_the_train_split(tmp_path: Path
     assert not (tmp_path / "ssm").exists()
 
 
+def test_radiator_physics_takes_flows_in_any_unit(tmp_path: Path) -> None:
+    """The products scale every input to its range: flows logged in kg/h are as good as kg/s."""
+    from training.sysid import check_input_layout
+
+    csv = write_rc_dataset(tmp_path / "rc.csv", zones=2, days=4.0, seed=5)
+    dataset = load_dataset(csv)
+    import dataclasses
+
+    check_input_layout(dataclasses.replace(dataset, input_units=("degC", "kg/h", "l/h")), TINY)
+
+
 def test_cli_refuses_radiator_physics_for_other_actuators(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """The default f_u multiplies supply temperature and flow: with a heater in W first it could never learn that
     one input alone heats. Asked to, it names the layout and the setting; with the setting off it trains."""
@@ -266,7 +277,7 @@ def test_cli_refuses_radiator_physics_for_other_actuators(tmp_path: Path, capsys
     assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "SysidConfig.input_products (radiator physics: heat ~ supply temperature x flow) needs" in err
-    assert "input units ['degC', 'kg/s', 'kg/s'] expected, got ['W', 'kg/s', 'kg/s']" in err
+    assert "the first input must be the supply temperature (unit degC), got 'heater_power' in 'W'" in err
     assert 'set "input_products": false in --config' in err
     config = tmp_path / "generic.json"
     config.write_text(json.dumps(TINY.to_dict() | {"epochs": 2, "input_products": False}))

@@ -33,7 +33,6 @@ from training.data import (
     Windows,
     check_varies,
     check_windows,
-    hydronic_layout_problem,
     make_windows,
 )
 from training.ssm import NeuralSSM
@@ -150,13 +149,21 @@ def prediction_mse(model: NeuralSSM, batch: Batch, *, chunk: int = 4096) -> floa
 
 
 def check_input_layout(dataset: Dataset, config: SysidConfig) -> None:
-    """Raise :class:`training.data.DatasetError` if ``config.input_products`` (heat ~ supply temperature x flow,
-    the radiator physics) is on and the inputs are not the hydronic layout it is built for."""
-    problem = hydronic_layout_problem(dataset) if config.input_products else None
-    if problem is not None:
-        raise DatasetError(f"SysidConfig.input_products (radiator physics: heat ~ supply temperature x flow) needs "
-                           f"the hydronic inputs of docs/contracts.md section 1: {problem}; for other actuators "
-                           f'set "input_products": false in --config')
+    """Raise :class:`training.data.DatasetError` if ``config.input_products`` (heat ~ supply temperature x each
+    other input, the radiator physics) is on and the first input is not a supply temperature with others after it.
+    The products use inputs scaled to their ranges, so the other inputs' units (kg/s, kg/h, l/h) do not matter."""
+    if not config.input_products:
+        return
+    if dataset.nu < 2:
+        problem = f"a supply temperature and at least one flow expected, got nu = {dataset.nu} input"
+    elif dataset.input_units[0] not in ("degC", "K"):
+        problem = (f"the first input must be the supply temperature (unit degC), got {dataset.input_names[0]!r} in "
+                   f"{dataset.input_units[0]!r}")
+    else:
+        return
+    raise DatasetError(f"SysidConfig.input_products (radiator physics: heat ~ supply temperature x flow) needs the "
+                       f"hydronic inputs of docs/contracts.md section 1: {problem}; for other actuators set "
+                       f'"input_products": false in --config')
 
 
 def train_ssm(dataset: Dataset, config: SysidConfig, *, progress: bool = True) -> TrainResult:
