@@ -213,3 +213,21 @@ def test_radiator_products_follow_the_effectiveness_flow_law() -> None:
     assert plain.radiator_constants() is None
     torch.testing.assert_close(model.radiator_constants(), torch.full((2,), 0.5, dtype=torch.float64))
 
+
+
+def test_config_takes_numpy_scalars_and_stores_plain_numbers() -> None:
+    """numpy scalars (from an array of settings, a sweep script) are numbers; the config keeps them as int and
+    float, so that it stays JSON-ready."""
+    import json
+
+    config = SysidConfig(epochs=np.int64(5), learning_rate=np.float32(1e-3),
+                         observer_hidden=tuple(np.array([64, 64])))
+    assert (type(config.epochs), type(config.learning_rate), config.observer_hidden) == (int, float, (64, 64))
+    assert json.loads(json.dumps(config.to_dict()))["epochs"] == 5
+
+
+def test_a_number_beyond_float_range_is_refused_by_name() -> None:
+    from training.config import config_from_mapping
+
+    with pytest.raises(ConfigError, match=r"SysidConfig.learning_rate must be a finite number, got 1000"):
+        config_from_mapping(SysidConfig, {"learning_rate": 10**400})

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,12 +25,18 @@ class ConfigError(ValueError):
 
 
 def _is_integer(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def is_finite_number(value: Any) -> bool:
-    """A finite int or float, not a boolean (JSON's true is no number here), not None or text."""
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    """A finite real number (Python's or numpy's), not a boolean (JSON's true is no number here), not None or text;
+    an integer too large for a float (a 400-digit JSON number) is not finite either."""
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 _FIELD_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
@@ -45,14 +52,25 @@ _FIELD_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
 """A field's declared type -> (what the message expects, the check), for every type the configs use."""
 
 
+_PLAIN: dict[str, Callable[[Any], Any]] = {
+    "int": int, "float": float,
+    "tuple[int, ...]": lambda v: tuple(int(x) for x in v), "tuple[float, float]": lambda v: tuple(float(x) for x in v),
+}
+"""How a checked value becomes a plain Python one (numpy scalars are accepted, and stored as int and float, so that
+the config stays JSON-ready)."""
+
+
 def _check_field_types(config: Any) -> None:
     """Raise :class:`ConfigError` for the first field whose value is not of its declared type (a JSON config can
-    hold a string, null or a boolean anywhere; booleans are not numbers here, infinities and NaN not numbers)."""
+    hold a string, null or a boolean anywhere; booleans are not numbers here, infinities and NaN not numbers);
+    numeric values are stored as plain int and float."""
     for f in dataclasses.fields(config):
         expected, check = _FIELD_TYPES[str(f.type)]
         value = getattr(config, f.name)
         if not check(value):
-            raise ConfigError(f"{type(config).__name__}.{f.name} must be {expected}, got {value!r}")
+            raise ConfigError(f"{type(config).__name__}.{f.name} must be {expected}, got {value!r:.80}")
+        if str(f.type) in _PLAIN:
+            object.__setattr__(config, f.name, _PLAIN[str(f.type)](value))
 
 
 @dataclass(frozen=True)
