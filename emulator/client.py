@@ -121,7 +121,9 @@ class ControlClient:
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
         self.step_budget_s = self.timeout_s * (self.retries + 1)
-        """The most a step waits for the service, all attempts together, s; then it falls back."""
+        """The time a step gives the service, all attempts together, s: no attempt starts after it and an answer
+        still arriving is dropped at the next chunk (so a step can run up to one read timeout past it); then the
+        step falls back."""
         self.headers = {"X-API-Key": api_key} if api_key else {}
         self._columns = [list(measured_names).index(name) for name in info.disturbance_names]
         n = info.horizon

@@ -35,7 +35,7 @@ def test_policy_command_writes_onnx_evaluation_and_plot(artifact, tmp_path, caps
                  "--batch-size", "16", "--parity-samples", "200", "--no-progress"])
     assert code == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["parity_max_abs_diff"] <= 1e-4 and summary["parameters"] > 0
+    assert summary["parity_max_diff_of_range"] <= 1e-4 and summary["parameters"] > 0
     metadata = decode_metadata(ort.InferenceSession(str(out)).get_modelmeta().custom_metadata_map)
     assert metadata["ssm_sha256"] == digest and metadata["horizon"] == 4 and metadata["past_window"] == 4
     assert metadata["training_settings"]["updates"] == 6 and metadata["training_settings"]["batch_size"] == 16

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"error: {exc} ({args.out} left as it was)\n")
         return 2
     result.evaluation["export"] = {"path": str(args.out), "model_version": metadata["model_version"],
-                                   "graph_precision": precision, "parity_max_abs_diff": parity,
+                                   "graph_precision": precision, "parity_max_diff_of_range": parity,
                                    "parity_samples": args.parity_samples}
     json_path, png_path = report_paths(args.out)
     write_evaluation(result, json_path)
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         "parameters": result.policy.parameter_count(), "training_seconds": round(result.seconds, 1),
         "best_update": result.best_update, "test_output_violation_mean_k": round(ev["output_violation_k"]["mean"], 4),
         "test_output_violation_max_k": round(ev["output_violation_k"]["max"], 4),
-        "test_energy": round(ev["loss"]["energy"], 5), "graph_precision": precision, "parity_max_abs_diff": parity,
+        "test_energy": round(ev["loss"]["energy"], 5), "graph_precision": precision, "parity_max_diff_of_range": parity,
         "evaluation": str(json_path), "plot": str(png_path),
     }) + "\n")
     return 0
