@@ -203,12 +203,13 @@ def _interrupt(signum: int, frame: object) -> None:
 
 def _controller_details(args: argparse.Namespace, controller: object) -> dict[str, object]:
     """What ``kpis.json`` records of the controller after its run: the DPC client's fallback reasons, clipped
-    entries and band shift, the MPC's solve times."""
+    entries, band shift and the models that answered, the MPC's solve times."""
     from emulator.client import ControlClient
     from emulator.mpc import OracleMpc
 
     if isinstance(controller, ControlClient):
         return {"fallback_reasons": dict(controller.fallback_reasons), "service_clipped": controller.service_clipped,
+                "answered_by": dict(controller.answered_by),
                 "offset_feedback_gain_per_h": args.offset_feedback, "offset_track_k": args.offset_track,
                 "final_band_shift_k": [round(float(v), 3) for v in controller.shift_k]}
     if isinstance(controller, OracleMpc) and controller.solve_ms:

@@ -4,9 +4,11 @@
 and refuses a plant whose zones, inputs or measured disturbances do not match it. ``step(obs) -> u_traj`` (N, nu)
 then builds the request (past P measured outputs, the comfort bounds and the measured-disturbance forecast of the
 next N steps in the model's disturbance order, the actuator limits as input bounds), POSTs it with a timeout and a
-bounded retry, and returns the controls. When the service cannot answer in time, answers an error, or answers
-with its own safe fallback, that step is controlled by the rule-based controller instead and counted in
-``fallback_steps`` (by reason in ``fallback_reasons``). The wire format is ``service.schemas`` (defined once).
+bounded retry within one time budget per step, and returns the controls. When the service cannot answer in time,
+answers an error or controls outside the limits it was sent, or answers with its own safe fallback, that step is
+controlled by the rule-based controller instead and counted in ``fallback_steps`` (by reason in
+``fallback_reasons``); ``answered_by`` counts the answered steps per model (a reload during a run shows there).
+The wire format is ``service.schemas`` (defined once).
 """
 
 from __future__ import annotations
@@ -127,13 +129,17 @@ class ControlClient:
         self.headers = {"X-API-Key": api_key} if api_key else {}
         self._columns = [list(measured_names).index(name) for name in info.disturbance_names]
         n = info.horizon
-        self._input_lower = np.tile(np.asarray(u_min, float), (n, 1)).tolist()
-        self._input_upper = np.tile(np.asarray(u_max, float), (n, 1)).tolist()
+        self._u_min, self._u_max = np.asarray(u_min, float), np.asarray(u_max, float)
+        self._input_lower = np.tile(self._u_min, (n, 1)).tolist()
+        self._input_upper = np.tile(self._u_max, (n, 1)).tolist()
         self.last_fallback = False
         self.last_error = ""
         self.fallback_steps = 0
         self.fallback_reasons: collections.Counter[str] = collections.Counter()
         self.service_clipped = 0
+        self.answered_by: collections.Counter[str] = collections.Counter()
+        """Answered steps per model ("name version sha256[:12]"): more than one key means the model was reloaded
+        during the run."""
         self.offset_feedback = offset_feedback
         self.shift_k = np.zeros(info.ny)
         self._last_k: int | None = None
@@ -247,7 +253,12 @@ class ControlClient:
             if controls.shape != (self.info.horizon, self.info.nu) or not np.all(np.isfinite(controls)):
                 self.last_error = f"controls of shape {controls.shape}, expected ({self.info.horizon}, {self.info.nu})"
                 return None, "bad_response"
+            outside = (controls < self._u_min) | (controls > self._u_max)
+            if outside.any():  # the service guarantees the bounds sent: a broken one is not applied
+                self.last_error = f"{int(outside.sum())} controls outside the actuator limits that were sent"
+                return None, "outside_bounds"
             self.service_clipped += answer.clipped
+            self.answered_by[f"{answer.model.name} {answer.model.version} {answer.model.sha256[:12]}"] += 1
             return controls, ""
         return None, reason
 

@@ -358,3 +358,30 @@ def test_a_trickling_answer_cannot_hold_the_step_past_its_budget(plant) -> None:
     assert client.last_fallback and client.fallback_reasons == {"timeout": 1}
     assert client.step_budget_s == pytest.approx(0.4) and took < 0.4 + 0.2  # one chunk past the budget at most
     assert len(calls) == 1  # the budget was spent on the first attempt
+
+
+def test_an_answer_outside_the_limits_sent_is_not_applied_and_models_are_counted(plant) -> None:
+    """The service guarantees the input bounds it is sent; an answer outside them comes from a broken service and
+    falls back. Every answered step records which model answered, so a reload during a run shows in kpis.json."""
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    answers = iter([("1", hyd.u_min), ("1", hyd.u_max + 1.0), ("2", hyd.u_max)])
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        version, row = next(answers)
+        return httpx.Response(200, json={"controls": np.tile(row, (N, 1)).tolist(), "clipped": 0, "request_id": "x",
+                                         "model": {"name": "policy", "version": version, "sha256": version * 64}})
+
+    client, _ = _mock_client(plant, handler, retries=0)
+    dist = toy_disturbances(40)
+    lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
+    y = np.array([21.5, 22.0])
+    rows = [client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=lower, upper=upper,
+                                    forecast=dist.measured[:N], state=np.zeros(env.nx),
+                                    disturbances=dist.values[:N]))[0] for k in range(3)]
+    np.testing.assert_allclose(rows[0], hyd.u_min)
+    np.testing.assert_allclose(rows[2], hyd.u_max)
+    assert client.fallback_reasons == {"outside_bounds": 1}
+    assert "controls outside the actuator limits that were sent" in client.last_error
+    assert client.answered_by == {"policy 1 " + "1" * 12: 1, "policy 2 " + "2" * 12: 1}
