@@ -253,8 +253,12 @@ class ControlClient:
             if controls.shape != (self.info.horizon, self.info.nu) or not np.all(np.isfinite(controls)):
                 self.last_error = f"controls of shape {controls.shape}, expected ({self.info.horizon}, {self.info.nu})"
                 return None, "bad_response"
-            outside = (controls < self._u_min) | (controls > self._u_max)
-            if outside.any():  # the service guarantees the bounds sent: a broken one is not applied
+            # the service guarantees the bounds sent: a broken one is not applied. Its float32 answers travel as
+            # their shortest decimal text, which can lie up to half a float32 step beyond a bound the float32
+            # value meets: the loop's own tolerance for input violations covers that
+            slack = 1e-6 * np.maximum(1.0, np.abs(self._u_max))
+            outside = (controls < self._u_min - slack) | (controls > self._u_max + slack)
+            if outside.any():
                 self.last_error = f"{int(outside.sum())} controls outside the actuator limits that were sent"
                 return None, "outside_bounds"
             self.service_clipped += answer.clipped

@@ -385,3 +385,39 @@ def test_an_answer_outside_the_limits_sent_is_not_applied_and_models_are_counted
     assert client.fallback_reasons == {"outside_bounds": 1}
     assert "controls outside the actuator limits that were sent" in client.last_error
     assert client.answered_by == {"policy 1 " + "1" * 12: 1, "policy 2 " + "2" * 12: 1}
+
+
+def test_float32_answer_text_just_past_a_bound_is_applied(plant) -> None:
+    """float32(0.6999999999) = 0.69999998808 meets the bound, and travels as its shortest text "0.7", which a
+    float64 reader finds 1e-10 above it: the service kept the bound, so the answer is applied."""
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    u_max = hyd.u_max.copy()
+    u_max[1] = 0.6999999999
+    text = orjson_float32_text(np.float32(u_max[1]))
+    assert text == b"0.7" and float(text) > u_max[1]
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        row = np.asarray(hyd.u_min, np.float32).copy()
+        row[1] = np.float32(u_max[1])  # the bound as float32 holds it, below 0.6999999999
+        controls = np.tile(row, (N, 1))
+        body = b'{"controls":' + orjson_float32_text(controls) + (
+            b',"clipped":0,"request_id":"x","model":{"name":"policy","version":"1","sha256":"' + b"0" * 64 + b'"}}')
+        return httpx.Response(200, content=body, headers={"content-type": "application/json"})
+
+    client, _ = _mock_client(plant, handler, retries=0)
+    client._u_max = u_max
+    dist = toy_disturbances(40)
+    lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
+    y = np.array([21.5, 22.0])
+    row = client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=lower, upper=upper,
+                                  forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))[0]
+    assert not client.last_fallback and row[1] == 0.7
+
+
+def orjson_float32_text(value: np.ndarray | np.float32) -> bytes:
+    """What the service writes: orjson's shortest text of float32 values."""
+    import orjson
+
+    return orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY)
