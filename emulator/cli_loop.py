@@ -128,11 +128,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--weather feeds the built-in disturbances; --disturbances brings its own: give one of them")
     if args.warmup_days < 0:
         raise ValueError(f"--warmup-days must be >= 0, got {args.warmup_days}")
-    comfort_from_args(args)  # fail early on bad comfort options
+    overrides = comfort_from_args(args).overrides  # fail early on bad comfort options
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     if steps_in(args.days, envelope.ts) < 1:
         raise ValueError(f"--days {args.days:g} is less than one step of {envelope.ts:g} s; expected at least one")
-    unknown = sorted({zone for zone, _ in comfort_from_args(args).overrides} - set(envelope.zone_names))
+    unknown = sorted({zone for zone, _ in overrides} - set(envelope.zone_names))
     if unknown:
         raise ValueError(f"--profile names zones {unknown} that the envelope does not have; its zones are "
                          f"{list(envelope.zone_names)}")

@@ -226,16 +226,16 @@ def _check_temperatures(values: np.ndarray, envelope: Envelope, path: Path, *, f
                         times: pd.DatetimeIndex | None) -> None:
     """Raise :class:`DisturbanceError` naming the first outdoor temperature outside :data:`OUTDOOR_RANGE_C`."""
     low, high = OUTDOOR_RANGE_C
-    for column in (envelope.ambient_index,):
-        outside = (values[:, column] < low) | (values[:, column] > high)
-        if outside.any():
-            row = int(np.flatnonzero(outside)[0])
-            at = f" ({times[first + row].isoformat()})" if times is not None else ""
-            unit = "K" if envelope.source_temperature_unit == "K" else "degC"
-            raise DisturbanceError(
-                f"disturbance file {path.name!r}: column {envelope.disturbance_names[column]!r} is "
-                f"{values[row, column]:g} degC at row {first + row}{at} of the file ({int(outside.sum())} rows "
-                f"outside {low:g} to {high:g} degC); expected temperatures in {unit}, the envelope's unit")
+    column = envelope.ambient_index
+    outside = (values[:, column] < low) | (values[:, column] > high)
+    if outside.any():
+        row = int(np.flatnonzero(outside)[0])
+        at = f" ({times[first + row].isoformat()})" if times is not None else ""
+        unit = "K" if envelope.source_temperature_unit == "K" else "degC"
+        raise DisturbanceError(
+            f"disturbance file {path.name!r}: column {envelope.disturbance_names[column]!r} is "
+            f"{values[row, column]:g} degC at row {first + row}{at} of the file ({int(outside.sum())} rows "
+            f"outside {low:g} to {high:g} degC); expected temperatures in {unit}, the envelope's unit")
 
 
 def load_disturbances(path: Path, envelope: Envelope, *, steps: int, horizon: int = 0,

@@ -11,9 +11,9 @@ from pathlib import Path
 from training.artifact import ArtifactError, check_target, save_ssm
 from training.baselines import fit_arx
 from training.config import ConfigError, SysidConfig, load_config_json
-from training.data import DatasetError, check_varies, check_windows, load_dataset
+from training.data import DatasetError, load_dataset
 from training.evaluation import evaluate, format_report, plot_predictions
-from training.sysid import check_input_layout, train_ssm
+from training.sysid import train_ssm
 
 __all__ = ["HELP", "add_arguments", "build_config", "run"]
 
@@ -60,14 +60,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = build_config(args)
         dataset = load_dataset(args.data)
-        check_windows(dataset, past_window=config.past_window, horizon=config.horizon)
-        check_varies(dataset)
-        check_input_layout(dataset, config)
         check_target(args.out)  # before the training, not after it
+        result = train_ssm(dataset, config, progress=not args.no_progress)  # checks the data before any work
     except (DatasetError, ConfigError, ArtifactError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
-    result = train_ssm(dataset, config, progress=not args.no_progress)
     arx = fit_arx(dataset, lags=min(config.arx_lags, config.past_window), ridge=config.arx_ridge)
     metrics = evaluate(result.model, dataset, arx=arx)
     metrics["training"] = {"seconds": result.seconds, "epochs": len(result.history), "best_epoch": result.best_epoch,

@@ -39,25 +39,24 @@ def is_finite_number(value: Any) -> bool:
         return False
 
 
-_FIELD_TYPES: dict[str, tuple[str, Callable[[Any], bool]]] = {
-    "int": ("an integer", _is_integer),
-    "float": ("a finite number", is_finite_number),
-    "bool": ("true or false", lambda v: isinstance(v, bool)),
-    "str": ("a string", lambda v: isinstance(v, str)),
+def _same(value: Any) -> Any:
+    return value
+
+
+_FIELD_TYPES: dict[str, tuple[str, Callable[[Any], bool], Callable[[Any], Any]]] = {
+    "int": ("an integer", _is_integer, int),
+    "float": ("a finite number", is_finite_number, float),
+    "bool": ("true or false", lambda v: isinstance(v, bool), _same),
+    "str": ("a string", lambda v: isinstance(v, str), _same),
     "tuple[int, ...]": ("a tuple of integers (a list in JSON)",
-                        lambda v: isinstance(v, tuple) and all(map(_is_integer, v))),
+                        lambda v: isinstance(v, tuple) and all(map(_is_integer, v)),
+                        lambda v: tuple(int(x) for x in v)),
     "tuple[float, float]": ("a pair of finite numbers ([low, high] in JSON)",
-                            lambda v: isinstance(v, tuple) and len(v) == 2 and all(map(is_finite_number, v))),
+                            lambda v: isinstance(v, tuple) and len(v) == 2 and all(map(is_finite_number, v)),
+                            lambda v: tuple(float(x) for x in v)),
 }
-"""A field's declared type -> (what the message expects, the check), for every type the configs use."""
-
-
-_PLAIN: dict[str, Callable[[Any], Any]] = {
-    "int": int, "float": float,
-    "tuple[int, ...]": lambda v: tuple(int(x) for x in v), "tuple[float, float]": lambda v: tuple(float(x) for x in v),
-}
-"""How a checked value becomes a plain Python one (numpy scalars are accepted, and stored as int and float, so that
-the config stays JSON-ready)."""
+"""A field's declared type -> (what the message expects, the check, the plain Python value stored: numpy scalars
+are accepted and kept as int and float, so that the config stays JSON-ready), for every type the configs use."""
 
 
 def _check_field_types(config: Any) -> None:
@@ -65,12 +64,11 @@ def _check_field_types(config: Any) -> None:
     hold a string, null or a boolean anywhere; booleans are not numbers here, infinities and NaN not numbers);
     numeric values are stored as plain int and float."""
     for f in dataclasses.fields(config):
-        expected, check = _FIELD_TYPES[str(f.type)]
+        expected, check, plain = _FIELD_TYPES[str(f.type)]
         value = getattr(config, f.name)
         if not check(value):
             raise ConfigError(f"{type(config).__name__}.{f.name} must be {expected}, got {value!r:.80}")
-        if str(f.type) in _PLAIN:
-            object.__setattr__(config, f.name, _PLAIN[str(f.type)](value))
+        object.__setattr__(config, f.name, plain(value))
 
 
 @dataclass(frozen=True)
