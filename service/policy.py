@@ -215,8 +215,8 @@ class OnnxPolicy:
         ``inputs`` maps each name of ``INPUT_TENSORS`` to an array (B, time, dim) already of the shapes in
         :attr:`shapes`; ``input_lower``/``input_upper`` may be None (the physical limits). Raises
         :class:`InvalidInput` naming the field (prefixed by ``row_prefix(row)``) for non-finite values or
-        lower > upper. ``known_finite``: the caller has checked that every given value is finite (the fast path's
-        range check does), so that pass over the inputs is skipped.
+        lower > upper. ``known_finite``: the caller has checked that every given value is finite and within
+        float32's range (the fast path's magnitude check, < 2**53, does), so that pass over the inputs is skipped.
         """
         feed = self._pre_process(inputs, row_prefix=row_prefix, known_finite=known_finite)
         return self._post_process(self._run(feed), feed)
@@ -235,8 +235,11 @@ class OnnxPolicy:
                 else:
                     raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
             if value.dtype is not _FLOAT32:  # the native float32 dtype is a singleton
-                with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused just below
+                if known_finite:  # the caller's check bounds every value far inside float32's range
                     value = value.astype(np.float32)
+                else:
+                    with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused below
+                        value = value.astype(np.float32)
             feed[field] = np.ascontiguousarray(value)
         if not known_finite and not self._all_finite(feed):
             for field in INPUT_TENSORS:

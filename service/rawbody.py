@@ -93,6 +93,13 @@ def _delimiters(shapes: tuple[tuple[int, int], ...], batch: int) -> bytes:
     return b",".join(matrix for matrix in matrices for _ in range(batch))
 
 
+@lru_cache(maxsize=16)
+def _item_sizes(shapes: tuple[tuple[int, int], ...]) -> tuple[int, int]:
+    """(shortest text, numbers) of one item's JSON matrices of ``shapes``, each with the comma joining it to the
+    next: a (T, D) matrix is 1 + 2T + TD brackets and commas around TD numbers of at least one character each."""
+    return sum(2 + 2 * t + 2 * t * d for t, d in shapes), sum(t * d for t, d in shapes)
+
+
 _PARSE_CHUNK_BYTES = 32_768
 """Numeric text handed to one simdjson parse, so that its document (about 16 bytes per number) stays in the core's
 cache: for a batch of 64 requests (450 kB of numeric text) ``stack_raw`` took 3.2 ms with one parse and 1.6 ms
@@ -156,16 +163,15 @@ def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]]
         present.append(field)
     text = b",".join(texts)
     matrices = tuple(shapes[field] for field in present)
-    # a (T, D) matrix is 1 + 2T + TD brackets and commas around TD numbers, plus a comma joining it to the next:
-    # a shorter text cannot match, and the pattern built below is never longer than the body
-    if len(text) < batch * sum(2 + 2 * t + 2 * t * d for t, d in matrices) - 1:
+    shortest, numbers = _item_sizes(matrices)
+    if len(text) < batch * shortest - 1:  # cannot match; so the pattern built below is never longer than the body
         return None
     if text.translate(None, _NUMBER_AND_SPACE) != _delimiters(matrices, batch):
         return None
     flat = _parse_numbers(texts)  # type: ignore[arg-type]  # msgspec.Raw is a buffer, like bytes
-    if flat is None or flat.size != batch * sum(t * d for t, d in matrices):
+    if flat is None or flat.size != batch * numbers:
         return None
-    if not (flat.max() < _EXACT and flat.min() > -_EXACT):  # NaN fails both comparisons
+    if not np.abs(flat).max() < _EXACT:  # NaN fails the comparison
         return None
     values = flat.astype(np.float32)
     arrays: dict[str, np.ndarray | None] = dict.fromkeys(INPUT_TENSORS)
