@@ -4,7 +4,8 @@
     .venv/bin/python benchmarks/bench_service_http.py --seconds 2 --rounds 2
 
 One server process serves the app of ``create_app()`` plus ``POST /bench/constant``, which reads the same body and
-answers a constant, pre-encoded response of the same size (the ceiling for any route of this framework and server).
+answers a constant, pre-encoded response of the same size (the ceiling for any route of this framework and server),
+routed at the control route's cost (benchmarks/constant_route.py).
 Rounds alternate between the endpoints, so the machine's load hits each alike. Printed: requests/s, p50 and p99
 latency and the server process's CPU time per request (from /proc) per endpoint, the ratio control/constant,
 trajectories/s of the batch route (64 per request), also per second of server CPU, and of the same 64 through the
@@ -28,11 +29,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from fastapi import Request, Response
+from fastapi import Request
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.constant_route import add_constant_route  # noqa: E402
 from scripts.with_service import free_port, wait_ready  # noqa: E402
 
 TARGET_RATIO = 0.5
@@ -52,15 +54,15 @@ def serve(model_dir: Path, port: int, http: str) -> None:
     app = create_app(Settings(model_dir=model_dir))
     constant: dict[str, bytes] = {}
 
-    @app.post("/bench/constant", include_in_schema=False)
-    async def bench_constant(request: Request) -> Response:
-        await request.body()
+    def answer(request: Request) -> bytes:
         if "body" not in constant:  # a real answer's bytes, encoded once
             policy = request.app.state.registry.get(None)
             controls = [[0.5] * policy.nu for _ in range(policy.horizon)]
             constant["body"] = orjson.dumps({"controls": controls, "model": policy.ref, "clipped": 0,
                                              "fallback": None, "request_id": "0" * 32})
-        return Response(constant["body"], media_type="application/json")
+        return constant["body"]
+
+    add_constant_route(app, answer)
 
     uvicorn.run(app, host="127.0.0.1", port=port, workers=1, access_log=False, log_level="warning", http=http)
 

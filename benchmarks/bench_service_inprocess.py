@@ -16,8 +16,9 @@ ASGI app (routing, middleware, JSON access log to /dev/null, metrics), called di
   code are evicted between requests);
 * ``fastapi-default``: the same work behind FastAPI's default path (pydantic body, ``response_model``);
 * ``torch-eager-route``: the fast route with the torch twin in place of onnxruntime;
-* ``constant``: a route that reads the same body and answers a constant: the framework's own cost; route -
-  constant is the route's own work (parse, validate, infer, clip, encode), which the 200 us target is about;
+* ``constant``: a route that reads the same body and answers a constant, routed at the control route's cost
+  (benchmarks/constant_route.py): the framework's own cost; route - constant is the route's own work (parse,
+  validate, infer, clip, encode), which the 200 us target is about;
 * ``batch64``: POST /v1/control/batch with 64 requests, as trajectories per second;
 * ``v2-binary64``: the same 64 through POST /v2/models/policy/infer with the binary tensor data extension;
 * the parts on their own: the fast path's decode and number parsing, the reference path's orjson decode and
@@ -42,10 +43,11 @@ from typing import Any
 
 import numpy as np
 import orjson
-from fastapi import Request
+from fastapi import APIRouter, Request
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.constant_route import add_constant_route, include_before_v1  # noqa: E402
 from service.control import predict_items  # noqa: E402
 from service.main import create_app  # noqa: E402
 from service.model_contract import INPUT_TENSORS  # noqa: E402
@@ -191,26 +193,20 @@ class TorchPolicy(OnnxPolicy):
             return self.twin(*(torch.from_numpy(feed[name]) for name in INPUT_TENSORS)).numpy()
 
 
-def add_constant_route(app: Any, answer: bytes) -> None:
-    """POST /bench/constant: reads the body, answers ``answer``: what the framework alone costs."""
-    from fastapi import Response
-
-    @app.post("/bench/constant")
-    async def constant(request: Request) -> Response:
-        await request.body()
-        return Response(answer, media_type="application/json")
-
-
 def add_fastapi_default_route(app: Any) -> None:
-    """POST /bench/default: the same answer through FastAPI's default body and response handling."""
+    """POST /bench/default: the same answer through FastAPI's default body and response handling, routed like
+    the control route (:func:`benchmarks.constant_route.include_before_v1`)."""
+    router = APIRouter()
 
-    @app.post("/bench/default", response_model=ControlResponse)
+    @router.post("/bench/default", response_model=ControlResponse)
     def default(body: ControlRequest, request: Request) -> ControlResponse:
         policy = app.state.registry.get(body.model)
         items = [body.model_dump()]
         out = predict_items(policy, items, prefixes=("",), metrics=app.state.metrics, strict=False)
         return ControlResponse(controls=out.controls[0].tolist(), model=policy.ref, clipped=int(out.clipped[0]),
                                request_id=request.scope["state"]["request_id"])
+
+    include_before_v1(app, router)
 
 
 def _us(times: list[float]) -> float:
@@ -239,7 +235,8 @@ async def run(args: argparse.Namespace) -> int:
             batch_bodies = [random_request(**dims, seed=s) for s in range(args.batch)]
             batch = orjson.dumps({"requests": batch_bodies})
             binary, binary_headers = binary_infer_body(batch_bodies)
-            add_constant_route(app, (await call_asgi(app, "/v1/control", body))[1])
+            constant_answer = (await call_asgi(app, "/v1/control", body))[1]
+            add_constant_route(app, lambda request: constant_answer)
             feed = {k: np.asarray([body_dict[k]], dtype=np.float32) for k in INPUT_TENSORS}
 
             if args.policy == "synthetic":
