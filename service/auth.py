@@ -10,8 +10,9 @@ Keys come from ``DPC_API_KEYS_FILE`` (a JSON file) and/or ``DPC_API_KEYS`` (the 
 ``models`` lists the model names the key may use (``"*"``: all); ``admin`` keys may also reload models. A key
 may be given as ``"sha256": "<hex of the key's SHA-256>"`` instead of ``"key"``, so the file need not hold it.
 Callers send the key in the ``X-API-Key`` header. The key is hashed and compared with every configured hash in
-constant time (``hmac.compare_digest``, no early exit). With no key configured, the service runs open (every
-caller is an admin) and logs a warning saying so.
+constant time (``hmac.compare_digest``, no early exit). With neither source set, the service runs open (every
+caller is an admin) and logs a warning saying so; a source that is set is refused if it holds no key, names a
+JSON member twice or has a key starting or ending with a space (HTTP strips those from the header).
 """
 
 from __future__ import annotations
@@ -91,6 +92,9 @@ def _parse_entry(index: int, entry: Any, source: str) -> ApiKey:
         if not isinstance(key, str) or len(key) < 8 or not (key.isascii() and key.isprintable()):
             raise KeysFileError(f"{where}.key: expected a string of at least 8 printable ASCII characters (an HTTP "
                                 f"header carries no other)")
+        if key != key.strip():
+            raise KeysFileError(f"{where}.key: expected no space at its start or end (HTTP strips them from the "
+                                f"header, so the key could never match)")
         digest = hashlib.sha256(key.encode()).digest()
     else:
         try:
@@ -111,12 +115,31 @@ def _parse_entry(index: int, entry: Any, source: str) -> ApiKey:
 def parse_keys(text: str, *, source: str) -> list[ApiKey]:
     """Keys from the documented JSON; raises :class:`KeysFileError` naming ``source`` and the bad entry."""
     try:
-        data = json.loads(text)
+        data = json.loads(text, object_pairs_hook=_unique_members)
     except json.JSONDecodeError as error:
         raise KeysFileError(f"{source}: not JSON ({error.msg} at line {error.lineno})") from None
+    except _DuplicateMember as error:
+        raise KeysFileError(f"{source}: member {error.args[0]!r} given twice in one object; expected it once (JSON "
+                            f"readers keep either one)") from None
     if not isinstance(data, dict) or not isinstance(data.get("keys"), list):
         raise KeysFileError(f'{source}: expected an object {{"keys": [...]}}')
+    if not data["keys"]:  # configured yet empty: running open would turn authentication off unannounced
+        raise KeysFileError(f"{source}: expected at least one key, got an empty list (to run the service open, "
+                            f"configure no keys at all)")
     return [_parse_entry(i, entry, source) for i, entry in enumerate(data["keys"])]
+
+
+class _DuplicateMember(Exception):
+    """A JSON object of the keys text names one member twice."""
+
+
+def _unique_members(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    members: dict[str, Any] = {}
+    for name, value in pairs:
+        if name in members:
+            raise _DuplicateMember(name)
+        members[name] = value
+    return members
 
 
 class KeyStore:

@@ -132,6 +132,15 @@ BAD_KEYS = [
      "test: keys[0]: unknown fields ['role']"),
     ("non-ascii-key", '{"keys": [{"key": "schl\u00fcssel-123", "models": ["*"]}]}',
      "test: keys[0].key: expected a string of at least 8 printable ASCII characters"),
+    ("empty-list", '{"keys": []}', "test: expected at least one key, got an empty list (to run the service open"),
+    ("keys-twice", '{"keys": [{"key": "abcdefgh", "models": ["*"]}], "keys": []}',
+     "test: member 'keys' given twice in one object"),
+    ("key-twice-in-entry", '{"keys": [{"key": "abcdefgh", "key": "ijklmnop", "models": ["*"]}]}',
+     "test: member 'key' given twice in one object"),
+    ("trailing-space", '{"keys": [{"key": "abcdefgh ", "models": ["*"]}]}',
+     "test: keys[0].key: expected no space at its start or end"),
+    ("leading-space", '{"keys": [{"key": " abcdefgh", "models": ["*"]}]}',
+     "test: keys[0].key: expected no space at its start or end"),
 ]
 
 
