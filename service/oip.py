@@ -53,7 +53,7 @@ class InferRequest:
 def _json_part(body: bytes, header_length: str | None) -> tuple[bytes, memoryview | None]:
     if header_length is None:
         return body, None
-    if not header_length.isdigit() or int(header_length) > len(body):
+    if not (header_length.isascii() and header_length.isdigit()) or int(header_length) > len(body):
         raise BadRequest(f"Inference-Header-Content-Length: expected the byte size of the JSON part, at most "
                          f"{len(body)}, got {header_length!r}")
     size = int(header_length)
@@ -89,20 +89,32 @@ def _tensor(index: int, tensor: Any, policy: OnnxPolicy, *, strict: bool, binary
         if binary is None:
             raise InvalidInput(f"{name}.parameters.binary_data_size: given, but the request has no "
                                "Inference-Header-Content-Length header")
-        if size != expected or offset + size > len(binary):
-            raise InvalidInput(f"{name}.parameters.binary_data_size: expected {expected} bytes for {datatype} "
-                               f"{shape}, got {size!r} (binary data left: {len(binary) - offset} bytes)")
+        if type(size) is not int or size != expected:  # 32.0 or true would compare equal and then not slice
+            raise InvalidInput(f"{name}.parameters.binary_data_size: expected the integer {expected} (bytes of "
+                               f"{datatype} {shape}), got {size!r}")
+        if offset + size > len(binary):
+            raise InvalidInput(f"{name}.parameters.binary_data_size: {size} bytes from byte {offset} of the binary "
+                               f"data, which holds only {len(binary)} (expected the tensors' bytes after the JSON "
+                               f"part, in the order of inputs)")
         data = np.frombuffer(binary[offset:offset + size], dtype=_DATATYPES[datatype])
         return name, data.reshape(shape), size  # FP64 stays float64: the policy meets the bounds as sent
+    values = tensor.get("data")
     try:
-        data = np.array(tensor.get("data"))
+        data = np.array(values)
     except (ValueError, TypeError):
         raise InvalidInput(f"{name}.data: expected numbers, flat or nested, got a ragged list") from None
-    if data.dtype.kind not in "fiu" or (strict and any(isinstance(x, bool) for x in data.astype(object).ravel())):
+    if data.dtype.kind not in "fiu" or (strict and _holds_boolean(values)):  # numpy reads true among numbers as 1
         raise InvalidInput(f"{name}.data: expected numbers, got {_KINDS.get(data.dtype.kind, 'booleans')}")
     if data.size != count:
         raise InvalidInput(f"{name}.data: expected {count} values for shape {shape}, got {data.size}")
     return name, data.reshape(shape), 0  # float64 or int: the policy casts to float32 and refuses what overflows
+
+
+def _holds_boolean(value: Any) -> bool:
+    """Whether a decoded JSON value holds ``true`` or ``false`` anywhere in its (nested) lists."""
+    if isinstance(value, list):
+        return any(_holds_boolean(item) for item in value)
+    return isinstance(value, bool)
 
 
 def _wants_binary(obj: Mapping[str, Any]) -> bool:

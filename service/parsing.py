@@ -50,7 +50,7 @@ def scope_header(scope: Mapping[str, Any], name: bytes) -> str | None:
 async def read_body(request: Request, *, limit: int) -> bytes:
     """The request body; raises :class:`PayloadTooLarge` as soon as it is over ``limit`` bytes."""
     declared = scope_header(request.scope, b"content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
+    if declared is not None and declared.isascii() and declared.isdigit() and int(declared) > limit:
         raise PayloadTooLarge(f"body: expected at most {limit} bytes, got {int(declared)}")
     chunks: list[bytes] = []
     size = 0

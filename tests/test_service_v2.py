@@ -137,8 +137,10 @@ def test_binary_tensor_extension_errors(client: httpx.Client) -> None:
     content, headers = binary_infer_body(_bodies(1))
     short = client.post("/v2/models/policy/infer", content=content[:-4], headers=headers)
     assert short.status_code == 422
-    assert short.json()["error"].startswith("disturbance_forecast.parameters.binary_data_size: expected "
-                                            f"{N * ND * 4} bytes for FP32 [1, {N}, {ND}], got {N * ND * 4}")
+    offset, total = (P * NY + N * NY * 2 + N * NU * 2) * 4, (P * NY + N * NY * 2 + N * NU * 2 + N * ND) * 4 - 4
+    assert short.json()["error"] == (f"disturbance_forecast.parameters.binary_data_size: {N * ND * 4} bytes from "
+                                     f"byte {offset} of the binary data, which holds only {total} (expected the "
+                                     "tensors' bytes after the JSON part, in the order of inputs)")
     extra = client.post("/v2/models/policy/infer", content=content + b"\0" * 8, headers=headers)
     assert extra.status_code == 422 and extra.json()["error"].startswith("binary data: the tensors' binary_data_")
     bad_header = client.post("/v2/models/policy/infer", content=content,
@@ -150,3 +152,41 @@ def test_binary_tensor_extension_errors(client: httpx.Client) -> None:
     assert no_header.status_code == 422
     assert no_header.json()["error"] == ("past_outputs.parameters.binary_data_size: given, but the request has no "
                                          "Inference-Header-Content-Length header")
+
+
+def _binary_with_size(content: bytes, headers: dict[str, str], size: object) -> tuple[bytes, dict[str, str]]:
+    """The binary body with the first tensor's binary_data_size replaced by ``size`` (the header length updated)."""
+    split = int(headers["Inference-Header-Content-Length"])
+    head = orjson.loads(content[:split])
+    head["inputs"][0]["parameters"]["binary_data_size"] = size
+    json_part = orjson.dumps(head)
+    return json_part + content[split:], {**headers, "Inference-Header-Content-Length": str(len(json_part))}
+
+
+@pytest.mark.parametrize("size", [float(P * NY * 4), True], ids=["float", "boolean"])
+def test_a_binary_data_size_that_is_not_an_integer_is_a_422(client: httpx.Client, size: object) -> None:
+    body, headers = _binary_with_size(*binary_infer_body(_bodies(1)), size)
+    response = client.post("/v2/models/policy/infer", content=body, headers=headers)
+    assert response.status_code == 422
+    assert response.json()["error"] == (f"past_outputs.parameters.binary_data_size: expected the integer "
+                                        f"{P * NY * 4} (bytes of FP32 [1, {P}, {NY}]), got {size!r}")
+
+
+@pytest.mark.parametrize("length", ["\u00b2", "1\u00b9", "-1", " 12"], ids=["superscript", "digit-superscript",
+                                                                            "negative", "space"])
+def test_a_header_length_that_is_not_ascii_digits_is_a_400(client: httpx.Client, length: str) -> None:
+    content, _ = binary_infer_body(_bodies(1))
+    response = client.post("/v2/models/policy/infer", content=content,
+                           headers={"Inference-Header-Content-Length": length.encode("latin-1")})
+    assert response.status_code == 400
+    assert response.json()["error"] == ("Inference-Header-Content-Length: expected the byte size of the JSON part, "
+                                        f"at most {len(content)}, got {length!r}")
+
+
+def test_booleans_among_numbers_in_json_data_are_refused(client: httpx.Client) -> None:
+    body = _infer_body(_bodies(1))
+    data = list(body["inputs"][0]["data"])
+    data[0] = True
+    response = client.post("/v2/models/policy/infer", json=_with(body, 0, data=data))
+    assert response.status_code == 422
+    assert response.json()["error"] == "past_outputs.data: expected numbers, got booleans"
