@@ -8,7 +8,9 @@
     ├── Forbidden                   403  the key may not use this model (or is not an admin key)
     ├── ModelNotFound               404  no model of that name is loaded (or no such file, on reload)
     ├── NoModelLoaded               503  the service has no model to answer with
-    └── ModelLoadError              422  a model file is unusable: bad metadata, graph or probe (reload is refused)
+    ├── ModelLoadError              422  a model file is unusable: bad metadata, graph or probe (reload is refused)
+    └── ClientDisconnected          499  the client closed the connection before its body was read (nginx's code:
+                                         no answer reaches it; counted and logged as the client's doing, not a 500)
 
 Every message names the field or the model and gives the expected and the actual value. The app answers
 ``{"detail": message}`` (v1, health) or ``{"error": message}`` (v2). Anything else that escapes a route is a bug:
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 __all__ = [
     "BadRequest",
+    "ClientDisconnected",
     "Forbidden",
     "InvalidInput",
     "ModelLoadError",
@@ -82,3 +85,9 @@ class ModelLoadError(ServiceError):
     """A model file cannot be served: unreadable, metadata incomplete, graph off the contract, or probe not finite."""
 
     status_code = 422
+
+
+class ClientDisconnected(ServiceError):
+    """The client closed the connection before its body was read; the answer reaches nobody."""
+
+    status_code = 499

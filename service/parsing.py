@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 import orjson
-from starlette.requests import Request
+from starlette.requests import ClientDisconnect, Request
 
-from service.errors import BadRequest, InvalidInput, PayloadTooLarge
+from service.errors import BadRequest, ClientDisconnected, InvalidInput, PayloadTooLarge
 from service.model_contract import INPUT_TENSORS
 
 __all__ = [
@@ -48,17 +48,21 @@ def scope_header(scope: Mapping[str, Any], name: bytes) -> str | None:
 
 
 async def read_body(request: Request, *, limit: int) -> bytes:
-    """The request body; raises :class:`PayloadTooLarge` as soon as it is over ``limit`` bytes."""
+    """The request body; raises :class:`PayloadTooLarge` as soon as it is over ``limit`` bytes and
+    :class:`ClientDisconnected` if the client goes away before the end."""
     declared = scope_header(request.scope, b"content-length")
     if declared is not None and declared.isascii() and declared.isdigit() and int(declared) > limit:
         raise PayloadTooLarge(f"body: expected at most {limit} bytes, got {int(declared)}")
     chunks: list[bytes] = []
     size = 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise PayloadTooLarge(f"body: expected at most {limit} bytes, got more")
-        chunks.append(chunk)
+    try:
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise PayloadTooLarge(f"body: expected at most {limit} bytes, got more")
+            chunks.append(chunk)
+    except ClientDisconnect:
+        raise ClientDisconnected(f"body: the client closed the connection after {size} bytes") from None
     return b"".join(chunks)
 
 

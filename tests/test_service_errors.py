@@ -218,3 +218,37 @@ def test_unexpected_errors_are_a_fixed_500_detail(tmp_path: Path, monkeypatch: p
     assert response.status_code == 500 and response.json() == {"detail": "internal error"}
     assert "secret" not in response.text and still_serving == 200
     assert 'dpc_http_errors_total{route="/v1/control",status="500"} 1' in metrics
+
+
+@pytest.mark.parametrize("route", ["/v1/control", "/v1/control/batch", "/v2/models/policy/infer"])
+def test_a_client_gone_mid_body_is_a_499_not_a_server_error(tmp_path: Path, route: str,
+                                                            caplog: pytest.LogCaptureFixture) -> None:
+    import asyncio
+
+    write_policy_onnx(tmp_path / "policy.onnx", ny=NY, nu=NU, nd=ND)
+    app = create_app(Settings(model_dir=tmp_path))
+    messages = [{"type": "http.request", "body": b'{"past_outputs": [', "more_body": True},
+                {"type": "http.disconnect"}]
+    sent: list[dict[str, Any]] = []
+
+    async def receive() -> dict[str, Any]:
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+             "path": route, "raw_path": route.encode(), "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", b"application/json"), (b"content-length", b"5000")],
+             "client": ("127.0.0.1", 50000), "server": ("127.0.0.1", 8000)}
+
+    async def call() -> None:
+        async with app.router.lifespan_context(app):
+            await app(scope, receive, send)
+
+    with caplog.at_level("INFO"):
+        asyncio.run(call())
+    assert sent[0]["status"] == 499
+    assert not [r for r in caplog.records if r.levelname == "ERROR"]  # no traceback, no "unexpected error"
+    counted_route = "/v2/models/{name}/infer" if route.startswith("/v2") else route
+    assert app.state.metrics.errors.values == {(counted_route, "499"): 1.0}
