@@ -31,6 +31,12 @@ def _escape(value: str) -> str:
     return value.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
 
 
+def _number(value: float) -> str:
+    """A sample value in full: whole counts as integers (``1234567``, where ``:g`` wrote ``1.23457e+06`` and
+    lost every increment below 5), other values as Python's shortest round-trip text."""
+    return str(int(value)) if value.is_integer() and abs(value) < 2.0**53 else repr(value)
+
+
 def _labels(names: tuple[str, ...], values: tuple[str, ...], extra: str = "") -> str:
     parts = [f'{name}="{_escape(value)}"' for name, value in zip(names, values, strict=True)]
     if extra:
@@ -52,7 +58,7 @@ class Counter:
     def render(self) -> list[str]:
         lines = [f"# HELP {self.name} {self.help}", f"# TYPE {self.name} counter"]
         for key, value in sorted(self.values.items()):
-            lines.append(f"{self.name}{_labels(self.label_names, key)} {value:g}")
+            lines.append(f"{self.name}{_labels(self.label_names, key)} {_number(value)}")
         return lines
 
 
@@ -85,9 +91,9 @@ class Histogram:
                 cumulative += count
                 le = "+Inf" if bound == float("inf") else f"{bound:g}"
                 bucket_labels = _labels(self.label_names, key, f'le="{le}"')
-                lines.append(f"{self.name}_bucket{bucket_labels} {cumulative:g}")
-            lines.append(f"{self.name}_sum{_labels(self.label_names, key)} {series[-1]:.9g}")
-            lines.append(f"{self.name}_count{_labels(self.label_names, key)} {cumulative:g}")
+                lines.append(f"{self.name}_bucket{bucket_labels} {_number(cumulative)}")
+            lines.append(f"{self.name}_sum{_labels(self.label_names, key)} {_number(series[-1])}")
+            lines.append(f"{self.name}_count{_labels(self.label_names, key)} {_number(cumulative)}")
         return lines
 
 

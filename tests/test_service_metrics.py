@@ -69,3 +69,14 @@ def test_label_values_are_escaped() -> None:
     metrics = Metrics()
     metrics.requests.inc(('/a"b', "GET", "200", "m\\n"))
     assert 'route="/a\\"b"' in metrics.render() and 'model="m\\\\n"' in metrics.render()
+
+
+def test_large_counts_and_sums_are_written_in_full() -> None:
+    metrics = Metrics()
+    metrics.observe_inference(model="m", seconds=0.000123456789, trajectories=1_234_567, clipped=0, fallbacks=0)
+    metrics.observe_inference(model="m", seconds=1.0, trajectories=7, clipped=2**60, fallbacks=0)
+    samples = dict(line.rsplit(" ", 1) for line in metrics.render().splitlines() if not line.startswith("#"))
+    assert samples['dpc_trajectories_total{model="m"}'] == "1234574"  # ':g' wrote 1.23457e+06 for both calls
+    assert float(samples['dpc_clipped_entries_total{model="m"}']) == 2.0**60
+    assert samples['dpc_inference_duration_seconds_sum{model="m"}'] == repr(1.000123456789)
+    assert samples['dpc_inference_duration_seconds_count{model="m"}'] == "2"
