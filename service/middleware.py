@@ -20,6 +20,8 @@ __all__ = ["RequestContextMiddleware"]
 
 access_logger = logging.getLogger("service.access")
 
+_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+
 
 class RequestContextMiddleware:
     """Wraps every HTTP request: id, timing, access log, metrics."""
@@ -60,8 +62,8 @@ class RequestContextMiddleware:
             route = scope.get("route")
             route_path = getattr(route, "path", "unmatched")
             model = state.get("model", "")
-            self.metrics.observe_request(route=route_path, method=scope["method"], status=status, model=model,
-                                         seconds=seconds)
+            method = scope["method"] if scope["method"] in _METHODS else "other"  # a bounded label (h11 passes any)
+            self.metrics.observe_request(route=route_path, method=method, status=status, model=model, seconds=seconds)
             if self.access_log:
                 access_logger.info("request", extra={"request_id": request_id, "method": scope["method"],
                                                      "route": route_path,

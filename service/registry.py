@@ -98,7 +98,11 @@ class ModelRegistry:
         path = self.model_dir / f"{name}.onnx"
         if path.stem != name or path.parent != self.model_dir:
             raise ModelNotFound(f"model name {name!r} is not a plain file stem")
-        if not path.is_file():
+        try:
+            found = path.is_file()
+        except OSError as error:  # e.g. a name too long for the file system: no such model either
+            raise ModelNotFound(f"model {name!r}: no file {path} ({error.strerror})") from None
+        if not found:
             raise ModelNotFound(f"model {name!r}: no file {path}")
         with self._reload_lock:
             policy = self._load_file(path)

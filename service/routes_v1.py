@@ -115,11 +115,13 @@ async def reload_model(name: str, request: Request, caller: CallerDep, registry:
     model keeps serving. Requests in flight finish on the model they started with."""
     caller.require_admin()
     caller.require_model(name)  # an admin key limited to some models reloads only those
-    request.scope["state"]["model"] = name
     serving = name in {policy.name for policy in registry.all()}
+    if serving:  # a metrics label only for names that are models: any caller can send any name
+        request.scope["state"]["model"] = name
     try:
         new, old = await anyio.to_thread.run_sync(registry.reload, name)
     except ModelLoadError as error:
         keeps = "the loaded model keeps serving" if serving else "no model of that name was loaded"
         raise ModelLoadError(f"reload refused, {keeps}: {error}") from None
+    request.scope["state"]["model"] = new.name
     return ReloadResponse(model=new.info, previous_sha256=old.sha256 if old else None)

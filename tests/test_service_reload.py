@@ -93,12 +93,25 @@ def test_a_bad_file_is_refused_and_the_old_model_keeps_serving(tmp_path: Path, w
     assert 'dpc_http_errors_total{route="/v1/models/{name}/reload",status="422"} 1' in metrics
 
 
-@pytest.mark.parametrize("name", ["missing", "..%2Fpolicy", "sub%2Fpolicy"])
-def test_reload_of_no_such_file_is_a_404(tmp_path: Path, name: str) -> None:
+@pytest.mark.parametrize("name", ["missing", "..%2Fpolicy", "sub%2Fpolicy", "x" * 300],
+                         ids=["missing", "dot-dot", "sub-dir", "name-too-long"])
+def test_reload_of_no_such_file_is_a_404_and_adds_no_metrics_series(tmp_path: Path, name: str) -> None:
     write_policy_onnx(tmp_path / "policy.onnx", **DIMS)
     with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
         response = client.post(f"/v1/models/{name}/reload")
+        metrics = client.get("/metrics").text
     assert response.status_code == 404
+    assert name.replace("%2F", "/") not in metrics and "model=\"\"} 1" in metrics  # no series per name sent
+
+
+def test_unknown_methods_share_one_metrics_label(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", **DIMS)
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        for method in ("ZZ1", "ZZ2", "ZZ3"):
+            client.request(method, "/v1/control")
+        metrics = client.get("/metrics").text
+    assert 'dpc_http_requests_total{route="/v1/control",method="other",status="405",model=""} 3' in metrics
+    assert "ZZ" not in metrics
 
 
 def test_policies_in_use_keep_working_across_reloads(tmp_path: Path) -> None:
