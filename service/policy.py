@@ -28,6 +28,7 @@ __all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "float32_inside", "probe_
 
 _FLOAT32 = np.dtype(np.float32)
 _BOUND_PAIRS: tuple[tuple[str, str], ...] = (("output_lower", "output_upper"), ("input_lower", "input_upper"))
+_BOUND_NAMES = tuple(name for pair in _BOUND_PAIRS for name in pair)
 
 FALLBACKS: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "midpoint": lambda lower, upper: 0.5 * (lower + upper),
@@ -51,6 +52,12 @@ class PolicyOutputs:
 
 def _no_prefix(row: int) -> str:
     return ""
+
+
+def _shown(value: np.generic) -> str:
+    """A number for a message, as short as it can be and still read back as itself: ``30``, ``0.50000001``."""
+    short = f"{value:g}"
+    return short if float(short) == float(value) else str(value)  # numpy's shortest text for its own precision
 
 
 def float32_inside(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -253,9 +260,11 @@ class OnnxPolicy:
                     raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected {expected}, got {value}")
         lower = np.maximum(feed["input_lower"], self.input_min)
         upper = np.minimum(feed["input_upper"], self.input_max)
-        # input_lower > input_upper implies lower > upper, so two comparisons clear the valid request
-        if np.count_nonzero(feed["output_lower"] > feed["output_upper"]) or np.count_nonzero(lower > upper):
-            self._refuse_bounds(feed, lower, upper, row_prefix=row_prefix)
+        given = {name: feed[name] if inputs.get(name) is None else inputs[name] for name in _BOUND_NAMES}
+        # lower <= upper as given (float32 rounds 0.50000001 and 0.5 alike); then within the physical limits
+        if (np.count_nonzero(given["output_lower"] > given["output_upper"])
+                or np.count_nonzero(given["input_lower"] > given["input_upper"]) or np.count_nonzero(lower > upper)):
+            self._refuse_bounds(given, feed, lower, upper, row_prefix=row_prefix)
         feed["_lower"], feed["_upper"] = lower, upper
         for field in ("input_lower", "input_upper"):  # bounds float32 may not hold: checked again after the clip
             given = inputs.get(field)
@@ -268,17 +277,17 @@ class OnnxPolicy:
         values = np.concatenate([feed[field].ravel() for field in INPUT_TENSORS])
         return np.count_nonzero(np.isfinite(values)) == values.size  # one pass over every input
 
-    def _refuse_bounds(self, feed: Mapping[str, np.ndarray], lower: np.ndarray, upper: np.ndarray, *,
-                       row_prefix: Callable[[int], str]) -> None:
-        """Raise :class:`InvalidInput` for the first of: lower > upper (output, then input bounds), bounds that do
-        not meet the physical limits."""
+    def _refuse_bounds(self, given: Mapping[str, np.ndarray], feed: Mapping[str, np.ndarray], lower: np.ndarray,
+                       upper: np.ndarray, *, row_prefix: Callable[[int], str]) -> None:
+        """Raise :class:`InvalidInput` for the first of: lower > upper as ``given`` (output, then input bounds),
+        bounds that do not meet the physical limits."""
         for lower_name, upper_name in _BOUND_PAIRS:
-            bad = feed[lower_name] > feed[upper_name]
+            bad = given[lower_name] > given[upper_name]
             if bad.any():
                 row, t, j = np.argwhere(bad)[0]
-                raise InvalidInput(f"{row_prefix(int(row))}{lower_name}[{t}][{j}] = {feed[lower_name][row, t, j]:g} "
-                                   f"is above {upper_name}[{t}][{j}] = {feed[upper_name][row, t, j]:g}; "
-                                   "expected lower <= upper")
+                raise InvalidInput(f"{row_prefix(int(row))}{lower_name}[{t}][{j}] = "
+                                   f"{_shown(given[lower_name][row, t, j])} is above {upper_name}[{t}][{j}] = "
+                                   f"{_shown(given[upper_name][row, t, j])}; expected lower <= upper")
         row, t, j = np.argwhere(lower > upper)[0]
         raise InvalidInput(
             f"{row_prefix(int(row))}input_lower/input_upper[{t}][{j}] = [{feed['input_lower'][row, t, j]:g}, "

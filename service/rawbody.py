@@ -130,15 +130,16 @@ def _parse_numbers(texts: Sequence[bytes]) -> np.ndarray | None:
     return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
-FLOAT64_FIELDS = frozenset({"input_lower", "input_upper"})
-"""Fields handed on in float64: the policy checks its float32 controls against the input bounds as sent (a bound
-float32 cannot hold, such as 0.2000000049, would otherwise be met only as its nearest float32, 0.2)."""
+FLOAT64_FIELDS = frozenset({"output_lower", "output_upper", "input_lower", "input_upper"})
+"""Fields handed on in float64: the policy checks lower <= upper on the bounds as sent (float32 rounds 0.50000001
+and 0.5 alike) and its float32 controls against the input bounds as sent (a bound float32 cannot hold, such as
+0.2000000049, would otherwise be met only as its nearest float32, 0.2)."""
 
 
 def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]],
               defaults: Mapping[str, np.ndarray]) -> dict[str, np.ndarray | None] | None:
     """Every input field of ``items`` stacked into an array (B, time, dim) of finite values (magnitudes below
-    2**53): float32, the input bounds float64 (:data:`FLOAT64_FIELDS`); or None if not sure.
+    2**53): float32, the bounds float64 (:data:`FLOAT64_FIELDS`); or None if not sure.
 
     ``shapes`` gives (time, dim) per field of ``INPUT_TENSORS``; ``defaults`` (time, dim) fills the items that
     leave an optional field out; a field that every item leaves out is None (the policy applies its limits). A

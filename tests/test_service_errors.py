@@ -62,6 +62,14 @@ def _input_lower_above_upper(body: dict) -> None:
     body["input_lower"][2][0], body["input_upper"][2][0] = 0.9, 0.1
 
 
+def _output_lower_above_upper_below_float32_step(body: dict) -> None:
+    body["output_lower"][5][2], body["output_upper"][5][2] = 23.0000001, 23.0  # one float32 both
+
+
+def _input_lower_above_upper_below_float32_step(body: dict) -> None:
+    body["input_lower"][1][1], body["input_upper"][1][1] = 0.50000001, 0.5  # one float32 both
+
+
 def _outside_physical_limits(body: dict) -> None:
     body["input_lower"][0][1], body["input_upper"][0][1] = 2.0, 3.0  # limits are [0, 1]
 
@@ -94,6 +102,10 @@ BAD_BODIES = [
      "output_lower[7][1] = 24 is above output_upper[7][1] = 23; expected lower <= upper"),
     ("input-lower-above-upper", _input_lower_above_upper, 422,
      "input_lower[2][0] = 0.9 is above input_upper[2][0] = 0.1; expected lower <= upper"),
+    ("output-lower-above-upper-within-a-float32-step", _output_lower_above_upper_below_float32_step, 422,
+     "output_lower[5][2] = 23.0000001 is above output_upper[5][2] = 23; expected lower <= upper"),
+    ("input-lower-above-upper-within-a-float32-step", _input_lower_above_upper_below_float32_step, 422,
+     "input_lower[1][1] = 0.50000001 is above input_upper[1][1] = 0.5; expected lower <= upper"),
     ("outside-physical-limits", _outside_physical_limits, 422,
      "input_lower/input_upper[0][1] = [2, 3] does not meet the model's physical limits [0, 1] of 'input_1'"),
     ("unknown-model", _set("model", "other"), 404, "model 'other' is not loaded; expected one of ['policy']"),
