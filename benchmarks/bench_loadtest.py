@@ -172,7 +172,7 @@ def run_row(service: Service, *, workers: int, mode: str, buildings: int, durati
     days = min(365, max(14, math.ceil(duration * 2000.0 / buildings / 96.0)))
     command = [sys.executable, "-m", "emulator", "loadtest", "--url", service.url, "--buildings", str(buildings),
                "--duration", str(duration), "--days", str(days), "--as-fast-as-possible", "--out", str(report_dir),
-               "--no-progress",
+               "--no-progress", "--max-error-share", "1",  # timeouts at saturation are figures here
                "--max-connections", str(min(buildings, connections)), *extra]
     if mode == "batch":
         command += ["--batch", "--batch-size", "64"]

@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the chosen command; returns the process exit code.
 
     Bad input that a command raises as a ``ValueError`` (every error class of the package is one) or an
-    ``OSError`` (a missing or unreadable file) ends in one line on stderr and exit code 2, not a traceback.
+    ``OSError`` (a missing or unreadable file) ends in one line on stderr and exit code 2, not a traceback; a
+    Ctrl-C that the command does not handle itself in one line and 130.
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -42,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as error:
         print(f"{parser.prog} {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C before a command's own handling (set-up, warm-up): nothing to report
+        print(f"{parser.prog} {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

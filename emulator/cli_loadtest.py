@@ -6,11 +6,14 @@ import argparse
 import asyncio
 import json
 import os
+import signal
+import sys
 from pathlib import Path
+from typing import Any
 
 from emulator.cli_types import nonnegative_float, nonnegative_int, positive_float, positive_int
 
-__all__ = ["HELP", "add_arguments", "run"]
+__all__ = ["HELP", "add_arguments", "run", "verdict"]
 
 HELP = ("Load-test the service: N virtual buildings, each closing its own loop over HTTP at once (loopback "
         "targets only unless --allow-remote); prints a table and writes report.json and latency.png.")
@@ -58,12 +61,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seed of noise, schedule shifts and start offsets")
     parser.add_argument("--noise-sigma-k", type=nonnegative_float, default=0.05,
                         help="sensor noise std, K (default 0.05)")
+    parser.add_argument("--max-error-share", type=nonnegative_float, default=0.0,
+                        help="exit 1 if more than this share of the requests failed (errors, timeouts; default 0: "
+                        "any failure fails the run)")
     parser.add_argument("--out", type=Path, required=True, help="output directory of the report")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the load test; returns 0 when every answer was inside its bounds, else 1."""
+    """Run the load test; returns 0 when every answer was inside its bounds and at most ``--max-error-share`` of
+    the requests failed, 1 otherwise, 130 when stopped by Ctrl-C or SIGTERM (the report of the requests answered
+    so far is written)."""
     import httpx
     import pandas as pd
 
@@ -99,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
     if args.disturbances is not None and args.weather is not None:
         raise ValueError("--weather feeds the built-in disturbances; --disturbances brings its own: give one of them")
+    _check_writable(args.out)  # before the run, not after it
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
     try:
@@ -115,7 +124,10 @@ def run(args: argparse.Namespace) -> int:
         return builtin_disturbances(envelope, start=first, steps=steps, horizon=horizon, weather=args.weather,
                                     seed=args.seed)
 
-    disturbances = weather(0)
+    try:
+        disturbances = weather(0)
+    except ValueError as error:
+        raise ValueError(f"--days / --warmup-h / --start: {error}") from None
     with httpx.Client(base_url=args.url, timeout=args.timeout_s) as http:
         template = ControlClient.connect(
             http, model=args.model, fallback=RuleBasedController(hydronics, ts=envelope.ts),
@@ -127,9 +139,17 @@ def run(args: argparse.Namespace) -> int:
                        progress=not args.no_progress)
 
     async def load() -> LoadResult:
-        async with open_client(args.url, allow_remote=args.allow_remote, max_connections=args.max_connections,
-                               timeout_s=args.timeout_s) as client:
-            return await run_fleet(fleet, client, config=load_config, progress=not args.no_progress)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGINT, signal.SIGTERM):  # a stopped run writes its report, as the loop's does
+            loop.add_signal_handler(signum, stop.set)
+        try:
+            async with open_client(args.url, allow_remote=args.allow_remote, max_connections=args.max_connections,
+                                   timeout_s=args.timeout_s) as client:
+                return await run_fleet(fleet, client, config=load_config, progress=not args.no_progress, stop=stop)
+        finally:
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(signum)
 
     result = asyncio.run(load())
     summary = write_report(args.out, result, ts=envelope.ts, url=args.url, model=template.info.name,
@@ -141,4 +161,34 @@ def run(args: argparse.Namespace) -> int:
                            zones=list(envelope.zone_names))
     print(format_table(summary))
     print(json.dumps({"report": str(args.out / "report.json"), "plot": str(args.out / "latency.png")}))
-    return 0 if summary["outside_bounds"] == 0 else 1
+    if not result.complete:
+        print("loadtest: stopped; the report holds the requests answered so far", file=sys.stderr)
+        return 130
+    failures = verdict(summary, max_error_share=args.max_error_share)
+    for failure in failures:
+        print(f"loadtest: FAILED: {failure}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def verdict(summary: dict[str, Any], *, max_error_share: float) -> list[str]:
+    """Why a finished run fails (empty: it passes): answers outside their bounds, or more than
+    ``max_error_share`` of the requests failed."""
+    failures = []
+    if summary["outside_bounds"]:
+        failures.append(f"{summary['outside_bounds']} answers outside their input bounds")
+    if summary["error_share"] > max_error_share:
+        failures.append(f"{summary['error_share']:.1%} of the requests failed (errors by type: "
+                        f"{summary['requests']['errors_by_type']}), more than --max-error-share {max_error_share:.1%}")
+    return failures
+
+
+def _check_writable(out: Path) -> None:
+    """Create ``out`` and write a file into it, so that a run's results are never lost to a bad --out."""
+    import tempfile
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as error:
+        raise ValueError(f"--out {out}: cannot write there ({error.strerror})") from None

@@ -341,6 +341,9 @@ class LoadResult:
     """Wall-clock time of the start, s since the epoch (to line the run up with other measurements)."""
     buildings: tuple[VirtualBuilding, ...] = field(repr=False)
     """The buildings, for their KPIs."""
+    complete: bool = True
+    """False when the run was stopped before its budget was used up (the requests answered so far are kept;
+    the ones in flight at the stop are not counted)."""
 
     @property
     def requests(self) -> int:
@@ -491,6 +494,8 @@ async def _building_loop(vb: VirtualBuilding, fleet: Fleet, sender: _Sender, *, 
     next_tick = t0 + (0.0 if config.as_fast_as_possible else float(fleet.start_offsets[vb.index]) * interval)
     while True:
         if not config.as_fast_as_possible:
+            if next_tick >= deadline:  # no turn left in the budget: end now rather than sleep past it
+                return
             wait = next_tick - time.perf_counter()
             if wait > 0:
                 await asyncio.sleep(wait)
@@ -549,9 +554,10 @@ async def _ticker(bar: tqdm, tally: _Tally, t0: float, duration_s: float) -> Non
                         errors=sum(tally.errors.values()), refresh=True)
 
 
-async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig,
-                    progress: bool = False) -> LoadResult:
-    """Run every building's loop concurrently against the service behind ``http`` until a budget is used up."""
+async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig, progress: bool = False,
+                    stop: asyncio.Event | None = None) -> LoadResult:
+    """Run every building's loop concurrently against the service behind ``http`` until a budget is used up, or
+    until ``stop`` is set (then the result holds the requests answered so far, ``complete`` False)."""
     tally = _Tally()
     headers = {"Content-Type": "application/json"}
     if config.api_key:
@@ -571,10 +577,24 @@ async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig
     started_unix = time.time() - (time.perf_counter() - t0)
     bar = tqdm(total=int(config.duration_s), desc="load", unit="s", disable=not progress)
     ticker = asyncio.create_task(_ticker(bar, tally, t0, config.duration_s)) if progress else None
+    loops = asyncio.gather(*(_building_loop(vb, fleet, sender, config=config, tally=tally, t0=t0,
+                                            deadline=deadline) for vb in fleet.buildings))
+    stopped = asyncio.ensure_future(stop.wait()) if stop is not None else None
+    complete = True
     try:
-        await asyncio.gather(*(_building_loop(vb, fleet, sender, config=config, tally=tally, t0=t0,
-                                              deadline=deadline) for vb in fleet.buildings))
+        if stopped is None:
+            await loops
+        else:
+            await asyncio.wait({loops, stopped}, return_when=asyncio.FIRST_COMPLETED)
+            if not loops.done():  # stopped: the requests in flight are dropped, the answered ones kept
+                complete = False
+                loops.cancel()
+                await asyncio.gather(loops, return_exceptions=True)
+            else:
+                loops.result()  # a building's exception, if any
     finally:
+        if stopped is not None:
+            stopped.cancel()
         elapsed = time.perf_counter() - t0
         if ticker is not None:
             ticker.cancel()
@@ -588,5 +608,5 @@ async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig
         status_counts=dict(sorted(tally.status.items())), error_counts=dict(sorted(tally.errors.items())),
         outside_bounds=int(tally.outside), outside_bounds_entries=int(tally.outside_entries),
         http_calls=tally.http_calls, late_steps=tally.late, client_cpu_s=time.process_time() - cpu0,
-        started_unix_s=started_unix, buildings=fleet.buildings,
+        started_unix_s=started_unix, buildings=fleet.buildings, complete=complete,
     )

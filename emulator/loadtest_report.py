@@ -52,6 +52,7 @@ def summarize(result: LoadResult, *, ts: float, **extra: Any) -> dict[str, Any]:
         "settings": extra,
         "machine": machine_info(),
         "started_unix_s": result.started_unix_s,
+        "complete": result.complete,
         "elapsed_s": result.elapsed_s,
         "requests": {
             "sent": result.requests,
@@ -63,6 +64,7 @@ def summarize(result: LoadResult, *, ts: float, **extra: Any) -> dict[str, Any]:
         },
         "throughput_rps": result.requests / elapsed,
         "ok_rps": float(ok.sum()) / elapsed,
+        "error_share": float((~ok).sum()) / max(result.requests, 1),
         "latency_ms": _latency_ms(result.latency_s),
         "latency_ok_ms": _latency_ms(result.latency_s[ok]),
         "http_call_ms": _latency_ms(result.http_s),
@@ -85,8 +87,10 @@ def summarize(result: LoadResult, *, ts: float, **extra: Any) -> dict[str, Any]:
 
 def format_table(summary: dict[str, Any]) -> str:
     """A plain-text table of the summary (the per-building KPIs are in the JSON)."""
-    req, lat, fleet = summary["requests"], summary["latency_ms"], summary["fleet"]
+    req, lat, fleet = summary["requests"], summary["latency_ok_ms"], summary["fleet"]
+    failed = req["sent"] - req["ok"]
     rows = [
+        *([("run", "STOPPED before its budget: the requests answered so far")] if not summary["complete"] else []),
         ("requests sent", f"{req['sent']}"),
         ("answered, by status", ", ".join(f"{k}: {v}" for k, v in req["answered_by_status"].items()) or "-"),
         ("errors, by type", ", ".join(f"{k}: {v}" for k, v in req["errors_by_type"].items()) or "0"),
@@ -95,7 +99,10 @@ def format_table(summary: dict[str, Any]) -> str:
         ("elapsed", f"{summary['elapsed_s']:.2f} s"),
         ("throughput", f"{summary['throughput_rps']:.1f} req/s ({summary['ok_rps']:.1f} ok/s)"),
         ("latency p50 / p95 / p99 / max", f"{lat['p50']:.2f} / {lat['p95']:.2f} / {lat['p99']:.2f} / "
-                                          f"{lat['max']:.2f} ms"),
+                                          f"{lat['max']:.2f} ms (answered requests)"),
+        *([("... all requests, failed ones too", "{p50:.2f} / {p95:.2f} / {p99:.2f} / {max:.2f} ms".format(
+            **summary["latency_ms"]))] if failed else []),
+        ("failed requests", f"{failed} ({summary['error_share']:.1%})"),
         ("HTTP call alone p50 / p99", f"{summary['http_call_ms']['p50']:.2f} / {summary['http_call_ms']['p99']:.2f} ms "
                                       "(without the wait for a connection or a batch)"),
         ("answers outside input bounds", f"{summary['outside_bounds']} (must be 0)"),

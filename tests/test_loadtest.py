@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -100,7 +102,7 @@ def test_public_surface() -> None:
                    and getattr(value, "__module__", module.__name__) == module.__name__ and callable(value)}
         assert defined <= set(module.__all__), module.__name__
         assert all(hasattr(module, name) for name in module.__all__)
-    assert sorted(cli.__all__) == ["HELP", "add_arguments", "run"]
+    assert sorted(cli.__all__) == ["HELP", "add_arguments", "run", "verdict"]
 
 
 # targets and settings -------------------------------------------------------------------------------------------
@@ -362,3 +364,72 @@ def test_summary_of_an_empty_run_is_defined(served: tuple[object, ControlClient]
     summary = summarize(empty, ts=fleet.ts)
     assert summary["latency_ms"]["p99"] == 0.0 and summary["throughput_rps"] == 0.0
     assert summary["fleet"]["simulated_steps"] == 0
+
+
+def test_a_fixed_rate_run_ends_at_its_duration_not_at_the_next_tick(served: tuple[object, ControlClient]) -> None:
+    app, template = served
+    fleet = fleet_of(template, 4, seed=1)
+    result = run_in_process(app, fleet, LoadConfig(duration_s=0.3, step_interval_s=30.0))
+    assert result.elapsed_s < 0.3 + 0.5  # each building used to sleep to its next tick, 30 s later
+    assert result.requests == sum(1 for offset in fleet.start_offsets if offset * 30.0 < 0.3)
+    assert result.complete
+
+
+def test_a_stopped_run_keeps_the_answers_so_far(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    fleet = fleet_of(template, 4)
+
+    async def handler(request: httpx.Request) -> httpx.Response:
+        await asyncio.sleep(0.01)
+        body = orjson.loads(request.content)
+        return _answer(body, np.asarray(body["input_lower"]))
+
+    async def go() -> tuple[LoadResult, float]:
+        stop = asyncio.Event()
+        asyncio.get_running_loop().call_later(0.3, stop.set)
+        started = time.perf_counter()
+        async with httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://testserver") as http:
+            result = await run_fleet(fleet, http, config=LoadConfig(duration_s=30.0, as_fast_as_possible=True),
+                                     stop=stop)
+        return result, time.perf_counter() - started
+
+    result, took = asyncio.run(go())
+    assert not result.complete and took < 1.0 and result.requests >= 4
+    assert set(result.outcome) == {"ok"} and sum(vb.steps for vb in fleet.buildings) == result.requests
+
+
+def test_failed_requests_fail_the_run_and_lead_the_table(served: tuple[object, ControlClient]) -> None:
+    from emulator.cli_loadtest import verdict
+
+    _, template = served
+    fleet = fleet_of(template, 2)
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        body = orjson.loads(request.content)
+        if _building_of(request) == 0:
+            return httpx.Response(500, json={"detail": "internal error"})
+        return _answer(body, np.asarray(body["input_lower"]))
+
+    result = run_mocked(fleet, LoadConfig(duration_s=30.0, max_requests=20, as_fast_as_possible=True), handler)
+    summary = summarize(result, ts=fleet.ts)
+    failed = fleet.buildings[0].steps
+    assert summary["error_share"] == pytest.approx(failed / 20) and failed >= 1
+    assert verdict(summary, max_error_share=0.0) == [
+        f"{failed / 20:.1%} of the requests failed (errors by type: {{'http_500': {failed}}}), more than "
+        "--max-error-share 0.0%"]
+    assert verdict(summary, max_error_share=1.0) == []
+    table = format_table(summary)
+    ok_ms = result.latency_s[np.asarray(result.outcome) == "ok"] * 1000.0
+    assert f"{np.percentile(ok_ms, 50):.2f} / " in table.split("latency p50 / p95 / p99 / max", 1)[1].splitlines()[0]
+    assert re.search(rf"\nfailed requests +{failed} \({failed / 20:.1%}\)\n", table)
+    assert "... all requests, failed ones too" in table
+
+
+def test_an_unwritable_out_is_refused_before_the_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from emulator.__main__ import main
+
+    (tmp_path / "a-file").write_text("")
+    code = main(["loadtest", "--url", "http://127.0.0.1:9", "--out", str(tmp_path / "a-file" / "report"),
+                 "--no-progress"])
+    assert code == 2
+    assert f"--out {tmp_path / 'a-file' / 'report'}: cannot write there" in capsys.readouterr().err

@@ -139,3 +139,34 @@ def _loadtest_dead(server: str, plant_files: tuple[Path, Path]) -> dict:
                                                                   as_fast_as_possible=True))
 
     return summarize(asyncio.run(go()), ts=envelope.ts)
+
+
+@pytest.mark.parametrize("signum", [2, 15], ids=["SIGINT", "SIGTERM"])
+def test_a_stopped_command_writes_the_report_so_far(server: str, plant_files: tuple[Path, Path], tmp_path: Path,
+                                                     signum: int) -> None:
+    import signal
+
+    envelope, disturbances = plant_files
+    out = tmp_path / "load"
+    before = _control_requests(server)
+    process = subprocess.Popen([sys.executable, "-m", "emulator", "loadtest", "--url", server, "--envelope",
+                                str(envelope), "--disturbances", str(disturbances), "--days", "1", "--warmup-h", "2",
+                                "--buildings", "3", "--duration", "60", "--step-interval", "0.05", "--out", str(out),
+                                "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60.0
+    while _control_requests(server) < before + 3 and time.monotonic() < deadline:  # the load has begun
+        time.sleep(0.1)
+    process.send_signal(signal.Signals(signum))
+    stdout, stderr = process.communicate(timeout=30)
+    assert process.returncode == 130, stderr[-2000:]
+    report = json.loads((out / "report.json").read_text())
+    assert report["complete"] is False and report["requests"]["sent"] == report["requests"]["ok"] > 0
+    assert "STOPPED before its budget" in stdout and "the report holds the requests answered so far" in stderr
+    assert "Traceback" not in stderr
+
+
+def _control_requests(server: str) -> float:
+    """POST /v1/control requests the server has answered with 200 so far (its /metrics)."""
+    text = httpx.get(f"{server}/metrics", timeout=5.0).text
+    return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+               if line.startswith('dpc_http_requests_total{route="/v1/control",') and 'status="200"' in line)
