@@ -5,7 +5,12 @@
 
 Starts ``python -m service`` on a free loopback port, waits until ``/readyz`` answers 200, runs the command with
 every ``{url}`` replaced by the service's base URL, stops the service (SIGTERM, then SIGKILL) and exits with the
-command's exit code. Standard library only: the service runs in its own process.
+command's exit code (128 + N if a signal N ended it). Standard library only: the service runs in its own process.
+
+Signals: the service and the command run in their own sessions, so that a Ctrl-C in the terminal reaches this
+script alone. A SIGINT or SIGTERM to it is passed to the command once, and the script waits for the command to
+finish its own handling (``emulator loop`` writes the report of the steps so far) before it stops the service;
+before the command has started, the signal stops the service and ends the script (130 or 143).
 """
 
 from __future__ import annotations
@@ -54,6 +59,37 @@ def wait_ready(url: str, process: subprocess.Popen[bytes], *, timeout_s: float) 
     raise ServiceStartError(f"{url} did not answer 200 within {timeout_s:.0f} s")
 
 
+class _Stopped(Exception):
+    """A SIGINT or SIGTERM came before the command started."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _exit_code(returncode: int) -> int:
+    """A process's exit code as a shell reports it: 128 + N for a process ended by signal N."""
+    return 128 - returncode if returncode < 0 else returncode
+
+
+def _loopback_ipv4(host: str) -> str:
+    """``host`` if it is an IPv4 loopback address (``localhost`` is 127.0.0.1); raises ValueError otherwise."""
+    import ipaddress
+
+    if host == "localhost":
+        return "127.0.0.1"
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        address = None
+    if address is None or address.version != 4:
+        raise ValueError(f"--host: expected an IPv4 loopback address such as 127.0.0.1, got {host!r}")
+    if not address.is_loopback:
+        raise ValueError(f"--host: expected an IPv4 loopback address such as 127.0.0.1 (the service runs open, "
+                         f"without API keys, for the command alone), got {host!r}")
+    return host
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model-dir", type=Path, required=True, help="directory of *.onnx policies to serve")
@@ -66,20 +102,39 @@ def main(argv: list[str] | None = None) -> int:
     command = args.command[1:] if args.command[:1] == ["--"] else args.command
     if not command:
         parser.error("give the command to run after --")
-    port = free_port(args.host)
-    url = f"http://{args.host}:{port}"
+    try:
+        host = _loopback_ipv4(args.host)
+    except ValueError as error:
+        parser.error(str(error))
+    if args.log is not None and args.log.is_dir():
+        parser.error(f"--log: expected a file for the service's log, got the directory {args.log}")
+    port = free_port(host)
+    url = f"http://{host}:{port}"
     if args.log:
         args.log.parent.mkdir(parents=True, exist_ok=True)
     log = open(args.log, "ab") if args.log else None  # noqa: SIM115 - closed in finally
+    running: list[subprocess.Popen[bytes]] = []  # the command, once started
+
+    def on_signal(signum: int, frame: object) -> None:
+        if not running:
+            raise _Stopped(signum)
+        if running[0].poll() is None:
+            running[0].send_signal(signum)  # once: the command is in its own session, the terminal's goes here
+
+    previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
     service = subprocess.Popen(
-        [sys.executable, "-m", "service", "--model-dir", str(args.model_dir), "--host", args.host,
+        [sys.executable, "-m", "service", "--model-dir", str(args.model_dir), "--host", host,
          "--port", str(port), "--workers", str(args.workers)],
-        stdout=log, stderr=log, env=os.environ.copy(),
+        stdout=log, stderr=log, env=os.environ.copy(), start_new_session=True,
     )
     try:
         wait_ready(f"{url}/readyz", service, timeout_s=args.ready_timeout)
         print(f"service ready at {url} (pid {service.pid})", file=sys.stderr)
-        return subprocess.call([part.replace("{url}", url) for part in command])
+        running.append(subprocess.Popen([part.replace("{url}", url) for part in command], start_new_session=True))
+        return _exit_code(running[0].wait())
+    except _Stopped as stop:
+        print(f"stopped by {stop} before the command started", file=sys.stderr)
+        return 128 + stop.signum
     except ServiceStartError as error:
         where = f"; the service's log: {args.log}" if args.log else ""
         print(f"error: {error}{where}", file=sys.stderr)
@@ -88,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: cannot run {command[0]!r}: {error.strerror}", file=sys.stderr)
         return 127
     finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         service.send_signal(signal.SIGTERM)
         try:
             service.wait(timeout=15)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -194,3 +195,64 @@ def test_with_service_names_a_command_it_cannot_run(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 127
     assert "error: cannot run 'no-such-command-here': No such file or directory" in done.stderr
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_with_service_passes_a_signal_to_the_command_waits_for_it_then_stops_the_service(
+        tmp_path: Path, signum: signal.Signals) -> None:
+    """The command handles the signal slowly (0.5 s) and exits 3: the script waits for that, exits 3, and stops
+    the service; neither is left running."""
+    from tests.onnx_models import write_policy_onnx
+
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    handled = tmp_path / "handled"
+    slow = ("import signal, sys, time, pathlib\n"
+            "def stop(signum, frame):\n"
+            "    time.sleep(0.5)\n"
+            f"    pathlib.Path({str(handled)!r}).write_text(signal.Signals(signum).name)\n"
+            "    sys.exit(3)\n"
+            "signal.signal(signal.SIGINT, stop)\n"
+            "signal.signal(signal.SIGTERM, stop)\n"
+            "print('command running', flush=True)\n"
+            "time.sleep(60)\n")
+    process = subprocess.Popen([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
+                                str(tmp_path / "service.log"), "--", sys.executable, "-c", slow],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    assert process.stdout is not None and process.stdout.readline().strip() == "command running"
+    process.send_signal(signum)
+    _, stderr = process.communicate(timeout=30)
+    assert process.returncode == 3, stderr
+    assert handled.read_text() == signum.name  # passed on once, and waited for
+    service_pid = int(stderr.split("(pid ", 1)[1].split(")", 1)[0])
+    with pytest.raises(ProcessLookupError):
+        os.kill(service_pid, 0)
+    assert '"msg":"service stopping"' in (tmp_path / "service.log").read_text()
+
+
+def test_with_service_reports_a_command_ended_by_a_signal_as_the_shell_does(tmp_path: Path) -> None:
+    from tests.onnx_models import write_policy_onnx
+
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    done = subprocess.run([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
+                           str(tmp_path / "service.log"), "--", "sh", "-c", "kill -TERM $$"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 128 + signal.SIGTERM
+
+
+@pytest.mark.parametrize(("option", "message"), [
+    (["--host", "::1"], "--host: expected an IPv4 loopback address such as 127.0.0.1, got '::1'"),
+    (["--host", "0.0.0.0"], "--host: expected an IPv4 loopback address such as 127.0.0.1 (the service runs open"),
+    (["--host", "example.org"], "--host: expected an IPv4 loopback address such as 127.0.0.1, got 'example.org'"),
+], ids=["ipv6", "all-interfaces", "name"])
+def test_with_service_refuses_a_host_that_is_not_ipv4_loopback(tmp_path: Path, option: list[str],
+                                                                message: str) -> None:
+    done = subprocess.run([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), *option, "--", "true"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr
+
+
+def test_with_service_refuses_a_log_that_is_a_directory(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log", str(tmp_path),
+                           "--", "true"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 2 and f"--log: expected a file for the service's log, got the directory {tmp_path}" \
+        in done.stderr
