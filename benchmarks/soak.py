@@ -24,6 +24,7 @@ import argparse
 import asyncio
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -262,11 +263,12 @@ def main(argv: list[str] | None = None) -> int:
     errors = sum(r["errors"] for r in rows)
     server_5xx = sum(v for k, v in statuses.items() if k.startswith("5"))
     rss_start, rss_after_1min, rss_end = sampler.samples[0][1], rows[0]["rss_mb"], sampler.samples[-1][1]
-    checks = {
+    later = len(rows) >= 2  # the two trend checks compare minutes: with one, each would compare it with itself
+    checks: dict[str, bool | None] = {
         "zero_errors": errors == 0 and result.outside_bounds == 0 and server_5xx == 0
         and set(result.status_counts) == {"200"},
-        "p99_stable": bool(p99s.max() <= args.p99_ratio * np.median(p99s)),
-        "memory_flat": rss_end <= rss_after_1min * (1.0 + args.rss_growth),
+        "p99_stable": bool(p99s.max() <= args.p99_ratio * np.median(p99s)) if later else None,
+        "memory_flat": bool(rss_end <= rss_after_1min * (1.0 + args.rss_growth)) if later else None,
     }
     busy_s = sampler.samples[-1][2] - sampler.samples[0][2]
     summary = {
@@ -300,10 +302,21 @@ def main(argv: list[str] | None = None) -> int:
           f"errors {result.error_counts or 0}, outside bounds {result.outside_bounds}, server {statuses}")
     print(f"RSS start {rss_start:.1f} MB, after minute 1 {rss_after_1min:.1f} MB, end {rss_end:.1f} MB; "
           f"server CPU {summary['server_cpu_cores']:.2f} cores; load average {load_start} -> {os.getloadavg()}")
-    print("checks: " + ", ".join(f"{name} {'PASS' if ok else 'FAIL'}" for name, ok in checks.items()))
+    verdicts = {True: "PASS", False: "FAIL", None: "n/a (needs 2 minutes or more)"}
+    print("checks: " + ", ".join(f"{name} {verdicts[ok]}" for name, ok in checks.items()))
     print(json.dumps({"report": str(args.out / "soak.json"), "plot": str(args.out / "soak.png")}))
-    return 0 if all(checks.values()) else 1
+    return 0 if all(ok is not False for ok in checks.values()) else 1
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGTERM as Ctrl-C, so that the service is stopped on the way out."""
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        print("soak: interrupted; the service was stopped, no report written", file=sys.stderr)
+        sys.exit(130)
