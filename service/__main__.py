@@ -41,9 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--model-dir", type=Path, default=None,
                         help="directory of *.onnx policies, each served under its file stem (default: "
                              f"${ENV_PREFIX}MODEL_DIR or artifacts)")
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
-    parser.add_argument("--workers", type=int, default=1, help="worker processes, each loads every model (default 1)")
+    parser.add_argument("--host", default=None, help=f"address to bind (default ${ENV_PREFIX}HOST or 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=None, help=f"TCP port (default ${ENV_PREFIX}PORT or 8000)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help=f"worker processes, each loads every model (default ${ENV_PREFIX}WORKERS or 1)")
     parser.add_argument("--api-keys-file", type=Path, default=None,
                         help=f"JSON file of API keys (default: ${ENV_PREFIX}API_KEYS_FILE; none: the service is open)")
     parser.add_argument("--log-level", default=None, help=f"DEBUG, INFO, WARNING... (default ${ENV_PREFIX}LOG_LEVEL "
@@ -79,6 +80,17 @@ def main(argv: list[str] | None = None) -> int:
     2 with a one-line message for bad settings."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    for option, fallback in (("host", "127.0.0.1"), ("port", 8000), ("workers", 1)):  # as the image's CMD reads them
+        if getattr(args, option) is None:
+            variable = f"{ENV_PREFIX}{option.upper()}"
+            text = os.environ.get(variable, str(fallback))
+            if option == "host":
+                args.host = text
+                continue
+            try:
+                setattr(args, option, int(text))
+            except ValueError:
+                parser.error(f"{variable}: expected an integer, got {text!r}")
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     if not 1 <= args.port <= 65535:

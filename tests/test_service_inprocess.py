@@ -229,3 +229,23 @@ def test_bad_settings_stop_the_command_before_uvicorn_starts_workers(env: dict[s
     assert main(["--workers", "2"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("python -m service: error: ") and message in err and err[-1] == "\n" and err.count("\n") == 1
+
+
+def test_host_port_and_workers_default_to_their_environment_variables(monkeypatch: pytest.MonkeyPatch,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    import uvicorn
+
+    from service.__main__ import main
+
+    calls: list[dict[str, object]] = []
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kwargs: calls.append(kwargs))
+    monkeypatch.setenv("DPC_MODEL_DIR", "artifacts")
+    monkeypatch.setenv("DPC_HOST", "127.0.0.2")
+    monkeypatch.setenv("DPC_PORT", "18131")
+    monkeypatch.setenv("DPC_WORKERS", "2")
+    assert main([]) == 0 and main(["--port", "9000", "--host", "127.0.0.3", "--workers", "1"]) == 0
+    assert [(c["host"], c["port"], c["workers"]) for c in calls] == [("127.0.0.2", 18131, 2), ("127.0.0.3", 9000, 1)]
+    monkeypatch.setenv("DPC_PORT", "eighty")
+    with pytest.raises(SystemExit) as stop:
+        main([])
+    assert stop.value.code == 2 and "DPC_PORT: expected an integer, got 'eighty'" in capsys.readouterr().err
