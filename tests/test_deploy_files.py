@@ -326,3 +326,14 @@ def test_service_hpa_and_job_refer_to_what_exists() -> None:
     claims = {volume["name"]: volume["persistentVolumeClaim"]["claimName"]
               for volume in job["volumes"] if "persistentVolumeClaim" in volume}
     assert claims["models"] == "dpc-models" and all(("PersistentVolumeClaim", c) in manifests for c in claims.values())
+
+
+def test_compose_runs_the_dpc_loop_with_the_makefiles_feedback() -> None:
+    """The compose client's feedback options are the Makefile's DPC_FEEDBACK, the ones the README's table used."""
+    import re
+
+    makefile = (ROOT / "Makefile").read_text()
+    (feedback,) = re.findall(r"^DPC_FEEDBACK \?= (.+)$", makefile, flags=re.MULTILINE)
+    command = _documents(ROOT / "docker-compose.yml")[0]["services"]["emulator"]["command"]
+    start = command.index("--offset-feedback")
+    assert command[start:start + len(feedback.split())] == feedback.split()
