@@ -4,7 +4,8 @@
 row-major order, nested, or raw bytes with the binary tensor data extension, see ``service.oip``) and answers
 ``controls`` (FP32, (B, N, nu)), clipped into the input bounds like v1; ``parameters`` say how many entries were
 clipped and which rows got the fallback. Errors answer ``{"error": message}`` as the protocol asks. Readiness is
-200 when true, 400 when false.
+200 when true, 400 when false. The protocol's ``/versions/{version}`` forms of the model routes answer for the
+version the model is served at (its metadata's ``model_version``) and 404 (not ready: 400) for any other.
 """
 
 from __future__ import annotations
@@ -16,12 +17,14 @@ import orjson
 from fastapi import APIRouter, Request, Response
 
 from service import __version__
+from service.auth import Caller
 from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
 from service.errors import ModelLoadError, ModelNotFound, NoModelLoaded
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
 from service.oip import HEADER_LENGTH, encode_response, parse_infer_request
 from service.parsing import read_body
 from service.policy import OnnxPolicy
+from service.registry import ModelRegistry
 from service.schemas import (
     V2InferResponse,
     V2LiveResponse,
@@ -75,11 +78,31 @@ def _tensor_metadata(policy: OnnxPolicy) -> tuple[list[V2TensorMetadata], list[V
     return inputs, outputs
 
 
+def _require_version(policy: OnnxPolicy, version: str | None) -> None:
+    """Raise :class:`ModelNotFound` unless ``version`` is None (the protocol's unversioned routes) or the loaded
+    model's version (one version per model is served: the file's)."""
+    if version is not None and version != policy.version:
+        raise ModelNotFound(f"model {policy.name!r} is served at version {policy.version!r}, not {version!r}")
+
+
 @router.get("/models/{name}", response_model=V2ModelMetadata, responses=_ERRORS, summary="Model metadata")
 async def model_metadata(name: str, caller: CallerDep, registry: RegistryDep) -> V2ModelMetadata:
     """The graph's tensors with their shapes (-1: the batch dimension); units are in GET /v1/models/{name}."""
+    return _model_metadata(name, None, caller=caller, registry=registry)
+
+
+@router.get("/models/{name}/versions/{version}", response_model=V2ModelMetadata, responses=_ERRORS,
+            summary="Model metadata at a version (404 unless the loaded one)")
+async def model_version_metadata(name: str, version: str, caller: CallerDep,
+                                 registry: RegistryDep) -> V2ModelMetadata:
+    """As GET /v2/models/{name}, for the version the model is served at."""
+    return _model_metadata(name, version, caller=caller, registry=registry)
+
+
+def _model_metadata(name: str, version: str | None, *, caller: Caller, registry: ModelRegistry) -> V2ModelMetadata:
     policy = registry.get(name, visible=caller.models)
     caller.require_model(policy.name)
+    _require_version(policy, version)
     inputs, outputs = _tensor_metadata(policy)
     return V2ModelMetadata(name=policy.name, versions=[policy.version], platform="onnxruntime_onnx", inputs=inputs,
                            outputs=outputs)
@@ -89,27 +112,52 @@ async def model_metadata(name: str, caller: CallerDep, registry: RegistryDep) ->
             summary="Model readiness (400 when not ready)")
 async def model_ready(name: str, caller: CallerDep, registry: RegistryDep) -> Response:
     """200 when the model is loaded and answers its probe, 400 otherwise."""
+    return _model_ready(name, None, caller=caller, registry=registry)
+
+
+@router.get("/models/{name}/versions/{version}/ready", response_model=V2ReadyResponse,
+            responses={400: {"model": V2ReadyResponse}}, summary="Model readiness at a version (400 when not ready)")
+async def model_version_ready(name: str, version: str, caller: CallerDep, registry: RegistryDep) -> Response:
+    """200 when the model is loaded at this version and answers its probe, 400 otherwise."""
+    return _model_ready(name, version, caller=caller, registry=registry)
+
+
+def _model_ready(name: str, version: str | None, *, caller: Caller, registry: ModelRegistry) -> Response:
     try:
         policy = registry.get(name)
     except (ModelNotFound, NoModelLoaded):
         ok = False
     else:
         caller.require_model(policy.name)
-        ok = _answers_probe(policy)
+        ok = version in (None, policy.version) and _answers_probe(policy)
     return Response(orjson.dumps({"ready": ok}), status_code=200 if ok else 400, media_type="application/json")
 
 
-@router.post("/models/{name}/infer", response_model=V2InferResponse, responses=_ERRORS,
-             openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
-                 "schema": {"$ref": "#/components/schemas/V2InferRequest"}}}}, "parameters": [API_KEY_PARAMETER]},
+_INFER_BODY = {"requestBody": {"required": True, "content": {"application/json": {
+    "schema": {"$ref": "#/components/schemas/V2InferRequest"}}}}, "parameters": [API_KEY_PARAMETER]}
+
+
+@router.post("/models/{name}/infer", response_model=V2InferResponse, responses=_ERRORS, openapi_extra=_INFER_BODY,
              summary="Inference on the graph's named input tensors")
 async def infer(name: str, request: Request) -> Response:
     """Controls for a batch of the graph's named input tensors, clipped into the input bounds (JSON or binary)."""
+    return await _infer(name, None, request)
+
+
+@router.post("/models/{name}/versions/{version}/infer", response_model=V2InferResponse, responses=_ERRORS,
+             openapi_extra=_INFER_BODY, summary="Inference at a version (404 unless the loaded one)")
+async def infer_version(name: str, version: str, request: Request) -> Response:
+    """As POST /v2/models/{name}/infer, for the version the model is served at."""
+    return await _infer(name, version, request)
+
+
+async def _infer(name: str, version: str | None, request: Request) -> Response:
     ctx = hot_context(request)
     body = await read_body(request, limit=ctx.settings.max_body_bytes)
     policy = ctx.registry.get(name, visible=ctx.caller.models)
     request.scope["state"]["model"] = policy.name
     ctx.caller.require_model(policy.name)
+    _require_version(policy, version)
     parsed = parse_infer_request(body, header_length=request.headers.get(HEADER_LENGTH), policy=policy)
     start = time.perf_counter()
     out = policy.predict(parsed.arrays, row_prefix=lambda row: f"batch row {row}: ")

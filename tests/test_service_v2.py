@@ -190,3 +190,18 @@ def test_booleans_among_numbers_in_json_data_are_refused(client: httpx.Client) -
     response = client.post("/v2/models/policy/infer", json=_with(body, 0, data=data))
     assert response.status_code == 422
     assert response.json()["error"] == "past_outputs.data: expected numbers, got booleans"
+
+
+def test_the_versioned_routes_answer_for_the_served_version_only(client: httpx.Client) -> None:
+    body = _infer_body(_bodies(2))
+    assert client.get("/v2/models/policy/versions/7").json() == client.get("/v2/models/policy").json()
+    assert client.get("/v2/models/policy/versions/7/ready").status_code == 200
+    versioned = client.post("/v2/models/policy/versions/7/infer", json=body).json()
+    assert versioned["outputs"] == client.post("/v2/models/policy/infer", json=body).json()["outputs"]
+    wrong = "model 'policy' is served at version '7', not '8'"
+    assert client.get("/v2/models/policy/versions/8").status_code == 404
+    assert client.get("/v2/models/policy/versions/8").json() == {"error": wrong}
+    infer_wrong = client.post("/v2/models/policy/versions/8/infer", json=body)
+    assert (infer_wrong.status_code, infer_wrong.json()) == (404, {"error": wrong})
+    not_ready = client.get("/v2/models/policy/versions/8/ready")
+    assert (not_ready.status_code, not_ready.json()) == (400, {"ready": False})
