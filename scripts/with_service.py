@@ -7,10 +7,11 @@ Starts ``python -m service`` on a free loopback port, waits until ``/readyz`` an
 every ``{url}`` replaced by the service's base URL, stops the service (SIGTERM, then SIGKILL) and exits with the
 command's exit code (128 + N if a signal N ended it). Standard library only: the service runs in its own process.
 
-Signals: the service and the command run in their own sessions, so that a Ctrl-C in the terminal reaches this
-script alone. A SIGINT or SIGTERM to it is passed to the command once, and the script waits for the command to
-finish its own handling (``emulator loop`` writes the report of the steps so far) before it stops the service;
-before the command has started, the signal stops the service and ends the script (130 or 143).
+Signals: the service and the command share this script's process group, so a terminal's Ctrl-C (SIGINT to the
+group) or hang-up reaches all three, as before. The script then waits for the command to finish its own handling
+(``emulator loop`` writes the report of the steps so far) before it stops the service. A SIGTERM or SIGHUP sent to
+the script alone is passed to the command and waited for the same way. A second signal kills the command
+(SIGKILL). A signal before the command started stops the service and ends the script (128 + the signal).
 """
 
 from __future__ import annotations
@@ -38,12 +39,16 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(sock.getsockname()[1])
 
 
-def wait_ready(url: str, process: subprocess.Popen[bytes], *, timeout_s: float) -> None:
+def wait_ready(url: str, process: subprocess.Popen[bytes], *, timeout_s: float,
+               stopped: list[int] | None = None) -> None:
     """Poll ``url`` (``/readyz``) until it answers 200; raise :class:`ServiceStartError` if the process exits, if
     it answers another status (the service answers only once its models are loaded, so that is final: the message
-    holds the answer, which says why per model) or on timeout."""
+    holds the answer, which says why per model) or on timeout, and :class:`_Stopped` as soon as ``stopped`` (the
+    signals received) is not empty."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        if stopped:
+            raise _Stopped(stopped[0])
         if process.poll() is not None:
             raise ServiceStartError(f"the service exited with code {process.returncode} during start-up")
         try:
@@ -59,12 +64,59 @@ def wait_ready(url: str, process: subprocess.Popen[bytes], *, timeout_s: float) 
     raise ServiceStartError(f"{url} did not answer 200 within {timeout_s:.0f} s")
 
 
+_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 class _Stopped(Exception):
-    """A SIGINT or SIGTERM came before the command started."""
+    """A signal came before the command started."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
+
+
+class _Signals:
+    """SIGINT, SIGTERM and SIGHUP while the script runs. The handler never raises (a signal can land inside
+    ``Popen``, after the fork, where an exception would lose the child): it records the signal and, once the
+    command runs, acts on it: the first is passed on (except a SIGINT, which a Ctrl-C sent to the whole process
+    group, the command included), any later one kills the command."""
+
+    def __init__(self) -> None:
+        self.received: list[int] = []
+        self.command: subprocess.Popen[bytes] | None = None
+        self.acted = 0
+
+    def __enter__(self) -> _Signals:
+        self.previous = {signum: signal.signal(signum, self._on_signal) for signum in _SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler)
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        self.received.append(signum)
+        if self.command is not None:
+            self._act(signum, group_sent=True)
+
+    def started(self, command: subprocess.Popen[bytes]) -> None:
+        """The command runs: act on the signals that came while it was being started (it may have missed them)."""
+        missed = list(self.received)
+        self.command = command
+        for signum in missed:
+            self._act(signum, group_sent=False)
+
+    def _act(self, signum: int, *, group_sent: bool) -> None:
+        command = self.command
+        if command is None or command.poll() is not None:
+            return
+        self.acted += 1
+        if self.acted == 1:
+            if not (group_sent and signum == signal.SIGINT):
+                command.send_signal(signum)
+        else:
+            print(f"{signal.Signals(signum).name} again: killing the command", file=sys.stderr)
+            command.kill()
 
 
 def _exit_code(returncode: int) -> int:
@@ -113,47 +165,39 @@ def main(argv: list[str] | None = None) -> int:
     if args.log:
         args.log.parent.mkdir(parents=True, exist_ok=True)
     log = open(args.log, "ab") if args.log else None  # noqa: SIM115 - closed in finally
-    running: list[subprocess.Popen[bytes]] = []  # the command, once started
-
-    def on_signal(signum: int, frame: object) -> None:
-        if not running:
-            raise _Stopped(signum)
-        if running[0].poll() is None:
-            running[0].send_signal(signum)  # once: the command is in its own session, the terminal's goes here
-
-    previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
-    service = subprocess.Popen(
-        [sys.executable, "-m", "service", "--model-dir", str(args.model_dir), "--host", host,
-         "--port", str(port), "--workers", str(args.workers)],
-        stdout=log, stderr=log, env=os.environ.copy(), start_new_session=True,
-    )
-    try:
-        wait_ready(f"{url}/readyz", service, timeout_s=args.ready_timeout)
-        print(f"service ready at {url} (pid {service.pid})", file=sys.stderr)
-        running.append(subprocess.Popen([part.replace("{url}", url) for part in command], start_new_session=True))
-        return _exit_code(running[0].wait())
-    except _Stopped as stop:
-        print(f"stopped by {stop} before the command started", file=sys.stderr)
-        return 128 + stop.signum
-    except ServiceStartError as error:
-        where = f"; the service's log: {args.log}" if args.log else ""
-        print(f"error: {error}{where}", file=sys.stderr)
-        return 1
-    except OSError as error:  # the command cannot be run
-        print(f"error: cannot run {command[0]!r}: {error.strerror}", file=sys.stderr)
-        return 127
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-        service.send_signal(signal.SIGTERM)
+    with _Signals() as signals:
+        service: subprocess.Popen[bytes] | None = None
         try:
-            service.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            service.kill()
-            service.wait()
-        if log:
-            log.close()
-
+            service = subprocess.Popen(
+                [sys.executable, "-m", "service", "--model-dir", str(args.model_dir), "--host", host,
+                 "--port", str(port), "--workers", str(args.workers)],
+                stdout=log, stderr=log, env=os.environ.copy(),
+            )
+            wait_ready(f"{url}/readyz", service, timeout_s=args.ready_timeout, stopped=signals.received)
+            print(f"service ready at {url} (pid {service.pid})", file=sys.stderr)
+            child = subprocess.Popen([part.replace("{url}", url) for part in command])
+            signals.started(child)
+            return _exit_code(child.wait())
+        except _Stopped as stop:
+            print(f"stopped by {stop} before the command started", file=sys.stderr)
+            return 128 + stop.signum
+        except ServiceStartError as error:
+            where = f"; the service's log: {args.log}" if args.log else ""
+            print(f"error: {error}{where}", file=sys.stderr)
+            return 1
+        except OSError as error:  # the command cannot be run
+            print(f"error: cannot run {command[0]!r}: {error.strerror}", file=sys.stderr)
+            return 127
+        finally:
+            if service is not None:
+                service.send_signal(signal.SIGTERM)
+                try:
+                    service.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    service.kill()
+                    service.wait()
+            if log:
+                log.close()
 
 if __name__ == "__main__":
     sys.exit(main())

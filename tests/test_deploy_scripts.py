@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import ModuleType
 
@@ -197,36 +198,67 @@ def test_with_service_names_a_command_it_cannot_run(tmp_path: Path) -> None:
     assert "error: cannot run 'no-such-command-here': No such file or directory" in done.stderr
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_with_service_passes_a_signal_to_the_command_waits_for_it_then_stops_the_service(
-        tmp_path: Path, signum: signal.Signals) -> None:
-    """The command handles the signal slowly (0.5 s) and exits 3: the script waits for that, exits 3, and stops
-    the service; neither is left running."""
+def _start_with_service(tmp_path: Path, script: str) -> subprocess.Popen[str]:
+    """with_service.py running ``python -c script`` in a process group of its own (as a shell job), once the
+    command has printed its first line."""
     from tests.onnx_models import write_policy_onnx
 
     write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
+    process = subprocess.Popen([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
+                                str(tmp_path / "service.log"), "--", sys.executable, "-c", script],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                               start_new_session=True)
+    assert process.stdout is not None and process.stdout.readline().strip() == "command running"
+    return process
+
+
+def _assert_service_stopped(tmp_path: Path, stderr: str) -> None:
+    service_pid = int(stderr.split("(pid ", 1)[1].split(")", 1)[0])
+    with pytest.raises(ProcessLookupError):
+        os.kill(service_pid, 0)
+    assert '"msg":"service stopping"' in (tmp_path / "service.log").read_text()
+
+
+@pytest.mark.parametrize(("signum", "to_group"), [(signal.SIGINT, True), (signal.SIGTERM, False),
+                                                  (signal.SIGHUP, False)],
+                         ids=["ctrl-c-to-the-group", "sigterm-to-the-script", "sighup-to-the-script"])
+def test_with_service_lets_the_command_handle_a_signal_then_stops_the_service(
+        tmp_path: Path, signum: signal.Signals, to_group: bool) -> None:
+    """The command handles the signal slowly (0.5 s) and exits 3: the script waits for that, exits 3, and stops
+    the service. A Ctrl-C reaches the whole group; a SIGTERM or SIGHUP sent to the script alone is passed on."""
     handled = tmp_path / "handled"
     slow = ("import signal, sys, time, pathlib\n"
             "def stop(signum, frame):\n"
             "    time.sleep(0.5)\n"
             f"    pathlib.Path({str(handled)!r}).write_text(signal.Signals(signum).name)\n"
             "    sys.exit(3)\n"
-            "signal.signal(signal.SIGINT, stop)\n"
-            "signal.signal(signal.SIGTERM, stop)\n"
+            "for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):\n"
+            "    signal.signal(s, stop)\n"
             "print('command running', flush=True)\n"
             "time.sleep(60)\n")
-    process = subprocess.Popen([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
-                                str(tmp_path / "service.log"), "--", sys.executable, "-c", slow],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    assert process.stdout is not None and process.stdout.readline().strip() == "command running"
-    process.send_signal(signum)
+    process = _start_with_service(tmp_path, slow)
+    if to_group:
+        os.killpg(process.pid, signum)
+    else:
+        process.send_signal(signum)
     _, stderr = process.communicate(timeout=30)
     assert process.returncode == 3, stderr
-    assert handled.read_text() == signum.name  # passed on once, and waited for
-    service_pid = int(stderr.split("(pid ", 1)[1].split(")", 1)[0])
-    with pytest.raises(ProcessLookupError):
-        os.kill(service_pid, 0)
-    assert '"msg":"service stopping"' in (tmp_path / "service.log").read_text()
+    assert handled.read_text() == signum.name  # reached the command once, and was waited for
+    _assert_service_stopped(tmp_path, stderr)
+
+
+def test_with_service_kills_a_command_that_outlives_a_second_signal(tmp_path: Path) -> None:
+    stubborn = ("import signal, time\n"
+                "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+                "print('command running', flush=True)\n"
+                "time.sleep(60)\n")
+    process = _start_with_service(tmp_path, stubborn)
+    process.send_signal(signal.SIGTERM)
+    time.sleep(0.5)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=30)
+    assert process.returncode == 128 + signal.SIGKILL and "SIGTERM again: killing the command" in stderr
+    _assert_service_stopped(tmp_path, stderr)
 
 
 def test_with_service_reports_a_command_ended_by_a_signal_as_the_shell_does(tmp_path: Path) -> None:
