@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import ipaddress
+import math
 import time
 import urllib.parse
 from dataclasses import dataclass, field
@@ -422,6 +423,10 @@ class _Sender:
         answer.http_s = http_s
         return answer
 
+    def halt(self) -> None:
+        """Start no call from now on (a stopped run)."""
+        self.deadline = -math.inf
+
     async def close(self) -> None:
         """Nothing is pending outside the callers' own awaits."""
 
@@ -481,6 +486,12 @@ class _BatchSender(_Sender):
             answer.http_s = http_s
             if not future.done():
                 future.set_result(answer)
+
+    def halt(self) -> None:
+        """Start no call from now on and drop the calls queued or in flight (a stopped run)."""
+        super().halt()
+        for call in self.calls:
+            call.cancel()
 
     async def close(self) -> None:
         self.runner.cancel()
@@ -588,6 +599,7 @@ async def run_fleet(fleet: Fleet, http: httpx.AsyncClient, *, config: LoadConfig
             await asyncio.wait({loops, stopped}, return_when=asyncio.FIRST_COMPLETED)
             if not loops.done():  # stopped: the requests in flight are dropped, the answered ones kept
                 complete = False
+                sender.halt()
                 loops.cancel()
                 await asyncio.gather(loops, return_exceptions=True)
             else:

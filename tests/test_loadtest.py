@@ -433,3 +433,30 @@ def test_an_unwritable_out_is_refused_before_the_run(tmp_path: Path, capsys: pyt
                  "--no-progress"])
     assert code == 2
     assert f"--out {tmp_path / 'a-file' / 'report'}: cannot write there" in capsys.readouterr().err
+
+
+def test_a_stopped_batch_run_makes_no_more_calls(served: tuple[object, ControlClient]) -> None:
+    _, template = served
+    fleet = fleet_of(template, 8)
+    started: list[float] = []
+
+    async def handler(request: httpx.Request) -> httpx.Response:
+        started.append(time.perf_counter())
+        await asyncio.sleep(2.0)
+        body = orjson.loads(request.content)
+        return httpx.Response(200, content=orjson.dumps({"responses": [orjson.loads(_answer(r, np.asarray(
+            r["input_lower"])).content) for r in body["requests"]]}))
+
+    async def go() -> tuple[LoadResult, float, float]:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        loop.call_later(0.5, stop.set)
+        t0 = time.perf_counter()
+        config = LoadConfig(duration_s=30.0, as_fast_as_possible=True, batch=True, batch_size=1, max_in_flight=1)
+        async with httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://testserver") as http:
+            result = await run_fleet(fleet, http, config=config, stop=stop)
+        return result, t0, time.perf_counter() - t0
+
+    result, t0, took = asyncio.run(go())
+    assert not result.complete and took < 1.5  # the queued calls (one per building, one at a time) were dropped
+    assert len(started) == 1 and started[0] - t0 < 0.5 and result.requests == 0
