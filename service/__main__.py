@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     for option, fallback in (("host", "127.0.0.1"), ("port", 8000), ("workers", 1)):  # as the image's CMD reads them
         if getattr(args, option) is None:
             variable = f"{ENV_PREFIX}{option.upper()}"
-            text = os.environ.get(variable, str(fallback))
+            text = os.environ.get(variable) or str(fallback)  # empty is unset: never '' (every interface) for host
             if option == "host":
                 args.host = text
                 continue

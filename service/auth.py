@@ -167,7 +167,10 @@ class KeyStore:
             except OSError as error:
                 raise KeysFileError(f"api_keys_file {keys_file}: cannot read it ({error.strerror})") from None
             keys += parse_keys(text, source=f"api_keys_file {keys_file}")
-        if keys_text:
+        if keys_text is not None:
+            if not keys_text.strip():  # e.g. an optional secret that exists but is empty: refused, not open
+                raise KeysFileError("DPC_API_KEYS: set but empty; expected the keys as JSON text (leave it unset to "
+                                    "run the service open)")
             keys += parse_keys(keys_text, source="DPC_API_KEYS")
         return cls(keys)
 

@@ -151,6 +151,13 @@ def test_bad_keys_text_is_refused_naming_the_entry(text: str, message: str) -> N
     assert str(error.value).startswith(message)
 
 
+@pytest.mark.parametrize("text", ["", "  \n"], ids=["empty", "blank"])
+def test_keys_text_set_but_empty_is_refused_not_open(text: str) -> None:
+    with pytest.raises(KeysFileError, match=r"DPC_API_KEYS: set but empty; expected the keys as JSON text"):
+        KeyStore.from_sources(keys_file=None, keys_text=text)
+    assert KeyStore.from_sources(keys_file=None, keys_text=None).open  # unset: open, with the warning
+
+
 def test_duplicate_names_and_unreadable_file_are_refused(tmp_path: Path) -> None:
     twice = json.dumps({"keys": [{"name": "x", "key": "abcdefgh", "models": ["*"]},
                                  {"name": "x", "key": "ijklmnop", "models": ["*"]}]})

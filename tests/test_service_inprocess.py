@@ -245,6 +245,9 @@ def test_host_port_and_workers_default_to_their_environment_variables(monkeypatc
     monkeypatch.setenv("DPC_WORKERS", "2")
     assert main([]) == 0 and main(["--port", "9000", "--host", "127.0.0.3", "--workers", "1"]) == 0
     assert [(c["host"], c["port"], c["workers"]) for c in calls] == [("127.0.0.2", 18131, 2), ("127.0.0.3", 9000, 1)]
+    for variable in ("DPC_HOST", "DPC_PORT", "DPC_WORKERS"):  # empty is unset: the loopback default, not ''
+        monkeypatch.setenv(variable, "")
+    assert main([]) == 0 and (calls[-1]["host"], calls[-1]["port"], calls[-1]["workers"]) == ("127.0.0.1", 8000, 1)
     monkeypatch.setenv("DPC_PORT", "eighty")
     with pytest.raises(SystemExit) as stop:
         main([])

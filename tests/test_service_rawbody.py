@@ -35,8 +35,8 @@ def _body(seed: int = 0, **kwargs: Any) -> dict[str, Any]:
 
 
 def _reference(bodies: list[dict[str, Any]]) -> dict[str, np.ndarray | None]:
-    """The reference path's arrays in the fast path's dtypes: float32, the input bounds float64 (the policy rounds
-    those inwards itself)."""
+    """The reference path's arrays in the fast path's dtypes: float32, the four bound fields float64 (the policy
+    judges lower <= upper on them as sent and rounds the input bounds inwards itself)."""
     prefixes = [f"requests[{i}]." for i in range(len(bodies))]
     arrays = {}
     for field in INPUT_TENSORS:
@@ -279,3 +279,21 @@ def test_the_raw_request_has_exactly_the_control_request_fields() -> None:
     from service.schemas import ControlRequest
 
     assert set(RawRequest.__struct_fields__) == CONTROL_FIELDS == set(ControlRequest.model_fields)
+
+
+def test_the_fast_path_hands_every_bound_on_as_sent_and_the_rest_in_float32() -> None:
+    """The policy judges lower <= upper on the bounds as sent and meets the input bounds as sent, so the four bound
+    fields must keep numbers float32 cannot hold (23.0000001); the other fields are float32."""
+    body = _body(seed=3)
+    sent = {"output_lower": 23.0000001, "output_upper": 23.0000002, "input_lower": 0.2000000049,
+            "input_upper": 0.2000000051}
+    for field, value in sent.items():
+        body[field][1][0] = value
+    fast = _fast(orjson.dumps(body))
+    assert fast is not None
+    for field, value in sent.items():
+        array = fast[field]
+        assert array is not None and array.dtype == np.float64 and array[0, 1, 0] == value, field
+    for field in ("past_outputs", "disturbance_forecast"):
+        array = fast[field]
+        assert array is not None and array.dtype == np.float32, field
