@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -35,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.constant_route import add_constant_route  # noqa: E402
-from scripts.with_service import free_port, wait_ready  # noqa: E402
+from scripts.with_service import free_port, stop_service, wait_ready  # noqa: E402
 
 TARGET_RATIO = 0.5
 TARGET_P99_MS = 15.0
@@ -115,15 +114,6 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _stop(process: subprocess.Popen[bytes]) -> None:
-    process.send_signal(signal.SIGTERM)
-    try:
-        process.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
-
-
 def measure_rss(model_dir: Path, body: bytes) -> tuple[float, float]:
     """VmRSS and VmHWM (MB) of ``python -m service`` with the models of ``model_dir``, after 200 requests."""
     port = free_port()
@@ -134,7 +124,7 @@ def measure_rss(model_dir: Path, body: bytes) -> tuple[float, float]:
         asyncio.run(load(port, _request("/v1/control", body), clients=4, seconds=1.0))
         return _rss_mb(process.pid)
     finally:
-        _stop(process)
+        stop_service(process)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -175,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
                                                           seconds=args.seconds)))
                     server_cpu[name] += _cpu_seconds(server.pid) - before
         finally:
-            _stop(server)
+            stop_service(server)
         rss, hwm = measure_rss(model_dir, body)
 
     def rate(name: str) -> float:

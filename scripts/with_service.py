@@ -39,6 +39,16 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(sock.getsockname()[1])
 
 
+def stop_service(process: subprocess.Popen[bytes], *, timeout_s: float = 15.0) -> None:
+    """SIGTERM, then SIGKILL if ``process`` has not exited within ``timeout_s``; returns once it has."""
+    process.send_signal(signal.SIGTERM)
+    try:
+        process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
 def wait_ready(url: str, process: subprocess.Popen[bytes], *, timeout_s: float,
                stopped: list[int] | None = None) -> None:
     """Poll ``url`` (``/readyz``) until it answers 200; raise :class:`ServiceStartError` if the process exits, if
@@ -190,12 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             return 127
         finally:
             if service is not None:
-                service.send_signal(signal.SIGTERM)
-                try:
-                    service.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    service.kill()
-                    service.wait()
+                stop_service(service)
             if log:
                 log.close()
 

@@ -8,7 +8,7 @@ import asyncio
 import json
 import re
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 
 import httpx
@@ -248,6 +248,15 @@ def _answer(body: dict, controls: np.ndarray) -> httpx.Response:
         "clipped": 0, "fallback": None, "request_id": body["request_id"]}))
 
 
+def _answering_after(seconds: float) -> Callable[[httpx.Request], Awaitable[httpx.Response]]:
+    """A mock service that answers each request with its lower input bounds after ``seconds``."""
+    async def handler(request: httpx.Request) -> httpx.Response:
+        await asyncio.sleep(seconds)
+        body = orjson.loads(request.content)
+        return _answer(body, np.asarray(body["input_lower"]))
+    return handler
+
+
 def test_errors_are_counted_by_type_and_fall_back(served: tuple[object, ControlClient]) -> None:
     _, template = served
     fleet = fleet_of(template, 4)
@@ -296,13 +305,8 @@ def test_no_call_starts_after_the_duration(served: tuple[object, ControlClient])
     _, template = served
     fleet = fleet_of(template, 8)
 
-    async def handler(request: httpx.Request) -> httpx.Response:
-        await asyncio.sleep(0.05)
-        body = orjson.loads(request.content)
-        return _answer(body, np.asarray(body["input_lower"]))
-
     config = LoadConfig(duration_s=0.3, as_fast_as_possible=True, max_in_flight=1)
-    result = run_mocked(fleet, config, handler)  # type: ignore[arg-type]
+    result = run_mocked(fleet, config, _answering_after(0.05))  # type: ignore[arg-type]
     call_started = result.sent_at_s + result.latency_s - result.http_s
     assert np.all(call_started < 0.3) and 3 <= result.requests <= 7  # one 50 ms call at a time for 0.3 s
     assert result.http_calls == result.requests == sum(vb.steps for vb in fleet.buildings)
@@ -379,10 +383,7 @@ def test_a_stopped_run_keeps_the_answers_so_far(served: tuple[object, ControlCli
     _, template = served
     fleet = fleet_of(template, 4)
 
-    async def handler(request: httpx.Request) -> httpx.Response:
-        await asyncio.sleep(0.01)
-        body = orjson.loads(request.content)
-        return _answer(body, np.asarray(body["input_lower"]))
+    handler = _answering_after(0.01)
 
     async def go() -> tuple[LoadResult, float]:
         stop = asyncio.Event()
