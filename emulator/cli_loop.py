@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="dpc, with --offset-feedback: integrate the distance of each zone from lower bound + K "
                         "(tracking integral action, frozen while a zone is far from that level) instead of the "
                         "violation only (default: none)")
+    parser.add_argument("--offset-feedback-warm", type=positive_float, default=None, metavar="GAIN_PER_H",
+                        help="dpc, with --offset-track: the feedback's gain while a zone is above its level, K per "
+                        "K h (default: --offset-feedback's)")
     parser.add_argument("--days", type=positive_float, default=14.0, help="simulated days (default 14)")
     parser.add_argument("--start", default="2026-01-10",
                         help="start of the logged run, UTC (default 2026-01-10); a --disturbances CSV is read from "
@@ -119,6 +122,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--days must be > 0, got {args.days}")
     if args.offset_track is not None and not args.offset_feedback:
         raise ValueError("--offset-track needs --offset-feedback (the gain of the feedback that tracks it)")
+    if args.offset_feedback_warm is not None and args.offset_track is None:
+        raise ValueError("--offset-feedback-warm needs --offset-track (it is the tracking feedback's gain above the "
+                         "level)")
     if args.offset_feedback and args.controller != "dpc":
         raise ValueError(f"--offset-feedback shifts the band sent to the service: --controller dpc only, got "
                          f"{args.controller!r}")
@@ -166,7 +172,8 @@ def run(args: argparse.Namespace) -> int:
                     http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
                     measured_names=plant.disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
                     ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key,
-                    offset_feedback=(OffsetFeedback(gain_per_h=args.offset_feedback, track_k=args.offset_track)
+                    offset_feedback=(OffsetFeedback(gain_per_h=args.offset_feedback, track_k=args.offset_track,
+                                                    warm_gain_per_h=args.offset_feedback_warm)
                                      if args.offset_feedback else None))
             except ClientError as error:
                 print(f"error: the service at {args.url} cannot control this plant: {error}", file=sys.stderr)
@@ -211,6 +218,7 @@ def _controller_details(args: argparse.Namespace, controller: object) -> dict[st
         return {"fallback_reasons": dict(controller.fallback_reasons), "service_clipped": controller.service_clipped,
                 "answered_by": dict(controller.answered_by),
                 "offset_feedback_gain_per_h": args.offset_feedback, "offset_track_k": args.offset_track,
+                "offset_feedback_warm_gain_per_h": args.offset_feedback_warm,
                 "final_band_shift_k": [round(float(v), 3) for v in controller.shift_k]}
     if isinstance(controller, OracleMpc) and controller.solve_ms:
         return {"solve_ms_p50": float(np.percentile(controller.solve_ms, 50)),

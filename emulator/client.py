@@ -46,7 +46,7 @@ class OffsetFeedback:
     leaks away while the zone is inside). With ``track_k`` set, the distance of the zone from ``lower + track_k``
     (integral action towards that level, which also takes back the heat a zone gets too much), integrated only
     while the zone is within ``track_window_k`` of that level, so that a set-back, where the zone floats well above
-    its lower bound on purpose, does not wind the integral up."""
+    its lower bound on purpose, does not wind the integral up; above the level at ``warm_gain_per_h`` if set."""
 
     gain_per_h: float = 1.0
     """Shift per K of violation per hour, K/(K h)."""
@@ -58,6 +58,10 @@ class OffsetFeedback:
     """Tracking mode: the level above the lower bound each zone is steered to, K; None = violation mode."""
     track_window_k: float = 1.5
     """Tracking mode: integrate only while |lower + track_k - y| is at most this, K."""
+    warm_gain_per_h: float | None = None
+    """Tracking mode: the gain while a zone is above its level (the band is being lowered), K/(K h); None = the
+    same as ``gain_per_h``. A smaller one lowers the band more gently than it raises it, so that a zone the band
+    took down fast does not undershoot into the next occupied period."""
 
     def __post_init__(self) -> None:
         for name in ("gain_per_h", "max_shift_k", "leak_h", "track_window_k"):
@@ -66,6 +70,13 @@ class OffsetFeedback:
                 raise ValueError(f"OffsetFeedback.{name} must be a finite number > 0, got {value}")
         if self.track_k is not None and not (np.isfinite(self.track_k) and self.track_k >= 0):
             raise ValueError(f"OffsetFeedback.track_k must be a finite number >= 0 or None, got {self.track_k}")
+        if self.warm_gain_per_h is not None:
+            if self.track_k is None:
+                raise ValueError("OffsetFeedback.warm_gain_per_h needs track_k (it is the tracking mode's gain above "
+                                 "the level)")
+            if not (np.isfinite(self.warm_gain_per_h) and self.warm_gain_per_h > 0):
+                raise ValueError(f"OffsetFeedback.warm_gain_per_h must be a finite number > 0 or None, got "
+                                 f"{self.warm_gain_per_h}")
 
     def update(self, shift: np.ndarray, y: np.ndarray, lower: np.ndarray, upper: np.ndarray, *,
                hours: float) -> np.ndarray:
@@ -73,7 +84,9 @@ class OffsetFeedback:
         if self.track_k is not None:
             error = lower + self.track_k - y
             error = np.where(np.abs(error) <= self.track_window_k, error, 0.0)
-            return np.clip(shift + self.gain_per_h * hours * error, -self.max_shift_k, self.max_shift_k)
+            warm_gain = self.gain_per_h if self.warm_gain_per_h is None else self.warm_gain_per_h
+            gain = np.where(error < 0.0, warm_gain, self.gain_per_h)
+            return np.clip(shift + gain * hours * error, -self.max_shift_k, self.max_shift_k)
         error = np.maximum(lower - y, 0.0) - np.maximum(y - upper, 0.0)
         leak = np.where(error == 0.0, shift * hours / self.leak_h, 0.0)
         return np.clip(shift + self.gain_per_h * hours * error - leak, -self.max_shift_k, self.max_shift_k)

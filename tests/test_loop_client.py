@@ -283,6 +283,22 @@ def test_offset_feedback_tracking_mode_steers_towards_lower_plus_target() -> Non
         OffsetFeedback(track_k=-0.1)
 
 
+def test_offset_feedback_lowers_the_band_at_its_warm_gain() -> None:
+    from emulator.client import OffsetFeedback
+
+    fb = OffsetFeedback(gain_per_h=2.0, max_shift_k=2.0, track_k=0.5, warm_gain_per_h=0.5)
+    lower, upper = np.full(3, 21.0), np.full(3, 24.0)
+    y = np.array([21.0, 22.5, 21.5])  # 0.5 K below the level, 1 K above it, on it
+    shift = fb.update(np.zeros(3), y, lower, upper, hours=1.0)
+    np.testing.assert_allclose(shift, [2.0 * 0.5, -0.5 * 1.0, 0.0])
+    same = OffsetFeedback(gain_per_h=2.0, max_shift_k=2.0, track_k=0.5)  # no warm gain: symmetric
+    np.testing.assert_allclose(same.update(np.zeros(3), y, lower, upper, hours=1.0), [1.0, -2.0, 0.0])
+    with pytest.raises(ValueError, match=r"OffsetFeedback.warm_gain_per_h needs track_k"):
+        OffsetFeedback(warm_gain_per_h=1.0)
+    with pytest.raises(ValueError, match=r"OffsetFeedback.warm_gain_per_h must be a finite number > 0 or None, got 0"):
+        OffsetFeedback(track_k=0.2, warm_gain_per_h=0.0)
+
+
 def test_offset_feedback_shifts_the_band_sent(tmp_path, plant) -> None:
     from emulator.client import OffsetFeedback
     from emulator.loop import Observation

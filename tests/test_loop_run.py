@@ -159,11 +159,13 @@ def test_a_failing_run_leaves_no_previous_kpis_beside_its_log(tmp_path, monkeypa
 @pytest.mark.parametrize(("extra", "message"), [
     (("--days", "0.001"), r"--days 0.001 is less than one step of 900 s"),
     (("--offset-track", "0.2"), r"--offset-track needs --offset-feedback"),
+    (("--offset-feedback", "3", "--offset-feedback-warm", "1"), r"--offset-feedback-warm needs --offset-track"),
     (("--offset-feedback", "3"), r"--offset-feedback shifts the band sent to the service: --controller dpc only"),
     (("--profile", "attic=never"), r"--profile names zones \['attic'\] that the envelope does not have; its zones "
                                    r"are \['living', 'bedroom', 'office'\]"),
     (("--weather", "x.epw"), r"--weather feeds the built-in disturbances; --disturbances brings its own"),
-], ids=["too-short", "track-alone", "feedback-rbc", "unknown-zone", "weather-and-disturbances"])
+], ids=["too-short", "track-alone", "warm-gain-without-track", "feedback-rbc", "unknown-zone",
+        "weather-and-disturbances"])
 def test_options_that_would_do_nothing_are_refused(tmp_path, extra: tuple[str, ...], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         cli_loop.run(_args(tmp_path, "--controller", "rbc", *extra))
