@@ -8,10 +8,12 @@ every ``{url}`` replaced by the service's base URL, stops the service (SIGTERM, 
 command's exit code (128 + N if a signal N ended it). Standard library only: the service runs in its own process.
 
 Signals: the service and the command share this script's process group, so a terminal's Ctrl-C (SIGINT to the
-group) or hang-up reaches all three, as before. The script then waits for the command to finish its own handling
-(``emulator loop`` writes the report of the steps so far) before it stops the service. A SIGTERM or SIGHUP sent to
-the script alone is passed to the command and waited for the same way. A second signal kills the command
-(SIGKILL). A signal before the command started stops the service and ends the script (128 + the signal).
+group) or hang-up reaches all three, as before: the service shuts down at once, and the script waits for the
+command to finish its own handling (``emulator loop`` writes the report of the steps so far, which needs no
+service). A SIGINT is taken for such a Ctrl-C and not passed on; to stop the script alone, send it SIGTERM or
+SIGHUP: that is passed to the command and waited for, then the service is stopped. A second signal of the same
+kind kills the command (SIGKILL). A signal before the command started stops the service and ends the script (128 +
+the signal). Signals ignored when the script starts (``nohup``) stay ignored, for the children too.
 """
 
 from __future__ import annotations
@@ -86,18 +88,20 @@ class _Stopped(Exception):
 
 
 class _Signals:
-    """SIGINT, SIGTERM and SIGHUP while the script runs. The handler never raises (a signal can land inside
-    ``Popen``, after the fork, where an exception would lose the child): it records the signal and, once the
-    command runs, acts on it: the first is passed on (except a SIGINT, which a Ctrl-C sent to the whole process
-    group, the command included), any later one kills the command."""
+    """SIGINT, SIGTERM and SIGHUP while the script runs (those not ignored at its start). The handler never raises
+    (a signal can land inside ``Popen``, after the fork, where an exception would lose the child): it records the
+    signal and, once the command runs, acts on it. The first SIGTERM or SIGHUP is passed on, the first SIGINT is
+    not (a Ctrl-C sent it to the whole process group, the command included); a second signal of a kind kills the
+    command."""
 
     def __init__(self) -> None:
         self.received: list[int] = []
         self.command: subprocess.Popen[bytes] | None = None
-        self.acted = 0
+        self.seen: dict[int, int] = {}  # signals acted on, by number
 
     def __enter__(self) -> _Signals:
-        self.previous = {signum: signal.signal(signum, self._on_signal) for signum in _SIGNALS}
+        self.previous = {signum: signal.signal(signum, self._on_signal) for signum in _SIGNALS
+                         if signal.getsignal(signum) is not signal.SIG_IGN}  # nohup's ignored SIGHUP stays so
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -120,8 +124,8 @@ class _Signals:
         command = self.command
         if command is None or command.poll() is not None:
             return
-        self.acted += 1
-        if self.acted == 1:
+        self.seen[signum] = self.seen.get(signum, 0) + 1
+        if self.seen[signum] == 1:
             if not (group_sent and signum == signal.SIGINT):
                 command.send_signal(signum)
         else:
@@ -184,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
                 stdout=log, stderr=log, env=os.environ.copy(),
             )
             wait_ready(f"{url}/readyz", service, timeout_s=args.ready_timeout, stopped=signals.received)
+            if signals.received:  # came with the last poll's answer
+                raise _Stopped(signals.received[0])
             print(f"service ready at {url} (pid {service.pid})", file=sys.stderr)
             child = subprocess.Popen([part.replace("{url}", url) for part in command])
             signals.started(child)

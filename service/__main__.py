@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from service.settings import ENV_PREFIX
 
@@ -34,6 +36,15 @@ just as a client reused it, failing that request) and of proxies in front (nginx
 ``--timeout-keep-alive`` the same when running ``uvicorn service.app:app`` directly."""
 
 
+def _unset_if_empty(kind: type) -> Callable[[str], Any]:
+    """An argparse type: ``kind(text)``, or None for an empty value (the image's CMD passes ``--port "$DPC_PORT"``,
+    so an empty variable reaches the option; None then means its default, never ``''``, every interface)."""
+    def convert(text: str) -> Any:
+        return None if text == "" else kind(text)
+    convert.__name__ = kind.__name__  # argparse names the type in its message: "invalid int value: 'x'"
+    return convert
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line."""
     parser = argparse.ArgumentParser(prog="python -m service", description=(
@@ -41,9 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--model-dir", type=Path, default=None,
                         help="directory of *.onnx policies, each served under its file stem (default: "
                              f"${ENV_PREFIX}MODEL_DIR or artifacts)")
-    parser.add_argument("--host", default=None, help=f"address to bind (default ${ENV_PREFIX}HOST or 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=None, help=f"TCP port (default ${ENV_PREFIX}PORT or 8000)")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--host", type=_unset_if_empty(str), default=None,
+                        help=f"address to bind (default ${ENV_PREFIX}HOST or 127.0.0.1)")
+    parser.add_argument("--port", type=_unset_if_empty(int), default=None,
+                        help=f"TCP port (default ${ENV_PREFIX}PORT or 8000)")
+    parser.add_argument("--workers", type=_unset_if_empty(int), default=None,
                         help=f"worker processes, each loads every model (default ${ENV_PREFIX}WORKERS or 1)")
     parser.add_argument("--api-keys-file", type=Path, default=None,
                         help=f"JSON file of API keys (default: ${ENV_PREFIX}API_KEYS_FILE; none: the service is open)")

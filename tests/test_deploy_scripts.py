@@ -198,13 +198,13 @@ def test_with_service_names_a_command_it_cannot_run(tmp_path: Path) -> None:
     assert "error: cannot run 'no-such-command-here': No such file or directory" in done.stderr
 
 
-def _start_with_service(tmp_path: Path, script: str) -> subprocess.Popen[str]:
-    """with_service.py running ``python -c script`` in a process group of its own (as a shell job), once the
-    command has printed its first line."""
+def _start_with_service(tmp_path: Path, script: str, *, launcher: tuple[str, ...] = ()) -> subprocess.Popen[str]:
+    """with_service.py (behind ``launcher``, e.g. nohup) running ``python -c script`` in a process group of its
+    own (as a shell job), once the command has printed its first line."""
     from tests.onnx_models import write_policy_onnx
 
     write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
-    process = subprocess.Popen([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
+    process = subprocess.Popen([*launcher, sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
                                 str(tmp_path / "service.log"), "--", sys.executable, "-c", script],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                                start_new_session=True)
@@ -288,3 +288,36 @@ def test_with_service_refuses_a_log_that_is_a_directory(tmp_path: Path) -> None:
                            "--", "true"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 2 and f"--log: expected a file for the service's log, got the directory {tmp_path}" \
         in done.stderr
+
+
+_HANDLES_SIGTERM = ("import signal, sys, time\n"
+                    "signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(3))\n"
+                    "print('command running', flush=True)\n"
+                    "time.sleep(60)\n")
+
+
+def test_with_service_takes_a_sigint_for_a_ctrl_c_and_still_passes_a_later_sigterm_on(tmp_path: Path) -> None:
+    """A SIGINT to the script alone is not passed on (it is taken for a Ctrl-C, which the command got too), and it
+    does not make the first SIGTERM a second signal: that one is passed on, and the command exits as it chooses."""
+    process = _start_with_service(tmp_path, _HANDLES_SIGTERM)
+    process.send_signal(signal.SIGINT)
+    time.sleep(0.5)
+    assert process.poll() is None  # the command did not get it: still running
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=30)
+    assert process.returncode == 3 and "killing the command" not in stderr, stderr
+    _assert_service_stopped(tmp_path, stderr)
+
+
+def test_with_service_under_nohup_lets_a_hang_up_pass(tmp_path: Path) -> None:
+    finished = tmp_path / "finished"
+    script = ("import signal, time, pathlib\n"
+              "print('command running', flush=True)\n"
+              "time.sleep(1.5)\n"
+              f"pathlib.Path({str(finished)!r}).write_text(str(signal.getsignal(signal.SIGHUP)))\n")
+    process = _start_with_service(tmp_path, script, launcher=("nohup",))
+    os.killpg(process.pid, signal.SIGHUP)  # the terminal hangs up: the whole job gets it
+    _, stderr = process.communicate(timeout=30)
+    assert process.returncode == 0, stderr
+    assert finished.read_text() == str(signal.SIG_IGN)  # ignored for the command too, as nohup meant
+    _assert_service_stopped(tmp_path, stderr)

@@ -248,6 +248,9 @@ def test_host_port_and_workers_default_to_their_environment_variables(monkeypatc
     for variable in ("DPC_HOST", "DPC_PORT", "DPC_WORKERS"):  # empty is unset: the loopback default, not ''
         monkeypatch.setenv(variable, "")
     assert main([]) == 0 and (calls[-1]["host"], calls[-1]["port"], calls[-1]["workers"]) == ("127.0.0.1", 8000, 1)
+    # as the image's CMD passes them: --port "$DPC_PORT" with the variables empty
+    assert main(["--host", "", "--port", "", "--workers", ""]) == 0
+    assert (calls[-1]["host"], calls[-1]["port"], calls[-1]["workers"]) == ("127.0.0.1", 8000, 1)
     monkeypatch.setenv("DPC_PORT", "eighty")
     with pytest.raises(SystemExit) as stop:
         main([])
