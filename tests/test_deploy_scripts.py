@@ -10,6 +10,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 
@@ -198,18 +200,35 @@ def test_with_service_names_a_command_it_cannot_run(tmp_path: Path) -> None:
     assert "error: cannot run 'no-such-command-here': No such file or directory" in done.stderr
 
 
-def _start_with_service(tmp_path: Path, script: str, *, launcher: tuple[str, ...] = ()) -> subprocess.Popen[str]:
+def _default_signals() -> None:
+    """In the child before exec: SIGINT, SIGTERM and SIGHUP at their default actions, whatever the test run inherited
+    (a CI job in the background of a shell starts with SIGINT, a nohup'ed one with SIGHUP, ignored)."""
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(signum, signal.SIG_DFL)
+
+
+@contextmanager
+def _with_service_running(tmp_path: Path, script: str, *,
+                          launcher: tuple[str, ...] = ()) -> Iterator[subprocess.Popen[str]]:
     """with_service.py (behind ``launcher``, e.g. nohup) running ``python -c script`` in a process group of its
-    own (as a shell job), once the command has printed its first line."""
+    own (as a shell job), once the command has printed its first line; the group is killed if still there."""
     from tests.onnx_models import write_policy_onnx
 
     write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
     process = subprocess.Popen([*launcher, sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
                                 str(tmp_path / "service.log"), "--", sys.executable, "-c", script],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                               start_new_session=True)
-    assert process.stdout is not None and process.stdout.readline().strip() == "command running"
-    return process
+                               start_new_session=True, preexec_fn=_default_signals)
+    try:
+        assert process.stdout is not None and process.stdout.readline().strip() == "command running"
+        yield process
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+        for pipe in (process.stdout, process.stderr):
+            if pipe is not None:
+                pipe.close()
 
 
 def _assert_service_stopped(tmp_path: Path, stderr: str) -> None:
@@ -236,12 +255,12 @@ def test_with_service_lets_the_command_handle_a_signal_then_stops_the_service(
             "    signal.signal(s, stop)\n"
             "print('command running', flush=True)\n"
             "time.sleep(60)\n")
-    process = _start_with_service(tmp_path, slow)
-    if to_group:
-        os.killpg(process.pid, signum)
-    else:
-        process.send_signal(signum)
-    _, stderr = process.communicate(timeout=30)
+    with _with_service_running(tmp_path, slow) as process:
+        if to_group:
+            os.killpg(process.pid, signum)
+        else:
+            process.send_signal(signum)
+        _, stderr = process.communicate(timeout=30)
     assert process.returncode == 3, stderr
     assert handled.read_text() == signum.name  # reached the command once, and was waited for
     _assert_service_stopped(tmp_path, stderr)
@@ -252,11 +271,11 @@ def test_with_service_kills_a_command_that_outlives_a_second_signal(tmp_path: Pa
                 "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
                 "print('command running', flush=True)\n"
                 "time.sleep(60)\n")
-    process = _start_with_service(tmp_path, stubborn)
-    process.send_signal(signal.SIGTERM)
-    time.sleep(0.5)
-    process.send_signal(signal.SIGTERM)
-    _, stderr = process.communicate(timeout=30)
+    with _with_service_running(tmp_path, stubborn) as process:
+        process.send_signal(signal.SIGTERM)
+        time.sleep(0.5)
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=30)
     assert process.returncode == 128 + signal.SIGKILL and "SIGTERM again: killing the command" in stderr
     _assert_service_stopped(tmp_path, stderr)
 
@@ -299,12 +318,12 @@ _HANDLES_SIGTERM = ("import signal, sys, time\n"
 def test_with_service_takes_a_sigint_for_a_ctrl_c_and_still_passes_a_later_sigterm_on(tmp_path: Path) -> None:
     """A SIGINT to the script alone is not passed on (it is taken for a Ctrl-C, which the command got too), and it
     does not make the first SIGTERM a second signal: that one is passed on, and the command exits as it chooses."""
-    process = _start_with_service(tmp_path, _HANDLES_SIGTERM)
-    process.send_signal(signal.SIGINT)
-    time.sleep(0.5)
-    assert process.poll() is None  # the command did not get it: still running
-    process.send_signal(signal.SIGTERM)
-    _, stderr = process.communicate(timeout=30)
+    with _with_service_running(tmp_path, _HANDLES_SIGTERM) as process:
+        process.send_signal(signal.SIGINT)
+        time.sleep(0.5)
+        assert process.poll() is None  # the command did not get it: still running
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=30)
     assert process.returncode == 3 and "killing the command" not in stderr, stderr
     _assert_service_stopped(tmp_path, stderr)
 
@@ -315,9 +334,9 @@ def test_with_service_under_nohup_lets_a_hang_up_pass(tmp_path: Path) -> None:
               "print('command running', flush=True)\n"
               "time.sleep(1.5)\n"
               f"pathlib.Path({str(finished)!r}).write_text(str(signal.getsignal(signal.SIGHUP)))\n")
-    process = _start_with_service(tmp_path, script, launcher=("nohup",))
-    os.killpg(process.pid, signal.SIGHUP)  # the terminal hangs up: the whole job gets it
-    _, stderr = process.communicate(timeout=30)
+    with _with_service_running(tmp_path, script, launcher=("nohup",)) as process:
+        os.killpg(process.pid, signal.SIGHUP)  # the terminal hangs up: the whole job gets it
+        _, stderr = process.communicate(timeout=30)
     assert process.returncode == 0, stderr
     assert finished.read_text() == str(signal.SIG_IGN)  # ignored for the command too, as nohup meant
     _assert_service_stopped(tmp_path, stderr)
