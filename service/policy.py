@@ -260,11 +260,12 @@ class OnnxPolicy:
                     raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected {expected}, got {value}")
         lower = np.maximum(feed["input_lower"], self.input_min)
         upper = np.minimum(feed["input_upper"], self.input_max)
-        given = {name: feed[name] if inputs.get(name) is None else inputs[name] for name in _BOUND_NAMES}
-        # lower <= upper as given (float32 rounds 0.50000001 and 0.5 alike); then within the physical limits
-        if (np.count_nonzero(given["output_lower"] > given["output_upper"])
-                or np.count_nonzero(given["input_lower"] > given["input_upper"]) or np.count_nonzero(lower > upper)):
-            self._refuse_bounds(given, feed, lower, upper, row_prefix=row_prefix)
+        as_sent = {name: feed[name] if inputs.get(name) is None else inputs[name] for name in _BOUND_NAMES}
+        # lower <= upper as sent (float32 rounds 0.50000001 and 0.5 alike); then within the physical limits
+        if (np.count_nonzero(as_sent["output_lower"] > as_sent["output_upper"])
+                or np.count_nonzero(as_sent["input_lower"] > as_sent["input_upper"])
+                or np.count_nonzero(lower > upper)):
+            self._refuse_bounds(as_sent, feed, lower, upper, row_prefix=row_prefix)
         feed["_lower"], feed["_upper"] = lower, upper
         for field in ("input_lower", "input_upper"):  # bounds float32 may not hold: checked again after the clip
             given = inputs.get(field)
@@ -277,17 +278,17 @@ class OnnxPolicy:
         values = np.concatenate([feed[field].ravel() for field in INPUT_TENSORS])
         return np.count_nonzero(np.isfinite(values)) == values.size  # one pass over every input
 
-    def _refuse_bounds(self, given: Mapping[str, np.ndarray], feed: Mapping[str, np.ndarray], lower: np.ndarray,
+    def _refuse_bounds(self, as_sent: Mapping[str, np.ndarray], feed: Mapping[str, np.ndarray], lower: np.ndarray,
                        upper: np.ndarray, *, row_prefix: Callable[[int], str]) -> None:
-        """Raise :class:`InvalidInput` for the first of: lower > upper as ``given`` (output, then input bounds),
+        """Raise :class:`InvalidInput` for the first of: lower > upper ``as_sent`` (output, then input bounds),
         bounds that do not meet the physical limits."""
         for lower_name, upper_name in _BOUND_PAIRS:
-            bad = given[lower_name] > given[upper_name]
+            bad = as_sent[lower_name] > as_sent[upper_name]
             if bad.any():
                 row, t, j = np.argwhere(bad)[0]
                 raise InvalidInput(f"{row_prefix(int(row))}{lower_name}[{t}][{j}] = "
-                                   f"{_shown(given[lower_name][row, t, j])} is above {upper_name}[{t}][{j}] = "
-                                   f"{_shown(given[upper_name][row, t, j])}; expected lower <= upper")
+                                   f"{_shown(as_sent[lower_name][row, t, j])} is above {upper_name}[{t}][{j}] = "
+                                   f"{_shown(as_sent[upper_name][row, t, j])}; expected lower <= upper")
         row, t, j = np.argwhere(lower > upper)[0]
         raise InvalidInput(
             f"{row_prefix(int(row))}input_lower/input_upper[{t}][{j}] = [{feed['input_lower'][row, t, j]:g}, "
