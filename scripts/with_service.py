@@ -210,5 +210,6 @@ def main(argv: list[str] | None = None) -> int:
             if log:
                 log.close()
 
+
 if __name__ == "__main__":
     sys.exit(main())
