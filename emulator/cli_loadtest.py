@@ -101,8 +101,6 @@ def run(args: argparse.Namespace) -> int:
                              step_interval_s=args.step_interval, as_fast_as_possible=args.as_fast_as_possible,
                              batch=args.batch, batch_size=args.batch_size, batch_wait_ms=args.batch_wait_ms,
                              timeout_s=args.timeout_s, max_in_flight=args.max_connections, api_key=args.api_key)
-    if args.days <= 0:
-        raise ValueError(f"--days must be > 0, got {args.days}")
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
     if args.disturbances is not None and args.weather is not None:

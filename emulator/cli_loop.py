@@ -118,8 +118,6 @@ def run(args: argparse.Namespace) -> int:
     from emulator.mpc import MpcConfig, OracleMpc
     from emulator.run_report import LoopPlant, run_and_report, steps_in
 
-    if args.days <= 0:
-        raise ValueError(f"--days must be > 0, got {args.days}")
     if args.offset_track is not None and not args.offset_feedback:
         raise ValueError("--offset-track needs --offset-feedback (the gain of the feedback that tracks it)")
     if args.offset_feedback_warm is not None and args.offset_track is None:
@@ -132,8 +130,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
     if args.disturbances is not None and args.weather is not None:
         raise ValueError("--weather feeds the built-in disturbances; --disturbances brings its own: give one of them")
-    if args.warmup_days < 0:
-        raise ValueError(f"--warmup-days must be >= 0, got {args.warmup_days}")
     overrides = comfort_from_args(args).overrides  # fail early on bad comfort options
     envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
     if steps_in(args.days, envelope.ts) < 1:
