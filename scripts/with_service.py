@@ -66,6 +66,8 @@ def wait_ready(url: str, process: subprocess.Popen[bytes], *, timeout_s: float,
         try:
             with urllib.request.urlopen(url, timeout=1.0) as response:
                 if response.status == 200:
+                    if stopped:  # came with this poll's answer
+                        raise _Stopped(stopped[0])
                     return
         except urllib.error.HTTPError as error:
             body = error.read().decode("utf-8", "replace")[:2000]
@@ -188,8 +190,6 @@ def main(argv: list[str] | None = None) -> int:
                 stdout=log, stderr=log, env=os.environ.copy(),
             )
             wait_ready(f"{url}/readyz", service, timeout_s=args.ready_timeout, stopped=signals.received)
-            if signals.received:  # came with the last poll's answer
-                raise _Stopped(signals.received[0])
             print(f"service ready at {url} (pid {service.pid})", file=sys.stderr)
             child = subprocess.Popen([part.replace("{url}", url) for part in command])
             signals.started(child)
