@@ -93,15 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     2 with a one-line message for bad settings."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    for option, fallback in (("host", "127.0.0.1"), ("port", 8000), ("workers", 1)):  # as the image's CMD reads them
-        if getattr(args, option) is None:
+    for option, fallback, kind in (("host", "127.0.0.1", str), ("port", "8000", int), ("workers", "1", int)):
+        if getattr(args, option) is None:  # as the image's CMD reads them
             variable = f"{ENV_PREFIX}{option.upper()}"
-            text = os.environ.get(variable) or str(fallback)  # empty is unset: never '' (every interface) for host
-            if option == "host":
-                args.host = text
-                continue
+            text = os.environ.get(variable) or fallback  # empty is unset: never '' (every interface) for host
             try:
-                setattr(args, option, int(text))
+                setattr(args, option, kind(text))
             except ValueError:
                 parser.error(f"{variable}: expected an integer, got {text!r}")
     if args.workers < 1:
