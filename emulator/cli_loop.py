@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -14,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from emulator.cli_types import finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int
+from emulator.coast_limit import CoastLimit
 from emulator.comfort import PROFILES, ComfortConfig
 
 if TYPE_CHECKING:
@@ -47,6 +49,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offset-feedback-warm", type=positive_float, default=None, metavar="GAIN_PER_H",
                         help="dpc, with --offset-track: the feedback's gain while a zone is above its level, K per "
                         "K h (default: --offset-feedback's)")
+    parser.add_argument("--coast-lookahead-h", type=positive_float, default=None, metavar="H",
+                        help="dpc: cut the flow the service answers for a zone warmer than the highest lower bound "
+                        "of the next H hours plus --coast-margin, so that it coasts (emulator/coast_limit.py; "
+                        "default: off)")
+    parser.add_argument("--coast-gain", type=positive_float, default=None, metavar="PER_K",
+                        help="dpc, with --coast-lookahead-h: share of the flow range cut per K above that level, "
+                        "1/K (default 1: shut 1 K above)")
+    parser.add_argument("--coast-margin", type=nonnegative_float, default=None, metavar="K",
+                        help="dpc, with --coast-lookahead-h: the level above the highest lower bound, K (default: "
+                        "--offset-track's, else 0)")
     parser.add_argument("--days", type=positive_float, default=14.0, help="simulated days (default 14)")
     parser.add_argument("--start", default="2026-01-10",
                         help="start of the logged run, UTC (default 2026-01-10); a --disturbances CSV is read from "
@@ -126,6 +138,13 @@ def run(args: argparse.Namespace) -> int:
     if args.offset_feedback and args.controller != "dpc":
         raise ValueError(f"--offset-feedback shifts the band sent to the service: --controller dpc only, got "
                          f"{args.controller!r}")
+    for name in ("coast_gain", "coast_margin"):
+        if getattr(args, name) is not None and args.coast_lookahead_h is None:
+            raise ValueError(f"--{name.replace('_', '-')} needs --coast-lookahead-h (it sets the coasting limit's "
+                             f"look-ahead and turns it on)")
+    if args.coast_lookahead_h is not None and args.controller != "dpc":
+        raise ValueError(f"--coast-lookahead-h limits the controls the service answers: --controller dpc only, got "
+                         f"{args.controller!r}")
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
     if args.disturbances is not None and args.weather is not None:
@@ -170,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
                     ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key,
                     offset_feedback=(OffsetFeedback(gain_per_h=args.offset_feedback, track_k=args.offset_track,
                                                     warm_gain_per_h=args.offset_feedback_warm)
-                                     if args.offset_feedback else None))
+                                     if args.offset_feedback else None),
+                    coast_limit=_coast_limit(args))
             except ClientError as error:
                 print(f"error: the service at {args.url} cannot control this plant: {error}", file=sys.stderr)
                 return 2
@@ -199,6 +219,14 @@ def run(args: argparse.Namespace) -> int:
     return 0 if report.complete else 130
 
 
+def _coast_limit(args: argparse.Namespace) -> CoastLimit | None:
+    """The coasting limit of ``--coast-*``, or None without ``--coast-lookahead-h``."""
+    if args.coast_lookahead_h is None:
+        return None
+    margin = args.coast_margin if args.coast_margin is not None else (args.offset_track or 0.0)
+    return CoastLimit(lookahead_h=args.coast_lookahead_h, gain_per_k=args.coast_gain or 1.0, margin_k=margin)
+
+
 def _interrupt(signum: int, frame: object) -> None:
     """SIGTERM as KeyboardInterrupt: the loop ends early and the report of the steps so far is written."""
     raise KeyboardInterrupt
@@ -215,7 +243,11 @@ def _controller_details(args: argparse.Namespace, controller: object) -> dict[st
                 "answered_by": dict(controller.answered_by),
                 "offset_feedback_gain_per_h": args.offset_feedback, "offset_track_k": args.offset_track,
                 "offset_feedback_warm_gain_per_h": args.offset_feedback_warm,
-                "final_band_shift_k": [round(float(v), 3) for v in controller.shift_k]}
+                "final_band_shift_k": [round(float(v), 3) for v in controller.shift_k],
+                "coast_limit": (None if controller.coast_limit is None else
+                                {**dataclasses.asdict(controller.coast_limit),
+                                 "limited_steps": dict(zip(controller.info.output_names,
+                                                           controller.coast_limited.tolist(), strict=True))})}
     if isinstance(controller, OracleMpc) and controller.solve_ms:
         return {"solve_ms_p50": float(np.percentile(controller.solve_ms, 50)),
                 "solve_ms_p99": float(np.percentile(controller.solve_ms, 99))}

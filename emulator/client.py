@@ -8,7 +8,9 @@ bounded retry within one time budget per step, and returns the controls. When th
 answers an error or controls outside the limits it was sent, or answers with its own safe fallback, that step is
 controlled by the rule-based controller instead and counted in ``fallback_steps`` (by reason in
 ``fallback_reasons``); ``answered_by`` counts the answered steps per model (a reload during a run shows there).
-The wire format is ``service.schemas`` (defined once).
+Two optional feedbacks work against plant-model mismatch: :class:`OffsetFeedback` shifts the band sent, and
+:class:`~emulator.coast_limit.CoastLimit` cuts the answered flows for now of zones warmer than their band needs
+soon. The wire format is ``service.schemas`` (defined once).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import httpx
 import numpy as np
 import pydantic
 
+from emulator.coast_limit import CoastLimit
 from emulator.loop import Observation, bounds_ahead
 from emulator.rbc import RuleBasedController
 from service.schemas import ControlRequest, ControlResponse, ModelInfo, ModelList
@@ -120,6 +123,7 @@ class ControlClient:
         retries: int = 1,
         api_key: str | None = None,
         offset_feedback: OffsetFeedback | None = None,
+        coast_limit: CoastLimit | None = None,
     ) -> None:
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0 s, got {timeout_s}")
@@ -155,6 +159,12 @@ class ControlClient:
         during the run."""
         self.offset_feedback = offset_feedback
         self.shift_k = np.zeros(info.ny)
+        if coast_limit is not None and info.nu != info.ny + 1:
+            raise ClientError(f"the coasting limit needs the inputs [T_supply, one flow per zone]: nu = ny + 1 = "
+                              f"{info.ny + 1}, model {info.name!r} has nu={info.nu}")
+        self.coast_limit = coast_limit
+        self.coast_limited = np.zeros(info.ny, dtype=int)
+        """Answered steps per zone whose flow the coasting limit cut."""
         self._last_k: int | None = None
 
     @classmethod
@@ -173,6 +183,7 @@ class ControlClient:
         retries: int = 1,
         api_key: str | None = None,
         offset_feedback: OffsetFeedback | None = None,
+        coast_limit: CoastLimit | None = None,
     ) -> ControlClient:
         """Read the served model's contract and check it against the plant: ``zone_names`` (nz,), measured
         disturbance names, actuator limits ``u_min``/``u_max`` (nu,) and step ``ts``, s."""
@@ -195,7 +206,8 @@ class ControlClient:
         if abs(info.sampling_time_s - ts) > 1e-6:
             raise ClientError(f"model {info.name!r} has sampling_time_s={info.sampling_time_s}, the loop steps {ts} s")
         return cls(http, info, fallback=fallback, measured_names=measured_names, u_min=u_min, u_max=u_max,
-                   timeout_s=timeout_s, retries=retries, api_key=api_key, offset_feedback=offset_feedback)
+                   timeout_s=timeout_s, retries=retries, api_key=api_key, offset_feedback=offset_feedback,
+                   coast_limit=coast_limit)
 
     def request(self, obs: Observation) -> ControlRequest:
         """The request for this step: the last P rows of ``obs.history`` as past outputs, the comfort band for the
@@ -292,11 +304,16 @@ class ControlClient:
             return response.status_code, b"".join(chunks)
 
     def step(self, obs: Observation) -> np.ndarray:
-        """The control trajectory u_traj (N, nu) from the service, or (1, nu) from the fallback; row 0 applies now."""
+        """The control trajectory u_traj (N, nu) from the service (row 0 limited by the coasting limit, if any), or
+        (1, nu) from the fallback; row 0 applies now."""
         body = self.request(obs).model_dump_json(exclude_none=True).encode()
         controls, reason = self._post(body)
         if controls is not None:
             self.last_fallback = False
+            if self.coast_limit is not None:
+                controls[0], cut = self.coast_limit.apply(controls[0], obs.y, obs.lower, u_min=self._u_min,
+                                                          ts=self.info.sampling_time_s)
+                self.coast_limited += cut
             return controls
         if not self.last_fallback:
             self.fallback.reset()  # a fresh PI start rather than an integrator that was not in the loop

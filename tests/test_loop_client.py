@@ -437,3 +437,58 @@ def orjson_float32_text(value: np.ndarray | np.float32) -> bytes:
     import orjson
 
     return orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def test_the_coast_limit_cuts_row_0_of_an_answer_and_counts_the_zones(plant) -> None:
+    from emulator.coast_limit import CoastLimit
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+
+    def full_heat(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, json={"controls": np.tile(hyd.u_max, (N, 1)).tolist(), "clipped": 0,
+                                         "model": {"name": "policy", "version": "1", "sha256": "0"},
+                                         "request_id": "x"})
+
+    client, _ = _mock_client(plant, full_heat, coast_limit=CoastLimit(lookahead_h=2.0, margin_k=0.2))
+    dist = toy_disturbances(40)
+    lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
+    y = np.array([21.7, 21.0])  # living 0.5 K above lower + margin, bedroom below it
+    u = client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=lower, upper=upper,
+                                forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+    flow_max = hyd.u_max[1:]
+    np.testing.assert_allclose(u[0], [hyd.u_max[0], hyd.u_min[1] + 0.5 * (flow_max[0] - hyd.u_min[1]), flow_max[1]])
+    np.testing.assert_allclose(u[1:], np.tile(hyd.u_max, (N - 1, 1)))  # only the control applied now
+    assert client.coast_limited.tolist() == [1, 0]
+
+
+def test_the_coast_limit_leaves_fallback_steps_alone(plant, monkeypatch) -> None:
+    from emulator.coast_limit import CoastLimit
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    client, _ = _mock_client(plant, _connect_error, retries=0, coast_limit=CoastLimit(lookahead_h=2.0))
+    monkeypatch.setattr(client.fallback, "step", lambda obs: hyd.u_max[None, :].copy())  # a fallback at full heat
+    dist = toy_disturbances(40)
+    y = np.array([30.0, 30.0])  # far above the band: the limit would shut both valves of an answer
+    u = client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=np.full((N + 1, 2), 21.0),
+                                upper=np.full((N + 1, 2), 24.0), forecast=dist.measured[:N], state=np.zeros(env.nx),
+                                disturbances=dist.values[:N]))
+    assert client.fallback_steps == 1 and client.coast_limited.tolist() == [0, 0]
+    np.testing.assert_allclose(u, hyd.u_max[None, :])
+
+
+def test_the_coast_limit_needs_one_flow_per_zone(plant) -> None:
+    from emulator.client import ControlClient
+    from emulator.coast_limit import CoastLimit
+    from service.schemas import ModelInfo
+
+    env, hyd, _ = plant
+    info = _mock_info(plant)
+    info.update(nu=2, input_names=info["input_names"][:2], input_units=info["input_units"][:2],
+                input_min=info["input_min"][:2], input_max=info["input_max"][:2])
+    with pytest.raises(ClientError, match=r"the coasting limit needs the inputs \[T_supply, one flow per zone\]: "
+                                          r"nu = ny \+ 1 = 3, model 'policy' has nu=2"):
+        ControlClient(httpx.Client(), ModelInfo.model_validate(info), fallback=RuleBasedController(hyd, ts=env.ts),
+                      measured_names=("ambient_temperature",), u_min=hyd.u_min[:2], u_max=hyd.u_max[:2],
+                      coast_limit=CoastLimit(lookahead_h=1.0))
