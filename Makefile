@@ -19,12 +19,12 @@ LOOP_START   ?= 2026-01-10
 # or "--occupied 20 23".
 LOOP_OPTIONS ?=
 SEED         ?= 0
-# Offset-free feedback of the DPC loop against plant-model mismatch (emulator/client.py OffsetFeedback): integral
-# action towards lower bound + 0.2 K, 2 K per K h while a zone is below that level and 1 K per K h above it,
-# chosen for the 5-policy ensemble on a validation fortnight (2026-02-01) that is neither the identification data
-# nor the reported test weeks (least energy with <= 1 K h per zone there; docs/benchmarks.md, "Closed loop").
-# Empty = plain DPC.
-DPC_FEEDBACK ?= --offset-feedback 2 --offset-feedback-warm 1 --offset-track 0.2
+# Feedback of the DPC loop against plant-model mismatch (emulator/client.py OffsetFeedback, emulator/coast_limit.py):
+# integral action on the band sent towards lower bound + 0.2 K at 3 K per K h, and a coasting limit that cuts the
+# answered flow of a zone warmer than the highest lower bound of the next 2.5 h + 0.2 K. Chosen for the 5-policy
+# ensemble on a validation fortnight (2026-02-01) that is neither the identification data nor the reported test
+# weeks (least energy with <= 1 K h per zone there; docs/benchmarks.md, "Closed loop"). Empty = plain DPC.
+DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.2 --coast-lookahead-h 2.5
 # Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster), and of
 # `python -m training sysid`, e.g. SYSID_ARGS="--window 96".
 POLICY_ARGS  ?=
