@@ -19,6 +19,7 @@ from emulator.coast_limit import CoastLimit
 from emulator.comfort import PROFILES, ComfortConfig
 
 if TYPE_CHECKING:
+    from emulator.client import ControlClient
     from emulator.disturbances import Disturbances
     from emulator.envelope import Envelope
 
@@ -59,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coast-margin", type=nonnegative_float, default=None, metavar="K",
                         help="dpc, with --coast-lookahead-h: the level above the highest lower bound, K (default: "
                         "--offset-track's, else 0)")
+    parser.add_argument("--coast-adapt", type=nonnegative_float, default=None, metavar="H_PER_K",
+                        help="dpc, with --coast-lookahead-h: adaptive start; at each rise of a zone's lower bound its "
+                        "look-ahead grows by this many hours per K the zone is below the new level, and shrinks per "
+                        "K above it (default 0: fixed)")
     parser.add_argument("--days", type=positive_float, default=14.0, help="simulated days (default 14)")
     parser.add_argument("--start", default="2026-01-10",
                         help="start of the logged run, UTC (default 2026-01-10); a --disturbances CSV is read from "
@@ -138,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     if args.offset_feedback and args.controller != "dpc":
         raise ValueError(f"--offset-feedback shifts the band sent to the service: --controller dpc only, got "
                          f"{args.controller!r}")
-    for name in ("coast_gain", "coast_margin"):
+    for name in ("coast_gain", "coast_margin", "coast_adapt"):
         if getattr(args, name) is not None and args.coast_lookahead_h is None:
             raise ValueError(f"--{name.replace('_', '-')} needs --coast-lookahead-h (it sets the coasting limit's "
                              f"look-ahead and turns it on)")
@@ -224,7 +229,19 @@ def _coast_limit(args: argparse.Namespace) -> CoastLimit | None:
     if args.coast_lookahead_h is None:
         return None
     margin = args.coast_margin if args.coast_margin is not None else (args.offset_track or 0.0)
-    return CoastLimit(lookahead_h=args.coast_lookahead_h, gain_per_k=args.coast_gain or 1.0, margin_k=margin)
+    return CoastLimit(lookahead_h=args.coast_lookahead_h, gain_per_k=args.coast_gain or 1.0, margin_k=margin,
+                      adapt_h_per_k=args.coast_adapt or 0.0)
+
+
+def _coast_details(client: ControlClient) -> dict[str, object] | None:
+    """The coasting limit's settings, its final look-ahead per zone (h) and the answered steps per zone it cut."""
+    if client.coast_limit is None:
+        return None
+    zones = client.info.output_names
+    hours = client.coast_lookahead * client.info.sampling_time_s / 3600.0
+    return {**dataclasses.asdict(client.coast_limit),
+            "final_lookahead_h": {zone: round(float(h), 3) for zone, h in zip(zones, hours, strict=True)},
+            "limited_steps": {zone: int(n) for zone, n in zip(zones, client.coast_limited, strict=True)}}
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -244,10 +261,7 @@ def _controller_details(args: argparse.Namespace, controller: object) -> dict[st
                 "offset_feedback_gain_per_h": args.offset_feedback, "offset_track_k": args.offset_track,
                 "offset_feedback_warm_gain_per_h": args.offset_feedback_warm,
                 "final_band_shift_k": [round(float(v), 3) for v in controller.shift_k],
-                "coast_limit": (None if controller.coast_limit is None else
-                                {**dataclasses.asdict(controller.coast_limit),
-                                 "limited_steps": dict(zip(controller.info.output_names,
-                                                           controller.coast_limited.tolist(), strict=True))})}
+                "coast_limit": _coast_details(controller)}
     if isinstance(controller, OracleMpc) and controller.solve_ms:
         return {"solve_ms_p50": float(np.percentile(controller.solve_ms, 50)),
                 "solve_ms_p99": float(np.percentile(controller.solve_ms, 99))}

@@ -159,12 +159,24 @@ class ControlClient:
         during the run."""
         self.offset_feedback = offset_feedback
         self.shift_k = np.zeros(info.ny)
-        if coast_limit is not None and info.nu != info.ny + 1:
-            raise ClientError(f"the coasting limit needs the inputs [T_supply, one flow per zone]: nu = ny + 1 = "
-                              f"{info.ny + 1}, model {info.name!r} has nu={info.nu}")
         self.coast_limit = coast_limit
         self.coast_limited = np.zeros(info.ny, dtype=int)
         """Answered steps per zone whose flow the coasting limit cut."""
+        self.coast_lookahead = np.zeros(info.ny)
+        """The coasting limit's look-ahead per zone now, steps."""
+        self._coast_before: np.ndarray | None = None
+        self._coast_k: int | None = None
+        if coast_limit is not None:
+            expected = ["supply_temperature", *(f"mass_flow_{zone}" for zone in info.output_names)]
+            if list(info.input_names) != expected:
+                raise ClientError(f"the coasting limit needs the hydronic inputs {expected}; model {info.name!r} has "
+                                  f"{list(info.input_names)}")
+            steps = coast_limit.lookahead_steps(info.sampling_time_s)
+            if steps > info.horizon:
+                raise ClientError(f"the coasting look-ahead (--coast-lookahead-h) {coast_limit.lookahead_h:g} h is "
+                                  f"{steps} steps, past the {info.horizon} steps of bounds a request carries; "
+                                  f"expected at most {info.horizon * info.sampling_time_s / 3600.0:g} h")
+            self.coast_lookahead[:] = steps
         self._last_k: int | None = None
 
     @classmethod
@@ -303,16 +315,30 @@ class ControlClient:
                     raise httpx.ReadTimeout("the step's time budget ran out while the answer was arriving")
             return response.status_code, b"".join(chunks)
 
+    def _adapt_coast_lookahead(self, obs: Observation) -> None:
+        """Once per step index: adapt the coasting look-ahead of the zones whose lower bound rose since the last
+        step, unless that step fell back (the zones then answered the rule-based controller's pre-heat)."""
+        if obs.k == self._coast_k:
+            return
+        now = np.asarray(obs.lower[0], float)
+        if (self.coast_limit is not None and self._coast_before is not None and not self.last_fallback
+                and np.all(np.isfinite(obs.y)) and np.all(np.isfinite(now))):
+            self.coast_lookahead = self.coast_limit.adapt(self.coast_lookahead, obs.y, now, self._coast_before,
+                                                          ts=self.info.sampling_time_s, max_steps=self.info.horizon)
+        self._coast_before, self._coast_k = now, obs.k
+
     def step(self, obs: Observation) -> np.ndarray:
         """The control trajectory u_traj (N, nu) from the service (row 0 limited by the coasting limit, if any), or
         (1, nu) from the fallback; row 0 applies now."""
+        if self.coast_limit is not None:
+            self._adapt_coast_lookahead(obs)
         body = self.request(obs).model_dump_json(exclude_none=True).encode()
         controls, reason = self._post(body)
         if controls is not None:
             self.last_fallback = False
             if self.coast_limit is not None:
                 controls[0], cut = self.coast_limit.apply(controls[0], obs.y, obs.lower, u_min=self._u_min,
-                                                          ts=self.info.sampling_time_s)
+                                                          ts=self.info.sampling_time_s, lookahead=self.coast_lookahead)
                 self.coast_limited += cut
             return controls
         if not self.last_fallback:

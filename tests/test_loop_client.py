@@ -131,8 +131,8 @@ def _mock_info(plant) -> dict:
     env, hyd, _ = plant
     meta = contract_metadata(ny=env.nz, nu=hyd.nu, nd=1, past_window=P, horizon=N, input_min=hyd.u_min.tolist(),
                              input_max=hyd.u_max.tolist())
-    meta.update(output_names=list(env.zone_names), disturbance_names=["ambient_temperature"], name="policy",
-                version="test-1", sha256="0" * 64)
+    meta.update(output_names=list(env.zone_names), input_names=list(hyd.input_names),
+                disturbance_names=["ambient_temperature"], name="policy", version="test-1", sha256="0" * 64)
     keep = ("name", "version", "sha256", "past_window", "horizon", "sampling_time_s", "ny", "nu", "nd",
             "output_names", "output_units", "input_names", "input_units", "input_min", "input_max",
             "disturbance_names", "disturbance_units")
@@ -444,13 +444,7 @@ def test_the_coast_limit_cuts_row_0_of_an_answer_and_counts_the_zones(plant) -> 
     from emulator.loop import Observation
 
     env, hyd, _ = plant
-
-    def full_heat(request: httpx.Request) -> httpx.Response:
-        return httpx.Response(200, json={"controls": np.tile(hyd.u_max, (N, 1)).tolist(), "clipped": 0,
-                                         "model": {"name": "policy", "version": "1", "sha256": "0"},
-                                         "request_id": "x"})
-
-    client, _ = _mock_client(plant, full_heat, coast_limit=CoastLimit(lookahead_h=2.0, margin_k=0.2))
+    client, _ = _mock_client(plant, _full_heat(hyd), coast_limit=CoastLimit(lookahead_h=2.0, margin_k=0.2))
     dist = toy_disturbances(40)
     lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
     y = np.array([21.7, 21.0])  # living 0.5 K above lower + margin, bedroom below it
@@ -478,17 +472,57 @@ def test_the_coast_limit_leaves_fallback_steps_alone(plant, monkeypatch) -> None
     np.testing.assert_allclose(u, hyd.u_max[None, :])
 
 
-def test_the_coast_limit_needs_one_flow_per_zone(plant) -> None:
+@pytest.mark.parametrize(("change", "message"), [
+    ({"input_names": ["mass_flow_living", "mass_flow_bedroom", "supply_temperature"]},
+     r"the coasting limit needs the hydronic inputs \['supply_temperature', 'mass_flow_living', "
+     r"'mass_flow_bedroom'\]; model 'policy' has \['mass_flow_living', 'mass_flow_bedroom', 'supply_temperature'\]"),
+    ({}, r"the coasting look-ahead \(--coast-lookahead-h\) 8.5 h is 34 steps, past the 32 steps of bounds a request "
+         r"carries; expected at most 8 h"),
+], ids=["supply-last", "look-ahead-past-the-horizon"])
+def test_the_coast_limit_needs_the_hydronic_inputs_and_a_look_ahead_within_the_bounds(plant, change, message) -> None:
     from emulator.client import ControlClient
     from emulator.coast_limit import CoastLimit
     from service.schemas import ModelInfo
 
     env, hyd, _ = plant
-    info = _mock_info(plant)
-    info.update(nu=2, input_names=info["input_names"][:2], input_units=info["input_units"][:2],
-                input_min=info["input_min"][:2], input_max=info["input_max"][:2])
-    with pytest.raises(ClientError, match=r"the coasting limit needs the inputs \[T_supply, one flow per zone\]: "
-                                          r"nu = ny \+ 1 = 3, model 'policy' has nu=2"):
+    info = {**_mock_info(plant), **change}
+    with pytest.raises(ClientError, match=message):
         ControlClient(httpx.Client(), ModelInfo.model_validate(info), fallback=RuleBasedController(hyd, ts=env.ts),
-                      measured_names=("ambient_temperature",), u_min=hyd.u_min[:2], u_max=hyd.u_max[:2],
-                      coast_limit=CoastLimit(lookahead_h=1.0))
+                      measured_names=("ambient_temperature",), u_min=hyd.u_min, u_max=hyd.u_max,
+                      coast_limit=CoastLimit(lookahead_h=8.5 if not change else 1.0))
+    ControlClient(httpx.Client(), ModelInfo.model_validate(_mock_info(plant)), fallback=RuleBasedController(
+        hyd, ts=env.ts), measured_names=("ambient_temperature",), u_min=hyd.u_min, u_max=hyd.u_max,
+        coast_limit=CoastLimit(lookahead_h=8.0))  # 32 steps: the whole horizon is allowed
+
+
+def _full_heat(hyd) -> Callable[[httpx.Request], httpx.Response]:
+    def answer(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, json={"controls": np.tile(hyd.u_max, (N, 1)).tolist(), "clipped": 0,
+                                         "model": {"name": "policy", "version": "1", "sha256": "0"},
+                                         "request_id": "x"})
+    return answer
+
+
+@pytest.mark.parametrize("first_fails", [False, True], ids=["answered", "after-a-fallback"])
+def test_the_coast_look_ahead_adapts_at_a_band_rise_unless_the_step_before_fell_back(plant, first_fails) -> None:
+    from emulator.coast_limit import CoastLimit
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    answer = _full_heat(hyd)
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if first_fails and json.loads(request.content)["request_id"].startswith("k0-"):
+            raise httpx.ConnectError("down", request=request)
+        return answer(request)
+
+    client, _ = _mock_client(plant, handler, retries=0,
+                             coast_limit=CoastLimit(lookahead_h=2.0, margin_k=0.2, adapt_h_per_k=2.0))
+    dist = toy_disturbances(40)
+    y = np.array([20.7, 21.45])  # after the rise: living 0.5 K below 21 + 0.2, bedroom 0.25 K above
+    for k, level in enumerate((17.0, 21.0, 21.0)):
+        client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=np.full((N + 1, 2), level),
+                                upper=np.full((N + 1, 2), 26.0), forecast=dist.measured[:N], state=np.zeros(env.nx),
+                                disturbances=dist.values[:N]))
+    expected = [8.0, 8.0] if first_fails else [8.0 + 2.0 * 4 * 0.5, 8.0 - 2.0 * 4 * 0.25]
+    np.testing.assert_allclose(client.coast_lookahead, expected)  # once, at the rise (k = 1), not again at k = 2

@@ -64,14 +64,69 @@ def test_flows_already_at_their_minimum_are_not_counted_as_cut() -> None:
     ({"lookahead_h": float("inf")}, r"CoastLimit.lookahead_h must be a finite number > 0, got inf"),
     ({"lookahead_h": 2.0, "gain_per_k": -1.0}, r"CoastLimit.gain_per_k must be a finite number > 0, got -1.0"),
     ({"lookahead_h": 2.0, "margin_k": float("nan")}, r"CoastLimit.margin_k must be a finite number >= 0, got nan"),
-], ids=["zero-look-ahead", "infinite-look-ahead", "negative-gain", "nan-margin"])
+    ({"lookahead_h": 2.0, "adapt_h_per_k": -0.5}, r"CoastLimit.adapt_h_per_k must be a finite number >= 0, got -0.5"),
+], ids=["zero-look-ahead", "infinite-look-ahead", "negative-gain", "nan-margin", "negative-adapt"])
 def test_bad_settings_are_refused(kwargs, message) -> None:
     with pytest.raises(ValueError, match=message):
         CoastLimit(**kwargs)
 
 
 def test_shapes_that_are_not_the_hydronic_layout_are_refused() -> None:
-    with pytest.raises(ValueError, match=r"expects u_now \(3,\) = \[T_supply, one flow per zone\] and lower "
-                                         r"\(>= 2, 2\); got u_now \(2,\), lower \(33, 2\)"):
+    with pytest.raises(ValueError, match=r"expects u_now and u_min \(3,\) = \[T_supply, one flow per zone\] and "
+                                         r"lower \(>= 2, 2\); got u_now \(2,\), u_min \(3,\), lower \(33, 2\)"):
         CoastLimit(lookahead_h=1.0).apply(np.array([40.0, 0.1]), np.array([21.0, 21.0]),
                                           _band(21.0, 21.0, after_steps=0), u_min=U_MIN, ts=TS)
+
+
+def test_the_bound_now_is_not_part_of_the_look_ahead() -> None:
+    """Row 0 is the bound now; the need is that of the steps the control acts towards, rows 1 .. L."""
+    lower = _band(21.0, 17.0, after_steps=1)  # occupied now, set-back from the next step on
+    limited, which = CoastLimit(lookahead_h=2.0).apply(np.array([60.0, 0.4, 0.4]), np.array([20.0, 20.0]), lower,
+                                                        u_min=U_MIN, ts=TS)
+    np.testing.assert_allclose(limited, [60.0, 0.0, 0.05])  # 3 K above the set-back's 17 degC
+    assert which.all()
+
+
+def test_a_flow_answered_below_the_minimum_is_not_raised() -> None:
+    limited, which = CoastLimit(lookahead_h=1.0).apply(np.array([40.0, 0.2, 0.01]), np.array([25.0, 25.0]),
+                                                        _band(21.0, 21.0, after_steps=0), u_min=U_MIN, ts=TS)
+    np.testing.assert_allclose(limited, [40.0, 0.0, 0.01])  # zone 1's 0.01 stays below its 0.05 minimum
+    assert which.tolist() == [True, False]
+
+
+def test_each_zone_reads_its_own_look_ahead() -> None:
+    limit = CoastLimit(lookahead_h=2.0, gain_per_k=2.0)
+    lower = _band(17.0, 21.0, after_steps=6)
+    limited, which = limit.apply(np.array([60.0, 0.4, 0.4]), np.array([20.0, 20.0]), lower, u_min=U_MIN, ts=TS,
+                                 lookahead=np.array([6.0, 5.4]))  # zone 1's 5.4 rounds to 5 steps: rise unseen
+    np.testing.assert_allclose(limited, [60.0, 0.4, 0.05])
+    assert which.tolist() == [False, True]
+
+
+def test_the_look_ahead_grows_for_a_zone_too_cold_at_its_band_rise_and_shrinks_for_one_too_warm() -> None:
+    limit = CoastLimit(lookahead_h=2.0, margin_k=0.2, adapt_h_per_k=2.0)
+    before, now = np.array([17.0, 17.0, 21.0]), np.array([21.0, 21.0, 21.0])
+    y = np.array([20.7, 21.45, 19.0])  # 0.5 K below 21.2, 0.25 K above it; zone 2's band did not rise
+    new = limit.adapt(np.array([8.0, 8.0, 8.0]), y, now, before, ts=TS, max_steps=32)
+    np.testing.assert_allclose(new, [8.0 + 2.0 * 4 * 0.5, 8.0 - 2.0 * 4 * 0.25, 8.0])  # 4 steps per hour
+    np.testing.assert_allclose(limit.adapt(np.array([30.0, 2.0, 8.0]), np.array([18.0, 25.0, 19.0]), now, before,
+                                           ts=TS, max_steps=32), [32.0, 1.0, 8.0])  # within 1 .. max_steps
+    fixed = CoastLimit(lookahead_h=2.0, margin_k=0.2)
+    np.testing.assert_allclose(fixed.adapt(np.array([8.0, 8.0, 8.0]), y, now, before, ts=TS, max_steps=32), 8.0)
+
+
+@pytest.mark.parametrize(("call", "message"), [
+    (lambda c: c.apply(np.array([40.0, 0.1, 0.1]), np.array([np.nan, 21.0]), _band(21.0, 21.0, after_steps=0),
+                       u_min=U_MIN, ts=TS), r"CoastLimit: y must be finite degC, got \[nan, 21.0\]"),
+    (lambda c: c.apply(np.array([40.0, 0.1, 0.1]), np.array([21.0, 21.0]), _band(21.0, 21.0, after_steps=0),
+                       u_min=U_MIN[:2], ts=TS), r"got u_now \(3,\), u_min \(2,\), lower \(33, 2\)"),
+    (lambda c: c.apply(np.array([40.0, 0.1, 0.1]), np.array([21.0, 21.0]), _band(21.0, 21.0, after_steps=0),
+                       u_min=U_MIN, ts=0.0), r"CoastLimit: the step ts must be a finite number > 0 s, got 0.0"),
+    (lambda c: c.apply(np.array([40.0, 0.1, 0.1]), np.array([21.0, 21.0]), _band(21.0, 21.0, after_steps=0),
+                       u_min=U_MIN, ts=TS, lookahead=np.array([4.0])), r"expects lookahead \(2,\) steps, got \(1,\)"),
+    (lambda c: c.adapt(np.array([4.0, 4.0]), np.array([21.0, 21.0]), np.array([21.0, np.inf]),
+                       np.array([17.0, 17.0]), ts=TS, max_steps=32), r"CoastLimit: lower_now must be finite degC"),
+], ids=["nan-y", "u-min-shape", "zero-step", "look-ahead-shape", "infinite-bound"])
+def test_bad_measurements_and_shapes_are_named(call, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        call(CoastLimit(lookahead_h=1.0))

@@ -163,13 +163,14 @@ def test_a_failing_run_leaves_no_previous_kpis_beside_its_log(tmp_path, monkeypa
     (("--offset-feedback", "3"), r"--offset-feedback shifts the band sent to the service: --controller dpc only"),
     (("--coast-gain", "2"), r"--coast-gain needs --coast-lookahead-h"),
     (("--coast-margin", "0.1"), r"--coast-margin needs --coast-lookahead-h"),
+    (("--coast-adapt", "2"), r"--coast-adapt needs --coast-lookahead-h"),
     (("--coast-lookahead-h", "2"), r"--coast-lookahead-h limits the controls the service answers: --controller "
                                    r"dpc only, got 'rbc'"),
     (("--profile", "attic=never"), r"--profile names zones \['attic'\] that the envelope does not have; its zones "
                                    r"are \['living', 'bedroom', 'office'\]"),
     (("--weather", "x.epw"), r"--weather feeds the built-in disturbances; --disturbances brings its own"),
 ], ids=["too-short", "track-alone", "warm-gain-without-track", "feedback-rbc", "coast-gain-alone",
-        "coast-margin-alone", "coast-rbc", "unknown-zone",
+        "coast-margin-alone", "coast-adapt-alone", "coast-rbc", "unknown-zone",
         "weather-and-disturbances"])
 def test_options_that_would_do_nothing_are_refused(tmp_path, extra: tuple[str, ...], message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -313,11 +314,12 @@ def test_loop_reads_a_disturbance_csv_from_its_start(tmp_path) -> None:
 
 @pytest.mark.parametrize(("extra", "expected"), [
     ((), None),
-    (("--coast-lookahead-h", "2.5"), (2.5, 1.0, 0.0)),
-    (("--coast-lookahead-h", "2.5", "--offset-feedback", "2", "--offset-track", "0.2"), (2.5, 1.0, 0.2)),
-    (("--coast-lookahead-h", "3", "--coast-gain", "2", "--coast-margin", "0.1", "--offset-feedback", "2",
-      "--offset-track", "0.2"), (3.0, 2.0, 0.1)),
+    (("--coast-lookahead-h", "2.5"), (2.5, 1.0, 0.0, 0.0)),
+    (("--coast-lookahead-h", "2.5", "--offset-feedback", "2", "--offset-track", "0.2"), (2.5, 1.0, 0.2, 0.0)),
+    (("--coast-lookahead-h", "3", "--coast-gain", "2", "--coast-margin", "0.1", "--coast-adapt", "1.5",
+      "--offset-feedback", "2", "--offset-track", "0.2"), (3.0, 2.0, 0.1, 1.5)),
 ], ids=["off", "no-track", "margin-from-track", "all-given"])
 def test_the_coast_limit_options(tmp_path, extra: tuple[str, ...], expected) -> None:
     limit = cli_loop._coast_limit(_args(tmp_path, *extra))
-    assert (None if limit is None else (limit.lookahead_h, limit.gain_per_k, limit.margin_k)) == expected
+    assert (None if limit is None else
+            (limit.lookahead_h, limit.gain_per_k, limit.margin_k, limit.adapt_h_per_k)) == expected
