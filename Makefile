@@ -24,7 +24,8 @@ SEED         ?= 0
 # answered flow of a zone warmer than the highest lower bound of its look-ahead + 0.2 K; the look-ahead starts at
 # 2.5 h and adapts per zone at each rise of its band, by 2 h per K it was below (above) the new level then. Chosen
 # for the 5-policy ensemble on a validation fortnight (2026-02-01) that is neither the identification data nor the
-# reported test weeks (least energy with <= 1 K h per zone there; docs/benchmarks.md, "Closed loop"). Empty = plain DPC.
+# reported test weeks (least energy with <= 1 K h per zone there, first the look-ahead and gains, then the
+# adaptation with the start fixed; docs/benchmarks.md, "Closed loop"). Empty = plain DPC.
 DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.2 --coast-lookahead-h 2.5 --coast-adapt 2
 # Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster), and of
 # `python -m training sysid`, e.g. SYSID_ARGS="--window 96".

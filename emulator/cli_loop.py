@@ -234,11 +234,12 @@ def _coast_limit(args: argparse.Namespace) -> CoastLimit | None:
 
 
 def _coast_details(client: ControlClient) -> dict[str, object] | None:
-    """The coasting limit's settings, its final look-ahead per zone (h) and the answered steps per zone it cut."""
+    """The coasting limit's settings, its final look-ahead per zone (h, the whole steps it reads) and the answered
+    steps per zone it cut."""
     if client.coast_limit is None:
         return None
     zones = client.info.output_names
-    hours = client.coast_lookahead * client.info.sampling_time_s / 3600.0
+    hours = client.coast_limit.effective_steps(client.coast_lookahead) * client.info.sampling_time_s / 3600.0
     return {**dataclasses.asdict(client.coast_limit),
             "final_lookahead_h": {zone: round(float(h), 3) for zone, h in zip(zones, hours, strict=True)},
             "limited_steps": {zone: int(n) for zone, n in zip(zones, client.coast_limited, strict=True)}}

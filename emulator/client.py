@@ -166,6 +166,8 @@ class ControlClient:
         """The coasting limit's look-ahead per zone now, steps."""
         self._coast_before: np.ndarray | None = None
         self._coast_k: int | None = None
+        self._coast_fallback_k = -1
+        """The last step index the rule-based controller had (the warm-up before the run counts as step -1)."""
         if coast_limit is not None:
             expected = ["supply_temperature", *(f"mass_flow_{zone}" for zone in info.output_names)]
             if list(info.input_names) != expected:
@@ -317,21 +319,22 @@ class ControlClient:
 
     def _adapt_coast_lookahead(self, obs: Observation) -> None:
         """Once per step index: adapt the coasting look-ahead of the zones whose lower bound rose since the last
-        step, unless that step fell back (the zones then answered the rule-based controller's pre-heat)."""
-        if obs.k == self._coast_k:
+        step, unless a step within that zone's look-ahead before now fell back or is the warm-up before the run
+        (the zone then answered the rule-based controller's pre-heat, not the limit's)."""
+        if self.coast_limit is None or obs.k == self._coast_k:
             return
         now = np.asarray(obs.lower[0], float)
-        if (self.coast_limit is not None and self._coast_before is not None and not self.last_fallback
-                and np.all(np.isfinite(obs.y)) and np.all(np.isfinite(now))):
-            self.coast_lookahead = self.coast_limit.adapt(self.coast_lookahead, obs.y, now, self._coast_before,
-                                                          ts=self.info.sampling_time_s, max_steps=self.info.horizon)
+        if self._coast_before is not None and np.all(np.isfinite(obs.y)) and np.all(np.isfinite(now)):
+            adapted = self.coast_limit.adapt(self.coast_lookahead, obs.y, now, self._coast_before,
+                                             ts=self.info.sampling_time_s, max_steps=self.info.horizon)
+            own = self._coast_fallback_k < obs.k - CoastLimit.effective_steps(self.coast_lookahead)
+            self.coast_lookahead = np.where(own, adapted, self.coast_lookahead)
         self._coast_before, self._coast_k = now, obs.k
 
     def step(self, obs: Observation) -> np.ndarray:
         """The control trajectory u_traj (N, nu) from the service (row 0 limited by the coasting limit, if any), or
         (1, nu) from the fallback; row 0 applies now."""
-        if self.coast_limit is not None:
-            self._adapt_coast_lookahead(obs)
+        self._adapt_coast_lookahead(obs)
         body = self.request(obs).model_dump_json(exclude_none=True).encode()
         controls, reason = self._post(body)
         if controls is not None:
@@ -344,6 +347,7 @@ class ControlClient:
         if not self.last_fallback:
             self.fallback.reset()  # a fresh PI start rather than an integrator that was not in the loop
         self.last_fallback = True
+        self._coast_fallback_k = obs.k
         self.fallback_steps += 1
         self.fallback_reasons[reason] += 1
         return self.fallback.step(obs)

@@ -42,7 +42,8 @@ class CoastLimit:
     """Level above the highest lower bound that counts as warm enough, K (the loop sets the feedback's track)."""
     adapt_h_per_k: float = 0.0
     """Change of a zone's look-ahead at each rise of its lower bound, h per K that the zone is below (longer) or
-    above (shorter) the new ``lower + margin_k`` at that step; kept within 1 step and the bounds' rows. 0 = fixed."""
+    above (shorter) the new ``lower + margin_k`` at that step; kept within 1 step and ``max_steps`` (the client:
+    the N steps of bounds a request carries). 0 = fixed."""
 
     def __post_init__(self) -> None:
         for name in ("lookahead_h", "gain_per_k"):
@@ -62,12 +63,24 @@ class CoastLimit:
               ts: float, max_steps: int) -> np.ndarray:
         """The look-ahead (nz,) steps after this step: ``lookahead`` (nz,) steps, changed for the zones whose
         lower bound rose from ``lower_before`` (nz,) to ``lower_now`` (nz,) degC, by the distance of the measured
-        ``y`` (nz,) degC below ``lower_now + margin_k``; within 1 .. ``max_steps``."""
-        lookahead, y = np.asarray(lookahead, float), _finite("y", y)
+        ``y`` (nz,) degC below ``lower_now + margin_k``; within 1 .. ``max_steps`` steps of ``ts`` s."""
+        y = _finite("y", y)
+        nz = y.shape[0]
+        lookahead = _steps(lookahead, nz)
         lower_now, lower_before = _finite("lower_now", lower_now), _finite("lower_before", lower_before)
+        if y.ndim != 1 or lower_now.shape != (nz,) or lower_before.shape != (nz,):
+            raise ValueError(f"CoastLimit.adapt expects y, lower_now and lower_before of one value per zone ({nz},); "
+                             f"got {y.shape}, {lower_now.shape}, {lower_before.shape}")
+        if max_steps < 1:
+            raise ValueError(f"CoastLimit.adapt expects max_steps >= 1, got {max_steps}")
         rose = lower_now > lower_before
         change = self.adapt_h_per_k * 3600.0 / _step_s(ts) * (lower_now + self.margin_k - y)
         return np.where(rose, np.clip(lookahead + change, 1.0, float(max_steps)), lookahead)
+
+    @staticmethod
+    def effective_steps(lookahead: np.ndarray) -> np.ndarray:
+        """The whole steps (nz,) a look-ahead (nz,) of fractional steps reads: rounded (half to even), at least 1."""
+        return np.maximum(1, np.round(np.asarray(lookahead, float))).astype(int)
 
     def apply(self, u_now: np.ndarray, y: np.ndarray, lower: np.ndarray, *, u_min: np.ndarray, ts: float,
               lookahead: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +89,8 @@ class CoastLimit:
         ``u_now`` (nu,) = [T_supply, m_1 .. m_nz], ``y`` (nz,) measured degC, ``lower`` (>= 2, nz) degC with row 0
         the bound now and row i the bound after i steps (a look-ahead past the last row reads up to the last),
         ``u_min`` (nu,) the actuator minimum, ``ts`` the step, s, ``lookahead`` (nz,) steps per zone (default: the
-        starting look-ahead). Returns ((nu,) controls, (nz,) bool)."""
+        starting look-ahead; fractional steps are rounded, see :meth:`effective_steps`). Returns ((nu,) controls,
+        (nz,) bool)."""
         u_now, y, lower = np.asarray(u_now, float), _finite("y", y), _finite("lower", lower)
         u_min = np.asarray(u_min, float)
         nz = y.shape[0]
@@ -85,10 +99,8 @@ class CoastLimit:
             raise ValueError(f"CoastLimit.apply expects u_now and u_min ({nz + 1},) = [T_supply, one flow per zone] "
                              f"and lower (>= 2, {nz}); got u_now {u_now.shape}, u_min {u_min.shape}, lower "
                              f"{lower.shape}")
-        steps = np.full(nz, self.lookahead_steps(ts)) if lookahead is None else np.asarray(lookahead, float)
-        if steps.shape != (nz,):
-            raise ValueError(f"CoastLimit.apply expects lookahead ({nz},) steps, got {steps.shape}")
-        ahead = np.arange(1, len(lower))[:, None] <= np.maximum(1, np.round(steps))[None, :]
+        steps = np.full(nz, self.lookahead_steps(ts)) if lookahead is None else _steps(lookahead, nz)
+        ahead = np.arange(1, len(lower))[:, None] <= self.effective_steps(steps)[None, :]
         need = np.where(ahead, lower[1:], -np.inf).max(axis=0) + self.margin_k
         flow, flow_min = u_now[1:], u_min[1:]
         cut = np.where(flow > flow_min, np.clip(self.gain_per_k * (y - need), 0.0, 1.0), 0.0)
@@ -101,6 +113,14 @@ def _step_s(ts: float) -> float:
     if not (math.isfinite(ts) and ts > 0):
         raise ValueError(f"CoastLimit: the step ts must be a finite number > 0 s, got {ts}")
     return float(ts)
+
+
+def _steps(lookahead: np.ndarray, nz: int) -> np.ndarray:
+    steps = np.asarray(lookahead, float)
+    if steps.shape != (nz,) or not np.all(np.isfinite(steps)) or np.any(steps < 0):
+        raise ValueError(f"CoastLimit: lookahead must be ({nz},) finite steps >= 0, one per zone; got "
+                         f"{steps.tolist()} of shape {steps.shape}")
+    return steps
 
 
 def _finite(name: str, values: np.ndarray) -> np.ndarray:

@@ -503,8 +503,11 @@ def _full_heat(hyd) -> Callable[[httpx.Request], httpx.Response]:
     return answer
 
 
-@pytest.mark.parametrize("first_fails", [False, True], ids=["answered", "after-a-fallback"])
-def test_the_coast_look_ahead_adapts_at_a_band_rise_unless_the_step_before_fell_back(plant, first_fails) -> None:
+@pytest.mark.parametrize(("failing", "adapted"), [(None, True), (6, False), (3, True)],
+                         ids=["answered", "fallback-within-the-look-ahead", "fallback-before-it"])
+def test_the_coast_look_ahead_adapts_at_a_band_rise_and_reaches_the_control(plant, failing, adapted) -> None:
+    """The band rises at step 12; the look-ahead (8 steps) adapts then, unless the rule-based controller had one of
+    the 8 steps before it (a fallback, or the warm-up before step 0). The next step reads the new look-aheads."""
     from emulator.coast_limit import CoastLimit
     from emulator.loop import Observation
 
@@ -512,17 +515,49 @@ def test_the_coast_look_ahead_adapts_at_a_band_rise_unless_the_step_before_fell_
     answer = _full_heat(hyd)
 
     def handler(request: httpx.Request) -> httpx.Response:
-        if first_fails and json.loads(request.content)["request_id"].startswith("k0-"):
+        if json.loads(request.content)["request_id"].startswith(f"k{failing}-"):
             raise httpx.ConnectError("down", request=request)
         return answer(request)
 
     client, _ = _mock_client(plant, handler, retries=0,
                              coast_limit=CoastLimit(lookahead_h=2.0, margin_k=0.2, adapt_h_per_k=2.0))
     dist = toy_disturbances(40)
-    y = np.array([20.7, 21.45])  # after the rise: living 0.5 K below 21 + 0.2, bedroom 0.25 K above
-    for k, level in enumerate((17.0, 21.0, 21.0)):
+
+    def step(k: int, y: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        return client.step(Observation(k=k, time=dist.times[k % 40], y=y, history=y[None], lower=lower,
+                                       upper=np.full((N + 1, 2), 26.0), forecast=dist.measured[:N],
+                                       state=np.zeros(env.nx), disturbances=dist.values[:N]))
+
+    for k in range(11):
+        step(k, np.array([20.0, 20.0]), np.full((N + 1, 2), 17.0))
+    # the step before: the rise is in rows 1.. (the bounds ahead), not yet in row 0, the bound now
+    step(11, np.array([20.0, 20.0]), np.vstack([np.full((1, 2), 17.0), np.full((N, 2), 21.0)]))
+    np.testing.assert_allclose(client.coast_lookahead, [8.0, 8.0])
+    # at the rise: living 0.5 K below 21 + 0.2 (8 -> 12 steps), bedroom 0.25 K above (8 -> 6 steps)
+    step(12, np.array([20.7, 21.45]), np.full((N + 1, 2), 21.0))
+    expected = [12.0, 6.0] if adapted else [8.0, 8.0]
+    np.testing.assert_allclose(client.coast_lookahead, expected)
+    step(13, np.array([20.7, 21.45]), np.full((N + 1, 2), 21.0))  # no rise: unchanged
+    np.testing.assert_allclose(client.coast_lookahead, expected)
+    # both zones 1 K above a set-back that ends after 7 steps: only a look-ahead of 7 or more sees the end
+    u = step(14, np.array([18.2, 18.2]), np.vstack([np.full((8, 2), 17.0), np.full((N - 7, 2), 21.0)]))
+    flows = u[0, 1:]
+    if adapted:  # living (12 steps) heats on; bedroom (6 steps) coasts: shut
+        np.testing.assert_allclose(flows, [hyd.u_max[1], hyd.u_min[2]])
+    else:
+        np.testing.assert_allclose(flows, hyd.u_max[1:])
+
+
+def test_the_coast_look_ahead_stops_at_the_requests_horizon(plant) -> None:
+    from emulator.coast_limit import CoastLimit
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    client, _ = _mock_client(plant, _full_heat(hyd), coast_limit=CoastLimit(lookahead_h=1.0, adapt_h_per_k=2.0))
+    dist = toy_disturbances(40)
+    for k, level in enumerate([17.0] * 6 + [21.0]):
+        y = np.array([11.0, 21.0]) if k == 6 else np.array([20.0, 20.0])  # living 10 K below at the rise: +80
         client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=np.full((N + 1, 2), level),
                                 upper=np.full((N + 1, 2), 26.0), forecast=dist.measured[:N], state=np.zeros(env.nx),
                                 disturbances=dist.values[:N]))
-    expected = [8.0, 8.0] if first_fails else [8.0 + 2.0 * 4 * 0.5, 8.0 - 2.0 * 4 * 0.25]
-    np.testing.assert_allclose(client.coast_lookahead, expected)  # once, at the rise (k = 1), not again at k = 2
+    np.testing.assert_allclose(client.coast_lookahead, [N, 4.0])

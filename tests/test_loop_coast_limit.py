@@ -43,6 +43,8 @@ def test_a_band_rising_within_the_look_ahead_holds_the_heat_and_one_beyond_it_do
     np.testing.assert_allclose(outside, [60.0, 0.0, 0.05])  # 3 K above the set-back's need: shut
     assert cut_outside.all()
     assert limit.lookahead_steps(TS) == 8 and limit.lookahead_steps(3600.0) == 2 and limit.lookahead_steps(1e5) == 1
+    assert CoastLimit(lookahead_h=0.65).lookahead_steps(TS) == 3  # 2.6 steps, rounded
+    assert CoastLimit.effective_steps(np.array([5.4, 5.6, 0.2, 2.5, 3.5])).tolist() == [5, 6, 1, 2, 4]
 
 
 def test_a_look_ahead_past_the_rows_reads_the_last_row() -> None:
@@ -123,10 +125,21 @@ def test_the_look_ahead_grows_for_a_zone_too_cold_at_its_band_rise_and_shrinks_f
     (lambda c: c.apply(np.array([40.0, 0.1, 0.1]), np.array([21.0, 21.0]), _band(21.0, 21.0, after_steps=0),
                        u_min=U_MIN, ts=0.0), r"CoastLimit: the step ts must be a finite number > 0 s, got 0.0"),
     (lambda c: c.apply(np.array([40.0, 0.1, 0.1]), np.array([21.0, 21.0]), _band(21.0, 21.0, after_steps=0),
-                       u_min=U_MIN, ts=TS, lookahead=np.array([4.0])), r"expects lookahead \(2,\) steps, got \(1,\)"),
+                       u_min=U_MIN, ts=TS, lookahead=np.array([4.0])),
+     r"CoastLimit: lookahead must be \(2,\) finite steps >= 0, one per zone; got \[4.0\] of shape \(1,\)"),
+    (lambda c: c.apply(np.array([40.0, 0.1, 0.1]), np.array([21.0, 21.0]), _band(21.0, 21.0, after_steps=0),
+                       u_min=U_MIN, ts=TS, lookahead=np.array([4.0, np.nan])), r"got \[4.0, nan\] of shape \(2,\)"),
+    (lambda c: c.adapt(np.array([4.0, 4.0]), np.array([21.0]), np.array([21.0, 21.0]), np.array([17.0, 17.0]),
+                       ts=TS, max_steps=32), r"lookahead must be \(1,\) finite steps"),
+    (lambda c: c.adapt(np.array([4.0, 4.0]), np.array([21.0, 21.0]), np.array([21.0]), np.array([17.0, 17.0]),
+                       ts=TS, max_steps=32), r"expects y, lower_now and lower_before of one value per zone \(2,\); "
+                                             r"got \(2,\), \(1,\), \(2,\)"),
+    (lambda c: c.adapt(np.array([4.0, 4.0]), np.array([21.0, 21.0]), np.array([21.0, 21.0]),
+                       np.array([17.0, 17.0]), ts=TS, max_steps=0), r"expects max_steps >= 1, got 0"),
     (lambda c: c.adapt(np.array([4.0, 4.0]), np.array([21.0, 21.0]), np.array([21.0, np.inf]),
                        np.array([17.0, 17.0]), ts=TS, max_steps=32), r"CoastLimit: lower_now must be finite degC"),
-], ids=["nan-y", "u-min-shape", "zero-step", "look-ahead-shape", "infinite-bound"])
+], ids=["nan-y", "u-min-shape", "zero-step", "look-ahead-shape", "nan-look-ahead", "adapt-y-shape",
+        "adapt-bound-shape", "no-steps", "infinite-bound"])
 def test_bad_measurements_and_shapes_are_named(call, message) -> None:
     with pytest.raises(ValueError, match=message):
         call(CoastLimit(lookahead_h=1.0))
