@@ -26,6 +26,7 @@ import numpy as np
 import pydantic
 
 from emulator.coast_limit import CoastLimit
+from emulator.fields import require_positive
 from emulator.loop import Observation, bounds_ahead
 from emulator.rbc import RuleBasedController
 from service.schemas import ControlRequest, ControlResponse, ModelInfo, ModelList
@@ -67,10 +68,7 @@ class OffsetFeedback:
     took down fast does not undershoot into the next occupied period."""
 
     def __post_init__(self) -> None:
-        for name in ("gain_per_h", "max_shift_k", "leak_h", "track_window_k"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"OffsetFeedback.{name} must be a finite number > 0, got {value}")
+        require_positive(self, "gain_per_h", "max_shift_k", "leak_h", "track_window_k")
         if self.track_k is not None and not (np.isfinite(self.track_k) and self.track_k >= 0):
             raise ValueError(f"OffsetFeedback.track_k must be a finite number >= 0 or None, got {self.track_k}")
         if self.warm_gain_per_h is not None:

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emulator.fields import require_nonnegative, require_positive
+
 __all__ = ["CoastLimit"]
 
 
@@ -46,14 +48,8 @@ class CoastLimit:
     the N steps of bounds a request carries). 0 = fixed."""
 
     def __post_init__(self) -> None:
-        for name in ("lookahead_h", "gain_per_k"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"CoastLimit.{name} must be a finite number > 0, got {value}")
-        for name in ("margin_k", "adapt_h_per_k"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"CoastLimit.{name} must be a finite number >= 0, got {value}")
+        require_positive(self, "lookahead_h", "gain_per_k")
+        require_nonnegative(self, "margin_k", "adapt_h_per_k")
 
     def lookahead_steps(self, ts: float) -> int:
         """The starting look-ahead in steps of ``ts`` s (at least 1)."""

@@ -27,6 +27,7 @@ import cvxpy as cp
 import numpy as np
 
 from emulator.envelope import Envelope
+from emulator.fields import require_nonnegative
 from emulator.hydronics import Hydronics
 from emulator.loop import Observation, bounds_ahead
 from emulator.rbc import RuleBasedController
@@ -55,10 +56,7 @@ class MpcConfig:
     def __post_init__(self) -> None:
         if self.horizon < 1:
             raise ValueError(f"MpcConfig.horizon must be >= 1, got {self.horizon}")
-        for name in ("comfort_weight", "regularization", "margin_k"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"MpcConfig.{name} must be a finite number >= 0, got {value}")
+        require_nonnegative(self, "comfort_weight", "regularization", "margin_k")
         if self.solver not in SOLVERS:
             raise ValueError(f"MpcConfig.solver is {self.solver!r}; expected one of {sorted(SOLVERS)}")
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emulator.fields import require_nonnegative, require_positive
 from emulator.hydronics import Hydronics
 from emulator.loop import Observation
 
@@ -39,14 +40,8 @@ class RbcConfig:
     """PI integral time, h."""
 
     def __post_init__(self) -> None:
-        for name in ("preheat_h", "curve_exponent", "gain_per_k", "integral_time_h"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"RbcConfig.{name} must be a finite number > 0, got {value}")
-        for name in ("margin_k", "boost_k_per_k"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"RbcConfig.{name} must be a finite number >= 0, got {value}")
+        require_positive(self, "preheat_h", "curve_exponent", "gain_per_k", "integral_time_h")
+        require_nonnegative(self, "margin_k", "boost_k_per_k")
 
 
 class RuleBasedController:
