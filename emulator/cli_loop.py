@@ -52,8 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "K h (default: --offset-feedback's)")
     parser.add_argument("--coast-lookahead-h", type=positive_float, default=None, metavar="H",
                         help="dpc: cut the flow the service answers for a zone warmer than the highest lower bound "
-                        "of the next H hours plus --coast-margin, so that it coasts (emulator/coast_limit.py; "
-                        "default: off)")
+                        "of the next H hours plus --coast-margin, so that it coasts (with --coast-adapt, H is where "
+                        "each zone's look-ahead starts; emulator/coast_limit.py; default: off)")
     parser.add_argument("--coast-gain", type=positive_float, default=None, metavar="PER_K",
                         help="dpc, with --coast-lookahead-h: share of the flow range cut per K above that level, "
                         "1/K (default 1: shut 1 K above)")

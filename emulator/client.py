@@ -163,7 +163,6 @@ class ControlClient:
         self.coast_lookahead = np.zeros(info.ny)
         """The coasting limit's look-ahead per zone now, steps."""
         self._coast_before: np.ndarray | None = None
-        self._coast_k: int | None = None
         self._coast_fallback_k = -1
         """The last step index the rule-based controller had (the warm-up before the run counts as step -1)."""
         if coast_limit is not None:
@@ -316,10 +315,10 @@ class ControlClient:
             return response.status_code, b"".join(chunks)
 
     def _adapt_coast_lookahead(self, obs: Observation) -> None:
-        """Once per step index: adapt the coasting look-ahead of the zones whose lower bound rose since the last
-        step, unless a step within that zone's look-ahead before now fell back or is the warm-up before the run
-        (the zone then answered the rule-based controller's pre-heat, not the limit's)."""
-        if self.coast_limit is None or obs.k == self._coast_k:
+        """Adapt the coasting look-ahead of the zones whose lower bound rose since the last step (a step seen again
+        finds no rise), unless a step within that zone's look-ahead before now fell back or is the warm-up before
+        the run (the zone then answered the rule-based controller's pre-heat, not the limit's)."""
+        if self.coast_limit is None:
             return
         now = np.asarray(obs.lower[0], float)
         if self._coast_before is not None and np.all(np.isfinite(obs.y)) and np.all(np.isfinite(now)):
@@ -327,7 +326,7 @@ class ControlClient:
                                              ts=self.info.sampling_time_s, max_steps=self.info.horizon)
             own = self._coast_fallback_k < obs.k - CoastLimit.effective_steps(self.coast_lookahead)
             self.coast_lookahead = np.where(own, adapted, self.coast_lookahead)
-        self._coast_before, self._coast_k = now, obs.k
+        self._coast_before = now
 
     def step(self, obs: Observation) -> np.ndarray:
         """The control trajectory u_traj (N, nu) from the service (row 0 limited by the coasting limit, if any), or
