@@ -308,7 +308,10 @@ def test_no_call_starts_after_the_duration(served: tuple[object, ControlClient])
     config = LoadConfig(duration_s=0.3, as_fast_as_possible=True, max_in_flight=1)
     result = run_mocked(fleet, config, _answering_after(0.05))  # type: ignore[arg-type]
     call_started = result.sent_at_s + result.latency_s - result.http_s
-    assert np.all(call_started < 0.3) and 3 <= result.requests <= 7  # one 50 ms call at a time for 0.3 s
+    call_ended = result.sent_at_s + result.latency_s
+    # one call of >= 50 ms at a time: at most 6 start within 0.3 s. The run keeps calling until about the duration (a
+    # call that ended well before it is followed by another), however slow a loaded machine makes each call
+    assert np.all(call_started < 0.3) and 1 <= result.requests <= 6 and call_ended.max() >= 0.2
     assert result.http_calls == result.requests == sum(vb.steps for vb in fleet.buildings)
     assert result.elapsed_s < 0.3 + 0.2  # the last call in flight, not the 7 buildings still waiting
 
