@@ -60,11 +60,11 @@ class CoastLimit:
         """The look-ahead (nz,) steps after this step: ``lookahead`` (nz,) steps, changed for the zones whose
         lower bound rose from ``lower_before`` (nz,) to ``lower_now`` (nz,) degC, by the distance of the measured
         ``y`` (nz,) degC below ``lower_now + margin_k``; within 1 .. ``max_steps`` steps of ``ts`` s."""
-        y = _finite("y", y)
+        y = _zone_values(y)
         nz = y.shape[0]
         lookahead = _steps(lookahead, nz)
         lower_now, lower_before = _finite("lower_now", lower_now), _finite("lower_before", lower_before)
-        if y.ndim != 1 or lower_now.shape != (nz,) or lower_before.shape != (nz,):
+        if lower_now.shape != (nz,) or lower_before.shape != (nz,):
             raise ValueError(f"CoastLimit.adapt expects y, lower_now and lower_before of one value per zone ({nz},); "
                              f"got {y.shape}, {lower_now.shape}, {lower_before.shape}")
         if max_steps < 1:
@@ -87,7 +87,7 @@ class CoastLimit:
         ``u_min`` (nu,) the actuator minimum, ``ts`` the step, s, ``lookahead`` (nz,) steps per zone (default: the
         starting look-ahead; fractional steps are rounded, see :meth:`effective_steps`). Returns ((nu,) controls,
         (nz,) bool)."""
-        u_now, y, lower = np.asarray(u_now, float), _finite("y", y), _finite("lower", lower)
+        u_now, y, lower = np.asarray(u_now, float), _zone_values(y), _finite("lower", lower)
         u_min = np.asarray(u_min, float)
         nz = y.shape[0]
         if (u_now.shape != (nz + 1,) or u_min.shape != (nz + 1,) or lower.ndim != 2 or lower.shape[1] != nz
@@ -117,6 +117,14 @@ def _steps(lookahead: np.ndarray, nz: int) -> np.ndarray:
         raise ValueError(f"CoastLimit: lookahead must be ({nz},) finite steps >= 0, one per zone; got "
                          f"{steps.tolist()} of shape {steps.shape}")
     return steps
+
+
+def _zone_values(y: np.ndarray) -> np.ndarray:
+    """The measured ``y`` as finite (nz,) degC, the length that sets the zone count of every other argument."""
+    values = _finite("y", y)
+    if values.ndim != 1:
+        raise ValueError(f"CoastLimit: y must be one temperature per zone, (nz,) degC; got shape {values.shape}")
+    return values
 
 
 def _finite(name: str, values: np.ndarray) -> np.ndarray:

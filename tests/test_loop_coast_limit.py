@@ -138,8 +138,13 @@ def test_the_look_ahead_grows_for_a_zone_too_cold_at_its_band_rise_and_shrinks_f
                        np.array([17.0, 17.0]), ts=TS, max_steps=0), r"expects max_steps >= 1, got 0"),
     (lambda c: c.adapt(np.array([4.0, 4.0]), np.array([21.0, 21.0]), np.array([21.0, np.inf]),
                        np.array([17.0, 17.0]), ts=TS, max_steps=32), r"CoastLimit: lower_now must be finite degC"),
+    (lambda c: c.apply(np.array([40.0, 0.1, 0.1]), np.array(21.0), _band(21.0, 21.0, after_steps=0), u_min=U_MIN,
+                       ts=TS), r"CoastLimit: y must be one temperature per zone, \(nz,\) degC; got shape \(\)"),
+    (lambda c: c.adapt(np.array([4.0, 4.0]), np.full((1, 2), 21.0), np.array([21.0, 21.0]), np.array([17.0, 17.0]),
+                       ts=TS, max_steps=32), r"y must be one temperature per zone, \(nz,\) degC; got shape \(1, 2\)"),
 ], ids=["nan-y", "u-min-shape", "zero-step", "look-ahead-shape", "nan-look-ahead", "adapt-y-shape",
-        "adapt-bound-shape", "no-steps", "infinite-bound"])
+        "adapt-bound-shape", "no-steps", "infinite-bound", "scalar-y",
+        "adapt-2d-y"])
 def test_bad_measurements_and_shapes_are_named(call, message) -> None:
     with pytest.raises(ValueError, match=message):
         call(CoastLimit(lookahead_h=1.0))
