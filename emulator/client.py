@@ -26,7 +26,7 @@ import numpy as np
 import pydantic
 
 from emulator.coast_limit import CoastLimit
-from emulator.fields import require_positive
+from emulator.fields import require_nonnegative, require_positive
 from emulator.loop import Observation, bounds_ahead
 from emulator.rbc import RuleBasedController
 from service.schemas import ControlRequest, ControlResponse, ModelInfo, ModelList
@@ -69,15 +69,11 @@ class OffsetFeedback:
 
     def __post_init__(self) -> None:
         require_positive(self, "gain_per_h", "max_shift_k", "leak_h", "track_window_k")
-        if self.track_k is not None and not (np.isfinite(self.track_k) and self.track_k >= 0):
-            raise ValueError(f"OffsetFeedback.track_k must be a finite number >= 0 or None, got {self.track_k}")
-        if self.warm_gain_per_h is not None:
-            if self.track_k is None:
-                raise ValueError("OffsetFeedback.warm_gain_per_h needs track_k (it is the tracking mode's gain above "
-                                 "the level)")
-            if not (np.isfinite(self.warm_gain_per_h) and self.warm_gain_per_h > 0):
-                raise ValueError(f"OffsetFeedback.warm_gain_per_h must be a finite number > 0 or None, got "
-                                 f"{self.warm_gain_per_h}")
+        require_nonnegative(self, "track_k", optional=True)
+        if self.warm_gain_per_h is not None and self.track_k is None:
+            raise ValueError("OffsetFeedback.warm_gain_per_h needs track_k (it is the tracking mode's gain above the "
+                             "level)")
+        require_positive(self, "warm_gain_per_h", optional=True)
 
     def update(self, shift: np.ndarray, y: np.ndarray, lower: np.ndarray, upper: np.ndarray, *,
                hours: float) -> np.ndarray:

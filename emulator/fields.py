@@ -3,21 +3,29 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 __all__ = ["require_nonnegative", "require_positive"]
 
 
-def require_positive(settings: object, *names: str) -> None:
-    """Raise ValueError unless every field ``names`` of ``settings`` is a finite number > 0."""
-    for name in names:
-        value = getattr(settings, name)
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{type(settings).__name__}.{name} must be a finite number > 0, got {value}")
+def require_positive(settings: object, *names: str, optional: bool = False) -> None:
+    """Raise ValueError unless every field ``names`` of ``settings`` is a finite number > 0 (or None, if
+    ``optional``)."""
+    _require(settings, names, optional=optional, bound="> 0", ok=lambda value: value > 0)
 
 
-def require_nonnegative(settings: object, *names: str) -> None:
-    """Raise ValueError unless every field ``names`` of ``settings`` is a finite number >= 0."""
+def require_nonnegative(settings: object, *names: str, optional: bool = False) -> None:
+    """Raise ValueError unless every field ``names`` of ``settings`` is a finite number >= 0 (or None, if
+    ``optional``)."""
+    _require(settings, names, optional=optional, bound=">= 0", ok=lambda value: value >= 0)
+
+
+def _require(settings: object, names: tuple[str, ...], *, optional: bool, bound: str,
+             ok: Callable[[float], bool]) -> None:
     for name in names:
         value = getattr(settings, name)
-        if not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"{type(settings).__name__}.{name} must be a finite number >= 0, got {value}")
+        if optional and value is None:
+            continue
+        if not (math.isfinite(value) and ok(value)):
+            allowed = " or None" if optional else ""
+            raise ValueError(f"{type(settings).__name__}.{name} must be a finite number {bound}{allowed}, got {value}")
