@@ -1,14 +1,15 @@
 #!/usr/bin/env python3
 """Model fidelity where the policy needs it: the SSM's 8-hour responses to input steps against the plant's.
 
-    python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm
+    python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm                  # 8 hours and 1 week
     python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm --start 2026-01-15 --supply 45 --flow-share 0.3
-    python benchmarks/bench_ssm_responses.py --ssm artifacts/ssm --steps 96 192   # 24 and 48 hours
+    python benchmarks/bench_ssm_responses.py --ssm ssm --envelope house.npz --disturbances weather.csv \
+        --start 2027-01-20
 
-The built-in house (noise-free) is heated for ``--warmup-days`` with a constant input (supply ``--supply`` degC,
+The built-in house (or ``--envelope`` with its ``--disturbances``; noise-free) is heated for ``--warmup-days`` with a constant input (supply ``--supply`` degC,
 every flow at ``--flow-share`` of its maximum) under the built-in weather from ``--start``. From that winter state
-both the plant and the SSM (observer fed with the plant's last P outputs, the same measured disturbances) are
-stepped ``--steps`` steps (default: the SSM's training horizon N) with: the same input (reference), the supply
+both the plant and the SSM (observer fed with the plant's last P outputs, inputs and measured disturbances) are
+stepped ``--steps`` steps (default 32 and 672: 8 hours, and a week, about the steady state) with: the same input (reference), the supply
 temperature at ``--step-supply``, each zone's flow at its maximum, and every flow off. Printed: the change of each
 zone's temperature after those steps against the reference, plant / SSM, and their ratio (1 = the model gets the
 effect right). An SSM that puts the heat in the wrong inputs fits the data and still misleads the policy; this
@@ -29,22 +30,25 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from emulator.building import Building  # noqa: E402
-from emulator.disturbances import builtin_disturbances  # noqa: E402
+from emulator.disturbances import builtin_disturbances, load_disturbances  # noqa: E402
+from emulator.envelope import Envelope, load_envelope  # noqa: E402
 from emulator.house import builtin_house  # noqa: E402
 from emulator.hydronics import Hydronics  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 
 
 def responses(ssm_dir: Path, *, start: str, warmup_days: float, supply: float, flow_share: float,
-              step_supply: float, steps: int | None = None) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], int]:
-    """{case: (plant change (ny,), SSM change (ny,))} after ``steps`` steps (default: the SSM's horizon), K, and
-    the number of steps."""
-    envelope = builtin_house()
+              step_supply: float, steps: int, envelope: Envelope | None = None,
+              disturbances: Path | None = None) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], int]:
+    """{case: (plant change (ny,), SSM change (ny,))} after ``steps`` steps, K, and the number of steps."""
+    envelope = envelope or builtin_house()
     hydronics = Hydronics.for_envelope(envelope)
     model = load_ssm(ssm_dir).model
-    n, p = steps or model.horizon, model.past_window
-    warm = int(round(warmup_days * 86_400 / envelope.ts))
-    weather = builtin_disturbances(envelope, start=pd.Timestamp(start), steps=warm + n)
+    n, p = steps, model.past_window
+    warm = max(int(round(warmup_days * 86_400 / envelope.ts)), p)
+    first = pd.Timestamp(start)
+    weather = (load_disturbances(disturbances, envelope, steps=warm + n, horizon=0, start=first)
+               if disturbances is not None else builtin_disturbances(envelope, start=first, steps=warm + n))
     base = np.r_[supply, flow_share * hydronics.m_max]
 
     def plant(tail: np.ndarray) -> np.ndarray:
@@ -55,12 +59,15 @@ def responses(ssm_dir: Path, *, start: str, warmup_days: float, supply: float, f
 
     reference = np.tile(base, (n, 1))
     plant_reference = plant(reference)
-    past = torch.as_tensor(plant_reference[warm - p:warm][None], dtype=torch.float32)
+    f32 = torch.float32
+    past = (torch.as_tensor(plant_reference[warm - p:warm][None], dtype=f32),
+            torch.as_tensor(np.tile(base, (1, p, 1)), dtype=f32),
+            torch.as_tensor(weather.measured[warm - p:warm][None], dtype=f32))
     forecast = torch.as_tensor(weather.measured[warm:warm + n][None], dtype=torch.float32)
 
     def ssm(tail: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return model(past, torch.as_tensor(tail[None], dtype=torch.float32), forecast).numpy()[0, -1]
+            return model(*past, torch.as_tensor(tail[None], dtype=torch.float32), forecast).numpy()[0, -1]
 
     ssm_reference = ssm(reference)
     cases = {f"supply {supply:g} -> {step_supply:g} degC": (0, step_supply)}
@@ -79,21 +86,27 @@ def responses(ssm_dir: Path, *, start: str, warmup_days: float, supply: float, f
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ssm", type=Path, required=True, help="SSM artifact directory of the built-in house")
+    parser.add_argument("--ssm", type=Path, required=True, help="SSM artifact directory of the building")
+    parser.add_argument("--envelope", type=Path, help="envelope .npz of the building (default: the built-in house)")
+    parser.add_argument("--disturbances", type=Path, help="its disturbance CSV (needed with --envelope)")
     parser.add_argument("--start", default="2026-02-01", help="weather start, UTC (default 2026-02-01)")
     parser.add_argument("--warmup-days", type=float, default=3.0, help="days at the constant input (default 3)")
     parser.add_argument("--supply", type=float, default=50.0, help="reference supply temperature, degC (default 50)")
     parser.add_argument("--flow-share", type=float, default=0.4, help="reference flows, share of max (default 0.4)")
     parser.add_argument("--step-supply", type=float, default=70.0, help="stepped supply temperature (default 70)")
-    parser.add_argument("--steps", type=int, nargs="+", metavar="STEPS",
-                        help="response lengths, steps (default: the SSM's training horizon)")
+    parser.add_argument("--steps", type=int, nargs="+", metavar="STEPS", default=[32, 672],
+                        help="response lengths, steps (default 32 672: 8 hours and a week)")
     args = parser.parse_args(argv)
-    for steps in args.steps or [None]:
-        if steps is not None and steps < 1:
+    if (args.envelope is None) != (args.disturbances is None):
+        parser.error("--envelope and --disturbances go together")
+    envelope = load_envelope(args.envelope) if args.envelope is not None else builtin_house()
+    for steps in args.steps:
+        if steps < 1:
             parser.error(f"--steps must be >= 1, got {steps}")
         figures, n = responses(args.ssm, start=args.start, warmup_days=args.warmup_days, supply=args.supply,
-                            flow_share=args.flow_share, step_supply=args.step_supply, steps=steps)
-        report(figures, ssm=args.ssm, hours=n * builtin_house().ts / 3600.0)
+                               flow_share=args.flow_share, step_supply=args.step_supply, steps=steps,
+                               envelope=envelope, disturbances=args.disturbances)
+        report(figures, ssm=args.ssm, hours=n * envelope.ts / 3600.0)
     return 0
 
 

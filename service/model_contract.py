@@ -7,7 +7,10 @@ Graph inputs (float32, batch dimension dynamic, physical units, shapes ``(batch,
 =====================  ==============  =================================================
 name                   shape           meaning
 =====================  ==============  =================================================
-past_outputs           (B, P, ny)      measured zone temperatures, degC, oldest first
+past_outputs           (B, P, ny)      measured zone temperatures, degC, oldest first, last = now
+past_inputs            (B, P, nu)      inputs applied over the P steps, oldest first: row i acted from the time of
+                                       past_outputs row i-1 to that of row i (the last row led to the output now)
+past_disturbances      (B, P, nd)      measured disturbances over the same P steps (their units)
 output_lower           (B, N, ny)      lower comfort bound for the next N steps, degC
 output_upper           (B, N, ny)      upper comfort bound for the next N steps, degC
 input_lower            (B, N, nu)      lower input bound for the next N steps (input units)
@@ -16,7 +19,8 @@ disturbance_forecast   (B, N, nd)      forecast of the measured disturbances (th
 =====================  ==============  =================================================
 
 Graph output: ``controls`` (B, N, nu), physical input units, row 0 = the action to apply now. The graph does
-not clip: the service clips into the request's input bounds.
+not clip: the service clips into the request's input bounds. ``past_input_default`` (nu numbers) is what the
+service gives the graph for past inputs a request leaves out.
 """
 
 from __future__ import annotations
@@ -37,10 +41,13 @@ __all__ = [
     "encode_metadata",
 ]
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
+"""2: the past inputs and disturbances (the observer's window); 1: past outputs only."""
 
 INPUT_TENSORS: tuple[str, ...] = (
     "past_outputs",
+    "past_inputs",
+    "past_disturbances",
     "output_lower",
     "output_upper",
     "input_lower",
@@ -59,6 +66,7 @@ LIST_KEYS: tuple[str, ...] = (
     "input_units",
     "input_min",
     "input_max",
+    "past_input_default",
     "disturbance_names",
     "disturbance_units",
 )
@@ -72,9 +80,13 @@ _LIST_LENGTH = {
     "input_units": "nu",
     "input_min": "nu",
     "input_max": "nu",
+    "past_input_default": "nu",
     "disturbance_names": "nd",
     "disturbance_units": "nd",
 }
+
+
+_NUMBER_LISTS = ("input_min", "input_max", "past_input_default")
 
 
 class MetadataError(ValueError):
@@ -130,10 +142,13 @@ def decode_metadata(props: Mapping[str, str]) -> dict[str, Any]:
         if not isinstance(value, list) or len(value) != out[dim]:
             raise MetadataError(f"metadata {key!r} must be a list of {dim}={out[dim]} entries, got {value!r}")
     for key in _LIST_LENGTH:
-        if key not in ("input_min", "input_max") and not all(isinstance(v, str) for v in out[key]):
+        if key not in _NUMBER_LISTS and not all(isinstance(v, str) for v in out[key]):
             raise MetadataError(f"metadata {key!r} must be a list of strings, got {out[key]!r}")
     if not isinstance(out["training_settings"], dict):
         raise MetadataError("metadata 'training_settings' must be a JSON object")
+    if not all(_is_number(v) and math.isfinite(v) for v in out["past_input_default"]):
+        raise MetadataError(f"metadata 'past_input_default' must be a list of finite numbers, got "
+                            f"{out['past_input_default']!r}")
     for lo, hi, name in zip(out["input_min"], out["input_max"], out["input_names"], strict=True):
         if not (_is_number(lo) and _is_number(hi) and math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise MetadataError(f"metadata input limits for {name!r} must be finite numbers with min <= max, "

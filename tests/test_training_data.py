@@ -122,9 +122,11 @@ def test_windows_align_past_inputs_and_next_outputs(rc_csv: Path) -> None:
     ds = load_dataset(rc_csv)
     w = make_windows(ds, "dev", past_window=8, horizon=4)
     start, stop = ds.split["dev"]
-    assert w.starts[0] == start + 7 and w.starts[-1] == stop - 5
+    assert w.starts[0] == start + 8 and w.starts[-1] == stop - 5  # row t - P holds the oldest past input
     i, t = 3, int(w.starts[3])
     np.testing.assert_allclose(w.y_past[i], ds.y[t - 7:t + 1], rtol=1e-6)
+    np.testing.assert_allclose(w.u_past[i], ds.u[t - 8:t], rtol=1e-6)  # the step before each past output
+    np.testing.assert_allclose(w.d_past[i], ds.d[t - 8:t], rtol=1e-6)
     np.testing.assert_allclose(w.u[i], ds.u[t:t + 4], rtol=1e-6)
     np.testing.assert_allclose(w.d[i], ds.d[t:t + 4], rtol=1e-6)
     np.testing.assert_allclose(w.y_next[i], ds.y[t + 1:t + 5], rtol=1e-6)
@@ -224,7 +226,7 @@ def test_column_constant_over_the_train_split_is_refused(rc_csv: Path, column: s
 def test_too_few_samples_for_horizon(rc_csv: Path) -> None:
     ds = load_dataset(rc_csv)
     with pytest.raises(DatasetError, match=r"split 'train' has 96 samples, too few for the horizon: expected at "
-                                           r"least past_window \+ horizon = 64 \+ 40 = 104"):
+                                           r"least past_window \+ horizon \+ 1 = 64 \+ 40 \+ 1 = 105"):
         window_starts(ds, "train", past_window=64, horizon=40)
 
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
 
-from service.model_contract import decode_metadata
-from tests.test_training_policy import toy_dataset
+from service.model_contract import INPUT_TENSORS, SCHEMA_VERSION, decode_metadata
 from training.__main__ import main
 from training.artifact import save_ssm
 from training.config import SysidConfig
@@ -17,27 +17,32 @@ from training.ssm import NeuralSSM
 
 
 @pytest.fixture(scope="module")
-def artifact(tmp_path_factory):
+def artifact(tmp_path_factory, toy_dataset):
     data = toy_dataset(ny=2, steps=300)
-    config = SysidConfig(latent_size=4, past_window=4, horizon=4, observer_hidden=(8,), input_hidden=(8,),
+    config = SysidConfig(latent_size=4, past_window=4, horizon=4, input_hidden=(8,),
                          disturbance_hidden=(8,))
     torch.manual_seed(0)
     model = NeuralSSM(ny=data.ny, nu=data.nu, nd=data.nd, config=config)
     directory = tmp_path_factory.mktemp("ssm")
     digest = save_ssm(directory, model=model, config=config, dataset=data, metrics={"note": "untrained, for tests"})
-    return directory, digest
+    return directory, digest, data
 
 
 def test_policy_command_writes_onnx_evaluation_and_plot(artifact, tmp_path, capsys) -> None:
-    directory, digest = artifact
+    directory, digest, data = artifact
     out = tmp_path / "policy.onnx"
     code = main(["policy", "--ssm", str(directory), "--out", str(out), "--updates", "6", "--horizon", "4",
                  "--batch-size", "16", "--parity-samples", "200", "--no-progress"])
     assert code == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["parity_max_diff_of_range"] <= 1e-4 and summary["parameters"] > 0
-    metadata = decode_metadata(ort.InferenceSession(str(out)).get_modelmeta().custom_metadata_map)
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    assert [node.name for node in session.get_inputs()] == list(INPUT_TENSORS)  # the observer's window included
+    metadata = decode_metadata(session.get_modelmeta().custom_metadata_map)
+    assert metadata["dpc_schema_version"] == SCHEMA_VERSION
     assert metadata["ssm_sha256"] == digest and metadata["horizon"] == 4 and metadata["past_window"] == 4
+    start, stop = data.split["train"]
+    np.testing.assert_allclose(metadata["past_input_default"], data.u[start:stop].mean(axis=0), rtol=1e-12)
     assert metadata["training_settings"]["updates"] == 6 and metadata["training_settings"]["batch_size"] == 16
     report = json.loads((tmp_path / "policy.evaluation.json").read_text())
     assert report["evaluation"]["export"]["parity_samples"] == 200

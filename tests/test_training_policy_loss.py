@@ -6,23 +6,22 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_training_policy import ToyPlant, make_policy, random_inputs
-from training.losses import (
-    SPECIFIC_HEAT_WATER,
-    dpc_loss,
-    energy_term,
-    heat_delivered,
-    reachable_bounds,
-    tightened_bounds,
-)
+from training.losses import SPECIFIC_HEAT_WATER, dpc_loss, energy_term, heat_delivered, tightened_bounds
 from training.policy import PolicyInputs
-from training.rollout import Rollout, reachable_outputs, rollout
+from training.rollout import Rollout, rollout
 
 
-def _inputs(*, y_now: float, lower: float, upper: float, n: int = 2, ny: int = 1, nu: int = 2) -> PolicyInputs:
-    return PolicyInputs(past_outputs=torch.full((1, 3, ny), y_now), output_lower=torch.full((1, n, ny), lower),
+def _inputs(*, lower: float, upper: float, n: int = 2, ny: int = 1, nu: int = 2) -> PolicyInputs:
+    return PolicyInputs(state=torch.zeros(1, ny), output_lower=torch.full((1, n, ny), lower),
                         output_upper=torch.full((1, n, ny), upper), input_lower=torch.zeros(1, n, nu),
                         input_upper=torch.ones(1, n, nu), disturbance_forecast=torch.zeros(1, n, 1))
+
+
+def _result(controls: torch.Tensor, outputs: torch.Tensor, now: float) -> Rollout:
+    """A rollout of one zone from a state whose zone temperature is ``now`` degC (the energy's first step)."""
+    batch, n = outputs.shape[:2]
+    return Rollout(controls=controls, outputs=outputs, now=torch.full((batch, 1), now),
+                   states=torch.zeros(batch, n + 1, 1))
 
 
 def test_heat_proxy_is_flow_times_cp_times_positive_temperature_lift() -> None:
@@ -55,9 +54,9 @@ def test_radiator_heat_is_the_proxy_times_the_effectiveness_ntu_law() -> None:
 
 
 def test_radiator_energy_prices_the_radiators_heat_and_needs_their_constants() -> None:
-    inputs = _inputs(y_now=20.0, lower=15.0, upper=30.0)
+    inputs = _inputs(lower=15.0, upper=30.0)
     controls = torch.tensor([[[45.0, 0.1], [70.0, 0.2]]])
-    result = Rollout(controls=controls, outputs=torch.tensor([[[20.5], [21.0]]]), states=torch.zeros(1, 3, 1))
+    result = _result(controls, torch.tensor([[[20.5], [21.0]]]), now=20.0)
     u_min, u_max = np.array([20.0, 0.0]), np.array([70.0, 0.2])
     terms = dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="radiator",
                      radiator_k=torch.tensor([0.5]))
@@ -87,14 +86,14 @@ def test_tightened_bounds_back_off_by_the_margin_but_at_most_a_third_of_the_band
 
 def test_loss_terms_match_hand_computation() -> None:
     # one zone, u = [T_supply, m], actuator range [20, 70] degC and [0, 0.2] kg/s, N = 2
-    inputs = _inputs(y_now=20.0, lower=21.0, upper=23.0)
-    inputs = PolicyInputs(inputs.past_outputs, inputs.output_lower, inputs.output_upper,
+    inputs = _inputs(lower=21.0, upper=23.0)
+    inputs = PolicyInputs(inputs.state, inputs.output_lower, inputs.output_upper,
                           input_lower=torch.tensor([[[20.0, 0.0], [20.0, 0.0]]]),
                           input_upper=torch.tensor([[[60.0, 0.2], [60.0, 0.1]]]),
                           disturbance_forecast=inputs.disturbance_forecast)
     controls = torch.tensor([[[45.0, 0.1], [70.0, 0.2]]])  # step 1 breaks both upper input bounds
     outputs = torch.tensor([[[20.5], [23.5]]])  # below the tightened lower bound, then above the upper bound
-    result = Rollout(controls=controls, outputs=outputs, states=torch.zeros(1, 3, 1))
+    result = _result(controls, outputs, now=20.0)  # the state's zones: 20 degC, the heat's first step
     u_min, u_max = np.array([20.0, 0.0]), np.array([70.0, 0.2])
     terms = dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="heat", energy_weight=2.0,
                      rate_weight=3.0, output_weight=5.0, input_weight=7.0, comfort_margin=0.3)
@@ -112,48 +111,9 @@ def test_loss_terms_match_hand_computation() -> None:
     assert values["total"] == pytest.approx(2 * energy + 3 * rate + 5 * output + 7 * input_violation, rel=1e-4)
 
 
-def test_reachable_bounds_widen_the_band_only_where_it_cannot_be_met() -> None:
-    lower, upper = torch.tensor([21.0, 21.0, 21.0]), torch.tensor([24.0, 24.0, 24.0])
-    warmest = torch.tensor([20.2, 22.0, 26.0])  # zone 0 cannot reach 21 even with full heating
-    coolest = torch.tensor([19.0, 24.5, 20.0])  # zone 1 stays above 24 with the heating off
-    lo, hi = reachable_bounds(lower, upper, warmest=warmest, coolest=coolest)
-    torch.testing.assert_close(lo, torch.tensor([20.2, 21.0, 21.0]))
-    torch.testing.assert_close(hi, torch.tensor([24.0, 24.5, 24.0]))
-
-
-def test_loss_with_reachable_bounds_penalises_only_the_avoidable_part_of_a_violation() -> None:
-    inputs = _inputs(y_now=18.0, lower=21.0, upper=23.0)
-    result = Rollout(controls=torch.zeros(1, 2, 2), outputs=torch.tensor([[[19.0], [19.5]]]), states=None)
-    warmest = torch.tensor([[[19.5], [20.5]]])  # full heating: 19.5, then 20.5 degC, below the band at both steps
-    limits = {"input_min": np.zeros(2), "input_max": np.ones(2), "energy": "input", "comfort_margin": 0.0}
-    plain = dpc_loss(result, inputs, **limits).as_floats()["output_violation"]
-    reachable = dpc_loss(result, inputs, reachable=(warmest, torch.full((1, 2, 1), 15.0)), **limits)
-    assert plain == pytest.approx(np.mean([2.0 ** 2, 1.5 ** 2]))
-    assert reachable.as_floats()["output_violation"] == pytest.approx(np.mean([0.5 ** 2, 1.0 ** 2]))
-
-
-def test_reachable_outputs_bracket_every_trajectory_inside_the_input_bounds() -> None:
-    plant, policy = ToyPlant(ny=2, past_window=4), make_policy(horizon=6)
-    g = torch.Generator().manual_seed(3)
-    lower = torch.cat([20 + 10 * torch.rand(16, 6, 1, generator=g), 0.05 * torch.rand(16, 6, 2, generator=g)], -1)
-    upper = lower + torch.cat([20 + 20 * torch.rand(16, 6, 1, generator=g), 0.1 * torch.rand(16, 6, 2, generator=g)],
-                              -1)
-    inputs = PolicyInputs(past_outputs=19 + 3 * torch.rand(16, 4, 2, generator=g), output_lower=torch.zeros(16, 6, 2),
-                          output_upper=torch.zeros(16, 6, 2), input_lower=lower, input_upper=upper,
-                          disturbance_forecast=5 * torch.randn(16, 6, 1, generator=g))
-    warmest, coolest = reachable_outputs(policy, plant, inputs)
-    assert not warmest.requires_grad
-    assert torch.all(warmest > coolest + 1e-3)
-    for seed in range(4):  # random trajectories inside the bounds stay between the extremes
-        share = torch.rand(lower.shape, generator=torch.Generator().manual_seed(seed))
-        y = plant(inputs.past_outputs, lower + share * (upper - lower), inputs.disturbance_forecast).detach()
-        assert torch.all(y <= warmest + 1e-5) and torch.all(y >= coolest - 1e-5)
-
-
 def test_input_energy_is_the_papers_squared_scaled_inputs() -> None:
-    inputs = _inputs(y_now=21.0, lower=20.0, upper=24.0)
-    result = Rollout(controls=torch.tensor([[[45.0, 0.1], [45.0, 0.1]]]), outputs=torch.full((1, 2, 1), 22.0),
-                     states=torch.zeros(1, 3, 1))
+    inputs = _inputs(lower=20.0, upper=24.0)
+    result = _result(torch.tensor([[[45.0, 0.1], [45.0, 0.1]]]), torch.full((1, 2, 1), 22.0), now=21.0)
     terms = dpc_loss(result, inputs, input_min=np.array([20.0, 0.0]), input_max=np.array([70.0, 0.2]),
                      energy="input")
     assert terms.as_floats()["energy"] == pytest.approx(0.5 ** 2 + 0.5 ** 2)
@@ -167,130 +127,121 @@ def test_unknown_energy_term_lists_the_valid_ones() -> None:
         energy_term("gas")
 
 
-def test_rollout_matches_a_hand_written_simulation_of_the_toy_plant() -> None:
-    plant = ToyPlant(ny=2, past_window=4)
-    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
+def _toy_policy(make_policy, random_inputs, batch: int) -> tuple:
+    """A policy for the toy SSM's actuators ([20, 70] degC, [0, 0.2] kg/s per zone) and ``batch`` inputs with the
+    whole actuator range as input bounds."""
+    policy = make_policy(horizon=6, ny=2, nu=3, nd=1)
     policy.input_min.copy_(torch.tensor([20.0, 0.0, 0.0]))
     policy.input_span.copy_(torch.tensor([50.0, 0.2, 0.2]))
-    inputs = random_inputs(policy, 5)
-    inputs = PolicyInputs(inputs.past_outputs, inputs.output_lower, inputs.output_upper,
-                          input_lower=policy.input_min.expand(5, 6, 3), input_upper=torch.tensor([70.0, 0.2, 0.2])
-                          .expand(5, 6, 3), disturbance_forecast=inputs.disturbance_forecast)
+    inputs = random_inputs(policy, batch)
+    inputs = PolicyInputs(inputs.state, inputs.output_lower, inputs.output_upper,
+                          input_lower=policy.input_min.expand(batch, 6, 3),
+                          input_upper=torch.tensor([70.0, 0.2, 0.2]).expand(batch, 6, 3),
+                          disturbance_forecast=inputs.disturbance_forecast)
+    return policy, inputs
+
+
+def test_rollout_matches_a_hand_written_simulation_of_the_toy_ssm(toy_ssm, make_policy, random_inputs) -> None:
+    """The toy SSM in zone temperatures: y+ = y + 0.05 (15 - y) + s_0 s_j + 0.01 (T_amb - 2), from the zone
+    temperatures of the sample's state, under the policy's own trajectory."""
+    model = toy_ssm(ny=2)
+    policy, inputs = _toy_policy(make_policy, random_inputs, 5)
     with torch.no_grad():
-        result = rollout(policy, plant, inputs, stepwise=True)
+        result = rollout(policy, model, inputs)
         u = policy.act(inputs)
-        x = inputs.past_outputs[:, -1]
+        y = inputs.state + 15.0  # the toy's output map: y = x + 15 degC
+        torch.testing.assert_close(result.now, y)
+        heat = (u[..., :1] - 20.0) / 50.0 * u[..., 1:] / 0.2
         for k in range(6):
-            x = x + 0.02 * (inputs.disturbance_forecast[:, k] - x) + 0.1 * u[:, k, 1:] * torch.relu(u[:, k, :1] - x)
-            torch.testing.assert_close(result.outputs[:, k], x)
+            y = y + 0.05 * (15.0 - y) + heat[:, k] + 0.01 * (inputs.disturbance_forecast[:, k] - 2.0)
+            torch.testing.assert_close(result.outputs[:, k], y)
     assert result.states.shape == (5, 7, 2) and result.controls.shape == (5, 6, 3)
-    torch.testing.assert_close(result.states[:, 0], inputs.past_outputs[:, -1])
+    torch.testing.assert_close(result.states[:, 0], inputs.state)
+    torch.testing.assert_close(result.controls, u)
 
 
-def test_gradient_reaches_the_policy_only_when_the_model_is_frozen() -> None:
-    plant = ToyPlant(ny=2, past_window=4).requires_grad_(False)
-    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
-    inputs = random_inputs(policy, 8)
-    result = rollout(policy, plant, inputs)
+def test_rollout_of_a_neural_ssm_follows_its_step_and_output(make_policy, random_inputs) -> None:
+    """The rollout simulates the whole trajectory at once (the drive of every step first); stepping the model one
+    step at a time from the sample's state gives the same states and outputs."""
+    from training.config import SysidConfig
+    from training.ssm import NeuralSSM
+
+    torch.manual_seed(0)
+    config = SysidConfig(latent_size=6, past_window=4, horizon=6, input_hidden=(8,), disturbance_hidden=(8,))
+    model = NeuralSSM(ny=2, nu=3, nd=1, config=config).eval().requires_grad_(False)
+    policy = make_policy(state_size=6, horizon=6, ny=2, nu=3, nd=1)
+    inputs = random_inputs(policy, 7)
+    with torch.no_grad():
+        result = rollout(policy, model, inputs)
+        x = inputs.state
+        for k in range(6):
+            x = model.step(x, result.controls[:, k], inputs.disturbance_forecast[:, k])
+            torch.testing.assert_close(result.states[:, k + 1], x, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(result.outputs[:, k], model.output(x), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(result.now, model.output(inputs.state))
+
+
+def test_gradient_reaches_the_policy_only_when_the_model_is_frozen(toy_ssm, make_policy, random_inputs) -> None:
+    model = toy_ssm(ny=2).requires_grad_(False)
+    policy, inputs = _toy_policy(make_policy, random_inputs, 8)
+    result = rollout(policy, model, inputs)
     terms = dpc_loss(result, inputs, input_min=policy.input_min, input_max=policy.input_min + policy.input_span,
                      comfort_margin=0.2)
     terms.total.backward()
-    assert all(p.grad is None for p in plant.parameters())
+    assert all(p.grad is None for p in model.parameters())
     grads = [p.grad for p in policy.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert sum(float(g.abs().sum()) for g in grads) > 0
 
 
-def test_rollout_gradient_is_correct_in_float64() -> None:
-    plant = ToyPlant(ny=1, past_window=2).double().requires_grad_(False)
-    policy = make_policy(past_window=2, horizon=3, ny=1, nu=2, nd=1, hidden=(4,)).double()
+def test_rollout_gradient_with_respect_to_the_state_is_correct_in_float64(toy_ssm, make_policy,
+                                                                           random_inputs) -> None:
+    """The loss through the policy (which reads the state) and the model (which starts from it)."""
+    model = toy_ssm(ny=1).double().requires_grad_(False)
+    policy = make_policy(horizon=3, ny=1, nu=2, nd=1, hidden=(4,)).double()
+    policy.input_min.copy_(torch.tensor([20.0, 0.0]))
+    policy.input_span.copy_(torch.tensor([50.0, 0.2]))
     base = random_inputs(policy, 2).to(torch.float64)
+    base = PolicyInputs(base.state, base.output_lower, base.output_upper,
+                        input_lower=policy.input_min.expand(2, 3, 2),
+                        input_upper=torch.tensor([70.0, 0.2], dtype=torch.float64).expand(2, 3, 2),
+                        disturbance_forecast=base.disturbance_forecast)
 
-    def loss_of_past(past: torch.Tensor) -> torch.Tensor:
-        inputs = PolicyInputs(past, *base.as_tuple()[1:])
-        result = rollout(policy, plant, inputs)
-        return dpc_loss(result, inputs, input_min=np.zeros(2), input_max=np.array([1.0, 1.5]),
-                        energy="input").total
+    def loss_of_state(state: torch.Tensor) -> torch.Tensor:
+        inputs = PolicyInputs(state, *base.as_tuple()[1:])
+        result = rollout(policy, model, inputs)
+        return dpc_loss(result, inputs, input_min=np.array([20.0, 0.0]), input_max=np.array([70.0, 0.2]),
+                        comfort_margin=0.2).total
 
-    past = base.past_outputs.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(loss_of_past, (past,), eps=1e-6, atol=1e-5)
-
-
-def test_rollout_refuses_a_model_of_other_dimensions() -> None:
-    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
-    with pytest.raises(ValueError, match=r"policy dimensions \(ny, nu, nd\) = \(2, 3, 1\) do not match the model's "
-                                         r"\(3, 4, 1\)"):
-        rollout(policy, ToyPlant(ny=3, past_window=4), random_inputs(policy, 2))
-    with pytest.raises(ValueError, match=r"policy past_window=4 does not match the model's 5"):
-        rollout(policy, ToyPlant(ny=2, past_window=5), random_inputs(policy, 2))
+    state = base.state.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(loss_of_state, (state,), eps=1e-6, atol=1e-5)
 
 
-def test_input_gain_scales_what_the_model_receives_not_the_controls() -> None:
-    plant = ToyPlant(ny=2, past_window=4).requires_grad_(False)
-    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
-    policy.input_min.copy_(torch.tensor([20.0, 0.0, 0.0]))
-    policy.input_span.copy_(torch.tensor([50.0, 0.2, 0.2]))
-    inputs = random_inputs(policy, 4)
-    inputs = PolicyInputs(inputs.past_outputs, inputs.output_lower, inputs.output_upper,
-                          input_lower=policy.input_min.expand(4, 6, 3),
-                          input_upper=torch.tensor([70.0, 0.2, 0.2]).expand(4, 6, 3),
-                          disturbance_forecast=inputs.disturbance_forecast)
-    gain = torch.tensor([[1.0, 1.0, 1.0], [1.0, 2.0, 2.0], [1.0, 0.0, 0.0], [0.5, 1.0, 1.0]])
-    with torch.no_grad():
-        nominal = rollout(policy, plant, inputs)
-        perturbed = rollout(policy, plant, inputs, input_gain=gain)
-        u = nominal.controls
-        applied = policy.input_min + gain[:, None, :] * (u - policy.input_min)
-        x = inputs.past_outputs[:, -1]
-        for k in range(6):
-            x = plant.step(x, applied[:, k], inputs.disturbance_forecast[:, k])
-    torch.testing.assert_close(perturbed.controls, nominal.controls)
-    torch.testing.assert_close(perturbed.outputs[:, -1], x)
-    torch.testing.assert_close(perturbed.outputs[0], nominal.outputs[0])
-    assert not torch.allclose(perturbed.outputs[1], nominal.outputs[1])
-    with pytest.raises(ValueError, match=r"input_gain has shape \(4, 2\), expected \(batch, nu\) = \(4, 3\)"):
-        rollout(policy, plant, inputs, input_gain=torch.ones(4, 2))
-
-
-def test_batched_and_stepwise_rollouts_of_the_neural_ssm_agree() -> None:
-    from training.config import SysidConfig
-    from training.ssm import NeuralSSM
-
-    torch.manual_seed(0)
-    config = SysidConfig(latent_size=6, past_window=4, horizon=6, observer_hidden=(8,), input_hidden=(8,),
-                         disturbance_hidden=(8,))
-    model = NeuralSSM(ny=2, nu=3, nd=1, config=config).eval().requires_grad_(False)
-    policy = make_policy(past_window=4, horizon=6, ny=2, nu=3, nd=1)
-    inputs = random_inputs(policy, 7)
-    gain = torch.full((7, 3), 1.3)
-    with torch.no_grad():
-        batched = rollout(policy, model, inputs, input_gain=gain)
-        stepwise = rollout(policy, model, inputs, input_gain=gain, stepwise=True)
-    assert batched.states is None and stepwise.states.shape == (7, 7, 6)
-    torch.testing.assert_close(batched.outputs, stepwise.outputs, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(batched.controls, stepwise.controls)
-
-
-def test_reachable_bounds_setting_must_be_a_boolean() -> None:
-    from training.config import ConfigError, PolicyConfig
-
-    with pytest.raises(ConfigError, match="PolicyConfig.reachable_bounds must be true or false, got 'yes'"):
-        PolicyConfig(reachable_bounds="yes")  # type: ignore[arg-type]
+def test_rollout_refuses_a_model_of_other_dimensions(toy_ssm, random_ssm, toy_dataset, make_policy,
+                                                     random_inputs) -> None:
+    policy = make_policy(horizon=6, ny=2, nu=3, nd=1)
+    with pytest.raises(ValueError, match=r"policy dimensions \(ny, nu, nd, nx\) = \(2, 3, 1, 2\) do not match the "
+                                         r"model's \(3, 4, 1, 3\)"):
+        rollout(policy, toy_ssm(ny=3), random_inputs(policy, 2))
+    with pytest.raises(ValueError, match=r"policy dimensions \(ny, nu, nd, nx\) = \(2, 3, 1, 2\) do not match the "
+                                         r"model's \(2, 3, 1, 5\)"):
+        rollout(policy, random_ssm(toy_dataset(ny=2), latent_size=5), random_inputs(policy, 2))
 
 
 def test_per_sample_losses_are_each_samples_own_loss_and_average_to_the_total() -> None:
     g = torch.Generator().manual_seed(5)
-    inputs = PolicyInputs(past_outputs=20 + torch.rand(4, 3, 1, generator=g), output_lower=torch.full((4, 3, 1), 21.0),
+    inputs = PolicyInputs(state=torch.rand(4, 1, generator=g), output_lower=torch.full((4, 3, 1), 21.0),
                           output_upper=torch.full((4, 3, 1), 23.0), input_lower=torch.zeros(4, 3, 2),
                           input_upper=torch.ones(4, 3, 2), disturbance_forecast=torch.zeros(4, 3, 1))
     result = Rollout(controls=torch.rand(4, 3, 2, generator=g), outputs=19 + 5 * torch.rand(4, 3, 1, generator=g),
-                     states=None)
+                     now=20 + torch.rand(4, 1, generator=g), states=torch.zeros(4, 4, 1))
     options = {"input_min": np.zeros(2), "input_max": np.ones(2), "comfort_margin": 0.3}
     terms = dpc_loss(result, inputs, **options)
     assert terms.per_sample.shape == (4,)
     torch.testing.assert_close(terms.per_sample.mean(), terms.total)
     for i in range(4):
-        alone = dpc_loss(Rollout(controls=result.controls[i:i + 1], outputs=result.outputs[i:i + 1], states=None),
+        alone = dpc_loss(Rollout(controls=result.controls[i:i + 1], outputs=result.outputs[i:i + 1],
+                                 now=result.now[i:i + 1], states=result.states[i:i + 1]),
                          inputs.select(slice(i, i + 1)), **options)
         torch.testing.assert_close(terms.per_sample[i], alone.total)
 

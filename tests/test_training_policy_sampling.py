@@ -1,4 +1,6 @@
-"""D_ctrl sampling: windows stay in their split, bounds are ordered and inside their ranges, seeded."""
+"""D_ctrl sampling and the state observer it draws its states from: windows stay in their split, states are the
+observer's of the dataset's windows moved into the anchor range, bounds are ordered and inside their ranges, seeded;
+the observer's shift and noise maps are exact, and its gain corrects an unmodelled heat input."""
 
 from __future__ import annotations
 
@@ -8,74 +10,112 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_training_policy import toy_dataset
-from training.config import ConfigError, PolicyConfig
+from training.config import ConfigError, PolicyConfig, SysidConfig, config_from_mapping
+from training.observer import StateObserver
 from training.sampling import SCHEDULES, ControlSampler, occupied_mask
+from training.ssm import NeuralSSM
 
-QUIET = PolicyConfig(horizon=8, past_noise=0.0, past_offset=0.0, zone_offset=0.0, anchored_share=0.0)
+P = 4
+QUIET = PolicyConfig(horizon=8, past_noise=0.0)
 
 
-def _indexed_dataset():
+@pytest.fixture
+def indexed_dataset(toy_dataset):
     """The toy dataset with y[t] = t and d[t] = -t, so a sample tells which rows it came from."""
     data = toy_dataset(ny=2, steps=600)
     rows = np.arange(len(data), dtype=float)
     return dataclasses.replace(data, y=np.column_stack([rows, rows]), d=-rows[:, None])
 
 
+def _window(data, t: np.ndarray) -> tuple[torch.Tensor, ...]:
+    """The contract's past window now at rows ``t``: outputs of rows t-P+1..t, inputs and disturbances of the
+    steps before them (rows t-P..t-1)."""
+    rows = t[:, None] + np.arange(-P + 1, 1)[None, :]
+    return tuple(torch.as_tensor(a, dtype=torch.float32) for a in (data.y[rows], data.u[rows - 1], data.d[rows - 1]))
+
+
 @pytest.mark.parametrize("split", ["train", "dev", "test"])
-def test_windows_lie_inside_their_split_and_forecasts_follow_the_past(split: str) -> None:
-    data = _indexed_dataset()
-    sampler = ControlSampler(data, past_window=4, horizon=8, config=QUIET)
+def test_states_are_the_observers_of_windows_inside_their_split(indexed_dataset, random_ssm, split: str) -> None:
+    """A sample's forecast names its row t (d = -t); its state is the observer's state of the dataset's window
+    at t, moved along the model's steady state (nx = 5 > ny = 2: another row's state is not such a move)."""
+    data = indexed_dataset
+    observer = StateObserver(random_ssm(data, past_window=P))
+    sampler = ControlSampler(data, observer=observer, horizon=8, config=QUIET)
     batch = sampler.sample(split, 200, rng=np.random.default_rng(0))
     start, stop = data.split[split]
-    past = batch.past_outputs[..., 0].numpy()
-    now = past[:, -1]
-    assert past.min() >= start and now.max() + 8 <= stop
-    np.testing.assert_array_equal(past, now[:, None] + np.arange(-3, 1)[None, :])
-    np.testing.assert_array_equal(batch.disturbance_forecast[..., 0].numpy(), -(now[:, None] + np.arange(8)))
+    t = np.rint(-batch.disturbance_forecast[:, 0, 0].numpy()).astype(np.int64)
+    assert t.min() - P >= start and t.max() + 8 < stop  # row t-P holds the first past input; y at t+8 is in
+    np.testing.assert_array_equal(batch.disturbance_forecast[..., 0].numpy(), -(t[:, None] + np.arange(8)))
+    with torch.no_grad():
+        clean = observer(*_window(data, t))
+        torch.testing.assert_close(sampler.observed(t, np.random.default_rng(0)), clean)  # past_noise 0
+        moved = observer.shift_outputs(clean, observer.output(batch.state) - observer.output(clean))
+        torch.testing.assert_close(batch.state, moved, atol=2e-3, rtol=1e-5)
+        elsewhere = observer(*_window(data, t + 1))
+        moved_elsewhere = observer.shift_outputs(elsewhere, observer.output(batch.state) - observer.output(elsewhere))
+    assert (batch.state - moved_elsewhere).abs().max() > 0.1
 
 
-def test_past_windows_are_perturbed_by_offsets_and_noise() -> None:
+def test_past_output_noise_enters_the_state_as_observed_noisy_outputs(toy_dataset, random_ssm) -> None:
+    """White noise of ``past_noise`` K on each past output: the state's zone temperatures spread as the
+    observer's response to such noise, computed here from the observer on perturbed windows."""
     data = toy_dataset(ny=2)
-    data = dataclasses.replace(data, y=np.full_like(data.y, 20.0))
-    config = dataclasses.replace(QUIET, past_offset=1.0, zone_offset=0.5, past_noise=0.1)
-    batch = ControlSampler(data, past_window=4, horizon=8, config=config).sample("train", 4000,
-                                                                                rng=np.random.default_rng(1))
-    deviation = batch.past_outputs.numpy() - 20.0
-    offset = deviation.mean(axis=1)  # (B, ny): common + zone offset of each window, noise averaged over P = 4
-    assert np.abs(offset).max() <= 1.0 + 0.5 + 4 * 0.1
-    assert offset.std() == pytest.approx(np.sqrt(1 / 3 + 0.25 / 3 + 0.01 / 4), rel=0.05)
-    common = offset.mean(axis=1)  # the zone offsets average out partly over 2 zones
-    assert common.std() == pytest.approx(np.sqrt(1 / 3 + 0.25 / 3 / 2 + 0.01 / 8), rel=0.05)
-    residual = deviation - offset[:, None, :]
-    assert residual.std() == pytest.approx(0.1 * np.sqrt(3 / 4), rel=0.05)
+    observer = StateObserver(random_ssm(data, past_window=P))
+    sampler = ControlSampler(data, observer=observer, horizon=8, config=dataclasses.replace(QUIET, past_noise=0.1))
+    t = np.full(4000, 50)
+    with torch.no_grad():
+        y, u, d = _window(data, t[:1])
+        clean = observer(y, u, d)
+        # the observer's response to 1 K on each past output in turn: (P * ny, ny) of zone temperature
+        unit = torch.eye(P * 2).reshape(P * 2, P, 2)
+        response = observer.output(observer(y + unit, u.expand(P * 2, P, 3), d.expand(P * 2, P, 1))) \
+            - observer.output(clean)
+        deviation = (observer.output(sampler.observed(t, np.random.default_rng(1))) - observer.output(clean)).numpy()
+    expected = 0.1 * np.sqrt((response.numpy() ** 2).sum(axis=0))  # (ny,) K
+    assert expected.min() > 1e-3  # the outputs do reach the state
+    np.testing.assert_allclose(deviation.std(axis=0), expected, rtol=0.05)
+    np.testing.assert_allclose(deviation.mean(axis=0), 0.0, atol=4 * expected.max() / np.sqrt(4000))
 
 
-def test_anchored_windows_end_near_the_first_lower_bound_and_keep_their_shape() -> None:
-    data = _indexed_dataset()
-    config = dataclasses.replace(QUIET, anchored_share=1.0, anchor_range=(-0.5, 2.0))
-    batch = ControlSampler(data, past_window=4, horizon=8, config=config).sample("train", 500,
-                                                                                rng=np.random.default_rng(4))
-    past, lower = batch.past_outputs.numpy(), batch.output_lower.numpy()
-    above = past[:, -1] - lower[:, 0]  # (B, ny)
-    assert above.min() >= -0.5 - 1e-4 and above.max() <= 2.0 + 1e-4 and above.std() > 0.5
-    np.testing.assert_allclose(np.diff(past, axis=1), 1.0, atol=1e-4)  # y[t] = t: the window's trend is kept
+def test_anchored_states_lie_near_the_first_lower_bound(indexed_dataset, random_ssm) -> None:
+    data = indexed_dataset  # the raw windows are hundreds of K above any comfort bound
+    observer = StateObserver(random_ssm(data, past_window=P))
+    config = dataclasses.replace(QUIET, anchor_range=(-0.5, 2.0))
+    batch = ControlSampler(data, observer=observer, horizon=8, config=config).sample("train", 500,
+                                                                                    rng=np.random.default_rng(4))
+    with torch.no_grad():
+        zones = observer.output(batch.state).numpy()
+    above = zones - batch.output_lower.numpy()[:, 0]  # (B, ny)
+    assert above.min() >= -0.5 - 1e-3 and above.max() <= 2.0 + 1e-3 and above.std() > 0.5
     assert np.abs(above[:, 0] - above[:, 1]).mean() > 0.3  # zones are anchored independently
 
 
-def test_the_anchored_share_is_respected() -> None:
-    data = _indexed_dataset()  # raw windows end at row numbers >= 3 K above any comfort bound's range
-    config = dataclasses.replace(QUIET, anchored_share=0.3, anchor_range=(0.0, 1.0))
-    batch = ControlSampler(data, past_window=4, horizon=8, config=config).sample("train", 4000,
-                                                                                rng=np.random.default_rng(5))
-    above = batch.past_outputs.numpy()[:, -1, 0] - batch.output_lower.numpy()[:, 0, 0]
-    assert np.mean((above >= 0) & (above <= 1)) == pytest.approx(0.3, abs=0.03)
+@pytest.mark.parametrize("reference", ["occupied_lower", "horizon_lower"])
+def test_anchor_references_reach_from_the_low_to_the_high_reference(indexed_dataset, random_ssm,
+                                                                    reference: str) -> None:
+    """'occupied_lower': from first lower + low to max(first lower, occupied lower) + high, so set-back samples
+    start up to the occupied level; 'horizon_lower': from the highest lower bound of the horizon + low."""
+    data = indexed_dataset
+    observer = StateObserver(random_ssm(data, past_window=P))
+    config = dataclasses.replace(QUIET, horizon=32, anchor_range=(-0.5, 1.0), anchor_reference=reference)
+    batch = ControlSampler(data, observer=observer, horizon=32, config=config).sample("train", 3000,
+                                                                                     rng=np.random.default_rng(6))
+    with torch.no_grad():
+        now = observer.output(batch.state).numpy()
+    lower = batch.output_lower.numpy()
+    low = (lower.max(axis=1) if reference == "horizon_lower" else lower[:, 0]) - 0.5
+    assert np.all(now >= low - 1e-3)
+    occupied_ceiling = config.occupied_lower[1] + 1.0
+    assert np.all(now <= np.maximum(lower.max(axis=1), occupied_ceiling) + 1e-3)
+    # a set-back sample (first bound below every occupied bound) may start above first lower + 1 K
+    setback = lower[:, 0] < config.occupied_lower[0] - 0.1
+    assert setback.sum() > 100 and (now[setback] - lower[:, 0][setback] > 1.0 + 1e-3).mean() > 0.3
 
 
-def test_comfort_bounds_are_ordered_and_in_the_configured_ranges() -> None:
+def test_comfort_bounds_are_ordered_and_in_the_configured_ranges(toy_dataset, toy_ssm) -> None:
     data = toy_dataset(ny=3, steps=900)
-    batch = ControlSampler(data, past_window=4, horizon=8, config=QUIET).sample("train", 1000,
-                                                                               rng=np.random.default_rng(2))
+    sampler = ControlSampler(data, observer=StateObserver(toy_ssm(ny=3)), horizon=8, config=QUIET)
+    batch = sampler.sample("train", 1000, rng=np.random.default_rng(2))
     lower, upper = batch.output_lower.numpy(), batch.output_upper.numpy()
     c = QUIET
     assert np.all(upper - lower >= c.occupied_width[0] - 1e-5)
@@ -88,10 +128,10 @@ def test_comfort_bounds_are_ordered_and_in_the_configured_ranges() -> None:
     assert np.mean(lower[:, 0, 0] != lower[:, 0, 1]) > 0.9
 
 
-def test_input_bounds_stay_inside_the_actuator_limits_and_some_are_the_full_range() -> None:
+def test_input_bounds_stay_inside_the_actuator_limits_and_some_are_the_full_range(toy_dataset, toy_ssm) -> None:
     data = toy_dataset(ny=2)
-    batch = ControlSampler(data, past_window=4, horizon=8, config=QUIET).sample("dev", 1000,
-                                                                               rng=np.random.default_rng(3))
+    sampler = ControlSampler(data, observer=StateObserver(toy_ssm(ny=2)), horizon=8, config=QUIET)
+    batch = sampler.sample("dev", 1000, rng=np.random.default_rng(3))
     lo, hi = batch.input_lower.numpy(), batch.input_upper.numpy()
     span = data.input_max - data.input_min
     assert np.all(lo >= data.input_min - 1e-6) and np.all(hi <= data.input_max + 1e-6) and np.all(lo < hi)
@@ -100,14 +140,16 @@ def test_input_bounds_stay_inside_the_actuator_limits_and_some_are_the_full_rang
     assert np.all(lo - data.input_min <= QUIET.input_narrowing * span + 1e-5)
 
 
-def test_sampling_is_seeded() -> None:
-    sampler = ControlSampler(toy_dataset(), past_window=4, horizon=8, config=PolicyConfig(horizon=8))
+def test_sampling_is_seeded(toy_dataset, toy_ssm) -> None:
+    sampler = ControlSampler(toy_dataset(), observer=StateObserver(toy_ssm(ny=2)), horizon=8,
+                             config=PolicyConfig(horizon=8))
     a = sampler.sample("train", 50, rng=np.random.default_rng(7))
     b = sampler.sample("train", 50, rng=np.random.default_rng(7))
     c = sampler.sample("train", 50, rng=np.random.default_rng(8))
     assert all(torch.equal(x, y) for x, y in zip(a.as_tuple(), b.as_tuple(), strict=True))
-    assert not torch.equal(a.past_outputs, c.past_outputs)
+    assert not torch.equal(a.state, c.state)
     assert all(t.dtype == torch.float32 for t in a.as_tuple())
+    assert tuple(a.state.shape) == (50, 2)
 
 
 @pytest.mark.parametrize(("intervals", "hours", "expected"), [
@@ -120,8 +162,8 @@ def test_occupied_mask(intervals: tuple[tuple[float, float], ...], hours: list[f
     np.testing.assert_array_equal(occupied_mask(np.array(hours), intervals), np.array(expected, dtype=bool))
 
 
-def test_bad_split_and_size_are_refused() -> None:
-    sampler = ControlSampler(toy_dataset(), past_window=4, horizon=8, config=QUIET)
+def test_bad_split_and_size_are_refused(toy_dataset, toy_ssm) -> None:
+    sampler = ControlSampler(toy_dataset(), observer=StateObserver(toy_ssm(ny=2)), horizon=8, config=QUIET)
     with pytest.raises(ValueError, match=r"split 'validation' is unknown; expected one of \['dev', 'test', 'train'\]"):
         sampler.sample("validation", 4, rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match=r"sample size must be an integer >= 1, got 0"):
@@ -134,7 +176,6 @@ def test_bad_split_and_size_are_refused() -> None:
     ("updates", 0, r"PolicyConfig.updates must be an integer >= 1, got 0"),
     ("comfort_margin", -0.1, r"PolicyConfig.comfort_margin must be >= 0, got -0.1"),
     ("input_narrowing", 0.5, r"PolicyConfig.input_narrowing must be in \[0, 0.5\), got 0.5"),
-    ("anchored_share", 1.5, r"PolicyConfig.anchored_share must be in \[0, 1\], got 1.5"),
     ("anchor_range", (1.0, -1.0), r"PolicyConfig.anchor_range must be a \(low, high\) pair"),
     ("anchor_range", (0, None),
      r"PolicyConfig.anchor_range must be a pair of finite numbers \(\[low, high\] in JSON\), got \(0, None\)"),
@@ -143,30 +184,19 @@ def test_bad_split_and_size_are_refused() -> None:
     ("energy_weight", float("inf"), r"PolicyConfig.energy_weight must be a finite number, got inf"),
     ("comfort_margin", "0.6", r"PolicyConfig.comfort_margin must be a finite number, got '0.6'"),
     ("activation", None, r"PolicyConfig.activation must be a string, got None"),
-], ids=["reversed-range", "zero-width", "no-updates", "negative-margin", "narrowing-too-large", "share-above-one",
-        "reversed-anchor", "anchor-null", "hidden-bools", "noise-bool", "weight-inf", "margin-text", "activation-null"])
+], ids=["reversed-range", "zero-width", "no-updates", "negative-margin", "narrowing-too-large", "reversed-anchor",
+        "anchor-null", "hidden-bools", "noise-bool", "weight-inf", "margin-text", "activation-null"])
 def test_policy_config_names_the_bad_field(field: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         PolicyConfig(**{field: value})
 
 
-@pytest.mark.parametrize("reference", ["occupied_lower", "horizon_lower"])
-def test_anchor_references_reach_from_the_low_to_the_high_reference(reference: str) -> None:
-    """'occupied_lower': from first lower + low to max(first lower, occupied lower) + high, so set-back samples
-    start up to the occupied level; 'horizon_lower': from the highest lower bound of the horizon + low."""
-    data = _indexed_dataset()
-    config = dataclasses.replace(QUIET, horizon=32, anchored_share=1.0, anchor_range=(-0.5, 1.0),
-                                 anchor_reference=reference)
-    batch = ControlSampler(data, past_window=4, horizon=32, config=config).sample("train", 3000,
-                                                                                 rng=np.random.default_rng(6))
-    now, lower = batch.past_outputs.numpy()[:, -1], batch.output_lower.numpy()
-    low = (lower.max(axis=1) if reference == "horizon_lower" else lower[:, 0]) - 0.5
-    assert np.all(now >= low - 1e-4)
-    occupied_ceiling = config.occupied_lower[1] + 1.0
-    assert np.all(now <= np.maximum(lower.max(axis=1), occupied_ceiling) + 1e-4)
-    # a set-back sample (first bound below every occupied bound) may start above first lower + 1 K
-    setback = lower[:, 0] < config.occupied_lower[0] - 0.1
-    assert setback.sum() > 100 and (now[setback] - lower[:, 0][setback] > 1.0 + 1e-3).mean() > 0.3
+@pytest.mark.parametrize("field", ["reachable_bounds", "input_gain_spread", "anchored_share", "past_offset",
+                                   "zone_offset"])
+def test_a_config_file_with_a_removed_option_is_refused_naming_it(field: str) -> None:
+    """Options tried and turned off are gone (docs/experiments.md): an old config file fails, naming the field."""
+    with pytest.raises(ConfigError, match=rf"PolicyConfig has no fields \['{field}'\]; expected a subset of"):
+        config_from_mapping(PolicyConfig, {"updates": 5, field: 0.0})
 
 
 def test_unknown_anchor_reference_lists_the_choices() -> None:
@@ -176,10 +206,94 @@ def test_unknown_anchor_reference_lists_the_choices() -> None:
 
 
 @pytest.mark.parametrize("offset", [0.0, -5.0, 9.5])
-def test_schedules_are_read_in_the_occupants_local_time(offset: float) -> None:
+def test_schedules_are_read_in_the_occupants_local_time(toy_dataset, toy_ssm, offset: float) -> None:
     """The loop builds its schedules in the occupants' time zone (the weather station's, UTC-5 for the built-in
     house); training read them in UTC, 5 h off the loop's pairing of occupancy and weather."""
     data = dataclasses.replace(toy_dataset(ny=2, steps=900), utc_offset_h=offset)
-    sampler = ControlSampler(data, past_window=4, horizon=8, config=QUIET)
+    sampler = ControlSampler(data, observer=StateObserver(toy_ssm(ny=2)), horizon=8, config=QUIET)
     utc = (data.times.astype("datetime64[s]").astype(np.int64) % 86_400) / 3600.0
     np.testing.assert_allclose(sampler.hours_of(np.arange(len(data))), (utc + offset) % 24.0)
+
+
+# the state observer (training/observer.py)
+
+def test_observer_is_a_frozen_copy_of_the_models_filter(toy_dataset, random_ssm) -> None:
+    data = toy_dataset(ny=2)
+    model = random_ssm(data, past_window=P)
+    observer = StateObserver(model)
+    window = _window(data, np.arange(50, 70))
+    with torch.no_grad():
+        expected = model.observe(*window)
+        torch.testing.assert_close(observer(*window), expected, atol=1e-4, rtol=1e-5)
+        model.observer_gain.mul_(2.0)  # training the model further does not move the served observer
+        torch.testing.assert_close(observer(*window), expected, atol=1e-4, rtol=1e-5)
+    assert not any(p.requires_grad for p in observer.parameters())
+    assert (observer.past_window, observer.nx, observer.ny, observer.nu, observer.nd) == (P, 5, 2, 3, 1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shift_outputs_moves_the_outputs_by_exactly_delta_along_the_steady_state(toy_dataset, random_ssm,
+                                                                                 seed: int) -> None:
+    """output(shift_outputs(x, dy)) = output(x) + dy, and the move is a steady-state response: (I - A) dx lies in
+    the span of C^T (a constant drive change seen by the outputs, the walls moving with the air)."""
+    model = random_ssm(toy_dataset(ny=2), past_window=P, latent_size=6, seed=seed, lambda_max=0.9995)
+    observer = StateObserver(model).double()
+    g = torch.Generator().manual_seed(seed)
+    state = 10 * torch.randn(64, 6, generator=g, dtype=torch.float64)
+    delta = 5 * torch.randn(64, 2, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        moved = observer.shift_outputs(state, delta)
+        torch.testing.assert_close(observer.output(moved) - observer.output(state), delta, rtol=0, atol=1e-6)
+        a = observer.model.transition_matrix().double()
+        c = observer.model.output_map.weight.double()
+        drive = (moved - state) @ (torch.eye(6, dtype=torch.float64) - a).T  # (B, nx)
+        along = torch.linalg.lstsq(c.T, drive.T).solution  # drive = C^T w
+    # float32 rounding of the stored shift; a move off the steady state would leave O(1) of the drive out
+    torch.testing.assert_close(c.T @ along, drive.T, rtol=0, atol=1e-4 * float(drive.abs().max()))
+    assert float((moved - state).abs().max()) > 1.0
+
+
+def test_output_noise_is_observing_noisy_outputs_minus_observing_clean_ones(toy_dataset, random_ssm) -> None:
+    data = toy_dataset(ny=2)
+    observer = StateObserver(random_ssm(data, past_window=P)).double()
+    y, u, d = (t.double() for t in _window(data, np.arange(40, 56)))
+    noise = 0.3 * torch.randn(16, P * 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    with torch.no_grad():
+        difference = observer(y + noise.reshape(16, P, 2), u, d) - observer(y, u, d)
+        torch.testing.assert_close(observer.output_noise(noise), difference, rtol=0, atol=1e-10)
+    assert float(difference.abs().max()) > 1e-3
+
+
+def test_observer_gain_corrects_an_unmodelled_heat_input() -> None:
+    """A toy linear plant: the model plus a constant unmeasured heat input w, run for P steps at a constant input
+    from the model's steady state. The open-loop simulation (gain 0) stays at the model's steady state; the
+    observer with L = C^+ / 2 follows the plant's measured output to a small offset."""
+    window = 64
+    config = SysidConfig(latent_size=4, past_window=window, horizon=4, input_hidden=(), disturbance_hidden=(),
+                         input_products=False, input_linear_terms=True, lambda_min=0.5, lambda_max=0.98)
+    torch.manual_seed(0)
+    model = NeuralSSM(ny=2, nu=2, nd=1, config=config).double().requires_grad_(False)
+    f64 = torch.float64
+    u, d = torch.tensor([[0.7, 0.3]], dtype=f64), torch.tensor([[0.5]], dtype=f64)
+    a = model.transition_matrix()
+    steady = torch.linalg.solve(torch.eye(4, dtype=f64) - a, (model.input_contribution(u)
+                                                              + model.disturbance_contribution(d)).T).T
+    heat = torch.full((1, 4), 0.05, dtype=f64)
+    x, outputs = steady, []
+    for _ in range(window):
+        x = model.step(x, u, d) + heat
+        outputs.append(model.output(x))
+    past = (torch.stack(outputs, dim=1).float(), u.expand(1, window, 2).float(), d.expand(1, window, 1).float())
+    measured = outputs[-1].float()
+    errors = {}
+    for name, gain in (("open loop", torch.zeros(4, 2, dtype=f64)),
+                       ("observer", 0.5 * torch.linalg.pinv(model.output_map.weight))):
+        model.observer_gain.copy_(gain)
+        observer = StateObserver(model)
+        with torch.no_grad():
+            errors[name] = float((observer.output(observer(*past)) - measured).abs().max())
+            if name == "open loop":  # no correction: the model's own steady state at that input
+                torch.testing.assert_close(observer.output(observer(*past)), model.output(steady).float(),
+                                           atol=1e-4, rtol=0)
+    assert errors["open loop"] > 0.3  # the unmeasured heat moved the plant well away from the model
+    assert errors["observer"] < 0.1 * errors["open loop"]

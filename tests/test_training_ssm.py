@@ -12,13 +12,13 @@ from training import ssm as ssm_module
 from training.config import ConfigError, SysidConfig
 from training.ssm import NeuralSSM
 
-SMALL = SysidConfig(latent_size=6, past_window=4, horizon=5, observer_hidden=(16,), input_hidden=(8,),
+SMALL = SysidConfig(latent_size=6, past_window=4, horizon=5, input_hidden=(8,),
                     disturbance_hidden=(8,))
 
 
 def test_public_surface() -> None:
     assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear",
-                                          "Rollout", "SkipMLP", "mlp", "monotone_mlp"]
+                                          "ObserverKernels", "Rollout", "mlp", "monotone_mlp"]
     assert sorted(ssm_module.A_PARAMETRIZATIONS) == ["perron_frobenius", "spectral"]
 
 
@@ -56,13 +56,14 @@ def test_monotone_input_path_only_warms_for_random_parameters(seed: int) -> None
     with torch.no_grad():
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 2.0)
-    y_past, d = 20 + torch.randn(8, 4, 3), torch.randn(8, 12, 2)
+    past = (20 + torch.randn(8, 4, 3), torch.randn(8, 4, 4), torch.randn(8, 4, 2))
+    d = torch.randn(8, 12, 2)
     u = torch.randn(8, 12, 4)
-    base = model(y_past, u, d)
+    base = model(*past, u, d)
     for j in range(4):
         more = u.clone()
         more[:, :, j] += torch.rand(8, 12)  # raise input j by a random non-negative amount at every step
-        assert torch.all(model(y_past, more, d) - base >= -1e-5)
+        assert torch.all(model(*past, more, d) - base >= -1e-5)
     assert model.transition_matrix().min() >= 0 and model.output_map.weight.min() >= 0
 
 
@@ -73,64 +74,126 @@ def test_forward_is_observe_then_steps_then_output() -> None:
                             u_mean=np.array([40.0, 0.05, 0.05]), u_scale=np.array([10.0, 0.03, 0.03]),
                             d_mean=np.array([3.0, 100.0]), d_scale=np.array([5.0, 200.0]))
     f64 = torch.float64
-    y_past, u, d = 20 + torch.randn(3, 4, 2, dtype=f64), 40 + torch.randn(3, 5, 3, dtype=f64), torch.randn(3, 5, 2,
-                                                                                                        dtype=f64)
-    y = model(y_past, u, d)
-    x = model.observe(y_past)
+    past = (20 + torch.randn(3, 4, 2, dtype=f64), 40 + torch.randn(3, 4, 3, dtype=f64), torch.randn(3, 4, 2, dtype=f64))
+    u, d = 40 + torch.randn(3, 5, 3, dtype=f64), torch.randn(3, 5, 2, dtype=f64)
+    y = model(*past, u, d)
+    x = model.observe(*past)
     manual = []
     for k in range(5):
         x = model.step(x, u[:, k], d[:, k])
         manual.append(model.output(x))
     torch.testing.assert_close(y, torch.stack(manual, dim=1))
-    rollout = model.rollout(y_past, u, d)
-    torch.testing.assert_close(rollout.y_now, model.output(model.observe(y_past)))
-    assert rollout.x.shape == (3, 6, 6)
+    rollout = model.rollout(*past, u, d)
+    torch.testing.assert_close(rollout.y_now, model.output(model.observe(*past)))
+    assert rollout.x.shape == (3, 6, 8)  # [x, w]: 6 latent states and 2 integrating disturbances
+
+
+def _filtered(model: NeuralSSM, y_past, u_past, d_past):
+    """The observer written out step by step: from the steady state of the window's mean drive, predict with the
+    model, correct with the gain L by each measured output."""
+    a = model.transition_matrix()
+    drive = model.input_contribution(u_past) + model.disturbance_contribution(d_past)
+    x = torch.linalg.solve(torch.eye(model.latent_size, dtype=a.dtype) - a, drive.mean(1).T).T
+    state = torch.cat([x, torch.zeros(len(x), model.ny, dtype=x.dtype)], dim=1)  # no integrating disturbance yet
+    for j in range(y_past.shape[1]):
+        prior = model.step(state, u_past[:, j], d_past[:, j])
+        state = prior + ((y_past[:, j] - model.output(prior)) / model.y_scale) @ model.observer_gain.T
+    return state
+
+
+def test_observer_kernels_are_the_filter_written_out() -> None:
+    torch.manual_seed(3)
+    model = NeuralSSM(ny=2, nu=3, nd=2, config=SMALL).double()
+    with torch.no_grad():
+        model.observer_gain.copy_(0.3 * torch.randn(8, 2))
+    f64 = torch.float64
+    past = (20 + torch.randn(5, 4, 2, dtype=f64), torch.rand(5, 4, 3, dtype=f64), torch.randn(5, 4, 2, dtype=f64))
+    torch.testing.assert_close(model.observe(*past), _filtered(model, *past), rtol=1e-10, atol=1e-10)
+
+
+def test_observer_with_past_inputs_gives_the_exact_state_of_a_noiseless_plant() -> None:
+    """The plant is the model itself, started anywhere, driven by random inputs and disturbances: the outputs
+    alone cannot tell its state, the window of inputs and disturbances through the model's dynamics does (the
+    start error decays as F^P, here below 0.8^200)."""
+    config = SysidConfig(latent_size=4, past_window=200, horizon=4, input_hidden=(), lambda_min=0.3,
+                         lambda_max=0.8, input_products=False, input_linear_terms=True)
+    torch.manual_seed(4)
+    model = NeuralSSM(ny=2, nu=2, nd=1, config=config).double()
+    f64 = torch.float64
+    u_past, d_past = torch.rand(3, 200, 2, dtype=f64), torch.randn(3, 200, 1, dtype=f64)
+    x = torch.cat([5.0 * torch.randn(3, 4, dtype=f64), torch.zeros(3, 2, dtype=f64)], dim=1)
+    outputs = []
+    with torch.no_grad():
+        for j in range(200):
+            x = model.step(x, u_past[:, j], d_past[:, j])
+            outputs.append(model.output(x))
+        y_past = torch.stack(outputs, dim=1)
+        torch.testing.assert_close(model.observe(y_past, u_past, d_past), x, rtol=0, atol=1e-9)
+        with torch.no_grad():
+            model.observer_gain.fill_(0.0)  # gain or no gain: the model's own outputs need no correction
+        torch.testing.assert_close(model.observe(y_past, u_past, d_past), x, rtol=0, atol=1e-9)
 
 
 def test_linear_model_matches_exact_linear_system() -> None:
-    """With linear maps the model is x+ = A x + B u + E d (centred), y = C x + c: compare to the closed form."""
-    config = SysidConfig(latent_size=3, past_window=2, horizon=6, observer_hidden=(), input_hidden=(),
+    """With linear maps the model is x+ = A x + B_w w + B u + E d (centred), w+ = w, y = C x + c: compare to the
+    closed form."""
+    config = SysidConfig(latent_size=3, past_window=2, horizon=6, input_hidden=(),
                          disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95, monotone_inputs=False,
                          input_products=False, input_linear_terms=True)
     torch.manual_seed(1)
     model = NeuralSSM(ny=2, nu=1, nd=1, config=config).double()
     with torch.no_grad():
         model.disturbance_map[0].bias.fill_(0.7)  # a constant drive cancels: contributions are centred
+        model.observer_gain.normal_()  # so that the window gives the integrating disturbance a value
     a = model.transition_matrix().detach().numpy()
     b, e = model.input_map.linear.weight.detach().numpy(), model.disturbance_map[0].weight.detach().numpy()
-    bias = np.zeros(3)
     c, c0 = model.output_map.weight.detach().numpy(), model.output_map.bias.detach().numpy()
-    y_past = torch.randn(1, 2, 2, dtype=torch.float64)
+    b_w = model.disturbance_gain.detach().numpy()
+    past = (torch.randn(1, 2, 2, dtype=torch.float64), torch.randn(1, 2, 1, dtype=torch.float64),
+            torch.randn(1, 2, 1, dtype=torch.float64))
     u, d = torch.randn(1, 6, 1, dtype=torch.float64), torch.randn(1, 6, 1, dtype=torch.float64)
-    x0 = model.observe(y_past).detach().numpy()[0]
+    state = model.observe(*past).detach().numpy()[0]
+    x0, w = state[:3], state[3:]
+    assert np.abs(w).max() > 0
     expected = []
-    for k in range(6):  # x_{k+1} = A^{k+1} x0 + sum_j A^{k-j} (B u_j + E d_j + bias)
+    for k in range(6):  # x_{k+1} = A^{k+1} x0 + sum_j A^{k-j} (B_w w + B u_j + E d_j)
         x = np.linalg.matrix_power(a, k + 1) @ x0
         for j in range(k + 1):
-            x = x + np.linalg.matrix_power(a, k - j) @ (b @ u[0, j].numpy() + e @ d[0, j].numpy() + bias)
+            x = x + np.linalg.matrix_power(a, k - j) @ (b_w @ w + b @ u[0, j].numpy() + e @ d[0, j].numpy())
         expected.append(c @ x + c0)
-    np.testing.assert_allclose(model(y_past, u, d).detach().numpy()[0], np.array(expected), rtol=1e-10)
+    np.testing.assert_allclose(model(*past, u, d).detach().numpy()[0], np.array(expected), rtol=1e-10)
 
 
 def test_gradcheck_of_float64_rollout() -> None:
     torch.manual_seed(2)
     model = NeuralSSM(ny=2, nu=2, nd=1, config=SMALL).double()
     y_past = torch.randn(2, 4, 2, dtype=torch.float64)
+    d_past = torch.randn(2, 4, 1, dtype=torch.float64)
     d = torch.randn(2, 5, 1, dtype=torch.float64)
+    u_past = torch.rand(2, 4, 2, dtype=torch.float64, requires_grad=True)
     u = torch.randn(2, 5, 2, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda uu: model(y_past, uu, d), (u,))
+    assert torch.autograd.gradcheck(lambda up, uu: model(y_past, up, d_past, uu, d), (u_past, u))
 
 
 def test_rollout_length_follows_inputs_not_config() -> None:
     model = NeuralSSM(ny=2, nu=2, nd=1, config=SMALL)
-    assert model(torch.zeros(1, 4, 2), torch.zeros(1, 9, 2), torch.zeros(1, 9, 1)).shape == (1, 9, 2)
+    past = (torch.zeros(1, 4, 2), torch.zeros(1, 4, 2), torch.zeros(1, 4, 1))
+    assert model(*past, torch.zeros(1, 9, 2), torch.zeros(1, 9, 1)).shape == (1, 9, 2)
+
+
+_PAST = (torch.zeros(1, 4, 2), torch.zeros(1, 4, 2), torch.zeros(1, 4, 1))
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    ((torch.zeros(1, 3, 2), torch.zeros(1, 5, 2), torch.zeros(1, 5, 1)), r"y_past must have shape \(B, 4, 2\)"),
-    ((torch.zeros(1, 4, 2), torch.zeros(1, 5, 3), torch.zeros(1, 5, 1)), r"u must have shape \(B, 5, 2\)"),
-    ((torch.zeros(1, 4, 2), torch.zeros(1, 5, 2), torch.zeros(1, 4, 1)), r"d must have shape \(B, 5, 1\)"),
-], ids=["window", "inputs", "disturbance-length"])
+    ((torch.zeros(1, 3, 2), *_PAST[1:], torch.zeros(1, 5, 2), torch.zeros(1, 5, 1)),
+     r"y_past must have shape \(B, 4, 2\)"),
+    ((_PAST[0], torch.zeros(1, 4, 3), _PAST[2], torch.zeros(1, 5, 2), torch.zeros(1, 5, 1)),
+     r"u_past must have shape \(B, 4, 2\)"),
+    ((*_PAST[:2], torch.zeros(1, 5, 1), torch.zeros(1, 5, 2), torch.zeros(1, 5, 1)),
+     r"d_past must have shape \(B, 4, 1\)"),
+    ((*_PAST, torch.zeros(1, 5, 3), torch.zeros(1, 5, 1)), r"u must have shape \(B, 5, 2\)"),
+    ((*_PAST, torch.zeros(1, 5, 2), torch.zeros(1, 4, 1)), r"d must have shape \(B, 5, 1\)"),
+], ids=["window", "past-inputs", "past-disturbances", "inputs", "disturbance-length"])
 def test_shape_errors_name_the_tensor(args, message: str) -> None:
     model = NeuralSSM(ny=2, nu=2, nd=1, config=SMALL)
     with pytest.raises(ValueError, match=message):
@@ -147,9 +210,13 @@ def test_normalisation_is_validated() -> None:
         model.set_normalization(**good | {"d_mean": np.zeros(2)})
 
 
-def test_default_size_is_about_the_papers_25k_parameters() -> None:
+def test_default_observer_is_a_gain_not_a_network() -> None:
+    """The observer's only parameters are its gain L (nx, ny): the paper's MLP observer (about 20k of its 25k
+    parameters) is replaced by the model's own dynamics over the window."""
     model = NeuralSSM(ny=6, nu=7, nd=4, config=SysidConfig())
-    assert 20_000 <= model.parameter_count() <= 30_000
+    assert tuple(model.observer_gain.shape) == (30, 6) and tuple(model.disturbance_gain.shape) == (24, 6)
+    assert model.past_window == 192 and model.horizon == 192
+    assert 2_000 <= model.parameter_count() <= 5_000
 
 
 @pytest.mark.parametrize(("field", "value", "message"), [
@@ -167,24 +234,6 @@ def test_config_errors(field: str, value, message: str) -> None:
     with pytest.raises(ConfigError) as info:
         SysidConfig(**{field: value})
     assert message in str(info.value)
-
-
-@pytest.mark.parametrize("monotone", [False, True], ids=["free", "monotone"])
-def test_observer_projection_reproduces_the_current_output(monotone: bool) -> None:
-    parametrization = "perron_frobenius" if monotone else "spectral"
-    config = SysidConfig(latent_size=6, past_window=4, horizon=3, a_parametrization=parametrization,
-                         monotone_inputs=monotone)
-    torch.manual_seed(5)
-    model = NeuralSSM(ny=3, nu=2, nd=1, config=config).double()
-    y_past = 20 + 2 * torch.randn(7, 4, 3, dtype=torch.float64)
-    torch.testing.assert_close(model.output(model.observe(y_past)), y_past[:, -1], rtol=0, atol=1e-10)
-    unprojected = NeuralSSM(ny=3, nu=2, nd=1, config=dataclasses.replace(config, observer_projection=False))
-    assert not torch.allclose(unprojected.output(unprojected.observe(y_past.float())), y_past[:, -1].float(), atol=0.1)
-
-
-def test_projection_needs_enough_latent_states() -> None:
-    with pytest.raises(ValueError, match="observer_projection needs latent_size >= ny=6, got 4"):
-        NeuralSSM(ny=6, nu=2, nd=1, config=SysidConfig(latent_size=4))
 
 
 def test_radiator_products_follow_the_effectiveness_flow_law() -> None:
@@ -221,8 +270,8 @@ def test_config_takes_numpy_scalars_and_stores_plain_numbers() -> None:
     import json
 
     config = SysidConfig(epochs=np.int64(5), learning_rate=np.float32(1e-3),
-                         observer_hidden=tuple(np.array([64, 64])))
-    assert (type(config.epochs), type(config.learning_rate), config.observer_hidden) == (int, float, (64, 64))
+                         input_hidden=tuple(np.array([64, 64])))
+    assert (type(config.epochs), type(config.learning_rate), config.input_hidden) == (int, float, (64, 64))
     assert json.loads(json.dumps(config.to_dict()))["epochs"] == 5
 
 

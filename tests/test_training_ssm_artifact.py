@@ -15,7 +15,7 @@ from training.config import SysidConfig
 from training.data import load_dataset, make_windows
 from training.ssm import NeuralSSM
 
-CONFIG = SysidConfig(latent_size=5, past_window=6, horizon=4, observer_hidden=(12,), input_hidden=(6,),
+CONFIG = SysidConfig(latent_size=5, past_window=6, horizon=4, input_hidden=(6,),
                      disturbance_hidden=())
 
 
@@ -34,7 +34,7 @@ def test_round_trip_reproduces_predictions_exactly(saved) -> None:
     directory, model, dataset, digest = saved
     artifact = load_ssm(directory)
     w = make_windows(dataset, "test", past_window=6, horizon=4)
-    args = (torch.from_numpy(w.y_past), torch.from_numpy(w.u), torch.from_numpy(w.d))
+    args = tuple(torch.from_numpy(a) for a in (w.y_past, w.u_past, w.d_past, w.u, w.d))
     with torch.no_grad():
         torch.testing.assert_close(artifact.model(*args), model.eval()(*args), rtol=0, atol=0)
     assert artifact.sha256 == digest and len(digest) == 64
@@ -85,7 +85,8 @@ def test_other_format_version_is_refused(saved) -> None:
     directory = saved[0]
     config = json.loads((directory / "config.json").read_text())
     (directory / "config.json").write_text(json.dumps(config | {"format_version": 99}))
-    with pytest.raises(ArtifactError, match="format_version is 99, expected 1"):
+    with pytest.raises(ArtifactError, match=r"format_version is 99, expected 2 \(version 1 observed past outputs only; "
+                                            r"identify again with python -m training sysid\)"):
         load_ssm(directory)
 
 
@@ -96,34 +97,20 @@ def test_missing_file_is_named(saved) -> None:
         load_ssm(directory)
 
 
-def test_artifact_from_before_the_radiator_features_loads_with_the_old_features(tmp_path: Path) -> None:
-    """config.json of an older artifact has no radiator_products / input_linear_terms: it was built with the
-    scaled inputs plus plain products, and loads (strictly) as such, predicting as saved."""
-    import dataclasses
-
-    dataset = load_dataset(write_rc_dataset(tmp_path / "rc.csv", zones=2, days=1.5))
-    old = dataclasses.replace(CONFIG, radiator_products=False, input_linear_terms=True)
-    torch.manual_seed(0)
-    model = NeuralSSM(ny=dataset.ny, nu=dataset.nu, nd=dataset.nd, config=old)
-    save_ssm(tmp_path / "ssm", model=model, config=old, dataset=dataset, metrics={})
-    path = tmp_path / "ssm" / "config.json"
-    description = json.loads(path.read_text())
-    for key in ("radiator_products", "input_linear_terms"):
-        del description["sysid"][key]
-    path.write_text(json.dumps(description))
-    artifact = load_ssm(tmp_path / "ssm")
-    assert artifact.sysid_config == old and artifact.model.log_radiator_k is None
-    w = make_windows(dataset, "test", past_window=6, horizon=4)
-    args = (torch.from_numpy(w.y_past), torch.from_numpy(w.u), torch.from_numpy(w.d))
-    with torch.no_grad():
-        torch.testing.assert_close(artifact.model(*args), model.eval()(*args), rtol=0, atol=0)
+def test_an_artifact_of_format_version_1_is_refused_with_what_to_do(saved) -> None:
+    """Version 1 artifacts held an MLP observer over past outputs; their weights cannot serve the filter."""
+    directory, *_ = saved
+    config = json.loads((directory / "config.json").read_text())
+    (directory / "config.json").write_text(json.dumps(config | {"format_version": 1}))
+    with pytest.raises(ArtifactError, match=r"format_version is 1, expected 2 \(version 1 observed past outputs only"):
+        load_ssm(directory)
 
 
 def test_failed_save_leaves_the_existing_artifact_whole(saved) -> None:
     """Files are written into a staging directory and moved into place together: a save that fails half-way
     (here in the plot) keeps the previous artifact loadable and leaves no staging directory behind."""
     directory, model, dataset, digest = saved
-    other = SysidConfig(**{**CONFIG.to_dict(), "observer_hidden": (12,), "input_hidden": (6,),
+    other = SysidConfig(**{**CONFIG.to_dict(), "latent_size": 7, "input_hidden": (6,),
                            "disturbance_hidden": (), "seed": 7})
     torch.manual_seed(7)
     changed = NeuralSSM(ny=dataset.ny, nu=dataset.nu, nd=dataset.nd, config=other)

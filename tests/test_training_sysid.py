@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from training.evaluation import open_loop_errors, ssm_predictor
 from training.ssm import NeuralSSM
 from training.sysid import train_ssm
 
-TINY = SysidConfig(latent_size=8, past_window=8, horizon=8, observer_hidden=(32,), input_hidden=(16,),
+TINY = SysidConfig(latent_size=8, past_window=8, horizon=8, input_hidden=(16,),
                    disturbance_hidden=(), epochs=25, batch_size=32, patience=25, threads=1)
 
 
@@ -63,13 +64,13 @@ def test_training_is_deterministic_for_a_seed(rc_dataset: Dataset, trained) -> N
 
 def test_dataset_too_short_for_horizon_is_refused(rc_dataset: Dataset) -> None:
     with pytest.raises(ValueError, match=r"split 'train' has 288 samples, too few for the horizon: expected at least "
-                                         r"past_window \+ horizon = 200 \+ 100 = 300"):
+                                         r"past_window \+ horizon \+ 1 = 200 \+ 100 \+ 1 = 301"):
         train_ssm(rc_dataset, SysidConfig(past_window=200, horizon=100), progress=False)
 
 
 def test_persistence_repeats_the_current_output() -> None:
     y_past = np.arange(12, dtype=float).reshape(1, 4, 3)
-    out = persistence(y_past, np.zeros((1, 5, 2)), np.zeros((1, 5, 1)))
+    out = persistence(y_past, np.zeros((1, 4, 2)), np.zeros((1, 4, 1)), np.zeros((1, 5, 2)), np.zeros((1, 5, 1)))
     np.testing.assert_array_equal(out, np.tile([[9.0, 10.0, 11.0]], (1, 5, 1)))
 
 
@@ -211,7 +212,7 @@ def test_beats_persistence_and_arx_on_a_short_emulator_dataset(tmp_path: Path) -
     csv = tmp_path / "house.csv"
     assert emulator_main(["generate", "--days", "45", "--seed", "2", "--out", str(csv), "--no-plot"]) == 0
     dataset = load_dataset(csv)
-    config = dataclasses.replace(SysidConfig(), epochs=30, patience=30, threads=1)
+    config = dataclasses.replace(SysidConfig(), epochs=8, patience=8, threads=1)
     result = train_ssm(dataset, config, progress=False)
     metrics = evaluate(result.model, dataset, arx=fit_arx(dataset, lags=4))
     models = metrics["models"]
@@ -249,7 +250,9 @@ def test_cli_refuses_an_input_that_never_moves_in_the_train_split(tmp_path: Path
     frame = pd.read_csv(csv)
     frame["u:mass_flow_zone1[kg/s]"] = 0.0
     frame.to_csv(csv, index=False)
-    assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--no-progress"]) == 2
+    config = tmp_path / "sysid.json"
+    config.write_text(json.dumps(TINY.to_dict()))
+    assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--config", str(config), "--no-progress"]) == 2
     assert ("dataset column 'u:mass_flow_zone1[kg/s]' is constant (0) over the train split"
             in capsys.readouterr().err)
     assert not (tmp_path / "ssm").exists()
@@ -274,7 +277,9 @@ def test_cli_refuses_radiator_physics_for_other_actuators(tmp_path: Path, capsys
     csv = write_rc_dataset(tmp_path / "rc.csv", zones=2, days=4.0, seed=5)
     frame = pd.read_csv(csv).rename(columns={"u:supply_temperature[degC]": "u:heater_power[W]"})
     frame.to_csv(csv, index=False)
-    assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--no-progress"]) == 2
+    tiny = tmp_path / "tiny.json"
+    tiny.write_text(json.dumps(TINY.to_dict()))
+    assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--config", str(tiny), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "SysidConfig.input_products (radiator physics: heat ~ supply temperature x flow) needs" in err
     assert "the first input must be the supply temperature (unit degC), got 'heater_power' in 'W'" in err
@@ -283,3 +288,79 @@ def test_cli_refuses_radiator_physics_for_other_actuators(tmp_path: Path, capsys
     config.write_text(json.dumps(TINY.to_dict() | {"epochs": 2, "input_products": False}))
     assert _cli(["--data", str(csv), "--out", str(tmp_path / "ssm"), "--config", str(config), "--no-progress"]) == 0
     assert load_ssm(tmp_path / "ssm").dataset.input_units == ("W", "kg/s", "kg/s")
+
+
+def _linear_plant_dataset(model: NeuralSSM, *, steps: int, seed: int) -> Dataset:
+    """The noiseless outputs of ``model`` (a linear NeuralSSM, float64) under random piecewise-constant inputs and a
+    random-walk disturbance, as a Dataset of three equal splits."""
+    rng = np.random.default_rng(seed)
+    holds = np.repeat(rng.uniform(0.0, 1.0, size=(steps // 16 + 1, model.nu)), 16, axis=0)[:steps]
+    d = np.cumsum(rng.normal(0.0, 0.05, size=(steps, model.nd)), axis=0)
+    x = torch.zeros(1, model.nx, dtype=torch.float64)
+    y = np.empty((steps, model.ny))
+    with torch.no_grad():
+        for k in range(steps):
+            y[k] = model.output(x)[0].numpy()
+            x = model.step(x, torch.as_tensor(holds[k:k + 1]), torch.as_tensor(d[k:k + 1]))
+    third = steps // 3
+    return Dataset(times=(np.arange(steps) * 900).astype("datetime64[s]"), y=y, u=holds, d=d,
+                   output_names=("a", "b"), output_units=("degC", "degC"), input_names=("q_a", "q_b"),
+                   input_units=("kW", "kW"), disturbance_names=("ambient_temperature",), disturbance_units=("degC",),
+                   input_min=np.zeros(2), input_max=np.ones(2), sampling_time_s=900.0,
+                   split={"train": (0, third), "dev": (third, 2 * third), "test": (2 * third, steps)})
+
+
+@pytest.mark.slow
+def test_a_linear_plant_identified_from_its_own_data_recovers_its_step_responses() -> None:
+    """Identification of a plant the model class holds exactly (linear maps, two heat inputs, one disturbance):
+    the identified model's responses to a step of each input are the plant's within 5 % of the largest response
+    after 8 hours, and within 10 % in steady state (the slowest mode, 0.95 per step, is the hardest to pin)."""
+    from training.evaluation import ssm_gains
+
+    structure = SysidConfig(latent_size=3, past_window=200, horizon=96, input_hidden=(), input_products=False,
+                            input_linear_terms=True, lambda_min=0.5, lambda_max=0.95, gain_sign_weight=0.0,
+                            contribution_weight=0.0, smoothness_weight=0.0, epochs=40, patience=40, batch_size=32,
+                            learning_rate=1e-2, threads=1)
+    torch.manual_seed(11)
+    plant = NeuralSSM(ny=2, nu=2, nd=1, config=structure).double()
+    with torch.no_grad():
+        plant.input_map.linear.weight.copy_(torch.tensor([[0.5, 0.0], [0.1, 0.4], [0.0, 0.2]]))
+    dataset = _linear_plant_dataset(plant, steps=3600, seed=12)
+    result = train_ssm(dataset, dataclasses.replace(structure, seed=1), progress=False)
+    u0, d0, step = np.full(2, 0.5), np.zeros(1), np.full(2, 0.25)
+    true, found = (ssm_gains(m, u0, d0, step=step, horizon=32) for m in (plant, result.model))
+    for key, share in (("step_response_k", 0.05), ("steady_state_k_per_unit", 0.10)):
+        expected = np.array(true[key])
+        np.testing.assert_allclose(np.array(found[key]), expected, rtol=0, atol=share * np.abs(expected).max())
+
+
+def test_free_run_metric_of_a_hand_made_trajectory(rc_dataset: Dataset) -> None:
+    """A predictor 0.25 K too warm at every step scores 0.25 K; persistence scores the mean distance from the
+    output it starts at; both over the rows after the first window."""
+    from training.evaluation import free_run
+
+    start, stop = rc_dataset.split["test"]
+    now = start + 8
+
+    def warm(y_past, u_past, d_past, u, d):
+        assert u.shape[1] == stop - 1 - now and np.array_equal(y_past[0, -1], rc_dataset.y[now])
+        return rc_dataset.y[None, now + 1:stop] + 0.25
+
+    rows, pred = free_run(warm, rc_dataset, "test", past_window=8)
+    assert rows[0] == now + 1 and rows[-1] == stop - 1
+    assert np.abs(pred - rc_dataset.y[rows]).mean() == pytest.approx(0.25, abs=1e-12)
+    rows, pred = free_run(persistence, rc_dataset, "test", past_window=8)
+    assert np.abs(pred - rc_dataset.y[rows]).mean() == pytest.approx(
+        np.abs(rc_dataset.y[now + 1:stop] - rc_dataset.y[now]).mean(), rel=1e-12)
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("past_window", 0, "SysidConfig.past_window must be an integer >= 1, got 0"),
+    ("past_window", 1.5, "SysidConfig.past_window must be an integer, got 1.5"),
+    ("horizon", -3, "SysidConfig.horizon must be an integer >= 1, got -3"),
+], ids=["window-zero", "window-fraction", "horizon-negative"])
+def test_bad_windows_are_refused_with_the_field_named(field: str, value, message: str) -> None:
+    from training.config import ConfigError
+
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        SysidConfig(**{field: value})

@@ -1,6 +1,6 @@
 """The SSM artifact: a versioned directory holding the identified model, its data and its metrics.
 
-Layout (``FORMAT_VERSION`` 1, documented in docs/training.md)::
+Layout (``FORMAT_VERSION`` 2, documented in docs/training.md)::
 
     weights.pt      state_dict of NeuralSSM (includes the normalisation buffers)
     config.json     format version, SysidConfig, dimensions, P, N, sampling time, column names/units, input limits,
@@ -34,7 +34,8 @@ from training.ssm import NeuralSSM
 
 __all__ = ["FORMAT_VERSION", "ArtifactError", "SSMArtifact", "check_target", "load_ssm", "save_ssm"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the observer filters the past outputs, inputs and disturbances (1: an MLP over past outputs, not loadable)."""
 WEIGHTS_FILE = "weights.pt"
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.json"
@@ -42,8 +43,6 @@ DATA_FILE = "data.npz"
 PLOT_FILE = "prediction.png"
 
 
-_LEGACY_SYSID = {"radiator_products": False, "input_linear_terms": True}
-"""SysidConfig fields added after format version 1 first shipped, with the values older artifacts were built with."""
 
 
 class ArtifactError(ValueError):
@@ -69,7 +68,7 @@ class SSMArtifact:
     @property
     def sysid_config(self) -> SysidConfig:
         """The SysidConfig the model was built and trained with."""
-        return config_from_mapping(SysidConfig, {**_LEGACY_SYSID, **self.config["sysid"]})
+        return config_from_mapping(SysidConfig, self.config["sysid"])
 
 
 ARTIFACT_FILES = frozenset({WEIGHTS_FILE, CONFIG_FILE, METRICS_FILE, DATA_FILE, PLOT_FILE})
@@ -186,7 +185,8 @@ def load_ssm(directory: Path) -> SSMArtifact:
     config = _read_json(directory, CONFIG_FILE)
     if config.get("format_version") != FORMAT_VERSION:
         raise ArtifactError(f"SSM artifact {directory}: format_version is {config.get('format_version')!r}, "
-                            f"expected {FORMAT_VERSION}")
+                            f"expected {FORMAT_VERSION} (version 1 observed past outputs only; identify again with "
+                            f"python -m training sysid)")
     missing = sorted({"sysid", "ny", "nu", "nd", "weights_sha256", "sampling_time_s"} - set(config))
     if missing:
         raise ArtifactError(f"SSM artifact {directory}: {CONFIG_FILE} lacks {missing}")
@@ -199,7 +199,7 @@ def load_ssm(directory: Path) -> SSMArtifact:
                             f"identified from (its sha256 differs from config.json's data_sha256)")
     try:
         # artifacts written before the radiator features existed used plain products next to the scaled inputs
-        sysid = config_from_mapping(SysidConfig, {**_LEGACY_SYSID, **config["sysid"]})
+        sysid = config_from_mapping(SysidConfig, config["sysid"])
         model = NeuralSSM(ny=config["ny"], nu=config["nu"], nd=config["nd"], config=sysid)
     except (ValueError, TypeError) as error:
         raise ArtifactError(f"SSM artifact {directory}: {CONFIG_FILE} does not describe a model: {error}") from None

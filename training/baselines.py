@@ -17,8 +17,10 @@ from training.data import Dataset, DatasetError
 __all__ = ["ArxModel", "fit_arx", "persistence"]
 
 
-def persistence(y_past: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """y_past (B, P, ny), u (B, N, nu), d (B, N, nd) -> (B, N, ny): the last past output repeated N times."""
+def persistence(y_past: np.ndarray, u_past: np.ndarray, d_past: np.ndarray, u: np.ndarray,
+                d: np.ndarray) -> np.ndarray:
+    """y_past (B, P, ny), u_past, d_past (unused), u (B, N, nu), d (B, N, nd) -> (B, N, ny): the last past output
+    repeated N times."""
     return np.repeat(y_past[:, -1:, :], u.shape[1], axis=1)
 
 
@@ -34,8 +36,10 @@ class ArxModel:
     nu: int
     nd: int
 
-    def __call__(self, y_past: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """y_past (B, P >= lags, ny), u (B, N, nu), d (B, N, nd) -> predictions (B, N, ny) at t+1..t+N."""
+    def __call__(self, y_past: np.ndarray, u_past: np.ndarray, d_past: np.ndarray, u: np.ndarray,
+                 d: np.ndarray) -> np.ndarray:
+        """y_past (B, P >= lags, ny), u_past and d_past (unused: the ARX regresses on past outputs only), u (B, N, nu),
+        d (B, N, nd) -> predictions (B, N, ny) at t+1..t+N."""
         history = [y_past[:, -1 - i] for i in range(self.lags)]  # newest first
         out = np.empty((u.shape[0], u.shape[1], self.ny))
         ones = np.ones((u.shape[0], 1))

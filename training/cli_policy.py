@@ -77,11 +77,11 @@ def run(args: argparse.Namespace) -> int:
     result = train_ensemble(artifact.model, artifact.dataset, config=config, progress=not args.no_progress)
     settings = {**config.to_dict(), "training_seconds": round(result.seconds, 2), "best_update": result.best_update,
                 "parameter_count": result.policy.parameter_count()}
-    metadata = policy_metadata(result.policy, dataset=artifact.dataset, ssm_sha256=artifact.sha256,
-                               training_settings=settings)
+    metadata = policy_metadata(result.policy, observer=result.observer, dataset=artifact.dataset,
+                               ssm_sha256=artifact.sha256, training_settings=settings)
     try:
-        precision, parity = export_checked(result.policy, args.out, metadata=metadata, samples=args.parity_samples,
-                                           seed=config.seed)
+        precision, parity = export_checked(result.policy, args.out, observer=result.observer, metadata=metadata,
+                                           samples=args.parity_samples, seed=config.seed)
     except (MetadataError, ValueError, ExportError) as exc:
         sys.stderr.write(f"error: {exc} ({args.out} left as it was)\n")
         return 2

@@ -77,15 +77,11 @@ class SysidConfig:
 
     latent_size: int = 24
     """nx, dimension of the latent state x."""
-    past_window: int = 32
-    """P, number of past output samples (oldest first, last = now) the observer reads."""
-    horizon: int = 32
-    """N, prediction horizon of the multi-step loss and of the open-loop metrics, steps."""
-    observer_hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer widths of the observer MLP f_o (P * ny -> nx)."""
-    observer_projection: bool = True
-    """Correct the observer's state z by the least-norm step onto C x + c = y_t (x = z + C^T (C C^T)^-1 (y_t - C z
-    - c)), so the observed state reproduces the current output; the MLP only sets the unobserved directions."""
+    past_window: int = 192
+    """P, steps of the observer's window: the past P measured outputs and the inputs and disturbances over the P
+    steps before them. Long enough for the slow states (walls, slabs) to show: 192 = 2 days at 15 min."""
+    horizon: int = 192
+    """N, prediction horizon of the multi-step loss, steps (the metrics add 1, 32, 96 and the free run)."""
     input_hidden: tuple[int, ...] = (32, 32)
     """Hidden layer widths of the input map f_u (nu -> nx); empty tuple = linear."""
     disturbance_hidden: tuple[int, ...] = ()
@@ -128,8 +124,8 @@ class SysidConfig:
     gain_samples: int = 16
     """Input vectors per batch at which the gain-sign penalty linearises f_u."""
     observer_weight: float = 1.0
-    """Weight of the observer loss: MSE of output(observe(y_past)) against the current output y_t."""
-    epochs: int = 60
+    """Weight of the observer loss: MSE of the observed state's output against the current output y_t."""
+    epochs: int = 30
     """Maximum number of passes over the training windows."""
     batch_size: int = 64
     """Windows per Adam step."""
@@ -137,7 +133,7 @@ class SysidConfig:
     """Adam learning rate (cosine-decayed to 5 % over ``epochs``)."""
     weight_decay: float = 0.0
     """Adam (decoupled, AdamW) weight decay."""
-    patience: int = 15
+    patience: int = 10
     """Early stopping: stop after this many epochs without a better dev loss; the best dev weights are kept."""
     window_stride: int = 1
     """Stride between the start times of consecutive training windows, steps."""
@@ -149,7 +145,7 @@ class SysidConfig:
     """Seed of torch and numpy (initialisation, batch order)."""
     threads: int = 1
     """torch.set_num_threads during training (1 is fastest for these small tensors, measured on 2 shared cores)."""
-    max_minutes: float = 4.5
+    max_minutes: float = 2.5
     """Wall-clock budget for the training loop, minutes; training stops early at the end of the epoch past it."""
 
     def __post_init__(self) -> None:
@@ -160,15 +156,14 @@ class SysidConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"SysidConfig.{name} must be an integer >= 1, got {value!r}")
-        for name in ("observer_hidden", "input_hidden", "disturbance_hidden"):
+        for name in ("input_hidden", "disturbance_hidden"):
             value = getattr(self, name)
             if not isinstance(value, tuple) or not all(isinstance(v, int) and v >= 1 for v in value):
                 raise ConfigError(f"SysidConfig.{name} must be a tuple of integers >= 1, got {value!r}")
         if self.a_parametrization not in ("spectral", "perron_frobenius"):
             raise ConfigError(f"SysidConfig.a_parametrization must be one of ['perron_frobenius', 'spectral'], "
                               f"got {self.a_parametrization!r}")
-        for name in ("monotone_inputs", "input_products", "observer_projection", "radiator_products",
-                     "input_linear_terms"):
+        for name in ("monotone_inputs", "input_products", "radiator_products", "input_linear_terms"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"SysidConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if self.monotone_inputs and self.a_parametrization != "perron_frobenius":
@@ -278,10 +273,6 @@ class PolicyConfig:
     log_floor: float = 0.01
     """'log' balance: added to each sample's loss before the logarithm (the scale below which samples count as
     solved), in the loss's units."""
-    reachable_bounds: bool = False
-    """Penalise only avoidable comfort violations: the (tightened) band is widened, step by step, to the model's
-    outputs with every input at its upper bound (a sample too cold for full heating) or at its lower bound (too warm
-    with the heating off), ``training.losses.reachable_bounds``; costs two extra SSM predictions per batch."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the sampled past outputs, K."""
     closed_loop_share: float = 0.5
@@ -297,13 +288,6 @@ class PolicyConfig:
     """Regenerate the pool with the current policy every this many updates."""
     closed_loop_start: int = 200
     """First update that uses on-policy states (the untrained policy's states teach little)."""
-    input_gain_spread: float = 0.0
-    """Robust training on perturbed plants: each train sample's inputs act on the SSM with a gain drawn
-    log-uniformly in [1 / (1 + s), 1 + s] per input (around the actuator lower limit); 0 = the nominal SSM only."""
-    anchored_share: float = 1.0
-    """Share of samples whose past window is shifted, zone by zone, so that its last value lies ``anchor_range``
-    above the first lower comfort bound: the closed loop's states (in or near the band), whose bounds are feasible.
-    The other samples keep the dataset's level plus ``past_offset`` and ``zone_offset``."""
     anchor_range: tuple[float, float] = (0.0, 3.0)
     """Range of the current zone temperature of an anchored sample relative to the references of
     ``anchor_reference``, K: from ``low reference + anchor_range[0]`` to ``high reference + anchor_range[1]``."""
@@ -314,10 +298,6 @@ class PolicyConfig:
     occupied level, several K above the set-back bound) or 'horizon_lower' (the highest lower bound over the
     horizon / the higher of it and the occupied lower bound: a zone starts near the band it will have to meet, so
     that samples are feasible and hopeless violations do not dominate the loss)."""
-    past_offset: float = 1.0
-    """Half-width of the uniform offset added to a whole past window (common to all zones), K."""
-    zone_offset: float = 0.5
-    """Half-width of the uniform per-zone offset added to a past window on top of ``past_offset``, K."""
     occupied_lower: tuple[float, float] = (19.5, 22.5)
     """Range of the lower comfort bound while occupied, degC."""
     occupied_width: tuple[float, float] = (1.5, 5.0)
@@ -348,8 +328,7 @@ class PolicyConfig:
         if not self.learning_rate > 0:
             raise ConfigError(f"PolicyConfig.learning_rate must be > 0, got {self.learning_rate!r}")
         nonnegative = ("energy_weight", "rate_weight", "output_weight", "input_weight", "comfort_margin",
-                       "input_gain_spread",
-                       "past_noise", "past_offset", "zone_offset", "schedule_shift_hours")
+                       "past_noise", "schedule_shift_hours")
         for name in nonnegative:
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"PolicyConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -373,8 +352,6 @@ class PolicyConfig:
         if (not isinstance(self.closed_loop_start, int) or isinstance(self.closed_loop_start, bool)
                 or self.closed_loop_start < 0):
             raise ConfigError(f"PolicyConfig.closed_loop_start must be an integer >= 0, got {self.closed_loop_start!r}")
-        if not isinstance(self.reachable_bounds, bool):
-            raise ConfigError(f"PolicyConfig.reachable_bounds must be true or false, got {self.reachable_bounds!r}")
         if not isinstance(self.ensemble, int) or isinstance(self.ensemble, bool) or self.ensemble < 1:
             raise ConfigError(f"PolicyConfig.ensemble must be an integer >= 1, got {self.ensemble!r}")
         if not isinstance(self.output_stretch, int | float) or not 0.0 <= self.output_stretch <= 0.5:
@@ -382,8 +359,6 @@ class PolicyConfig:
         if not 0.0 < self.final_learning_rate_share <= 1.0:
             raise ConfigError(f"PolicyConfig.final_learning_rate_share must be in (0, 1], got "
                               f"{self.final_learning_rate_share!r}")
-        if not 0.0 <= self.anchored_share <= 1.0:
-            raise ConfigError(f"PolicyConfig.anchored_share must be in [0, 1], got {self.anchored_share}")
         if not 0.0 <= self.full_input_range_share <= 1.0:
             raise ConfigError(
                 f"PolicyConfig.full_input_range_share must be in [0, 1], got {self.full_input_range_share}")

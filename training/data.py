@@ -178,12 +178,17 @@ def dataset_from_frame(frame: pd.DataFrame, meta: dict[str, Any], *, name: str =
 class Windows:
     """Multi-step windows of one split, float32, shapes (batch, time, dim).
 
-    For start time t: ``y_past`` = y[t-P+1..t], ``u`` = u[t..t+N-1], ``d`` = d[t..t+N-1], ``y_next`` =
-    y[t+1..t+N]; ``starts`` holds t (row index into the dataset).
+    For start time t: ``y_past`` = y[t-P+1..t], ``u_past`` = u[t-P..t-1], ``d_past`` = d[t-P..t-1] (the inputs
+    and disturbances over the step before each past output), ``u`` = u[t..t+N-1], ``d`` = d[t..t+N-1], ``y_next``
+    = y[t+1..t+N]; ``starts`` holds t (row index into the dataset).
     """
 
     y_past: np.ndarray
     """(B, P, ny) degC, oldest first, last = now."""
+    u_past: np.ndarray
+    """(B, P, nu) inputs applied over the step before each past output."""
+    d_past: np.ndarray
+    """(B, P, nd) disturbances over the step before each past output."""
     u: np.ndarray
     """(B, N, nu) inputs applied from now on."""
     d: np.ndarray
@@ -195,10 +200,11 @@ class Windows:
 
 
 def window_starts(dataset: Dataset, split: str, *, past_window: int, horizon: int, stride: int = 1) -> np.ndarray:
-    """Row indices t of 'now' whose whole window [t-P+1, t+N] lies inside ``split``."""
+    """Row indices t of 'now' whose whole window [t-P, t+N] lies inside ``split`` (row t-P holds the input and
+    disturbance before the oldest past output)."""
     check_windows(dataset, past_window=past_window, horizon=horizon, splits=(split,))
     start, stop = dataset.split[split]
-    return np.arange(start + past_window - 1, stop - horizon, stride, dtype=np.int64)
+    return np.arange(start + past_window, stop - horizon, stride, dtype=np.int64)
 
 
 def check_windows(dataset: Dataset, *, past_window: int, horizon: int, splits: tuple[str, ...] = SPLITS) -> None:
@@ -207,10 +213,10 @@ def check_windows(dataset: Dataset, *, past_window: int, horizon: int, splits: t
         if split not in dataset.split:
             raise DatasetError(f"dataset has no split {split!r}; expected one of {sorted(dataset.split)}")
         start, stop = dataset.split[split]
-        needed = past_window + horizon
+        needed = past_window + horizon + 1
         if stop - start < needed:
             raise DatasetError(f"dataset split {split!r} has {stop - start} samples, too few for the horizon: expected"
-                               f" at least past_window + horizon = {past_window} + {horizon} = {needed}")
+                               f" at least past_window + horizon + 1 = {past_window} + {horizon} + 1 = {needed}")
 
 
 def check_varies(dataset: Dataset, *, split: str = "train") -> None:
@@ -249,8 +255,9 @@ def make_windows(dataset: Dataset, split: str, *, past_window: int, horizon: int
     past = starts[:, None] + np.arange(-past_window + 1, 1)[None, :]
     ahead = starts[:, None] + np.arange(horizon)[None, :]
     f32 = np.float32
-    return Windows(y_past=dataset.y[past].astype(f32), u=dataset.u[ahead].astype(f32), d=dataset.d[ahead].astype(f32),
-                   y_next=dataset.y[ahead + 1].astype(f32), starts=starts)
+    return Windows(y_past=dataset.y[past].astype(f32), u_past=dataset.u[past - 1].astype(f32),
+                   d_past=dataset.d[past - 1].astype(f32), u=dataset.u[ahead].astype(f32),
+                   d=dataset.d[ahead].astype(f32), y_next=dataset.y[ahead + 1].astype(f32), starts=starts)
 
 
 def _read_meta(path: Path) -> dict[str, Any]:

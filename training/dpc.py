@@ -18,11 +18,12 @@ from tqdm import tqdm
 
 from training.closed_loop import closed_loop_states, rollout_starts
 from training.config import PolicyConfig
-from training.data import Dataset, hydronic_layout_problem
+from training.data import Dataset, hydronic_layout_problem, window_starts
 from training.ensemble import PolicyEnsemble
 from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
+from training.observer import StateObserver
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
-from training.rollout import Rollout, StateSpaceModel, reachable_outputs, rollout
+from training.rollout import Rollout, StateSpaceModel, rollout
 from training.sampling import ControlSampler
 
 __all__ = ["PolicyTrainingResult", "build_policy", "evaluate_policy", "plot_evaluation", "policy_loss",
@@ -45,30 +46,40 @@ class PolicyTrainingResult:
     """Wall-clock time of the training loop, s."""
     test_inputs: PolicyInputs
     """The test set of D_ctrl the evaluation ran on."""
+    observer: StateObserver
+    """The model's observer the policy's states come from (the served law's first part)."""
     members: tuple[PolicyTrainingResult, ...] = ()
     """For an ensemble: each member's own training result (history, best update, evaluation), in seed order."""
 
 
-def build_policy(dataset: Dataset, *, past_window: int, config: PolicyConfig) -> DPCPolicy:
-    """A fresh policy for the dimensions of ``dataset``, normalised with its train split's statistics."""
+def build_policy(dataset: Dataset, *, sampler: ControlSampler, config: PolicyConfig) -> DPCPolicy:
+    """A fresh policy for the dimensions of ``dataset``, normalised with its train split's statistics (the states:
+    the observer's on every window of the train split)."""
     start, stop = dataset.split["train"]
-    scaling = FeatureScaling.from_data(dataset.y[start:stop], dataset.d[start:stop], input_min=dataset.input_min,
-                                       input_max=dataset.input_max)
-    return DPCPolicy(past_window=past_window, horizon=config.horizon, ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
+    observer = sampler.observer
+    rows = window_starts(dataset, "train", past_window=observer.past_window, horizon=config.horizon)
+    noise = np.random.default_rng(0)
+    states = torch.cat([sampler.observed(part, noise) for part in np.array_split(rows, min(8, len(rows)))])
+    m = observer.model
+    with torch.no_grad():
+        output_map = (m.output_matrix() * m.y_scale[:, None]).double().numpy()
+        output_bias = (m.output_map.bias * m.y_scale + m.y_mean).double().numpy()
+    scaling = FeatureScaling.from_data(dataset.y[start:stop], dataset.d[start:stop], states.numpy(),
+                                       output_map=output_map, output_bias=output_bias,
+                                       input_min=dataset.input_min, input_max=dataset.input_max)
+    return DPCPolicy(state_size=observer.nx, horizon=config.horizon, ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
                      scaling=scaling, hidden=config.hidden, activation=config.activation,
                      output_stretch=config.output_stretch)
 
 
 def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *, dataset: Dataset,
-                config: PolicyConfig, input_gain: torch.Tensor | None = None) -> tuple[LossTerms, Rollout]:
-    """The DPC loss (weights from ``config``) of one rollout of ``policy`` through ``model`` on ``inputs``
-    (``input_gain``: see :func:`training.rollout.rollout`)."""
-    result = rollout(policy, model, inputs, input_gain=input_gain)
-    reachable = reachable_outputs(policy, model, inputs, input_gain=input_gain) if config.reachable_bounds else None
+                config: PolicyConfig) -> tuple[LossTerms, Rollout]:
+    """The DPC loss (weights from ``config``) of one rollout of ``policy`` through ``model`` on ``inputs``."""
+    result = rollout(policy, model, inputs)
     terms = dpc_loss(result, inputs, input_min=dataset.input_min, input_max=dataset.input_max,
                      energy=config.energy, energy_weight=config.energy_weight, rate_weight=config.rate_weight,
                      output_weight=config.output_weight, input_weight=config.input_weight,
-                     comfort_margin=config.comfort_margin, reachable=reachable,
+                     comfort_margin=config.comfort_margin,
                      radiator_k=_radiator_k(model) if config.energy == "radiator" else None)
     return terms, result
 
@@ -87,12 +98,13 @@ def _training_objective(terms: LossTerms, config: PolicyConfig) -> torch.Tensor:
 
 
 def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, progress: bool = True,
-                 label: str = "DPC policy") -> PolicyTrainingResult:
+                 label: str = "DPC policy", observer: StateObserver | None = None) -> PolicyTrainingResult:
     """Train a DPC policy through ``model`` (an SSM with observe/step/output, physical units).
 
     The model's parameters are frozen here (``requires_grad_(False)``, eval mode): only the policy learns. Fresh
     train samples are drawn every update; the dev set (fixed) is evaluated every ``config.eval_every`` updates and
-    the best dev weights are kept. ``label`` names the progress bar.
+    the best dev weights are kept. ``label`` names the progress bar; ``observer`` defaults to the model's
+    (:class:`training.observer.StateObserver`; pass one to share it between the members of an ensemble).
     """
     energy_term(config.energy)  # fail before any work on an unknown energy term
     layout = hydronic_layout_problem(dataset) if config.energy in ("heat", "radiator") else None
@@ -106,9 +118,9 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
     model.requires_grad_(False)
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
-    past_window = int(model.past_window)
-    policy = build_policy(dataset, past_window=past_window, config=config)
-    sampler = ControlSampler(dataset, past_window=past_window, horizon=config.horizon, config=config)
+    observer = StateObserver(model) if observer is None else observer
+    sampler = ControlSampler(dataset, observer=observer, horizon=config.horizon, config=config)
+    policy = build_policy(dataset, sampler=sampler, config=config)
     rng = np.random.default_rng(config.seed)
     dev = sampler.sample("dev", config.dev_size, rng=np.random.default_rng([config.seed, 1]))
     test = sampler.sample("test", config.test_size, rng=np.random.default_rng([config.seed, 2]))
@@ -150,12 +162,7 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
     started = time.perf_counter()
     bar = tqdm(range(1, config.updates + 1), desc=label, unit="update", disable=not progress)
     for update in bar:
-        gain = None
-        if config.input_gain_spread > 0:  # a perturbed plant per sample: log-uniform gain of each input
-            spread = np.log1p(config.input_gain_spread)
-            gain = torch.as_tensor(np.exp(rng.uniform(-spread, spread, size=(config.batch_size, dataset.nu))),
-                                   dtype=torch.float32)
-        terms, _ = policy_loss(policy, model, draw(update), dataset=dataset, config=config, input_gain=gain)
+        terms, _ = policy_loss(policy, model, draw(update), dataset=dataset, config=config)
         objective = _training_objective(terms, config)
         if not torch.isfinite(objective):
             raise FloatingPointError(f"DPC loss is not finite at update {update} ({terms.as_floats()}): the SSM's "
@@ -182,7 +189,7 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
     evaluation["training"] = {"updates": config.updates, "batch_size": config.batch_size, "seconds": seconds,
                               "best_update": best_update, "parameter_count": policy.parameter_count()}
     return PolicyTrainingResult(policy=policy, history=history, evaluation=evaluation, best_update=best_update,
-                                seconds=seconds, test_inputs=test)
+                                seconds=seconds, test_inputs=test, observer=observer)
 
 
 def train_ensemble(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
@@ -192,8 +199,10 @@ def train_ensemble(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
     first member's test set, the members' figures under ``evaluation["training"]["members"]``. ``history`` and
     ``best_update`` are the first member's, ``seconds`` the sum."""
     count = config.ensemble
+    observer = StateObserver(model)
     members = tuple(train_policy(model, dataset, config=dataclasses.replace(config, seed=config.seed + k),
-                                 progress=progress, label=f"DPC policy {k + 1}/{count}" if count > 1 else "DPC policy")
+                                 progress=progress, label=f"DPC policy {k + 1}/{count}" if count > 1 else "DPC policy",
+                                 observer=observer)
                     for k in range(count))
     first = members[0]
     policy = first.policy if len(members) == 1 else PolicyEnsemble([m.policy for m in members]).eval()
@@ -210,7 +219,7 @@ def train_ensemble(model: nn.Module, dataset: Dataset, *, config: PolicyConfig,
                               "members": rows}
     return PolicyTrainingResult(policy=policy, history=first.history, evaluation=evaluation,
                                 best_update=first.best_update, seconds=seconds, test_inputs=first.test_inputs,
-                                members=members if len(members) > 1 else ())
+                                observer=observer, members=members if len(members) > 1 else ())
 
 
 def evaluate_policy(policy: DPCPolicy | PolicyEnsemble, model: StateSpaceModel, inputs: PolicyInputs, *,
@@ -240,7 +249,7 @@ def evaluate_policy(policy: DPCPolicy | PolicyEnsemble, model: StateSpaceModel, 
             "mean_controls": dict(zip(dataset.input_names, u.mean(dim=(0, 1)).tolist(), strict=True)),
         }
         if dataset.nu == dataset.ny + 1:
-            start = torch.cat([inputs.past_outputs[:, -1:], y[:, :-1]], dim=1)
+            start = torch.cat([result.now[:, None], y[:, :-1]], dim=1)
             stats["heat_w"] = {"mean": float(heat_delivered(u, start).sum(dim=-1).mean())}
     return stats
 

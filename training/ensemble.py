@@ -18,7 +18,7 @@ from training.policy import DPCPolicy, PolicyInputs
 
 __all__ = ["PolicyEnsemble", "members_of"]
 
-_DIMENSIONS = ("past_window", "horizon", "ny", "nu", "nd")
+_DIMENSIONS = ("state_size", "horizon", "ny", "nu", "nd")
 
 
 def _of_first_member(name: str) -> property:
@@ -39,6 +39,7 @@ class PolicyEnsemble(nn.Module):
     disturbance_scale = _of_first_member("disturbance_scale")
     input_min = _of_first_member("input_min")
     input_span = _of_first_member("input_span")
+    state_center = _of_first_member("state_center")
 
     def __init__(self, members: Sequence[DPCPolicy]) -> None:
         super().__init__()
@@ -51,7 +52,7 @@ class PolicyEnsemble(nn.Module):
                     raise ValueError(f"PolicyEnsemble member {index} has {name}={getattr(member, name)}, expected "
                                      f"{getattr(first, name)} as member 0")
         self.members = nn.ModuleList(members)
-        self.past_window, self.horizon, self.ny, self.nu, self.nd = (getattr(first, name) for name in _DIMENSIONS)
+        self.state_size, self.horizon, self.ny, self.nu, self.nd = (getattr(first, name) for name in _DIMENSIONS)
 
     def forward(self, *tensors: Tensor) -> Tensor:
         """Controls (B, N, nu): the members' mean; arguments as :class:`~training.policy.PolicyInputs`."""

@@ -1,6 +1,7 @@
 """Evaluation of an identified model against the baselines on the test split.
 
 Metrics (all in K): N-step open-loop MAE and RMSE per zone over every test window, MAE by prediction step, the
+mean MAE over the first h steps for h in ``HORIZONS`` (1, 32, 96, 192: what a controller's horizon sees), the
 MAE of one free simulation over the whole test split, the eigenvalues of A against their band, and the input
 gains (steady-state gain and the response after N steps to a step of a quarter of each input's range) at the mean
 training operating point. A PNG shows predicted vs measured zone temperatures.
@@ -24,42 +25,55 @@ from training.baselines import ArxModel, persistence  # noqa: E402
 from training.data import Dataset, Windows, make_windows  # noqa: E402
 from training.ssm import NeuralSSM  # noqa: E402
 
-__all__ = ["Predictor", "evaluate", "format_report", "free_run", "open_loop_errors", "plot_predictions",
+__all__ = ["HORIZONS", "Predictor", "evaluate", "format_report", "free_run", "open_loop_errors", "plot_predictions",
            "ssm_gains", "ssm_predictor"]
 
-Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-"""(y_past (B, P, ny), u (B, N, nu), d (B, N, nd)) -> y (B, N, ny) degC at steps t+1..t+N."""
+Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""(y_past (B, P, ny), u_past (B, P, nu), d_past (B, P, nd), u (B, N, nu), d (B, N, nd)) -> y (B, N, ny) degC at
+steps t+1..t+N; the past window as in :class:`training.data.Windows`."""
+
+HORIZONS: tuple[int, ...] = (1, 32, 96, 192)
+"""Prediction horizons, steps, of the mean-MAE metrics (those beyond the model's N are left out)."""
 
 
 def ssm_predictor(model: NeuralSSM, *, chunk: int = 2048) -> Predictor:
     """Wrap a NeuralSSM as a numpy :data:`Predictor` (float32, no gradients, in chunks of ``chunk`` windows)."""
-    def predict(y_past: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
+    def predict(y_past: np.ndarray, u_past: np.ndarray, d_past: np.ndarray, u: np.ndarray,
+                d: np.ndarray) -> np.ndarray:
         parts = []
         with torch.no_grad():
+            kernels = model.observer_kernels()
             for i in range(0, len(y_past), chunk):
-                args = (torch.as_tensor(a[i:i + chunk], dtype=torch.float32) for a in (y_past, u, d))
-                parts.append(model(*args).numpy())
+                y_p, u_p, d_p, u_f, d_f = (torch.as_tensor(a[i:i + chunk], dtype=torch.float32)
+                                           for a in (y_past, u_past, d_past, u, d))
+                parts.append(model.simulate(model.observe(y_p, u_p, d_p, kernels=kernels), u_f, d_f).y.numpy())
         return np.concatenate(parts).astype(float)
     return predict
 
 
 def open_loop_errors(predict: Predictor, windows: Windows) -> dict[str, Any]:
-    """N-step open-loop errors over all windows: 'mae_k'/'rmse_k' per zone, their means, 'mae_by_step_k' (N,)."""
-    err = predict(windows.y_past, windows.u, windows.d) - windows.y_next
+    """N-step open-loop errors over all windows: 'mae_k'/'rmse_k' per zone, their means, 'mae_by_step_k' (N,) and
+    'mae_by_horizon_k' (the mean MAE over the first h steps, keyed by h of ``HORIZONS`` up to N)."""
+    err = predict(windows.y_past, windows.u_past, windows.d_past, windows.u, windows.d) - windows.y_next
     mae, rmse = np.abs(err).mean(axis=(0, 1)), np.sqrt((err ** 2).mean(axis=(0, 1)))
+    by_step = np.abs(err).mean(axis=(0, 2))
     return {"mae_k": mae.tolist(), "rmse_k": rmse.tolist(), "mae_mean_k": float(mae.mean()),
-            "rmse_mean_k": float(np.sqrt((err ** 2).mean())), "mae_by_step_k": np.abs(err).mean(axis=(0, 2)).tolist()}
+            "rmse_mean_k": float(np.sqrt((err ** 2).mean())), "mae_by_step_k": by_step.tolist(),
+            "mae_by_horizon_k": {str(h): float(by_step[:h].mean()) for h in HORIZONS if h <= len(by_step)}}
 
 
 def free_run(predict: Predictor, dataset: Dataset, split: str, *, past_window: int) -> tuple[np.ndarray, np.ndarray]:
-    """One simulation over the whole split from its first ``past_window`` outputs.
+    """One simulation over the whole split, observed from its first window (P outputs, and the inputs and
+    disturbances of the P steps before them).
 
-    Returns (rows (T',), predictions (T', ny)) for the rows ``start + P .. stop - 1``.
+    Returns (rows (T',), predictions (T', ny)) for the rows ``start + P + 1 .. stop - 1``.
     """
     start, stop = dataset.split[split]
-    now = start + past_window - 1
-    y_past = dataset.y[None, start:now + 1]
-    pred = predict(y_past, dataset.u[None, now:stop - 1], dataset.d[None, now:stop - 1])[0]
+    now = start + past_window
+    past = slice(now - past_window + 1, now + 1)
+    before = slice(now - past_window, now)
+    pred = predict(dataset.y[None, past], dataset.u[None, before], dataset.d[None, before],
+                   dataset.u[None, now:stop - 1], dataset.d[None, now:stop - 1])[0]
     return np.arange(now + 1, stop), pred
 
 
@@ -74,11 +88,12 @@ def ssm_gains(model: NeuralSSM, u0: np.ndarray, d0: np.ndarray, *, step: np.ndar
     m = copy.deepcopy(model).double()
     u_t, d_t = torch.as_tensor(u0, dtype=dtype), torch.as_tensor(d0, dtype=dtype)
     with torch.no_grad():
-        inv = torch.linalg.inv(torch.eye(m.nx, dtype=dtype) - m.transition_matrix())
-        x_ss = inv @ (m.input_contribution(u_t) + m.disturbance_contribution(d_t))
+        inv = torch.linalg.inv(torch.eye(m.latent_size, dtype=dtype) - m.transition_matrix())
+        x_ss = torch.cat([inv @ (m.input_contribution(u_t) + m.disturbance_contribution(d_t)),
+                          torch.zeros(m.ny, dtype=dtype)])  # no integrating disturbance
 
     def y_ss(u: torch.Tensor) -> torch.Tensor:
-        return m.output(inv @ (m.input_contribution(u) + m.disturbance_contribution(d_t)))
+        return m.output(inv @ (m.input_contribution(u) + m.disturbance_contribution(d_t)))  # C x: latent part only
 
     jac = torch.autograd.functional.jacobian(y_ss, u_t).numpy()
     responses = np.empty((m.ny, m.nu))
@@ -102,7 +117,8 @@ def _arx_gains(arx: ArxModel, u0: np.ndarray, d0: np.ndarray, *, step: np.ndarra
     for j in range(arx.nu):
         u = np.tile(u0, (1, horizon, 1))
         u[..., j] += step[j]
-        y = arx(np.tile(y_ss, (1, past_window, 1)), u, np.tile(d0, (1, horizon, 1)))
+        y = arx(np.tile(y_ss, (1, past_window, 1)), np.tile(u0, (1, past_window, 1)),
+                np.tile(d0, (1, past_window, 1)), u, np.tile(d0, (1, horizon, 1)))
         responses[:, j] = y[0, -1] - y_ss
     return {"steady_state_k_per_unit": gain.tolist(), "step_response_k": responses.tolist()}
 
@@ -150,8 +166,8 @@ def plot_predictions(path: Path, model: NeuralSSM, dataset: Dataset, *, arx: Arx
     """PNG: measured zone temperatures on ``split`` vs N-step open-loop predictions restarted every N steps."""
     past_window, horizon = model.past_window, model.horizon
     windows = make_windows(dataset, split, past_window=past_window, horizon=horizon, stride=horizon)
-    curves = {"neural SSM": ssm_predictor(model)(windows.y_past, windows.u, windows.d),
-              "ARX": arx(windows.y_past, windows.u, windows.d)}
+    args = (windows.y_past, windows.u_past, windows.d_past, windows.u, windows.d)
+    curves = {"neural SSM": ssm_predictor(model)(*args), "ARX": arx(*args)}
     rows = (windows.starts[:, None] + np.arange(1, horizon + 1)[None, :]).ravel()
     start, stop = dataset.split[split]
     fig, axes = plt.subplots(dataset.ny, 1, figsize=(12, 1.9 * dataset.ny + 0.6), sharex=True, squeeze=False)
@@ -186,6 +202,9 @@ def format_report(metrics: dict[str, Any]) -> str:
             f"{m['mae_k'][j]:>12.3f} /{m['rmse_k'][j]:>7.3f}" for m in models.values()))
     lines.append("mean".ljust(width) + "".join(
         f"{m['mae_mean_k']:>12.3f} /{m['rmse_mean_k']:>7.3f}" for m in models.values()))
+    for h in next(iter(models.values()))["mae_by_horizon_k"]:
+        lines.append(f"{h}-step mean MAE".ljust(width) + "".join(
+            f"{m['mae_by_horizon_k'][h]:>21.3f}" for m in models.values()))
     lines.append("free-run MAE".ljust(width) + "".join(f"{m['free_run_mae_k']:>21.3f}" for m in models.values()))
     eig = metrics["eigenvalues"]
     lines.append(f"max |eig(A)| = {eig['max_modulus']:.5f} (band {eig['band'][0]}..{eig['band'][1]}, in band: "

@@ -1,8 +1,10 @@
 """Export of a trained policy (a :class:`~training.policy.DPCPolicy` or a :class:`~training.ensemble.PolicyEnsemble`)
 to ``policy.onnx`` (contract: service/model_contract.py).
 
-The graph takes the six physical-unit feature tensors by name with a dynamic batch dimension and returns
-``controls`` (B, N, nu) in physical units; the normalisation and the sigmoid scaling are inside it. Inputs and
+The graph takes the contract's tensors by name with a dynamic batch dimension and returns ``controls`` (B, N, nu)
+in physical units: the model's observer (:class:`training.observer.StateObserver`: the past window to the state
+now, one matrix product per kernel), then the policy on the state, the bounds and the forecast; the
+normalisation and the sigmoid scaling are inside it. Inputs and
 output are float32 (the contract). Inside, the graph computes in ``float32`` (the default) or in ``float64``.
 
 The float32 graph folds the feature normalisation into the first layer (:class:`_FoldedPolicy`): about 25 nodes
@@ -38,10 +40,11 @@ from torch import Tensor, nn
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
 from training.data import Dataset
 from training.ensemble import PolicyEnsemble, members_of
+from training.observer import StateObserver
 from training.policy import DPCPolicy, PolicyInputs
 
-__all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_parity", "export_checked",
-           "export_policy", "policy_metadata", "random_policy_inputs"]
+__all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "ServedLaw", "check_parity", "export_checked",
+           "export_policy", "policy_metadata", "random_contract_inputs"]
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4
@@ -84,7 +87,7 @@ class _Float64Policy(nn.Module):
 
 
 def _deviations(tensors: tuple[Tensor, ...], center: Tensor) -> Tensor:
-    """The six graph inputs flattened and concatenated, minus the folding centre: (B, n_in)."""
+    """The six policy inputs flattened and concatenated, minus the folding centre: (B, n_in)."""
     return torch.cat([t.flatten(1) for t in tensors], dim=1) - center
 
 
@@ -103,10 +106,11 @@ class _FoldedPolicy(nn.Module):
         super().__init__()
         reference = copy.deepcopy(policy).double().eval()
         n, ny, nu = policy.horizon, policy.ny, policy.nu
-        self.shapes = ((policy.past_window, ny), (n, ny), (n, ny), (n, nu), (n, nu), (n, policy.nd))
-        centres = (*[reference.output_center] * 3, *[reference.input_min + 0.5 * reference.input_span] * 2,
-                   reference.disturbance_center)
-        center = torch.cat([c.repeat(time_steps) for c, (time_steps, _) in zip(centres, self.shapes, strict=True)])
+        self.shapes = ((policy.state_size,), (n, ny), (n, ny), (n, nu), (n, nu), (n, policy.nd))
+        centres = (reference.state_center, *[reference.output_center] * 2,
+                   *[reference.input_min + 0.5 * reference.input_span] * 2, reference.disturbance_center)
+        center = torch.cat([c.repeat(int(np.prod(shape)) // c.numel()) for c, shape in zip(centres, self.shapes,
+                                                                                            strict=True)])
         first = reference.network[0]
         with torch.no_grad():
             base = self._features(reference, center[None])  # (1, F)
@@ -121,7 +125,7 @@ class _FoldedPolicy(nn.Module):
         its weights."""
 
     def _features(self, policy: DPCPolicy, flat: Tensor) -> Tensor:
-        parts = torch.split(flat, [t * d for t, d in self.shapes], dim=1)
+        parts = torch.split(flat, [int(np.prod(shape)) for shape in self.shapes], dim=1)
         return policy.features(PolicyInputs(*(p.reshape(-1, *shape) for p, shape in zip(parts, self.shapes,
                                                                                             strict=True))))
 
@@ -198,6 +202,19 @@ class _StackedEnsemble(nn.Module):
         return self.output_map.between(share, tensors[3], tensors[4])
 
 
+class ServedLaw(nn.Module):
+    """The whole served law: ``policy(observer(past window), bounds, forecast)``; arguments in the order of
+    ``service.model_contract.INPUT_TENSORS``, controls (B, N, nu)."""
+
+    def __init__(self, observer: StateObserver, policy: nn.Module) -> None:
+        super().__init__()
+        self.observer, self.policy = observer, policy
+
+    def forward(self, past_outputs: Tensor, past_inputs: Tensor, past_disturbances: Tensor,
+                *bounds_and_forecast: Tensor) -> Tensor:
+        return self.policy(self.observer(past_outputs, past_inputs, past_disturbances), *bounds_and_forecast)
+
+
 def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
     """The module the graph of ``precision`` computes (``ValueError`` listing ``PRECISIONS`` if unknown)."""
     if precision not in PRECISIONS:
@@ -219,10 +236,12 @@ def _reference_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.
     return copy.deepcopy(policy).float().eval()
 
 
-def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, dataset: Dataset, ssm_sha256: str,
-                    training_settings: Mapping[str, Any], model_version: str | None = None) -> dict[str, Any]:
-    """The contract values of ``policy``: dimensions, names and units from ``dataset``, the SSM's weights hash and
-    the training settings. ``model_version`` defaults to ``"dpc-"`` + the first 12 hex digits of the sha256 of the
+def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserver, dataset: Dataset,
+                    ssm_sha256: str, training_settings: Mapping[str, Any],
+                    model_version: str | None = None) -> dict[str, Any]:
+    """The contract values of ``policy`` behind ``observer``: dimensions, names and units from ``dataset``, the
+    default of left-out past inputs (the mean input applied over the train split), the SSM's weights hash and the
+    training settings. ``model_version`` defaults to ``"dpc-"`` + the first 12 hex digits of the sha256 of the
     policy's parameters (deterministic for a given training). Raises ``ValueError`` if the policy was trained for
     other input limits than ``dataset`` states (the service would clip and default to the wrong ones)."""
     for member in members_of(policy):
@@ -243,7 +262,7 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, dataset: Dataset, ssm
         "dpc_schema_version": SCHEMA_VERSION,
         "model_version": model_version,
         "ssm_sha256": ssm_sha256,
-        "past_window": policy.past_window,
+        "past_window": observer.past_window,
         "horizon": policy.horizon,
         "ny": policy.ny,
         "nu": policy.nu,
@@ -255,26 +274,28 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, dataset: Dataset, ssm
         "input_units": list(dataset.input_units),
         "input_min": [float(v) for v in dataset.input_min],
         "input_max": [float(v) for v in dataset.input_max],
+        "past_input_default": [float(v) for v in dataset.u[slice(*dataset.split["train"])].mean(axis=0)],
         "disturbance_names": list(dataset.disturbance_names),
         "disturbance_units": list(dataset.disturbance_units),
         "training_settings": dict(training_settings),
     }
 
 
-def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: Mapping[str, Any],
-                  precision: str = "float32") -> None:
-    """Write ``policy`` as an ONNX graph computing in ``precision`` with ``metadata`` (see :func:`policy_metadata`)
-    to ``path``.
+def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: StateObserver,
+                  metadata: Mapping[str, Any], precision: str = "float32") -> None:
+    """Write ``policy`` behind ``observer`` (:class:`ServedLaw`) as an ONNX graph computing in ``precision`` with
+    ``metadata`` (see :func:`policy_metadata`) to ``path``.
 
     Raises :class:`service.model_contract.MetadataError` naming an incomplete or inconsistent metadata key, and
     ``ValueError`` if the metadata's dimensions are not the policy's.
     """
     props = encode_metadata(metadata)
-    for key in ("past_window", "horizon", "ny", "nu", "nd"):
-        if int(props[key]) != getattr(policy, key):
-            raise ValueError(f"metadata {key!r} is {props[key]}, expected the policy's {getattr(policy, key)}")
-    graph = _graph_module(policy, precision)
-    example = random_policy_inputs(policy, 2, rng=np.random.default_rng(0)).as_tuple()
+    for key, value in (("past_window", observer.past_window), ("horizon", policy.horizon), ("ny", policy.ny),
+                       ("nu", policy.nu), ("nd", policy.nd)):
+        if int(props[key]) != value:
+            raise ValueError(f"metadata {key!r} is {props[key]}, expected the served law's {value}")
+    graph = ServedLaw(observer, _graph_module(policy, precision)).eval()
+    example = random_contract_inputs(policy, observer, 2, rng=np.random.default_rng(0))
     dynamic = {name: {0: "batch"} for name in (*INPUT_TENSORS, OUTPUT_TENSOR)}
     buffer = io.BytesIO()
     with warnings.catch_warnings():
@@ -298,36 +319,42 @@ def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: M
     onnx.save(model, str(path))
 
 
-def random_policy_inputs(policy: DPCPolicy | PolicyEnsemble, size: int, *, rng: np.random.Generator) -> PolicyInputs:
-    """``size`` random, physically plausible feature sets for ``policy`` (float32): temperatures and disturbances
-    within +-3 of the policy's normalisation scales around its centers (temperatures at least +-5 K, so that a zone
-    whose training data hardly varied is still checked at the offsets a building meets), lower <= upper for every
-    bound."""
-    p, n, ny, nu, nd = policy.past_window, policy.horizon, policy.ny, policy.nu, policy.nd
+def random_contract_inputs(policy: DPCPolicy | PolicyEnsemble, observer: StateObserver, size: int, *,
+                           rng: np.random.Generator) -> tuple[Tensor, ...]:
+    """``size`` random, physically plausible sets of the contract's tensors (float32, ``INPUT_TENSORS`` order):
+    zone temperatures and disturbances within +-3 of the policy's normalisation scales around its centres
+    (temperatures at least +-5 K, so that a zone whose training data hardly varied is still checked at the offsets
+    a building meets; a past window drifts from one level to another), inputs anywhere in the actuator range,
+    lower <= upper for every bound."""
+    p, n, ny, nu, nd = observer.past_window, policy.horizon, policy.ny, policy.nu, policy.nd
     y_c, y_s = policy.output_center.numpy(), np.maximum(policy.output_scale.numpy(), 5.0 / 3.0)
     d_c, d_s = policy.disturbance_center.numpy(), policy.disturbance_scale.numpy()
     u_min, span = policy.input_min.numpy(), policy.input_span.numpy()
-    past = y_c + y_s * rng.uniform(-3, 3, size=(size, p, ny))
+    ramp = np.linspace(0.0, 1.0, p)[None, :, None]
+    first, last = (y_c + y_s * rng.uniform(-3, 3, size=(size, 1, ny)) for _ in range(2))
+    past = first + (last - first) * ramp + 0.1 * rng.normal(size=(size, p, ny))
+    past_inputs = u_min + span * rng.uniform(0.0, 1.0, size=(size, p, nu))
+    past_disturbances = d_c + d_s * rng.uniform(-3, 3, size=(size, p, nd))
     lower = y_c + y_s * rng.uniform(-3, 2, size=(size, n, ny))
     upper = lower + y_s * rng.uniform(0.1, 2, size=(size, n, ny))
     input_lower = u_min + span * rng.uniform(0.0, 0.45, size=(size, n, nu))
     input_upper = u_min + span * rng.uniform(0.55, 1.0, size=(size, n, nu))
     forecast = d_c + d_s * rng.uniform(-3, 3, size=(size, n, nd))
-    arrays = (past, lower, upper, input_lower, input_upper, forecast)
-    return PolicyInputs(*(torch.as_tensor(a, dtype=torch.float32) for a in arrays))
+    arrays = (past, past_inputs, past_disturbances, lower, upper, input_lower, input_upper, forecast)
+    return tuple(torch.as_tensor(a, dtype=torch.float32) for a in arrays)
 
 
-def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, samples: int = 1000, seed: int = 0,
-                 tolerance: float = PARITY_TOLERANCE, precision: str = "float32") -> float:
-    """Max |onnxruntime - torch| / actuator range over ``samples`` random feature sets (see
-    :data:`PARITY_TOLERANCE`), torch computing the policy in ``precision`` (unfolded; output rounded to float32);
-    raises :class:`ExportError` if it exceeds ``tolerance`` or the graph's output has another shape than the
-    policy's."""
-    inputs = random_policy_inputs(policy, samples, rng=np.random.default_rng(seed))
+def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: StateObserver, samples: int = 1000,
+                 seed: int = 0, tolerance: float = PARITY_TOLERANCE, precision: str = "float32") -> float:
+    """Max |onnxruntime - torch| / actuator range over ``samples`` random contract inputs (see
+    :data:`PARITY_TOLERANCE`), torch computing the served law (observer, then the policy in ``precision``,
+    unfolded; output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or the graph's
+    output has another shape than the policy's."""
+    inputs = random_contract_inputs(policy, observer, samples, rng=np.random.default_rng(seed))
     with torch.no_grad():
-        expected = _reference_module(policy, precision)(*inputs.as_tuple()).float().numpy()
+        expected = ServedLaw(observer, _reference_module(policy, precision))(*inputs).float().numpy()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
+    feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs, strict=True)}
     (actual,) = session.run([OUTPUT_TENSOR], feed)
     if actual.shape != expected.shape:
         raise ExportError(f"{path}: ONNX output {OUTPUT_TENSOR!r} has shape {actual.shape}, expected "
@@ -335,12 +362,13 @@ def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, samples: int
     difference = float(np.max(np.abs(actual - expected) / policy.input_span.numpy()))  # spans (nu,) > 0
     if not difference <= tolerance:
         raise ExportError(f"{path}: max |onnxruntime - torch| / input range = {difference:.3g} on {samples} random "
-                          f"feature sets, expected <= {tolerance:g}")
+                          f"contract inputs, expected <= {tolerance:g}")
     return difference
 
 
-def export_checked(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: Mapping[str, Any],
-                   samples: int = 1000, seed: int = 0, tolerance: float = PARITY_TOLERANCE) -> tuple[str, float]:
+def export_checked(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: StateObserver,
+                   metadata: Mapping[str, Any], samples: int = 1000, seed: int = 0,
+                   tolerance: float = PARITY_TOLERANCE) -> tuple[str, float]:
     """Export in float32 and check parity; if that misses ``tolerance``, export in float64 instead and check again.
 
     The graph is written and checked beside ``path`` under a name the service does not load (``.NAME.partial``)
@@ -352,14 +380,14 @@ def export_checked(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: 
     path = Path(path)
     partial = path.with_name(f".{path.name}.partial")
     try:
-        export_policy(policy, partial, metadata=metadata, precision="float32")
+        export_policy(policy, partial, observer=observer, metadata=metadata, precision="float32")
         try:
-            result = "float32", check_parity(policy, partial, samples=samples, seed=seed, tolerance=tolerance,
-                                             precision="float32")
+            result = "float32", check_parity(policy, partial, observer=observer, samples=samples, seed=seed,
+                                             tolerance=tolerance, precision="float32")
         except ExportError:
-            export_policy(policy, partial, metadata=metadata, precision="float64")
-            result = "float64", check_parity(policy, partial, samples=samples, seed=seed, tolerance=tolerance,
-                                             precision="float64")
+            export_policy(policy, partial, observer=observer, metadata=metadata, precision="float64")
+            result = "float64", check_parity(policy, partial, observer=observer, samples=samples, seed=seed,
+                                             tolerance=tolerance, precision="float64")
         os.replace(partial, path)
         return result
     finally:

@@ -15,9 +15,7 @@
   - ``"input"``: the paper's ``||u||^2`` with each input scaled to its actuator range, ``((u - u_min) / span)^2``.
 * input rate, weight ``Q_du``: ``||(u_k - u_{k-1}) / span||^2`` within the trajectory;
 * output bounds, weight ``Q_y``: ``relu(lower + margin - y)^2 + relu(y - upper + margin)^2`` in K^2, against the
-  comfort band tightened by the back-off ``margin`` (capped at a third of the band's width); with ``reachable``
-  given, the band is first widened to what the model can reach (:func:`reachable_bounds`), so that only avoidable
-  violations are penalised;
+  comfort band tightened by the back-off ``margin`` (capped at a third of the band's width);
 * input bounds, weight ``Q_u``: ``relu(input_lower - u)^2 + relu(u - input_upper)^2``, scaled to the range.
 """
 
@@ -34,7 +32,7 @@ from training.policy import PolicyInputs
 from training.rollout import Rollout
 
 __all__ = ["ENERGY_TERMS", "SPECIFIC_HEAT_WATER", "LossTerms", "dpc_loss", "energy_term", "heat_delivered",
-           "reachable_bounds", "tightened_bounds"]
+           "tightened_bounds"]
 
 SPECIFIC_HEAT_WATER = 4186.0
 """c_p of water, J/(kg K)."""
@@ -78,9 +76,9 @@ def heat_delivered(controls: Tensor, zone_temperatures: Tensor, *,
 
 def _heat_energy(result: Rollout, inputs: PolicyInputs, input_min: Tensor, input_max: Tensor,
                  radiator_k: Tensor | None = None) -> Tensor:
-    # zone temperature at the start of step k: the measurement now, then the predictions; detached, so that the
+    # zone temperature at the start of step k: the state's now, then the predictions; detached, so that the
     # energy term prices the policy's actions and never rewards warming the zones
-    start = torch.cat([inputs.past_outputs[:, -1:], result.outputs[:, :-1]], dim=1).detach()
+    start = torch.cat([result.now[:, None], result.outputs[:, :-1]], dim=1).detach()
     radiators = None if radiator_k is None else (radiator_k.to(result.controls.dtype), input_max[1:])
     heat = heat_delivered(result.controls, start, radiators=radiators).sum(dim=-1)
     supply_span = torch.clamp(input_max[0] - input_min[0], min=1.0)
@@ -128,21 +126,12 @@ def tightened_bounds(lower: Tensor, upper: Tensor, margin: float) -> tuple[Tenso
     return lower + m, upper - m
 
 
-def reachable_bounds(lower: Tensor, upper: Tensor, *, warmest: Tensor, coolest: Tensor) -> tuple[Tensor, Tensor]:
-    """``[min(lower, warmest), max(upper, coolest)]``, elementwise, degC: the band widened where no input trajectory
-    can meet it. ``warmest`` and ``coolest`` (B, N, ny) are the model's outputs with every input at its upper and at
-    its lower bound, the reachable extremes of a building whose inputs all heat."""
-    return torch.minimum(lower, warmest), torch.maximum(upper, coolest)
-
-
 def dpc_loss(result: Rollout, inputs: PolicyInputs, *, input_min: np.ndarray | Tensor,
              input_max: np.ndarray | Tensor, energy: str = "heat", energy_weight: float = 1.0,
              rate_weight: float = 0.1, output_weight: float = 20.0, input_weight: float = 20.0,
-             comfort_margin: float = 0.0, reachable: tuple[Tensor, Tensor] | None = None,
-             radiator_k: Tensor | None = None) -> LossTerms:
+             comfort_margin: float = 0.0, radiator_k: Tensor | None = None) -> LossTerms:
     """The DPC loss of one rollout; ``input_min``/``input_max`` (nu,) are the physical actuator limits;
-    ``reachable`` = (warmest, coolest) outputs (B, N, ny) of :func:`reachable_bounds`, optional; ``radiator_k``
-    (ny,): the radiator constants of the ``"radiator"`` energy term."""
+    ``radiator_k`` (ny,): the radiator constants of the ``"radiator"`` energy term."""
     dtype = result.controls.dtype
     u_min = torch.as_tensor(input_min, dtype=dtype)
     u_max = torch.as_tensor(input_max, dtype=dtype)
@@ -151,8 +140,6 @@ def dpc_loss(result: Rollout, inputs: PolicyInputs, *, input_min: np.ndarray | T
     scaled = result.controls / span
     changes = scaled.diff(dim=1)  # (B, N - 1, nu); empty for N = 1
     lower, upper = tightened_bounds(inputs.output_lower, inputs.output_upper, comfort_margin)
-    if reachable is not None:
-        lower, upper = reachable_bounds(lower, upper, warmest=reachable[0], coolest=reachable[1])
     output_violation = (torch.relu(lower - result.outputs) ** 2 + torch.relu(result.outputs - upper) ** 2)
     input_violation = (torch.relu(inputs.input_lower - result.controls) / span) ** 2 + (
         torch.relu(result.controls - inputs.input_upper) / span) ** 2

@@ -2,13 +2,15 @@
 
 One sample at a time t of a split is:
 
-* past outputs ``y[t-P+1..t]`` of the dataset plus white noise (``PolicyConfig.past_noise``), shifted: for a share
-  ``anchored_share``, zone by zone so that the last value lies uniformly between ``reference + anchor_range[0]``
-  and ``reference + anchor_range[1]``, the references being the first lower comfort bound, or the highest lower
-  bound of the horizon, and the zone's occupied lower bound (``PolicyConfig.anchor_reference``): the states of the
-  closed loop, in or near the band or coasting through a set-back, so that the bounds are feasible and violations
-  teach the policy something; for the others by a uniform offset common to all zones plus one per zone (``past_offset``,
-  ``zone_offset``), states the excitation did not visit;
+* a state [x, w]: the model's observer (:class:`training.observer.StateObserver`) on the dataset's window before t
+  (past outputs plus white noise, ``PolicyConfig.past_noise``, and the inputs and disturbances of those steps); its
+  integrating disturbance w gets white noise of w's own spread over the train split (a building that departs from
+  its model more than the data showed); then moved along the model's steady state
+  (:meth:`~training.observer.StateObserver.shift_outputs`) zone by zone so that its zone temperature lies uniformly
+  between ``reference + anchor_range[0]`` and ``reference + anchor_range[1]``, the references being the first
+  lower comfort bound, or the highest lower bound of the horizon, and the zone's occupied lower bound
+  (``PolicyConfig.anchor_reference``): the states of the closed loop, in or near the band or coasting through a
+  set-back, so that the bounds are feasible and violations teach the policy something;
 * disturbance forecast ``d[t..t+N-1]`` of the dataset (the real weather at those times);
 * comfort bounds for steps t+1..t+N from a randomised occupancy schedule per zone: a template of ``SCHEDULES``
   (the occupants' local hours: UTC plus the dataset's ``utc_offset_h``), shifted by up to ``schedule_shift_hours``,
@@ -27,6 +29,7 @@ import torch
 
 from training.config import PolicyConfig
 from training.data import Dataset, window_starts
+from training.observer import StateObserver
 from training.policy import PolicyInputs
 
 __all__ = ["SCHEDULES", "ControlSampler", "occupied_mask"]
@@ -56,11 +59,16 @@ def occupied_mask(hours: np.ndarray, intervals: tuple[tuple[float, float], ...])
 class ControlSampler:
     """Draws :class:`PolicyInputs` batches (float32, physical units) from one dataset; see the module docstring."""
 
-    def __init__(self, dataset: Dataset, *, past_window: int, horizon: int, config: PolicyConfig) -> None:
-        self.dataset = dataset
+    def __init__(self, dataset: Dataset, *, observer: StateObserver, horizon: int, config: PolicyConfig) -> None:
+        self.dataset, self.observer = dataset, observer
+        past_window = observer.past_window
         self.past_window, self.horizon, self.config = past_window, horizon, config
         self._starts = {split: window_starts(dataset, split, past_window=past_window, horizon=horizon)
                         for split in ("train", "dev", "test")}
+        self._clean = self._observe_rows(np.concatenate(list(self._starts.values())))
+        latent = observer.model.latent_size
+        self._disturbance_spread = self._clean[torch.as_tensor(self._starts["train"]), latent:].std(dim=0)
+        """(ny,) spread of the integrating disturbance over the train split's observed states."""
         seconds = dataset.times.astype("datetime64[s]").astype(np.int64)
         self._hours = ((seconds % _SECONDS_PER_DAY) / 3600.0 + dataset.utc_offset_h) % 24.0  # the occupants' hour
 
@@ -74,39 +82,62 @@ class ControlSampler:
         ahead = t[:, None] + np.arange(self.horizon)[None, :]
         disturbances = self.dataset.d[ahead]
         lower, upper, occupied_lower = self.comfort_bounds(self.hours_of(ahead + 1), rng)
-        past = self.past_outputs(t, lower, occupied_lower, rng)
+        state = self.states(t, lower, occupied_lower, rng)
         input_lower, input_upper = self.input_bounds(size, rng)
-        arrays = (past, lower, upper, input_lower, input_upper, disturbances)
-        return PolicyInputs(*(torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32) for a in arrays))
+        arrays = (lower, upper, input_lower, input_upper, disturbances)
+        return PolicyInputs(state, *(torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32) for a in arrays))
 
     def hours_of(self, rows: np.ndarray) -> np.ndarray:
         """Hour of the day (UTC, [0, 24)) of dataset rows (any shape)."""
         return self._hours[rows]
 
-    def past_outputs(self, t: np.ndarray, lower: np.ndarray, occupied_lower: np.ndarray,
-                     rng: np.random.Generator) -> np.ndarray:
-        """Past windows (B, P, ny) ending at rows ``t`` (B,), anchored (``anchor_reference``) against the comfort
-        bounds ``lower`` (B, >= N, ny) of the predictions and the occupied lower bound (B, ny), or offset; degC."""
+    def states(self, t: np.ndarray, lower: np.ndarray, occupied_lower: np.ndarray,
+               rng: np.random.Generator) -> torch.Tensor:
+        """States (B, nx) now at rows ``t`` (B,), anchored (``anchor_reference``) against the comfort bounds
+        ``lower`` (B, >= N, ny) of the predictions and the occupied lower bound (B, ny), degC."""
         ahead = lower[:, :self.horizon]
         low_ref = ahead.max(axis=1) if self.config.anchor_reference == "horizon_lower" else ahead[:, 0]
         high_ref = low_ref if self.config.anchor_reference == "first_lower" else np.maximum(low_ref, occupied_lower)
-        return self._past_outputs(t, low_ref, high_ref, rng)
+        return self._states(t, low_ref, high_ref, rng)
 
-    def _past_outputs(self, t: np.ndarray, low_ref: np.ndarray, high_ref: np.ndarray,
-                      rng: np.random.Generator) -> np.ndarray:
-        """Past windows (B, P, ny) ending at rows ``t`` (B,), anchored or offset, plus noise; ``low_ref`` and
-        ``high_ref`` (B, ny) are the anchoring references (``PolicyConfig.anchor_reference``), degC."""
-        c, ny = self.config, self.dataset.ny
-        batch = len(t)
-        rows = t[:, None] + np.arange(-self.past_window + 1, 1)[None, :]
-        past = self.dataset.y[rows]
-        offset = (rng.uniform(-c.past_offset, c.past_offset, size=(batch, 1, 1))
-                  + rng.uniform(-c.zone_offset, c.zone_offset, size=(batch, 1, ny)))
+    def _observe_rows(self, t: np.ndarray) -> torch.Tensor:
+        """The observer's states of the dataset's windows now at rows ``t`` in the rows of a (T, nx) tensor
+        (computed once: the observer is frozen)."""
+        states = []
+        for part in np.array_split(t, max(1, len(t) // 1024)):
+            rows = part[:, None] + np.arange(-self.past_window + 1, 1)[None, :]
+            window = (torch.as_tensor(a, dtype=torch.float32) for a in (self.dataset.y[rows],
+                                                                        self.dataset.u[rows - 1],
+                                                                        self.dataset.d[rows - 1]))
+            with torch.no_grad():
+                states.append(self.observer(*window))
+        table = torch.zeros(len(self.dataset), self.observer.nx)
+        table[torch.as_tensor(t)] = torch.cat(states)
+        return table
+
+    def observed(self, t: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+        """The observer's states (B, nx) at rows ``t`` (B,) from the dataset's windows, the past outputs with white
+        noise of ``past_noise`` K (the observer is linear in the outputs, so the noise adds its kernel's image)."""
+        clean = self._clean[torch.as_tensor(t)]
+        noise = rng.normal(0.0, self.config.past_noise, size=(len(t), self.past_window * self.dataset.ny))
+        with torch.no_grad():
+            return clean + self.observer.output_noise(torch.as_tensor(noise, dtype=torch.float32))
+
+    def _states(self, t: np.ndarray, low_ref: np.ndarray, high_ref: np.ndarray,
+                rng: np.random.Generator) -> torch.Tensor:
+        """Observed states at rows ``t`` (B,) moved so that each zone lies between ``low_ref + anchor_range[0]``
+        and ``high_ref + anchor_range[1]`` (B, ny), degC."""
+        c = self.config
+        state = self.observed(t, rng)
+        # randomised integrating disturbance: the observed one plus as much again, so that the policy learns to
+        # act on it (a building warmer or colder than its model, by more than the identification data showed)
+        extra = rng.normal(size=(len(t), self.dataset.ny)) * self._disturbance_spread.numpy()
+        state = torch.cat([state[:, :-self.dataset.ny],
+                           state[:, -self.dataset.ny:] + torch.as_tensor(extra, dtype=torch.float32)], dim=1)
         low, high = low_ref + c.anchor_range[0], high_ref + c.anchor_range[1]
-        anchor = (low + rng.random(size=(batch, ny)) * (high - low))[:, None, :] - past[:, -1:, :]
-        anchored = rng.random(size=(batch, 1, 1)) < c.anchored_share
-        past = past + np.where(anchored, anchor, offset)
-        return past + rng.normal(0.0, c.past_noise, size=past.shape)
+        target = torch.as_tensor(low + rng.random(size=low.shape) * (high - low), dtype=torch.float32)
+        with torch.no_grad():
+            return self.observer.shift_outputs(state, target - self.observer.output(state))
 
     def comfort_bounds(self, hours: np.ndarray,
                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,8 +1,22 @@
 """The physics-constrained neural state-space model (Hammerstein structure of Drgona et al.).
 
-    x_t     = f_o(y_{t-P+1..t})                  observer, MLP over the past window
-    x_{t+1} = A x_t + f_u(u_t) + f_d(d_t)        A stable by construction: spectral radius in [lambda_min, lambda_max]
-    y_t     = C x_t + c                          linear output map
+    x_{t+1} = A x_t + B_w w_t + f_u(u_t) + f_d(d_t)   A stable by construction: spectral radius in the band
+    w_{t+1} = w_t                                     integrating disturbance (ny): the heat the model misses
+    y_t     = C x_t + c                               linear output map
+    [x_t, w_t] = observer over the past P steps       the model's own dynamics run over the applied inputs and
+                                                      measured disturbances of the window, corrected by its
+                                                      outputs (gain L)
+
+The state the model works in is [x, w] (``nx = latent_size + ny``): w is the offset-free part, a constant heat
+input per output direction that the observer estimates from how the measured outputs depart from the model's
+prediction under the inputs actually applied, and that a prediction holds constant (Pannocchia and Rawlings'
+disturbance model for offset-free MPC). Identification learns B_w and L with the rest.
+
+The observer is a Luenberger filter, from the steady state of the window's mean drive P steps back (w = 0):
+``s_{j+1} = s'_{j+1} + L (z_{j+1} - C x'_{j+1} - c)`` with the prediction ``s'_{j+1}`` of the state s = [x, w]
+one step on under u_j and d_j, and z the normalised measured outputs. The outputs alone cannot reveal how warm the walls and slabs are; the inputs
+and disturbances of the window can, through the model. The filter is linear in the drives and outputs, so
+:meth:`NeuralSSM.observer_kernels` folds it into two kernels over the window (one matrix product at serving time).
 
 With ``monotone_inputs`` (off by default) the input path is signed like heating: A >= 0 (Perron-Frobenius), f_u
 non-decreasing in every input and C >= 0, so (I - A)^-1 = sum A^k >= 0 and every input can only raise every
@@ -27,7 +41,7 @@ from torch import Tensor, nn
 
 from training.config import SysidConfig
 
-__all__ = ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear", "Rollout", "SkipMLP", "mlp",
+__all__ = ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear", "ObserverKernels", "Rollout", "mlp",
            "monotone_mlp"]
 
 
@@ -99,21 +113,6 @@ def _spread_logits(nx: int, lambda_min: float, lambda_max: float) -> Tensor:
     return torch.log(frac / (1 - frac)).float()
 
 
-class SkipMLP(nn.Module):
-    """A linear map plus an MLP residual that starts small: linear extrapolation outside the training range, with
-    the MLP adding what the linear part misses (``hidden`` empty: linear only)."""
-
-    def __init__(self, n_in: int, hidden: tuple[int, ...], n_out: int, *, residual_scale: float = 0.1) -> None:
-        super().__init__()
-        self.linear = nn.Linear(n_in, n_out)
-        self.mlp = mlp(n_in, hidden, n_out, out_scale=residual_scale) if hidden else None
-
-    def forward(self, x: Tensor) -> Tensor:
-        """(..., n_in) -> (..., n_out)."""
-        out = self.linear(x)
-        return out if self.mlp is None else out + self.mlp(x)
-
-
 class InputMap(nn.Module):
     """f_u on the input features: a linear path plus an MLP (``hidden`` non-empty); monotone = non-negative weights.
 
@@ -179,15 +178,26 @@ class _PerronFrobeniusA(nn.Module):
 A_PARAMETRIZATIONS: dict[str, type[nn.Module]] = {"spectral": _SpectralA, "perron_frobenius": _PerronFrobeniusA}
 
 
+class ObserverKernels(NamedTuple):
+    """The observer folded over its window (:meth:`NeuralSSM.observer_kernels`), normalised latent units."""
+
+    drive: Tensor
+    """(P, nx, latent_size) weight of each step's drive f_u(u_j) + f_d(d_j)."""
+    output: Tensor
+    """(P, nx, ny) weight of each step's normalised measured output."""
+    offset: Tensor
+    """(nx,) constant term (the output bias c)."""
+
+
 class Rollout(NamedTuple):
     """Internals of one multi-step rollout (normalised latent units), used by the training penalties."""
 
     y: Tensor
     """(B, N, ny) predicted outputs at t+1..t+N, degC."""
     y_now: Tensor
-    """(B, ny) output of the observed state x_t, degC (should match the last past output)."""
+    """(B, ny) output of the state x_t the rollout starts from, degC (observed: should match the last past output)."""
     x: Tensor
-    """(B, N + 1, nx) latent states x_t..x_{t+N}."""
+    """(B, N + 1, nx) states [x, w]_t..[x, w]_{t+N}."""
     input_part: Tensor
     """(B, N, nx) f_u(u_k)."""
     disturbance_part: Tensor
@@ -195,7 +205,7 @@ class Rollout(NamedTuple):
 
 
 class NeuralSSM(nn.Module):
-    """Neural state-space model ``x+ = A x + f_u(u) + f_d(d)``, ``y = C x + c``, ``x_t = f_o(y_past)``.
+    """Neural state-space model ``x+ = A x + f_u(u) + f_d(d)``, ``y = C x + c``, ``x_t`` filtered from the past window.
 
     Build with the dimensions and a :class:`SysidConfig`, then set the normalisation statistics from the training
     split with :meth:`set_normalization` (they default to zero mean, unit scale).
@@ -210,15 +220,16 @@ class NeuralSSM(nn.Module):
             raise ValueError(f"a_parametrization must be one of {sorted(A_PARAMETRIZATIONS)}, "
                              f"got {config.a_parametrization!r}")
         self.ny, self.nu, self.nd = ny, nu, nd
-        self.nx, self.past_window, self.horizon = config.latent_size, config.past_window, config.horizon
+        self.latent_size, self.past_window, self.horizon = config.latent_size, config.past_window, config.horizon
+        self.nx = config.latent_size + ny
+        """Size of the state [x, w]: the latent state and the integrating disturbance."""
         self.lambda_min, self.lambda_max = config.lambda_min, config.lambda_max
-        nx = self.nx
-        self.observer = SkipMLP(config.past_window * ny, config.observer_hidden, nx)
+        nx = self.latent_size
+        self.observer_gain = nn.Parameter(torch.zeros(self.nx, ny))
+        self.disturbance_gain = nn.Parameter(0.05 * torch.randn(nx, ny))
+        """B_w (latent_size, ny): how the integrating disturbance drives the latent state."""
         self.transition = A_PARAMETRIZATIONS[config.a_parametrization](nx, config.lambda_min, config.lambda_max)
         self.monotone_inputs, self.input_products = config.monotone_inputs, config.input_products
-        self.observer_projection = config.observer_projection
-        if config.observer_projection and config.latent_size < ny:
-            raise ValueError(f"observer_projection needs latent_size >= ny={ny}, got {config.latent_size}")
         # products need a supply temperature and at least one flow; without them f_u sees the scaled inputs
         self.input_linear_terms = config.input_linear_terms or not config.input_products or nu < 2
         n_features = (nu if self.input_linear_terms else 0) + (nu - 1 if config.input_products else 0)
@@ -248,28 +259,76 @@ class NeuralSSM(nn.Module):
             buffer.copy_(torch.as_tensor(array, dtype=buffer.dtype))
 
     def transition_matrix(self) -> Tensor:
-        """A (nx, nx), with eigenvalues (spectral) or spectral radius (perron_frobenius) in the band."""
+        """A (latent_size, latent_size), with eigenvalues (spectral) or spectral radius (perron_frobenius) in the
+        band: the dynamics of the latent state (the integrating disturbance only adds B_w w)."""
         return self.transition()
 
-    def observe(self, y_past: Tensor) -> Tensor:
-        """Latent state from past outputs: y_past (B, P, ny) degC, oldest first, last = now -> x_t (B, nx)."""
+    def state_transition(self) -> Tensor:
+        """The dynamics (nx, nx) of the state [x, w]: ``[[A, B_w], [0, I]]``."""
+        a = self.transition_matrix()
+        bottom = torch.cat([a.new_zeros(self.ny, self.latent_size), torch.eye(self.ny, dtype=a.dtype)], dim=1)
+        return torch.cat([torch.cat([a, self.disturbance_gain], dim=1), bottom], dim=0)
+
+    def output_matrix(self) -> Tensor:
+        """The output map of the state [x, w]: ``[C, 0]`` (ny, nx), normalised units."""
+        c = self.output_map.weight
+        return torch.cat([c, c.new_zeros(self.ny, self.ny)], dim=1)
+
+    def observer_kernels(self) -> ObserverKernels:
+        """The observer folded over its window: ``x_t = sum_j drive[j] g_j + output[j] z_j + offset``.
+
+        With the state's dynamics A_s and output map C_s (:meth:`state_transition`, :meth:`output_matrix`),
+        F = (I - L C_s) A_s, G = (I - L C_s) E (E (nx, latent_size) puts a drive into the latent part), S = E (I -
+        A)^-1 and the window's drives g_j = f_u(u_j) + f_d(d_j) and normalised outputs z_j (j = 0..P-1, oldest
+        first): ``drive[j] = F^P S / P + F^(P-1-j) G``, ``output[j] = F^(P-1-j) L`` and ``offset = -sum_j output[j]
+        c``. Differentiable; a frozen model computes them once.
+        """
+        p = self.past_window
+        a = self.transition_matrix()
+        c0 = self.output_map.bias
+        eye = torch.eye(self.nx, dtype=a.dtype)
+        into_latent = eye[:, :self.latent_size]
+        g = (eye - self.observer_gain @ self.output_matrix())
+        f = g @ self.state_transition()
+        powers = [eye]
+        for _ in range(p):
+            powers.append(f @ powers[-1])
+        backwards = torch.stack(powers[:p][::-1])  # (P, nx, nx): F^(P-1-j)
+        steady = into_latent @ torch.linalg.inv(torch.eye(self.latent_size, dtype=a.dtype) - a)
+        output = backwards @ self.observer_gain
+        return ObserverKernels(drive=powers[p] @ steady / p + backwards @ (g @ into_latent), output=output,
+                               offset=-(output @ c0).sum(0))
+
+    def observe(self, y_past: Tensor, u_past: Tensor, d_past: Tensor, *,
+                kernels: ObserverKernels | None = None) -> Tensor:
+        """Latent state now from the past window -> x_t (B, nx).
+
+        y_past (B, P, ny) degC, the measured outputs at t-P+1..t; u_past (B, P, nu) and d_past (B, P, nd) the
+        inputs applied and the disturbances measured over the P steps before each of those measurements (rows
+        t-P..t-1); oldest first. ``kernels`` defaults to :meth:`observer_kernels` (pass them to reuse).
+        """
         self._check(y_past, "y_past", (self.past_window, self.ny))
+        self._check(u_past, "u_past", (self.past_window, self.nu))
+        self._check(d_past, "d_past", (self.past_window, self.nd))
+        k = self.observer_kernels() if kernels is None else kernels
+        drive = self.input_contribution(u_past) + self.disturbance_contribution(d_past)
         z = (y_past - self.y_mean) / self.y_scale
-        x = self.observer(z.flatten(1))
-        if not self.observer_projection:
-            return x
-        # least-norm correction onto {x : C x + c = y_t}: the observed state reproduces the current output
-        c, c0 = self.output_map.weight, self.output_map.bias
-        residual = z[:, -1] - x @ c.T - c0
-        return x + torch.linalg.solve(c @ c.T, residual.T).T @ c
+        return (torch.einsum("jab,njb->na", k.drive, drive) + torch.einsum("jab,njb->na", k.output, z)
+                + k.offset)
 
     def step(self, x: Tensor, u: Tensor, d: Tensor) -> Tensor:
-        """One step: x_t (B, nx), u_t (B, nu), d_t (B, nd) in physical units -> x_{t+1} (B, nx)."""
-        return x @ self.transition_matrix().T + self.input_contribution(u) + self.disturbance_contribution(d)
+        """One step: the state [x_t, w_t] (B, nx), u_t (B, nu), d_t (B, nd) in physical units -> (B, nx)."""
+        return self._advance(x, self.input_contribution(u) + self.disturbance_contribution(d),
+                             self.transition_matrix().T)
+
+    def _advance(self, state: Tensor, drive: Tensor, a_t: Tensor) -> Tensor:
+        """[x, w] (B, nx) one step on under the drive (B, latent_size), with A^T given."""
+        x, w = state[:, :self.latent_size], state[:, self.latent_size:]
+        return torch.cat([x @ a_t + w @ self.disturbance_gain.T + drive, w], dim=1)
 
     def output(self, x: Tensor) -> Tensor:
-        """Outputs of latent states: x (..., nx) -> y (..., ny) degC."""
-        return self.output_map(x) * self.y_scale + self.y_mean
+        """Outputs of states: [x, w] (..., nx) -> y (..., ny) degC (w is not measured directly)."""
+        return self.output_map(x[..., :self.latent_size]) * self.y_scale + self.y_mean
 
     def input_features(self, u: Tensor) -> Tensor:
         """phi(u): u (..., nu) -> (..., n_features): s = (u - u_mean) / u_scale (unless ``input_linear_terms`` is
@@ -287,7 +346,8 @@ class NeuralSSM(nn.Module):
         if self.log_radiator_k is not None:  # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)), e(0) = 0, e(1) = 1, concave
             k = self.radiator_constants()
             safe = flows.clamp(min=1e-6)
-            flows = torch.where(flows > 1e-6, safe * -torch.expm1(-k / safe), flows) / -torch.expm1(-k)
+            # 1 - exp rather than -expm1, which ONNX lacks (k / s >= 0.01: no cancellation to speak of)
+            flows = torch.where(flows > 1e-6, safe * (1.0 - torch.exp(-k / safe)), flows) / (1.0 - torch.exp(-k))
         products = positive[..., :1] * flows
         return torch.cat([s, products], dim=-1) if self.input_linear_terms else products
 
@@ -307,9 +367,12 @@ class NeuralSSM(nn.Module):
         return (self.disturbance_map((d - self.d_mean) / self.d_scale)
                 - self.disturbance_map(self.d_mean.new_zeros(self.nd)))
 
-    def rollout(self, y_past: Tensor, u: Tensor, d: Tensor) -> Rollout:
-        """Observe, then simulate N steps: y_past (B, P, ny), u (B, N, nu), d (B, N, nd) -> :class:`Rollout`."""
-        x = self.observe(y_past)
+    def rollout(self, y_past: Tensor, u_past: Tensor, d_past: Tensor, u: Tensor, d: Tensor) -> Rollout:
+        """Observe (see :meth:`observe`), then simulate N steps with u (B, N, nu), d (B, N, nd): a :class:`Rollout`."""
+        return self.simulate(self.observe(y_past, u_past, d_past), u, d)
+
+    def simulate(self, x: Tensor, u: Tensor, d: Tensor) -> Rollout:
+        """Simulate N steps from the state [x, w] (B, nx) with u (B, N, nu), d (B, N, nd): a :class:`Rollout`."""
         horizon = u.shape[1]
         self._check(u, "u", (horizon, self.nu))
         self._check(d, "d", (horizon, self.nd))
@@ -319,18 +382,18 @@ class NeuralSSM(nn.Module):
         drive = input_part + disturbance_part
         states = [x]
         for k in range(horizon):
-            x = x @ a_t + drive[:, k]
+            x = self._advance(x, drive[:, k], a_t)
             states.append(x)
         xs = torch.stack(states, dim=1)
         return Rollout(y=self.output(xs[:, 1:]), y_now=self.output(xs[:, 0]), x=xs, input_part=input_part,
                        disturbance_part=disturbance_part)
 
-    def forward(self, y_past: Tensor, u: Tensor, d: Tensor) -> Tensor:
-        """Predictions: y_past (B, P, ny), u (B, N, nu), d (B, N, nd) -> y (B, N, ny) degC.
+    def forward(self, y_past: Tensor, u_past: Tensor, d_past: Tensor, u: Tensor, d: Tensor) -> Tensor:
+        """Predictions: the past window as in :meth:`observe`, u (B, N, nu), d (B, N, nd) -> y (B, N, ny) degC.
 
         ``y[:, k]`` is the output at step t+k+1, after applying ``u[:, k]`` and ``d[:, k]`` (any N >= 1).
         """
-        return self.rollout(y_past, u, d).y
+        return self.rollout(y_past, u_past, d_past, u, d).y
 
     def eigenvalues(self) -> np.ndarray:
         """Eigenvalues of A, complex (nx,), computed in float64."""

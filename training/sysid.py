@@ -46,12 +46,19 @@ class Batch:
     """Windows as float32 tensors, shapes (batch, time, dim); see :class:`training.data.Windows`."""
 
     y_past: Tensor
+    u_past: Tensor
+    d_past: Tensor
     u: Tensor
     d: Tensor
     y_next: Tensor
 
     def __getitem__(self, index: Tensor) -> Batch:
-        return Batch(self.y_past[index], self.u[index], self.d[index], self.y_next[index])
+        return Batch(*(getattr(self, name)[index] for name in _BATCH_FIELDS))
+
+    @property
+    def past(self) -> tuple[Tensor, Tensor, Tensor]:
+        """(y_past, u_past, d_past): the observer's window."""
+        return self.y_past, self.u_past, self.d_past
 
     def __len__(self) -> int:
         return int(self.y_past.shape[0])
@@ -73,10 +80,12 @@ class TrainResult:
     """'epochs', 'patience' or 'time budget'."""
 
 
+_BATCH_FIELDS = ("y_past", "u_past", "d_past", "u", "d", "y_next")
+
+
 def to_batch(windows: Windows) -> Batch:
     """Tensors from numpy windows (shared memory, no copy)."""
-    return Batch(*(torch.from_numpy(np.ascontiguousarray(a)) for a in
-                   (windows.y_past, windows.u, windows.d, windows.y_next)))
+    return Batch(*(torch.from_numpy(np.ascontiguousarray(getattr(windows, name))) for name in _BATCH_FIELDS))
 
 
 def fit_normalization(model: NeuralSSM, dataset: Dataset) -> None:
@@ -99,7 +108,7 @@ def fit_normalization(model: NeuralSSM, dataset: Dataset) -> None:
 
 def sysid_loss(model: NeuralSSM, batch: Batch, config: SysidConfig) -> tuple[Tensor, dict[str, float]]:
     """Total training loss of a batch and its parts (floats: 'prediction', 'observer', 'contribution', 'smooth')."""
-    out = model.rollout(batch.y_past, batch.u, batch.d)
+    out = model.rollout(*batch.past, batch.u, batch.d)
     scale = model.y_scale
     prediction = (((out.y - batch.y_next) / scale) ** 2).mean()
     observer = (((out.y_now - batch.y_past[:, -1]) / scale) ** 2).mean()
@@ -129,7 +138,7 @@ def step_response_gains(model: NeuralSSM, u: Tensor, *, horizons: tuple[int | No
     of input j by its full actuator range (u_scale), from steady state, linearised at u[m]: C S_K J_u(u[m]) u_scale_j.
     """
     a = model.transition_matrix()
-    eye = torch.eye(model.nx, dtype=a.dtype)
+    eye = torch.eye(model.latent_size, dtype=a.dtype)
     # S_K = sum_{k<K} A^k = (I - A)^-1 (I - A^K), S_inf = (I - A)^-1; invertible since |eig(A)| <= lambda_max < 1
     sums = torch.stack([torch.linalg.solve(eye - a, eye if k is None else eye - torch.linalg.matrix_power(a, k))
                         for k in horizons])
@@ -144,7 +153,7 @@ def prediction_mse(model: NeuralSSM, batch: Batch, *, chunk: int = 4096) -> floa
     with torch.no_grad():
         for i in range(0, len(batch), chunk):
             part = batch[torch.arange(i, min(i + chunk, len(batch)))]
-            total += float((((model(part.y_past, part.u, part.d) - part.y_next) / model.y_scale) ** 2).sum())
+            total += float((((model(*part.past, part.u, part.d) - part.y_next) / model.y_scale) ** 2).sum())
     return total / (len(batch) * batch.y_next.shape[1] * batch.y_next.shape[2])
 
 
