@@ -79,7 +79,9 @@ class HotContext(NamedTuple):
 
 
 def hot_context(request: Request) -> HotContext:
-    """The registry, settings, metrics and the authenticated caller; raises NotAuthenticated (401)."""
+    """The registry, settings, metrics and the authenticated caller; raises NotAuthenticated (401). Marks the
+    request as an inference request, for the statistics (see :class:`service.middleware.RequestContextMiddleware`)."""
+    request.scope["state"]["inference"] = True
     state = request.app.state
     caller = state.keys.authenticate(scope_header(request.scope, _KEY_NAME))
     return HotContext(state.registry, state.settings, state.metrics, caller)

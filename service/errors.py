@@ -1,9 +1,12 @@
 """The service's exceptions, one small tree, each mapped to one HTTP status.
 
     ServiceError                    500  base; never raised itself
-    ├── BadRequest                  400  the body is not JSON, or not a JSON object
+    ├── BadRequest                  400  the body is not JSON, not a JSON object, not valid data of its
+    │                                    Content-Encoding, or names another model than the route (v2)
     ├── InvalidInput                422  a field has the wrong type, shape, a non-finite value, or lower > upper
-    ├── PayloadTooLarge             413  the body is over the configured limit (1 MiB by default)
+    ├── PayloadTooLarge             413  the body, as sent or once decoded, is over the configured limit (1 MiB
+    │                                    by default)
+    ├── UnsupportedEncoding         415  a Content-Encoding other than gzip, deflate or identity
     ├── NotAuthenticated            401  no X-API-Key, or an unknown one
     ├── Forbidden                   403  the key may not use this model (or is not an admin key)
     ├── ModelNotFound               404  no model of that name is loaded (or no such file, on reload)
@@ -30,6 +33,7 @@ __all__ = [
     "NotAuthenticated",
     "PayloadTooLarge",
     "ServiceError",
+    "UnsupportedEncoding",
 ]
 
 
@@ -40,7 +44,8 @@ class ServiceError(Exception):
 
 
 class BadRequest(ServiceError):
-    """The body is not valid JSON, or not a JSON object."""
+    """The body is not valid JSON, not a JSON object, not valid data of its Content-Encoding, or names another
+    model (or version) than its route."""
 
     status_code = 400
 
@@ -52,9 +57,15 @@ class InvalidInput(ServiceError):
 
 
 class PayloadTooLarge(ServiceError):
-    """The request body is over the configured limit."""
+    """The request body, as sent or once decoded, is over the configured limit."""
 
     status_code = 413
+
+
+class UnsupportedEncoding(ServiceError):
+    """The request body's Content-Encoding is not one the service decodes."""
+
+    status_code = 415
 
 
 class NotAuthenticated(ServiceError):

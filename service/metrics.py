@@ -11,15 +11,22 @@ Names are in base units with ``_total`` for counters and ``_seconds`` for durati
     dpc_fallback_trajectories_total{model}                 trajectories answered with the fallback (non-finite output)
     dpc_models_loaded                                      gauge: models being served
 
+The Open Inference Protocol's statistics (``GET /v2/models/{name}/stats``) are read from the same records with
+:meth:`Metrics.model_statistics`: the inference histogram and the trajectory counter, plus three per-model
+records kept beside them (not exported): the inference requests' outcomes with their handling time, the time of
+the last inference, and the inference calls per batch size.
+
 All updates happen on the event loop thread (the routes are ``async``), so no lock is needed.
 """
 
 from __future__ import annotations
 
+import time
 from bisect import bisect_left
 from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 
-__all__ = ["BUCKETS_S", "Counter", "Histogram", "Metrics"]
+__all__ = ["BUCKETS_S", "Counter", "Histogram", "Metrics", "ModelStatistics", "Totals"]
 
 BUCKETS_S: tuple[float, ...] = (
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
@@ -97,6 +104,37 @@ class Histogram:
         return lines
 
 
+@dataclass
+class Totals:
+    """A count and the seconds it took, added up."""
+
+    count: int = 0
+    seconds: float = 0.0
+
+    def add(self, seconds: float) -> None:
+        """Count one more, which took ``seconds``."""
+        self.count += 1
+        self.seconds += seconds
+
+
+@dataclass(frozen=True)
+class ModelStatistics:
+    """One model's inference statistics since the process started."""
+
+    success: Totals
+    """Inference requests answered with a status < 400, and their handling time (request in to answer out)."""
+    failure: Totals
+    """Inference requests for this model answered with an error (once the model was known), and their time."""
+    executions: Totals
+    """Predict calls (one per request and model: pre-process, onnxruntime, post-process) and their time."""
+    trajectories: int
+    """Control trajectories computed (batch rows)."""
+    last_inference_ms: int
+    """When the last predict call ended, ms since the Unix epoch; 0 if none yet."""
+    batches: dict[int, Totals] = field(default_factory=dict)
+    """Predict calls and their time per batch size."""
+
+
 class Metrics:
     """The service's metrics; ``models_loaded`` is read when rendering."""
 
@@ -117,14 +155,22 @@ class Metrics:
         self.fallbacks = Counter("dpc_fallback_trajectories_total",
                                  "Trajectories answered with the fallback because the output was not finite.",
                                  ("model",))
+        self._outcomes: dict[tuple[str, bool], Totals] = {}  # (model, succeeded): inference requests
+        self._last_inference_ms: dict[str, int] = {}
+        self._batches: dict[str, dict[int, Totals]] = {}  # model: batch size: predict calls
 
-    def observe_request(self, *, route: str, method: str, status: int, model: str, seconds: float) -> None:
-        """Record one answered HTTP request."""
+    def observe_request(self, *, route: str, method: str, status: int, model: str, seconds: float,
+                        inference: bool = False) -> None:
+        """Record one answered HTTP request; ``inference``: it was an inference request (for the statistics of
+        each model in ``model``, comma-separated for a batch that spans several)."""
         code = str(status)
         self.requests.inc((route, method, code, model))
         self.request_seconds.observe((route, model), seconds)
         if status >= 400:
             self.errors.inc((route, code))
+        if inference and model:
+            for name in model.split(","):
+                self._outcomes.setdefault((name, status < 400), Totals()).add(seconds)
 
     def observe_inference(self, *, model: str, seconds: float, trajectories: int, clipped: int,
                           fallbacks: int) -> None:
@@ -133,6 +179,20 @@ class Metrics:
         self.trajectories.inc((model,), trajectories)
         self.clipped.inc((model,), clipped)
         self.fallbacks.inc((model,), fallbacks)
+        self._last_inference_ms[model] = int(time.time() * 1e3)
+        self._batches.setdefault(model, {}).setdefault(trajectories, Totals()).add(seconds)
+
+    def model_statistics(self, model: str) -> ModelStatistics:
+        """The inference statistics of ``model`` (all zero for a model not used yet)."""
+        series = self.inference_seconds.values.get((model,))
+        executions = Totals(self.inference_seconds.count((model,)), series[-1] if series else 0.0)
+        batches = self._batches.get(model, {})
+        return ModelStatistics(
+            success=replace(self._outcomes.get((model, True), Totals())),
+            failure=replace(self._outcomes.get((model, False), Totals())),
+            executions=executions, trajectories=int(self.trajectories.values.get((model,), 0)),
+            last_inference_ms=self._last_inference_ms.get(model, 0),
+            batches={size: replace(t) for size, t in sorted(batches.items())})
 
     def render(self) -> str:
         """The exposition text."""

@@ -2,7 +2,8 @@
 
 The request id is the caller's ``X-Request-ID`` if valid (see :func:`service.logs.valid_request_id`), else a new
 one; it is set in :data:`service.logs.request_id_var` and ``scope["state"]["request_id"]`` for the routes, and
-echoed in the response header. A route tells which model it used by setting ``scope["state"]["model"]``.
+echoed in the response header. A route tells which model it used by setting ``scope["state"]["model"]``, and
+that it is an inference route by setting ``scope["state"]["inference"]`` (for the protocol's statistics).
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ class RequestContextMiddleware:
             route_path = getattr(route, "path", "unmatched")
             model = state.get("model", "")
             method = scope["method"] if scope["method"] in _METHODS else "other"  # a bounded label (h11 passes any)
-            self.metrics.observe_request(route=route_path, method=method, status=status, model=model, seconds=seconds)
+            self.metrics.observe_request(route=route_path, method=method, status=status, model=model, seconds=seconds,
+                                         inference=state.get("inference", False))
             if self.access_log:
                 access_logger.info("request", extra={"request_id": request_id, "method": scope["method"],
                                                      "route": route_path,

@@ -8,6 +8,9 @@ Both wire forms of the protocol are read:
   ``parameters.binary_data_size`` instead of carrying ``data``. No float goes through JSON, so this is the form
   for high throughput.
 
+The body may name the model and its version (``model_name``, ``model_version``, as the kserve SDK and Triton's
+clients send them); they must be those of the route, else a 400 says which is served.
+
 The response is JSON, or binary (same extension) when the request asks for it with
 ``outputs[i].parameters.binary_data`` or ``parameters.binary_data_output``.
 """
@@ -26,7 +29,7 @@ from service.errors import BadRequest, InvalidInput
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
 from service.parsing import OPTIONAL_TENSORS, check_fields, may_hold_booleans, parse_object, string_field
 from service.policy import OnnxPolicy, PolicyOutputs
-from service.schemas import REQUEST_ID_MAX
+from service.schemas import MODEL_NAME_MAX, REQUEST_ID_MAX
 
 __all__ = ["HEADER_LENGTH", "InferRequest", "encode_response", "parse_infer_request"]
 
@@ -36,6 +39,7 @@ HEADER_LENGTH = "inference-header-content-length"
 _DATATYPES: dict[str, np.dtype] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
 _KINDS = {"U": "strings", "O": "null or objects", "b": "booleans"}
 _TENSOR_FIELDS = frozenset({"name", "shape", "datatype", "data", "parameters"})
+_REQUEST_FIELDS = frozenset({"id", "model_name", "model_version", "parameters", "inputs", "outputs"})
 
 
 @dataclass(frozen=True)
@@ -129,11 +133,25 @@ def _wants_binary(obj: Mapping[str, Any]) -> bool:
                for o in outputs or [])
 
 
-def parse_infer_request(body: bytes, *, header_length: str | None, policy: OnnxPolicy) -> InferRequest:
-    """Parse and check an infer body against ``policy``; raises BadRequest / InvalidInput naming the field."""
+def _check_model(obj: Mapping[str, Any], policy: OnnxPolicy) -> None:
+    """``model_name`` and ``model_version``, if given, are the route's model and the version it is served at."""
+    name = string_field(obj, "model_name", max_length=MODEL_NAME_MAX)
+    if name is not None and name != policy.name:
+        raise BadRequest(f"model_name: expected {policy.name!r}, the model of the route, got {name!r}")
+    version = string_field(obj, "model_version", max_length=MODEL_NAME_MAX)
+    if version is not None and version != policy.version:
+        raise BadRequest(f"model_version: expected {policy.version!r}, the version model {policy.name!r} is served "
+                         f"at, got {version!r}")
+
+
+def parse_infer_request(body: bytes, *, header_length: str | None, policy: OnnxPolicy,
+                        max_batch: int | None = None) -> InferRequest:
+    """Parse and check an infer body against ``policy``, with at most ``max_batch`` rows; raises BadRequest /
+    InvalidInput naming the field."""
     json_part, binary = _json_part(body, header_length)
     obj = parse_object(json_part)
-    check_fields(obj, allowed=frozenset({"id", "parameters", "inputs", "outputs"}))
+    check_fields(obj, allowed=_REQUEST_FIELDS)
+    _check_model(obj, policy)
     tensors = obj.get("inputs")
     if not isinstance(tensors, list) or not tensors:
         raise InvalidInput(f"inputs: expected a list of tensors named {list(INPUT_TENSORS)}")
@@ -156,6 +174,10 @@ def parse_infer_request(body: bytes, *, header_length: str | None, policy: OnnxP
     batch = {n: a.shape[0] for n, a in arrays.items() if a is not None}
     if len(set(batch.values())) != 1:
         raise InvalidInput(f"inputs: expected one batch size B for every tensor, got {batch}")
+    size = next(iter(batch.values()))
+    if max_batch is not None and size > max_batch:
+        raise InvalidInput(f"inputs: batch size B = {size} is over the most this service takes in one call, "
+                           f"{max_batch} (max_batch_size in GET /v2/models/{policy.name}/config)")
     return InferRequest(request_id=string_field(obj, "id", max_length=REQUEST_ID_MAX), arrays=arrays,
                         binary_output=_wants_binary(obj))
 

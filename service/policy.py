@@ -22,9 +22,9 @@ from pydantic import ValidationError
 
 from service.errors import InvalidInput, ModelLoadError
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, MetadataError, decode_metadata
-from service.schemas import ModelInfo
+from service.schemas import ControlRequest, ModelInfo
 
-__all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "float32_inside", "probe_inputs"]
+__all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "example_request", "float32_inside", "probe_inputs"]
 
 _FLOAT32 = np.dtype(np.float32)
 _BOUND_PAIRS: tuple[tuple[str, str], ...] = (("output_lower", "output_upper"), ("input_lower", "input_upper"))
@@ -328,3 +328,10 @@ def probe_inputs(policy: OnnxPolicy) -> dict[str, np.ndarray]:
         "input_upper": np.broadcast_to(policy.input_max, (1, n, policy.nu)).astype(np.float32),
         "disturbance_forecast": np.zeros((1, n, policy.nd), dtype=np.float32),
     }
+
+
+def example_request(policy: OnnxPolicy) -> ControlRequest:
+    """:func:`probe_inputs` as a ControlRequest for ``policy``: valid as it stands (``GET /v1/models/{name}/example``
+    and the API docs' example)."""
+    arrays = {field: value[0].tolist() for field, value in probe_inputs(policy).items()}
+    return ControlRequest(model=policy.name, **arrays)

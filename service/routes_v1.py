@@ -17,7 +17,7 @@ from service.control import answer_batch, answer_one
 from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
 from service.errors import ModelLoadError
 from service.parsing import read_body
-from service.policy import probe_inputs
+from service.policy import example_request
 from service.schemas import (
     BatchControlResponse,
     ControlRequest,
@@ -104,8 +104,7 @@ async def model_example(name: str, request: Request, caller: CallerDep, registry
     policy = registry.get(name, visible=caller.models)
     request.scope["state"]["model"] = policy.name
     caller.require_model(policy.name)
-    arrays = {field: value[0].tolist() for field, value in probe_inputs(policy).items()}
-    return ControlRequest(model=policy.name, **arrays)
+    return example_request(policy)
 
 
 @router.post("/models/{name}/reload", response_model=ReloadResponse, responses=_ERRORS,

@@ -34,14 +34,22 @@ __all__ = [
     "ModelList",
     "ModelRef",
     "ReloadResponse",
+    "V2BatchStatistics",
+    "V2Duration",
     "V2InferRequest",
     "V2InferResponse",
-    "V2ModelMetadata",
-    "V2ReadyResponse",
+    "V2InferStatistics",
     "V2LiveResponse",
+    "V2ModelConfig",
+    "V2ModelMetadata",
+    "V2ModelStatistics",
+    "V2ReadyResponse",
+    "V2RepositoryModel",
     "V2RequestedOutput",
     "V2ServerMetadata",
+    "V2StatisticsResponse",
     "V2Tensor",
+    "V2TensorConfig",
     "V2TensorMetadata",
 ]
 
@@ -257,3 +265,83 @@ class V2InferResponse(BaseModel):
     parameters: dict[str, Any] = Field(description="'clipped': entries clipped into the bounds; 'fallback_rows': "
                                        "batch rows answered with the fallback because the output was not finite.")
     outputs: list[V2Tensor] = Field(description="'controls', FP32, shape (B, N, nu), input units.")
+
+
+class V2TensorConfig(BaseModel):
+    """One graph input or output in the model configuration (Triton's ``ModelInput``/``ModelOutput``)."""
+
+    name: str = Field(description="Tensor name, as in the ONNX graph.")
+    data_type: str = Field(description="'TYPE_FP32'.")
+    dims: list[int] = Field(description="Shape without the batch dimension: (time, dim).")
+    optional: bool | None = Field(default=None, description="Inputs: whether a request may leave it out.")
+
+
+class V2ModelConfig(BaseModel):
+    """``GET /v2/models/{name}/config``: the model configuration extension, from the ONNX metadata."""
+
+    name: str = Field(description="Model name.")
+    platform: str = Field(description="'onnxruntime_onnx'.")
+    backend: str = Field(description="'onnxruntime'.")
+    max_batch_size: int = Field(description="Most batch rows one infer call takes (DPC_MAX_BATCH).")
+    input: list[V2TensorConfig] = Field(description="Graph inputs; units as in GET /v1/models/{name}.")
+    output: list[V2TensorConfig] = Field(description="Graph outputs.")
+    parameters: dict[str, dict[str, str]] = Field(description="The model's identity and time base as "
+                                                  "{'string_value': ...}: model_version, sha256, sampling_time_s.")
+
+
+class V2RepositoryModel(BaseModel):
+    """One entry of ``POST /v2/repository/index``."""
+
+    name: str = Field(description="Model name (file stem of its .onnx).")
+    version: str | None = Field(default=None, description="The model_version served (READY models).")
+    state: Literal["READY", "UNAVAILABLE"] = Field(description="READY: loaded and served; UNAVAILABLE: its file "
+                                                   "did not load, see reason.")
+    reason: str | None = Field(default=None, description="Why the file did not load (UNAVAILABLE).")
+
+
+class V2Duration(BaseModel):
+    """A count and its cumulative duration."""
+
+    count: int = Field(description="How many.")
+    ns: int = Field(description="Their cumulative duration, ns.")
+
+
+class V2InferStatistics(BaseModel):
+    """Inference statistics of one model, in the statistics extension's names."""
+
+    success: V2Duration = Field(description="Inference requests answered (status < 400), request in to answer out.")
+    fail: V2Duration = Field(description="Inference requests for the model answered with an error.")
+    queue: V2Duration = Field(description="Not measured apart: zero.")
+    compute_input: V2Duration = Field(description="Not measured apart (inside compute_infer): zero.")
+    compute_infer: V2Duration = Field(description="Predict calls: input checks, onnxruntime, clipping.")
+    compute_output: V2Duration = Field(description="Not measured apart (inside compute_infer): zero.")
+    cache_hit: V2Duration = Field(description="No response cache: zero.")
+    cache_miss: V2Duration = Field(description="No response cache: zero.")
+
+
+class V2BatchStatistics(BaseModel):
+    """Predict calls of one batch size."""
+
+    batch_size: int = Field(description="Batch rows of the calls.")
+    compute_input: V2Duration = Field(description="Not measured apart: zero.")
+    compute_infer: V2Duration = Field(description="Predict calls of this size and their time.")
+    compute_output: V2Duration = Field(description="Not measured apart: zero.")
+
+
+class V2ModelStatistics(BaseModel):
+    """One model's statistics since the process (worker) started."""
+
+    name: str = Field(description="Model name.")
+    version: str = Field(description="The model_version served now.")
+    last_inference: int = Field(description="End of the last inference, ms since the Unix epoch; 0: none yet.")
+    inference_count: int = Field(description="Batch rows inferred (control trajectories).")
+    execution_count: int = Field(description="Predict calls (one per request and model).")
+    inference_stats: V2InferStatistics = Field(description="Counts and cumulative times.")
+    batch_stats: list[V2BatchStatistics] = Field(description="Predict calls per batch size.")
+    memory_usage: list[dict[str, Any]] = Field(default_factory=list, description="Not reported: empty.")
+
+
+class V2StatisticsResponse(BaseModel):
+    """``GET /v2/models/stats`` and ``GET /v2/models/{name}/stats``: the statistics extension."""
+
+    model_stats: list[V2ModelStatistics] = Field(description="Per model, sorted by name.")

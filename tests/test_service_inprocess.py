@@ -150,6 +150,7 @@ def test_serving_imports_no_torch_training_or_emulator(tmp_path: Path) -> None:
 
 def test_module_surfaces_are_small() -> None:
     import service.auth
+    import service.encoding
     import service.errors
     import service.main
     import service.metrics
@@ -161,8 +162,11 @@ def test_module_surfaces_are_small() -> None:
 
     assert service.main.__all__ == ["create_app"]
     assert service.settings.__all__ == ["ENV_PREFIX", "Settings"]
-    assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "float32_inside", "probe_inputs"}
-    for module in (service.auth, service.errors, service.metrics, service.rawbody, service.registry, service.schemas):
+    assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "example_request",
+                                           "float32_inside", "probe_inputs"}
+    assert service.encoding.__all__ == ["CHUNK_BYTES", "ENCODINGS", "RequestDecodingMiddleware"]
+    for module in (service.auth, service.encoding, service.errors, service.metrics, service.rawbody, service.registry,
+                   service.schemas):
         assert all(hasattr(module, name) for name in module.__all__), module.__name__
 
 

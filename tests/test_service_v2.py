@@ -41,7 +41,8 @@ def _infer_body(bodies: list[dict], *, flat: bool = True, names: tuple[str, ...]
 
 
 def test_server_and_model_metadata(client: httpx.Client) -> None:
-    assert client.get("/v2").json() == {"name": "dpc-service", "version": "0.1.0", "extensions": ["binary_tensor_data"]}
+    assert client.get("/v2").json() == {"name": "dpc-service", "version": "0.1.0",
+                                        "extensions": ["binary_tensor_data", "model_configuration", "statistics"]}
     assert client.get("/v2/health/live").json() == {"live": True}
     assert client.get("/v2/health/ready").json() == {"ready": True}
     meta = client.get("/v2/models/policy").json()
