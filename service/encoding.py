@@ -80,7 +80,7 @@ class _DecodingReceive:
                     return {"type": "http.request", "body": b"", "more_body": False}
                 if self.pending:
                     continue  # a next gzip member
-            elif not self.more_body:  # an empty body
+            elif not self.more_body:  # an empty body (a decoder is made once there is a byte)
                 return {"type": "http.request", "body": b"", "more_body": False}
             message = await self.receive()
             if message["type"] != "http.request":  # a disconnect: the route's read says so
@@ -90,9 +90,9 @@ class _DecodingReceive:
             self.sent += len(data)
             if self.sent > self.limit:
                 raise PayloadTooLarge(f"body: expected at most {self.limit} bytes, got more")
-            if self.decoder is None and data:
-                self.decoder = ENCODINGS[self.encoding](data)
             self.pending += data
+            if self.decoder is None and self.pending and (len(self.pending) >= 2 or not self.more_body):
+                self.decoder = ENCODINGS[self.encoding](self.pending)  # deflate's form shows in two bytes
 
     def _decode(self, decoder: zlib._Decompress) -> bytes:
         """At most ``CHUNK_BYTES`` decoded from the pending input (also what zlib still holds once it has all)."""

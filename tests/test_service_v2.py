@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -206,3 +207,106 @@ def test_the_versioned_routes_answer_for_the_served_version_only(client: httpx.C
     assert (infer_wrong.status_code, infer_wrong.json()) == (404, {"error": wrong})
     not_ready = client.get("/v2/models/policy/versions/8/ready")
     assert (not_ready.status_code, not_ready.json()) == (400, {"ready": False})
+
+
+def test_the_body_may_name_the_route_s_model_and_version(client: httpx.Client) -> None:
+    body = _infer_body(_bodies(2))
+    plain = client.post("/v2/models/policy/infer", json=body).json()["outputs"]
+    for extra in ({"model_name": "policy"}, {"model_name": "policy", "model_version": "7"}, {"model_version": "7"}):
+        named = client.post("/v2/models/policy/infer", json={**body, **extra})
+        assert named.status_code == 200 and named.json()["outputs"] == plain, extra
+    versioned = client.post("/v2/models/policy/versions/7/infer", json={**body, "model_name": "policy"})
+    assert versioned.json()["outputs"] == plain
+
+
+NAMING_ERRORS = [
+    ("other-model", {"model_name": "house"}, 400, "model_name: expected 'policy', the model of the route, got 'house'"),
+    ("other-version", {"model_version": "8"}, 400,
+     "model_version: expected '7', the version model 'policy' is served at, got '8'"),
+    ("version-as-number", {"model_version": 7}, 422, "model_version: expected a string, got a number"),
+    ("unknown-field", {"model": "policy"}, 422,
+     "model: unknown field; expected only ['id', 'inputs', 'model_name', 'model_version', 'outputs', 'parameters']"),
+]
+
+
+@pytest.mark.parametrize(("extra", "status", "message"), [c[1:] for c in NAMING_ERRORS],
+                         ids=[c[0] for c in NAMING_ERRORS])
+def test_a_body_that_names_another_model_is_refused(client: httpx.Client, extra: dict, status: int,
+                                                    message: str) -> None:
+    response = client.post("/v2/models/policy/infer", json={**_infer_body(_bodies(1)), **extra})
+    assert (response.status_code, response.json()) == (status, {"error": message})
+
+
+def test_every_v2_error_uses_the_protocol_error_object(client: httpx.Client) -> None:
+    unknown = client.get("/v2/models/policy/nothing")
+    assert (unknown.status_code, unknown.json()) == (404, {"error": "GET /v2/models/policy/nothing: no such route; "
+                                                                    "the Open Inference Protocol routes of this "
+                                                                    "server are listed at /docs"})
+    method = client.delete("/v2/models/policy/infer")
+    assert (method.status_code, method.json()) == (405, {"error": "DELETE /v2/models/policy/infer: method not "
+                                                                  "allowed; expected POST"})
+    assert method.headers["allow"] == "POST"
+    assert client.get("/v1/nothing").json() == {"detail": "Not Found"}  # v1 keeps FastAPI's shape
+
+
+def test_the_model_configuration_follows_the_metadata_and_the_batch_limit(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=NY, nu=NU, nd=ND, past_window=P, horizon=N, model_version="7")
+    with serve_in_process(create_app(Settings(model_dir=tmp_path, max_batch=2))) as limited:
+        config = limited.get("/v2/models/policy/config").json()
+        assert (config["max_batch_size"], config["platform"]) == (2, "onnxruntime_onnx")
+        assert {t["name"]: (t["dims"], t["optional"]) for t in config["input"]} == {
+            "past_outputs": ([P, NY], False), "output_lower": ([N, NY], False), "output_upper": ([N, NY], False),
+            "input_lower": ([N, NU], True), "input_upper": ([N, NU], True), "disturbance_forecast": ([N, ND], False)}
+        assert limited.post("/v2/models/policy/infer", json=_infer_body(_bodies(2))).status_code == 200
+        over = limited.post("/v2/models/policy/infer", json=_infer_body(_bodies(3)))
+        assert (over.status_code, over.json()) == (422, {"error": "inputs: batch size B = 3 is over the most this "
+                                                                  "service takes in one call, 2 (max_batch_size in "
+                                                                  "GET /v2/models/policy/config)"})
+        assert limited.get("/v2/models/policy/versions/8/config").json() == {
+            "error": "model 'policy' is served at version '7', not '8'"}
+
+
+def test_index_and_statistics_show_only_the_key_s_models(tmp_path: Path) -> None:
+    for name in ("house_a", "house_b"):
+        write_policy_onnx(tmp_path / f"{name}.onnx", ny=NY, nu=NU, nd=ND, past_window=P, horizon=N)
+    (tmp_path / "house_c.onnx").write_bytes(b"broken")
+    keys = ('{"keys": [{"name": "a", "key": "key-house-a", "models": ["house_a", "house_c"]}, '
+            '{"name": "ops", "key": "key-ops-all", "models": ["*"]}]}')
+    with serve_in_process(create_app(Settings(model_dir=tmp_path, api_keys=keys))) as keyed:
+        a, ops = {"X-API-Key": "key-house-a"}, {"X-API-Key": "key-ops-all"}
+        index = keyed.post("/v2/repository/index", headers=a).json()
+        assert [(m["name"], m["state"]) for m in index] == [("house_a", "READY"), ("house_c", "UNAVAILABLE")]
+        assert keyed.post("/v2/repository/index", headers=a, json={"ready": True}).json() == [
+            {"name": "house_a", "version": "test-1", "state": "READY"}]
+        assert [m["name"] for m in keyed.post("/v2/repository/index", headers=ops).json()] == [
+            "house_a", "house_b", "house_c"]
+        assert [m["name"] for m in keyed.get("/v2/models/stats", headers=a).json()["model_stats"]] == ["house_a"]
+        hidden = keyed.get("/v2/models/house_b/stats", headers=a)
+        assert (hidden.status_code, hidden.json()) == (403, {"error": "API key 'a' may not use model 'house_b'; it may "
+                                                                      "use ['house_a', 'house_c']"})
+        bad = keyed.post("/v2/repository/index", headers=a, json={"ready": "yes"})
+        assert (bad.status_code, bad.json()) == (422, {"error": "ready: expected true or false, got a string"})
+        unauthenticated = keyed.post("/v2/repository/index")
+        assert unauthenticated.status_code == 401 and set(unauthenticated.json()) == {"error"}
+
+
+def test_statistics_count_requests_executions_and_rows(client: httpx.Client) -> None:
+    def stats() -> dict:
+        (model,) = client.get("/v2/models/policy/stats").json()["model_stats"]
+        return model
+
+    before = stats()
+    assert client.post("/v2/models/policy/infer", json=_infer_body(_bodies(3))).status_code == 200
+    assert client.post("/v1/control", json=_bodies(1)[0]).status_code == 200
+    bad = client.post("/v2/models/policy/infer", json={**_infer_body(_bodies(1)), "model_name": "house"})
+    assert bad.status_code == 400
+    after = stats()
+    assert after["inference_count"] - before["inference_count"] == 4
+    assert after["execution_count"] - before["execution_count"] == 2
+    gained = {kind: after["inference_stats"][kind]["count"] - before["inference_stats"][kind]["count"]
+              for kind in ("success", "fail", "compute_infer", "queue")}
+    assert gained == {"success": 2, "fail": 1, "compute_infer": 2, "queue": 0}
+    sizes = {b["batch_size"]: b["compute_infer"]["count"] for b in after["batch_stats"]}
+    old_sizes = {b["batch_size"]: b["compute_infer"]["count"] for b in before["batch_stats"]}
+    assert sizes.get(3, 0) - old_sizes.get(3, 0) == 1 and sizes.get(1, 0) - old_sizes.get(1, 0) == 1
+    assert client.get("/v2/models/stats").json()["model_stats"] == [after]
