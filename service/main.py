@@ -5,9 +5,10 @@ are loaded once, in the lifespan, onto ``app.state.registry``.
 
 Every error answers ``{"detail": message}``, on /v2 ``{"error": message}`` (the Open Inference Protocol's error
 object, which its clients read), unknown routes and methods included. The API docs at ``/docs`` (Swagger UI)
-and ``/redoc`` load their scripts and styles from the installed ``fastapi-offline`` package, so they work on a
-network without internet; while the service runs open, ``POST /v1/control`` carries each loaded model's probe
-request as an example, so that "Try it out" answers 200 as it stands.
+load their script, style and icon from the installed ``fastapi-offline`` package, so they work on a network
+without internet; while the service runs open, ``POST /v1/control`` carries each loaded model's probe request as
+an example, so that "Try it out" answers 200 as it stands. There is no ReDoc page: its bundle fetches its logo
+from a public host.
 """
 
 from __future__ import annotations
@@ -147,6 +148,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         logger.info("service stopping")
 
     app = FastAPIOffline(
+        redoc_url=None,
         title="DPC policy service",
         version=__version__,
         description="Explicit differentiable predictive control laws for buildings, served from ONNX. POST "

@@ -7,6 +7,7 @@ takes an ``httpx.Client``). It uses httpx's ``ASGITransport`` behind an anyio bl
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import textwrap
@@ -259,3 +260,29 @@ def test_host_port_and_workers_default_to_their_environment_variables(monkeypatc
     with pytest.raises(SystemExit) as stop:
         main([])
     assert stop.value.code == 2 and "DPC_PORT: expected an integer, got 'eighty'" in capsys.readouterr().err
+
+
+def test_the_docs_page_needs_no_outside_host(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1, past_window=4, horizon=5)
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        page = client.get("/docs").text
+        sources = re.findall(r'(?:href|src)="([^"]+)"', page)
+        assert sources == ["/static-offline-docs/swagger-ui.css", "/static-offline-docs/favicon.png",
+                           "/static-offline-docs/swagger-ui-bundle.js"]
+        assert all(client.get(source).status_code == 200 for source in sources)
+        assert '"validatorUrl": null' in page  # Swagger UI's default sends the document to a public validator
+        assert client.get("/redoc").status_code == 404
+        example = client.get("/openapi.json").json()["paths"]["/v1/control"]["post"]["requestBody"]["content"][
+            "application/json"]["examples"]["policy"]["value"]
+        probe = client.get("/v1/models/policy/example").json()
+        assert example == {field: value for field, value in probe.items() if value is not None}
+        assert example["model"] == "policy" and example["past_outputs"] == [[21.0, 21.0]] * 4
+        assert client.post("/v1/control", json=example).status_code == 200
+
+
+def test_the_docs_example_is_left_out_with_api_keys(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1, past_window=4, horizon=5)
+    keys = '{"keys": [{"name": "bms", "key": "bms-secret-1", "models": ["policy"]}]}'
+    with serve_in_process(create_app(Settings(model_dir=tmp_path, api_keys=keys))) as client:
+        content = client.get("/openapi.json").json()["paths"]["/v1/control"]["post"]["requestBody"]["content"]
+        assert content == {"application/json": {"schema": {"$ref": "#/components/schemas/ControlRequest"}}}
