@@ -163,7 +163,7 @@ def _policy(name: str, version: str | None, *, caller: Caller, registry: ModelRe
     return policy
 
 
-@router.get("/models/{name}/config", response_model=V2ModelConfig, responses=_ERRORS,
+@router.get("/models/{name}/config", response_model=V2ModelConfig, responses=_ERRORS, response_model_exclude_none=True,
             summary="Model configuration: tensors, dims, max batch, platform")
 async def model_config(name: str, caller: CallerDep, registry: RegistryDep, settings: SettingsDep) -> V2ModelConfig:
     """The model configuration extension, from the ONNX metadata; dims without the batch dimension."""
@@ -171,7 +171,7 @@ async def model_config(name: str, caller: CallerDep, registry: RegistryDep, sett
 
 
 @router.get("/models/{name}/versions/{version}/config", response_model=V2ModelConfig, responses=_ERRORS,
-            summary="Model configuration at a version (404 unless the loaded one)")
+            response_model_exclude_none=True, summary="Model configuration at a version (404 unless the loaded one)")
 async def model_version_config(name: str, version: str, caller: CallerDep, registry: RegistryDep,
                                settings: SettingsDep) -> V2ModelConfig:
     """As GET /v2/models/{name}/config, for the version the model is served at."""
