@@ -250,6 +250,10 @@ class V2InferRequest(BaseModel):
     """``POST /v2/models/{name}/infer``: the graph's named inputs; input_lower/input_upper may be left out."""
 
     id: str | None = Field(default=None, description="Request id, echoed.")
+    model_name: str | None = Field(default=None, max_length=MODEL_NAME_MAX, description="The route's model, if "
+                                   "given (the kserve SDK sends it); another name is refused with a 400.")
+    model_version: str | None = Field(default=None, max_length=MODEL_NAME_MAX, description="The version the "
+                                      "model is served at, if given; another is refused with a 400.")
     parameters: dict[str, Any] | None = Field(default=None, description="Unused.")
     inputs: list[V2Tensor] = Field(description="past_outputs, output_lower, output_upper, disturbance_forecast and "
                                    "optionally input_lower, input_upper, each (B, time, dim) with one B.")
