@@ -4,8 +4,8 @@ tritonclient's HTTP client (sync and aio) runs for real: health, metadata, model
 index, statistics, and infer with JSON, binary tensors and compressed bodies both ways, each compared with
 /v1/control. The kserve SDK (0.21) cannot be installed beside the project (it pins pandas < 3, protobuf < 7 and
 python-dateutil < 3), so the exact bodies its ``InferenceRESTClient.infer`` sent are pinned in
-``tests/data/kserve_0_21/`` (captured from the SDK) and replayed. A gzip bomb must cost the server neither time
-nor memory.
+``tests/data/kserve_0_21/`` (captured from the SDK by ``capture.py`` there, in a virtualenv of its own) and
+replayed. A gzip bomb must cost the server neither time nor memory.
 """
 
 from __future__ import annotations
