@@ -7,6 +7,7 @@ takes an ``httpx.Client``). It uses httpx's ``ASGITransport`` behind an anyio bl
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import textwrap
@@ -150,6 +151,7 @@ def test_serving_imports_no_torch_training_or_emulator(tmp_path: Path) -> None:
 
 def test_module_surfaces_are_small() -> None:
     import service.auth
+    import service.encoding
     import service.errors
     import service.main
     import service.metrics
@@ -161,8 +163,11 @@ def test_module_surfaces_are_small() -> None:
 
     assert service.main.__all__ == ["create_app"]
     assert service.settings.__all__ == ["ENV_PREFIX", "Settings"]
-    assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "float32_inside", "probe_inputs"}
-    for module in (service.auth, service.errors, service.metrics, service.rawbody, service.registry, service.schemas):
+    assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "example_request",
+                                           "float32_inside", "probe_inputs"}
+    assert service.encoding.__all__ == ["CHUNK_BYTES", "ENCODINGS", "RequestDecodingMiddleware"]
+    for module in (service.auth, service.encoding, service.errors, service.metrics, service.rawbody, service.registry,
+                   service.schemas):
         assert all(hasattr(module, name) for name in module.__all__), module.__name__
 
 
@@ -255,3 +260,29 @@ def test_host_port_and_workers_default_to_their_environment_variables(monkeypatc
     with pytest.raises(SystemExit) as stop:
         main([])
     assert stop.value.code == 2 and "DPC_PORT: expected an integer, got 'eighty'" in capsys.readouterr().err
+
+
+def test_the_docs_page_needs_no_outside_host(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1, past_window=4, horizon=5)
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        page = client.get("/docs").text
+        sources = re.findall(r'(?:href|src)="([^"]+)"', page)
+        assert sources == ["/static-offline-docs/swagger-ui.css", "/static-offline-docs/favicon.png",
+                           "/static-offline-docs/swagger-ui-bundle.js"]
+        assert all(client.get(source).status_code == 200 for source in sources)
+        assert '"validatorUrl": null' in page  # Swagger UI's default sends the document to a public validator
+        assert client.get("/redoc").status_code == 404
+        example = client.get("/openapi.json").json()["paths"]["/v1/control"]["post"]["requestBody"]["content"][
+            "application/json"]["examples"]["policy"]["value"]
+        probe = client.get("/v1/models/policy/example").json()
+        assert example == {field: value for field, value in probe.items() if value is not None}
+        assert example["model"] == "policy" and example["past_outputs"] == [[21.0, 21.0]] * 4
+        assert client.post("/v1/control", json=example).status_code == 200
+
+
+def test_the_docs_example_is_left_out_with_api_keys(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1, past_window=4, horizon=5)
+    keys = '{"keys": [{"name": "bms", "key": "bms-secret-1", "models": ["policy"]}]}'
+    with serve_in_process(create_app(Settings(model_dir=tmp_path, api_keys=keys))) as client:
+        content = client.get("/openapi.json").json()["paths"]["/v1/control"]["post"]["requestBody"]["content"]
+        assert content == {"application/json": {"schema": {"$ref": "#/components/schemas/ControlRequest"}}}
