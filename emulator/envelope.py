@@ -16,12 +16,18 @@ File format (``load_envelope`` / ``save_envelope``), one ``.npz`` with keys:
   ``ambient_index``).
 
 A file in K is converted to degC at load. That is exact only if the model is a thermal network, i.e. a common
-temperature offset of every state and every temperature-valued disturbance is a steady state; the loader checks it.
+temperature offset of every state and every temperature-valued disturbance is a steady state; the loader checks it
+relative to the size of each row (an exporter such as Dymola balances the rows of a linearisation to about 1e-5 of
+their entries; a model that is not a thermal network is off by percent): each |row sum| of (A - I) (continuous: A)
+plus the temperature-valued columns of E must be at most 1e-4 of the sum of the |entries| of that row. The residual
+that passes would bias the zones by C (I - A)^-1 r * 273.15 after the shift to degC; the loader removes it from A's
+diagonal (exact balance, dynamics unchanged to that precision) and says so on stderr with the bias it avoided.
 """
 
 from __future__ import annotations
 
 import re
+import sys
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +51,11 @@ _TS_TOLERANCE_S = 1e-6
 _NETWORK_TOLERANCE = 1e-3
 """Largest |row sum| of (A - I) plus the temperature columns of E accepted for a degC envelope (a thermal network
 has 0; a file in K needs 1e-6 to be converted exactly); continuous matrices labelled discrete give ~1."""
+_KELVIN_RELATIVE_TOLERANCE = 1e-4
+"""Largest |row sum| of (A - I) plus the temperature columns of E, relative to the sum of the |entries| of its row,
+accepted for a file in K (an export's rounding is ~1e-5; a model that is not a thermal network is off by percent)."""
+_REPORTED_BIAS_K = 1e-3
+"""A removed residual whose steady-state zone bias reaches this is reported on stderr, K."""
 _MAX_RISE_K = 500.0
 """Largest accepted steady-state rise of a zone over the outdoor temperature with every zone heated at q_max, K:
 far above any building, far below what a unit error (kW for W, B per kJ) gives."""
@@ -310,8 +321,7 @@ def load_envelope(path: Path, *, ts: float = 900.0) -> Envelope:
     else:
         x0 = np.full(nx, 20.0)
     if unit == "K":
-        _check_offset_invariant(a, e, temps, tolerance=1e-6,
-                                why="temperature_unit 'K' can only be converted to degC for a thermal network")
+        a = _balance_kelvin_rows(a, e, c, temps, name=path.name)
     return Envelope(
         A=a, B=b, E=e, C=c, ts=float(ts),
         zone_names=_names(raw, "zone_names", nz, "zone_"),
@@ -321,16 +331,51 @@ def load_envelope(path: Path, *, ts: float = 900.0) -> Envelope:
     )
 
 
+def _network_residual(a: np.ndarray, e: np.ndarray, temps: tuple[int, ...]) -> np.ndarray:
+    """(nx,) row sums of (A - I) plus the temperature-valued columns of E (discrete A): 0 for a thermal network."""
+    return (a - np.eye(a.shape[0])) @ np.ones(a.shape[0]) + e[:, list(temps)].sum(axis=1)
+
+
+def _network_message(why: str, temps: tuple[int, ...], measure: str, worst: float, tolerance: float) -> str:
+    return (f"{why}: rows of (A - I) plus the temperature-valued columns of E {list(temps)} must sum to 0 (with the "
+            f"heating off the zones settle to the outdoor temperature), max {measure} is {worst:.3g}, expected <= "
+            f"{tolerance:g}; list every temperature-valued disturbance column in key 'temperature_disturbances', "
+            "and give 'continuous' as the matrices are (continuous ones labelled discrete fail this)")
+
+
 def _check_offset_invariant(a: np.ndarray, e: np.ndarray, temps: tuple[int, ...], *, tolerance: float,
                             why: str = "an envelope must be a thermal network") -> None:
     """``(A - I) 1 + E[:, temps] 1 = 0``: with every temperature-valued disturbance at T and no heat, every state
     at T is steady (the house settles to the outdoor temperature); converting K -> degC is exact only then."""
-    residual = (a - np.eye(a.shape[0])) @ np.ones(a.shape[0]) + e[:, list(temps)].sum(axis=1)
-    worst = float(np.max(np.abs(residual)))
+    worst = float(np.max(np.abs(_network_residual(a, e, temps))))
     if worst > tolerance:
-        raise EnvelopeError(
-            f"{why}: rows of (A - I) plus the temperature-valued columns of E {list(temps)} must sum to 0 (with the "
-            f"heating off the zones settle to the outdoor temperature), max |row sum| is {worst:.3g}, expected <= "
-            f"{tolerance:g}; list every temperature-valued disturbance column in key 'temperature_disturbances', "
-            "and give 'continuous' as the matrices are (continuous ones labelled discrete fail this)"
-        )
+        raise EnvelopeError(_network_message(why, temps, "|row sum|", worst, tolerance))
+
+
+def _balance_kelvin_rows(a: np.ndarray, e: np.ndarray, c: np.ndarray, temps: tuple[int, ...], *,
+                         name: str) -> np.ndarray:
+    """The discrete ``a`` of a file in K with its rows balanced exactly (module docstring).
+
+    Refuses (:class:`EnvelopeError`) a row whose |row sum| exceeds ``_KELVIN_RELATIVE_TOLERANCE`` of the sum of the
+    |entries| of (A - I) and E[:, temps] in that row; otherwise subtracts the residual from A's diagonal and, if the
+    zone bias it would have caused after the K -> degC shift reaches ``_REPORTED_BIAS_K``, says so on stderr.
+    """
+    residual = _network_residual(a, e, temps)
+    size = np.abs(a - np.eye(a.shape[0])).sum(axis=1) + np.abs(e[:, list(temps)]).sum(axis=1)
+    relative = np.abs(residual) / np.maximum(size, np.finfo(float).tiny)
+    worst = int(np.argmax(relative))
+    if relative[worst] > _KELVIN_RELATIVE_TOLERANCE:
+        raise EnvelopeError(_network_message(
+            "temperature_unit 'K' can only be converted to degC for a thermal network", temps,
+            f"|row sum| relative to the sum of |entries| of its row (row {worst}: {abs(residual[worst]):.3g} of "
+            f"{size[worst]:.3g})", float(relative[worst]), _KELVIN_RELATIVE_TOLERANCE))
+    bias = c @ np.linalg.solve(np.eye(a.shape[0]) - a, KELVIN_OFFSET * residual)  # (nz,) K, the shift's forcing
+    if float(np.max(np.abs(bias))) >= _REPORTED_BIAS_K:
+        sys.stderr.write(
+            f"envelope {name}: rows of (A - I) plus the temperature columns of E balance to "
+            f"{float(relative[worst]):.2g} of their size (max |row sum| {float(np.max(np.abs(residual))):.3g}); "
+            f"after the K -> degC shift that residual would bias the zones' steady state by up to "
+            f"{float(np.max(np.abs(bias))):.3g} K: removed it from A's diagonal\n")
+    balanced = a.copy()
+    balanced[np.diag_indices_from(balanced)] -= residual
+    return balanced

@@ -214,6 +214,47 @@ def test_kelvin_file_that_is_not_a_thermal_network_is_refused(tmp_path: Path, ne
         load_envelope(path)
 
 
+def _kelvin_rows_off(net: HouseNetwork, relative: float, *, alternate: bool) -> np.ndarray:
+    """The network's continuous A with each row's diagonal moved by ``relative`` of the sum of |entries| of its row of
+    A and the temperature columns of E: in alternating directions (an export's rounding) or all down (extra losses
+    to a temperature the file does not list: a stable model that is not a thermal network)."""
+    size = np.abs(net.a).sum(axis=1) + np.abs(net.e[:, list(net.temperature_disturbances)]).sum(axis=1)
+    signs = np.where(np.arange(len(size)) % 2 == 0, 1.0, -1.0) if alternate else -np.ones(len(size))
+    return net.a + np.diag(relative * signs * size)
+
+
+def test_kelvin_file_balanced_to_export_precision_loads_and_reports_the_removed_bias(
+        tmp_path: Path, network: HouseNetwork, house: Envelope, capsys: pytest.CaptureFixture[str]) -> None:
+    path = _continuous_file(tmp_path / "k.npz", network, unit="K", A=_kelvin_rows_off(network, 1e-5, alternate=True))
+    loaded = load_envelope(path)
+    message = capsys.readouterr().err
+    bias = float(message.split("by up to ")[1].split(" K")[0])
+    assert message.startswith("envelope k.npz: rows of (A - I) plus the temperature columns of E balance to ")
+    assert 0.01 < bias < 5.0 and message.endswith("K: removed it from A's diagonal\n")
+    residual = (loaded.A - np.eye(loaded.nx)).sum(axis=1) + loaded.E[:, list(loaded.temperature_disturbances)].sum(1)
+    np.testing.assert_allclose(residual, 0.0, atol=1e-12)
+    np.testing.assert_allclose(loaded.A, house.A, atol=1e-4)
+    d = _weather(house, 96)  # the shift to degC leaves no bias: it settles like the exact house
+    np.testing.assert_allclose(_run(loaded, d), _run(house, d), atol=0.01)
+
+
+def test_kelvin_file_ten_percent_off_is_refused(tmp_path: Path, network: HouseNetwork,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    path = _continuous_file(tmp_path / "k.npz", network, unit="K", A=_kelvin_rows_off(network, 0.1, alternate=False))
+    with pytest.raises(EnvelopeError, match=r"^temperature_unit 'K' can only be converted to degC for a thermal "
+                       r"network: rows of \(A - I\) plus the temperature-valued columns of E \[0, 1\] must sum to "
+                       r"0 .* max \|row sum\| relative to the sum of \|entries\| of its row \(row \d+: .*\) is "
+                       r"0\.\d+, expected <= 0\.0001; list every temperature-valued"):
+        load_envelope(path)
+    assert capsys.readouterr().err == ""
+
+
+def test_exactly_balanced_kelvin_file_loads_silently(tmp_path: Path, network: HouseNetwork,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    load_envelope(_continuous_file(tmp_path / "k.npz", network, unit="K"))
+    assert capsys.readouterr().err == ""
+
+
 def test_bad_disturbance_files(tmp_path: Path, house: Envelope) -> None:
     d = _weather(house, 10)
     np.savez(tmp_path / "short.npz", D=d[:20])
