@@ -10,7 +10,14 @@ import pandas as pd
 
 from emulator.building import Building, BuildingError
 from emulator.cli_types import nonnegative_float, nonnegative_int, positive_float, utc_offset_hours
-from emulator.dataset import DatasetError, ExcitationConfig, excitation_settings, generate_dataset, write_dataset
+from emulator.dataset import (
+    EXCITATIONS,
+    DatasetError,
+    ExcitationConfig,
+    excitation_settings,
+    generate_dataset,
+    write_dataset,
+)
 from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 from emulator.envelope import EnvelopeError, load_envelope
 from emulator.house import builtin_house
@@ -20,7 +27,8 @@ from emulator.weather import WeatherError
 
 __all__ = ["DEFAULT_START", "HELP", "add_arguments", "run"]
 
-HELP = "generate a system-identification dataset (excitation + thermostat + heating off) with plot and sidecar"
+HELP = ("generate a system-identification dataset (excitation + thermostat + heating off, or routine operation) "
+        "with plot and sidecar")
 # Default: 90 days from Oct 11 end on Jan 8, so the closed-loop test weeks from Jan 10 are weather never seen here.
 DEFAULT_START = "2026-10-11T00:00:00+00:00"
 
@@ -40,10 +48,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="disturbance .npz (key D) or CSV for --envelope (default: built-in weather and gains)")
     parser.add_argument("--weather", type=Path, default=None,
                         help="TMY3 .csv or EPW .epw file (default: pvlib's 723170TYA.CSV, Greensboro NC)")
+    parser.add_argument("--excitation", default="mixed", choices=sorted(EXCITATIONS),
+                        help="how the plant is driven: mixed = random thermostat, "
+                        "excitation and heating-off segments (default); none = routine operation, the rule-based "
+                        "controller on the occupancy schedule only")
     parser.add_argument("--noise", type=nonnegative_float, default=0.05,
                         help="sensor noise standard deviation, K (default 0.05)")
     parser.add_argument("--utc-offset-h", type=utc_offset_hours, default=None,
-                        help="local time minus UTC, h, of the excitation's night set-back (default: the weather "
+                        help="local time minus UTC, h, of the excitation's night set-back or the occupancy schedule "
+                             "(default: the weather "
                              "station's; 0 for a --disturbances file, which carries no offset)")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG")
 
@@ -84,8 +97,8 @@ def run(args: argparse.Namespace) -> int:
         config = ExcitationConfig()
         offset = (args.utc_offset_h if args.utc_offset_h is not None
                   else float(disturbances.source.get("weather_station", {}).get("utc_offset_h", 0.0)))
-        frame = generate_dataset(building, disturbances, steps=steps, config=config, seed=args.seed,
-                                 utc_offset_h=offset)
+        frame = generate_dataset(building, disturbances, steps=steps, config=config, excitation=args.excitation,
+                                 seed=args.seed, utc_offset_h=offset)
         source = {
             "generator": "python -m emulator generate",
             "envelope": "builtin_house" if args.envelope is None else args.envelope.name,
@@ -94,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
             "days": args.days,
             "start": disturbances.times[0].isoformat(),
             "disturbances": dict(disturbances.source),
-            "excitation": excitation_settings(config),
+            "excitation_mode": args.excitation,
+            "excitation": excitation_settings(config, args.excitation),
             "clipped_entries": building.clipped_entries,
             "row_semantics": "y at time t_k; u applied over [t_k, t_k + ts); d at t_k",
         }

@@ -1,13 +1,19 @@
 """System-identification data: excite the plant, record it, write the dataset file of docs/contracts.md section 1.
 
-The excitation switches between three modes in random segments (durations and shares in
-:class:`ExcitationConfig`):
+How the plant is driven is a choice of :data:`EXCITATIONS`: ``mixed`` (the default) or ``none``.
+
+``mixed`` switches between three modes in random segments (durations and shares in :class:`ExcitationConfig`):
 
 * ``thermostat`` (code 1): heating curve for the supply temperature and one PI controller per zone on the measured
   temperature, around a random per-zone set-point with a night set-back: the region the controller will live in;
 * ``excitation`` (code 2): random steps of the supply temperature over its whole range and, independently per
   zone, random steps of each mass flow (0, m_max, or uniform in between), with an overheat guard;
 * ``off`` (code 0): heating off (supply at its minimum, no flow), with a frost guard.
+
+``none`` (code 3, ``routine``) is routine operation, what a real building's logs hold: the rule-based controller of
+the loop (:class:`emulator.rbc.RuleBasedController`: heating curve and a PI valve per zone) on the occupancy
+schedule's comfort bounds (:func:`emulator.comfort.comfort_bounds`, default :class:`ComfortConfig` bands, in the
+occupants' local time), throughout, warm-up included; no random set-points, steps or heating-off segments.
 
 Row k of the dataset holds the time t_k, the measured outputs y(t_k), the inputs applied over [t_k, t_k + ts) and the
 disturbances at t_k, so that y[k+1] follows from (y[k], u[k], d[k]).
@@ -18,16 +24,20 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
 from emulator.building import Building
+from emulator.comfort import ComfortConfig, comfort_bounds
 from emulator.disturbances import Disturbances
+from emulator.loop import Observation
+from emulator.rbc import RbcConfig, RuleBasedController
 
 __all__ = [
+    "EXCITATIONS",
     "MODE_CODES",
     "DatasetError",
     "ExcitationConfig",
@@ -38,7 +48,7 @@ __all__ = [
     "write_dataset",
 ]
 
-MODE_CODES = {"off": 0, "thermostat": 1, "excitation": 2}
+MODE_CODES = {"off": 0, "thermostat": 1, "excitation": 2, "routine": 3}
 
 
 class DatasetError(ValueError):
@@ -113,14 +123,28 @@ def split_rows(n: int) -> dict[str, list[int]]:
     return {"train": [0, n // 3], "dev": [n // 3, 2 * n // 3], "test": [2 * n // 3, n]}
 
 
-class _Excitation:
-    """The mode schedule and the input law of each mode."""
+class _Law(Protocol):
+    """How the generator drives the plant: inputs (nu,) at disturbance row ``k`` for measured outputs ``y`` (nz,)
+    degC; ``warmup`` for the discarded steps before row 0. ``mode`` names the mode of the last call."""
 
-    def __init__(self, building: Building, config: ExcitationConfig, rng: np.random.Generator, ts: float):
+    mode: str
+
+    def __call__(self, k: int, y: np.ndarray, *, warmup: bool) -> np.ndarray: ...
+
+
+class _Excitation:
+    """``mixed``: the mode schedule and the input law of each mode (module docstring)."""
+
+    def __init__(self, building: Building, disturbances: Disturbances, *, config: ExcitationConfig,
+                 rng: np.random.Generator, utc_offset_h: float):
         self.hyd = building.hydronics
         self.cfg = config
         self.rng = rng
-        self.ts_h = ts / 3600.0
+        self.ts_h = building.envelope.ts / 3600.0
+        times = disturbances.times
+        self.local_hour = ((times.hour + times.minute / 60.0 + utc_offset_h) % 24.0).to_numpy()
+        self.ambient = disturbances.values[:, building.envelope.ambient_index]
+        self.warming = True
         nz = self.hyd.nz
         self.mode = "thermostat"
         self.left = 0
@@ -155,7 +179,14 @@ class _Excitation:
         supply = top + self.cfg.heating_curve_offset + self.cfg.heating_curve_slope * max(top - ambient, 0.0)
         return float(np.clip(supply, self.hyd.supply_min, self.hyd.supply_max))
 
-    def __call__(self, y: np.ndarray, ambient: float, local_hour: float, *, forced: str | None = None) -> np.ndarray:
+    def __call__(self, k: int, y: np.ndarray, *, warmup: bool) -> np.ndarray:
+        """Inputs (nu,) at row ``k`` for measured y (nz,) degC; the warm-up is thermostat operation."""
+        if self.warming and not warmup:
+            self.warming, self.left = False, 0  # row 0 starts a new random segment
+        return self._inputs(y, float(self.ambient[k]), float(self.local_hour[k]),
+                            forced="thermostat" if warmup else None)
+
+    def _inputs(self, y: np.ndarray, ambient: float, local_hour: float, *, forced: str | None) -> np.ndarray:
         """Inputs (nu,) for measured y (nz,) degC, ambient degC, local hour of day."""
         if self.left <= 0 or (forced is not None and self.mode != forced):
             self._new_segment(forced)
@@ -191,41 +222,74 @@ class _Excitation:
         return np.concatenate([[hyd.supply_min], np.zeros(hyd.nz)])
 
 
-def generate_dataset(building: Building, disturbances: Disturbances, *, steps: int,
-                     config: ExcitationConfig = ExcitationConfig(), seed: int = 0,
-                     utc_offset_h: float = 0.0, progress: bool = True) -> pd.DataFrame:
-    """Run the excitation for ``steps`` rows of ``disturbances`` (T >= steps) and return the dataset frame.
+class _Routine:
+    """``none``: the loop's rule-based controller on the occupancy schedule, warm-up included (module docstring)."""
 
-    Columns as in :func:`column_names`, plus ``time`` (ISO 8601, UTC). ``utc_offset_h`` places the night
-    set-back in local time. The building is reset to its envelope's x0 and then warmed up (see
-    :class:`ExcitationConfig`).
+    mode = "routine"
+
+    def __init__(self, building: Building, disturbances: Disturbances, *, config: ExcitationConfig,
+                 rng: np.random.Generator, utc_offset_h: float):
+        env = building.envelope
+        self.rbc = RuleBasedController(building.hydronics, ts=env.ts, ambient_column=0)  # measured: ambient first
+        self.comfort = ComfortConfig(timezone=_fixed_offset_zone(utc_offset_h))
+        self.lower, self.upper = comfort_bounds(env.zone_names, disturbances.times, config=self.comfort)
+        self.ahead = int(round(self.rbc.config.preheat_h * 3600.0 / env.ts)) + 1  # the rows its set-point reads
+        self.disturbances = disturbances
+
+    def __call__(self, k: int, y: np.ndarray, *, warmup: bool) -> np.ndarray:
+        rows = slice(k, k + self.ahead + 1)
+        measured = self.disturbances.measured
+        obs = Observation(k=k, time=self.disturbances.times[k], y=np.asarray(y, dtype=float), history=y[None],
+                          lower=self.lower[rows], upper=self.upper[rows], forecast=measured[k:k + 1],
+                          state=np.zeros(0), disturbances=self.disturbances.values[k:k + 1])
+        return self.rbc.step(obs)[0]
+
+
+EXCITATIONS: dict[str, type[_Law]] = {"mixed": _Excitation, "none": _Routine}
+"""``--excitation`` choices: how the generator drives the plant (module docstring)."""
+
+
+def _fixed_offset_zone(utc_offset_h: float) -> str:
+    """The fixed-offset time zone name of ``utc_offset_h`` hours east of UTC, e.g. ``UTC-05:00``."""
+    minutes = int(round(utc_offset_h * 60.0))
+    sign = "-" if minutes < 0 else "+"
+    return f"UTC{sign}{abs(minutes) // 60:02d}:{abs(minutes) % 60:02d}"
+
+
+def generate_dataset(building: Building, disturbances: Disturbances, *, steps: int,
+                     config: ExcitationConfig = ExcitationConfig(), excitation: str = "mixed", seed: int = 0,
+                     utc_offset_h: float = 0.0, progress: bool = True) -> pd.DataFrame:
+    """Drive the plant for ``steps`` rows of ``disturbances`` (T >= steps) and return the dataset frame.
+
+    ``excitation`` is a key of :data:`EXCITATIONS` (``config`` sets ``mixed``; its ``warmup_days`` applies to
+    both). Columns as in :func:`column_names`, plus ``time`` (ISO 8601, UTC). ``utc_offset_h`` places the night
+    set-back and the occupancy schedule in local time. The building is reset to its envelope's x0 and then warmed
+    up over the first ``config.warmup_days`` of disturbance rows (see :class:`ExcitationConfig`).
     """
+    if excitation not in EXCITATIONS:
+        raise DatasetError(f"excitation {excitation!r} is unknown; expected one of {sorted(EXCITATIONS)}")
     if steps < 1 or disturbances.steps < steps:
         raise DatasetError(f"steps must be in [1, {disturbances.steps}] (the disturbance rows), got {steps}")
     rng = np.random.default_rng(seed)
     env, hyd = building.envelope, building.hydronics
-    excite = _Excitation(building, config, rng, env.ts)
-    times = disturbances.times
-    local_hour = ((times.hour + times.minute / 60.0 + utc_offset_h) % 24.0).to_numpy()
-    ambient = disturbances.values[:, env.ambient_index]
+    law = EXCITATIONS[excitation](building, disturbances, config=config, rng=rng, utc_offset_h=utc_offset_h)
     y = building.reset()
     warmup = min(int(round(config.warmup_days * 86400.0 / env.ts)), steps)
     for k in range(warmup):
-        y = building.step(excite(y, ambient[k], local_hour[k], forced="thermostat"), disturbances.values[k])
+        y = building.step(law(k, y, warmup=True), disturbances.values[k])
     building.clipped_entries = 0
-    excite.left = 0
     nz, nu = env.nz, hyd.nu
     ys, us, heat, true = (np.empty((steps, nz)), np.empty((steps, nu)), np.empty((steps, nz)),
                           np.empty((steps, nz)))
     gas, modes = np.empty(steps), np.empty(steps, dtype=int)
     for k in tqdm(range(steps), desc="generate", unit="step", disable=not progress, mininterval=1.0):
         ys[k], true[k] = y, building.true_outputs
-        u = excite(y, ambient[k], local_hour[k])
+        u = law(k, y, warmup=False)
         y = building.step(u, disturbances.values[k])
         us[k], heat[k], gas[k] = building.last_u_applied, building.last_heat_w, building.last_gas_w
-        modes[k] = MODE_CODES[excite.mode]
+        modes[k] = MODE_CODES[law.mode]
     names = column_names(building, disturbances)
-    frame = pd.DataFrame({"time": [t.isoformat() for t in times[:steps]]})
+    frame = pd.DataFrame({"time": [t.isoformat() for t in disturbances.times[:steps]]})
     blocks = [(names["y"], ys), (names["u"], us), (names["d"], disturbances.measured[:steps]),
               (names["aux"][:nz], heat), (names["aux"][nz:nz + 1], gas[:, None]),
               (names["aux"][nz + 1:2 * nz + 1], true), (names["aux"][-1:], modes[:, None])]
@@ -259,6 +323,14 @@ def write_dataset(frame: pd.DataFrame, path: Path, *, building: Building, seed: 
     return sidecar
 
 
-def excitation_settings(config: ExcitationConfig) -> dict[str, Any]:
-    """The configuration as a JSON-ready dict, for the sidecar's ``source``."""
+def excitation_settings(config: ExcitationConfig, excitation: str = "mixed") -> dict[str, Any]:
+    """The settings of ``excitation`` (a key of :data:`EXCITATIONS`) as a JSON-ready dict, for the sidecar's
+    ``source``: the configuration for ``mixed``; the controller's and the comfort bands' for ``none``."""
+    if excitation not in EXCITATIONS:
+        raise DatasetError(f"excitation {excitation!r} is unknown; expected one of {sorted(EXCITATIONS)}")
+    if excitation == "none":
+        comfort = {key: value for key, value in asdict(ComfortConfig()).items() if key != "timezone"}
+        parts = {"controller": "rbc", **asdict(RbcConfig()), "comfort": comfort,
+                 "warmup_days": config.warmup_days}
+        return {key: list(value) if isinstance(value, tuple) else value for key, value in parts.items()}
     return {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(config).items()}

@@ -10,9 +10,12 @@ import pandas as pd
 import pytest
 
 from emulator.__main__ import main
-from emulator.dataset import DatasetError, ExcitationConfig, split_rows
+from emulator.building import Building
+from emulator.dataset import DatasetError, ExcitationConfig, generate_dataset, split_rows
+from emulator.disturbances import builtin_disturbances
 from emulator.envelope import save_envelope
 from emulator.house import builtin_house
+from emulator.hydronics import Hydronics
 
 ZONES = ("living", "kitchen", "bathroom", "bedroom_1", "bedroom_2", "bedroom_3")
 
@@ -191,3 +194,31 @@ def test_generate_places_the_set_back_at_the_given_utc_offset(tmp_path: Path) ->
     assert json.loads((tmp_path / "x.meta.json").read_text())["utc_offset_h"] == 0.0
     assert main([*args, "--utc-offset-h", "9"]) == 0
     assert json.loads((tmp_path / "x.meta.json").read_text())["utc_offset_h"] == 9.0
+
+
+def test_routine_operation_is_the_rule_based_controller_on_the_occupancy_schedule(tmp_path: Path) -> None:
+    out = tmp_path / "routine.csv"
+    assert main(["generate", "--days", "6", "--start", "2026-12-01T00:00:00+00:00", "--excitation", "none",
+                 "--out", str(out), "--no-plot"]) == 0
+    frame, meta = pd.read_csv(out), json.loads(out.with_name("routine.meta.json").read_text())
+    assert set(frame["aux:mode[code]"]) == {3}
+    assert meta["source"]["excitation_mode"] == "none" and meta["source"]["excitation"]["controller"] == "rbc"
+    assert meta["source"]["excitation"]["comfort"]["occupied_lower"] == 21.0
+    local = pd.to_datetime(frame["time"], utc=True).dt.tz_convert("UTC-05:00")  # Greensboro's standard time
+    evening = ((local.dt.hour >= 18) & (local.dt.hour < 22)).to_numpy()  # occupied on every day profile
+    living = frame["y:living[degC]"].to_numpy()
+    assert living[evening].min() > 20.3 and living[evening].mean() > 21.0  # held at 21 + margin
+    night = ((local.dt.hour >= 1) & (local.dt.hour < 4)).to_numpy()  # unoccupied: the 17 degC set-back
+    assert living[night].mean() < living[evening].mean() - 0.5
+    mixed = tmp_path / "mixed.csv"
+    assert main(["generate", "--days", "6", "--start", "2026-12-01T00:00:00+00:00", "--out", str(mixed),
+                 "--no-plot"]) == 0
+    assert set(pd.read_csv(mixed)["aux:mode[code]"]) != {3}
+
+
+def test_unknown_excitation_lists_the_valid_ones() -> None:
+    house = builtin_house(exterior_layers=1, interior_layers=1)
+    building = Building(house, Hydronics.for_envelope(house))
+    disturbances = builtin_disturbances(house, start=pd.Timestamp("2026-12-01T00:00:00+00:00"), steps=8)
+    with pytest.raises(DatasetError, match=r"^excitation 'random' is unknown; expected one of \['mixed', 'none'\]$"):
+        generate_dataset(building, disturbances, steps=8, excitation="random")
