@@ -146,15 +146,20 @@ def _set(column: str, value_where):
     (lambda f: f.drop(columns=[c for c in f.columns if c.startswith("y:")]), "no 'y:' columns"),
     (lambda f: f.rename(columns={"y:zone0[degC]": "zone0"}), "column 'zone0' is not of the form"),
     (lambda f: f.rename(columns={"y:zone0[degC]": "y:zone0[K]"}), "unit 'K', expected 'degC'"),
-    (_set("y:zone1[degC]", lambda f: f["y:zone1[degC]"].where(f.index != 17)),
-     "column 'y:zone1[degC]' has 1 NaN/non-numeric/infinite values (first at row 17"),
+    (_set("y:zone1[degC]", lambda f: f["y:zone1[degC]"].astype(object).where(f.index != 17, "err")),
+     "column 'y:zone1[degC]' has 1 non-numeric/infinite values (first at row 17, value 'err'); expected finite "
+     "numbers (or an empty cell for a gap)"),
+    (_set("u:mass_flow_zone0[kg/s]", lambda f: f["u:mass_flow_zone0[kg/s]"].where(f.index != 5, np.inf)),
+     "column 'u:mass_flow_zone0[kg/s]' has 1 non-numeric/infinite values (first at row 5, value 'inf')"),
+    (_set("d:ambient_temperature[degC]", lambda f: np.nan),
+     "column 'd:ambient_temperature[degC]' is empty in every row; expected measured values"),
     (_set("time", lambda f: f["time"].where(f.index != 40, "2026-01-01T10:07:00+00:00")),
      "irregular sampling: 'time' step at row 40"),
     (_set("time", lambda f: "yesterday"), "column 'time' at row 0 is 'yesterday', without a UTC offset"),
     (_set("time", lambda f: f["time"].str.replace("+00:00", "", regex=False)),
      "column 'time' at row 0 is '2026-01-01T00:00:00', without a UTC offset; expected ISO 8601 with one"),
-], ids=["no-time", "no-disturbance", "no-output", "bad-name", "bad-unit", "nan", "irregular", "bad-time",
-        "naive-time"])
+], ids=["no-time", "no-disturbance", "no-output", "bad-name", "bad-unit", "text", "inf", "all-empty", "irregular",
+        "bad-time", "naive-time"])
 def test_bad_dataset_errors_name_the_problem(rc_csv: Path, edit, message: str) -> None:
     _corrupt(rc_csv, edit)
     with pytest.raises(DatasetError) as info:
@@ -226,6 +231,76 @@ def test_too_few_samples_for_horizon(rc_csv: Path) -> None:
     with pytest.raises(DatasetError, match=r"split 'train' has 96 samples, too few for the horizon: expected at "
                                            r"least past_window \+ horizon = 64 \+ 40 = 104"):
         window_starts(ds, "train", past_window=64, horizon=40)
+
+
+def _with_gaps(path: Path, cells: dict[str, list[tuple[int, int]]]) -> Path:
+    """Empty the cells of each column in its row ranges [first, stop): gaps as the contract writes them."""
+    frame = pd.read_csv(path)
+    for column, ranges in cells.items():
+        for first, stop in ranges:
+            frame.loc[first:stop - 1, column] = np.nan
+    frame.to_csv(path, index=False)
+    return path
+
+
+GAPS = {"y:zone0[degC]": [(30, 42), (150, 151)], "u:mass_flow_zone1[kg/s]": [(100, 110)],
+        "d:global_horizontal_irradiance[W/m2]": [(240, 260)]}
+"""Gap rows of the 288-row rc_csv (splits 0-95, 96-191, 192-287): 30-41 (train), 100-109 and 150 (dev), 240-259
+(test)."""
+
+
+def test_empty_cells_are_gap_rows(rc_csv: Path) -> None:
+    ds = load_dataset(_with_gaps(rc_csv, GAPS))
+    expected = np.ones(288, dtype=bool)
+    for ranges in GAPS.values():
+        for first, stop in ranges:
+            expected[first:stop] = False
+    np.testing.assert_array_equal(ds.valid, expected)
+    assert int((~ds.valid).sum()) == 12 + 1 + 10 + 20
+    np.testing.assert_array_equal(data_module.valid_rows(ds, "dev"), np.r_[96:100, 110:150, 151:192])
+    assert np.isnan(ds.y[35, 0]) and np.isfinite(ds.y[35, 1])  # the other sensors of a gap row are kept
+    data_module.check_varies(ds)  # NaN neither hides nor fakes a constant column
+
+
+@pytest.mark.parametrize(("past_window", "horizon", "stride"), [(1, 1, 1), (8, 4, 1), (16, 20, 1), (3, 10, 4)],
+                         ids=["P1-N1", "P8-N4", "P16-N20", "P3-N10-stride4"])
+def test_windows_never_straddle_a_gap(rc_csv: Path, past_window: int, horizon: int, stride: int) -> None:
+    ds = load_dataset(_with_gaps(rc_csv, GAPS))
+    previous_stop = -1
+    for split in ("train", "dev", "test"):
+        starts = window_starts(ds, split, past_window=past_window, horizon=horizon, stride=stride)
+        start, stop = ds.split[split]
+        candidates = np.arange(start + past_window - 1, stop - horizon, stride)
+        clean = [t for t in candidates if ds.valid[t - past_window + 1:t + horizon + 1].all()]
+        np.testing.assert_array_equal(starts, clean)  # exactly the gap-free windows, in time order
+        assert len(starts) < len(candidates)  # every split holds a gap that costs windows
+        assert starts[0] - past_window + 1 > previous_stop  # the splits stay in time order, disjoint
+        previous_stop = int(starts[-1] + horizon)
+        w = make_windows(ds, split, past_window=past_window, horizon=horizon, stride=stride)
+        for array in (w.y_past, w.u, w.d, w.y_next):
+            assert np.isfinite(array).all()
+
+
+def test_a_split_whose_gaps_leave_no_window_is_refused(rc_csv: Path) -> None:
+    ds = load_dataset(_with_gaps(rc_csv, {"y:zone1[degC]": [(96 + 20, 96 + 21), (96 + 60, 96 + 61)]}))
+    with pytest.raises(DatasetError, match=r"^dataset split 'dev' \(rows 96 to 191\) has no window of past_window \+ "
+                                           r"horizon = 48 rows without a gap; its longest gap-free run is 39 rows "
+                                           r"\(2 gap rows\)$"):
+        data_module.check_windows(ds, past_window=16, horizon=32)
+    assert len(window_starts(ds, "dev", past_window=8, horizon=8)) == 5 + 24 + 20  # runs of 20, 39, 35 rows
+
+
+def test_baselines_and_the_free_run_skip_the_gaps(rc_csv: Path) -> None:
+    from training.baselines import fit_arx, persistence
+    from training.evaluation import free_run
+    ds = load_dataset(_with_gaps(rc_csv, GAPS))
+    arx = fit_arx(ds, lags=2)
+    assert np.isfinite(arx.theta).all()
+    rows, pred = free_run(persistence, ds, "test", past_window=4)
+    # runs 192-239 and 260-287 of the test split, each from its own first 4 rows
+    np.testing.assert_array_equal(rows, np.r_[196:240, 264:288])
+    np.testing.assert_array_equal(pred[:44], np.repeat(ds.y[195:196], 44, axis=0))
+    np.testing.assert_array_equal(pred[44:], np.repeat(ds.y[263:264], 24, axis=0))
 
 
 def test_missing_file(tmp_path: Path) -> None:

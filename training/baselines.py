@@ -54,13 +54,16 @@ class ArxModel:
 
 
 def fit_arx(dataset: Dataset, *, lags: int, ridge: float = 1e-6, split: str = "train") -> ArxModel:
-    """Fit :class:`ArxModel` by ridge least squares on the one-step transitions inside ``split``.
+    """Fit :class:`ArxModel` by ridge least squares on the one-step transitions inside ``split`` that read no gap
+    row (rows t-lags+1..t+1 all :attr:`Dataset.valid`).
 
     ``ridge`` is relative to the mean diagonal of the normal matrix. Raises :class:`DatasetError` if the split has
     fewer transitions than coefficients per output.
     """
     start, stop = dataset.split[split]
     t = np.arange(start + lags - 1, stop - 1)
+    invalid = np.concatenate([[0], np.cumsum(~dataset.valid)])  # gap rows before each row
+    t = t[invalid[t + 2] == invalid[t - lags + 1]]
     n_coef = lags * dataset.ny + dataset.nu + dataset.nd + 1
     if len(t) < n_coef:
         raise DatasetError(f"dataset split {split!r} has {len(t)} one-step transitions for ARX with lags={lags}, "

@@ -1,5 +1,9 @@
 """The dataset file (docs/contracts.md section 1): loading, validation and multi-step windows.
 
+Gaps: an empty cell in a ``y:``, ``u:`` or ``d:`` column marks a row that was not measured (a long gap of a real
+log, see ``python -m training ingest``). Such a row is invalid (:attr:`Dataset.valid`); windows never read one
+(:func:`window_starts`), and statistics of a split use its valid rows (:func:`valid_rows`).
+
 Errors: every problem with a dataset raises :class:`DatasetError` (a ``ValueError``) whose message names the file,
 the column or field, and what was expected.
 """
@@ -9,6 +13,7 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +23,7 @@ import pandas as pd
 from training.config import is_finite_number
 
 __all__ = ["KINDS", "Dataset", "DatasetError", "Windows", "check_varies", "check_windows", "hydronic_layout_problem",
-           "load_dataset", "make_windows", "meta_path_for", "window_starts"]
+           "load_dataset", "make_windows", "meta_path_for", "valid_rows", "window_starts"]
 
 KINDS: tuple[str, ...] = ("y", "u", "d", "aux")
 SPLITS: tuple[str, ...] = ("train", "dev", "test")
@@ -35,7 +40,8 @@ class Dataset:
 
     Arrays are float64 with time first: ``y`` (T, ny) degC, ``u`` (T, nu) input units, ``d`` (T, nd). Row t holds
     the outputs measured at ``times[t]`` and the inputs and disturbances acting from ``times[t]`` to
-    ``times[t + 1]``, so ``y[t + 1]`` is the first output that ``u[t]`` affects.
+    ``times[t + 1]``, so ``y[t + 1]`` is the first output that ``u[t]`` affects. A gap row holds NaN (see
+    :attr:`valid`).
     """
 
     times: np.ndarray
@@ -66,6 +72,11 @@ class Dataset:
     """The occupants' local (standard) time minus UTC, h, from the sidecar's ``utc_offset_h`` (0 without): where
     their day begins, for the comfort schedules of policy training."""
 
+    @cached_property
+    def valid(self) -> np.ndarray:
+        """(T,) bool: row t is measured (every y, u and d value finite); False in a gap."""
+        return np.isfinite(self.y).all(axis=1) & np.isfinite(self.u).all(axis=1) & np.isfinite(self.d).all(axis=1)
+
     @property
     def ny(self) -> int:
         return int(self.y.shape[1])
@@ -91,8 +102,9 @@ def meta_path_for(path: Path) -> Path:
 def load_dataset(path: Path) -> Dataset:
     """Read and validate a dataset CSV (and its ``.meta.json`` sidecar if present).
 
-    Raises :class:`DatasetError` for a missing file, unparsable or missing columns, non-finite values, an irregular
-    time grid or one that disagrees with the sidecar's ``sampling_time_s``, and inconsistent sidecar fields.
+    Raises :class:`DatasetError` for a missing file, unparsable or missing columns, non-numeric or infinite values
+    (an empty cell is a gap), an irregular time grid or one that disagrees with the sidecar's ``sampling_time_s``,
+    and inconsistent sidecar fields.
     """
     path = Path(path)
     if not path.is_file():
@@ -195,14 +207,30 @@ class Windows:
 
 
 def window_starts(dataset: Dataset, split: str, *, past_window: int, horizon: int, stride: int = 1) -> np.ndarray:
-    """Row indices t of 'now' whose whole window [t-P+1, t+N] lies inside ``split``."""
+    """Row indices t of 'now' whose whole window [t-P+1, t+N] lies inside ``split`` and reads no gap row (every row
+    of it :attr:`Dataset.valid`), every ``stride``-th candidate from the split's first; increasing, so in time
+    order."""
     check_windows(dataset, past_window=past_window, horizon=horizon, splits=(split,))
+    return _gap_free_starts(dataset, split, past_window=past_window, horizon=horizon, stride=stride)
+
+
+def valid_rows(dataset: Dataset, split: str) -> np.ndarray:
+    """(T',) int64 indices of the rows of ``split`` that are not in a gap (:attr:`Dataset.valid`), in time order: the
+    rows a split's statistics (normalisation, operating point) are taken over."""
     start, stop = dataset.split[split]
-    return np.arange(start + past_window - 1, stop - horizon, stride, dtype=np.int64)
+    return start + np.flatnonzero(dataset.valid[start:stop]).astype(np.int64)
+
+
+def _gap_free_starts(dataset: Dataset, split: str, *, past_window: int, horizon: int, stride: int = 1) -> np.ndarray:
+    start, stop = dataset.split[split]
+    candidates = np.arange(start + past_window - 1, stop - horizon, stride, dtype=np.int64)
+    invalid = np.concatenate([[0], np.cumsum(~dataset.valid)])  # invalid[i] = gap rows before row i
+    return candidates[invalid[candidates + horizon + 1] == invalid[candidates - past_window + 1]]
 
 
 def check_windows(dataset: Dataset, *, past_window: int, horizon: int, splits: tuple[str, ...] = SPLITS) -> None:
-    """Raise :class:`DatasetError` if a split is too short for one window of P past and N future samples."""
+    """Raise :class:`DatasetError` if a split is too short for one window of P past and N future samples, or its
+    gaps leave none."""
     for split in splits:
         if split not in dataset.split:
             raise DatasetError(f"dataset has no split {split!r}; expected one of {sorted(dataset.split)}")
@@ -211,17 +239,24 @@ def check_windows(dataset: Dataset, *, past_window: int, horizon: int, splits: t
         if stop - start < needed:
             raise DatasetError(f"dataset split {split!r} has {stop - start} samples, too few for the horizon: expected"
                                f" at least past_window + horizon = {past_window} + {horizon} = {needed}")
+        if not len(_gap_free_starts(dataset, split, past_window=past_window, horizon=horizon)):
+            runs = np.diff(np.flatnonzero(np.diff(np.r_[0, dataset.valid[start:stop].astype(int), 0])))[::2]
+            raise DatasetError(f"dataset split {split!r} (rows {start} to {stop - 1}) has no window of past_window + "
+                               f"horizon = {needed} rows without a gap; its longest gap-free run is "
+                               f"{int(runs.max()) if len(runs) else 0} rows ({int((~dataset.valid[start:stop]).sum())} "
+                               f"gap rows)")
 
 
 def check_varies(dataset: Dataset, *, split: str = "train") -> None:
     """Raise :class:`DatasetError` naming the first output, input or disturbance column that is constant over
     ``split``: the model cannot learn the effect of (or on) a column that never moves there."""
     start, stop = dataset.split[split]
+    rows = valid_rows(dataset, split)
     for kind, values, names, units in (("y", dataset.y, dataset.output_names, dataset.output_units),
                                        ("u", dataset.u, dataset.input_names, dataset.input_units),
                                        ("d", dataset.d, dataset.disturbance_names, dataset.disturbance_units)):
-        part = values[start:stop]
-        constant = part.max(axis=0) == part.min(axis=0)
+        part = values[rows]
+        constant = part.max(axis=0, initial=-np.inf) == part.min(axis=0, initial=np.inf)
         if constant.any():
             j = int(np.flatnonzero(constant)[0])
             raise DatasetError(f"dataset column '{kind}:{names[j]}[{units[j]}]' is constant ({part[0, j]:g}) over "
@@ -281,21 +316,25 @@ def _parse_times(column: pd.Series, name: str) -> np.ndarray:
 
 
 def _numeric(frame: pd.DataFrame, columns: list[str], name: str) -> np.ndarray:
+    """The columns as (T, len(columns)) float64; an empty cell (NaN) is a gap, anything else must be finite."""
     out = np.empty((len(frame), len(columns)))
     for j, column in enumerate(columns):
         values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=float)
-        bad = ~np.isfinite(values)
+        bad = np.isinf(values) | (np.isnan(values) & frame[column].notna().to_numpy())
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
-            raise DatasetError(f"{name}: column {column!r} has {int(bad.sum())} NaN/non-numeric/infinite values "
-                               f"(first at row {row}, value {frame[column].iloc[row]!r}); expected finite numbers")
+            raise DatasetError(f"{name}: column {column!r} has {int(bad.sum())} non-numeric/infinite values "
+                               f"(first at row {row}, value {str(frame[column].iloc[row])!r}); expected finite numbers "
+                               f"(or an empty cell for a gap)")
+        if np.isnan(values).all():
+            raise DatasetError(f"{name}: column {column!r} is empty in every row; expected measured values")
         out[:, j] = values
     return out
 
 
 def _input_limits(meta: dict[str, Any], u: np.ndarray, nu: int, name: str) -> tuple[np.ndarray, np.ndarray]:
     if "input_min" not in meta and "input_max" not in meta:
-        return u.min(axis=0), u.max(axis=0)
+        return np.nanmin(u, axis=0), np.nanmax(u, axis=0)
     limits = []
     for key in ("input_min", "input_max"):
         value = meta.get(key)

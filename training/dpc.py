@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from training.closed_loop import closed_loop_states, rollout_starts
 from training.config import PolicyConfig
-from training.data import Dataset, hydronic_layout_problem
+from training.data import Dataset, hydronic_layout_problem, valid_rows
 from training.ensemble import PolicyEnsemble
 from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
@@ -51,8 +51,8 @@ class PolicyTrainingResult:
 
 def build_policy(dataset: Dataset, *, past_window: int, config: PolicyConfig) -> DPCPolicy:
     """A fresh policy for the dimensions of ``dataset``, normalised with its train split's statistics."""
-    start, stop = dataset.split["train"]
-    scaling = FeatureScaling.from_data(dataset.y[start:stop], dataset.d[start:stop], input_min=dataset.input_min,
+    rows = valid_rows(dataset, "train")  # gap rows (NaN) left out
+    scaling = FeatureScaling.from_data(dataset.y[rows], dataset.d[rows], input_min=dataset.input_min,
                                        input_max=dataset.input_max)
     return DPCPolicy(past_window=past_window, horizon=config.horizon, ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
                      scaling=scaling, hidden=config.hidden, activation=config.activation,

@@ -1,9 +1,10 @@
 """Evaluation of an identified model against the baselines on the test split.
 
 Metrics (all in K): N-step open-loop MAE and RMSE per zone over every test window, MAE by prediction step, the
-MAE of one free simulation over the whole test split, the eigenvalues of A against their band, and the input
-gains (steady-state gain and the response after N steps to a step of a quarter of each input's range) at the mean
-training operating point. A PNG shows predicted vs measured zone temperatures.
+MAE of one free simulation over the whole test split (one per gap-free run of it, if it has gaps), the eigenvalues
+of A against their band, and the input gains (steady-state gain and the response after N steps to a step of a
+quarter of each input's range) at the mean training operating point. A PNG shows predicted vs measured zone
+temperatures.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from training.baselines import ArxModel, persistence  # noqa: E402
-from training.data import Dataset, Windows, make_windows  # noqa: E402
+from training.data import Dataset, Windows, make_windows, valid_rows  # noqa: E402
 from training.ssm import NeuralSSM  # noqa: E402
 
 __all__ = ["Predictor", "evaluate", "format_report", "free_run", "open_loop_errors", "plot_predictions",
@@ -52,15 +53,24 @@ def open_loop_errors(predict: Predictor, windows: Windows) -> dict[str, Any]:
 
 
 def free_run(predict: Predictor, dataset: Dataset, split: str, *, past_window: int) -> tuple[np.ndarray, np.ndarray]:
-    """One simulation over the whole split from its first ``past_window`` outputs.
+    """One simulation over the whole split from its first ``past_window`` outputs; with gaps, one per gap-free run
+    of the split longer than ``past_window`` rows, each from its own first ``past_window`` outputs.
 
-    Returns (rows (T',), predictions (T', ny)) for the rows ``start + P .. stop - 1``.
+    Returns (rows (T',), predictions (T', ny)) for the rows ``start + P .. stop - 1`` (of each run).
     """
     start, stop = dataset.split[split]
-    now = start + past_window - 1
-    y_past = dataset.y[None, start:now + 1]
-    pred = predict(y_past, dataset.u[None, now:stop - 1], dataset.d[None, now:stop - 1])[0]
-    return np.arange(now + 1, stop), pred
+    edges = np.flatnonzero(np.diff(np.r_[0, dataset.valid[start:stop].astype(np.int8), 0]))
+    rows, preds = [], []
+    for first, end in zip(start + edges[::2], start + edges[1::2], strict=True):  # runs [first, end)
+        now = first + past_window - 1
+        if end - 1 <= now:
+            continue
+        y_past = dataset.y[None, first:now + 1]
+        preds.append(predict(y_past, dataset.u[None, now:end - 1], dataset.d[None, now:end - 1])[0])
+        rows.append(np.arange(now + 1, end))
+    if not rows:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, dataset.ny))
+    return np.concatenate(rows), np.concatenate(preds)
 
 
 def ssm_gains(model: NeuralSSM, u0: np.ndarray, d0: np.ndarray, *, step: np.ndarray, horizon: int) -> dict[str, Any]:
@@ -120,8 +130,8 @@ def evaluate(model: NeuralSSM, dataset: Dataset, *, arx: ArxModel, split: str = 
     eig = model.eigenvalues()
     moduli = np.sort(np.abs(eig))
     dt_h = dataset.sampling_time_s / 3600.0
-    start, stop = dataset.split["train"]
-    u0, d0 = dataset.u[start:stop].mean(0), dataset.d[start:stop].mean(0)
+    train = valid_rows(dataset, "train")
+    u0, d0 = dataset.u[train].mean(0), dataset.d[train].mean(0)
     step = 0.25 * (dataset.input_max - dataset.input_min)
     ssm = models["neural_ssm"]["mae_mean_k"]
     return {

@@ -34,6 +34,7 @@ from training.data import (
     check_varies,
     check_windows,
     make_windows,
+    valid_rows,
 )
 from training.ssm import NeuralSSM
 
@@ -87,8 +88,8 @@ def fit_normalization(model: NeuralSSM, dataset: Dataset) -> None:
     sees inputs in [0, 1] and f_u is zero with the heating off. Disturbances: per-column mean and standard deviation
     (1 for a constant column).
     """
-    start, stop = dataset.split["train"]
-    y, d = dataset.y[start:stop], dataset.d[start:stop]
+    rows = valid_rows(dataset, "train")  # gap rows (NaN) left out
+    y, d = dataset.y[rows], dataset.d[rows]
     y_scale = np.full(dataset.ny, max(float(np.sqrt(np.mean((y - y.mean(0)) ** 2))), 1e-3))
     u_range = dataset.input_max - dataset.input_min
     u_scale = np.where(u_range > 1e-12, u_range, 1.0)
