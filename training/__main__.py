@@ -8,6 +8,7 @@ import sys
 
 # command -> module; each module defines HELP (one line), add_arguments(parser) and run(args) -> int.
 COMMANDS: dict[str, str] = {
+    "ingest": "training.cli_ingest",
     "sysid": "training.cli_sysid",
     "policy": "training.cli_policy",
 }
@@ -16,7 +17,7 @@ COMMANDS: dict[str, str] = {
 def build_parser() -> argparse.ArgumentParser:
     """The parser with one subcommand per entry of ``COMMANDS``."""
     parser = argparse.ArgumentParser(prog="python -m training", description=(
-        'Identify the building model and learn the DPC policy.'
+        'Ingest a building\'s trend log, identify the building model and learn the DPC policy.'
     ))
     sub = parser.add_subparsers(dest="command", required=True, metavar="command")
     for name, module_name in COMMANDS.items():
