@@ -194,7 +194,7 @@ def test_the_quality_report(ingested: Path) -> None:
     assert points["ZN2.FLOW"]["coverage"] == pytest.approx(1 - 12 / 288, abs=1e-4)
     assert points["SUP.SP"]["coverage"] == 1.0 and points["ZN1.T"]["median_interval_s"] == pytest.approx(300, abs=20)
     glitch = points["ZN2.T"]["out_of_range"]
-    assert glitch["count"] == 1 and glitch["range"] == [0.0, 45.0]
+    assert glitch["count"] == 1 and glitch["range"] == [0.0, 45.0] and glitch["range_unit"] == "degC"
     assert glitch["first"]["value"] == 185.0 and glitch["first"]["time"].startswith("2026-01-05T08:00")
     text = points["OAT"]["not_numeric"]
     assert text["count"] == 1 and text["first"]["value"] == "---"

@@ -19,8 +19,8 @@ few minutes, and a points map (:class:`PointsMap`, JSON) that names each used po
 
 Rows before every point has started and after one has ended are cut. A row with any empty ``y``/``u``/``d`` cell is
 a gap row (``training.data``: windows never read one). The split is by time in thirds of the rows that are not in
-a gap. Flat-lined sensors (``y``/``d`` points whose logged value stays identical over at least ``flatline_h``) are
-reported, not removed.
+a gap. Flat-lined sensors (``y``/``d`` points whose logged value stays identical over at least ``flatline_h``; not
+an irradiance of 0, which is night) are reported, not removed.
 
 Errors: :class:`IngestError` (a ``ValueError``) names the map or log, the point and, for values, the log row, and
 what was expected: a map that is not valid JSON or misses a field, an unknown unit or rule, a point the log does not
@@ -346,6 +346,8 @@ def ingest(log: Path, points_map: PointsMap, *, map_name: str = "map", sampling_
         series[point] = on_grid
         if spec.kind in ("y", "d"):
             runs = _flatlines(kept["t"], values, flatline_h)
+            if UNITS[spec.unit][0] == "W/m2":
+                runs = [run for run in runs if run["value"] > 0]  # no irradiance at night is no stuck sensor
             report["flatlines"] = runs
             flatlines += [{"point": point, **run} for run in runs]
         points_report[point] = report
@@ -448,7 +450,7 @@ def _clean(point: str, spec: Point, rows: pd.DataFrame, name: str) -> tuple[np.n
     lo, hi = spec.range if spec.range is not None else default_range(
         spec.kind, target, nominal if spec.unit == "%" else None)
     outside = ~text & ((values < lo) | (values > hi))
-    report["out_of_range"] = {"count": int(outside.sum()), "range": [lo, hi]}
+    report["out_of_range"] = {"count": int(outside.sum()), "range": [lo, hi], "range_unit": target}
     if outside.any():
         i = int(np.flatnonzero(outside)[0])
         report["out_of_range"]["first"] = {"row": int(rows["row"].iloc[i]), "time": rows["t"].iloc[i].isoformat(),

@@ -43,8 +43,8 @@ def format_quality(report: dict[str, Any], *, max_gaps: int = 10) -> str:
         bad = entry["out_of_range"]
         if bad["count"]:
             first = bad["first"]
-            lines.append(f"  {point}: {bad['count']} values outside {bad['range']} dropped, first {first['value']:g} "
-                         f"{first['unit']} at log row {first['row']} ({first['time']})")
+            lines.append(f"  {point}: {bad['count']} values outside {bad['range']} {bad['range_unit']} dropped, first "
+                         f"{first['value']:g} {first['unit']} at log row {first['row']} ({first['time']})")
     for run in report["flatlines"]:
         lines.append(f"  {run['point']}: flat at {run['value']:g} for {run['hours']:.1f} h from {run['start']} "
                      f"(reported, not removed)")
