@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from training.closed_loop import closed_loop_states, rollout_starts
 from training.config import PolicyConfig
-from training.data import Dataset, hydronic_layout_problem, window_starts
+from training.data import Dataset, hydronic_layout_problem, valid_rows, window_starts
 from training.ensemble import PolicyEnsemble
 from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
 from training.observer import StateObserver
@@ -53,9 +53,9 @@ class PolicyTrainingResult:
 
 
 def build_policy(dataset: Dataset, *, sampler: ControlSampler, config: PolicyConfig) -> DPCPolicy:
-    """A fresh policy for the dimensions of ``dataset``, normalised with its train split's statistics (the states:
-    the observer's on every window of the train split)."""
-    start, stop = dataset.split["train"]
+    """A fresh policy for the dimensions of ``dataset``, normalised with its train split's statistics (gap rows
+    left out; the states: the observer's on every window of the train split)."""
+    train = valid_rows(dataset, "train")
     observer = sampler.observer
     rows = window_starts(dataset, "train", past_window=observer.past_window, horizon=config.horizon)
     noise = np.random.default_rng(0)
@@ -64,7 +64,7 @@ def build_policy(dataset: Dataset, *, sampler: ControlSampler, config: PolicyCon
     with torch.no_grad():
         output_map = (m.output_matrix() * m.y_scale[:, None]).double().numpy()
         output_bias = (m.output_map.bias * m.y_scale + m.y_mean).double().numpy()
-    scaling = FeatureScaling.from_data(dataset.y[start:stop], dataset.d[start:stop], states.numpy(),
+    scaling = FeatureScaling.from_data(dataset.y[train], dataset.d[train], states.numpy(),
                                        output_map=output_map, output_bias=output_bias,
                                        input_min=dataset.input_min, input_max=dataset.input_max)
     return DPCPolicy(state_size=observer.nx, horizon=config.horizon, ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
