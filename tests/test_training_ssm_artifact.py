@@ -48,7 +48,7 @@ def test_config_describes_columns_and_normalisation(saved) -> None:
     directory, model, dataset, _ = saved
     config = json.loads((directory / "config.json").read_text())
     assert config["format_version"] == FORMAT_VERSION
-    assert (config["ny"], config["nu"], config["nd"], config["nx"]) == (2, 3, 2, 5)
+    assert (config["ny"], config["nu"], config["nd"], config["nx"]) == (2, 3, 2, 7)  # 5 latent + 2 w
     assert (config["past_window"], config["horizon"], config["sampling_time_s"]) == (6, 4, 900.0)
     assert config["input_names"] == ["supply_temperature", "mass_flow_zone0", "mass_flow_zone1"]
     assert config["input_max"] == [70.0, 0.1, 0.1]

@@ -192,13 +192,14 @@ def test_step_response_gains_match_a_simulated_step() -> None:
         a = model.transition_matrix()
         x_ss = torch.linalg.solve(torch.eye(5, dtype=torch.float64) - a, model.input_contribution(u0))
         for j in range(3):
-            x = x_ss[None].clone()
+            x = torch.cat([x_ss, torch.zeros(2, dtype=torch.float64)])[None]  # no integrating disturbance
             stepped = u0.clone()
             stepped[j] += model.u_scale[j]
             for k in range(1, 25):
                 x = model.step(x, stepped[None], d0)
                 if k in (6, 24):
-                    change = (model.output(x) - model.output(x_ss[None]))[0] / model.y_scale
+                    change = (model.output(x) - model.output_map(x_ss[None]) * model.y_scale - model.y_mean)[0] \
+                        / model.y_scale
                     torch.testing.assert_close(gains[0, (6, 24).index(k), :, j], change)
 
 

@@ -25,16 +25,15 @@ import torch  # noqa: E402
 from training.baselines import ArxModel, persistence  # noqa: E402
 from training.data import Dataset, Windows, make_windows, valid_rows  # noqa: E402
 from training.ssm import NeuralSSM  # noqa: E402
+from training.sysid import HORIZONS  # noqa: E402
 
-__all__ = ["HORIZONS", "Predictor", "evaluate", "format_report", "free_run", "open_loop_errors", "plot_predictions",
+__all__ = ["Predictor", "evaluate", "format_report", "free_run", "open_loop_errors", "plot_predictions",
            "ssm_gains", "ssm_predictor"]
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """(y_past (B, P, ny), u_past (B, P, nu), d_past (B, P, nd), u (B, N, nu), d (B, N, nd)) -> y (B, N, ny) degC at
 steps t+1..t+N; the past window as in :class:`training.data.Windows`."""
 
-HORIZONS: tuple[int, ...] = (1, 32, 96, 192)
-"""Prediction horizons, steps, of the mean-MAE metrics (those beyond the model's N are left out)."""
 
 
 def ssm_predictor(model: NeuralSSM, *, chunk: int = 2048) -> Predictor:

@@ -2,7 +2,9 @@
 
 Loss per batch of windows (all on normalised outputs, ``(y - mean) / scale``):
 
-* prediction: MSE over the N-step open-loop rollout;
+* prediction: the mean over the horizons h of ``HORIZONS`` (up to N) of the MSE over the first h steps of the
+  open-loop rollout: the metric a controller's horizons see, so that the first steps (what the observer knows)
+  weigh as much as the long ones (what the slow modes decide);
 * observer (``observer_weight``): MSE of the output of the observed state against the current output;
 * contribution (``contribution_weight``): mean squared excess of |f_u(u)| and |f_d(d)| over ``contribution_bound``;
 * smoothness (``smoothness_weight``): mean squared latent change per step;
@@ -38,8 +40,22 @@ from training.data import (
 )
 from training.ssm import NeuralSSM
 
-__all__ = ["Batch", "TrainResult", "fit_normalization", "prediction_mse", "step_response_gains", "sysid_loss",
+__all__ = ["HORIZONS", "Batch", "TrainResult", "fit_normalization", "prediction_mse", "step_response_gains", "sysid_loss",
            "to_batch", "train_ssm"]
+
+
+HORIZONS: tuple[int, ...] = (1, 32, 96, 192)
+"""Prediction horizons, steps, of the loss and of the mean-MAE metrics (those beyond N are left out)."""
+
+
+def horizon_weights(steps: int) -> Tensor:
+    """(steps,) weights of the prediction steps whose weighted mean is the mean over ``HORIZONS`` (up to
+    ``steps``, and ``steps`` itself) of the mean over the first h steps; they sum to 1."""
+    horizons = sorted({h for h in HORIZONS if h <= steps} | {steps})
+    weights = torch.zeros(steps)
+    for h in horizons:
+        weights[:h] += 1.0 / (h * len(horizons))
+    return weights
 
 
 @dataclass(frozen=True)
@@ -111,7 +127,8 @@ def sysid_loss(model: NeuralSSM, batch: Batch, config: SysidConfig) -> tuple[Ten
     """Total training loss of a batch and its parts (floats: 'prediction', 'observer', 'contribution', 'smooth')."""
     out = model.rollout(*batch.past, batch.u, batch.d)
     scale = model.y_scale
-    prediction = (((out.y - batch.y_next) / scale) ** 2).mean()
+    per_step = (((out.y - batch.y_next) / scale) ** 2).mean(dim=(0, 2))
+    prediction = (per_step * horizon_weights(len(per_step)).to(per_step.dtype)).sum()
     observer = (((out.y_now - batch.y_past[:, -1]) / scale) ** 2).mean()
     bound = config.contribution_bound
     contribution = (torch.relu(out.input_part.abs() - bound) ** 2).mean() + \
@@ -149,13 +166,17 @@ def step_response_gains(model: NeuralSSM, u: Tensor, *, horizons: tuple[int | No
 
 
 def prediction_mse(model: NeuralSSM, batch: Batch, *, chunk: int = 4096) -> float:
-    """Normalised N-step prediction MSE of ``model`` on ``batch`` (no gradients)."""
-    total = 0.0
+    """Normalised prediction MSE of ``model`` on ``batch`` (no gradients), the steps weighted as in the loss
+    (:func:`horizon_weights`)."""
+    steps = batch.y_next.shape[1]
+    per_step = torch.zeros(steps, dtype=torch.float64)
     with torch.no_grad():
         for i in range(0, len(batch), chunk):
             part = batch[torch.arange(i, min(i + chunk, len(batch)))]
-            total += float((((model(*part.past, part.u, part.d) - part.y_next) / model.y_scale) ** 2).sum())
-    return total / (len(batch) * batch.y_next.shape[1] * batch.y_next.shape[2])
+            error = ((model(*part.past, part.u, part.d) - part.y_next) / model.y_scale) ** 2
+            per_step += error.double().sum(dim=(0, 2))
+    per_step /= len(batch) * batch.y_next.shape[2]
+    return float((per_step * horizon_weights(steps).double()).sum())
 
 
 def check_input_layout(dataset: Dataset, config: SysidConfig) -> None:
