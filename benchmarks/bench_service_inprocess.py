@@ -165,7 +165,7 @@ def torch_twin(policy: OnnxPolicy, hidden: tuple[int, ...], seed: int) -> Any:
         def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
             features = torch.cat([x.flatten(1) for x in inputs], dim=1)
             z = self.network((features - 21.0) * 0.2).reshape(-1, horizon, nu)
-            lower, upper = inputs[3], inputs[4]
+            lower, upper = inputs[INPUT_TENSORS.index("input_lower")], inputs[INPUT_TENSORS.index("input_upper")]
             return lower + torch.sigmoid(z) * (upper - lower)
 
     return Twin().eval()
@@ -273,12 +273,12 @@ async def run(args: argparse.Namespace) -> int:
 
             parsed = orjson.loads(body)
             raw = decode_request(body)
-            assert raw is not None and stack_raw([raw], policy.shapes, policy.default_bounds) is not None
+            assert raw is not None and stack_raw([raw], policy.shapes, policy.defaults) is not None
 
             parts = {
                 "fast: msgspec structure": _us(time_call(lambda: decode_request(body), args.repeats)),
                 "fast: numbers to arrays": _us(time_call(
-                    lambda: stack_raw([raw], policy.shapes, policy.default_bounds), args.repeats)),
+                    lambda: stack_raw([raw], policy.shapes, policy.defaults), args.repeats)),
                 "reference: orjson decode": _us(time_call(lambda: orjson.loads(body), args.repeats)),
                 "reference: np.array stack": _us(time_call(
                     lambda: [stack_field([parsed], f, policy.shapes[f], prefixes=("",)) for f in INPUT_TENSORS],

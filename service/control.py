@@ -40,6 +40,8 @@ __all__ = ["answer_batch", "answer_one", "predict_arrays", "predict_items"]
 
 logger = logging.getLogger("service.control")
 
+_STACK_ORDER = (*(field for field in INPUT_TENSORS if field != "past_disturbances"), "past_disturbances")
+"""``past_disturbances`` last: its default is each request's forecast row 0."""
 
 
 def _no_prefix(row: int) -> str:
@@ -69,10 +71,18 @@ def predict_arrays(policy: OnnxPolicy, arrays: Mapping[str, np.ndarray | None], 
 def predict_items(policy: OnnxPolicy, items: Sequence[Mapping[str, Any]], *, prefixes: Sequence[str],
                   metrics: Metrics, strict: bool) -> PolicyOutputs:
     """Stack the parsed items' arrays (checked against ``policy.shapes``; element by element if ``strict``) and
-    run one batched prediction."""
-    arrays = {field: stack_field(items, field, policy.shapes[field], prefixes=prefixes, strict=strict,
-                                 default=policy.default_bounds.get(field)) for field in INPUT_TENSORS}
-    return predict_arrays(policy, arrays, row_prefix=lambda row: prefixes[row], metrics=metrics)
+    run one batched prediction. Items that leave an optional field out get the policy's default for it (for
+    ``past_disturbances``, row 0 of their own forecast), unless every item leaves it out (then the policy fills
+    it in)."""
+    arrays: dict[str, np.ndarray | None] = {}
+    for field in _STACK_ORDER:
+        default = policy.defaults.get(field)
+        if field == "past_disturbances":
+            default = policy.past_disturbances_default(arrays["disturbance_forecast"])  # type: ignore[arg-type]
+        arrays[field] = stack_field(items, field, policy.shapes[field], prefixes=prefixes, strict=strict,
+                                    default=default)
+    return predict_arrays(policy, {field: arrays[field] for field in INPUT_TENSORS},
+                          row_prefix=lambda row: prefixes[row], metrics=metrics)
 
 
 def _payload(policy: OnnxPolicy, out: PolicyOutputs, row: int, request_id: str) -> dict[str, Any]:
@@ -103,7 +113,7 @@ def answer_one(body: bytes, *, registry: ModelRegistry, caller: Caller, metrics:
         policy = registry.get(item.model, visible=caller.models)
         state["model"] = policy.name
         caller.require_model(policy.name)
-        arrays = stack_raw([item], policy.shapes, policy.default_bounds)
+        arrays = stack_raw([item], policy.shapes, policy.defaults)
         if arrays is not None:
             out = predict_arrays(policy, arrays, row_prefix=_no_prefix, metrics=metrics, known_finite=True)
             return _payload(policy, out, 0, item.request_id or request_id)
@@ -160,7 +170,7 @@ def _answer_batch_raw(items: Sequence[RawRequest], *, registry: ModelRegistry, c
     stacked: list[tuple[OnnxPolicy, list[int], dict[str, np.ndarray | None]]] = []
     for name, rows in groups.items():
         policy = policies[name]
-        arrays = stack_raw([items[i] for i in rows], policy.shapes, policy.default_bounds)
+        arrays = stack_raw([items[i] for i in rows], policy.shapes, policy.defaults)
         if arrays is None:
             return None
         stacked.append((policy, rows, arrays))

@@ -7,13 +7,29 @@ Graph inputs (float32, batch dimension dynamic, physical units, shapes ``(batch,
 =====================  ==============  =================================================
 name                   shape           meaning
 =====================  ==============  =================================================
-past_outputs           (B, P, ny)      measured zone temperatures, degC, oldest first
+past_outputs           (B, P, ny)      measured zone temperatures, degC, oldest first, last row = now
+past_inputs            (B, P, nu)      inputs applied over the past P steps, input units, oldest first
+past_disturbances      (B, P, nd)      measured disturbances over the same P steps, their units
 output_lower           (B, N, ny)      lower comfort bound for the next N steps, degC
 output_upper           (B, N, ny)      upper comfort bound for the next N steps, degC
 input_lower            (B, N, nu)      lower input bound for the next N steps (input units)
 input_upper            (B, N, nu)      upper input bound for the next N steps (input units)
 disturbance_forecast   (B, N, nd)      forecast of the measured disturbances (their units)
 =====================  ==============  =================================================
+
+The past rows are aligned step by step: ``past_inputs`` row i is the input that acted from the time of
+``past_outputs`` row i-1 up to the time of ``past_outputs`` row i, so its last row is the input applied over the
+last step, which led to the current measurement (``past_outputs`` row P-1); ``past_disturbances`` row i is the
+measured disturbance over the step of ``past_inputs`` row i. The graph's state observer runs the identified model
+over them. A request may leave both out: the service then fills ``past_inputs`` with the metadata's
+``past_input_default`` on every row and ``past_disturbances`` with row 0 of ``disturbance_forecast`` on every row.
+
+``metadata_props`` (all required): ``dpc_schema_version`` (:data:`SCHEMA_VERSION`; a model of another version is
+refused), ``model_version``, ``ssm_sha256``, the dimensions ``past_window`` (P), ``horizon`` (N), ``ny``, ``nu``,
+``nd``, ``sampling_time_s``, the names and units of outputs, inputs and disturbances, the physical input limits
+``input_min``/``input_max`` and ``past_input_default`` (nu numbers, input units: what the service fills in for a
+request without ``past_inputs``; the exporter writes the mean applied input of the identification data), and
+``training_settings`` (a JSON object).
 
 Graph output: ``controls`` (B, N, nu), physical input units, row 0 = the action to apply now. The graph does
 not clip: the service clips into the request's input bounds.
@@ -37,10 +53,12 @@ __all__ = [
     "encode_metadata",
 ]
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
 
 INPUT_TENSORS: tuple[str, ...] = (
     "past_outputs",
+    "past_inputs",
+    "past_disturbances",
     "output_lower",
     "output_upper",
     "input_lower",
@@ -59,6 +77,7 @@ LIST_KEYS: tuple[str, ...] = (
     "input_units",
     "input_min",
     "input_max",
+    "past_input_default",
     "disturbance_names",
     "disturbance_units",
 )
@@ -72,9 +91,14 @@ _LIST_LENGTH = {
     "input_units": "nu",
     "input_min": "nu",
     "input_max": "nu",
+    "past_input_default": "nu",
     "disturbance_names": "nd",
     "disturbance_units": "nd",
 }
+
+
+_NUMBER_LISTS = ("input_min", "input_max", "past_input_default")
+"""List keys that hold numbers (the others hold strings)."""
 
 
 class MetadataError(ValueError):
@@ -98,14 +122,14 @@ def decode_metadata(props: Mapping[str, str]) -> dict[str, Any]:
     Returns a dict with ints for ``INT_KEYS``, a float for ``sampling_time_s``, lists for ``LIST_KEYS`` and a
     dict for ``training_settings``. Raises :class:`MetadataError` naming the key and what was expected.
     """
+    version = props.get("dpc_schema_version")
+    if version is not None and version != SCHEMA_VERSION:  # first: an older model also lacks the newer keys
+        raise MetadataError(f"metadata 'dpc_schema_version' is {version!r}, expected {SCHEMA_VERSION!r} (graph "
+                            f"inputs {list(INPUT_TENSORS)}); export the policy again with this version")
     missing = [key for key in METADATA_KEYS if key not in props]
     if missing:
         raise MetadataError(f"ONNX metadata is missing keys {missing}; expected all of {list(METADATA_KEYS)}")
     out: dict[str, Any] = {key: props[key] for key in STRING_KEYS}
-    if out["dpc_schema_version"] != SCHEMA_VERSION:
-        raise MetadataError(
-            f"metadata 'dpc_schema_version' is {out['dpc_schema_version']!r}, expected {SCHEMA_VERSION!r}"
-        )
     for key in INT_KEYS:
         try:
             out[key] = int(props[key])
@@ -130,7 +154,7 @@ def decode_metadata(props: Mapping[str, str]) -> dict[str, Any]:
         if not isinstance(value, list) or len(value) != out[dim]:
             raise MetadataError(f"metadata {key!r} must be a list of {dim}={out[dim]} entries, got {value!r}")
     for key in _LIST_LENGTH:
-        if key not in ("input_min", "input_max") and not all(isinstance(v, str) for v in out[key]):
+        if key not in _NUMBER_LISTS and not all(isinstance(v, str) for v in out[key]):
             raise MetadataError(f"metadata {key!r} must be a list of strings, got {out[key]!r}")
     if not isinstance(out["training_settings"], dict):
         raise MetadataError("metadata 'training_settings' must be a JSON object")
@@ -138,6 +162,9 @@ def decode_metadata(props: Mapping[str, str]) -> dict[str, Any]:
         if not (_is_number(lo) and _is_number(hi) and math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise MetadataError(f"metadata input limits for {name!r} must be finite numbers with min <= max, "
                                 f"got {lo}, {hi}")
+    for value, name in zip(out["past_input_default"], out["input_names"], strict=True):
+        if not (_is_number(value) and math.isfinite(value)):
+            raise MetadataError(f"metadata 'past_input_default' for {name!r} must be a finite number, got {value!r}")
     return out
 
 

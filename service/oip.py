@@ -45,7 +45,7 @@ class InferRequest:
     request_id: str | None
     """The request's ``id``, if given."""
     arrays: dict[str, np.ndarray | None]
-    """(B, time, dim) float32 per graph input; None for an input bound left out."""
+    """(B, time, dim) float32 per graph input; None for an optional input left out."""
     binary_output: bool
     """Whether the controls are to be answered as binary tensor data."""
 
@@ -152,7 +152,7 @@ def parse_infer_request(body: bytes, *, header_length: str | None, policy: OnnxP
     missing = [n for n in INPUT_TENSORS if arrays[n] is None and n not in OPTIONAL_TENSORS]
     if missing:
         raise InvalidInput(f"inputs: missing tensors {missing}; expected {list(INPUT_TENSORS)} "
-                           "(input_lower/input_upper optional)")
+                           f"({'/'.join(n for n in INPUT_TENSORS if n in OPTIONAL_TENSORS)} optional)")
     batch = {n: a.shape[0] for n, a in arrays.items() if a is not None}
     if len(set(batch.values())) != 1:
         raise InvalidInput(f"inputs: expected one batch size B for every tensor, got {batch}")

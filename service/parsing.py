@@ -32,8 +32,10 @@ __all__ = [
     "string_field",
 ]
 
-OPTIONAL_TENSORS: frozenset[str] = frozenset({"input_lower", "input_upper"})
-"""Inputs a request may leave out; they default to the model's physical limits."""
+OPTIONAL_TENSORS: frozenset[str] = frozenset({"past_inputs", "past_disturbances", "input_lower", "input_upper"})
+"""Inputs a request may leave out; the policy fills them in (``OnnxPolicy.predict``): the input bounds with the
+model's physical limits, ``past_inputs`` with its ``past_input_default``, ``past_disturbances`` with row 0 of the
+request's ``disturbance_forecast``."""
 CONTROL_FIELDS: frozenset[str] = frozenset({*INPUT_TENSORS, "model", "request_id"})
 """The fields of a ControlRequest."""
 
@@ -146,10 +148,10 @@ def stack_field(items: Sequence[Mapping[str, Any]], field: str, shape: tuple[int
                 prefixes: Sequence[str], default: np.ndarray | None = None, strict: bool = False) -> np.ndarray | None:
     """``field`` of every item stacked into a (B, time, dim) numeric array (float64 or int; the policy casts it).
 
-    ``default`` (time, dim) fills items that leave the field out (only for ``OPTIONAL_TENSORS``); returns None
-    when every item leaves an optional field out. ``strict`` checks every element's type in Python (needed when
-    the body may hold booleans, see :func:`may_hold_booleans`). Raises :class:`InvalidInput` naming
-    ``prefixes[i] + field``.
+    ``default`` (time, dim), or (B, time, dim) with one row per item, fills the items that leave the field out (only
+    for ``OPTIONAL_TENSORS``; zeros if None); returns None when every item leaves an optional field out. ``strict``
+    checks every element's type in Python (needed when the body may hold booleans, see :func:`may_hold_booleans`).
+    Raises :class:`InvalidInput` naming ``prefixes[i] + field``.
     """
     values = [item.get(field) for item in items]
     missing = [i for i, value in enumerate(values) if value is None]
@@ -158,8 +160,9 @@ def stack_field(items: Sequence[Mapping[str, Any]], field: str, shape: tuple[int
             raise InvalidInput(f"{prefixes[missing[0]]}{field}: required, expected shape {shape}, got nothing")
         if len(missing) == len(values):
             return None
-        fill = (default if default is not None else np.zeros(shape)).tolist()
-        values = [fill if value is None else value for value in values]
+        fill = np.zeros(shape) if default is None else np.asarray(default)
+        values = [(fill if fill.ndim == 2 else fill[i]).tolist() if value is None else value
+                  for i, value in enumerate(values)]
     try:
         stacked = np.array(values)  # one C call for the whole batch; dtype tells numbers from anything else
     except (ValueError, TypeError):

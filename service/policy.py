@@ -1,8 +1,9 @@
 """``OnnxPolicy``: one exported policy behind ``predict(inputs) -> outputs``, with the service's hard guarantees.
 
-``predict`` runs ``_pre_process`` (check finiteness and lower <= upper, default and intersect the input bounds with
-the model's physical limits), ``_run`` (one onnxruntime call for the whole batch) and ``_post_process`` (replace
-a non-finite row by the fallback, clip into the bounds, count the clipped entries). Whatever the network does,
+``predict`` runs ``_pre_process`` (fill in the optional inputs a request left out, check finiteness and
+lower <= upper, intersect the input bounds with the model's physical limits), ``_run`` (one onnxruntime call for
+the whole batch) and ``_post_process`` (replace a non-finite row by the fallback, clip into the bounds, count the
+clipped entries). Whatever the network does,
 every returned control is finite and inside the request's input bounds and the model's physical limits.
 
 Shapes are (batch, time, dim) everywhere: P = past_window, N = horizon.
@@ -29,6 +30,9 @@ __all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "float32_inside", "probe_
 _FLOAT32 = np.dtype(np.float32)
 _BOUND_PAIRS: tuple[tuple[str, str], ...] = (("output_lower", "output_upper"), ("input_lower", "input_upper"))
 _BOUND_NAMES = tuple(name for pair in _BOUND_PAIRS for name in pair)
+_CHECK_ORDER = (*(name for name in INPUT_TENSORS if name != "past_disturbances"), "past_disturbances")
+"""The order in which inputs are checked for finiteness: ``past_disturbances`` last, since its default is
+``disturbance_forecast``'s row 0 (a fault there is reported as the forecast's)."""
 
 FALLBACKS: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "midpoint": lambda lower, upper: 0.5 * (lower + upper),
@@ -127,6 +131,8 @@ class OnnxPolicy:
         """(nu,) float32 physical limits, rounded inwards (:func:`float32_inside`)."""
         self.shapes: dict[str, tuple[int, int]] = {
             "past_outputs": (self.past_window, self.ny),
+            "past_inputs": (self.past_window, self.nu),
+            "past_disturbances": (self.past_window, self.nd),
             "output_lower": (self.horizon, self.ny),
             "output_upper": (self.horizon, self.ny),
             "input_lower": (self.horizon, self.nu),
@@ -134,18 +140,24 @@ class OnnxPolicy:
             "disturbance_forecast": (self.horizon, self.nd),
         }
         """(time, dim) of each graph input, without the batch dimension."""
-        self.default_bounds: dict[str, np.ndarray] = {
+        self.past_input_default = np.asarray(metadata["past_input_default"], dtype=np.float32)
+        """(nu,) float32: the input assumed on every past step of a request without ``past_inputs``."""
+        self.defaults: dict[str, np.ndarray] = {
+            "past_inputs": np.broadcast_to(self.past_input_default, (self.past_window, self.nu)),
             "input_lower": np.broadcast_to(self.input_min, (self.horizon, self.nu)),
             "input_upper": np.broadcast_to(self.input_max, (self.horizon, self.nu)),
         }
-        """(N, nu) input bounds of a request that leaves them out: the physical limits on every step."""
+        """(time, dim) of the optional inputs whose default is the same for every request: ``past_inputs``
+        (``past_input_default`` on every row) and the input bounds (the physical limits on every step). The
+        default of ``past_disturbances`` is each request's own (:meth:`past_disturbances_default`)."""
         self.info = ModelInfo(
             name=name, version=self.version, sha256=sha256, past_window=self.past_window, horizon=self.horizon,
             sampling_time_s=metadata["sampling_time_s"], ny=self.ny, nu=self.nu, nd=self.nd,
             output_names=metadata["output_names"], output_units=metadata["output_units"],
             input_names=metadata["input_names"], input_units=metadata["input_units"],
             input_min=metadata["input_min"], input_max=metadata["input_max"],
-            disturbance_names=metadata["disturbance_names"], disturbance_units=metadata["disturbance_units"],
+            past_input_default=metadata["past_input_default"], disturbance_names=metadata["disturbance_names"],
+            disturbance_units=metadata["disturbance_units"],
         )
         self.ref = {"name": name, "version": self.version, "sha256": sha256}
         """The ``model`` object of a ControlResponse, prebuilt."""
@@ -220,13 +232,20 @@ class OnnxPolicy:
         """Controls for a batch.
 
         ``inputs`` maps each name of ``INPUT_TENSORS`` to an array (B, time, dim) already of the shapes in
-        :attr:`shapes`; ``input_lower``/``input_upper`` may be None (the physical limits). Raises
+        :attr:`shapes`; the optional ones may be None: ``input_lower``/``input_upper`` (the physical limits),
+        ``past_inputs`` (``past_input_default`` on every row), ``past_disturbances`` (row 0 of
+        ``disturbance_forecast`` on every row). Raises
         :class:`InvalidInput` naming the field (prefixed by ``row_prefix(row)``) for non-finite values or
         lower > upper. ``known_finite``: the caller has checked that every given value is finite and within
         float32's range (the fast path's magnitude check, < 2**53, does), so that pass over the inputs is skipped.
         """
         feed = self._pre_process(inputs, row_prefix=row_prefix, known_finite=known_finite)
         return self._post_process(self._run(feed), feed)
+
+    def past_disturbances_default(self, forecast: np.ndarray) -> np.ndarray:
+        """``past_disturbances`` (B, P, nd) of requests that leave them out: row 0 of each request's
+        ``disturbance_forecast`` (B, N, nd) on every past row (the measured disturbances now, held)."""
+        return np.broadcast_to(forecast[:, :1], (forecast.shape[0], self.past_window, self.nd))
 
     def _pre_process(self, inputs: Mapping[str, np.ndarray | None], *, row_prefix: Callable[[int], str],
                      known_finite: bool) -> dict[str, np.ndarray]:
@@ -235,10 +254,10 @@ class OnnxPolicy:
         for field in INPUT_TENSORS:
             value = inputs.get(field)
             if value is None:
-                if field == "input_lower":
-                    value = np.broadcast_to(self.input_min, (batch, self.horizon, self.nu))
-                elif field == "input_upper":
-                    value = np.broadcast_to(self.input_max, (batch, self.horizon, self.nu))
+                if field in self.defaults:
+                    value = np.broadcast_to(self.defaults[field], (batch, *self.shapes[field]))
+                elif field == "past_disturbances" and inputs.get("disturbance_forecast") is not None:
+                    value = self.past_disturbances_default(inputs["disturbance_forecast"])  # type: ignore[arg-type]
                 else:
                     raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
             if value.dtype is not _FLOAT32:  # the native float32 dtype is a singleton
@@ -249,7 +268,7 @@ class OnnxPolicy:
                         value = value.astype(np.float32)
             feed[field] = np.ascontiguousarray(value)
         if not known_finite and not self._all_finite(feed):
-            for field in INPUT_TENSORS:
+            for field in _CHECK_ORDER:  # a default taken from another input blames that input
                 finite = np.isfinite(feed[field])
                 if not finite.all():
                     row, t, j = np.argwhere(~finite)[0]
@@ -317,11 +336,14 @@ class OnnxPolicy:
 
 
 def probe_inputs(policy: OnnxPolicy) -> dict[str, np.ndarray]:
-    """A batch of one plausible request: past outputs 21 degC, band [20, 23] degC, the physical input limits,
-    zero disturbances (shapes from the policy's metadata)."""
+    """A batch of one plausible request: past outputs 21 degC, past inputs the model's ``past_input_default``,
+    band [20, 23] degC, the physical input limits, zero disturbances, past and forecast (shapes from the policy's
+    metadata)."""
     n, p = policy.horizon, policy.past_window
     return {
         "past_outputs": np.full((1, p, policy.ny), 21.0, dtype=np.float32),
+        "past_inputs": np.broadcast_to(policy.past_input_default, (1, p, policy.nu)).astype(np.float32),
+        "past_disturbances": np.zeros((1, p, policy.nd), dtype=np.float32),
         "output_lower": np.full((1, n, policy.ny), 20.0, dtype=np.float32),
         "output_upper": np.full((1, n, policy.ny), 23.0, dtype=np.float32),
         "input_lower": np.broadcast_to(policy.input_min, (1, n, policy.nu)).astype(np.float32),

@@ -34,6 +34,7 @@ import orjson
 import simdjson
 
 from service.model_contract import INPUT_TENSORS
+from service.parsing import OPTIONAL_TENSORS
 
 __all__ = ["FLOAT64_FIELDS", "RawBatch", "RawRequest", "decode_batch", "decode_request", "stack_raw"]
 
@@ -49,6 +50,8 @@ class RawRequest(msgspec.Struct, forbid_unknown_fields=True):
     """A ControlRequest with its numeric fields as JSON text (empty when absent)."""
 
     past_outputs: msgspec.Raw = _ABSENT
+    past_inputs: msgspec.Raw = _ABSENT
+    past_disturbances: msgspec.Raw = _ABSENT
     output_lower: msgspec.Raw = _ABSENT
     output_upper: msgspec.Raw = _ABSENT
     input_lower: msgspec.Raw = _ABSENT
@@ -142,8 +145,10 @@ def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]]
     2**53): float32, the bounds float64 (:data:`FLOAT64_FIELDS`); or None if not sure.
 
     ``shapes`` gives (time, dim) per field of ``INPUT_TENSORS``; ``defaults`` (time, dim) fills the items that
-    leave an optional field out; a field that every item leaves out is None (the policy applies its limits). A
-    required field left out, or anything else :func:`stack_raw` is not sure of, answers None.
+    leave an optional field out; an optional field that every item leaves out is None (the policy fills it in). A
+    required field left out, an optional one left out by some items only and without a default here
+    (``past_disturbances``, whose default is each request's own forecast row), or anything else :func:`stack_raw`
+    is not sure of, answers None.
     """
     batch = len(items)
     texts: list[msgspec.Raw | bytes] = []
@@ -151,12 +156,14 @@ def stack_raw(items: Sequence[RawRequest], shapes: Mapping[str, tuple[int, int]]
     for field in INPUT_TENSORS:
         raws: list[msgspec.Raw | bytes] = [getattr(item, field) for item in items]
         if not all(raws) or _NULL in raws:  # an absent field is an empty Raw; null counts as absent
-            default = defaults.get(field)
-            absent = [i for i, raw in enumerate(raws) if not raw or raw == _NULL]
-            if default is None:
+            if field not in OPTIONAL_TENSORS:
                 return None
+            absent = [i for i, raw in enumerate(raws) if not raw or raw == _NULL]
             if len(absent) == batch:
                 continue
+            default = defaults.get(field)
+            if default is None:
+                return None
             fill = orjson.dumps(default.tolist())
             for i in absent:
                 raws[i] = fill

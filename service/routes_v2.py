@@ -22,7 +22,7 @@ from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
 from service.errors import ModelLoadError, ModelNotFound, NoModelLoaded
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
 from service.oip import HEADER_LENGTH, encode_response, parse_infer_request
-from service.parsing import read_body
+from service.parsing import OPTIONAL_TENSORS, read_body
 from service.policy import OnnxPolicy
 from service.registry import ModelRegistry
 from service.schemas import (
@@ -73,7 +73,8 @@ def _answers_probe(policy: OnnxPolicy) -> bool:
 
 
 def _tensor_metadata(policy: OnnxPolicy) -> tuple[list[V2TensorMetadata], list[V2TensorMetadata]]:
-    inputs = [V2TensorMetadata(name=name, datatype="FP32", shape=[-1, *policy.shapes[name]]) for name in INPUT_TENSORS]
+    inputs = [V2TensorMetadata(name=name, datatype="FP32", shape=[-1, *policy.shapes[name]],
+                               optional=name in OPTIONAL_TENSORS) for name in INPUT_TENSORS]
     outputs = [V2TensorMetadata(name=OUTPUT_TENSOR, datatype="FP32", shape=[-1, policy.horizon, policy.nu])]
     return inputs, outputs
 

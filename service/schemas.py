@@ -66,6 +66,19 @@ class ControlRequest(BaseModel):
     past_outputs: Matrix = Field(
         description="Measured zone air temperatures, degC, shape (P, ny), oldest row first, last row = now.",
     )
+    past_inputs: Matrix | None = Field(
+        default=None,
+        description="Inputs applied over the past P steps, input units, shape (P, nu), oldest row first: row i acted "
+        "from the time of past_outputs row i-1 to the time of past_outputs row i, so the last row is the input "
+        "applied over the last step (the one that led to the current measurement). Optional: without it the "
+        "service uses the model's past_input_default on every row and the state estimate is of lower quality.",
+    )
+    past_disturbances: Matrix | None = Field(
+        default=None,
+        description="Measured disturbances over the same P steps as past_inputs (row i = over the step of "
+        "past_inputs row i), their units, shape (P, nd), in the model's disturbance order. Optional: without it the "
+        "service uses row 0 of disturbance_forecast on every row and the state estimate is of lower quality.",
+    )
     output_lower: Matrix = Field(description="Lower comfort bound for the next N steps, degC, shape (N, ny).")
     output_upper: Matrix = Field(description="Upper comfort bound for the next N steps, degC, shape (N, ny).")
     input_lower: Matrix | None = Field(
@@ -136,7 +149,7 @@ class ModelInfo(BaseModel):
     name: str = Field(description="Model name (file stem of its .onnx).")
     version: str = Field(description="The model_version written by the exporter.")
     sha256: str = Field(description="SHA-256 of the .onnx file served, hex.")
-    past_window: int = Field(description="P: rows of past_outputs, steps.")
+    past_window: int = Field(description="P: rows of past_outputs, past_inputs and past_disturbances, steps.")
     horizon: int = Field(description="N: rows of the bounds, the forecast and the controls, steps.")
     sampling_time_s: float = Field(description="Time between two rows, s.")
     ny: int = Field(description="Number of outputs (zone temperatures).")
@@ -148,6 +161,10 @@ class ModelInfo(BaseModel):
     input_units: list[str] = Field(description="Input units, in column order.")
     input_min: list[float] = Field(description="Physical lower limit of each input, input units.")
     input_max: list[float] = Field(description="Physical upper limit of each input, input units.")
+    past_input_default: list[float] = Field(
+        description="What the service fills in on every row of past_inputs when a request leaves it out, input units "
+        "(the mean applied input of the identification data)."
+    )
     disturbance_names: list[str] = Field(description="Disturbance names, in column order.")
     disturbance_units: list[str] = Field(description="Disturbance units, in column order.")
 
@@ -209,6 +226,8 @@ class V2TensorMetadata(BaseModel):
     name: str = Field(description="Tensor name, as in the ONNX graph.")
     datatype: str = Field(description="Element type, e.g. 'FP32'.")
     shape: list[int] = Field(description="Shape (batch, time, dim); -1 marks the dynamic batch dimension.")
+    optional: bool = Field(default=False, description="True for an input an infer request may leave out (the "
+                           "service fills it in as for /v1/control).")
 
 
 class V2ModelMetadata(BaseModel):
@@ -239,12 +258,13 @@ class V2RequestedOutput(BaseModel):
 
 
 class V2InferRequest(BaseModel):
-    """``POST /v2/models/{name}/infer``: the graph's named inputs; input_lower/input_upper may be left out."""
+    """``POST /v2/models/{name}/infer``: the graph's named inputs; the optional ones may be left out."""
 
     id: str | None = Field(default=None, description="Request id, echoed.")
     parameters: dict[str, Any] | None = Field(default=None, description="Unused.")
     inputs: list[V2Tensor] = Field(description="past_outputs, output_lower, output_upper, disturbance_forecast and "
-                                   "optionally input_lower, input_upper, each (B, time, dim) with one B.")
+                                   "optionally past_inputs, past_disturbances, input_lower, input_upper (defaults "
+                                   "as in /v1/control), each (B, time, dim) with one B.")
     outputs: list[V2RequestedOutput] | None = Field(default=None, description="Only 'controls' exists.")
 
 

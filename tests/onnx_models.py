@@ -1,6 +1,6 @@
 """Small ONNX policies of the exported interface, built with ``onnx.helper`` (no torch), for tests and benchmarks.
 
-They follow ``service/model_contract.py`` exactly: the six named float32 inputs ``(batch, time, dim)`` with a
+They follow ``service/model_contract.py`` exactly: the eight named float32 inputs ``(batch, time, dim)`` with a
 dynamic batch dimension, the ``controls`` output ``(batch, N, nu)`` and complete ``metadata_props``.
 
     path = write_policy_onnx(tmp_path / "policy.onnx", ny=3, nu=2, nd=2)
@@ -8,13 +8,15 @@ dynamic batch dimension, the ``controls`` output ``(batch, N, nu)`` and complete
 
 Kinds (``KINDS``), all deterministic for a given ``seed``:
 
-* ``affine``: ``controls = mid(input bounds) + (mid(output bounds) - mean_t(past_outputs)) @ K + d @ G``, with
-  ``K`` (ny, nu) and ``G`` (nd, nu) drawn from ``N(0, gain^2)``: a proportional law, big enough to need clipping.
+* ``affine``: ``controls = mid(input bounds) + (mid(output bounds) - mean_t(past_outputs)) @ K + d @ G
+  + mean_t(past_inputs) @ Kp + mean_t(past_disturbances) @ Gp``, with ``K`` (ny, nu), ``G`` (nd, nu), ``Kp``
+  (nu, nu) and ``Gp`` (nd, nu) drawn from ``N(0, gain^2)`` (:func:`affine_gains`): a proportional law, big enough
+  to need clipping, that every input reaches.
 * ``nan``: the affine law plus NaN: every output is NaN.
 * ``nan_if_negative_past``: the affine law, but NaN in every batch row whose past outputs hold a negative value.
 * ``wrong_shape``: the affine law with one control too many: ``(batch, N, nu + 1)``, what a broken export looks like.
 * ``slow``: the affine law after ``delay_iterations`` passes of a tiny matrix loop (for in-flight reload tests).
-* ``mlp``: a policy of the paper's form and size: the six inputs flattened and concatenated, scaled, an MLP
+* ``mlp``: a policy of the paper's form and size: the eight inputs flattened and concatenated, scaled, an MLP
   (``hidden`` widths, GELU), then ``input_lower + sigmoid(z) * (input_upper - input_lower)``; weights from
   :func:`mlp_parameters`, so a torch twin can be built for benchmarks.
 """
@@ -31,7 +33,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
 
-__all__ = ["KINDS", "binary_infer_body", "contract_metadata", "mlp_parameters", "random_request", "write_policy_onnx"]
+__all__ = ["KINDS", "affine_gains", "affine_law", "binary_infer_body", "contract_metadata", "mlp_parameters",
+           "random_request", "write_policy_onnx"]
 
 KINDS: tuple[str, ...] = ("affine", "nan", "nan_if_negative_past", "wrong_shape", "slow", "mlp")
 OPSET = 17
@@ -46,9 +49,13 @@ def contract_metadata(
     horizon: int = 32,
     input_min: Sequence[float] | None = None,
     input_max: Sequence[float] | None = None,
+    past_input_default: Sequence[float] | None = None,
     model_version: str = "test-1",
 ) -> dict[str, Any]:
-    """Complete contract values for a model of these dimensions (inputs limited to [0, 1] unless given)."""
+    """Complete contract values for a model of these dimensions (inputs limited to [0, 1] unless given; the past
+    input default is 0.3 of the way from the lower to the upper limit unless given)."""
+    lo = list(input_min) if input_min is not None else [0.0] * nu
+    hi = list(input_max) if input_max is not None else [1.0] * nu
     return {
         "dpc_schema_version": SCHEMA_VERSION,
         "model_version": model_version,
@@ -63,22 +70,48 @@ def contract_metadata(
         "output_units": ["degC"] * ny,
         "input_names": [f"input_{i}" for i in range(nu)],
         "input_units": ["1"] * nu,
-        "input_min": list(input_min) if input_min is not None else [0.0] * nu,
-        "input_max": list(input_max) if input_max is not None else [1.0] * nu,
+        "input_min": lo,
+        "input_max": hi,
+        "past_input_default": (list(past_input_default) if past_input_default is not None
+                               else [a + 0.3 * (b - a) for a, b in zip(lo, hi, strict=True)]),
         "disturbance_names": [f"disturbance_{i}" for i in range(nd)],
         "disturbance_units": ["1"] * nd,
         "training_settings": {"builder": "tests/onnx_models.py"},
     }
 
 
-def _affine_nodes(ny: int, nu_out: int, nd: int, *, gain: float, seed: int) -> tuple[list[Any], list[Any], str]:
-    """Nodes and initializers of the affine law; returns (nodes, initializers, name of the result)."""
+def affine_gains(ny: int, nu_out: int, nd: int, nu: int, *, gain: float,
+                 seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The float32 gains (K (ny, nu_out), G (nd, nu_out), Kp (nu, nu_out), Gp (nd, nu_out)) of the affine law."""
     rng = np.random.default_rng(seed)
     k = (gain * rng.standard_normal((ny, nu_out))).astype(np.float32)
     g = (gain * rng.standard_normal((nd, nu_out))).astype(np.float32)
+    kp = (gain * rng.standard_normal((nu, nu_out))).astype(np.float32)
+    gp = (gain * rng.standard_normal((nd, nu_out))).astype(np.float32)
+    return k, g, kp, gp
+
+
+def affine_law(inputs: Mapping[str, np.ndarray], *, gain: float, seed: int) -> np.ndarray:
+    """What the ``affine`` kind computes, in float64, for (B, time, dim) ``inputs`` of every name of
+    ``INPUT_TENSORS`` (before the service's clip): (B, N, nu)."""
+    x = {name: np.asarray(inputs[name], dtype=np.float64) for name in INPUT_TENSORS}
+    ny, nu, nd = x["past_outputs"].shape[2], x["past_inputs"].shape[2], x["past_disturbances"].shape[2]
+    k, g, kp, gp = (m.astype(np.float64) for m in affine_gains(ny, nu, nd, nu, gain=gain, seed=seed))
+    mid_u = 0.5 * (x["input_lower"] + x["input_upper"])
+    err = 0.5 * (x["output_lower"] + x["output_upper"]) - x["past_outputs"].mean(axis=1, keepdims=True)
+    past = x["past_inputs"].mean(axis=1, keepdims=True) @ kp + x["past_disturbances"].mean(axis=1, keepdims=True) @ gp
+    return mid_u + err @ k + x["disturbance_forecast"] @ g + past
+
+
+def _affine_nodes(ny: int, nu_out: int, nd: int, nu: int, *, gain: float,
+                  seed: int) -> tuple[list[Any], list[Any], str]:
+    """Nodes and initializers of the affine law; returns (nodes, initializers, name of the result)."""
+    k, g, kp, gp = affine_gains(ny, nu_out, nd, nu, gain=gain, seed=seed)
     inits = [
         numpy_helper.from_array(k, "K"),
         numpy_helper.from_array(g, "G"),
+        numpy_helper.from_array(kp, "Kp"),
+        numpy_helper.from_array(gp, "Gp"),
         numpy_helper.from_array(np.array(0.5, dtype=np.float32), "half"),
     ]
     nodes = [
@@ -88,7 +121,13 @@ def _affine_nodes(ny: int, nu_out: int, nd: int, *, gain: float, seed: int) -> t
         helper.make_node("Sub", ["mid_y", "mean_y"], ["err"]),
         helper.make_node("MatMul", ["err", "K"], ["feedback"]),
         helper.make_node("MatMul", ["disturbance_forecast", "G"], ["feedforward"]),
-        helper.make_node("Add", ["feedback", "feedforward"], ["law"]),
+        helper.make_node("ReduceMean", ["past_inputs"], ["mean_u_past"], axes=[1], keepdims=1),
+        helper.make_node("MatMul", ["mean_u_past", "Kp"], ["from_past_inputs"]),
+        helper.make_node("ReduceMean", ["past_disturbances"], ["mean_d_past"], axes=[1], keepdims=1),
+        helper.make_node("MatMul", ["mean_d_past", "Gp"], ["from_past_disturbances"]),
+        helper.make_node("Add", ["feedback", "feedforward"], ["law_now"]),
+        helper.make_node("Add", ["from_past_inputs", "from_past_disturbances"], ["law_past"]),
+        helper.make_node("Add", ["law_now", "law_past"], ["law"]),
     ]
     return nodes, inits, "law"
 
@@ -153,6 +192,7 @@ def write_policy_onnx(
     seed: int = 0,
     input_min: Sequence[float] | None = None,
     input_max: Sequence[float] | None = None,
+    past_input_default: Sequence[float] | None = None,
     model_version: str = "test-1",
     metadata_overrides: Mapping[str, str | None] | None = None,
     delay_iterations: int = 2000,
@@ -169,9 +209,10 @@ def write_policy_onnx(
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
     nu_out = nu + 1 if kind == "wrong_shape" else nu
-    dims = {"past_outputs": (past_window, ny), "output_lower": (horizon, ny), "output_upper": (horizon, ny),
-            "input_lower": (horizon, nu), "input_upper": (horizon, nu), "disturbance_forecast": (horizon, nd)}
-    nodes, inits, law = _affine_nodes(ny, nu_out, nd, gain=gain, seed=seed)
+    dims = {"past_outputs": (past_window, ny), "past_inputs": (past_window, nu), "past_disturbances": (past_window, nd),
+            "output_lower": (horizon, ny), "output_upper": (horizon, ny), "input_lower": (horizon, nu),
+            "input_upper": (horizon, nu), "disturbance_forecast": (horizon, nd)}
+    nodes, inits, law = _affine_nodes(ny, nu_out, nd, nu, gain=gain, seed=seed)
     if kind == "mlp":
         nodes, inits = _mlp_nodes(dims, nu=nu, horizon=horizon, hidden=hidden, seed=seed)
     elif kind == "wrong_shape":
@@ -228,7 +269,8 @@ def write_policy_onnx(
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="tests")
     model.ir_version = 9
     props = encode_metadata(contract_metadata(ny=ny, nu=nu, nd=nd, past_window=past_window, horizon=horizon,
-                                              input_min=input_min, input_max=input_max, model_version=model_version))
+                                              input_min=input_min, input_max=input_max,
+                                              past_input_default=past_input_default, model_version=model_version))
     for key, value in (metadata_overrides or {}).items():
         if value is None:
             props.pop(key, None)
@@ -252,12 +294,14 @@ def random_request(
     seed: int = 0,
     model: str | None = None,
     with_input_bounds: bool = True,
+    with_past: bool = True,
     input_min: Sequence[float] | None = None,
     input_max: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """A valid ``POST /v1/control`` body as plain lists: temperatures near 21 degC, band [20, 23] degC.
 
-    Input bounds default to a random sub-interval of ``[input_min, input_max]`` (default [0, 1]) per step.
+    Input bounds default to a random sub-interval of ``[input_min, input_max]`` (default [0, 1]) per step;
+    ``with_past``: past inputs uniform within ``[input_min, input_max]`` and past disturbances, else both left out.
     """
     rng = np.random.default_rng(seed)
     lo_phys = np.asarray(input_min if input_min is not None else [0.0] * nu, dtype=np.float64)
@@ -273,6 +317,9 @@ def random_request(
     if with_input_bounds:
         body["input_lower"] = (lo_phys + a * span).round(4).tolist()
         body["input_upper"] = (lo_phys + b * span).round(4).tolist()
+    if with_past:  # drawn last, so that the other fields are those of a body without them
+        body["past_inputs"] = (lo_phys + rng.uniform(0.0, 1.0, (past_window, nu)) * span).round(4).tolist()
+        body["past_disturbances"] = rng.standard_normal((past_window, nd)).round(3).tolist()
     if model is not None:
         body["model"] = model
     return body

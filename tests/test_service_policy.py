@@ -15,7 +15,7 @@ from service.errors import InvalidInput, ModelLoadError
 from service.model_contract import INPUT_TENSORS
 from service.policy import FALLBACKS, OnnxPolicy, float32_inside, probe_inputs
 from service.schemas import FALLBACK_NAMES
-from tests.onnx_models import write_policy_onnx
+from tests.onnx_models import affine_law, write_policy_onnx
 
 CASES = [(6, 7, 3, 32, 32), (1, 1, 1, 1, 1), (4, 3, 5, 8, 16)]
 IDS = ["6zones", "minimal", "P8-N16"]
@@ -37,8 +37,11 @@ def _inputs(policy: OnnxPolicy, rng: np.random.Generator, batch: int) -> dict[st
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     hi = np.maximum(hi, -1.0)
     lo = np.minimum(lo, 2.0)  # every interval meets the physical limits [-1, 2]
+    with_past = bool(rng.integers(2))  # the past inputs and disturbances sent, or left to their defaults
     return {
         "past_outputs": rng.normal(15.0, 10.0, (batch, *shapes["past_outputs"])),  # some rows negative: NaN
+        "past_inputs": rng.uniform(-1.0, 2.0, (batch, *shapes["past_inputs"])) if with_past else None,
+        "past_disturbances": rng.normal(0.0, 5.0, (batch, *shapes["past_disturbances"])) if with_past else None,
         "output_lower": np.full((batch, *shapes["output_lower"]), 20.0),
         "output_upper": np.full((batch, *shapes["output_upper"]), 23.0),
         "input_lower": lo,
@@ -80,14 +83,19 @@ def test_load_reads_identity_and_metadata(tmp_path: Path) -> None:
     import hashlib
 
     path = write_policy_onnx(tmp_path / "house.onnx", ny=2, nu=3, nd=1, input_min=[20, 0, 0], input_max=[70, 1, 1],
-                             model_version="2026-12-13")
+                             past_input_default=[45.0, 0.25, 0.5], model_version="2026-12-13")
     policy = OnnxPolicy.load(path)
     assert (policy.name, policy.version, policy.sha256) == ("house", "2026-12-13",
                                                           hashlib.sha256(path.read_bytes()).hexdigest())
     assert policy.info.input_min == [20.0, 0.0, 0.0] and policy.info.input_names == ["input_0", "input_1", "input_2"]
-    assert {k: v.shape for k, v in probe_inputs(policy).items()} == {
-        "past_outputs": (1, 32, 2), "output_lower": (1, 32, 2), "output_upper": (1, 32, 2),
+    assert policy.info.past_input_default == [45.0, 0.25, 0.5]
+    probe = probe_inputs(policy)
+    assert {k: v.shape for k, v in probe.items()} == {
+        "past_outputs": (1, 32, 2), "past_inputs": (1, 32, 3), "past_disturbances": (1, 32, 1),
+        "output_lower": (1, 32, 2), "output_upper": (1, 32, 2),
         "input_lower": (1, 32, 3), "input_upper": (1, 32, 3), "disturbance_forecast": (1, 32, 1)}
+    np.testing.assert_array_equal(probe["past_inputs"][0], np.tile([45.0, 0.25, 0.5], (32, 1)))
+    assert not probe["past_disturbances"].any()
 
 
 def test_load_of_a_missing_file_names_it(tmp_path: Path) -> None:
@@ -153,3 +161,38 @@ def test_answers_stay_inside_bounds_float32_cannot_hold(tmp_path: Path) -> None:
     controls = out.controls.astype(np.float64)
     assert out.clipped.sum() > 0  # the network's answers reach both bounds
     assert np.all(controls >= lower) and np.all(controls <= upper)
+
+
+def test_left_out_past_inputs_and_disturbances_get_the_documented_defaults(tmp_path: Path) -> None:
+    """past_inputs: the metadata's past_input_default on every row; past_disturbances: each request's forecast row 0
+    on every row. The affine law reads both (mean over time @ Kp, @ Gp), so the answer shows what reached it."""
+    path = write_policy_onnx(tmp_path / "p.onnx", ny=2, nu=2, nd=2, past_window=5, horizon=4, gain=0.05, seed=3,
+                             input_min=[0.0, 0.0], input_max=[10.0, 10.0], past_input_default=[7.5, 2.5])
+    policy = OnnxPolicy.load(path)
+    rng = np.random.default_rng(1)
+    given = {"past_outputs": rng.normal(21.0, 1.0, (3, 5, 2)), "output_lower": np.full((3, 4, 2), 20.0),
+             "output_upper": np.full((3, 4, 2), 23.0), "disturbance_forecast": rng.normal(0.0, 5.0, (3, 4, 2))}
+    out = policy.predict({**given, "past_inputs": None, "past_disturbances": None})
+    filled = {**given, "input_lower": np.zeros((3, 4, 2)), "input_upper": np.full((3, 4, 2), 10.0),
+              "past_inputs": np.tile([7.5, 2.5], (3, 5, 1)),
+              "past_disturbances": np.repeat(given["disturbance_forecast"][:, :1], 5, axis=1)}
+    expected = affine_law(filled, gain=0.05, seed=3)
+    assert out.clipped.sum() == 0 and not out.fallback.any()
+    np.testing.assert_allclose(out.controls, expected, rtol=1e-5, atol=1e-4)
+    # sent, they are what the graph gets (the answer differs from the defaults' by what the law reads of them)
+    sent = {**filled, "past_inputs": rng.uniform(0.0, 10.0, (3, 5, 2)),
+            "past_disturbances": rng.normal(0.0, 5.0, (3, 5, 2))}
+    answer = policy.predict(sent).controls
+    np.testing.assert_allclose(answer, affine_law(sent, gain=0.05, seed=3), rtol=1e-5, atol=1e-4)
+    assert np.abs(answer - out.controls).max() > 0.01
+
+
+def test_a_non_finite_forecast_is_blamed_when_it_fills_the_past_disturbances(tmp_path: Path) -> None:
+    policy = OnnxPolicy.load(write_policy_onnx(tmp_path / "p.onnx", ny=1, nu=1, nd=1, past_window=3, horizon=2))
+    inputs = {name: np.zeros((1, *policy.shapes[name])) for name in INPUT_TENSORS}
+    inputs["input_upper"] += 1.0
+    inputs["past_disturbances"] = None
+    inputs["disturbance_forecast"][0, 0, 0] = 1e39  # beyond float32, also row 0 of the left-out past
+    with pytest.raises(InvalidInput, match=r"^disturbance_forecast\[0\]\[0\]: expected a number within float32's "
+                                           r"range \(\|x\| <= 3.4e38\), got 1e\+39$"):
+        policy.predict(inputs)

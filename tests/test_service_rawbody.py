@@ -24,9 +24,10 @@ from tests.onnx_models import random_request, write_policy_onnx
 from tests.test_service_inprocess import serve_in_process
 
 NY, NU, ND, P, N = 3, 2, 2, 5, 4
-SHAPES = {"past_outputs": (P, NY), "output_lower": (N, NY), "output_upper": (N, NY), "input_lower": (N, NU),
-          "input_upper": (N, NU), "disturbance_forecast": (N, ND)}
-DEFAULTS = {"input_lower": np.broadcast_to(np.float32([0.0, 20.0]), (N, NU)),
+SHAPES = {"past_outputs": (P, NY), "past_inputs": (P, NU), "past_disturbances": (P, ND), "output_lower": (N, NY),
+          "output_upper": (N, NY), "input_lower": (N, NU), "input_upper": (N, NU), "disturbance_forecast": (N, ND)}
+DEFAULTS = {"past_inputs": np.broadcast_to(np.float32([0.3, 35.0]), (P, NU)),
+            "input_lower": np.broadcast_to(np.float32([0.0, 20.0]), (N, NU)),
             "input_upper": np.broadcast_to(np.float32([1.0, 70.0]), (N, NU))}
 
 

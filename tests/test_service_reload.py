@@ -64,7 +64,7 @@ BAD_FILES = [
     ("metadata-missing-key", lambda p: write_policy_onnx(p, **DIMS, metadata_overrides={"nu": None}),
      "model 'policy': ONNX metadata is missing keys ['nu']"),
     ("metadata-wrong-schema", lambda p: write_policy_onnx(p, **DIMS, metadata_overrides={"dpc_schema_version": "9"}),
-     "model 'policy': metadata 'dpc_schema_version' is '9', expected '1'"),
+     "model 'policy': metadata 'dpc_schema_version' is '9', expected '2'"),
     ("metadata-disagrees-with-graph", lambda p: write_policy_onnx(p, **DIMS, metadata_overrides={
         "horizon": "16"}), "model 'policy': output_lower has shape ['batch', 32, 2], expected [batch, 16, 2]"),
     ("output-too-wide", lambda p: write_policy_onnx(p, **DIMS, kind="wrong_shape"),

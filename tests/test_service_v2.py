@@ -46,10 +46,12 @@ def test_server_and_model_metadata(client: httpx.Client) -> None:
     assert client.get("/v2/health/ready").json() == {"ready": True}
     meta = client.get("/v2/models/policy").json()
     assert (meta["name"], meta["versions"], meta["platform"]) == ("policy", ["7"], "onnxruntime_onnx")
-    assert {t["name"]: t["shape"] for t in meta["inputs"]} == {
-        "past_outputs": [-1, P, NY], "output_lower": [-1, N, NY], "output_upper": [-1, N, NY],
-        "input_lower": [-1, N, NU], "input_upper": [-1, N, NU], "disturbance_forecast": [-1, N, ND]}
-    assert meta["outputs"] == [{"name": "controls", "datatype": "FP32", "shape": [-1, N, NU]}]
+    assert [(t["name"], t["shape"], t["optional"]) for t in meta["inputs"]] == [
+        ("past_outputs", [-1, P, NY], False), ("past_inputs", [-1, P, NU], True),
+        ("past_disturbances", [-1, P, ND], True), ("output_lower", [-1, N, NY], False),
+        ("output_upper", [-1, N, NY], False), ("input_lower", [-1, N, NU], True), ("input_upper", [-1, N, NU], True),
+        ("disturbance_forecast", [-1, N, ND], False)]
+    assert meta["outputs"] == [{"name": "controls", "datatype": "FP32", "shape": [-1, N, NU], "optional": False}]
 
 
 def test_model_readiness_is_200_or_4xx(client: httpx.Client) -> None:
@@ -80,7 +82,23 @@ def test_infer_without_input_bounds_uses_the_physical_limits(client: httpx.Clien
     assert controls.min() >= 0.0 and controls.max() <= 1.0 and {0.0, 1.0} <= set(controls.tolist())
 
 
-def _with(body: dict, index: int, **changes: object) -> dict:
+def test_infer_without_the_past_inputs_and_disturbances_equals_v1_without_them(client: httpx.Client) -> None:
+    """Left out, they get the documented defaults, as on /v1; sent, they reach the graph (another answer)."""
+    bodies = _bodies(2)
+    names = tuple(n for n in INPUT_TENSORS if n not in ("past_inputs", "past_disturbances"))
+    output = client.post("/v2/models/policy/infer", json=_infer_body(bodies, names=names)).json()["outputs"][0]
+    without = [{k: v for k, v in b.items() if k not in ("past_inputs", "past_disturbances")} for b in bodies]
+    v1 = client.post("/v1/control/batch", json={"requests": without}).json()["responses"]
+    controls = np.asarray(output["data"]).reshape(2, N, NU)
+    np.testing.assert_allclose(controls, [r["controls"] for r in v1], atol=1e-6)
+    full = client.post("/v2/models/policy/infer", json=_infer_body(bodies)).json()["outputs"][0]
+    assert np.abs(np.asarray(full["data"]).reshape(2, N, NU) - controls).max() > 1e-3
+
+
+def _with(body: dict, index: int | str, **changes: object) -> dict:
+    """``body`` with the changes to its tensor ``index`` (a position, or the tensor's name)."""
+    if isinstance(index, str):
+        index = INPUT_TENSORS.index(index)
     body["inputs"][index] = {**body["inputs"][index], **changes}
     return body
 
@@ -88,18 +106,32 @@ def _with(body: dict, index: int, **changes: object) -> dict:
 V2_ERRORS = [
     ("wrong-shape", lambda b: _with(b, 0, shape=[1, P + 1, NY]),
      f"past_outputs.shape: expected [B, {P}, {NY}] with B >= 1, got [1, {P + 1}, {NY}]"),
-    ("too-few-values", lambda b: _with(b, 1, data=[20.0] * 5),
+    ("too-few-values", lambda b: _with(b, "output_lower", data=[20.0] * 5),
      f"output_lower.data: expected {N * NY} values for shape [1, {N}, {NY}], got 5"),
     ("datatype", lambda b: _with(b, 0, datatype="INT8"), "past_outputs.datatype: expected one of ['FP32', 'FP64']"),
     ("unknown-tensor", lambda b: _with(b, 0, name="weather"), "inputs[0].name: expected one of ['past_outputs'"),
-    ("strings", lambda b: _with(b, 5, data=["x"] * (N * ND)), "disturbance_forecast.data: expected numbers, got "
-                                                                "strings"),
+    ("strings", lambda b: _with(b, "disturbance_forecast", data=["x"] * (N * ND)),
+     "disturbance_forecast.data: expected numbers, got strings"),
     ("missing", lambda b: {**b, "inputs": b["inputs"][1:]}, "inputs: missing tensors ['past_outputs']"),
-    ("batch-mismatch", lambda b: _with(b, 5, shape=[2, N, ND], data=[0.0] * (2 * N * ND)),
+    ("batch-mismatch", lambda b: _with(b, "disturbance_forecast", shape=[2, N, ND], data=[0.0] * (2 * N * ND)),
      "inputs: expected one batch size B for every tensor"),
     ("bad-output", lambda b: {**b, "outputs": [{"name": "u"}]}, "outputs: the only output is 'controls'"),
-    ("lower-above-upper", lambda b: _with(b, 1, data=[30.0] * (N * NY)),
+    ("lower-above-upper", lambda b: _with(b, "output_lower", data=[30.0] * (N * NY)),
      "batch row 0: output_lower[0][0] = 30 is above output_upper[0][0] = 23; expected lower <= upper"),
+    ("past-inputs-shape", lambda b: _with(b, "past_inputs", shape=[1, P, NU + 1]),
+     f"past_inputs.shape: expected [B, {P}, {NU}] with B >= 1, got [1, {P}, {NU + 1}]"),
+    ("past-disturbances-shape", lambda b: _with(b, "past_disturbances", shape=[1, P - 1, ND]),
+     f"past_disturbances.shape: expected [B, {P}, {ND}] with B >= 1, got [1, {P - 1}, {ND}]"),
+    ("past-inputs-values", lambda b: _with(b, "past_inputs", data=[0.5] * (P * NU - 1)),
+     f"past_inputs.data: expected {P * NU} values for shape [1, {P}, {NU}], got {P * NU - 1}"),
+    ("past-disturbances-strings", lambda b: _with(b, "past_disturbances", data=["x"] * (P * ND)),
+     "past_disturbances.data: expected numbers, got strings"),
+    ("past-inputs-too-big", lambda b: _with(b, "past_inputs", datatype="FP64", data=[1e39] * (P * NU)),
+     "batch row 0: past_inputs[0][0]: expected a number within float32's range (|x| <= 3.4e38), got 1e+39"),
+    ("missing-with-optional", lambda b: {**b, "inputs": [t for t in b["inputs"] if t["name"] != "output_upper"]},
+     "inputs: missing tensors ['output_upper']; expected ['past_outputs', 'past_inputs', 'past_disturbances', "
+     "'output_lower', 'output_upper', 'input_lower', 'input_upper', 'disturbance_forecast'] (past_inputs/"
+     "past_disturbances/input_lower/input_upper optional)"),
 ]
 
 
@@ -137,7 +169,8 @@ def test_binary_tensor_extension_errors(client: httpx.Client) -> None:
     content, headers = binary_infer_body(_bodies(1))
     short = client.post("/v2/models/policy/infer", content=content[:-4], headers=headers)
     assert short.status_code == 422
-    offset, total = (P * NY + N * NY * 2 + N * NU * 2) * 4, (P * NY + N * NY * 2 + N * NU * 2 + N * ND) * 4 - 4
+    before = P * NY + P * NU + P * ND + N * NY * 2 + N * NU * 2  # the tensors before the forecast, in order
+    offset, total = before * 4, (before + N * ND) * 4 - 4
     assert short.json()["error"] == (f"disturbance_forecast.parameters.binary_data_size: {N * ND * 4} bytes from "
                                      f"byte {offset} of the binary data, which holds only {total} (expected the "
                                      "tensors' bytes after the JSON part, in the order of inputs)")
