@@ -29,10 +29,12 @@ def _reference(path: Path, bodies: list[dict], *, lower: np.ndarray | None = Non
     for name in INPUT_TENSORS:
         if name in bodies[0]:
             feed[name] = np.asarray([b[name] for b in bodies], dtype=np.float32)
-        else:
+        elif name in ("input_lower", "input_upper"):
             default = lower if name == "input_lower" else upper
             horizon = len(bodies[0]["output_lower"])
             feed[name] = np.broadcast_to(default, (len(bodies), horizon, len(default))).astype(np.float32)
+        else:
+            raise ValueError(f"_reference needs {name} in the bodies")
     raw = session.run(None, feed)[0]
     return raw, np.clip(raw, feed["input_lower"], feed["input_upper"])
 
@@ -218,10 +220,56 @@ def test_single_and_batch_routes_agree(tmp_path: Path) -> None:
 
 def test_the_example_request_of_a_model_is_answered(tmp_path: Path) -> None:
     write_policy_onnx(tmp_path / "house.onnx", ny=3, nu=2, nd=2, past_window=4, horizon=6, input_min=[20, 0],
-                      input_max=[70, 1])
+                      input_max=[70, 1], past_input_default=[41.5, 0.25])
     with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
         example = client.get("/v1/models/house/example").json()
         answer = client.post("/v1/control", json=example)
+        info = client.get("/v1/models/house").json()
     assert example["model"] == "house" and np.shape(example["past_outputs"]) == (4, 3)
+    assert example["past_inputs"] == [[41.5, 0.25]] * 4 and example["past_disturbances"] == [[0.0, 0.0]] * 4
     assert example["input_lower"] == [[20.0, 0.0]] * 6 and example["input_upper"] == [[70.0, 1.0]] * 6
     assert answer.status_code == 200 and np.shape(answer.json()["controls"]) == (6, 2)
+    assert info["past_input_default"] == [41.5, 0.25] and info["past_window"] == 4
+
+
+def _without_past(body: dict) -> dict:
+    return {k: v for k, v in body.items() if k not in ("past_inputs", "past_disturbances")}
+
+
+@pytest.mark.parametrize("route", ["/v1/control", "/v1/control/batch"])
+def test_a_request_without_the_past_inputs_and_disturbances_gets_the_documented_defaults(tmp_path: Path,
+                                                                                         route: str) -> None:
+    """Answered, with past_inputs = the model's past_input_default and past_disturbances = the forecast's row 0 on
+    every row: the affine law reads both, so the answer equals the one to a request that sends exactly those."""
+    path = write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=2, nd=2, past_window=6, horizon=5, gain=0.3,
+                             input_min=[20.0, 0.0], input_max=[70.0, 0.5], past_input_default=[44.0, 0.125])
+    body = random_request(ny=2, nu=2, nd=2, past_window=6, horizon=5, seed=4, input_min=[20.0, 0.0],
+                          input_max=[70.0, 0.5])
+    bare = _without_past(body)
+    spelled_out = {**bare, "past_inputs": [[44.0, 0.125]] * 6,
+                   "past_disturbances": [body["disturbance_forecast"][0]] * 6}
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        answers = []
+        for item in (bare, spelled_out, body):
+            response = client.post(route, json={"requests": [item]} if route.endswith("batch") else item)
+            assert response.status_code == 200, response.text
+            answers.append(response.json()["responses"][0] if route.endswith("batch") else response.json())
+    _, expected = _reference(path, [spelled_out])
+    np.testing.assert_allclose(answers[0]["controls"], expected[0], atol=1e-5)
+    assert answers[0]["controls"] == answers[1]["controls"] and answers[0]["fallback"] is None
+    _, sent = _reference(path, [body])  # the fields as sent reach the graph: another answer
+    np.testing.assert_allclose(answers[2]["controls"], sent[0], atol=1e-5)
+    assert np.abs(np.asarray(answers[2]["controls"]) - expected[0]).max() > 1e-3
+
+
+def test_a_batch_mixing_given_and_left_out_past_fields_fills_each_request_on_its_own(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=2, nd=2, past_window=6, horizon=5, gain=0.3)
+    items = [random_request(ny=2, nu=2, nd=2, past_window=6, horizon=5, seed=s) for s in range(4)]
+    items[1] = _without_past(items[1])
+    items[2] = {k: v for k, v in items[2].items() if k != "past_disturbances"}  # past_inputs given
+    items[3] = {k: v for k, v in items[3].items() if k != "past_inputs"}
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        singles = [client.post("/v1/control", json=item).json()["controls"] for item in items]
+        batch = client.post("/v1/control/batch", json={"requests": items}).json()["responses"]
+    np.testing.assert_allclose([b["controls"] for b in batch], singles, atol=1e-6)
+    assert len({str(s) for s in singles}) == 4

@@ -109,6 +109,20 @@ BAD_BODIES = [
     ("outside-physical-limits", _outside_physical_limits, 422,
      "input_lower/input_upper[0][1] = [2, 3] does not meet the model's physical limits [0, 1] of 'input_1'"),
     ("unknown-model", _set("model", "other"), 404, "model 'other' is not loaded; expected one of ['policy']"),
+    ("short-past-inputs", _drop_row("past_inputs"), 422, "past_inputs: expected shape (32, 2), got (31, 2)"),
+    ("wide-past-inputs", _set("past_inputs", [[0.5] * 3] * 32), 422,
+     "past_inputs: expected shape (32, 2), got (32, 3)"),
+    ("ragged-past-disturbances", _drop_cell("past_disturbances", 9), 422,
+     "past_disturbances: expected shape (32, 2), got a ragged list of 32 rows (row 9: 1 entries)"),
+    ("past-disturbances-of-the-horizon", _set("past_disturbances", [[0.0] * 2] * 33), 422,
+     "past_disturbances: expected shape (32, 2), got (33, 2)"),
+    ("scalar-past-inputs", _set("past_inputs", 0.5), 422, "past_inputs: expected shape (32, 2), got a number"),
+    ("string-past-input", _set_cell("past_inputs", 31, 1, "on"), 422,
+     "past_inputs[31][1]: expected a number, got a string"),
+    ("boolean-past-disturbance", _set_cell("past_disturbances", 0, 1, False), 422,
+     "past_disturbances[0][1]: expected a number, got a boolean"),
+    ("past-input-overflows-float32", _set_cell("past_inputs", 4, 0, 1e39), 422,
+     "past_inputs[4][0]: expected a number within float32's range (|x| <= 3.4e38), got 1e+39"),
 ]
 
 

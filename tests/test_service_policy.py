@@ -196,3 +196,28 @@ def test_a_non_finite_forecast_is_blamed_when_it_fills_the_past_disturbances(tmp
     with pytest.raises(InvalidInput, match=r"^disturbance_forecast\[0\]\[0\]: expected a number within float32's "
                                            r"range \(\|x\| <= 3.4e38\), got 1e\+39$"):
         policy.predict(inputs)
+
+
+def test_a_model_of_schema_version_1_is_refused_at_load_naming_the_key(tmp_path: Path) -> None:
+    """A model exported before past_inputs/past_disturbances (schema "1", no past_input_default): the version is
+    named, with expected and actual, not the missing key it implies."""
+    path = write_policy_onnx(tmp_path / "old.onnx", ny=2, nu=1, nd=1,
+                             metadata_overrides={"dpc_schema_version": "1", "past_input_default": None})
+    with pytest.raises(ModelLoadError, match=r"^model 'old': metadata 'dpc_schema_version' is '1', expected '2' "
+                                             r"\(graph inputs \['past_outputs', 'past_inputs', 'past_disturbances', "
+                                             r"'output_lower', 'output_upper', 'input_lower', 'input_upper', "
+                                             r"'disturbance_forecast'\]\); export the policy again with this version$"):
+        OnnxPolicy.load(path)
+
+
+@pytest.mark.parametrize(("value", "message"), [
+    ("[0.5]", r"metadata 'past_input_default' must be a list of nu=2 entries, got \[0.5\]"),
+    ('[0.5, "on"]', r"metadata 'past_input_default' for 'input_1' must be a finite number, got 'on'"),
+    ("[0.5, true]", r"metadata 'past_input_default' for 'input_1' must be a finite number, got True"),
+    ("[0.5, NaN]", r"metadata 'past_input_default' for 'input_1' must be a finite number, got nan"),
+    (None, r"ONNX metadata is missing keys \['past_input_default'\]"),
+], ids=["short", "string", "boolean", "nan", "missing"])
+def test_a_bad_past_input_default_is_refused_naming_it(tmp_path: Path, value: str | None, message: str) -> None:
+    path = write_policy_onnx(tmp_path / "p.onnx", ny=2, nu=2, nd=1, metadata_overrides={"past_input_default": value})
+    with pytest.raises(ModelLoadError, match=message):
+        OnnxPolicy.load(path)

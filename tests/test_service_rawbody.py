@@ -115,6 +115,25 @@ def test_a_batch_mixing_given_and_left_out_bounds_gets_the_limits_for_those_left
     np.testing.assert_array_equal(fast["input_upper"][1:], np.broadcast_to(DEFAULTS["input_upper"], (2, N, NU)))
 
 
+def test_left_out_past_fields_on_the_fast_path() -> None:
+    """Left out by every item: None (the policy fills them in). past_inputs left out by some items: the model's
+    default for those, as the reference path. past_disturbances left out by some items only: declined, since its
+    default is each request's own forecast row (the reference path fills it in)."""
+    bare = orjson.dumps(_body(seed=1, with_past=False))
+    fast = _fast(bare)
+    assert fast is not None and fast["past_inputs"] is None and fast["past_disturbances"] is None
+    bodies = [_body(seed=1), _body(seed=2)]
+    del bodies[1]["past_inputs"]
+    raw = orjson.dumps({"requests": bodies})
+    fast = _fast(raw, batch=True)
+    _assert_identical(fast, _reference(orjson.loads(raw)["requests"]))
+    assert fast is not None
+    np.testing.assert_array_equal(fast["past_inputs"][1], DEFAULTS["past_inputs"])
+    np.testing.assert_array_equal(fast["past_inputs"][0], np.float32(bodies[0]["past_inputs"]))
+    del bodies[1]["past_disturbances"]
+    assert _fast(orjson.dumps({"requests": bodies}), batch=True) is None
+
+
 def _drop(field: str) -> Callable[[dict[str, Any]], None]:
     return lambda body: body.pop(field)
 
