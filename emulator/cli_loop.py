@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import signal
@@ -15,11 +14,9 @@ import numpy as np
 import pandas as pd
 
 from emulator.cli_types import finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int
-from emulator.coast_limit import CoastLimit
 from emulator.comfort import PROFILES, ComfortConfig
 
 if TYPE_CHECKING:
-    from emulator.client import ControlClient
     from emulator.disturbances import Disturbances
     from emulator.envelope import Envelope
 
@@ -40,37 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=positive_float, default=2.0, help="per-attempt HTTP timeout, s (default 2)")
     parser.add_argument("--retries", type=nonnegative_int, default=1,
                         help="retries per step before the RBC fallback (default 1)")
-    parser.add_argument("--offset-feedback", type=nonnegative_float, default=0.0, metavar="GAIN_PER_H",
-                        help="dpc: shift each zone's comfort band sent to the service by the integral of its measured "
-                        "violation, K per K h (offset-free feedback against plant-model mismatch; default 0 = off)")
-    parser.add_argument("--offset-track", type=finite_float, default=None, metavar="K",
-                        help="dpc, with --offset-feedback: integrate the distance of each zone from lower bound + K "
-                        "(tracking integral action, frozen while a zone is far from that level) instead of the "
-                        "violation only (default: none)")
-    parser.add_argument("--offset-feedback-warm", type=positive_float, default=None, metavar="GAIN_PER_H",
-                        help="dpc, with --offset-track: the feedback's gain while a zone is above its level, K per "
-                        "K h (default: --offset-feedback's)")
-    parser.add_argument("--coast-lookahead-h", type=positive_float, default=None, metavar="H",
-                        help="dpc: cut the flow the service answers for a zone warmer than the highest lower bound "
-                        "of the next H hours plus --coast-margin, so that it coasts (with --coast-adapt, H is where "
-                        "each zone's look-ahead starts; emulator/coast_limit.py; default: off)")
-    parser.add_argument("--coast-gain", type=positive_float, default=None, metavar="PER_K",
-                        help="dpc, with --coast-lookahead-h: share of the flow range cut per K above that level, "
-                        "1/K (default 1: shut 1 K above)")
-    parser.add_argument("--coast-margin", type=nonnegative_float, default=None, metavar="K",
-                        help="dpc, with --coast-lookahead-h: the level above the highest lower bound, K (default: "
-                        "--offset-track's, else 0)")
-    parser.add_argument("--coast-adapt", type=nonnegative_float, default=None, metavar="H_PER_K",
-                        help="dpc, with --coast-lookahead-h: adaptive start; at each rise of a zone's lower bound its "
-                        "look-ahead grows by this many hours per K the zone is below the new level, and shrinks per "
-                        "K above it (default 0: fixed)")
     parser.add_argument("--days", type=positive_float, default=14.0, help="simulated days (default 14)")
     parser.add_argument("--start", default="2026-01-10",
                         help="start of the logged run, UTC (default 2026-01-10); a --disturbances CSV is read from "
                         "its row at --start minus --warmup-days")
-    parser.add_argument("--warmup-days", type=nonnegative_float, default=1.0,
+    parser.add_argument("--warmup-days", type=nonnegative_float, default=2.0,
                         help="days before --start run with the rule-based controller and not logged, so that every "
-                        "controller starts from the same settled state and history (default 1)")
+                        "controller starts from the same settled state and history (default 2: the served policy's "
+                        "past window, 2 days for the built-in house, is then all measured)")
     parser.add_argument("--envelope", type=Path, default=None, help="envelope .npz (default: the built-in house)")
     parser.add_argument("--disturbances", type=Path, default=None,
                         help="disturbance file .npz/.csv for --envelope (default: built-in weather)")
@@ -127,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     interrupted (the report of the steps so far is still written)."""
     import httpx
 
-    from emulator.client import ClientError, ControlClient, OffsetFeedback
+    from emulator.client import ClientError, ControlClient
     from emulator.disturbances import utc_timestamp
     from emulator.envelope import load_envelope
     from emulator.house import builtin_house
@@ -135,21 +109,6 @@ def run(args: argparse.Namespace) -> int:
     from emulator.mpc import MpcConfig, OracleMpc
     from emulator.run_report import LoopPlant, run_and_report, steps_in
 
-    if args.offset_track is not None and not args.offset_feedback:
-        raise ValueError("--offset-track needs --offset-feedback (the gain of the feedback that tracks it)")
-    if args.offset_feedback_warm is not None and args.offset_track is None:
-        raise ValueError("--offset-feedback-warm needs --offset-track (it is the tracking feedback's gain above the "
-                         "level)")
-    if args.offset_feedback and args.controller != "dpc":
-        raise ValueError(f"--offset-feedback shifts the band sent to the service: --controller dpc only, got "
-                         f"{args.controller!r}")
-    for name in ("coast_gain", "coast_margin", "coast_adapt"):
-        if getattr(args, name) is not None and args.coast_lookahead_h is None:
-            raise ValueError(f"--{name.replace('_', '-')} needs --coast-lookahead-h (it sets the coasting limit's "
-                             f"look-ahead and turns it on)")
-    if args.coast_lookahead_h is not None and args.controller != "dpc":
-        raise ValueError(f"--coast-lookahead-h limits the controls the service answers: --controller dpc only, got "
-                         f"{args.controller!r}")
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
     if args.disturbances is not None and args.weather is not None:
@@ -191,11 +150,7 @@ def run(args: argparse.Namespace) -> int:
                 controller = ControlClient.connect(
                     http, model=args.model, fallback=rbc, zone_names=envelope.zone_names,
                     measured_names=plant.disturbances.measured_names, u_min=hydronics.u_min, u_max=hydronics.u_max,
-                    ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key,
-                    offset_feedback=(OffsetFeedback(gain_per_h=args.offset_feedback, track_k=args.offset_track,
-                                                    warm_gain_per_h=args.offset_feedback_warm)
-                                     if args.offset_feedback else None),
-                    coast_limit=_coast_limit(args))
+                    ts=envelope.ts, timeout_s=args.timeout_s, retries=args.retries, api_key=args.api_key)
             except ClientError as error:
                 print(f"error: the service at {args.url} cannot control this plant: {error}", file=sys.stderr)
                 return 2
@@ -212,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
             report = run_and_report(controller, plant, args.out, horizon=horizon, title=args.controller,
                                     warmup=rbc, forecast_noise_k=args.forecast_noise_k,
                                     progress=not args.no_progress,
-                                    details=lambda: _controller_details(args, controller), **extra)
+                                    details=lambda: _controller_details(controller), **extra)
         finally:
             signal.signal(signal.SIGTERM, previous)
     finally:
@@ -224,45 +179,20 @@ def run(args: argparse.Namespace) -> int:
     return 0 if report.complete else 130
 
 
-def _coast_limit(args: argparse.Namespace) -> CoastLimit | None:
-    """The coasting limit of ``--coast-*``, or None without ``--coast-lookahead-h``."""
-    if args.coast_lookahead_h is None:
-        return None
-    margin = args.coast_margin if args.coast_margin is not None else (args.offset_track or 0.0)
-    return CoastLimit(lookahead_h=args.coast_lookahead_h, gain_per_k=args.coast_gain or 1.0, margin_k=margin,
-                      adapt_h_per_k=args.coast_adapt or 0.0)
-
-
-def _coast_details(client: ControlClient) -> dict[str, object] | None:
-    """The coasting limit's settings, its final look-ahead per zone (h, the whole steps it reads) and the answered
-    steps per zone it cut."""
-    if client.coast_limit is None:
-        return None
-    zones = client.info.output_names
-    hours = client.coast_limit.effective_steps(client.coast_lookahead) * client.info.sampling_time_s / 3600.0
-    return {**dataclasses.asdict(client.coast_limit),
-            "final_lookahead_h": {zone: round(float(h), 3) for zone, h in zip(zones, hours, strict=True)},
-            "limited_steps": {zone: int(n) for zone, n in zip(zones, client.coast_limited, strict=True)}}
-
-
 def _interrupt(signum: int, frame: object) -> None:
     """SIGTERM as KeyboardInterrupt: the loop ends early and the report of the steps so far is written."""
     raise KeyboardInterrupt
 
 
-def _controller_details(args: argparse.Namespace, controller: object) -> dict[str, object]:
+def _controller_details(controller: object) -> dict[str, object]:
     """What ``kpis.json`` records of the controller after its run: the DPC client's fallback reasons, clipped
-    entries, band shift and the models that answered, the MPC's solve times."""
+    entries and the models that answered, the MPC's solve times."""
     from emulator.client import ControlClient
     from emulator.mpc import OracleMpc
 
     if isinstance(controller, ControlClient):
         return {"fallback_reasons": dict(controller.fallback_reasons), "service_clipped": controller.service_clipped,
-                "answered_by": dict(controller.answered_by),
-                "offset_feedback_gain_per_h": args.offset_feedback, "offset_track_k": args.offset_track,
-                "offset_feedback_warm_gain_per_h": args.offset_feedback_warm,
-                "final_band_shift_k": [round(float(v), 3) for v in controller.shift_k],
-                "coast_limit": _coast_details(controller)}
+                "answered_by": dict(controller.answered_by)}
     if isinstance(controller, OracleMpc) and controller.solve_ms:
         return {"solve_ms_p50": float(np.percentile(controller.solve_ms, 50)),
                 "solve_ms_p99": float(np.percentile(controller.solve_ms, 99))}

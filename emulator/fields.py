@@ -8,24 +8,18 @@ from collections.abc import Callable
 __all__ = ["require_nonnegative", "require_positive"]
 
 
-def require_positive(settings: object, *names: str, optional: bool = False) -> None:
-    """Raise ValueError unless every field ``names`` of ``settings`` is a finite number > 0 (or None, if
-    ``optional``)."""
-    _require(settings, names, optional=optional, bound="> 0", ok=lambda value: value > 0)
+def require_positive(settings: object, *names: str) -> None:
+    """Raise ValueError unless every field ``names`` of ``settings`` is a finite number > 0."""
+    _require(settings, names, bound="> 0", ok=lambda value: value > 0)
 
 
-def require_nonnegative(settings: object, *names: str, optional: bool = False) -> None:
-    """Raise ValueError unless every field ``names`` of ``settings`` is a finite number >= 0 (or None, if
-    ``optional``)."""
-    _require(settings, names, optional=optional, bound=">= 0", ok=lambda value: value >= 0)
+def require_nonnegative(settings: object, *names: str) -> None:
+    """Raise ValueError unless every field ``names`` of ``settings`` is a finite number >= 0."""
+    _require(settings, names, bound=">= 0", ok=lambda value: value >= 0)
 
 
-def _require(settings: object, names: tuple[str, ...], *, optional: bool, bound: str,
-             ok: Callable[[float], bool]) -> None:
+def _require(settings: object, names: tuple[str, ...], *, bound: str, ok: Callable[[float], bool]) -> None:
     for name in names:
         value = getattr(settings, name)
-        if optional and value is None:
-            continue
         if not (math.isfinite(value) and ok(value)):
-            allowed = " or None" if optional else ""
-            raise ValueError(f"{type(settings).__name__}.{name} must be a finite number {bound}{allowed}, got {value}")
+            raise ValueError(f"{type(settings).__name__}.{name} must be a finite number {bound}, got {value}")

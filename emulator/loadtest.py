@@ -194,6 +194,11 @@ class VirtualBuilding:
         nz = building.envelope.nz
         self.y = np.asarray(building.reset(), dtype=float)
         self.history: collections.deque[np.ndarray] = collections.deque([self.y.copy()], maxlen=HISTORY_STEPS)
+        self.input_history: collections.deque[np.ndarray] = collections.deque(
+            [np.array(building.last_u_applied, dtype=float)], maxlen=HISTORY_STEPS)
+        self.disturbance_history: collections.deque[np.ndarray] = collections.deque(maxlen=HISTORY_STEPS)
+        """Measured disturbances, rows as ``input_history``; its first row, the first step's (as in
+        emulator.loop), is added at the first observation, which knows the disturbances."""
         self.steps = 0
         self.last_fallback = False
         self.input_violations = 0
@@ -214,21 +219,27 @@ class VirtualBuilding:
         """What the controller gets now: bounds and forecast for the next ``horizon`` steps, the history."""
         window = slice(self.k, self.k + horizon)
         bounds = slice(self.k, self.k + horizon + 1)  # as emulator.loop: row 0 = now, rows 1..N after each step
+        if not self.disturbance_history:
+            self.disturbance_history.append(np.array(disturbances.measured[self.k], dtype=float))
         return Observation(k=self.k, time=disturbances.times[self.k], y=self.y.copy(), history=np.array(self.history),
-                           lower=self.lower[bounds], upper=self.upper[bounds], forecast=disturbances.measured[window],
+                           input_history=np.array(self.input_history),
+                           disturbance_history=np.array(self.disturbance_history), lower=self.lower[bounds],
+                           upper=self.upper[bounds], forecast=disturbances.measured[window],
                            state=self.building.state, disturbances=disturbances.values[window])
 
-    def advance(self, u_cmd: np.ndarray, d: np.ndarray) -> None:
-        """Apply ``u_cmd`` (nu,) for one step with disturbance row ``d`` (nd,) without logging (warm-up)."""
-        self.y = np.asarray(self.building.step(u_cmd, d), dtype=float)
+    def advance(self, u_cmd: np.ndarray, disturbances: Disturbances) -> None:
+        """Apply ``u_cmd`` (nu,) for one step with the disturbances' row now, without logging (warm-up)."""
+        self.y = np.asarray(self.building.step(u_cmd, disturbances.values[self.k]), dtype=float)
         self.history.append(self.y.copy())
+        self.input_history.append(np.array(self.building.last_u_applied, dtype=float))
+        self.disturbance_history.append(np.array(disturbances.measured[self.k], dtype=float))
         self.k += 1
 
     def warm_up(self, disturbances: Disturbances, steps: int, *, horizon: int) -> None:
         """Run ``steps`` unlogged steps on the rule-based controller; the load starts from there."""
         for _ in range(steps):
             obs = self.observation(disturbances, horizon)
-            self.advance(self.fallback.step(obs)[0], disturbances.values[self.k])
+            self.advance(self.fallback.step(obs)[0], disturbances)
         self.fallback.reset()
         self._clipped_at_start = int(self.building.clipped_entries)
 
@@ -240,7 +251,7 @@ class VirtualBuilding:
         self.input_violations += int(np.count_nonzero((u_cmd < u_min - tol) | (u_cmd > u_max + tol)))
         self._y_true[row] = self.building.true_outputs
         self._lower[row], self._upper[row] = self.lower[self.k], self.upper[self.k]
-        self.advance(u_cmd, disturbances.values[self.k])
+        self.advance(u_cmd, disturbances)
         self._gas_w[row] = self.building.last_gas_w
         self._latency_ms[row] = latency_ms
         self._fallback[row] = fallback

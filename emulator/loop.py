@@ -1,7 +1,8 @@
 """The closed-loop harness, one for every controller (dpc over HTTP, rbc, oracle mpc).
 
-Every step k: measure the zone temperatures (with sensor noise), build an :class:`Observation` (comfort bounds and
-measured-disturbance forecast for the next N steps; the true state and disturbances for the oracle only), time
+Every step k: measure the zone temperatures (with sensor noise), build an :class:`Observation` (the measured
+outputs, applied inputs and measured disturbances of the past steps, comfort bounds and measured-disturbance
+forecast for the next N steps; the true state and disturbances for the oracle only), time
 ``controller.step(obs) -> u_traj``, apply row 0 (receding horizon; the actuators clip and count), advance the
 plant by one step, and log the row (see :mod:`emulator.report`).
 """
@@ -46,6 +47,15 @@ class Observation:
     history: np.ndarray
     """Measured zone temperatures of the last steps (H, nz), degC, oldest first, last row = ``y``
     (H <= ``HISTORY_STEPS``; fewer at the start of a run, warm-up steps included)."""
+    input_history: np.ndarray
+    """Inputs applied (as the actuators clipped them) over the last steps (H, nu), input units, rows as
+    ``history``: row i acted from the time of ``history`` row i-1 to that of row i, so the last row is the input
+    applied over the last step, which led to ``y``. The first row of a run (the plant's reset) follows no step:
+    there it is the plant's inputs at reset (:attr:`emulator.building.Building.last_u_applied`)."""
+    disturbance_history: np.ndarray
+    """Measured disturbances over the last steps (H, nm) in ``Disturbances.measured_names`` order (the actual
+    values, not a forecast), rows as ``input_history``: row i = over the step of ``input_history`` row i. The first
+    row of a run follows no step: there it is the first step's."""
     lower: np.ndarray
     """Lower comfort bounds (N + 1, nz), degC: row 0 = now, row i = after i steps (N rows are accepted too)."""
     upper: np.ndarray
@@ -132,6 +142,8 @@ def run_loop(
     tol = 1e-6 * np.maximum(1.0, np.abs(u_max))
     y = np.asarray(building.reset(), dtype=float)
     history = collections.deque([y.copy()], maxlen=HISTORY_STEPS)
+    input_history = collections.deque([np.array(building.last_u_applied, dtype=float)], maxlen=HISTORY_STEPS)
+    disturbance_history = collections.deque([np.array(measured[0], dtype=float)], maxlen=HISTORY_STEPS)
     clipped_before = int(building.clipped_entries)
     bar = tqdm(range(total), desc=f"loop {controller.name}", unit="step", disable=not progress, mininterval=2.0)
     for k in bar:
@@ -140,8 +152,9 @@ def run_loop(
         bounds = slice(k, k + horizon + 1)  # row 0 = now, rows 1..N for the outputs after each of the N steps
         y_true = np.asarray(building.true_outputs, dtype=float)
         obs = Observation(
-            k=k - warmup_steps, time=times[k], y=y.copy(), history=np.array(history), lower=lower[bounds],
-            upper=upper[bounds],
+            k=k - warmup_steps, time=times[k], y=y.copy(), history=np.array(history),
+            input_history=np.array(input_history), disturbance_history=np.array(disturbance_history),
+            lower=lower[bounds], upper=upper[bounds],
             forecast=forecast_with_error(measured[window], sigma_k=forecast_noise_k, column=0, rng=rng),
             state=np.array(building.state, dtype=float), disturbances=values[window],
         )
@@ -157,6 +170,8 @@ def run_loop(
         violations = int(np.sum((u_cmd < u_min - tol) | (u_cmd > u_max + tol)))
         y = np.asarray(building.step(u_cmd, values[k]), dtype=float)
         history.append(y.copy())
+        input_history.append(np.array(building.last_u_applied, dtype=float))
+        disturbance_history.append(np.array(measured[k], dtype=float))
         clipped_now = int(building.clipped_entries)
         if k >= warmup_steps:
             writer.write(times[k], [

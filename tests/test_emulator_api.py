@@ -12,8 +12,7 @@ from emulator.envelope import Envelope, EnvelopeError
 
 MODULES = ["emulator.envelope", "emulator.house", "emulator.hydronics", "emulator.weather", "emulator.disturbances",
            "emulator.building", "emulator.dataset", "emulator.plots_dataset", "emulator.cli_generate",
-           "emulator.run_report", "emulator.cli_loop", "emulator.cli_types", "emulator.client", "emulator.coast_limit",
-           "emulator.fields"]
+           "emulator.run_report", "emulator.cli_loop", "emulator.cli_types", "emulator.client", "emulator.fields"]
 
 
 @pytest.mark.parametrize("name", MODULES, ids=MODULES)

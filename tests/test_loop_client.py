@@ -92,24 +92,110 @@ def test_answers_are_32_steps_inside_the_bounds_even_when_clipped(tmp_path, plan
     assert kpis_from_trajectory(frame, ts=env.ts).input_violations == 0
 
 
-def test_the_request_carries_the_past_window_and_the_forecast(tmp_path, plant) -> None:
+def _obs(plant, dist, k: int, y: np.ndarray, lower: np.ndarray, upper: np.ndarray):
+    """An observation at step ``k`` with one row of history: ``y``, the minimum inputs and step k's disturbance."""
+    from emulator.loop import Observation
+
+    env, hyd, _ = plant
+    return Observation(k=k, time=dist.times[k], y=y, history=y[None], input_history=hyd.u_min[None],
+                       disturbance_history=dist.measured[k:k + 1], lower=lower, upper=upper,
+                       forecast=dist.measured[k:k + N], state=np.zeros(env.nx), disturbances=dist.values[k:k + N])
+
+
+def test_the_request_pads_a_short_history_with_its_oldest_rows(tmp_path, plant) -> None:
+    from emulator.loop import Observation
+
     env, hyd, _ = plant
     with _served(tmp_path, plant) as http:
         client = _connect(http, plant)
     dist = toy_disturbances(40)
     lower, upper = comfort_bounds(env.zone_names, dist.times, config=ComfortConfig())
-    from emulator.loop import Observation
-
     history = np.arange(6.0).reshape(3, 2) + 20.0
-    obs = Observation(k=0, time=dist.times[0], y=history[-1], history=history, lower=lower[:N], upper=upper[:N],
-                      forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N])
+    inputs = np.array([[30.0, 0.01, 0.02], [40.0, 0.03, 0.04], [50.0, 0.05, 0.06]])
+    measured = np.array([[-1.0], [-2.0], [-3.0]])
+    obs = Observation(k=0, time=dist.times[0], y=history[-1], history=history, input_history=inputs,
+                      disturbance_history=measured, lower=lower[:N], upper=upper[:N], forecast=dist.measured[:N],
+                      state=np.zeros(env.nx), disturbances=dist.values[:N])
     req = client.request(obs)
-    past = np.array(req.past_outputs)
-    assert past.shape == (P, 2)
-    np.testing.assert_allclose(past[-3:], history)
-    np.testing.assert_allclose(past[:P - 3], np.tile(history[0], (P - 3, 1)))  # oldest replicated
-    np.testing.assert_allclose(np.array(req.disturbance_forecast)[:, 0], dist.measured[:N, 0])
-    assert np.array(req.input_upper).shape == (N, hyd.nu)
+    for sent, rows in ((req.past_outputs, history), (req.past_inputs, inputs), (req.past_disturbances, measured)):
+        sent = np.array(sent)
+        assert sent.shape == (P, rows.shape[1])
+        np.testing.assert_array_equal(sent[-3:], rows)
+        np.testing.assert_array_equal(sent[:P - 3], np.tile(rows[0], (P - 3, 1)))  # oldest replicated
+    np.testing.assert_array_equal(np.array(req.disturbance_forecast)[:, 0], dist.measured[:N, 0])
+    short = Observation(**{**obs.__dict__, "input_history": inputs[1:]})
+    with pytest.raises(ValueError, match=r"the observation's histories must hold the same number \(>= 1\) of steps, "
+                                         r"got \{'history': 3, 'input_history': 2, 'disturbance_history': 3\}"):
+        client.request(short)
+
+
+def test_the_client_sends_what_the_contract_names_and_applies_row_0_unchanged(tmp_path, plant) -> None:
+    """Over a closed loop (3 warm-up steps, then 6 answered by a service double): each body holds exactly the
+    contract's fields; the past rows are the measured outputs, the applied inputs and the measured disturbances of
+    the steps before, aligned (the last past input is the one applied over the last step, which led to the current
+    measurement); the answer's row 0 is what the plant got, unchanged."""
+    env, hyd, _ = plant
+    sent: list[dict] = []
+    answers: list[np.ndarray] = []
+    rng = np.random.default_rng(5)
+
+    def service(request: httpx.Request) -> httpx.Response:
+        sent.append(json.loads(request.content))
+        controls = hyd.u_min + rng.uniform(0.05, 0.95, (N, hyd.nu)) * (hyd.u_max - hyd.u_min)
+        answers.append(controls)
+        return httpx.Response(200, json={"controls": controls.tolist(), "clipped": 0, "request_id": "x",
+                                         "model": {"name": "policy", "version": "1", "sha256": "0" * 64}})
+
+    client, _ = _mock_client(plant, service)
+
+    class Recorded:
+        """The client, with what its step returned to the loop."""
+
+        name, returned = "dpc", []
+
+        @property
+        def last_fallback(self) -> bool:
+            return client.last_fallback
+
+        def step(self, obs):
+            self.returned.append(client.step(obs))
+            return self.returned[-1]
+
+    recorded = Recorded()
+    warmup, steps = 3, 6
+    frame = _run(tmp_path, plant, recorded, steps=steps, warmup_steps=warmup)
+    dist = toy_disturbances(warmup + steps + N)
+    lower, upper = comfort_bounds(env.zone_names, dist.times, config=ComfortConfig())
+    # the trajectory file holds 10 significant digits: compared to 1e-9 of the value
+    y = frame.filter(regex=r"^y:").to_numpy()  # measured at the start of each logged step
+    u = frame.filter(regex=r"^u:").to_numpy()  # applied by the actuators over each logged step
+    d = frame.filter(regex=r"^d:").to_numpy()  # measured over each logged step
+    assert client.fallback_steps == 0 and len(sent) == steps
+    for returned, answer in zip(recorded.returned, answers, strict=True):
+        np.testing.assert_array_equal(returned, answer)  # the service's trajectory, unchanged
+    np.testing.assert_allclose(frame.filter(like="u_cmd:").to_numpy(), [a[0] for a in answers], rtol=1e-9)
+    np.testing.assert_allclose(u, [a[0] for a in answers], rtol=1e-9)  # inside the limits: applied as is
+    for k, body in enumerate(sent):
+        assert set(body) == {"model", "request_id", "past_outputs", "past_inputs", "past_disturbances",
+                             "output_lower", "output_upper", "input_lower", "input_upper", "disturbance_forecast"}
+        assert body["model"] == "policy" and body["request_id"].startswith(f"k{k}-")
+        past_y, past_u, past_d = (np.array(body[f]) for f in ("past_outputs", "past_inputs", "past_disturbances"))
+        assert past_y.shape == (P, env.nz) and past_u.shape == (P, hyd.nu) and past_d.shape == (P, 1)
+        np.testing.assert_allclose(past_y[P - 1 - k:], y[:k + 1], rtol=1e-9)  # ..., y at step k-1, y now
+        if k:
+            np.testing.assert_allclose(past_u[P - k:], u[:k], rtol=1e-9)  # last: applied over step k-1, led to y now
+            np.testing.assert_allclose(past_d[P - k:], d[:k], rtol=1e-9)
+        # before step 0: the warm-up's rows (measured disturbances of warm-up steps 0..2), then the padding
+        np.testing.assert_array_equal(past_d[P - k - warmup:P - k, 0], dist.measured[:warmup, 0])
+        # the plant's reset (no step before it: its inputs at reset, the first disturbance row), then repeated
+        oldest = max(P - k - warmup, 0)
+        np.testing.assert_array_equal(past_d[:oldest], np.tile(dist.measured[0], (oldest, 1)))
+        np.testing.assert_array_equal(past_u[:oldest], np.tile(hyd.u_min, (oldest, 1)))
+        np.testing.assert_array_equal(past_y[:oldest], np.tile(past_y[0], (oldest, 1)))
+        np.testing.assert_array_equal(body["output_lower"], lower[warmup + k + 1:warmup + k + N + 1])
+        np.testing.assert_array_equal(body["output_upper"], upper[warmup + k + 1:warmup + k + N + 1])
+        np.testing.assert_array_equal(body["disturbance_forecast"], dist.measured[warmup + k:warmup + k + N])
+        assert body["input_lower"] == [hyd.u_min.tolist()] * N and body["input_upper"] == [hyd.u_max.tolist()] * N
 
 
 def test_a_model_with_other_disturbances_is_refused(tmp_path, plant) -> None:
@@ -135,7 +221,7 @@ def _mock_info(plant) -> dict:
                 disturbance_names=["ambient_temperature"], name="policy", version="test-1", sha256="0" * 64)
     keep = ("name", "version", "sha256", "past_window", "horizon", "sampling_time_s", "ny", "nu", "nd",
             "output_names", "output_units", "input_names", "input_units", "input_min", "input_max",
-            "disturbance_names", "disturbance_units")
+            "past_input_default", "disturbance_names", "disturbance_units")
     return {key: meta[key] for key in keep}
 
 
@@ -216,25 +302,6 @@ def test_client_refuses_bad_options(plant) -> None:
         _mock_client(plant, _timeout, retries=-1)
 
 
-def test_offset_feedback_integrates_the_violation() -> None:
-    from emulator.client import OffsetFeedback
-
-    fb = OffsetFeedback(gain_per_h=1.0, max_shift_k=1.5, leak_h=10.0)
-    lower, upper = np.array([21.0, 21.0, 21.0]), np.array([24.0, 24.0, 24.0])
-    y = np.array([20.0, 22.0, 25.0])  # 1 K too cold, inside, 1 K too warm
-    shift = np.zeros(3)
-    for _ in range(4):  # 1 h
-        shift = fb.update(shift, y, lower, upper, hours=0.25)
-    np.testing.assert_allclose(shift, [1.0, 0.0, -1.0])
-    for _ in range(4):
-        shift = fb.update(shift, y, lower, upper, hours=0.25)
-    np.testing.assert_allclose(shift, [1.5, 0.0, -1.5])  # clipped
-    inside = fb.update(shift, np.full(3, 22.0), lower, upper, hours=1.0)
-    np.testing.assert_allclose(inside, shift * 0.9)  # leaks while inside the band
-    with pytest.raises(ValueError, match="OffsetFeedback.leak_h must be a finite number > 0, got 0"):
-        OffsetFeedback(leak_h=0)
-
-
 def _recorder(u_min: np.ndarray, sent: list[dict]) -> Callable[[httpx.Request], httpx.Response]:
     """A service double: records each request body in ``sent`` and answers the lower input limits on every step."""
 
@@ -248,7 +315,6 @@ def _recorder(u_min: np.ndarray, sent: list[dict]) -> Callable[[httpx.Request], 
 
 
 def test_the_bounds_sent_are_those_of_the_steps_after_now(plant) -> None:
-    from emulator.loop import Observation
 
     env, hyd, _ = plant
     sent: list[dict] = []
@@ -258,94 +324,11 @@ def test_the_bounds_sent_are_those_of_the_steps_after_now(plant) -> None:
     lower = np.vstack([np.full((2, 2), 18.0), np.full((N - 1, 2), 21.0)])
     upper = np.full((N + 1, 2), 24.0)
     y = np.array([20.0, 20.0])
-    client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=lower, upper=upper,
-                            forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+    client.step(_obs(plant, dist, 0, y, lower, upper))
     np.testing.assert_allclose(np.array(sent[0]["output_lower"])[:, 0], [18.0] + [21.0] * (N - 1))
     # with only N rows the last one is repeated
-    client.step(Observation(k=1, time=dist.times[1], y=y, history=y[None], lower=lower[:N], upper=upper[:N],
-                            forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+    client.step(_obs(plant, dist, 1, y, lower[:N], upper[:N]))
     np.testing.assert_allclose(np.array(sent[1]["output_lower"])[:, 0], [18.0] + [21.0] * (N - 2) + [21.0])
-
-
-def test_offset_feedback_tracking_mode_steers_towards_lower_plus_target() -> None:
-    from emulator.client import OffsetFeedback
-
-    fb = OffsetFeedback(gain_per_h=2.0, max_shift_k=1.0, track_k=0.5, track_window_k=1.5)
-    lower, upper = np.full(4, 21.0), np.full(4, 24.0)
-    # 0.5 K below the target, 1 K above it, on the target, 3.5 K above it (a set-back: outside the window)
-    y = np.array([21.0, 22.5, 21.5, 25.0])
-    shift = fb.update(np.zeros(4), y, lower, upper, hours=0.25)
-    np.testing.assert_allclose(shift, [0.25, -0.5, 0.0, 0.0])
-    for _ in range(8):  # 2 h more: clipped at max_shift_k, the set-back zone never winds up
-        shift = fb.update(shift, y, lower, upper, hours=0.25)
-    np.testing.assert_allclose(shift, [1.0, -1.0, 0.0, 0.0])
-    with pytest.raises(ValueError, match=r"OffsetFeedback.track_k must be a finite number >= 0 or None, got -0.1"):
-        OffsetFeedback(track_k=-0.1)
-
-
-def test_offset_feedback_lowers_the_band_at_its_warm_gain() -> None:
-    from emulator.client import OffsetFeedback
-
-    fb = OffsetFeedback(gain_per_h=2.0, max_shift_k=2.0, track_k=0.5, warm_gain_per_h=0.5)
-    lower, upper = np.full(3, 21.0), np.full(3, 24.0)
-    y = np.array([21.0, 22.5, 21.5])  # 0.5 K below the level, 1 K above it, on it
-    shift = fb.update(np.zeros(3), y, lower, upper, hours=1.0)
-    np.testing.assert_allclose(shift, [2.0 * 0.5, -0.5 * 1.0, 0.0])
-    same = OffsetFeedback(gain_per_h=2.0, max_shift_k=2.0, track_k=0.5)  # no warm gain: symmetric
-    np.testing.assert_allclose(same.update(np.zeros(3), y, lower, upper, hours=1.0), [1.0, -2.0, 0.0])
-    with pytest.raises(ValueError, match=r"OffsetFeedback.warm_gain_per_h needs track_k"):
-        OffsetFeedback(warm_gain_per_h=1.0)
-    with pytest.raises(ValueError, match=r"OffsetFeedback.warm_gain_per_h must be a finite number > 0 or None, got 0"):
-        OffsetFeedback(track_k=0.2, warm_gain_per_h=0.0)
-
-
-def test_offset_feedback_shifts_the_band_sent(tmp_path, plant) -> None:
-    from emulator.client import OffsetFeedback
-    from emulator.loop import Observation
-
-    env, hyd, _ = plant
-    sent: list[dict] = []
-    client, _ = _mock_client(plant, _recorder(hyd.u_min, sent), offset_feedback=OffsetFeedback(gain_per_h=2.0))
-    dist = toy_disturbances(40)
-    lower, upper = np.full((N, 2), 21.0), np.full((N, 2), 24.0)
-    y = np.array([20.0, 22.0])
-    for k in range(2):
-        client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=lower, upper=upper,
-                                forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
-    # each step adds gain * violation * 0.25 h = 0.5 K to the cold zone's band, before the request is sent
-    np.testing.assert_allclose(np.array(sent[0]["output_lower"])[0], [21.5, 21.0])
-    np.testing.assert_allclose(np.array(sent[1]["output_lower"])[:, 0], 22.0)
-    np.testing.assert_allclose(np.array(sent[1]["output_upper"])[:, 0], 25.0)
-
-
-def test_offset_feedback_is_frozen_after_a_step_that_fell_back(plant) -> None:
-    """While the rule-based fallback is in control the zones answer it, not the shifted band: the integral must
-    not wind up on those errors and be handed back to the policy saturated."""
-    from emulator.client import OffsetFeedback
-    from emulator.loop import Observation
-
-    env, hyd, _ = plant
-    sent: list[dict] = []
-    record = _recorder(hyd.u_min, sent)
-    failing = {"steps": {1, 2, 3}}
-
-    def handler(request: httpx.Request) -> httpx.Response:
-        if json.loads(request.content)["request_id"].split("-")[0] in {f"k{k}" for k in failing["steps"]}:
-            raise httpx.ConnectError("down", request=request)
-        return record(request)
-
-    client, _ = _mock_client(plant, handler, retries=0, offset_feedback=OffsetFeedback(gain_per_h=2.0))
-    dist = toy_disturbances(40)
-    lower, upper = np.full((N, 2), 21.0), np.full((N, 2), 24.0)
-    y = np.array([20.0, 22.0])  # zone 0 one K too cold throughout: +0.5 K per integrated step
-    shifts = []
-    for k in range(6):
-        client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=lower, upper=upper,
-                                forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
-        shifts.append(float(client.shift_k[0]))
-    # steps 0 and 1 integrate (step 1 follows an answered step, then fails); 2-4 follow fallbacks: frozen
-    assert shifts == [0.5, 1.0, 1.0, 1.0, 1.0, 1.5]
-    assert client.fallback_steps == 3
 
 
 def test_a_trickling_answer_cannot_hold_the_step_past_its_budget(plant) -> None:
@@ -353,7 +336,6 @@ def test_a_trickling_answer_cannot_hold_the_step_past_its_budget(plant) -> None:
     14 s with timeout 2 s. The step's budget, timeout_s x (retries + 1), bounds all attempts together."""
     import time
 
-    from emulator.loop import Observation
 
     class Trickle(httpx.SyncByteStream):
         def __iter__(self):
@@ -368,8 +350,7 @@ def test_a_trickling_answer_cannot_hold_the_step_past_its_budget(plant) -> None:
     lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
     y = np.array([21.5, 22.0])
     started = time.monotonic()
-    client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=lower, upper=upper,
-                            forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
+    client.step(_obs(plant, dist, 0, y, lower, upper))
     took = time.monotonic() - started
     assert client.last_fallback and client.fallback_reasons == {"timeout": 1}
     assert client.step_budget_s == pytest.approx(0.4) and took < 0.4 + 0.2  # one chunk past the budget at most
@@ -379,7 +360,6 @@ def test_a_trickling_answer_cannot_hold_the_step_past_its_budget(plant) -> None:
 def test_an_answer_outside_the_limits_sent_is_not_applied_and_models_are_counted(plant) -> None:
     """The service guarantees the input bounds it is sent; an answer outside them comes from a broken service and
     falls back. Every answered step records which model answered, so a reload during a run shows in kpis.json."""
-    from emulator.loop import Observation
 
     env, hyd, _ = plant
     answers = iter([("1", hyd.u_min), ("1", hyd.u_max + 1.0), ("2", hyd.u_max)])
@@ -393,9 +373,7 @@ def test_an_answer_outside_the_limits_sent_is_not_applied_and_models_are_counted
     dist = toy_disturbances(40)
     lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
     y = np.array([21.5, 22.0])
-    rows = [client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=lower, upper=upper,
-                                    forecast=dist.measured[:N], state=np.zeros(env.nx),
-                                    disturbances=dist.values[:N]))[0] for k in range(3)]
+    rows = [client.step(_obs(plant, dist, k, y, lower, upper))[0] for k in range(3)]
     np.testing.assert_allclose(rows[0], hyd.u_min)
     np.testing.assert_allclose(rows[2], hyd.u_max)
     assert client.fallback_reasons == {"outside_bounds": 1}
@@ -406,7 +384,6 @@ def test_an_answer_outside_the_limits_sent_is_not_applied_and_models_are_counted
 def test_float32_answer_text_just_past_a_bound_is_applied(plant) -> None:
     """float32(0.6999999999) = 0.69999998808 meets the bound, and travels as its shortest text "0.7", which a
     float64 reader finds 1e-10 above it: the service kept the bound, so the answer is applied."""
-    from emulator.loop import Observation
 
     env, hyd, _ = plant
     u_max = hyd.u_max.copy()
@@ -427,8 +404,7 @@ def test_float32_answer_text_just_past_a_bound_is_applied(plant) -> None:
     dist = toy_disturbances(40)
     lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
     y = np.array([21.5, 22.0])
-    row = client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=lower, upper=upper,
-                                  forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))[0]
+    row = client.step(_obs(plant, dist, 0, y, lower, upper))[0]
     assert not client.last_fallback and row[1] == 0.7
 
 
@@ -437,127 +413,3 @@ def orjson_float32_text(value: np.ndarray | np.float32) -> bytes:
     import orjson
 
     return orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY)
-
-
-def test_the_coast_limit_cuts_row_0_of_an_answer_and_counts_the_zones(plant) -> None:
-    from emulator.coast_limit import CoastLimit
-    from emulator.loop import Observation
-
-    env, hyd, _ = plant
-    client, _ = _mock_client(plant, _full_heat(hyd), coast_limit=CoastLimit(lookahead_h=2.0, margin_k=0.2))
-    dist = toy_disturbances(40)
-    lower, upper = np.full((N + 1, 2), 21.0), np.full((N + 1, 2), 24.0)
-    y = np.array([21.7, 21.0])  # living 0.5 K above lower + margin, bedroom below it
-    u = client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=lower, upper=upper,
-                                forecast=dist.measured[:N], state=np.zeros(env.nx), disturbances=dist.values[:N]))
-    flow_max = hyd.u_max[1:]
-    np.testing.assert_allclose(u[0], [hyd.u_max[0], hyd.u_min[1] + 0.5 * (flow_max[0] - hyd.u_min[1]), flow_max[1]])
-    np.testing.assert_allclose(u[1:], np.tile(hyd.u_max, (N - 1, 1)))  # only the control applied now
-    assert client.coast_limited.tolist() == [1, 0]
-
-
-def test_the_coast_limit_leaves_fallback_steps_alone(plant, monkeypatch) -> None:
-    from emulator.coast_limit import CoastLimit
-    from emulator.loop import Observation
-
-    env, hyd, _ = plant
-    client, _ = _mock_client(plant, _connect_error, retries=0, coast_limit=CoastLimit(lookahead_h=2.0))
-    monkeypatch.setattr(client.fallback, "step", lambda obs: hyd.u_max[None, :].copy())  # a fallback at full heat
-    dist = toy_disturbances(40)
-    y = np.array([30.0, 30.0])  # far above the band: the limit would shut both valves of an answer
-    u = client.step(Observation(k=0, time=dist.times[0], y=y, history=y[None], lower=np.full((N + 1, 2), 21.0),
-                                upper=np.full((N + 1, 2), 24.0), forecast=dist.measured[:N], state=np.zeros(env.nx),
-                                disturbances=dist.values[:N]))
-    assert client.fallback_steps == 1 and client.coast_limited.tolist() == [0, 0]
-    np.testing.assert_allclose(u, hyd.u_max[None, :])
-
-
-@pytest.mark.parametrize(("change", "message"), [
-    ({"input_names": ["mass_flow_living", "mass_flow_bedroom", "supply_temperature"]},
-     r"the coasting limit needs the hydronic inputs \['supply_temperature', 'mass_flow_living', "
-     r"'mass_flow_bedroom'\]; model 'policy' has \['mass_flow_living', 'mass_flow_bedroom', 'supply_temperature'\]"),
-    ({}, r"the coasting look-ahead \(--coast-lookahead-h\) 8.5 h is 34 steps, past the 32 steps of bounds a request "
-         r"carries; expected at most 8 h"),
-], ids=["supply-last", "look-ahead-past-the-horizon"])
-def test_the_coast_limit_needs_the_hydronic_inputs_and_a_look_ahead_within_the_bounds(plant, change, message) -> None:
-    from emulator.client import ControlClient
-    from emulator.coast_limit import CoastLimit
-    from service.schemas import ModelInfo
-
-    env, hyd, _ = plant
-    info = {**_mock_info(plant), **change}
-    with pytest.raises(ClientError, match=message):
-        ControlClient(httpx.Client(), ModelInfo.model_validate(info), fallback=RuleBasedController(hyd, ts=env.ts),
-                      measured_names=("ambient_temperature",), u_min=hyd.u_min, u_max=hyd.u_max,
-                      coast_limit=CoastLimit(lookahead_h=8.5 if not change else 1.0))
-    ControlClient(httpx.Client(), ModelInfo.model_validate(_mock_info(plant)), fallback=RuleBasedController(
-        hyd, ts=env.ts), measured_names=("ambient_temperature",), u_min=hyd.u_min, u_max=hyd.u_max,
-        coast_limit=CoastLimit(lookahead_h=8.0))  # 32 steps: the whole horizon is allowed
-
-
-def _full_heat(hyd) -> Callable[[httpx.Request], httpx.Response]:
-    def answer(request: httpx.Request) -> httpx.Response:
-        return httpx.Response(200, json={"controls": np.tile(hyd.u_max, (N, 1)).tolist(), "clipped": 0,
-                                         "model": {"name": "policy", "version": "1", "sha256": "0"},
-                                         "request_id": "x"})
-    return answer
-
-
-@pytest.mark.parametrize(("failing", "adapted"), [(None, True), (6, False), (3, True)],
-                         ids=["answered", "fallback-within-the-look-ahead", "fallback-before-it"])
-def test_the_coast_look_ahead_adapts_at_a_band_rise_and_reaches_the_control(plant, failing, adapted) -> None:
-    """The band rises at step 12; the look-ahead (8 steps) adapts then, unless the rule-based controller had one of
-    the 8 steps before it (a fallback, or the warm-up before step 0). The next step reads the new look-aheads."""
-    from emulator.coast_limit import CoastLimit
-    from emulator.loop import Observation
-
-    env, hyd, _ = plant
-    answer = _full_heat(hyd)
-
-    def handler(request: httpx.Request) -> httpx.Response:
-        if json.loads(request.content)["request_id"].startswith(f"k{failing}-"):
-            raise httpx.ConnectError("down", request=request)
-        return answer(request)
-
-    client, _ = _mock_client(plant, handler, retries=0,
-                             coast_limit=CoastLimit(lookahead_h=2.0, margin_k=0.2, adapt_h_per_k=2.0))
-    dist = toy_disturbances(40)
-
-    def step(k: int, y: np.ndarray, lower: np.ndarray) -> np.ndarray:
-        return client.step(Observation(k=k, time=dist.times[k % 40], y=y, history=y[None], lower=lower,
-                                       upper=np.full((N + 1, 2), 26.0), forecast=dist.measured[:N],
-                                       state=np.zeros(env.nx), disturbances=dist.values[:N]))
-
-    for k in range(11):
-        step(k, np.array([20.0, 20.0]), np.full((N + 1, 2), 17.0))
-    # the step before: the rise is in rows 1.. (the bounds ahead), not yet in row 0, the bound now
-    step(11, np.array([20.0, 20.0]), np.vstack([np.full((1, 2), 17.0), np.full((N, 2), 21.0)]))
-    np.testing.assert_allclose(client.coast_lookahead, [8.0, 8.0])
-    # at the rise: living 0.5 K below 21 + 0.2 (8 -> 12 steps), bedroom 0.25 K above (8 -> 6 steps)
-    step(12, np.array([20.7, 21.45]), np.full((N + 1, 2), 21.0))
-    expected = [12.0, 6.0] if adapted else [8.0, 8.0]
-    np.testing.assert_allclose(client.coast_lookahead, expected)
-    step(13, np.array([20.7, 21.45]), np.full((N + 1, 2), 21.0))  # no rise: unchanged
-    np.testing.assert_allclose(client.coast_lookahead, expected)
-    # both zones 1 K above a set-back that ends after 7 steps: only a look-ahead of 7 or more sees the end
-    u = step(14, np.array([18.2, 18.2]), np.vstack([np.full((8, 2), 17.0), np.full((N - 7, 2), 21.0)]))
-    flows = u[0, 1:]
-    if adapted:  # living (12 steps) heats on; bedroom (6 steps) coasts: shut
-        np.testing.assert_allclose(flows, [hyd.u_max[1], hyd.u_min[2]])
-    else:
-        np.testing.assert_allclose(flows, hyd.u_max[1:])
-
-
-def test_the_coast_look_ahead_stops_at_the_requests_horizon(plant) -> None:
-    from emulator.coast_limit import CoastLimit
-    from emulator.loop import Observation
-
-    env, hyd, _ = plant
-    client, _ = _mock_client(plant, _full_heat(hyd), coast_limit=CoastLimit(lookahead_h=1.0, adapt_h_per_k=2.0))
-    dist = toy_disturbances(40)
-    for k, level in enumerate([17.0] * 6 + [21.0]):
-        y = np.array([11.0, 21.0]) if k == 6 else np.array([20.0, 20.0])  # living 10 K below at the rise: +80
-        client.step(Observation(k=k, time=dist.times[k], y=y, history=y[None], lower=np.full((N + 1, 2), level),
-                                upper=np.full((N + 1, 2), 26.0), forecast=dist.measured[:N], state=np.zeros(env.nx),
-                                disturbances=dist.values[:N]))
-    np.testing.assert_allclose(client.coast_lookahead, [N, 4.0])

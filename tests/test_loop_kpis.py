@@ -110,7 +110,7 @@ def test_compare_names_the_broken_kpis_file(tmp_path, text: str, message: str) -
 @pytest.mark.parametrize(
     ("module", "names"),
     [
-        ("emulator.client", {"ClientError", "ControlClient", "OffsetFeedback"}),
+        ("emulator.client", {"ClientError", "ControlClient"}),
         ("emulator.loop", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead",
                            "forecast_with_error", "run_loop"}),
         ("emulator.rbc", {"RbcConfig", "RuleBasedController"}),

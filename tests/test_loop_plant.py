@@ -73,7 +73,9 @@ def toy_plant(zone_names: tuple[str, ...] = ("living", "bedroom"), *, noise_sigm
 
 def _observation(env: Envelope, dist: Disturbances, building: Building, k: int, lower, upper, n: int = 32):
     y = building.true_outputs
-    return Observation(k=k, time=dist.times[k], y=y.copy(), history=y[None, :].copy(), lower=lower[k:k + n + 1],
+    return Observation(k=k, time=dist.times[k], y=y.copy(), history=y[None, :].copy(),
+                       input_history=building.last_u_applied[None, :].copy(),
+                       disturbance_history=dist.measured[k:k + 1].copy(), lower=lower[k:k + n + 1],
                        upper=upper[k:k + n + 1], forecast=dist.measured[k:k + n], state=building.state.copy(),
                        disturbances=dist.values[k:k + n])  # bounds: row 0 = now, rows 1..n, as emulator.loop
 

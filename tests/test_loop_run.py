@@ -158,20 +158,10 @@ def test_a_failing_run_leaves_no_previous_kpis_beside_its_log(tmp_path, monkeypa
 
 @pytest.mark.parametrize(("extra", "message"), [
     (("--days", "0.001"), r"--days 0.001 is less than one step of 900 s"),
-    (("--offset-track", "0.2"), r"--offset-track needs --offset-feedback"),
-    (("--offset-feedback", "3", "--offset-feedback-warm", "1"), r"--offset-feedback-warm needs --offset-track"),
-    (("--offset-feedback", "3"), r"--offset-feedback shifts the band sent to the service: --controller dpc only"),
-    (("--coast-gain", "2"), r"--coast-gain needs --coast-lookahead-h"),
-    (("--coast-margin", "0.1"), r"--coast-margin needs --coast-lookahead-h"),
-    (("--coast-adapt", "2"), r"--coast-adapt needs --coast-lookahead-h"),
-    (("--coast-lookahead-h", "2"), r"--coast-lookahead-h limits the controls the service answers: --controller "
-                                   r"dpc only, got 'rbc'"),
     (("--profile", "attic=never"), r"--profile names zones \['attic'\] that the envelope does not have; its zones "
                                    r"are \['living', 'bedroom', 'office'\]"),
     (("--weather", "x.epw"), r"--weather feeds the built-in disturbances; --disturbances brings its own"),
-], ids=["too-short", "track-alone", "warm-gain-without-track", "feedback-rbc", "coast-gain-alone",
-        "coast-margin-alone", "coast-adapt-alone", "coast-rbc", "unknown-zone",
-        "weather-and-disturbances"])
+], ids=["too-short", "unknown-zone", "weather-and-disturbances"])
 def test_options_that_would_do_nothing_are_refused(tmp_path, extra: tuple[str, ...], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         cli_loop.run(_args(tmp_path, "--controller", "rbc", *extra))
@@ -312,14 +302,16 @@ def test_loop_reads_a_disturbance_csv_from_its_start(tmp_path) -> None:
         cli_loop.run(parser.parse_args([*base, "--start", "2026-01-01T00:00:00+00:00"]))
 
 
-@pytest.mark.parametrize(("extra", "expected"), [
-    ((), None),
-    (("--coast-lookahead-h", "2.5"), (2.5, 1.0, 0.0, 0.0)),
-    (("--coast-lookahead-h", "2.5", "--offset-feedback", "2", "--offset-track", "0.2"), (2.5, 1.0, 0.2, 0.0)),
-    (("--coast-lookahead-h", "3", "--coast-gain", "2", "--coast-margin", "0.1", "--coast-adapt", "1.5",
-      "--offset-feedback", "2", "--offset-track", "0.2"), (3.0, 2.0, 0.1, 1.5)),
-], ids=["off", "no-track", "margin-from-track", "all-given"])
-def test_the_coast_limit_options(tmp_path, extra: tuple[str, ...], expected) -> None:
-    limit = cli_loop._coast_limit(_args(tmp_path, *extra))
-    assert (None if limit is None else
-            (limit.lookahead_h, limit.gain_per_k, limit.margin_k, limit.adapt_h_per_k)) == expected
+@pytest.mark.parametrize("option", ["--offset-feedback", "--offset-track", "--offset-feedback-warm",
+                                    "--coast-lookahead-h", "--coast-gain", "--coast-margin", "--coast-adapt"])
+def test_the_client_side_feedback_options_are_gone(tmp_path, option: str, capsys) -> None:
+    """The DPC client is a plain caller of the service: no band shift, no coasting limit of its own."""
+    with pytest.raises(SystemExit):
+        _args(tmp_path, "--controller", "dpc", option, "1")
+    assert f"unrecognized arguments: {option} 1" in capsys.readouterr().err
+
+
+def test_the_default_warm_up_fills_a_two_day_past_window(tmp_path) -> None:
+    parser = argparse.ArgumentParser()
+    cli_loop.add_arguments(parser)
+    assert parser.parse_args(["--out", str(tmp_path)]).warmup_days == 2.0
