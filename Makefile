@@ -19,14 +19,6 @@ LOOP_START   ?= 2026-01-10
 # or "--occupied 20 23".
 LOOP_OPTIONS ?=
 SEED         ?= 0
-# Feedback of the DPC loop against plant-model mismatch (emulator/client.py OffsetFeedback, emulator/coast_limit.py):
-# integral action on the band sent towards lower bound + 0.2 K at 3 K per K h, and a coasting limit that cuts the
-# answered flow of a zone warmer than the highest lower bound of its look-ahead + 0.2 K; the look-ahead starts at
-# 2.5 h and adapts per zone at each rise of its band, by 2 h per K it was below (above) the new level then. Chosen
-# for the 5-policy ensemble on a validation fortnight (2026-02-01) that is neither the identification data nor the
-# reported test weeks (least energy with <= 1 K h per zone there, first the look-ahead and gains, then the
-# adaptation with the start fixed; docs/benchmarks.md, "Closed loop"). Empty = plain DPC.
-DPC_FEEDBACK ?= --offset-feedback 3 --offset-track 0.2 --coast-lookahead-h 2.5 --coast-adapt 2
 # Extra options of `python -m training policy`, e.g. POLICY_ARGS="--ensemble 1" (one policy: ~4 min faster), and of
 # `python -m training sysid`, e.g. SYSID_ARGS="--window 96".
 POLICY_ARGS  ?=
@@ -94,9 +86,9 @@ $(POLICY): $(SSM) $(call settings,policy,SEED POLICY_ARGS)
 
 LOOP_ARGS := --days $(LOOP_DAYS) --start $(LOOP_START) --seed $(SEED) $(PLANT) $(LOOP_OPTIONS)
 
-reports/dpc/kpis.json: $(POLICY) $(call settings,dpc,LOOP_ARGS DPC_FEEDBACK)
+reports/dpc/kpis.json: $(POLICY) $(call settings,dpc,LOOP_ARGS)
 	$(PY) scripts/with_service.py --model-dir artifacts --log reports/service.log -- \
-	    $(PY) -m emulator loop --controller dpc --url {url} --model policy $(DPC_FEEDBACK) $(LOOP_ARGS) --out reports/dpc
+	    $(PY) -m emulator loop --controller dpc --url {url} --model policy $(LOOP_ARGS) --out reports/dpc
 
 reports/rbc/kpis.json: $(ENVELOPE) $(DISTURBANCES) $(call settings,rbc,LOOP_ARGS) | $(STAMP)
 	$(PY) -m emulator loop --controller rbc $(LOOP_ARGS) --out reports/rbc

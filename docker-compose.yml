@@ -48,7 +48,6 @@ services:
     <<: *tools
     entrypoint: ["python", "-m", "emulator"]
     command: ["loop", "--url", "http://service:8000", "--days", "14", "--start", "2026-01-10", "--out", "/reports/dpc",
-              "--offset-feedback", "3", "--offset-track", "0.2", "--coast-lookahead-h", "2.5", "--coast-adapt", "2",
               "--no-progress"]
     volumes:
       - ./reports:/reports

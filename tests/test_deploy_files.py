@@ -328,12 +328,20 @@ def test_service_hpa_and_job_refer_to_what_exists() -> None:
     assert claims["models"] == "dpc-models" and all(("PersistentVolumeClaim", c) in manifests for c in claims.values())
 
 
-def test_compose_runs_the_dpc_loop_with_the_makefiles_feedback() -> None:
-    """The compose client's feedback options are the Makefile's DPC_FEEDBACK, the ones the README's table used."""
+def test_compose_runs_the_plain_dpc_loop_of_the_makefile() -> None:
+    """The compose client is the Makefile's DPC loop: the loop's own options (the client is plain: no feedback
+    options exist to pass), its test weeks (LOOP_DAYS, LOOP_START), the service's URL."""
+    import argparse
     import re
 
+    from emulator import cli_loop
+
     makefile = (ROOT / "Makefile").read_text()
-    (feedback,) = re.findall(r"^DPC_FEEDBACK \?= (.+)$", makefile, flags=re.MULTILINE)
+    days, start = (re.findall(rf"^{name} +\?= (.+)$", makefile, flags=re.MULTILINE)[0]
+                   for name in ("LOOP_DAYS", "LOOP_START"))
     command = _documents(ROOT / "docker-compose.yml")[0]["services"]["emulator"]["command"]
-    start = command.index("--offset-feedback")
-    assert command[start:start + len(feedback.split())] == feedback.split()
+    assert command[0] == "loop"
+    parser = argparse.ArgumentParser()
+    cli_loop.add_arguments(parser)
+    args = parser.parse_args(command[1:])
+    assert (args.controller, args.url, args.days, args.start) == ("dpc", "http://service:8000", float(days), start)

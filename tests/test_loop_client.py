@@ -315,7 +315,6 @@ def _recorder(u_min: np.ndarray, sent: list[dict]) -> Callable[[httpx.Request], 
 
 
 def test_the_bounds_sent_are_those_of_the_steps_after_now(plant) -> None:
-
     env, hyd, _ = plant
     sent: list[dict] = []
     client, _ = _mock_client(plant, _recorder(hyd.u_min, sent))
@@ -360,7 +359,6 @@ def test_a_trickling_answer_cannot_hold_the_step_past_its_budget(plant) -> None:
 def test_an_answer_outside_the_limits_sent_is_not_applied_and_models_are_counted(plant) -> None:
     """The service guarantees the input bounds it is sent; an answer outside them comes from a broken service and
     falls back. Every answered step records which model answered, so a reload during a run shows in kpis.json."""
-
     env, hyd, _ = plant
     answers = iter([("1", hyd.u_min), ("1", hyd.u_max + 1.0), ("2", hyd.u_max)])
 
@@ -384,7 +382,6 @@ def test_an_answer_outside_the_limits_sent_is_not_applied_and_models_are_counted
 def test_float32_answer_text_just_past_a_bound_is_applied(plant) -> None:
     """float32(0.6999999999) = 0.69999998808 meets the bound, and travels as its shortest text "0.7", which a
     float64 reader finds 1e-10 above it: the service kept the bound, so the answer is applied."""
-
     env, hyd, _ = plant
     u_max = hyd.u_max.copy()
     u_max[1] = 0.6999999999

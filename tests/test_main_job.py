@@ -50,12 +50,10 @@ def test_make_demo_runs_the_pipeline_on_an_own_building_and_then_skips_every_sta
         assert frame["time"].iloc[0] == "2026-03-09T00:00:00+00:00"  # the CSV's rows at LOOP_START, not its first
     dpc = json.loads((tmp_path / "reports" / "dpc" / "kpis.json").read_text())
     assert dpc["model"]["name"] == "policy"
-    # the Makefile's DPC_FEEDBACK reached the client: its coasting limit, with what it did per zone
-    coast = dpc["coast_limit"]
-    assert (coast["lookahead_h"], coast["adapt_h_per_k"], coast["margin_k"]) == (2.5, 2.0, 0.2)
-    assert sorted(coast["limited_steps"]) == sorted(coast["final_lookahead_h"]) == ["hall", "loft", "study"]
-    assert all(0 <= n <= 48 for n in coast["limited_steps"].values())
-    assert all(0.25 <= h <= 8.0 for h in coast["final_lookahead_h"].values())
+    # the plain client: every step answered by the served policy, no client-side feedback recorded
+    assert dpc["fallback_reasons"] == {} and list(dpc["answered_by"].values()) == [48]
+    assert list(dpc["answered_by"])[0].startswith(f"policy {dpc['model']['version']} ")
+    assert not {"coast_limit", "final_band_shift_k", "offset_feedback_gain_per_h"} & set(dpc)
     data = pd.read_csv(tmp_path / "data" / "sysid.csv", usecols=["time"])
     assert data["time"].iloc[0] == "2026-03-01T00:00:00+00:00" and len(data) == 6 * 96
     assert (tmp_path / "artifacts" / "policy.onnx").stat().st_size > 10_000
