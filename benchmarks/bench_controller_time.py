@@ -52,11 +52,14 @@ class InProcessDpc:
         self.output = OUTPUT_TENSOR
 
     def step(self, obs) -> np.ndarray:  # noqa: ANN001 - an emulator.loop.Observation
-        past = np.asarray(obs.history, dtype=np.float32)[-self.p:]
-        if len(past) < self.p:
-            past = np.vstack([np.repeat(past[:1], self.p - len(past), axis=0), past])
+        def last(history: np.ndarray) -> np.ndarray:  # the last P rows, the oldest repeated, as the client does
+            past = np.asarray(history, dtype=np.float32)[-self.p:]
+            return np.vstack([np.repeat(past[:1], self.p - len(past), axis=0), past])[None]
+
         feeds = {
-            "past_outputs": past[None],
+            "past_outputs": last(obs.history),
+            "past_inputs": last(obs.input_history),
+            "past_disturbances": last(obs.disturbance_history)[:, :, self.columns],
             "output_lower": np.asarray(obs.lower[:self.n], dtype=np.float32)[None],
             "output_upper": np.asarray(obs.upper[:self.n], dtype=np.float32)[None],
             "input_lower": self.input_lower,

@@ -25,10 +25,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_policy_training import synthetic_dataset  # noqa: E402
 
-from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR  # noqa: E402
+from service.model_contract import OUTPUT_TENSOR  # noqa: E402
 from training.config import PolicyConfig  # noqa: E402
 from training.dpc import build_policy  # noqa: E402
-from training.export import export_policy, policy_metadata, random_policy_inputs  # noqa: E402
+from training.export import export_policy, graph_feed, policy_metadata, random_policy_inputs  # noqa: E402
 
 
 def _time_call(function, repeats: int) -> list[float]:
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
                       "repeats": args.repeats}))
     for batch in args.batches:
         inputs = random_policy_inputs(policy, batch, rng=np.random.default_rng(batch))
-        feed = {name: t.numpy() for name, t in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
+        feed = graph_feed(policy, inputs, rng=np.random.default_rng(batch))
 
         def run_onnx(feed=feed) -> None:
             session.run([OUTPUT_TENSOR], feed)

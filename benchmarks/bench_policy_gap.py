@@ -4,8 +4,9 @@
     python benchmarks/bench_policy_gap.py --ssm artifacts/ssm --policy artifacts/policy.onnx --run reports/dpc
 
 From the states of a logged closed-loop run (``--run``: the ``trajectory.csv`` of ``python -m emulator loop``),
-every ``--every-hours`` hours: the past P measured outputs, the comfort band of the next N steps and the
-disturbances logged over them (what the loop's forecast was, without its error) are the situation. For each, the
+every ``--every-hours`` hours: the past P measured outputs, the inputs applied and the disturbances measured over
+the P steps before, the comfort band of the next N steps and the disturbances logged over them (what the loop's
+forecast was, without its error) are the situation. For each, the
 policy's N x nu trajectory (onnxruntime, the exported graph) and the trajectory that minimises the very same loss
 (``training.losses.dpc_loss`` through the frozen SSM, back-off ``--margin``; ``--iterations`` Adam steps on the
 inputs kept in the actuator box by a sigmoid, started from the policy's) are scored through the SSM.
@@ -15,9 +16,7 @@ answer changes when the band of every situation is replaced by the run's occupie
 for the states at a set-back's start (every zone's lower bound at least 1 K below the highest one ahead for the
 first two hours) how far above the lower bound each keeps the zones along the horizon. A ratio near 1 says the
 policy is as good as its model allows and only a better model helps; a ratio well below 1 says better policy
-training would pay on this building. The comfort band is the logged one: the loop's offset feedback, if any,
-shifted the band the policy saw, so the policy's figures here are for the unshifted band. No plant is simulated:
-the SSM's belief is what is compared.
+training would pay on this building. No plant is simulated: the SSM's belief is what is compared.
 """
 
 from __future__ import annotations
@@ -37,22 +36,26 @@ from emulator.report import read_trajectory  # noqa: E402
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import LossTerms, dpc_loss, heat_delivered  # noqa: E402
-from training.policy import PolicyInputs  # noqa: E402
+from training.policy import FEATURE_TENSORS, PolicyInputs  # noqa: E402
 from training.rollout import Rollout  # noqa: E402
 
 STEPS_SHOWN = (1, 4, 8, 16, 32)
 """Horizon steps at which the set-back states' distance above the lower bound is printed."""
 
 
-def situations(frame: pd.DataFrame, *, zones: list[str], disturbances: list[str], input_min: np.ndarray,
-               input_max: np.ndarray, past: int, horizon: int, every: int) -> PolicyInputs:
-    """The situations at every ``every``-th row of a loop's trajectory with a full past and horizon, as
-    PolicyInputs (B, ...) with the physical input limits ``input_min``/``input_max`` (nu,) as input bounds."""
+def situations(frame: pd.DataFrame, *, zones: list[str], inputs: list[str], disturbances: list[str],
+               input_min: np.ndarray, input_max: np.ndarray, past: int, horizon: int,
+               every: int) -> tuple[PolicyInputs, dict[str, np.ndarray]]:
+    """The situations at every ``every``-th row of a loop's trajectory with a full past and horizon: PolicyInputs
+    (B, ...) with the physical input limits ``input_min``/``input_max`` (nu,) as input bounds, and the graph's
+    ``past_inputs`` (B, P, nu) and ``past_disturbances`` (B, P, nd) float32, the applied inputs and measured
+    disturbances (columns ``inputs``, ``disturbances``) over the P steps that led to the current row."""
+    u = frame[inputs].to_numpy()
     y = frame[[f"y:{z}[degC]" for z in zones]].to_numpy()
     lower = frame[[f"lower:{z}[degC]" for z in zones]].to_numpy()
     upper = frame[[f"upper:{z}[degC]" for z in zones]].to_numpy()
     d = frame[disturbances].to_numpy()
-    rows = np.arange(past - 1, len(frame) - horizon, every)  # row k needs rows k - past + 1 .. k + horizon
+    rows = np.arange(past, len(frame) - horizon, every)  # row k needs rows k - past .. k + horizon
     if not len(rows):
         raise ValueError(f"the run has {len(frame)} steps, fewer than the {past + horizon} a situation needs "
                          f"({past} past, {horizon} ahead)")
@@ -60,17 +63,26 @@ def situations(frame: pd.DataFrame, *, zones: list[str], disturbances: list[str]
     def f32(blocks: list[np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(np.stack(blocks), dtype=torch.float32)
 
-    return PolicyInputs(
+    features = PolicyInputs(
         past_outputs=f32([y[k - past + 1:k + 1] for k in rows]),
         output_lower=f32([lower[k + 1:k + 1 + horizon] for k in rows]),
         output_upper=f32([upper[k + 1:k + 1 + horizon] for k in rows]),
         input_lower=f32([np.tile(input_min, (horizon, 1))] * len(rows)),
         input_upper=f32([np.tile(input_max, (horizon, 1))] * len(rows)),
         disturbance_forecast=f32([d[k:k + horizon] for k in rows]))
+    logged = {"past_inputs": np.stack([u[k - past:k] for k in rows]).astype(np.float32),
+              "past_disturbances": np.stack([d[k - past:k] for k in rows]).astype(np.float32)}
+    return features, logged
 
 
-def band_sensitivity(session: ort.InferenceSession, inputs: PolicyInputs, input_max: np.ndarray, *,
-                     hours: float) -> None:
+def graph_feed(features: PolicyInputs, logged: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The exported graph's feed: the features and the logged past inputs and disturbances."""
+    given = {name: tensor.numpy() for name, tensor in zip(FEATURE_TENSORS, features.as_tuple(), strict=True)}
+    return {name: given[name] if name in given else logged[name] for name in INPUT_TENSORS}
+
+
+def band_sensitivity(session: ort.InferenceSession, inputs: PolicyInputs, logged: dict[str, np.ndarray],
+                     input_max: np.ndarray, *, hours: float) -> None:
     """Print how much the policy's answer depends on the comfort band: the same situations with each zone's
     narrowest band of the run (its occupied level) and its widest (the set-back) over the whole horizon of
     ``hours``, mean supply temperature and mean flow share of the maximum over the horizon."""
@@ -80,9 +92,9 @@ def band_sensitivity(session: ort.InferenceSession, inputs: PolicyInputs, input_
     bands = {"logged band": (lower, upper), f"occupied all {hours:g} h": occupied,
              f"set-back all {hours:g} h": setback}
     for name, (low, high) in bands.items():
-        tensors = PolicyInputs(inputs.past_outputs, low, high, inputs.input_lower, inputs.input_upper,
-                               inputs.disturbance_forecast).as_tuple()
-        feed = dict(zip(INPUT_TENSORS, (t.numpy() for t in tensors), strict=True))
+        features = PolicyInputs(inputs.past_outputs, low, high, inputs.input_lower, inputs.input_upper,
+                                inputs.disturbance_forecast)
+        feed = graph_feed(features, logged)
         controls = session.run([OUTPUT_TENSOR], feed)[0]
         share = (controls[..., 1:] / np.maximum(input_max[1:], 1e-12)).mean()
         print(f"  policy with the {name:17s} [{float(low.min()):.1f}, {float(high.max()):.1f}] degC: supply "
@@ -121,14 +133,15 @@ def main(argv: list[str] | None = None) -> int:
                      f"{list(dataset.disturbance_names)}")
     every = max(1, int(round(args.every_hours * 3600.0 / dataset.sampling_time_s)))
     try:
-        inputs = situations(frame, zones=zones, disturbances=[columns[n] for n in dataset.disturbance_names],
-                            input_min=dataset.input_min, input_max=dataset.input_max, past=int(model.past_window),
-                            horizon=horizon, every=every)
+        applied = [f"u:{name}[{unit}]" for name, unit in zip(dataset.input_names, dataset.input_units, strict=True)]
+        inputs, logged = situations(frame, zones=zones, inputs=applied,
+                                    disturbances=[columns[n] for n in dataset.disturbance_names],
+                                    input_min=dataset.input_min, input_max=dataset.input_max,
+                                    past=int(model.past_window), horizon=horizon, every=every)
     except ValueError as error:
         parser.error(f"--run {args.run}: {error}")
     batch, low, high = inputs.batch_size, inputs.input_lower, inputs.input_upper
-    feed = dict(zip(INPUT_TENSORS, (t.numpy() for t in inputs.as_tuple()), strict=True))
-    plan = torch.as_tensor(session.run([OUTPUT_TENSOR], feed)[0])
+    plan = torch.as_tensor(session.run([OUTPUT_TENSOR], graph_feed(inputs, logged))[0])
 
     def score(controls: torch.Tensor) -> tuple[LossTerms, torch.Tensor, torch.Tensor]:
         outputs = model(inputs.past_outputs, controls, inputs.disturbance_forecast)
@@ -159,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:8s} {values}  heat {float(heat) / 1000:.2f} kW")
     print(f"  loss optimum / policy = {float(best_terms.total) / float(policy_terms.total):.3f}, "
           f"heat optimum / policy = {float(best_heat) / max(float(policy_heat), 1e-12):.3f}")
-    band_sensitivity(session, inputs, dataset.input_max, hours=horizon * dataset.sampling_time_s / 3600.0)
+    band_sensitivity(session, inputs, logged, dataset.input_max, hours=horizon * dataset.sampling_time_s / 3600.0)
     if setback.any():
         for name, y in (("policy", policy_y), ("optimum", best_y)):
             above = (y - inputs.output_lower)[setback].mean(dim=(0, 2)).numpy()

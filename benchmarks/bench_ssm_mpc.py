@@ -2,10 +2,10 @@
 """The explicit policy's ceiling: an online MPC through the same learned SSM, in the plant's closed loop.
 
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --out reports/ssm_mpc
-    python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --margin 0.3 --feedback violation --out reports/ssm_mpc_v
+    python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --margin 0.3 --out reports/ssm_mpc_m03
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --days 1 --out /tmp/ssm_mpc    # a quick look
     python benchmarks/bench_ssm_mpc.py --ssm DIR --envelope house.npz --disturbances weather.csv --start 2027-01-20 \
-        --margin 0.6 --feedback track --out /tmp/ssm_mpc_own                             # another building
+        --margin 0.6 --out /tmp/ssm_mpc_own                                              # another building
 
 A DPC policy is trained to minimise the DPC loss through the frozen SSM on average over sampled situations. This
 controller minimises the very same loss (``training.losses.dpc_loss``: heat, input rate, squared violations of
@@ -17,11 +17,10 @@ same RBC warm-up, weather, comfort schedule, sensor noise and seed as ``python -
 
 What it tells: if this controller does much better on the plant than the policy, the policy is far from optimal
 on its own model and better policy training pays; if not, the gap to the oracle MPC is the model's (plant-model
-mismatch), and only a better model closes it. ``--feedback`` adds the loop client's offset feedback around it
-(``emulator.client.OffsetFeedback``: ``track`` = integral action towards lower + ``--track``, ``violation`` =
-integral of the measured band violation). Writes ``trajectory.csv``, ``kpis.json`` and ``plot.png`` to ``--out``
-(the loop's formats, so ``python -m emulator compare`` reads them). About 0.2-0.3 s per step on one core: a
-fortnight takes 5-6 minutes.
+mismatch), and only a better model closes it. (Its ``--feedback`` option, the loop client's former band shift
+around it, went with that band shift; git history keeps both.) Writes ``trajectory.csv``, ``kpis.json`` and
+``plot.png`` to ``--out`` (the loop's formats, so ``python -m emulator compare`` reads them). About 0.2-0.3 s
+per step on one core: a fortnight takes 5-6 minutes.
 """
 
 from __future__ import annotations
@@ -38,7 +37,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from emulator.cli_loop import weather_timezone  # noqa: E402
-from emulator.client import OffsetFeedback  # noqa: E402
 from emulator.comfort import ComfortConfig  # noqa: E402
 from emulator.disturbances import builtin_disturbances, load_disturbances, utc_timestamp  # noqa: E402
 from emulator.envelope import load_envelope  # noqa: E402
@@ -51,7 +49,6 @@ from training.losses import dpc_loss  # noqa: E402
 from training.policy import PolicyInputs  # noqa: E402
 from training.rollout import Rollout  # noqa: E402
 
-FEEDBACK = ("none", "track", "violation")
 FIRST_ITERATIONS = 300
 """Adam steps at the first control step (no warm start yet)."""
 
@@ -61,14 +58,11 @@ class SsmMpc:
 
     name = "ssm_mpc"
 
-    def __init__(self, ssm_dir: Path, *, horizon: int, margin: float, iterations: int, learning_rate: float,
-                 feedback: OffsetFeedback | None) -> None:
+    def __init__(self, ssm_dir: Path, *, horizon: int, margin: float, iterations: int, learning_rate: float) -> None:
         artifact = load_ssm(ssm_dir)
         self.model, self.dataset = artifact.model, artifact.dataset
         self.horizon, self.past_window = horizon, int(self.model.past_window)
         self.margin, self.iterations, self.learning_rate = margin, iterations, learning_rate
-        self.feedback = feedback
-        self.shift_k = np.zeros(self.dataset.ny)
         n = self.horizon
         self.u_lower = torch.as_tensor(np.tile(self.dataset.input_min, (1, n, 1)), dtype=torch.float32)
         self.u_upper = torch.as_tensor(np.tile(self.dataset.input_max, (1, n, 1)), dtype=torch.float32)
@@ -78,11 +72,8 @@ class SsmMpc:
     def step(self, obs: Observation) -> np.ndarray:
         """The optimised input trajectory (N, nu) for this observation; row 0 applies now."""
         n, p = self.horizon, self.past_window
-        if self.feedback is not None:
-            self.shift_k = self.feedback.update(self.shift_k, obs.y, obs.lower[0], obs.upper[0],
-                                                hours=self.dataset.sampling_time_s / 3600.0)
-        lower = np.asarray(obs.lower, float)[1:n + 1] + self.shift_k
-        upper = np.asarray(obs.upper, float)[1:n + 1] + self.shift_k
+        lower = np.asarray(obs.lower, float)[1:n + 1]
+        upper = np.asarray(obs.upper, float)[1:n + 1]
         past = np.asarray(obs.history, float)[-p:]
         if len(past) < p:
             past = np.vstack([np.repeat(past[:1], p - len(past), axis=0), past])
@@ -132,9 +123,6 @@ def main(argv: list[str] | None = None) -> int:
                         "the policy's comfort_margin)")
     parser.add_argument("--iterations", type=int, default=60, help="Adam steps per control step (default 60)")
     parser.add_argument("--learning-rate", type=float, default=0.1, help="Adam step size on the logits (default 0.1)")
-    parser.add_argument("--feedback", choices=FEEDBACK, default="none", help="offset feedback around the controller")
-    parser.add_argument("--gain", type=float, default=3.0, help="feedback gain, K per K h (default 3)")
-    parser.add_argument("--track", type=float, default=0.15, help="track mode: level above the lower bound, K")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
@@ -142,11 +130,8 @@ def main(argv: list[str] | None = None) -> int:
             or args.horizon < 1:
         parser.error("--days must be > 0, --warmup-days >= 0, --iterations and --horizon >= 1, --margin >= 0")
     torch.set_num_threads(args.threads)
-    feedback = {"none": None,
-                "track": OffsetFeedback(gain_per_h=args.gain, track_k=args.track),
-                "violation": OffsetFeedback(gain_per_h=args.gain)}[args.feedback]
     controller = SsmMpc(args.ssm, horizon=args.horizon, margin=args.margin, iterations=args.iterations,
-                        learning_rate=args.learning_rate, feedback=feedback)
+                        learning_rate=args.learning_rate)
     if (args.envelope is None) != (args.disturbances is None):
         parser.error("--envelope and --disturbances go together")
     envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)
@@ -164,11 +149,10 @@ def main(argv: list[str] | None = None) -> int:
                       days=args.days, warmup_days=args.warmup_days, seed=args.seed)
     report = run_and_report(controller, plant, args.out, horizon=controller.horizon, title="MPC through the SSM",
                             progress=not args.no_progress, controller="ssm_mpc", ssm=str(args.ssm),
-                            margin_k=args.margin, iterations=args.iterations, feedback=args.feedback,
-                            details=lambda: {"final_band_shift_k": [round(float(v), 3) for v in controller.shift_k]})
+                            margin_k=args.margin, iterations=args.iterations)
     payload = report.payload
     print(json.dumps({key: payload[key] for key in ("energy_kwh", "discomfort_kh_per_zone", "max_violation_k",
-                                                    "compute_ms_p50", "final_band_shift_k")}))
+                                                    "compute_ms_p50")}))
     return 0
 
 

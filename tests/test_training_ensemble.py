@@ -11,7 +11,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
+from service.model_contract import OUTPUT_TENSOR
 from tests.test_training_policy import ToyPlant, make_policy, random_inputs, toy_dataset
 from training.config import ConfigError, PolicyConfig
 from training.data import Dataset
@@ -23,6 +23,7 @@ from training.export import (
     _StackedEnsemble,
     check_parity,
     export_checked,
+    graph_feed,
     policy_metadata,
 )
 from training.policy import DPCPolicy, FeatureScaling
@@ -75,7 +76,7 @@ def test_ensemble_exports_as_one_graph_that_matches_the_mean(tmp_path: Path,
     assert precision == "float32" and parity <= PARITY_TOLERANCE
     inputs = random_inputs(members[0], 8, seed=3)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feed = {name: t.numpy() for name, t in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
+    feed = graph_feed(ensemble, inputs, rng=np.random.default_rng(4))
     with torch.no_grad():
         expected = torch.stack([member.act(inputs) for member in members]).mean(dim=0).numpy()
     np.testing.assert_allclose(session.run([OUTPUT_TENSOR], feed)[0], expected, atol=PARITY_TOLERANCE, rtol=0)

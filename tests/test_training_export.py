@@ -22,6 +22,7 @@ from training.export import (
     check_parity,
     export_checked,
     export_policy,
+    graph_feed,
     policy_metadata,
     random_policy_inputs,
 )
@@ -81,7 +82,7 @@ def test_float64_graph_matches_torch_in_float64(exported, tmp_path: Path) -> Non
     difference = check_parity(policy, path, samples=1000, seed=0, precision="float64")
     assert 0 <= difference <= PARITY_TOLERANCE
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    assert [node.type for node in session.get_inputs()] == ["tensor(float)"] * 6  # the contract either way
+    assert [node.type for node in session.get_inputs()] == ["tensor(float)"] * len(INPUT_TENSORS)  # the contract
 
 
 def test_export_checked_falls_back_to_float64_when_float32_misses_the_tolerance(exported, tmp_path: Path) -> None:
@@ -129,6 +130,9 @@ def test_metadata_is_complete_and_decodes_to_the_policy_and_dataset(exported) ->
     assert decoded["output_names"] == list(data.output_names)
     assert decoded["input_names"][0] == "supply_temperature" and decoded["input_units"][1:] == ["kg/s"] * 3
     assert decoded["input_min"] == data.input_min.tolist() and decoded["input_max"] == data.input_max.tolist()
+    train = slice(*data.split["train"])  # the mean applied input of the identification (train) data
+    np.testing.assert_allclose(decoded["past_input_default"], data.u[train].mean(axis=0), rtol=1e-12)
+    assert not np.allclose(decoded["past_input_default"], data.u.mean(axis=0), rtol=1e-9)
     assert decoded["disturbance_names"] == ["ambient_temperature"]
     assert decoded["ssm_sha256"] == "ab" * 32
     assert decoded["training_settings"]["hidden"] == [32, 32, 32]
@@ -141,8 +145,9 @@ def test_graph_has_the_contract_names_and_shapes_with_a_dynamic_batch(exported) 
     dims = {v.name: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim] for v in
             [*model.graph.input, *model.graph.output]}
     assert [v.name for v in model.graph.input] == list(INPUT_TENSORS)
-    assert dims == {"past_outputs": ["batch", 5, 3], "output_lower": ["batch", 8, 3], "output_upper": ["batch", 8, 3],
-                    "input_lower": ["batch", 8, 4], "input_upper": ["batch", 8, 4],
+    assert dims == {"past_outputs": ["batch", 5, 3], "past_inputs": ["batch", 5, 4],
+                    "past_disturbances": ["batch", 5, 1], "output_lower": ["batch", 8, 3],
+                    "output_upper": ["batch", 8, 3], "input_lower": ["batch", 8, 4], "input_upper": ["batch", 8, 4],
                     "disturbance_forecast": ["batch", 8, 1], OUTPUT_TENSOR: ["batch", 8, 4]}
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     for batch in (1, 17):
@@ -192,8 +197,7 @@ def test_the_service_loads_the_export_and_answers_like_torch(exported) -> None:
     served = OnnxPolicy.load(path)
     assert served.version == metadata["model_version"] and (served.horizon, served.nu) == (8, 4)
     inputs = random_policy_inputs(policy, 5, rng=np.random.default_rng(3))
-    answer = served.predict({name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs.as_tuple(),
-                                                                          strict=True)})
+    answer = served.predict(graph_feed(policy, inputs, rng=np.random.default_rng(4)))
     with torch.no_grad():
         expected = policy.act(inputs).numpy()
     np.testing.assert_allclose(answer.controls, expected, atol=PARITY_TOLERANCE)
@@ -226,8 +230,7 @@ def test_an_input_in_watts_passes_parity_in_float32(tmp_path: Path) -> None:
     assert precision == "float32" and difference <= PARITY_TOLERANCE
     session = ort.InferenceSession(str(tmp_path / "watts.onnx"), providers=["CPUExecutionProvider"])
     inputs = random_policy_inputs(policy, 200, rng=np.random.default_rng(1))
-    (onnx_out,) = session.run([OUTPUT_TENSOR], {n: t.numpy() for n, t in zip(INPUT_TENSORS, inputs.as_tuple(),
-                                                                              strict=True)})
+    (onnx_out,) = session.run([OUTPUT_TENSOR], graph_feed(policy, inputs, rng=np.random.default_rng(2)))
     with torch.no_grad():
         torch_out = policy(*inputs.as_tuple()).numpy()
     assert np.abs(onnx_out - torch_out)[..., 0].max() <= 2633.0 * PARITY_TOLERANCE

@@ -13,7 +13,7 @@ from torch import nn
 
 from service.model_contract import INPUT_TENSORS
 from training.data import Dataset
-from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
+from training.policy import FEATURE_TENSORS, DPCPolicy, FeatureScaling, PolicyInputs
 
 
 class ToyPlant(nn.Module):
@@ -85,7 +85,7 @@ def random_inputs(policy: DPCPolicy, batch: int, seed: int = 0) -> PolicyInputs:
 
 
 PUBLIC = {
-    "training.policy": ["ACTIVATIONS", "DPCPolicy", "FeatureScaling", "PolicyInputs"],
+    "training.policy": ["ACTIVATIONS", "FEATURE_TENSORS", "DPCPolicy", "FeatureScaling", "PolicyInputs"],
     "training.rollout": ["Rollout", "StateSpaceModel", "reachable_outputs", "rollout"],
     "training.losses": ["ENERGY_TERMS", "SPECIFIC_HEAT_WATER", "LossTerms", "dpc_loss", "energy_term",
                         "heat_delivered", "reachable_bounds", "tightened_bounds"],
@@ -94,7 +94,7 @@ PUBLIC = {
                      "train_ensemble", "train_policy", "write_evaluation"],
     "training.ensemble": ["PolicyEnsemble", "members_of"],
     "training.export": ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_parity", "export_checked",
-                        "export_policy", "policy_metadata", "random_policy_inputs"],
+                        "export_policy", "graph_feed", "policy_metadata", "random_policy_inputs"],
     "training.closed_loop": ["closed_loop_states", "rollout_starts"],
     "training.cli_policy": ["HELP", "add_arguments", "build_config", "report_paths", "run"],
 }
@@ -108,7 +108,8 @@ def test_public_surface(module_name: str) -> None:
 
 
 def test_policy_inputs_follow_the_onnx_contract_order() -> None:
-    assert tuple(f.name for f in dataclasses.fields(PolicyInputs)) == INPUT_TENSORS
+    names = tuple(f.name for f in dataclasses.fields(PolicyInputs))
+    assert names == FEATURE_TENSORS == tuple(n for n in INPUT_TENSORS if n not in ("past_inputs", "past_disturbances"))
 
 
 @pytest.mark.parametrize(("ny", "nu", "nd", "horizon"), [(2, 3, 1, 6), (6, 7, 2, 32), (1, 1, 3, 1)],
@@ -190,7 +191,7 @@ def test_parameter_count_at_the_paper_size_follows_the_layer_sizes() -> None:
     assert policy.parameter_count() == expected == 161_824
 
 
-@pytest.mark.parametrize("name", INPUT_TENSORS)
+@pytest.mark.parametrize("name", FEATURE_TENSORS)
 def test_wrong_shape_input_names_the_tensor(name: str) -> None:
     policy = make_policy()
     inputs = random_inputs(policy, 3)

@@ -1,8 +1,10 @@
 """Export of a trained policy (a :class:`~training.policy.DPCPolicy` or a :class:`~training.ensemble.PolicyEnsemble`)
 to ``policy.onnx`` (contract: service/model_contract.py).
 
-The graph takes the six physical-unit feature tensors by name with a dynamic batch dimension and returns
-``controls`` (B, N, nu) in physical units; the normalisation and the sigmoid scaling are inside it. Inputs and
+The graph takes the contract's eight physical-unit tensors by name with a dynamic batch dimension and returns
+``controls`` (B, N, nu) in physical units. The policy reads six of them (:data:`training.policy.FEATURE_TENSORS`);
+``past_inputs`` and ``past_disturbances`` are graph inputs it does not read (it has no state observer), added to
+the exported graph so that it meets the contract; the normalisation and the sigmoid scaling are inside it. Inputs and
 output are float32 (the contract). Inside, the graph computes in ``float32`` (the default) or in ``float64``.
 
 The float32 graph folds the feature normalisation into the first layer (:class:`_FoldedPolicy`): about 25 nodes
@@ -38,10 +40,10 @@ from torch import Tensor, nn
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, SCHEMA_VERSION, encode_metadata
 from training.data import Dataset
 from training.ensemble import PolicyEnsemble, members_of
-from training.policy import DPCPolicy, PolicyInputs
+from training.policy import FEATURE_TENSORS, DPCPolicy, PolicyInputs
 
 __all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "check_parity", "export_checked",
-           "export_policy", "policy_metadata", "random_policy_inputs"]
+           "export_policy", "graph_feed", "policy_metadata", "random_policy_inputs"]
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4
@@ -255,6 +257,7 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, dataset: Dataset, ssm
         "input_units": list(dataset.input_units),
         "input_min": [float(v) for v in dataset.input_min],
         "input_max": [float(v) for v in dataset.input_max],
+        "past_input_default": [float(v) for v in dataset.u[slice(*dataset.split["train"])].mean(axis=0)],
         "disturbance_names": list(dataset.disturbance_names),
         "disturbance_units": list(dataset.disturbance_units),
         "training_settings": dict(training_settings),
@@ -275,15 +278,16 @@ def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: M
             raise ValueError(f"metadata {key!r} is {props[key]}, expected the policy's {getattr(policy, key)}")
     graph = _graph_module(policy, precision)
     example = random_policy_inputs(policy, 2, rng=np.random.default_rng(0)).as_tuple()
-    dynamic = {name: {0: "batch"} for name in (*INPUT_TENSORS, OUTPUT_TENSOR)}
+    dynamic = {name: {0: "batch"} for name in (*FEATURE_TENSORS, OUTPUT_TENSOR)}
     buffer = io.BytesIO()
     with warnings.catch_warnings():
         # torch 2.13 marks the TorchScript exporter deprecated; the torch.export-based one needs onnxscript, an
         # extra dependency that buys nothing for a plain MLP
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(graph, example, buffer, input_names=list(INPUT_TENSORS), output_names=[OUTPUT_TENSOR],
+        torch.onnx.export(graph, example, buffer, input_names=list(FEATURE_TENSORS), output_names=[OUTPUT_TENSOR],
                           dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
     model = onnx.load_from_string(buffer.getvalue())
+    _add_unread_inputs(model, policy)
     # the exporter names the broadcast output's static dims symbolically; the contract fixes them to (N, nu)
     output_dims = model.graph.output[0].type.tensor_type.shape.dim
     for dim, size in zip(output_dims[1:], (policy.horizon, policy.nu), strict=True):
@@ -296,6 +300,32 @@ def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, metadata: M
     onnx.checker.check_model(model, full_check=True)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(path))
+
+
+def _add_unread_inputs(model: onnx.ModelProto, policy: DPCPolicy | PolicyEnsemble) -> None:
+    """Declare the contract's graph inputs the policy does not read (the exporter drops unused inputs), and put
+    every input in contract order: (batch, P, nu) ``past_inputs`` and (batch, P, nd) ``past_disturbances``."""
+    shapes = {"past_inputs": (policy.past_window, policy.nu), "past_disturbances": (policy.past_window, policy.nd)}
+    present = {value.name: value for value in model.graph.input}
+    inputs = [present[name] if name in present else
+              onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, ["batch", *shapes[name]])
+              for name in INPUT_TENSORS]
+    del model.graph.input[:]
+    model.graph.input.extend(inputs)
+
+
+def graph_feed(policy: DPCPolicy | PolicyEnsemble, inputs: PolicyInputs, *,
+               rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """An onnxruntime feed of the exported graph: ``inputs`` (float32 numpy) plus random ``past_inputs`` within
+    the policy's input limits and ``past_disturbances`` around its disturbance centres, which the graph does not
+    read."""
+    batch, p = inputs.batch_size, policy.past_window
+    u_min, span = policy.input_min.numpy(), policy.input_span.numpy()
+    d_c, d_s = policy.disturbance_center.numpy(), policy.disturbance_scale.numpy()
+    given = {name: tensor.numpy() for name, tensor in zip(FEATURE_TENSORS, inputs.as_tuple(), strict=True)}
+    unread = {"past_inputs": u_min + span * rng.uniform(0.0, 1.0, size=(batch, p, policy.nu)),
+              "past_disturbances": d_c + d_s * rng.uniform(-3, 3, size=(batch, p, policy.nd))}
+    return {name: given[name] if name in given else unread[name].astype(np.float32) for name in INPUT_TENSORS}
 
 
 def random_policy_inputs(policy: DPCPolicy | PolicyEnsemble, size: int, *, rng: np.random.Generator) -> PolicyInputs:
@@ -327,7 +357,7 @@ def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, samples: int
     with torch.no_grad():
         expected = _reference_module(policy, precision)(*inputs.as_tuple()).float().numpy()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs.as_tuple(), strict=True)}
+    feed = graph_feed(policy, inputs, rng=np.random.default_rng(seed + 1))
     (actual,) = session.run([OUTPUT_TENSOR], feed)
     if actual.shape != expected.shape:
         raise ExportError(f"{path}: ONNX output {OUTPUT_TENSOR!r} has shape {actual.shape}, expected "

@@ -1,9 +1,11 @@
 """The explicit DPC control law: an MLP from the physical feature tensors to a whole input trajectory.
 
 Features ``xi = [Y_p, Ymin_f, Ymax_f, Umin_f, Umax_f, D_f]`` arrive in physical units as the six tensors of
-:class:`PolicyInputs` (the ONNX graph inputs of ``service/model_contract.py``, same names and order). The module
-normalises them itself and maps its output through a sigmoid between the requested input bounds, so the
-trajectory it returns is in physical input units and inside ``[input_lower, input_upper]`` by construction.
+:class:`PolicyInputs` (six of the ONNX graph inputs of ``service/model_contract.py``, same names, in contract
+order; this policy reads neither ``past_inputs`` nor ``past_disturbances``, which the export adds as graph
+inputs). The module normalises them itself and maps its output through a sigmoid between the requested input
+bounds, so the trajectory it returns is in physical input units and inside ``[input_lower, input_upper]`` by
+construction.
 """
 
 from __future__ import annotations
@@ -17,7 +19,11 @@ from torch import Tensor, nn
 
 from service.model_contract import INPUT_TENSORS
 
-__all__ = ["ACTIVATIONS", "DPCPolicy", "FeatureScaling", "PolicyInputs"]
+__all__ = ["ACTIVATIONS", "FEATURE_TENSORS", "DPCPolicy", "FeatureScaling", "PolicyInputs"]
+
+FEATURE_TENSORS: tuple[str, ...] = tuple(name for name in INPUT_TENSORS
+                                         if name not in ("past_inputs", "past_disturbances"))
+"""The contract's graph inputs this policy reads, in contract order: the fields of :class:`PolicyInputs`."""
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"gelu": nn.GELU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 
@@ -26,7 +32,7 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {"gelu": nn.GELU, "relu": nn.ReLU, "ta
 class PolicyInputs:
     """The policy's features as named tensors, physical units, shapes (batch, time, dim).
 
-    Field names and order are those of ``service.model_contract.INPUT_TENSORS``.
+    Field names and order are those of :data:`FEATURE_TENSORS`.
     """
 
     past_outputs: Tensor
@@ -43,8 +49,8 @@ class PolicyInputs:
     """(B, N, nd) forecast of the measured disturbances for steps t..t+N-1, their units."""
 
     def as_tuple(self) -> tuple[Tensor, ...]:
-        """The six tensors in contract order."""
-        return tuple(getattr(self, name) for name in INPUT_TENSORS)
+        """The six tensors in contract order (:data:`FEATURE_TENSORS`)."""
+        return tuple(getattr(self, name) for name in FEATURE_TENSORS)
 
     @property
     def batch_size(self) -> int:
