@@ -99,8 +99,8 @@ async def model_info(name: str, request: Request, caller: CallerDep, registry: R
 @router.get("/models/{name}/example", response_model=ControlRequest, responses=_ERRORS,
              summary="A valid ControlRequest for this model (its probe), to try the API")
 async def model_example(name: str, request: Request, caller: CallerDep, registry: RegistryDep) -> ControlRequest:
-    """Past outputs 21 degC, comfort band [20, 23] degC, the physical input limits, zero disturbances: POST it to
-    /v1/control as is."""
+    """Past outputs 21 degC, past inputs the model's past_input_default, comfort band [20, 23] degC, the physical
+    input limits, zero disturbances (past and forecast): POST it to /v1/control as is."""
     policy = registry.get(name, visible=caller.models)
     request.scope["state"]["model"] = policy.name
     caller.require_model(policy.name)
