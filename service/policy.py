@@ -3,8 +3,8 @@
 ``predict`` runs ``_pre_process`` (fill in the optional inputs a request left out, check finiteness and
 lower <= upper, intersect the input bounds with the model's physical limits), ``_run`` (one onnxruntime call for
 the whole batch) and ``_post_process`` (replace a non-finite row by the fallback, clip into the bounds, count the
-clipped entries). Whatever the network does,
-every returned control is finite and inside the request's input bounds and the model's physical limits.
+clipped entries). Whatever the network does, every returned control is finite and inside the request's input
+bounds and the model's physical limits.
 
 Shapes are (batch, time, dim) everywhere: P = past_window, N = horizon.
 """
@@ -234,10 +234,10 @@ class OnnxPolicy:
         ``inputs`` maps each name of ``INPUT_TENSORS`` to an array (B, time, dim) already of the shapes in
         :attr:`shapes`; the optional ones may be None: ``input_lower``/``input_upper`` (the physical limits),
         ``past_inputs`` (``past_input_default`` on every row), ``past_disturbances`` (row 0 of
-        ``disturbance_forecast`` on every row). Raises
-        :class:`InvalidInput` naming the field (prefixed by ``row_prefix(row)``) for non-finite values or
-        lower > upper. ``known_finite``: the caller has checked that every given value is finite and within
-        float32's range (the fast path's magnitude check, < 2**53, does), so that pass over the inputs is skipped.
+        ``disturbance_forecast`` on every row). Raises :class:`InvalidInput` naming the field (prefixed by
+        ``row_prefix(row)``) for non-finite values or lower > upper. ``known_finite``: the caller has checked that
+        every given value is finite and within float32's range (the fast path's magnitude check, < 2**53, does), so
+        that pass over the inputs is skipped.
         """
         feed = self._pre_process(inputs, row_prefix=row_prefix, known_finite=known_finite)
         return self._post_process(self._run(feed), feed)
