@@ -91,7 +91,8 @@ def _answers_probe(policy: OnnxPolicy) -> bool:
 
 
 def _tensor_metadata(policy: OnnxPolicy) -> tuple[list[V2TensorMetadata], list[V2TensorMetadata]]:
-    inputs = [V2TensorMetadata(name=name, datatype="FP32", shape=[-1, *policy.shapes[name]]) for name in INPUT_TENSORS]
+    inputs = [V2TensorMetadata(name=name, datatype="FP32", shape=[-1, *policy.shapes[name]],
+                               optional=name in OPTIONAL_TENSORS) for name in INPUT_TENSORS]
     outputs = [V2TensorMetadata(name=OUTPUT_TENSOR, datatype="FP32", shape=[-1, policy.horizon, policy.nu])]
     return inputs, outputs
 

@@ -24,9 +24,10 @@ from tests.onnx_models import random_request, write_policy_onnx
 from tests.test_service_inprocess import serve_in_process
 
 NY, NU, ND, P, N = 3, 2, 2, 5, 4
-SHAPES = {"past_outputs": (P, NY), "output_lower": (N, NY), "output_upper": (N, NY), "input_lower": (N, NU),
-          "input_upper": (N, NU), "disturbance_forecast": (N, ND)}
-DEFAULTS = {"input_lower": np.broadcast_to(np.float32([0.0, 20.0]), (N, NU)),
+SHAPES = {"past_outputs": (P, NY), "past_inputs": (P, NU), "past_disturbances": (P, ND), "output_lower": (N, NY),
+          "output_upper": (N, NY), "input_lower": (N, NU), "input_upper": (N, NU), "disturbance_forecast": (N, ND)}
+DEFAULTS = {"past_inputs": np.broadcast_to(np.float32([0.3, 35.0]), (P, NU)),
+            "input_lower": np.broadcast_to(np.float32([0.0, 20.0]), (N, NU)),
             "input_upper": np.broadcast_to(np.float32([1.0, 70.0]), (N, NU))}
 
 
@@ -112,6 +113,25 @@ def test_a_batch_mixing_given_and_left_out_bounds_gets_the_limits_for_those_left
     assert fast is not None and fast["input_upper"] is not None
     np.testing.assert_array_equal(fast["input_lower"][1], DEFAULTS["input_lower"])
     np.testing.assert_array_equal(fast["input_upper"][1:], np.broadcast_to(DEFAULTS["input_upper"], (2, N, NU)))
+
+
+def test_left_out_past_fields_on_the_fast_path() -> None:
+    """Left out by every item: None (the policy fills them in). past_inputs left out by some items: the model's
+    default for those, as the reference path. past_disturbances left out by some items only: declined, since its
+    default is each request's own forecast row (the reference path fills it in)."""
+    bare = orjson.dumps(_body(seed=1, with_past=False))
+    fast = _fast(bare)
+    assert fast is not None and fast["past_inputs"] is None and fast["past_disturbances"] is None
+    bodies = [_body(seed=1), _body(seed=2)]
+    del bodies[1]["past_inputs"]
+    raw = orjson.dumps({"requests": bodies})
+    fast = _fast(raw, batch=True)
+    _assert_identical(fast, _reference(orjson.loads(raw)["requests"]))
+    assert fast is not None
+    np.testing.assert_array_equal(fast["past_inputs"][1], DEFAULTS["past_inputs"])
+    np.testing.assert_array_equal(fast["past_inputs"][0], np.float32(bodies[0]["past_inputs"]))
+    del bodies[1]["past_disturbances"]
+    assert _fast(orjson.dumps({"requests": bodies}), batch=True) is None
 
 
 def _drop(field: str) -> Callable[[dict[str, Any]], None]:
