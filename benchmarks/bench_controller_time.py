@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from emulator.loop import bounds_ahead
+
 
 def _percentiles(values: list[float]) -> dict[str, float]:
     return {"p50_ms": float(np.percentile(values, 50)), "p99_ms": float(np.percentile(values, 99)),
@@ -60,8 +62,8 @@ class InProcessDpc:
             "past_outputs": last(obs.history),
             "past_inputs": last(obs.input_history),
             "past_disturbances": last(obs.disturbance_history)[:, :, self.columns],
-            "output_lower": np.asarray(obs.lower[:self.n], dtype=np.float32)[None],
-            "output_upper": np.asarray(obs.upper[:self.n], dtype=np.float32)[None],
+            "output_lower": bounds_ahead(obs.lower, self.n).astype(np.float32)[None],
+            "output_upper": bounds_ahead(obs.upper, self.n).astype(np.float32)[None],
             "input_lower": self.input_lower,
             "input_upper": self.input_upper,
             "disturbance_forecast": np.asarray(obs.forecast[:self.n], dtype=np.float32)[:, self.columns][None],

@@ -3,9 +3,11 @@
 
     python benchmarks/bench_inference.py
 
-Builds the default policy (4 x 100 GELU) for the built-in house's dimensions (P = N = 32, 6 zones, 7 inputs,
-2 disturbances), exports it with ``training.export`` and times one forward pass per call in both runtimes,
-interleaved round by round so that both see the same machine load. Both use one intra-op thread (the service's
+Builds the served law of the default sizes for the built-in house's dimensions (6 zones, 7 inputs, 2 disturbances):
+the observer of an untrained ``NeuralSSM`` (default ``SysidConfig``, past window P = 192) and the default policy
+(4 x 100 GELU, N = 32), exports it with ``training.export`` and times one forward pass of the whole law (the
+contract's 8 tensors to the controls) per call in both runtimes, interleaved round by round so that both see the
+same machine load. The time does not depend on the weights' values. Both use one intra-op thread (the service's
 default). Prints medians and p90 in microseconds and the ratio torch / onnxruntime as JSON lines.
 """
 
@@ -25,10 +27,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_policy_training import synthetic_dataset  # noqa: E402
 
-from service.model_contract import OUTPUT_TENSOR  # noqa: E402
-from training.config import PolicyConfig  # noqa: E402
+from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR  # noqa: E402
+from training.config import PolicyConfig, SysidConfig  # noqa: E402
 from training.dpc import build_policy  # noqa: E402
-from training.export import export_policy, graph_feed, policy_metadata, random_policy_inputs  # noqa: E402
+from training.export import ServedLaw, export_policy, policy_metadata, random_contract_inputs  # noqa: E402
+from training.observer import StateObserver  # noqa: E402
+from training.sampling import ControlSampler  # noqa: E402
+from training.ssm import NeuralSSM  # noqa: E402
 
 
 def _time_call(function, repeats: int) -> list[float]:
@@ -45,32 +50,44 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=20, help="interleaved rounds (default 20)")
     parser.add_argument("--repeats", type=int, default=50, help="calls per runtime and round (default 50)")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64], help="batch sizes (default 1 64)")
+    parser.add_argument("--past-window", type=int, default=SysidConfig().past_window,
+                        help=f"observer window P, steps (default {SysidConfig().past_window})")
     args = parser.parse_args(argv)
+    if min(args.rounds, args.repeats, *args.batches, args.past_window) < 1:
+        parser.error("--rounds, --repeats, --batches and --past-window must be >= 1")
     torch.set_num_threads(1)
     dataset = synthetic_dataset()
     torch.manual_seed(0)
-    policy = build_policy(dataset, past_window=32, config=PolicyConfig()).eval()
+    config = PolicyConfig()
+    model = NeuralSSM(ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
+                      config=SysidConfig(past_window=args.past_window))
+    observer = StateObserver(model)
+    sampler = ControlSampler(dataset, observer=observer, horizon=config.horizon, config=config)
+    policy = build_policy(dataset, sampler=sampler, config=config).eval()
+    law = ServedLaw(observer, policy).eval()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "policy.onnx"
-        export_policy(policy, path, metadata=policy_metadata(policy, dataset=dataset, ssm_sha256="0" * 64,
-                                                             training_settings={"benchmark": True}))
+        export_policy(policy, path, observer=observer,
+                      metadata=policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
+                                               training_settings={"benchmark": True}))
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
         session = ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
     print(json.dumps({"parameters": policy.parameter_count(), "torch": torch.__version__,
-                      "onnxruntime": ort.__version__, "threads": 1, "rounds": args.rounds,
+                      "onnxruntime": ort.__version__, "past_window": observer.past_window,
+                      "horizon": policy.horizon, "threads": 1, "rounds": args.rounds,
                       "repeats": args.repeats}))
     for batch in args.batches:
-        inputs = random_policy_inputs(policy, batch, rng=np.random.default_rng(batch))
-        feed = graph_feed(policy, inputs, rng=np.random.default_rng(batch))
+        inputs = random_contract_inputs(policy, observer, batch, rng=np.random.default_rng(batch))
+        feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs, strict=True)}
 
         def run_onnx(feed=feed) -> None:
             session.run([OUTPUT_TENSOR], feed)
 
         def run_torch(inputs=inputs) -> None:
             with torch.inference_mode():
-                policy.act(inputs)
+                law(*inputs)
 
         run_onnx(), run_torch()  # warm-up
         times: dict[str, list[float]] = {"onnxruntime": [], "torch": []}

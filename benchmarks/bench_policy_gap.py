@@ -6,10 +6,11 @@
 From the states of a logged closed-loop run (``--run``: the ``trajectory.csv`` of ``python -m emulator loop``),
 every ``--every-hours`` hours: the past P measured outputs, the inputs applied and the disturbances measured over
 the P steps before, the comfort band of the next N steps and the disturbances logged over them (what the loop's
-forecast was, without its error) are the situation. For each, the
-policy's N x nu trajectory (onnxruntime, the exported graph) and the trajectory that minimises the very same loss
-(``training.losses.dpc_loss`` through the frozen SSM, back-off ``--margin``; ``--iterations`` Adam steps on the
-inputs kept in the actuator box by a sigmoid, started from the policy's) are scored through the SSM.
+forecast was, without its error) are the situation; the SSM's observer turns its past into the state both answers
+start from (as the exported graph does). For each, the policy's N x nu trajectory (onnxruntime, the exported graph)
+and the trajectory that minimises the very same loss (``training.losses.dpc_loss`` through the frozen SSM, back-off
+``--margin``; ``--iterations`` Adam steps on the inputs kept in the actuator box by a sigmoid, started from the
+policy's) are scored through the SSM.
 
 Printed: both losses term by term, their ratio, the delivered heat (the ``heat`` proxy, kW), how much the policy's
 answer changes when the band of every situation is replaced by the run's occupied band or its set-back band, and
@@ -36,7 +37,8 @@ from emulator.report import read_trajectory  # noqa: E402
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import LossTerms, dpc_loss, heat_delivered  # noqa: E402
-from training.policy import FEATURE_TENSORS, PolicyInputs  # noqa: E402
+from training.observer import StateObserver  # noqa: E402
+from training.policy import POLICY_TENSORS, PolicyInputs  # noqa: E402
 from training.rollout import Rollout  # noqa: E402
 
 STEPS_SHOWN = (1, 4, 8, 16, 32)
@@ -45,11 +47,12 @@ STEPS_SHOWN = (1, 4, 8, 16, 32)
 
 def situations(frame: pd.DataFrame, *, zones: list[str], inputs: list[str], disturbances: list[str],
                input_min: np.ndarray, input_max: np.ndarray, past: int, horizon: int,
-               every: int) -> tuple[PolicyInputs, dict[str, np.ndarray]]:
-    """The situations at every ``every``-th row of a loop's trajectory with a full past and horizon: PolicyInputs
-    (B, ...) with the physical input limits ``input_min``/``input_max`` (nu,) as input bounds, and the graph's
-    ``past_inputs`` (B, P, nu) and ``past_disturbances`` (B, P, nd) float32, the applied inputs and measured
-    disturbances (columns ``inputs``, ``disturbances``) over the P steps that led to the current row."""
+               every: int) -> dict[str, torch.Tensor]:
+    """The situations at every ``every``-th row of a loop's trajectory with a full past and horizon: the graph's
+    eight tensors (``INPUT_TENSORS`` order, float32, (B, ...)): the past P measured outputs, the applied inputs and
+    measured disturbances (columns ``inputs``, ``disturbances``) over the P steps that led to them, the logged
+    comfort band of the next N steps, the physical input limits ``input_min``/``input_max`` (nu,) as input bounds
+    and the logged disturbances of the next N steps as the forecast."""
     u = frame[inputs].to_numpy()
     y = frame[[f"y:{z}[degC]" for z in zones]].to_numpy()
     lower = frame[[f"lower:{z}[degC]" for z in zones]].to_numpy()
@@ -63,39 +66,39 @@ def situations(frame: pd.DataFrame, *, zones: list[str], inputs: list[str], dist
     def f32(blocks: list[np.ndarray]) -> torch.Tensor:
         return torch.as_tensor(np.stack(blocks), dtype=torch.float32)
 
-    features = PolicyInputs(
-        past_outputs=f32([y[k - past + 1:k + 1] for k in rows]),
-        output_lower=f32([lower[k + 1:k + 1 + horizon] for k in rows]),
-        output_upper=f32([upper[k + 1:k + 1 + horizon] for k in rows]),
-        input_lower=f32([np.tile(input_min, (horizon, 1))] * len(rows)),
-        input_upper=f32([np.tile(input_max, (horizon, 1))] * len(rows)),
-        disturbance_forecast=f32([d[k:k + horizon] for k in rows]))
-    logged = {"past_inputs": np.stack([u[k - past:k] for k in rows]).astype(np.float32),
-              "past_disturbances": np.stack([d[k - past:k] for k in rows]).astype(np.float32)}
-    return features, logged
+    tensors = (f32([y[k - past + 1:k + 1] for k in rows]), f32([u[k - past:k] for k in rows]),
+               f32([d[k - past:k] for k in rows]), f32([lower[k + 1:k + 1 + horizon] for k in rows]),
+               f32([upper[k + 1:k + 1 + horizon] for k in rows]),
+               f32([np.tile(input_min, (horizon, 1))] * len(rows)),
+               f32([np.tile(input_max, (horizon, 1))] * len(rows)), f32([d[k:k + horizon] for k in rows]))
+    return dict(zip(INPUT_TENSORS, tensors, strict=True))
 
 
-def graph_feed(features: PolicyInputs, logged: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The exported graph's feed: the features and the logged past inputs and disturbances."""
-    given = {name: tensor.numpy() for name, tensor in zip(FEATURE_TENSORS, features.as_tuple(), strict=True)}
-    return {name: given[name] if name in given else logged[name] for name in INPUT_TENSORS}
+def policy_inputs(observer: StateObserver, given: dict[str, torch.Tensor]) -> PolicyInputs:
+    """What the policy sees of the situations ``given`` (graph tensors by name): the observer's state now, the
+    bounds and the forecast."""
+    with torch.no_grad():
+        state = observer(given["past_outputs"], given["past_inputs"], given["past_disturbances"])
+    return PolicyInputs(state, *(given[name] for name in POLICY_TENSORS[1:]))
 
 
-def band_sensitivity(session: ort.InferenceSession, inputs: PolicyInputs, logged: dict[str, np.ndarray],
-                     input_max: np.ndarray, *, hours: float) -> None:
+def run_graph(session: ort.InferenceSession, given: dict[str, torch.Tensor]) -> np.ndarray:
+    """The exported graph's controls (B, N, nu) for the situations ``given``."""
+    return session.run([OUTPUT_TENSOR], {name: given[name].numpy() for name in INPUT_TENSORS})[0]
+
+
+def band_sensitivity(session: ort.InferenceSession, given: dict[str, torch.Tensor], input_max: np.ndarray, *,
+                     hours: float) -> None:
     """Print how much the policy's answer depends on the comfort band: the same situations with each zone's
     narrowest band of the run (its occupied level) and its widest (the set-back) over the whole horizon of
     ``hours``, mean supply temperature and mean flow share of the maximum over the horizon."""
-    lower, upper = inputs.output_lower, inputs.output_upper
+    lower, upper = given["output_lower"], given["output_upper"]
     occupied = (lower.amax(dim=(0, 1)).expand_as(lower), upper.amin(dim=(0, 1)).expand_as(upper))
     setback = (lower.amin(dim=(0, 1)).expand_as(lower), upper.amax(dim=(0, 1)).expand_as(upper))
     bands = {"logged band": (lower, upper), f"occupied all {hours:g} h": occupied,
              f"set-back all {hours:g} h": setback}
     for name, (low, high) in bands.items():
-        features = PolicyInputs(inputs.past_outputs, low, high, inputs.input_lower, inputs.input_upper,
-                                inputs.disturbance_forecast)
-        feed = graph_feed(features, logged)
-        controls = session.run([OUTPUT_TENSOR], feed)[0]
+        controls = run_graph(session, {**given, "output_lower": low, "output_upper": high})
         share = (controls[..., 1:] / np.maximum(input_max[1:], 1e-12)).mean()
         print(f"  policy with the {name:17s} [{float(low.min()):.1f}, {float(high.max()):.1f}] degC: supply "
               f"{controls[..., 0].mean():.1f} degC, flows {share:.2f} of their maximum")
@@ -123,7 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     model.eval()
     model.requires_grad_(False)
     session = ort.InferenceSession(str(args.policy), providers=["CPUExecutionProvider"])
-    horizon = int(decode_metadata(session.get_modelmeta().custom_metadata_map)["horizon"])
+    metadata = decode_metadata(session.get_modelmeta().custom_metadata_map)
+    horizon = int(metadata["horizon"])
+    if int(metadata["past_window"]) != model.past_window:
+        parser.error(f"--policy {args.policy} observes {metadata['past_window']} past steps, the SSM {args.ssm} "
+                     f"{model.past_window}; expected the SSM the policy was trained on")
     frame = read_trajectory(args.run / "trajectory.csv")
     zones = list(dataset.output_names)
     columns = {c.split(":", 1)[1].split("[", 1)[0]: c for c in frame.columns if c.startswith("d:")}
@@ -134,20 +141,23 @@ def main(argv: list[str] | None = None) -> int:
     every = max(1, int(round(args.every_hours * 3600.0 / dataset.sampling_time_s)))
     try:
         applied = [f"u:{name}[{unit}]" for name, unit in zip(dataset.input_names, dataset.input_units, strict=True)]
-        inputs, logged = situations(frame, zones=zones, inputs=applied,
+        given = situations(frame, zones=zones, inputs=applied,
                                     disturbances=[columns[n] for n in dataset.disturbance_names],
                                     input_min=dataset.input_min, input_max=dataset.input_max,
                                     past=int(model.past_window), horizon=horizon, every=every)
     except ValueError as error:
         parser.error(f"--run {args.run}: {error}")
+    inputs = policy_inputs(StateObserver(model), given)
     batch, low, high = inputs.batch_size, inputs.input_lower, inputs.input_upper
-    plan = torch.as_tensor(session.run([OUTPUT_TENSOR], graph_feed(inputs, logged))[0])
+    plan = torch.as_tensor(run_graph(session, given))
+    now = model.output(inputs.state)  # (B, ny) the zone temperatures of the observed state
 
     def score(controls: torch.Tensor) -> tuple[LossTerms, torch.Tensor, torch.Tensor]:
-        outputs = model(inputs.past_outputs, controls, inputs.disturbance_forecast)
-        terms = dpc_loss(Rollout(controls=controls, outputs=outputs, states=None), inputs,
+        simulation = model.simulate(inputs.state, controls, inputs.disturbance_forecast)
+        outputs = simulation.y
+        terms = dpc_loss(Rollout(controls=controls, outputs=outputs, now=now, states=simulation.x), inputs,
                          input_min=dataset.input_min, input_max=dataset.input_max, comfort_margin=args.margin)
-        start = torch.cat([inputs.past_outputs[:, -1:], outputs[:, :-1]], dim=1)
+        start = torch.cat([now[:, None], outputs[:, :-1]], dim=1)
         return terms, heat_delivered(controls, start).sum(-1).mean(), outputs
 
     share = ((plan - low) / (high - low).clamp(min=1e-9)).clamp(1e-4, 1 - 1e-4)
@@ -172,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:8s} {values}  heat {float(heat) / 1000:.2f} kW")
     print(f"  loss optimum / policy = {float(best_terms.total) / float(policy_terms.total):.3f}, "
           f"heat optimum / policy = {float(best_heat) / max(float(policy_heat), 1e-12):.3f}")
-    band_sensitivity(session, inputs, logged, dataset.input_max, hours=horizon * dataset.sampling_time_s / 3600.0)
+    band_sensitivity(session, given, dataset.input_max, hours=horizon * dataset.sampling_time_s / 3600.0)
     if setback.any():
         for name, y in (("policy", policy_y), ("optimum", best_y)):
             above = (y - inputs.output_lower)[setback].mean(dim=(0, 2)).numpy()

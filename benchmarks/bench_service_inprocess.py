@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/bench_service_inprocess.py            # paper-size policy: 6 zones, P = N = 32
     .venv/bin/python benchmarks/bench_service_inprocess.py --ny 2 --nu 3 --nd 1
 
-The policy (``--policy``) is either ``exported`` (default): ``training.policy.DPCPolicy`` (4 x 100 GELU, the
-paper's form and size, random weights) written by ``training.export.export_policy``, served against that same
+The policy (``--policy``) is either ``exported`` (default): the served law of ``training.export`` (the state
+observer of an untrained ``NeuralSSM`` over the past window, then ``training.policy.DPCPolicy``, 4 x 100 GELU,
+the paper's form and size, random weights) written by ``training.export.export_policy``, served against that same
 torch module in eager mode; or ``synthetic``: the ``mlp`` kind of tests/onnx_models.py against a torch twin with
 the same weights (no training package needed). Each figure is the median over ``--repeats`` calls of the whole
 ASGI app (routing, middleware, JSON access log to /dev/null, metrics), called directly without a socket:
@@ -121,22 +122,37 @@ def time_call(fn: Callable[[], object], repeats: int) -> list[float]:
 
 
 def exported_policy(path: Path, dims: dict[str, int], hidden: tuple[int, ...], seed: int) -> Any:
-    """A ``DPCPolicy`` with random weights, exported to ``path`` by ``training.export``; returns the torch module
-    wrapped to take the six tensors positionally (imports torch and training)."""
+    """The served law of an untrained ``NeuralSSM`` (default ``SysidConfig`` but the window P) and a ``DPCPolicy``
+    with random weights, exported to ``path`` by ``training.export``; returns it as the torch module
+    (``training.export.ServedLaw``) that takes the contract's eight tensors positionally (imports torch and
+    training)."""
     import torch
 
     from tests.onnx_models import contract_metadata
-    from training.export import export_policy
+    from training.config import SysidConfig
+    from training.export import ServedLaw, export_policy
+    from training.observer import StateObserver
     from training.policy import DPCPolicy, FeatureScaling
+    from training.ssm import NeuralSSM
 
     torch.manual_seed(seed)
     ny, nu, nd = dims["ny"], dims["nu"], dims["nd"]
+    model = NeuralSSM(ny=ny, nu=nu, nd=nd, config=SysidConfig(past_window=dims["past_window"]))
+    model.set_normalization(y_mean=np.full(ny, 21.0), y_scale=np.full(ny, 1.5), u_mean=np.zeros(nu),
+                            u_scale=np.ones(nu), d_mean=np.zeros(nd), d_scale=np.ones(nd))
+    observer = StateObserver(model)
+    with torch.no_grad():
+        output_map = (model.output_matrix() * model.y_scale[:, None]).double().numpy()
+        output_bias = (model.output_map.bias * model.y_scale + model.y_mean).double().numpy()
     scaling = FeatureScaling(output_center=np.full(ny, 21.0), output_scale=np.full(ny, 1.5),
                              disturbance_center=np.zeros(nd), disturbance_scale=np.ones(nd),
-                             input_min=np.zeros(nu), input_max=np.ones(nu))
-    module = DPCPolicy(**dims, scaling=scaling, hidden=hidden).eval()
-    export_policy(module, path, metadata=contract_metadata(**dims, input_min=[0.0] * nu, input_max=[1.0] * nu))
-    return module
+                             input_min=np.zeros(nu), input_max=np.ones(nu), state_center=np.zeros(observer.nx),
+                             state_scale=np.ones(observer.nx), output_map=output_map, output_bias=output_bias)
+    module = DPCPolicy(state_size=observer.nx, horizon=dims["horizon"], ny=ny, nu=nu, nd=nd, scaling=scaling,
+                       hidden=hidden).eval()
+    export_policy(module, path, observer=observer,
+                  metadata=contract_metadata(**dims, input_min=[0.0] * nu, input_max=[1.0] * nu))
+    return ServedLaw(observer, module).eval()
 
 
 def torch_twin(policy: OnnxPolicy, hidden: tuple[int, ...], seed: int) -> Any:

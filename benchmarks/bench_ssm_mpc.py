@@ -11,7 +11,8 @@ A DPC policy is trained to minimise the DPC loss through the frozen SSM on avera
 controller minimises the very same loss (``training.losses.dpc_loss``: heat, input rate, squared violations of
 the band tightened by ``--margin``) through the very same SSM for the one situation at hand, at every step:
 ``--iterations`` Adam steps on the N x nu input trajectory (inputs kept inside the actuator box by a sigmoid),
-warm-started from the previous step's solution shifted by one step (300 steps at the first one). Its first input
+warm-started from the previous step's solution shifted by one step (300 steps at the first one), from the state
+the SSM's observer makes of the past window (outputs, applied inputs, measured disturbances). Its first input
 is applied to the built-in house, exactly as the DPC loop applies the policy's (``emulator.loop.run_loop``, the
 same RBC warm-up, weather, comfort schedule, sensor noise and seed as ``python -m emulator loop``).
 
@@ -61,6 +62,10 @@ class SsmMpc:
     def __init__(self, ssm_dir: Path, *, horizon: int, margin: float, iterations: int, learning_rate: float) -> None:
         artifact = load_ssm(ssm_dir)
         self.model, self.dataset = artifact.model, artifact.dataset
+        self.model.eval()
+        self.model.requires_grad_(False)
+        with torch.no_grad():
+            self.kernels = self.model.observer_kernels()  # the model is frozen: its observer's kernels are constant
         self.horizon, self.past_window = horizon, int(self.model.past_window)
         self.margin, self.iterations, self.learning_rate = margin, iterations, learning_rate
         n = self.horizon
@@ -74,15 +79,20 @@ class SsmMpc:
         n, p = self.horizon, self.past_window
         lower = np.asarray(obs.lower, float)[1:n + 1]
         upper = np.asarray(obs.upper, float)[1:n + 1]
-        past = np.asarray(obs.history, float)[-p:]
-        if len(past) < p:
-            past = np.vstack([np.repeat(past[:1], p - len(past), axis=0), past])
 
         def batch(a: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(np.asarray(a)[None], dtype=torch.float32)
 
-        inputs = PolicyInputs(batch(past), batch(lower), batch(upper), self.u_lower, self.u_upper,
+        def past(history: np.ndarray) -> torch.Tensor:  # the last P rows, the oldest repeated at a run's start
+            rows = np.asarray(history, float)[-p:]
+            return batch(np.vstack([np.repeat(rows[:1], p - len(rows), axis=0), rows]))
+
+        with torch.no_grad():  # the state now, as the served law's observer computes it
+            state = self.model.observe(past(obs.history), past(obs.input_history), past(obs.disturbance_history),
+                                       kernels=self.kernels)
+        inputs = PolicyInputs(state, batch(lower), batch(upper), self.u_lower, self.u_upper,
                               batch(np.asarray(obs.forecast, float)[:n]))
+        now = self.model.output(state)
         if self.logits is None:
             start, iterations = torch.zeros_like(self.u_lower), FIRST_ITERATIONS
         else:
@@ -91,8 +101,8 @@ class SsmMpc:
         optimizer = torch.optim.Adam([logits], lr=self.learning_rate)
         for _ in range(iterations):
             controls = self._controls(logits)
-            outputs = self.model(inputs.past_outputs, controls, inputs.disturbance_forecast)
-            loss = dpc_loss(Rollout(controls=controls, outputs=outputs, states=None), inputs,
+            simulation = self.model.simulate(state, controls, inputs.disturbance_forecast)
+            loss = dpc_loss(Rollout(controls=controls, outputs=simulation.y, now=now, states=simulation.x), inputs,
                             input_min=self.dataset.input_min, input_max=self.dataset.input_max,
                             comfort_margin=self.margin).total
             optimizer.zero_grad(set_to_none=True)
@@ -113,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start", default="2026-02-01", help="first logged step, UTC (default: the validation "
                         "fortnight of docs/benchmarks.md, 2026-02-01)")
     parser.add_argument("--days", type=float, default=14.0, help="days to run (default 14)")
-    parser.add_argument("--warmup-days", type=float, default=1.0, help="RBC warm-up before the run, days (default 1)")
+    parser.add_argument("--warmup-days", type=float, default=2.0, help="RBC warm-up before the run, days (default 2, "
+                        "as python -m emulator loop: a 2-day past window is then all measured)")
     parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise and internal gains (default 0)")
     parser.add_argument("--envelope", type=Path, default=None, help="own envelope .npz (default: the built-in house)")
     parser.add_argument("--disturbances", type=Path, default=None,

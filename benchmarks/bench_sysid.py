@@ -6,6 +6,9 @@ SysidConfig, then prints the wall-clock and CPU time, the machine load, the para
 
     .venv/bin/python -m emulator generate --days 90 --seed 0 --out data/sysid.csv
     .venv/bin/python benchmarks/bench_sysid.py --data data/sysid.csv --out artifacts/bench_ssm
+
+``--epochs``, ``--window`` and ``--horizon`` override the defaults for a quick check of the script (the figure is
+the default run's).
 """
 
 from __future__ import annotations
@@ -26,6 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", type=Path, default=Path("data/sysid.csv"), help="dataset CSV (90 days)")
     parser.add_argument("--out", type=Path, default=Path("artifacts/bench_ssm"), help="artifact directory to write")
     parser.add_argument("--seed", type=int, default=0, help="SysidConfig.seed")
+    parser.add_argument("--epochs", type=int, help="maximum epochs (default: SysidConfig's; a quick check only)")
+    parser.add_argument("--window", type=int, help="observer window P, steps (default: SysidConfig's)")
+    parser.add_argument("--horizon", type=int, help="prediction horizon N, steps (default: SysidConfig's)")
     args = parser.parse_args(argv)
     if not args.data.is_file():
         sys.stderr.write(f"error: {args.data} not found; run: python -m emulator generate --days 90 --seed 0 "
@@ -33,7 +39,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cli_parser = argparse.ArgumentParser()
     cli_sysid.add_arguments(cli_parser)
-    cli_args = cli_parser.parse_args(["--data", str(args.data), "--out", str(args.out), "--seed", str(args.seed)])
+    overrides = [item for option in ("epochs", "window", "horizon") if getattr(args, option) is not None
+                 for item in (f"--{option}", str(getattr(args, option)))]
+    cli_args = cli_parser.parse_args(["--data", str(args.data), "--out", str(args.out), "--seed", str(args.seed),
+                                      *overrides])
     load_before = os.getloadavg()
     wall, cpu = time.perf_counter(), time.process_time()
     code = cli_sysid.run(cli_args)

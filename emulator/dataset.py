@@ -235,11 +235,13 @@ class _Routine:
         self.lower, self.upper = comfort_bounds(env.zone_names, disturbances.times, config=self.comfort)
         self.ahead = int(round(self.rbc.config.preheat_h * 3600.0 / env.ts)) + 1  # the rows its set-point reads
         self.disturbances = disturbances
+        self.nu = building.hydronics.nu
 
     def __call__(self, k: int, y: np.ndarray, *, warmup: bool) -> np.ndarray:
         rows = slice(k, k + self.ahead + 1)
         measured = self.disturbances.measured
         obs = Observation(k=k, time=self.disturbances.times[k], y=np.asarray(y, dtype=float), history=y[None],
+                          input_history=np.zeros((1, self.nu)), disturbance_history=measured[k:k + 1],
                           lower=self.lower[rows], upper=self.upper[rows], forecast=measured[k:k + 1],
                           state=np.zeros(0), disturbances=self.disturbances.values[k:k + 1])
         return self.rbc.step(obs)[0]

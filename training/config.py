@@ -233,11 +233,11 @@ class PolicyConfig:
     1 = constant)."""
     seed: int = 0
     """Seed of the policy initialisation and of every D_ctrl draw."""
-    ensemble: int = 5
+    ensemble: int = 1
     """Policies trained alike with seeds ``seed``, ``seed + 1``, ...; the exported graph answers the mean of their
-    trajectories (``training.ensemble``). On the built-in house's validation fortnight 5 policies gave the energy
-    of the best of 3 single seeds at its discomfort (796.7 kWh, 0.87 K h per zone; single seeds 796.7-822.9 kWh,
-    0.87-1.24 K h per zone, docs/benchmarks.md), for 5x the training and inference time."""
+    trajectories (``training.ensemble``). 1 by default: 5 costs 5x the training and inference time; the five-policy
+    mean was chosen against the seed lottery of the old law (past outputs only, client-side feedback) and is not
+    measured against one policy for the served law with the observer (docs/experiments.md)."""
     threads: int = 1
     """torch.set_num_threads during training (1 thread: 27 s for 1,000 updates on the 2 shared cores, 2: 71 s)."""
     eval_every: int = 50
