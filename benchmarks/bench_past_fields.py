@@ -5,99 +5,128 @@
     python benchmarks/bench_past_fields.py --model artifacts/policy.onnx --out /tmp/without-past --no-past
 
 A closed loop on the built-in house (or ``--envelope`` with its ``--disturbances``) that calls the ONNX graph
-in-process as a plain client of the contract would (the last P outputs, inputs applied and disturbances measured,
-the comfort band, the forecast; row 0 applied after clipping into the actuator limits), with the loop's two-day
-rule-based warm-up. With ``--no-past`` the past inputs and disturbances are the service's defaults for a request
-without them (``past_input_default`` on every row, the forecast's row 0 on every row), as docs/service.md states:
-what a caller that sends only the outputs gets. Prints the energy, discomfort and largest violation, and writes the
-loop's report directory.
+in-process as a plain client of the contract would (the last P outputs, inputs applied and disturbances measured
+of the observation, the oldest repeated while the run holds fewer, as ``emulator.client.ControlClient`` sends
+them; the comfort band, the forecast; row 0 applied after clipping into the actuator limits), after the loop's
+two-day rule-based warm-up. With ``--no-past`` the past inputs and disturbances are the service's defaults for a
+request without them (``past_input_default`` on every row, the forecast's row 0 on every row), as docs/service.md
+states: what a caller that sends only the outputs gets. Prints the energy, discomfort and largest violation, and
+writes the loop's report directory.
 """
+
+from __future__ import annotations
+
 import argparse
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 import pandas as pd
 
-from emulator import cli_loop
+from emulator.cli_loop import weather_timezone
+from emulator.comfort import ComfortConfig
+from emulator.disturbances import builtin_disturbances, load_disturbances, utc_timestamp
 from emulator.envelope import load_envelope
 from emulator.house import builtin_house
 from emulator.hydronics import Hydronics
-from emulator.loop import bounds_ahead
+from emulator.loop import Observation, bounds_ahead
 from emulator.run_report import LoopPlant, run_and_report, steps_in
-from service.model_contract import decode_metadata
+from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata
 
-p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-p.add_argument("--model", required=True, help="the policy .onnx")
-p.add_argument("--out", required=True, help="report directory")
-p.add_argument("--start", default="2026-01-10")
-p.add_argument("--days", type=float, default=14)
-p.add_argument("--envelope")
-p.add_argument("--disturbances")
-p.add_argument("--no-past", action="store_true", help="send the defaults for the past inputs and disturbances")
-p.add_argument("--seed", type=int, default=0)
-a = p.parse_args()
-
-parser = argparse.ArgumentParser()
-cli_loop.add_arguments(parser)
-argv = ["--controller", "rbc", "--start", a.start, "--days", str(a.days), "--warmup-days", "2", "--out", a.out,
-        "--seed", str(a.seed), "--no-progress"]
-if a.envelope:
-    argv += ["--envelope", a.envelope, "--disturbances", a.disturbances]
-args = parser.parse_args(argv)
-envelope = load_envelope(args.envelope) if args.envelope else builtin_house()
-hydronics = Hydronics.for_envelope(envelope)
-start = pd.Timestamp(a.start, tz="UTC")
-session = ort.InferenceSession(a.model, providers=["CPUExecutionProvider"])
-meta = decode_metadata(session.get_modelmeta().custom_metadata_map)
-P, N = meta["past_window"], meta["horizon"]
-warm = steps_in(args.warmup_days, envelope.ts)
-first = start - pd.Timedelta(seconds=warm * envelope.ts)
-dist = cli_loop._disturbances(args, envelope, first, warm + steps_in(args.days, envelope.ts), horizon=N)
-plant = LoopPlant(envelope=envelope, hydronics=hydronics, disturbances=dist,
-                  comfort=cli_loop.comfort_from_args(args, timezone=cli_loop.weather_timezone(dict(dist.source))),
-                  start=start, days=args.days, warmup_days=args.warmup_days, noise_sigma_k=args.noise_sigma_k,
-                  seed=args.seed)
-rbc = plant.rule_based()
-cols = [list(dist.measured_names).index(n) for n in meta["disturbance_names"]]
-u_min, u_max = hydronics.u_min, hydronics.u_max
-default_u = np.asarray(meta["past_input_default"], np.float32)
+WARMUP_DAYS = 2.0
+"""The loop's rule-based warm-up (``python -m emulator loop``'s default): a 2-day past window is all measured."""
 
 
-class Direct:
+def _last_rows(history: np.ndarray, rows: int) -> np.ndarray:
+    """The last ``rows`` rows of a (H, dim) history, oldest first, the oldest repeated when H < ``rows``."""
+    past = np.asarray(history, dtype=np.float32)[-rows:]
+    return np.vstack([np.repeat(past[:1], rows - len(past), axis=0), past])
+
+
+class DirectLaw:
+    """The exported graph called in-process on each observation; the loop's ``Controller`` protocol."""
+
     name = "dpc"
     last_fallback = False
 
-    def __init__(self):
-        self.u_hist, self.d_hist = [], []
+    def __init__(self, session: ort.InferenceSession, *, measured_names: tuple[str, ...], u_min: np.ndarray,
+                 u_max: np.ndarray, past: bool) -> None:
+        self.session = session
+        meta = decode_metadata(session.get_modelmeta().custom_metadata_map)
+        self.p, self.n = int(meta["past_window"]), int(meta["horizon"])
+        missing = sorted(set(meta["disturbance_names"]) - set(measured_names))
+        if missing:
+            raise ValueError(f"the policy needs disturbances {missing} the plant does not measure "
+                             f"({list(measured_names)})")
+        self.columns = [list(measured_names).index(name) for name in meta["disturbance_names"]]
+        self.u_min, self.u_max, self.past = u_min, u_max, past
+        self.default_u = np.tile(np.asarray(meta["past_input_default"], np.float32), (self.p, 1))
+        self.input_lower = np.tile(u_min, (1, self.n, 1)).astype(np.float32)
+        self.input_upper = np.tile(u_max, (1, self.n, 1)).astype(np.float32)
 
-    def step(self, obs):
-        if obs.k < 0:
-            u = np.asarray(rbc.step(obs), float)
-        else:
-            hist = np.asarray(obs.history, float)[-P:]
-            if len(hist) < P:
-                hist = np.vstack([np.repeat(hist[:1], P - len(hist), 0), hist])
-            up = np.asarray(self.u_hist[-P:], np.float32)
-            dp = np.asarray(self.d_hist[-P:], np.float32)
-            if a.no_past:
-                up = np.tile(default_u, (P, 1))
-                dp = np.tile(np.asarray(obs.forecast[0], np.float32)[cols], (P, 1))
-            feed = {"past_outputs": hist[None].astype(np.float32), "past_inputs": up[None],
-                    "past_disturbances": dp[None],
-                    "output_lower": bounds_ahead(obs.lower, N)[None].astype(np.float32),
-                    "output_upper": bounds_ahead(obs.upper, N)[None].astype(np.float32),
-                    "input_lower": np.tile(u_min, (1, N, 1)).astype(np.float32),
-                    "input_upper": np.tile(u_max, (1, N, 1)).astype(np.float32),
-                    "disturbance_forecast": np.asarray(obs.forecast[:N], np.float32)[:, cols][None]}
-            u = np.clip(session.run(["controls"], feed)[0][0], u_min, u_max)
-        self.u_hist.append(np.clip(u[0], u_min, u_max))
-        self.d_hist.append(np.asarray(obs.forecast[0], float)[cols])
-        return u
+    def step(self, obs: Observation) -> np.ndarray:
+        """The graph's trajectory (N, nu) clipped into the actuator limits; row 0 applies now."""
+        forecast = np.asarray(obs.forecast[:self.n], np.float32)[:, self.columns]
+        if self.past:
+            past_u = _last_rows(obs.input_history, self.p)
+            past_d = _last_rows(obs.disturbance_history, self.p)[:, self.columns]
+        else:  # the service's defaults for a request without the past fields
+            past_u, past_d = self.default_u, np.tile(forecast[0], (self.p, 1))
+        tensors = (_last_rows(obs.history, self.p), past_u, past_d, bounds_ahead(obs.lower, self.n).astype(np.float32),
+                   bounds_ahead(obs.upper, self.n).astype(np.float32), self.input_lower[0], self.input_upper[0],
+                   forecast)
+        feed = {name: np.ascontiguousarray(t, dtype=np.float32)[None] for name, t in zip(INPUT_TENSORS, tensors,
+                                                                                          strict=True)}
+        return np.clip(self.session.run([OUTPUT_TENSOR], feed)[0][0], self.u_min, self.u_max)
 
 
-c = Direct()
-report = run_and_report(c, plant, __import__("pathlib").Path(a.out), horizon=N, title="dpc-direct", warmup=c,
-                        progress=False)
-pl = report.payload
-print(json.dumps({k: pl[k] for k in ("energy_kwh", "discomfort_kh_per_zone", "max_violation_k")}))
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    parser.add_argument("--model", type=Path, required=True, help="the policy .onnx")
+    parser.add_argument("--out", type=Path, required=True, help="report directory")
+    parser.add_argument("--start", default="2026-01-10", help="first logged step, UTC (default 2026-01-10)")
+    parser.add_argument("--days", type=float, default=14.0, help="days to run (default 14)")
+    parser.add_argument("--envelope", type=Path, default=None, help="own envelope .npz (default: the built-in house)")
+    parser.add_argument("--disturbances", type=Path, default=None,
+                        help="disturbance .npz/.csv for --envelope (a CSV is read from --start minus the warm-up)")
+    parser.add_argument("--no-past", action="store_true", help="send the defaults for the past inputs and disturbances")
+    parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise and internal gains (default 0)")
+    args = parser.parse_args(argv)
+    if args.days <= 0:
+        parser.error(f"--days must be > 0, got {args.days}")
+    if (args.envelope is None) != (args.disturbances is None):
+        parser.error("--envelope and --disturbances go together")
+    envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)
+    hydronics = Hydronics.for_envelope(envelope)
+    try:
+        start = utc_timestamp(args.start)
+    except ValueError as error:
+        parser.error(f"--start: {error}")
+    session = ort.InferenceSession(str(args.model), providers=["CPUExecutionProvider"])
+    horizon = int(decode_metadata(session.get_modelmeta().custom_metadata_map)["horizon"])
+    warmup, steps = steps_in(WARMUP_DAYS, envelope.ts), steps_in(args.days, envelope.ts)
+    first, rows = start - pd.Timedelta(seconds=warmup * envelope.ts), warmup + steps
+    weather = (builtin_disturbances(envelope, start=first, steps=rows, horizon=horizon, seed=args.seed)
+               if args.disturbances is None else
+               load_disturbances(args.disturbances, envelope, steps=rows, horizon=horizon, start=first))
+    try:
+        law = DirectLaw(session, measured_names=tuple(weather.measured_names), u_min=hydronics.u_min,
+                        u_max=hydronics.u_max, past=not args.no_past)
+    except ValueError as error:
+        parser.error(f"--model {args.model}: {error}")
+    plant = LoopPlant(envelope=envelope, hydronics=hydronics, disturbances=weather,
+                      comfort=ComfortConfig(timezone=weather_timezone(dict(weather.source))), start=start,
+                      days=args.days, warmup_days=WARMUP_DAYS, seed=args.seed)
+    report = run_and_report(law, plant, args.out, horizon=horizon, title="dpc-direct" + (", no past" * args.no_past),
+                            progress=False, controller="dpc_direct", past_fields=not args.no_past)
+    payload = report.payload
+    print(json.dumps({"past_fields": not args.no_past,
+                      **{key: payload[key] for key in ("energy_kwh", "discomfort_kh_per_zone", "max_violation_k")}}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -219,8 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--http", default="auto", choices=["auto", "h11", "httptools"],
                         help="uvicorn's HTTP implementation (auto: httptools when installed)")
     parser.add_argument("--policy", choices=["exported", "synthetic"], default="exported",
-                        help="exported: training.policy.DPCPolicy via training.export (default, imports torch in "
-                             "this process only); synthetic: the onnx.helper MLP of tests/onnx_models.py")
+                        help="exported: the served law (observer + DPCPolicy) via training.export (default, imports "
+                             "torch in this process only); synthetic: the onnx.helper MLP of tests/onnx_models.py")
     parser.add_argument("--serve", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)

@@ -6,10 +6,11 @@
     python benchmarks/bench_ssm_responses.py --ssm ssm --envelope house.npz --disturbances weather.csv \
         --start 2027-01-20
 
-The built-in house (or ``--envelope`` with its ``--disturbances``; noise-free) is heated for ``--warmup-days`` with a constant input (supply ``--supply`` degC,
-every flow at ``--flow-share`` of its maximum) under the built-in weather from ``--start``. From that winter state
-both the plant and the SSM (observer fed with the plant's last P outputs, inputs and measured disturbances) are
-stepped ``--steps`` steps (default 32 and 672: 8 hours, and a week, about the steady state) with: the same input (reference), the supply
+The built-in house (or ``--envelope`` with its ``--disturbances``; noise-free) is heated for ``--warmup-days``
+with a constant input (supply ``--supply`` degC, every flow at ``--flow-share`` of its maximum) under the built-in
+weather from ``--start``. From that winter state both the plant and the SSM (observer fed with the plant's last P
+outputs, inputs and measured disturbances) are stepped ``--steps`` steps (default 32 and 672: 8 hours, and a week,
+about the steady state) with: the same input (reference), the supply
 temperature at ``--step-supply``, each zone's flow at its maximum, and every flow off. Printed: the change of each
 zone's temperature after those steps against the reference, plant / SSM, and their ratio (1 = the model gets the
 effect right). An SSM that puts the heat in the wrong inputs fits the data and still misleads the policy; this

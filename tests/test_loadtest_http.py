@@ -25,6 +25,7 @@ from emulator.hydronics import Hydronics
 from emulator.loadtest import FleetConfig, LoadConfig, LoadResult, make_fleet, open_client, run_fleet
 from emulator.loadtest_report import summarize
 from emulator.rbc import RuleBasedController
+from tests.live_service import live_service
 from tests.test_loadtest import ZONES, write_toy_policy
 from tests.test_loop_plant import toy_disturbances, toy_plant
 
@@ -42,33 +43,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """The base URL of ``python -m service`` serving the toy policy; stopped afterwards."""
     root = tmp_path_factory.mktemp("server")
     write_toy_policy(root / "models" / "policy.onnx")
-    port = _free_port()
-    log = (root / "service.log").open("wb")
-    process = subprocess.Popen([sys.executable, "-m", "service", "--model-dir", str(root / "models"), "--host",
-                                "127.0.0.1", "--port", str(port), "--log-level", "WARNING"], stdout=log, stderr=log)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60.0
-        while True:
-            if process.poll() is not None:
-                pytest.fail(f"the service exited with {process.returncode}: {(root / 'service.log').read_text()}")
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail("the service did not become ready within 60 s")
-            time.sleep(0.2)
-        yield url
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-        log.close()
+    with live_service(root / "models", log=root / "service.log") as service:
+        yield service.url
 
 
 @pytest.fixture(scope="module")

@@ -32,7 +32,8 @@ def test_make_demo_runs_the_pipeline_on_an_own_building_and_then_skips_every_sta
     (tmp_path / "stamp").touch()
     make = ["make", "--no-print-directory", "-f", str(ROOT / "Makefile"), "demo", f"PY={sys.executable}",
             f"STAMP={tmp_path / 'stamp'}",
-            "ENVELOPE=house.npz", "DISTURBANCES=weather.csv", "SYSID_DAYS=6", "SYSID_ARGS=--epochs 3 --no-progress",
+            "ENVELOPE=house.npz", "DISTURBANCES=weather.csv", "SYSID_DAYS=6",
+            "SYSID_ARGS=--epochs 3 --window 32 --horizon 32 --no-progress",
             "POLICY_ARGS=--updates 30 --ensemble 1 --no-progress", "LOOP_DAYS=0.5", "LOOP_START=2026-03-09"]
     # run as a make of its own, also under `make test` (no "Entering directory" lines, no inherited flags)
     env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS")}
