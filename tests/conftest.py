@@ -45,17 +45,19 @@ TOY_POLE = 0.95
 """The toy SSM's A = 0.95 I per step."""
 
 
-def _toy_ssm(ny: int = 2, *, past_window: int = 4, gain: float = 0.5, radiator_products: bool = False,
-             input_min: np.ndarray | None = None, input_max: np.ndarray | None = None,
-             model_class: type[NeuralSSM] | None = None) -> NeuralSSM:
-    """A NeuralSSM set by hand to a heated toy building, one latent state per zone (nx = ny), in degC:
+def _toy_ssm(ny: int = 2, *, past_window: int = 4, gain: float = 0.5, disturbance_observer_gain: float = 0.1,
+             radiator_products: bool = False, input_min: np.ndarray | None = None,
+             input_max: np.ndarray | None = None, model_class: type[NeuralSSM] | None = None) -> NeuralSSM:
+    """A NeuralSSM set by hand to a heated toy building, one latent state per zone (latent_size = ny, so the state
+    [x, w] has nx = 2 ny), in degC:
 
-        x+ = 0.95 x + s_0 e(s_j) + 0.01 (T_amb - 2),    y = x + 15 degC,
+        x+ = 0.95 x + s_0 e(s_j) + 0.01 (T_amb - 2) + w,    w+ = w,    y = x + 15 degC,
 
     s = (u - input_min) / (input_max - input_min) (supply temperature first, then one flow per zone; ``e(s) = s``,
     or the radiator flow law with ``radiator_products``), so heating off at 2 degC outside settles at 15 degC and
-    full heating adds up to 1 K a step (20 K in steady state). Observer gain L = ``gain`` I. Input limits default to
-    the toy dataset's; ``model_class`` a subclass of NeuralSSM to build."""
+    full heating adds up to 1 K a step (20 K in steady state); the integrating disturbance w is an unmodelled heat
+    of w K a step per zone (B_w = I). Observer gain L = [``gain`` I; ``disturbance_observer_gain`` I]. Input limits
+    default to the toy dataset's; ``model_class`` a subclass of NeuralSSM to build."""
     import torch
 
     from training.config import SysidConfig
@@ -76,14 +78,16 @@ def _toy_ssm(ny: int = 2, *, past_window: int = 4, gain: float = 0.5, radiator_p
         model.disturbance_map[0].weight.fill_(0.05)  # per 5 K of ambient temperature
         model.output_map.weight.copy_(torch.eye(ny))
         model.output_map.bias.fill_(-5.0)
-        model.observer_gain.copy_(gain * torch.eye(ny))
+        model.disturbance_gain.copy_(torch.eye(ny))
+        model.observer_gain.copy_(torch.cat([gain * torch.eye(ny), disturbance_observer_gain * torch.eye(ny)]))
     return model
 
 
 @pytest.fixture(scope="session")
 def toy_ssm() -> Callable[..., NeuralSSM]:
-    """``toy_ssm(ny=2, *, past_window=4, gain=0.5, radiator_products=False, input_min=None, input_max=None,
-    model_class=NeuralSSM)``: the hand-set heated toy building as a NeuralSSM (see ``_toy_ssm``)."""
+    """``toy_ssm(ny=2, *, past_window=4, gain=0.5, disturbance_observer_gain=0.1, radiator_products=False,
+    input_min=None, input_max=None, model_class=NeuralSSM)``: the hand-set heated toy building as a NeuralSSM
+    (see ``_toy_ssm``)."""
     return _toy_ssm
 
 
@@ -140,7 +144,8 @@ def random_inputs() -> Callable[..., PolicyInputs]:
 def _random_ssm(dataset: Dataset, *, past_window: int = 4, latent_size: int = 5, seed: int = 0, gain: float = 0.3,
                 input_hidden: tuple[int, ...] = (8,), lambda_max: float = 0.99) -> NeuralSSM:
     """An untrained NeuralSSM for ``dataset`` (more latent states than zones, an MLP and the radiator products in
-    f_u, a random observer gain of about ``gain``), normalised on its train split as identification does."""
+    f_u, a random observer gain (nx, ny) of about ``gain`` for the state [x, w], nx = latent_size + ny),
+    normalised on its train split as identification does."""
     import torch
 
     from training.config import SysidConfig
@@ -153,12 +158,12 @@ def _random_ssm(dataset: Dataset, *, past_window: int = 4, latent_size: int = 5,
     model = NeuralSSM(ny=dataset.ny, nu=dataset.nu, nd=dataset.nd, config=config)
     fit_normalization(model, dataset)
     with torch.no_grad():
-        model.observer_gain.copy_(gain * torch.randn(latent_size, dataset.ny))
+        model.observer_gain.copy_(gain * torch.randn(model.nx, dataset.ny))
     return model
 
 
 @pytest.fixture(scope="session")
 def random_ssm() -> Callable[..., NeuralSSM]:
     """``random_ssm(dataset, *, past_window=4, latent_size=5, seed=0, gain=0.3, input_hidden=(8,),
-    lambda_max=0.99)``: an untrained, normalised NeuralSSM with nx > ny (see ``_random_ssm``)."""
+    lambda_max=0.99)``: an untrained, normalised NeuralSSM with latent_size > ny (see ``_random_ssm``)."""
     return _random_ssm

@@ -85,7 +85,8 @@ def test_health_and_metadata(client: triton.InferenceServerClient) -> None:
     meta = client.get_model_metadata("policy")
     assert (meta["name"], meta["versions"], meta["platform"]) == ("policy", ["7"], "onnxruntime_onnx")
     assert [(t["name"], t["shape"]) for t in meta["inputs"]] == [
-        ("past_outputs", [-1, P, NY]), ("output_lower", [-1, N, NY]), ("output_upper", [-1, N, NY]),
+        ("past_outputs", [-1, P, NY]), ("past_inputs", [-1, P, NU]), ("past_disturbances", [-1, P, ND]),
+        ("output_lower", [-1, N, NY]), ("output_upper", [-1, N, NY]),
         ("input_lower", [-1, N, NU]), ("input_upper", [-1, N, NU]), ("disturbance_forecast", [-1, N, ND])]
 
 
@@ -96,6 +97,8 @@ def test_model_configuration(client: triton.InferenceServerClient) -> None:
         "output": [{"name": "controls", "data_type": "TYPE_FP32", "dims": [N, NU]}]}
     assert config["input"] == [
         {"name": "past_outputs", "data_type": "TYPE_FP32", "dims": [P, NY], "optional": False},
+        {"name": "past_inputs", "data_type": "TYPE_FP32", "dims": [P, NU], "optional": True},
+        {"name": "past_disturbances", "data_type": "TYPE_FP32", "dims": [P, ND], "optional": True},
         {"name": "output_lower", "data_type": "TYPE_FP32", "dims": [N, NY], "optional": False},
         {"name": "output_upper", "data_type": "TYPE_FP32", "dims": [N, NY], "optional": False},
         {"name": "input_lower", "data_type": "TYPE_FP32", "dims": [N, NU], "optional": True},

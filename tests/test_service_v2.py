@@ -288,7 +288,8 @@ def test_the_model_configuration_follows_the_metadata_and_the_batch_limit(tmp_pa
         config = limited.get("/v2/models/policy/config").json()
         assert (config["max_batch_size"], config["platform"]) == (2, "onnxruntime_onnx")
         assert {t["name"]: (t["dims"], t["optional"]) for t in config["input"]} == {
-            "past_outputs": ([P, NY], False), "output_lower": ([N, NY], False), "output_upper": ([N, NY], False),
+            "past_outputs": ([P, NY], False), "past_inputs": ([P, NU], True), "past_disturbances": ([P, ND], True),
+            "output_lower": ([N, NY], False), "output_upper": ([N, NY], False),
             "input_lower": ([N, NU], True), "input_upper": ([N, NU], True), "disturbance_forecast": ([N, ND], False)}
         assert limited.post("/v2/models/policy/infer", json=_infer_body(_bodies(2))).status_code == 200
         over = limited.post("/v2/models/policy/infer", json=_infer_body(_bodies(3)))

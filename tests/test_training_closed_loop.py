@@ -43,7 +43,7 @@ def test_states_follow_the_model_under_the_policy_and_have_the_policy_shapes(loo
     model, sampler = loop
     policy = UpperPolicy()
     states = closed_loop_states(policy, model, sampler, "train", 64, steps=1, rng=np.random.default_rng(0))
-    assert tuple(states.state.shape) == (64, 2)
+    assert tuple(states.state.shape) == (64, 4)  # [x, w] of the two-zone toy
     assert tuple(states.output_lower.shape) == tuple(states.output_upper.shape) == (64, N, 2)
     assert tuple(states.input_upper.shape) == (64, N, 3) and tuple(states.disturbance_forecast.shape) == (64, N, 1)
     start = policy.seen[0]  # steps=1: every state is the one after the first applied control
@@ -53,8 +53,10 @@ def test_states_follow_the_model_under_the_policy_and_have_the_policy_shapes(loo
     # the start is a sampler's state: its zones anchored from the first lower bound (anchor_range (0, 3))
     above = sampler.observer.output(start.state) - start.output_lower[:, 0]
     assert float(above.min()) >= -1e-3 and float(above.max()) <= 3.0 + 1e-3
-    # full heating for one step warms every zone of the toy (1 K of heat against at most 0.05 (30 - 15) K of loss)
-    assert torch.all(model.output(states.state) > model.output(start.state))
+    # full heating for one step warms every zone of the toy by 1 K more than no heating would (s_0 s_j = 1)
+    with torch.no_grad():
+        unheated = model.step(start.state, start.input_lower[:, 0], start.disturbance_forecast[:, 0])
+    torch.testing.assert_close(model.output(states.state) - model.output(unheated), torch.ones(64, 2))
     # one step later, the bounds (for y at t+1..t+N) and the forecast (of t..t+N-1) have moved on by one row
     for field in ("output_lower", "output_upper", "disturbance_forecast"):
         torch.testing.assert_close(getattr(states, field)[:, :-1], getattr(start, field)[:, 1:])

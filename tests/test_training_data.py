@@ -286,10 +286,11 @@ def test_windows_never_straddle_a_gap(rc_csv: Path, past_window: int, horizon: i
 def test_a_split_whose_gaps_leave_no_window_is_refused(rc_csv: Path) -> None:
     ds = load_dataset(_with_gaps(rc_csv, {"y:zone1[degC]": [(96 + 20, 96 + 21), (96 + 60, 96 + 61)]}))
     with pytest.raises(DatasetError, match=r"^dataset split 'dev' \(rows 96 to 191\) has no window of past_window \+ "
-                                           r"horizon = 48 rows without a gap; its longest gap-free run is 39 rows "
+                                           r"horizon \+ 1 = 49 rows without a gap; its longest gap-free run is 39 rows "
                                            r"\(2 gap rows\)$"):
         data_module.check_windows(ds, past_window=16, horizon=32)
-    assert len(window_starts(ds, "dev", past_window=8, horizon=8)) == 5 + 24 + 20  # runs of 20, 39, 35 rows
+    # runs of 20, 39, 35 rows, each holding run - (P + N + 1) + 1 windows of rows t-P..t+N
+    assert len(window_starts(ds, "dev", past_window=8, horizon=8)) == 4 + 23 + 19
 
 
 def test_baselines_and_the_free_run_skip_the_gaps(rc_csv: Path) -> None:
@@ -299,10 +300,11 @@ def test_baselines_and_the_free_run_skip_the_gaps(rc_csv: Path) -> None:
     arx = fit_arx(ds, lags=2)
     assert np.isfinite(arx.theta).all()
     rows, pred = free_run(persistence, ds, "test", past_window=4)
-    # runs 192-239 and 260-287 of the test split, each from its own first 4 rows
-    np.testing.assert_array_equal(rows, np.r_[196:240, 264:288])
-    np.testing.assert_array_equal(pred[:44], np.repeat(ds.y[195:196], 44, axis=0))
-    np.testing.assert_array_equal(pred[44:], np.repeat(ds.y[263:264], 24, axis=0))
+    # runs 192-239 and 260-287 of the test split, each observed from its own first window: the input row first,
+    # then 4 past outputs (now = first + 4), predicted from the row after now
+    np.testing.assert_array_equal(rows, np.r_[197:240, 265:288])
+    np.testing.assert_array_equal(pred[:43], np.repeat(ds.y[196:197], 43, axis=0))
+    np.testing.assert_array_equal(pred[43:], np.repeat(ds.y[264:265], 23, axis=0))
 
 
 def test_missing_file(tmp_path: Path) -> None:

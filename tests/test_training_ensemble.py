@@ -68,14 +68,15 @@ LIMITS = {"input_min": np.zeros(3), "input_max": np.array([1.0, 1.5, 2.0])}
 
 @pytest.fixture
 def served(toy_dataset, toy_ssm) -> tuple[Dataset, StateObserver]:
-    """The toy dataset with the limits of ``make_policy`` and the observer of a toy SSM for them (nx = ny = 2)."""
+    """The toy dataset with the limits of ``make_policy`` and the observer of a toy SSM for them (ny = 2, the state
+    [x, w] nx = 4)."""
     return dataclasses.replace(toy_dataset(ny=2), **LIMITS), StateObserver(toy_ssm(ny=2, **LIMITS))
 
 
 def test_ensemble_exports_as_one_graph_that_matches_the_mean(served, make_policy, tmp_path: Path,
                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     data, observer = served
-    members = [make_policy(horizon=6, ny=2, nu=3, nd=1, seed=seed) for seed in range(3)]
+    members = [make_policy(state_size=4, horizon=6, ny=2, nu=3, nd=1, seed=seed) for seed in range(3)]
     ensemble = PolicyEnsemble(members).eval()
     metadata = policy_metadata(ensemble, observer=observer, dataset=data, ssm_sha256="cd" * 32,
                                training_settings={"ensemble": 3})
@@ -120,15 +121,17 @@ def test_train_ensemble_trains_one_member_per_seed_and_evaluates_their_mean(toy_
 
 def test_members_may_differ_in_width_activation_and_scaling(served, make_policy, tmp_path: Path) -> None:
     data, observer = served
-    wide = make_policy(horizon=6, ny=2, nu=3, nd=1, hidden=(24, 8), seed=1)
-    other_scaling = FeatureScaling(state_center=np.array([1.0, -1.0]), state_scale=np.array([0.5, 3.0]),
-                                   output_map=np.array([[1.0, 0.2], [0.0, 0.8]]), output_bias=np.array([19.0, 21.0]),
+    wide = make_policy(state_size=4, horizon=6, ny=2, nu=3, nd=1, hidden=(24, 8), seed=1)
+    other_scaling = FeatureScaling(state_center=np.array([1.0, -1.0, 0.1, -0.2]),
+                                   state_scale=np.array([0.5, 3.0, 0.2, 0.4]),
+                                   output_map=np.array([[1.0, 0.2, 0.0, 0.0], [0.0, 0.8, 0.0, 0.0]]),
+                                   output_bias=np.array([19.0, 21.0]),
                                    output_center=np.array([18.0, 23.0]), output_scale=np.array([0.5, 4.0]),
                                    disturbance_center=np.array([-3.0]), disturbance_scale=np.array([2.0]),
                                    input_min=np.zeros(3), input_max=np.array([1.0, 1.5, 2.0]))
-    tanh = DPCPolicy(state_size=2, horizon=6, ny=2, nu=3, nd=1, scaling=other_scaling, hidden=(16,),
+    tanh = DPCPolicy(state_size=4, horizon=6, ny=2, nu=3, nd=1, scaling=other_scaling, hidden=(16,),
                      activation="tanh", output_stretch=0.1)
-    ensemble = PolicyEnsemble([make_policy(horizon=6, ny=2, nu=3, nd=1), wide, tanh]).eval()
+    ensemble = PolicyEnsemble([make_policy(state_size=4, horizon=6, ny=2, nu=3, nd=1), wide, tanh]).eval()
     metadata = policy_metadata(ensemble, observer=observer, dataset=data, ssm_sha256="cd" * 32, training_settings={})
     _, parity = export_checked(ensemble, tmp_path / "mixed.onnx", observer=observer, metadata=metadata, samples=500)
     assert parity <= PARITY_TOLERANCE

@@ -47,8 +47,8 @@ def test_policy_command_writes_onnx_evaluation_and_plot(artifact, tmp_path, caps
     report = json.loads((tmp_path / "policy.evaluation.json").read_text())
     assert report["evaluation"]["export"]["parity_samples"] == 200
     assert report["evaluation"]["training"]["updates"] == 6
-    assert [m["seed"] for m in report["evaluation"]["training"]["members"]] == [0, 1, 2, 3, 4]  # default ensemble
-    assert metadata["training_settings"]["ensemble"] == 5
+    assert [m["seed"] for m in report["evaluation"]["training"]["members"]] == [0]  # default ensemble: one policy
+    assert metadata["training_settings"]["ensemble"] == 1
     assert [h["update"] for h in report["history"]] == [0, 6]
     assert (tmp_path / "policy.evaluation.png").read_bytes()[:4] == b"\x89PNG"
 

@@ -128,9 +128,9 @@ def test_unknown_energy_term_lists_the_valid_ones() -> None:
 
 
 def _toy_policy(make_policy, random_inputs, batch: int) -> tuple:
-    """A policy for the toy SSM's actuators ([20, 70] degC, [0, 0.2] kg/s per zone) and ``batch`` inputs with the
-    whole actuator range as input bounds."""
-    policy = make_policy(horizon=6, ny=2, nu=3, nd=1)
+    """A policy for the toy SSM's state [x, w] (nx = 4) and actuators ([20, 70] degC, [0, 0.2] kg/s per zone) and
+    ``batch`` inputs with the whole actuator range as input bounds."""
+    policy = make_policy(state_size=4, horizon=6, ny=2, nu=3, nd=1)
     policy.input_min.copy_(torch.tensor([20.0, 0.0, 0.0]))
     policy.input_span.copy_(torch.tensor([50.0, 0.2, 0.2]))
     inputs = random_inputs(policy, batch)
@@ -142,20 +142,23 @@ def _toy_policy(make_policy, random_inputs, batch: int) -> tuple:
 
 
 def test_rollout_matches_a_hand_written_simulation_of_the_toy_ssm(toy_ssm, make_policy, random_inputs) -> None:
-    """The toy SSM in zone temperatures: y+ = y + 0.05 (15 - y) + s_0 s_j + 0.01 (T_amb - 2), from the zone
-    temperatures of the sample's state, under the policy's own trajectory."""
+    """The toy SSM in zone temperatures: y+ = y + 0.05 (15 - y) + s_0 s_j + 0.01 (T_amb - 2) + w, from the zone
+    temperatures and the integrating disturbance w (held constant) of the sample's state [x, w], under the
+    policy's own trajectory."""
     model = toy_ssm(ny=2)
     policy, inputs = _toy_policy(make_policy, random_inputs, 5)
     with torch.no_grad():
         result = rollout(policy, model, inputs)
         u = policy.act(inputs)
-        y = inputs.state + 15.0  # the toy's output map: y = x + 15 degC
+        y = inputs.state[:, :2] + 15.0  # the toy's output map: y = x + 15 degC
+        w = inputs.state[:, 2:]  # an unmodelled heat of w K a step per zone
         torch.testing.assert_close(result.now, y)
         heat = (u[..., :1] - 20.0) / 50.0 * u[..., 1:] / 0.2
         for k in range(6):
-            y = y + 0.05 * (15.0 - y) + heat[:, k] + 0.01 * (inputs.disturbance_forecast[:, k] - 2.0)
+            y = y + 0.05 * (15.0 - y) + heat[:, k] + 0.01 * (inputs.disturbance_forecast[:, k] - 2.0) + w
             torch.testing.assert_close(result.outputs[:, k], y)
-    assert result.states.shape == (5, 7, 2) and result.controls.shape == (5, 6, 3)
+            torch.testing.assert_close(result.states[:, k + 1, 2:], w)  # w is held constant in a prediction
+    assert result.states.shape == (5, 7, 4) and result.controls.shape == (5, 6, 3)
     torch.testing.assert_close(result.states[:, 0], inputs.state)
     torch.testing.assert_close(result.controls, u)
 
@@ -169,7 +172,7 @@ def test_rollout_of_a_neural_ssm_follows_its_step_and_output(make_policy, random
     torch.manual_seed(0)
     config = SysidConfig(latent_size=6, past_window=4, horizon=6, input_hidden=(8,), disturbance_hidden=(8,))
     model = NeuralSSM(ny=2, nu=3, nd=1, config=config).eval().requires_grad_(False)
-    policy = make_policy(state_size=6, horizon=6, ny=2, nu=3, nd=1)
+    policy = make_policy(state_size=8, horizon=6, ny=2, nu=3, nd=1)  # [x, w]: 6 latent states + 2
     inputs = random_inputs(policy, 7)
     with torch.no_grad():
         result = rollout(policy, model, inputs)
@@ -196,9 +199,10 @@ def test_gradient_reaches_the_policy_only_when_the_model_is_frozen(toy_ssm, make
 
 def test_rollout_gradient_with_respect_to_the_state_is_correct_in_float64(toy_ssm, make_policy,
                                                                            random_inputs) -> None:
-    """The loss through the policy (which reads the state) and the model (which starts from it)."""
+    """The loss through the policy (which reads the state) and the model (which starts from it). The input energy:
+    the heat energy detaches the zone temperatures it prices (by design), so its gradient is not the derivative."""
     model = toy_ssm(ny=1).double().requires_grad_(False)
-    policy = make_policy(horizon=3, ny=1, nu=2, nd=1, hidden=(4,)).double()
+    policy = make_policy(state_size=2, horizon=3, ny=1, nu=2, nd=1, hidden=(4,)).double()  # [x, w]
     policy.input_min.copy_(torch.tensor([20.0, 0.0]))
     policy.input_span.copy_(torch.tensor([50.0, 0.2]))
     base = random_inputs(policy, 2).to(torch.float64)
@@ -211,7 +215,7 @@ def test_rollout_gradient_with_respect_to_the_state_is_correct_in_float64(toy_ss
         inputs = PolicyInputs(state, *base.as_tuple()[1:])
         result = rollout(policy, model, inputs)
         return dpc_loss(result, inputs, input_min=np.array([20.0, 0.0]), input_max=np.array([70.0, 0.2]),
-                        comfort_margin=0.2).total
+                        energy="input", comfort_margin=0.2).total
 
     state = base.state.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(loss_of_state, (state,), eps=1e-6, atol=1e-5)
@@ -219,12 +223,12 @@ def test_rollout_gradient_with_respect_to_the_state_is_correct_in_float64(toy_ss
 
 def test_rollout_refuses_a_model_of_other_dimensions(toy_ssm, random_ssm, toy_dataset, make_policy,
                                                      random_inputs) -> None:
-    policy = make_policy(horizon=6, ny=2, nu=3, nd=1)
-    with pytest.raises(ValueError, match=r"policy dimensions \(ny, nu, nd, nx\) = \(2, 3, 1, 2\) do not match the "
-                                         r"model's \(3, 4, 1, 3\)"):
+    policy = make_policy(state_size=4, horizon=6, ny=2, nu=3, nd=1)  # the state [x, w] of the two-zone toy
+    with pytest.raises(ValueError, match=r"policy dimensions \(ny, nu, nd, nx\) = \(2, 3, 1, 4\) do not match the "
+                                         r"model's \(3, 4, 1, 6\)"):
         rollout(policy, toy_ssm(ny=3), random_inputs(policy, 2))
-    with pytest.raises(ValueError, match=r"policy dimensions \(ny, nu, nd, nx\) = \(2, 3, 1, 2\) do not match the "
-                                         r"model's \(2, 3, 1, 5\)"):
+    with pytest.raises(ValueError, match=r"policy dimensions \(ny, nu, nd, nx\) = \(2, 3, 1, 4\) do not match the "
+                                         r"model's \(2, 3, 1, 7\)"):  # 5 latent states + 2
         rollout(policy, random_ssm(toy_dataset(ny=2), latent_size=5), random_inputs(policy, 2))
 
 

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from training.config import ConfigError, PolicyConfig, SysidConfig, config_from_mapping
+from training.data import window_starts
 from training.observer import StateObserver
 from training.sampling import SCHEDULES, ControlSampler, occupied_mask
 from training.ssm import NeuralSSM
@@ -36,8 +37,10 @@ def _window(data, t: np.ndarray) -> tuple[torch.Tensor, ...]:
 
 @pytest.mark.parametrize("split", ["train", "dev", "test"])
 def test_states_are_the_observers_of_windows_inside_their_split(indexed_dataset, random_ssm, split: str) -> None:
-    """A sample's forecast names its row t (d = -t); its state is the observer's state of the dataset's window
-    at t, moved along the model's steady state (nx = 5 > ny = 2: another row's state is not such a move)."""
+    """A sample's forecast names its row t (d = -t); its state [x, w] is the observer's state of the dataset's
+    window at t, its latent part x moved along the model's steady state (5 latent states > ny = 2: another row's
+    state is not such a move) and its integrating disturbance w randomised by white noise of w's spread over the
+    train split."""
     data = indexed_dataset
     observer = StateObserver(random_ssm(data, past_window=P))
     sampler = ControlSampler(data, observer=observer, horizon=8, config=QUIET)
@@ -50,10 +53,17 @@ def test_states_are_the_observers_of_windows_inside_their_split(indexed_dataset,
         clean = observer(*_window(data, t))
         torch.testing.assert_close(sampler.observed(t, np.random.default_rng(0)), clean)  # past_noise 0
         moved = observer.shift_outputs(clean, observer.output(batch.state) - observer.output(clean))
-        torch.testing.assert_close(batch.state, moved, atol=2e-3, rtol=1e-5)
+        latent = observer.model.latent_size
+        torch.testing.assert_close(batch.state[:, :latent], moved[:, :latent], atol=2e-3, rtol=1e-5)
+        torch.testing.assert_close(moved[:, latent:], clean[:, latent:])  # the shift leaves w as it was
         elsewhere = observer(*_window(data, t + 1))
         moved_elsewhere = observer.shift_outputs(elsewhere, observer.output(batch.state) - observer.output(elsewhere))
-    assert (batch.state - moved_elsewhere).abs().max() > 0.1
+        train_t = window_starts(data, "train", past_window=P, horizon=8)
+        spread = observer(*_window(data, train_t))[:, latent:].std(dim=0)
+    assert (batch.state[:, :latent] - moved_elsewhere[:, :latent]).abs().max() > 0.1
+    extra = (batch.state[:, latent:] - clean[:, latent:]).numpy()  # (200, ny), zero mean, w's train spread
+    assert float(spread.min()) > 0.1
+    np.testing.assert_allclose(extra.std(axis=0), spread.numpy(), rtol=0.2)  # 200 draws: ~5 % error of a std
 
 
 def test_past_output_noise_enters_the_state_as_observed_noisy_outputs(toy_dataset, random_ssm) -> None:
@@ -149,7 +159,7 @@ def test_sampling_is_seeded(toy_dataset, toy_ssm) -> None:
     assert all(torch.equal(x, y) for x, y in zip(a.as_tuple(), b.as_tuple(), strict=True))
     assert not torch.equal(a.state, c.state)
     assert all(t.dtype == torch.float32 for t in a.as_tuple())
-    assert tuple(a.state.shape) == (50, 2)
+    assert tuple(a.state.shape) == (50, 4)  # [x, w]: 2 latent states and 2 integrating disturbances
 
 
 @pytest.mark.parametrize(("intervals", "hours", "expected"), [
@@ -228,7 +238,7 @@ def test_observer_is_a_frozen_copy_of_the_models_filter(toy_dataset, random_ssm)
         model.observer_gain.mul_(2.0)  # training the model further does not move the served observer
         torch.testing.assert_close(observer(*window), expected, atol=1e-4, rtol=1e-5)
     assert not any(p.requires_grad for p in observer.parameters())
-    assert (observer.past_window, observer.nx, observer.ny, observer.nu, observer.nd) == (P, 5, 2, 3, 1)
+    assert (observer.past_window, observer.nx, observer.ny, observer.nu, observer.nd) == (P, 7, 2, 3, 1)  # 5 + 2
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -239,14 +249,15 @@ def test_shift_outputs_moves_the_outputs_by_exactly_delta_along_the_steady_state
     model = random_ssm(toy_dataset(ny=2), past_window=P, latent_size=6, seed=seed, lambda_max=0.9995)
     observer = StateObserver(model).double()
     g = torch.Generator().manual_seed(seed)
-    state = 10 * torch.randn(64, 6, generator=g, dtype=torch.float64)
+    state = 10 * torch.randn(64, 8, generator=g, dtype=torch.float64)  # [x, w]: 6 latent states + 2
     delta = 5 * torch.randn(64, 2, generator=g, dtype=torch.float64)
     with torch.no_grad():
         moved = observer.shift_outputs(state, delta)
         torch.testing.assert_close(observer.output(moved) - observer.output(state), delta, rtol=0, atol=1e-6)
         a = observer.model.transition_matrix().double()
         c = observer.model.output_map.weight.double()
-        drive = (moved - state) @ (torch.eye(6, dtype=torch.float64) - a).T  # (B, nx)
+        torch.testing.assert_close(moved[:, 6:], state[:, 6:], rtol=0, atol=0)  # w stays as it was
+        drive = (moved - state)[:, :6] @ (torch.eye(6, dtype=torch.float64) - a).T  # (B, latent_size)
         along = torch.linalg.lstsq(c.T, drive.T).solution  # drive = C^T w
     # float32 rounding of the stored shift; a move off the steady state would leave O(1) of the drive out
     torch.testing.assert_close(c.T @ along, drive.T, rtol=0, atol=1e-4 * float(drive.abs().max()))
@@ -265,9 +276,10 @@ def test_output_noise_is_observing_noisy_outputs_minus_observing_clean_ones(toy_
 
 
 def test_observer_gain_corrects_an_unmodelled_heat_input() -> None:
-    """A toy linear plant: the model plus a constant unmeasured heat input w, run for P steps at a constant input
-    from the model's steady state. The open-loop simulation (gain 0) stays at the model's steady state; the
-    observer with L = C^+ / 2 follows the plant's measured output to a small offset."""
+    """A toy linear plant: the model plus a constant unmeasured heat input on its latent states, run for P steps
+    at a constant input from the model's steady state (w = 0). The open-loop simulation (gain 0) stays at the
+    model's steady state; the observer with L = [C^+ / 2; 0] (no integrating-disturbance estimate) follows the
+    plant's measured output to a small offset."""
     window = 64
     config = SysidConfig(latent_size=4, past_window=window, horizon=4, input_hidden=(), disturbance_hidden=(),
                          input_products=False, input_linear_terms=True, lambda_min=0.5, lambda_max=0.98)
@@ -278,16 +290,17 @@ def test_observer_gain_corrects_an_unmodelled_heat_input() -> None:
     a = model.transition_matrix()
     steady = torch.linalg.solve(torch.eye(4, dtype=f64) - a, (model.input_contribution(u)
                                                               + model.disturbance_contribution(d)).T).T
-    heat = torch.full((1, 4), 0.05, dtype=f64)
-    x, outputs = steady, []
+    heat = torch.cat([torch.full((1, 4), 0.05, dtype=f64), torch.zeros(1, 2, dtype=f64)], dim=1)  # on x, not w
+    x, outputs = torch.cat([steady, torch.zeros(1, 2, dtype=f64)], dim=1), []
     for _ in range(window):
         x = model.step(x, u, d) + heat
         outputs.append(model.output(x))
     past = (torch.stack(outputs, dim=1).float(), u.expand(1, window, 2).float(), d.expand(1, window, 1).float())
     measured = outputs[-1].float()
     errors = {}
-    for name, gain in (("open loop", torch.zeros(4, 2, dtype=f64)),
-                       ("observer", 0.5 * torch.linalg.pinv(model.output_map.weight))):
+    for name, gain in (("open loop", torch.zeros(6, 2, dtype=f64)),
+                       ("observer", torch.cat([0.5 * torch.linalg.pinv(model.output_map.weight),
+                                               torch.zeros(2, 2, dtype=f64)]))):
         model.observer_gain.copy_(gain)
         observer = StateObserver(model)
         with torch.no_grad():

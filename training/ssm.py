@@ -14,9 +14,10 @@ disturbance model for offset-free MPC). Identification learns B_w and L with the
 
 The observer is a Luenberger filter, from the steady state of the window's mean drive P steps back (w = 0):
 ``s_{j+1} = s'_{j+1} + L (z_{j+1} - C x'_{j+1} - c)`` with the prediction ``s'_{j+1}`` of the state s = [x, w]
-one step on under u_j and d_j, and z the normalised measured outputs. The outputs alone cannot reveal how warm the walls and slabs are; the inputs
-and disturbances of the window can, through the model. The filter is linear in the drives and outputs, so
-:meth:`NeuralSSM.observer_kernels` folds it into two kernels over the window (one matrix product at serving time).
+one step on under u_j and d_j, and z the normalised measured outputs. The outputs alone cannot reveal how warm
+the walls and slabs are; the inputs and disturbances of the window can, through the model. The filter is linear
+in the drives and outputs, so :meth:`NeuralSSM.observer_kernels` folds it into two kernels over the window (one
+matrix product at serving time).
 
 With ``monotone_inputs`` (off by default) the input path is signed like heating: A >= 0 (Perron-Frobenius), f_u
 non-decreasing in every input and C >= 0, so (I - A)^-1 = sum A^k >= 0 and every input can only raise every
@@ -199,9 +200,9 @@ class Rollout(NamedTuple):
     x: Tensor
     """(B, N + 1, nx) states [x, w]_t..[x, w]_{t+N}."""
     input_part: Tensor
-    """(B, N, nx) f_u(u_k)."""
+    """(B, N, latent_size) f_u(u_k)."""
     disturbance_part: Tensor
-    """(B, N, nx) f_d(d_k)."""
+    """(B, N, latent_size) f_d(d_k)."""
 
 
 class NeuralSSM(nn.Module):
@@ -359,11 +360,13 @@ class NeuralSSM(nn.Module):
         return self.log_radiator_k.clamp(min=-4.6, max=3.0).exp()
 
     def input_contribution(self, u: Tensor) -> Tensor:
-        """f_u(u): u (..., nu) in input units -> (..., nx); zero at u = u_mean (heating off, see fit_normalization)."""
+        """f_u(u): u (..., nu) in input units -> (..., latent_size); zero at u = u_mean (heating off, see
+        fit_normalization)."""
         return self.input_map(self.input_features(u)) - self.input_map(self.input_features(self.u_mean))
 
     def disturbance_contribution(self, d: Tensor) -> Tensor:
-        """f_d(d): d (..., nd) in disturbance units -> (..., nx); zero at the mean training disturbance ``d_mean``."""
+        """f_d(d): d (..., nd) in disturbance units -> (..., latent_size); zero at the mean training disturbance
+        ``d_mean``."""
         return (self.disturbance_map((d - self.d_mean) / self.d_scale)
                 - self.disturbance_map(self.d_mean.new_zeros(self.nd)))
 
@@ -396,7 +399,7 @@ class NeuralSSM(nn.Module):
         return self.rollout(y_past, u_past, d_past, u, d).y
 
     def eigenvalues(self) -> np.ndarray:
-        """Eigenvalues of A, complex (nx,), computed in float64."""
+        """Eigenvalues of A, complex (latent_size,), computed in float64."""
         with torch.no_grad():
             return torch.linalg.eigvals(self.transition_matrix().double()).numpy()
 

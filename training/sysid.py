@@ -40,8 +40,8 @@ from training.data import (
 )
 from training.ssm import NeuralSSM
 
-__all__ = ["HORIZONS", "Batch", "TrainResult", "fit_normalization", "prediction_mse", "step_response_gains", "sysid_loss",
-           "to_batch", "train_ssm"]
+__all__ = ["HORIZONS", "Batch", "TrainResult", "fit_normalization", "horizon_weights", "prediction_mse",
+           "step_response_gains", "sysid_loss", "to_batch", "train_ssm"]
 
 
 HORIZONS: tuple[int, ...] = (1, 32, 96, 192)
