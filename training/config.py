@@ -274,12 +274,13 @@ class PolicyConfig:
     """'log' balance: added to each sample's loss before the logarithm (the scale below which samples count as
     solved), in the loss's units."""
     past_noise: float = 0.1
-    """Standard deviation of the white noise added to the sampled past outputs, K."""
+    """Standard deviation of the white noise added to the past outputs of the sampled windows, K (it reaches the
+    state through the observer)."""
     closed_loop_share: float = 0.5
     """Share of each training batch taken from on-policy states: the inputs the current policy meets in closed loop
-    on the SSM (``training.closed_loop``), 0 = synthetic samples only. On the built-in house, validation fortnight,
-    the plain policy's discomfort fell from 15.0 to 0.02 K h per zone and its energy rose from 800.8 to 886.5 kWh
-    (it holds the zones warmer; the loop's feedback takes that back: docs/benchmarks.md, "Closed loop")."""
+    on the SSM (``training.closed_loop``), 0 = synthetic samples only. With the earlier law (an observer over past
+    outputs only) on the built-in house's validation fortnight, the plain policy's discomfort fell from 15.0 to
+    0.02 K h per zone and its energy rose from 800.8 to 886.5 kWh (it holds the zones warmer)."""
     closed_loop_steps: int = 96
     """Length of each closed-loop rollout on the SSM, steps (96 = one day at 15 min)."""
     closed_loop_pool: int = 2048
