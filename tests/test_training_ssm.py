@@ -18,7 +18,7 @@ SMALL = SysidConfig(latent_size=6, past_window=4, horizon=5, input_hidden=(8,),
 
 def test_public_surface() -> None:
     assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear",
-                                          "ObserverKernels", "Rollout", "mlp", "monotone_mlp"]
+                                          "ObserverKernels", "Rollout", "mlp", "monotone_mlp", "window_sum"]
     assert sorted(ssm_module.A_PARAMETRIZATIONS) == ["perron_frobenius", "spectral"]
 
 

@@ -18,7 +18,7 @@ import copy
 import torch
 from torch import Tensor, nn
 
-from training.ssm import NeuralSSM
+from training.ssm import NeuralSSM, ObserverKernels, window_sum
 
 __all__ = ["StateObserver"]
 
@@ -49,21 +49,14 @@ class StateObserver(nn.Module):
     def forward(self, y_past: Tensor, u_past: Tensor, d_past: Tensor) -> Tensor:
         """State now (B, nx) from y_past (B, P, ny) degC, u_past (B, P, nu), d_past (B, P, nd) (rows as in
         :meth:`training.ssm.NeuralSSM.observe`)."""
-        m = self.model
-        drive = m.input_contribution(u_past) + m.disturbance_contribution(d_past)
-        z = (y_past - m.y_mean) / m.y_scale
-        batch = y_past.shape[0]
-        # the kernels' sums as one matrix product each (ONNX: MatMul, not Einsum)
-        return (drive.reshape(batch, -1) @ self.drive_kernel.permute(0, 2, 1).reshape(-1, self.nx)
-                + z.reshape(batch, -1) @ self.output_kernel.permute(0, 2, 1).reshape(-1, self.nx) + self.offset)
+        kernels = ObserverKernels(drive=self.drive_kernel, output=self.output_kernel, offset=self.offset)
+        return self.model.filter_window(y_past, u_past, d_past, kernels)
 
     def output_noise(self, noise: Tensor) -> Tensor:
         """The change of the state (B, nx) when the window's measured outputs change by ``noise`` (B, P * ny) K,
         rows oldest first (the observer is linear in its outputs)."""
-        batch = noise.shape[0]
-        scaled = (noise.reshape(batch, self.past_window, self.ny) / self.model.y_scale).reshape(
-            batch, self.past_window * self.ny)
-        return scaled @ self.output_kernel.permute(0, 2, 1).reshape(-1, self.nx)
+        return window_sum(self.output_kernel, noise.reshape(noise.shape[0], self.past_window, self.ny)
+                          / self.model.y_scale)
 
     def output(self, state: Tensor) -> Tensor:
         """Zone temperatures (..., ny) degC of states (..., nx)."""

@@ -43,7 +43,7 @@ from torch import Tensor, nn
 from training.config import SysidConfig
 
 __all__ = ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear", "ObserverKernels", "Rollout", "mlp",
-           "monotone_mlp"]
+           "monotone_mlp", "window_sum"]
 
 
 def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.0) -> nn.Sequential:
@@ -179,6 +179,12 @@ class _PerronFrobeniusA(nn.Module):
 A_PARAMETRIZATIONS: dict[str, type[nn.Module]] = {"spectral": _SpectralA, "perron_frobenius": _PerronFrobeniusA}
 
 
+def window_sum(kernel: Tensor, window: Tensor) -> Tensor:
+    """``sum_j kernel[j] @ window[:, j]``: kernel (P, nx, n), window (B, P, n) -> (B, nx), as one matrix product
+    (ONNX: a MatMul rather than an Einsum)."""
+    return window.reshape(window.shape[0], -1) @ kernel.permute(0, 2, 1).reshape(-1, kernel.shape[1])
+
+
 class ObserverKernels(NamedTuple):
     """The observer folded over its window (:meth:`NeuralSSM.observer_kernels`), normalised latent units."""
 
@@ -311,11 +317,13 @@ class NeuralSSM(nn.Module):
         self._check(y_past, "y_past", (self.past_window, self.ny))
         self._check(u_past, "u_past", (self.past_window, self.nu))
         self._check(d_past, "d_past", (self.past_window, self.nd))
-        k = self.observer_kernels() if kernels is None else kernels
+        return self.filter_window(y_past, u_past, d_past, self.observer_kernels() if kernels is None else kernels)
+
+    def filter_window(self, y_past: Tensor, u_past: Tensor, d_past: Tensor, kernels: ObserverKernels) -> Tensor:
+        """:meth:`observe` without its shape checks (the exported graph's observer calls it): the state (B, nx)."""
         drive = self.input_contribution(u_past) + self.disturbance_contribution(d_past)
         z = (y_past - self.y_mean) / self.y_scale
-        return (torch.einsum("jab,njb->na", k.drive, drive) + torch.einsum("jab,njb->na", k.output, z)
-                + k.offset)
+        return window_sum(kernels.drive, drive) + window_sum(kernels.output, z) + kernels.offset
 
     def step(self, x: Tensor, u: Tensor, d: Tensor) -> Tensor:
         """One step: the state [x_t, w_t] (B, nx), u_t (B, nu), d_t (B, nd) in physical units -> (B, nx)."""
