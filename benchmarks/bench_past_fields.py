@@ -6,7 +6,7 @@
 
 A closed loop on the built-in house (or ``--envelope`` with its ``--disturbances``) that calls the ONNX graph
 in-process as a plain client of the contract would (the last P outputs, inputs applied and disturbances measured
-of the observation, the oldest repeated while the run holds fewer, as ``emulator.client.ControlClient`` sends
+of the observation, the oldest repeated while the run holds fewer, as ``emulator.control.client.ControlClient`` sends
 them; the comfort band, the forecast; row 0 applied after clipping into the actuator limits), after the loop's
 two-day rule-based warm-up. With ``--no-past`` the past inputs and disturbances are the service's defaults for a
 request without them (``past_input_default`` on every row, the forecast's row 0 on every row), as docs/service.md
@@ -25,14 +25,14 @@ import numpy as np
 import onnxruntime as ort
 import pandas as pd
 
-from emulator.cli_loop import weather_timezone
-from emulator.comfort import ComfortConfig
-from emulator.disturbances import builtin_disturbances, load_disturbances, utc_timestamp
-from emulator.envelope import load_envelope
-from emulator.house import builtin_house
-from emulator.hydronics import Hydronics
-from emulator.loop import Observation, bounds_ahead
-from emulator.run_report import LoopPlant, run_and_report, steps_in
+from emulator.cli.cli_loop import weather_timezone
+from emulator.loop.comfort import ComfortConfig
+from emulator.loop.loop import Observation, bounds_ahead
+from emulator.loop.run_report import LoopPlant, run_and_report, steps_in
+from emulator.plant.disturbances import builtin_disturbances, load_disturbances, utc_timestamp
+from emulator.plant.envelope import load_envelope
+from emulator.plant.house import builtin_house
+from emulator.plant.hydronics import Hydronics
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata
 
 WARMUP_DAYS = 2.0

@@ -30,7 +30,7 @@ import pvlib
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from emulator.weather import read_weather, weather_on_calendar  # noqa: E402
+from emulator.plant.weather import read_weather, weather_on_calendar  # noqa: E402
 
 ZONES = ("hall", "study", "den", "loft")
 AIR_CAPACITY = np.array([3e6, 1.5e6, 2e6, 2.5e6])
@@ -83,7 +83,7 @@ def envelope_matrices() -> dict[str, np.ndarray]:
 def weather(start: str = "2026-10-01", stop: str = "2027-03-01") -> pd.DataFrame:
     """``time`` (UTC), ``t_out`` (K), ``sun_south`` (W/m2, half the global irradiance) every 15 min: the typical-year
     rows of Sand Point AK placed on the UTC calendar by their local standard time (UTC-9) and interpolated, as the
-    built-in weather is (``emulator.weather.weather_on_calendar``)."""
+    built-in weather is (``emulator.plant.weather.weather_on_calendar``)."""
     source = read_weather(Path(pvlib.__file__).parent / "data" / "703165TY.csv")
     times = pd.date_range(start, stop, freq="15min", tz="UTC")
     frame, _ = weather_on_calendar(source, times)

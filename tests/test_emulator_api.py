@@ -8,11 +8,12 @@ import inspect
 import numpy as np
 import pytest
 
-from emulator.envelope import Envelope, EnvelopeError
+from emulator.plant.envelope import Envelope, EnvelopeError
 
-MODULES = ["emulator.envelope", "emulator.house", "emulator.hydronics", "emulator.weather", "emulator.disturbances",
-           "emulator.building", "emulator.dataset", "emulator.plots_dataset", "emulator.cli_generate",
-           "emulator.run_report", "emulator.cli_loop", "emulator.cli_types", "emulator.client", "emulator.fields"]
+MODULES = ["emulator.plant.envelope", "emulator.plant.house", "emulator.plant.hydronics", "emulator.plant.weather",
+           "emulator.plant.disturbances", "emulator.plant.building", "emulator.identification.dataset",
+           "emulator.identification.plots_dataset", "emulator.cli.cli_generate", "emulator.loop.run_report",
+           "emulator.cli.cli_loop", "emulator.cli.cli_types", "emulator.control.client", "emulator.control.fields"]
 
 
 @pytest.mark.parametrize("name", MODULES, ids=MODULES)

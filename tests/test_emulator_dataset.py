@@ -10,12 +10,12 @@ import pandas as pd
 import pytest
 
 from emulator.__main__ import main
-from emulator.building import Building
-from emulator.dataset import DatasetError, ExcitationConfig, generate_dataset, split_rows
-from emulator.disturbances import builtin_disturbances
-from emulator.envelope import save_envelope
-from emulator.house import builtin_house
-from emulator.hydronics import Hydronics
+from emulator.identification.dataset import DatasetError, ExcitationConfig, generate_dataset, split_rows
+from emulator.plant.building import Building
+from emulator.plant.disturbances import builtin_disturbances
+from emulator.plant.envelope import save_envelope
+from emulator.plant.house import builtin_house
+from emulator.plant.hydronics import Hydronics
 
 ZONES = ("living", "kitchen", "bathroom", "bedroom_1", "bedroom_2", "bedroom_3")
 

@@ -8,11 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from emulator.building import Building
-from emulator.disturbances import DisturbanceError, load_disturbances, utc_timestamp
-from emulator.envelope import KELVIN_OFFSET, Envelope, EnvelopeError, load_envelope, save_envelope
-from emulator.house import HouseNetwork, builtin_house, house_network
-from emulator.hydronics import Hydronics
+from emulator.plant.building import Building
+from emulator.plant.disturbances import DisturbanceError, load_disturbances, utc_timestamp
+from emulator.plant.envelope import KELVIN_OFFSET, Envelope, EnvelopeError, load_envelope, save_envelope
+from emulator.plant.house import HouseNetwork, builtin_house, house_network
+from emulator.plant.hydronics import Hydronics
 
 
 @pytest.fixture(scope="module")
@@ -287,7 +287,7 @@ def test_bad_disturbance_files(tmp_path: Path, house: Envelope) -> None:
 def test_rounding_noise_in_B_and_a_hot_water_column_load(tmp_path: Path, house: Envelope) -> None:
     """An exporter's rounding (B at -1e-10 of its largest entry) is not a cooling radiator, and a temperature
     column that is not the outdoor air (a 65 degC tank) is not bounded like the weather."""
-    from emulator.disturbances import load_disturbances
+    from emulator.plant.disturbances import load_disturbances
 
     b = house.B.copy()
     b[b == 0.0] = -1e-10 * np.abs(house.B).max()

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import scipy.integrate
 
-from emulator.building import Building, BuildingError
-from emulator.envelope import Envelope, discretize
-from emulator.house import (
+from emulator.plant.building import Building, BuildingError
+from emulator.plant.envelope import Envelope, discretize
+from emulator.plant.house import (
     DESIGN_AMBIENT_C,
     DESIGN_GROUND_C,
     DESIGN_ZONE_C,
@@ -16,7 +16,7 @@ from emulator.house import (
     builtin_house,
     house_network,
 )
-from emulator.hydronics import WATER_CP, Hydronics, HydronicsError
+from emulator.plant.hydronics import WATER_CP, Hydronics, HydronicsError
 
 
 @pytest.fixture(scope="module")

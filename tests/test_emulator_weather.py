@@ -9,10 +9,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from emulator.disturbances import DisturbanceError, builtin_disturbances
-from emulator.envelope import Envelope
-from emulator.house import builtin_house
-from emulator.weather import (
+from emulator.plant.disturbances import DisturbanceError, builtin_disturbances
+from emulator.plant.envelope import Envelope
+from emulator.plant.house import builtin_house
+from emulator.plant.weather import (
     Weather,
     WeatherError,
     plane_irradiance,

@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 
 from emulator.__main__ import main
-from emulator.client import ControlClient
-from emulator.comfort import ComfortConfig
-from emulator.disturbances import load_disturbances
-from emulator.envelope import load_envelope, save_envelope
-from emulator.hydronics import Hydronics
-from emulator.loadtest import FleetConfig, LoadConfig, LoadResult, make_fleet, open_client, run_fleet
-from emulator.loadtest_report import summarize
-from emulator.rbc import RuleBasedController
+from emulator.control.client import ControlClient
+from emulator.control.rbc import RuleBasedController
+from emulator.loadtest.loadtest import FleetConfig, LoadConfig, LoadResult, make_fleet, open_client, run_fleet
+from emulator.loadtest.loadtest_report import summarize
+from emulator.loop.comfort import ComfortConfig
+from emulator.plant.disturbances import load_disturbances
+from emulator.plant.envelope import load_envelope, save_envelope
+from emulator.plant.hydronics import Hydronics
 from tests.live_service import live_service
 from tests.test_loadtest import ZONES, write_toy_policy
 from tests.test_loop_plant import toy_disturbances, toy_plant

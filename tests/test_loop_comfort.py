@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from emulator import comfort
-from emulator.comfort import ComfortConfig, ComfortError, comfort_bounds, occupancy, zone_profile
+from emulator.loop import comfort
+from emulator.loop.comfort import ComfortConfig, ComfortError, comfort_bounds, occupancy, zone_profile
 
 
 def test_public_surface() -> None:

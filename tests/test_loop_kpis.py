@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from emulator import kpis as kpis_module
-from emulator.cli_compare import format_table, load_runs
-from emulator.kpis import KpiError, compute_kpis, violation_k
+from emulator.cli.cli_compare import format_table, load_runs
+from emulator.loop import kpis as kpis_module
+from emulator.loop.kpis import KpiError, compute_kpis, violation_k
 
 
 def test_public_surface() -> None:
@@ -110,12 +110,12 @@ def test_compare_names_the_broken_kpis_file(tmp_path, text: str, message: str) -
 @pytest.mark.parametrize(
     ("module", "names"),
     [
-        ("emulator.client", {"ClientError", "ControlClient"}),
-        ("emulator.loop", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead",
+        ("emulator.control.client", {"ClientError", "ControlClient"}),
+        ("emulator.loop.loop", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead",
                            "forecast_with_error", "run_loop"}),
-        ("emulator.rbc", {"RbcConfig", "RuleBasedController"}),
-        ("emulator.mpc", {"MpcConfig", "OracleMpc", "heat_to_inputs"}),
-        ("emulator.report", {"ReportError", "TrajectoryWriter", "kpis_from_trajectory", "plot_trajectory",
+        ("emulator.control.rbc", {"RbcConfig", "RuleBasedController"}),
+        ("emulator.control.mpc", {"MpcConfig", "OracleMpc", "heat_to_inputs"}),
+        ("emulator.loop.report", {"ReportError", "TrajectoryWriter", "kpis_from_trajectory", "plot_trajectory",
                              "read_trajectory", "trajectory_columns", "write_kpis"}),
     ],
 )
@@ -128,7 +128,7 @@ def test_loop_module_surfaces_are_small(module: str, names: set[str]) -> None:
 
 
 def test_forecast_error_is_zero_now_and_grows_to_sigma() -> None:
-    from emulator.loop import forecast_with_error
+    from emulator.loop.loop import forecast_with_error
 
     rng = np.random.default_rng(0)
     base = np.zeros((32, 2))
@@ -141,8 +141,8 @@ def test_forecast_error_is_zero_now_and_grows_to_sigma() -> None:
 def test_compare_plots_beside_a_run_stopped_before_its_first_step(tmp_path) -> None:
     import argparse
 
-    from emulator import cli_compare
-    from emulator.report import trajectory_columns
+    from emulator.cli import cli_compare
+    from emulator.loop.report import trajectory_columns
 
     for name in ("dpc", "mpc"):
         (tmp_path / name).mkdir()

@@ -7,14 +7,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from emulator.building import Building
-from emulator.comfort import ComfortConfig, comfort_bounds
-from emulator.disturbances import Disturbances
-from emulator.envelope import Envelope, discretize
-from emulator.hydronics import Hydronics
-from emulator.loop import Observation
-from emulator.mpc import MpcConfig, OracleMpc, heat_to_inputs
-from emulator.rbc import RbcConfig, RuleBasedController
+from emulator.control.mpc import MpcConfig, OracleMpc, heat_to_inputs
+from emulator.control.rbc import RbcConfig, RuleBasedController
+from emulator.loop.comfort import ComfortConfig, comfort_bounds
+from emulator.loop.loop import Observation
+from emulator.plant.building import Building
+from emulator.plant.disturbances import Disturbances
+from emulator.plant.envelope import Envelope, discretize
+from emulator.plant.hydronics import Hydronics
 
 TS = 900.0
 
@@ -77,7 +77,7 @@ def _observation(env: Envelope, dist: Disturbances, building: Building, k: int, 
                        input_history=building.last_u_applied[None, :].copy(),
                        disturbance_history=dist.measured[k:k + 1].copy(), lower=lower[k:k + n + 1],
                        upper=upper[k:k + n + 1], forecast=dist.measured[k:k + n], state=building.state.copy(),
-                       disturbances=dist.values[k:k + n])  # bounds: row 0 = now, rows 1..n, as emulator.loop
+                       disturbances=dist.values[k:k + n])  # bounds: row 0 = now, rows 1..n, as emulator.loop.loop
 
 
 def _closed_loop(controller, zone_names, steps: int):

@@ -8,12 +8,18 @@ import json
 import numpy as np
 import pytest
 
-from emulator import cli_compare, cli_loop
-from emulator.disturbances import DisturbanceError
-from emulator.envelope import save_envelope
-from emulator.loop import LoopError, run_loop
-from emulator.rbc import RuleBasedController
-from emulator.report import ReportError, TrajectoryWriter, kpis_from_trajectory, read_trajectory, trajectory_columns
+from emulator.cli import cli_compare, cli_loop
+from emulator.control.rbc import RuleBasedController
+from emulator.loop.loop import LoopError, run_loop
+from emulator.loop.report import (
+    ReportError,
+    TrajectoryWriter,
+    kpis_from_trajectory,
+    read_trajectory,
+    trajectory_columns,
+)
+from emulator.plant.disturbances import DisturbanceError
+from emulator.plant.envelope import save_envelope
 from tests.test_loop_plant import toy_disturbances, toy_envelope, toy_plant
 
 
@@ -231,8 +237,8 @@ class _CountingRbc(RuleBasedController):
 def test_run_and_report_writes_the_report_of_a_controller_brought_by_the_caller(tmp_path) -> None:
     import pandas as pd
 
-    from emulator.comfort import ComfortConfig
-    from emulator.run_report import LoopPlant, run_and_report
+    from emulator.loop.comfort import ComfortConfig
+    from emulator.loop.run_report import LoopPlant, run_and_report
 
     env, hyd, _ = toy_plant(("living", "bedroom"))
     plant = LoopPlant(envelope=env, hydronics=hyd, disturbances=toy_disturbances(24 + 32 + 16), comfort=ComfortConfig(),
@@ -255,9 +261,9 @@ def test_run_and_report_writes_the_report_of_a_controller_brought_by_the_caller(
 def test_run_and_report_refuses_a_misplaced_start_and_clashing_names(tmp_path) -> None:
     import pandas as pd
 
-    from emulator.comfort import ComfortConfig
-    from emulator.report import write_kpis
-    from emulator.run_report import LoopPlant, run_and_report
+    from emulator.loop.comfort import ComfortConfig
+    from emulator.loop.report import write_kpis
+    from emulator.loop.run_report import LoopPlant, run_and_report
 
     env, hyd, _ = toy_plant(("living", "bedroom"))
     settings = {"envelope": env, "hydronics": hyd, "disturbances": toy_disturbances(24 + 32 + 16),

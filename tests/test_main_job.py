@@ -13,7 +13,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from emulator.envelope import save_envelope
+from emulator.plant.envelope import save_envelope
 from tests.test_loop_plant import toy_disturbances, toy_envelope
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from emulator.envelope import Envelope, discretize
+from emulator.plant.envelope import Envelope, discretize
 
 __all__ = [
     "AIR_CHANGE_PER_H",

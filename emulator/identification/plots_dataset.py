@@ -24,7 +24,8 @@ def _shade_modes(ax: plt.Axes, times: pd.Series, modes: pd.Series) -> None:
 
 
 def plot_dataset(frame: pd.DataFrame, path: Path, *, title: str = "") -> Path:
-    """Write a four-panel PNG of the dataset ``frame`` (columns as written by ``emulator.dataset``) to ``path``."""
+    """Write a four-panel PNG of the dataset ``frame`` (columns as written by ``emulator.identification.dataset``)
+    to ``path``."""
     times = pd.to_datetime(frame["time"], utc=True)
     y = [c for c in frame.columns if c.startswith("y:")]
     u = [c for c in frame.columns if c.startswith("u:")]

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from emulator.fields import require_nonnegative, require_positive
-from emulator.hydronics import Hydronics
-from emulator.loop import Observation
+from emulator.control.fields import require_nonnegative, require_positive
+from emulator.loop.loop import Observation
+from emulator.plant.hydronics import Hydronics
 
 __all__ = ["RbcConfig", "RuleBasedController"]
 

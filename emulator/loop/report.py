@@ -20,7 +20,7 @@ from typing import Any
 
 import pandas as pd
 
-from emulator.kpis import Kpis, compute_kpis
+from emulator.loop.kpis import Kpis, compute_kpis
 
 __all__ = [
     "ReportError",

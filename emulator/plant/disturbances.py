@@ -1,6 +1,6 @@
 """Disturbance trajectories: what the envelope's E multiplies, and what a controller can measure and get forecast.
 
-Built-in source (:func:`builtin_disturbances`): real typical-year weather (:mod:`emulator.weather`) plus
+Built-in source (:func:`builtin_disturbances`): real typical-year weather (:mod:`emulator.plant.weather`) plus
 occupancy-based internal gains, for any envelope whose disturbance names come from this vocabulary:
 ``ambient_temperature``, ``ground_temperature`` (degC; the weather file's annual mean air temperature),
 ``solar_north|east|south|west`` (W/m2 on the vertical facade), ``solar_roof`` (W/m2, mean of the two roof pitches
@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from emulator.envelope import KELVIN_OFFSET, Envelope
-from emulator.weather import plane_irradiance, read_weather, solar_position, weather_on_calendar
+from emulator.plant.envelope import KELVIN_OFFSET, Envelope
+from emulator.plant.weather import plane_irradiance, read_weather, solar_position, weather_on_calendar
 
 __all__ = [
     "DEFAULT_START",

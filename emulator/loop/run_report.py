@@ -1,9 +1,9 @@
 """One closed-loop run of a controller on a plant, written as a report directory.
 
 ``run_and_report`` is what ``python -m emulator loop`` and the benchmarks that bring their own controller share:
-the building with its sensor noise, the loop with its rule-based warm-up (``emulator.loop.run_loop``), and the
+the building with its sensor noise, the loop with its rule-based warm-up (``emulator.loop.loop.run_loop``), and the
 report: ``trajectory.csv`` (every step, flushed as it goes), ``kpis.json`` and ``plot.png``
-(``emulator.report``). An interruption (KeyboardInterrupt; the loop command maps SIGTERM to it) ends the run early;
+(``emulator.loop.report``). An interruption (KeyboardInterrupt; the loop command maps SIGTERM to it) ends the run early;
 the report of the steps so far is still written, marked ``"complete": false``. A previous run's ``kpis.json`` and
 ``plot.png`` in the directory are removed first, so they never stand beside another run's trajectory.
 """
@@ -17,14 +17,10 @@ from typing import Any
 
 import pandas as pd
 
-from emulator.building import Building
-from emulator.comfort import ComfortConfig, comfort_bounds
-from emulator.disturbances import Disturbances
-from emulator.envelope import Envelope
-from emulator.hydronics import Hydronics
-from emulator.loop import Controller, run_loop
-from emulator.rbc import RuleBasedController
-from emulator.report import (
+from emulator.control.rbc import RuleBasedController
+from emulator.loop.comfort import ComfortConfig, comfort_bounds
+from emulator.loop.loop import Controller, run_loop
+from emulator.loop.report import (
     Kpis,
     TrajectoryWriter,
     kpis_from_trajectory,
@@ -33,6 +29,10 @@ from emulator.report import (
     trajectory_columns,
     write_kpis,
 )
+from emulator.plant.building import Building
+from emulator.plant.disturbances import Disturbances
+from emulator.plant.envelope import Envelope
+from emulator.plant.hydronics import Hydronics
 
 __all__ = ["LoopPlant", "RunReport", "run_and_report", "steps_in"]
 

@@ -26,11 +26,11 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from emulator.envelope import Envelope
-from emulator.fields import require_nonnegative
-from emulator.hydronics import Hydronics
-from emulator.loop import Observation, bounds_ahead
-from emulator.rbc import RuleBasedController
+from emulator.control.fields import require_nonnegative
+from emulator.control.rbc import RuleBasedController
+from emulator.loop.loop import Observation, bounds_ahead
+from emulator.plant.envelope import Envelope
+from emulator.plant.hydronics import Hydronics
 
 __all__ = ["MpcConfig", "OracleMpc", "heat_to_inputs"]
 

@@ -13,12 +13,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from emulator.cli_types import finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int
-from emulator.comfort import PROFILES, ComfortConfig
+from emulator.cli.cli_types import finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int
+from emulator.loop.comfort import PROFILES, ComfortConfig
 
 if TYPE_CHECKING:
-    from emulator.disturbances import Disturbances
-    from emulator.envelope import Envelope
+    from emulator.plant.disturbances import Disturbances
+    from emulator.plant.envelope import Envelope
 
 __all__ = ["CONTROLLERS", "HELP", "add_arguments", "comfort_from_args", "run", "weather_timezone"]
 
@@ -101,13 +101,13 @@ def run(args: argparse.Namespace) -> int:
     interrupted (the report of the steps so far is still written)."""
     import httpx
 
-    from emulator.client import ClientError, ControlClient
-    from emulator.disturbances import utc_timestamp
-    from emulator.envelope import load_envelope
-    from emulator.house import builtin_house
-    from emulator.hydronics import Hydronics
-    from emulator.mpc import MpcConfig, OracleMpc
-    from emulator.run_report import LoopPlant, run_and_report, steps_in
+    from emulator.control.client import ClientError, ControlClient
+    from emulator.control.mpc import MpcConfig, OracleMpc
+    from emulator.loop.run_report import LoopPlant, run_and_report, steps_in
+    from emulator.plant.disturbances import utc_timestamp
+    from emulator.plant.envelope import load_envelope
+    from emulator.plant.house import builtin_house
+    from emulator.plant.hydronics import Hydronics
 
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
@@ -187,8 +187,8 @@ def _interrupt(signum: int, frame: object) -> None:
 def _controller_details(controller: object) -> dict[str, object]:
     """What ``kpis.json`` records of the controller after its run: the DPC client's fallback reasons, clipped
     entries and the models that answered, the MPC's solve times."""
-    from emulator.client import ControlClient
-    from emulator.mpc import OracleMpc
+    from emulator.control.client import ControlClient
+    from emulator.control.mpc import OracleMpc
 
     if isinstance(controller, ControlClient):
         return {"fallback_reasons": dict(controller.fallback_reasons), "service_clipped": controller.service_clipped,
@@ -203,7 +203,7 @@ def _disturbances(args: argparse.Namespace, envelope: Envelope, start: pd.Timest
                   horizon: int) -> Disturbances:
     """``steps`` simulated (warm-up included) plus ``horizon`` forecast rows of disturbances from ``--disturbances``
     or the built-in weather (``--weather``)."""
-    from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
+    from emulator.plant.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 
     if args.disturbances is not None:
         try:

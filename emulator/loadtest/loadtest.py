@@ -1,8 +1,8 @@
 """Load test: N virtual buildings, each closing its own loop against one service, all at once.
 
-Every virtual building has its own plant (:class:`~emulator.building.Building`, seeded sensor noise), its own comfort
-schedule (the occupancy profiles of :mod:`emulator.comfort` shifted by a seeded number of hours) and its own
-rule-based fallback. All of them run in one asyncio loop and share one ``httpx.AsyncClient`` (one connection
+Every virtual building has its own plant (:class:`~emulator.plant.building.Building`, seeded sensor noise), its own
+comfort schedule (the occupancy profiles of :mod:`emulator.loop.comfort` shifted by a seeded number of hours) and its
+own rule-based fallback. All of them run in one asyncio loop and share one ``httpx.AsyncClient`` (one connection
 pool). Per step a building builds its request exactly as the closed-loop client does (``ControlClient.request``),
 POSTs it (``/v1/control``, or queued into ``/v1/control/batch`` calls with ``batch=True``), checks the answer
 (shape, finite, every entry inside the requested input bounds), applies row 0 and advances its plant. An error,
@@ -37,15 +37,15 @@ import pandas as pd
 import pydantic
 from tqdm import tqdm
 
-from emulator.building import Building
-from emulator.client import ControlClient
-from emulator.comfort import ComfortConfig, comfort_bounds
-from emulator.disturbances import Disturbances
-from emulator.envelope import Envelope
-from emulator.hydronics import Hydronics
-from emulator.kpis import Kpis, compute_kpis
-from emulator.loop import HISTORY_STEPS, Observation
-from emulator.rbc import RuleBasedController
+from emulator.control.client import ControlClient
+from emulator.control.rbc import RuleBasedController
+from emulator.loop.comfort import ComfortConfig, comfort_bounds
+from emulator.loop.kpis import Kpis, compute_kpis
+from emulator.loop.loop import HISTORY_STEPS, Observation
+from emulator.plant.building import Building
+from emulator.plant.disturbances import Disturbances
+from emulator.plant.envelope import Envelope
+from emulator.plant.hydronics import Hydronics
 from service.schemas import BatchControlResponse, ControlResponse
 
 __all__ = [
@@ -198,7 +198,7 @@ class VirtualBuilding:
             [np.array(building.last_u_applied, dtype=float)], maxlen=HISTORY_STEPS)
         self.disturbance_history: collections.deque[np.ndarray] = collections.deque(maxlen=HISTORY_STEPS)
         """Measured disturbances, rows as ``input_history``; its first row, the first step's (as in
-        emulator.loop), is added at the first observation, which knows the disturbances."""
+        emulator.loop.loop), is added at the first observation, which knows the disturbances."""
         self.steps = 0
         self.last_fallback = False
         self.input_violations = 0
@@ -218,7 +218,7 @@ class VirtualBuilding:
     def observation(self, disturbances: Disturbances, horizon: int) -> Observation:
         """What the controller gets now: bounds and forecast for the next ``horizon`` steps, the history."""
         window = slice(self.k, self.k + horizon)
-        bounds = slice(self.k, self.k + horizon + 1)  # as emulator.loop: row 0 = now, rows 1..N after each step
+        bounds = slice(self.k, self.k + horizon + 1)  # as emulator.loop.loop: row 0 = now, rows 1..N after each step
         if not self.disturbance_history:
             self.disturbance_history.append(np.array(disturbances.measured[self.k], dtype=float))
         return Observation(k=self.k, time=disturbances.times[self.k], y=self.y.copy(), history=np.array(self.history),

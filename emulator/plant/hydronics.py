@@ -15,7 +15,7 @@ from functools import cached_property
 
 import numpy as np
 
-from emulator.envelope import Envelope
+from emulator.plant.envelope import Envelope
 
 __all__ = ["WATER_CP", "Hydronics", "HydronicsError"]
 

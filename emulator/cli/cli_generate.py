@@ -8,9 +8,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from emulator.building import Building, BuildingError
-from emulator.cli_types import nonnegative_float, nonnegative_int, positive_float, utc_offset_hours
-from emulator.dataset import (
+from emulator.cli.cli_types import nonnegative_float, nonnegative_int, positive_float, utc_offset_hours
+from emulator.identification.dataset import (
     EXCITATIONS,
     DatasetError,
     ExcitationConfig,
@@ -18,12 +17,13 @@ from emulator.dataset import (
     generate_dataset,
     write_dataset,
 )
-from emulator.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
-from emulator.envelope import EnvelopeError, load_envelope
-from emulator.house import builtin_house
-from emulator.hydronics import Hydronics, HydronicsError
-from emulator.plots_dataset import plot_dataset
-from emulator.weather import WeatherError
+from emulator.identification.plots_dataset import plot_dataset
+from emulator.plant.building import Building, BuildingError
+from emulator.plant.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
+from emulator.plant.envelope import EnvelopeError, load_envelope
+from emulator.plant.house import builtin_house
+from emulator.plant.hydronics import Hydronics, HydronicsError
+from emulator.plant.weather import WeatherError
 
 __all__ = ["DEFAULT_START", "HELP", "add_arguments", "run"]
 

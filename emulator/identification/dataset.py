@@ -11,8 +11,8 @@ How the plant is driven is a choice of :data:`EXCITATIONS`: ``mixed`` (the defau
 * ``off`` (code 0): heating off (supply at its minimum, no flow), with a frost guard.
 
 ``none`` (code 3, ``routine``) is routine operation, what a real building's logs hold: the rule-based controller of
-the loop (:class:`emulator.rbc.RuleBasedController`: heating curve and a PI valve per zone) on the occupancy
-schedule's comfort bounds (:func:`emulator.comfort.comfort_bounds`, default :class:`ComfortConfig` bands, in the
+the loop (:class:`emulator.control.rbc.RuleBasedController`: heating curve and a PI valve per zone) on the occupancy
+schedule's comfort bounds (:func:`emulator.loop.comfort.comfort_bounds`, default :class:`ComfortConfig` bands, in the
 occupants' local time), throughout, warm-up included; no random set-points, steps or heating-off segments.
 
 Row k of the dataset holds the time t_k, the measured outputs y(t_k), the inputs applied over [t_k, t_k + ts) and the
@@ -30,11 +30,11 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from emulator.building import Building
-from emulator.comfort import ComfortConfig, comfort_bounds
-from emulator.disturbances import Disturbances
-from emulator.loop import Observation
-from emulator.rbc import RbcConfig, RuleBasedController
+from emulator.control.rbc import RbcConfig, RuleBasedController
+from emulator.loop.comfort import ComfortConfig, comfort_bounds
+from emulator.loop.loop import Observation
+from emulator.plant.building import Building
+from emulator.plant.disturbances import Disturbances
 
 __all__ = [
     "EXCITATIONS",

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from emulator.envelope import Envelope
-from emulator.hydronics import WATER_CP, Hydronics
+from emulator.plant.envelope import Envelope
+from emulator.plant.hydronics import WATER_CP, Hydronics
 
 __all__ = ["Building", "BuildingError", "Trajectory"]
 

@@ -1,0 +1,1 @@
+"""The load test: many virtual buildings against one service, and its report."""

@@ -1,0 +1,1 @@
+"""The plant: thermal envelope, built-in house, hydronics, weather and disturbances, and the building they make."""
