@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from emulator.loop.loop import bounds_ahead
+from emulator.loop.harness import bounds_ahead
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
@@ -53,7 +53,7 @@ class InProcessDpc:
         self.input_upper = np.tile(u_max, (1, self.n, 1)).astype(np.float32)
         self.output = OUTPUT_TENSOR
 
-    def step(self, obs) -> np.ndarray:  # noqa: ANN001 - an emulator.loop.loop.Observation
+    def step(self, obs) -> np.ndarray:  # noqa: ANN001 - an emulator.loop.harness.Observation
         def last(history: np.ndarray) -> np.ndarray:  # the last P rows, the oldest repeated, as the client does
             past = np.asarray(history, dtype=np.float32)[-self.p:]
             return np.vstack([np.repeat(past[:1], self.p - len(past), axis=0), past])[None]
@@ -109,16 +109,16 @@ def main(argv: list[str] | None = None) -> int:
 
     import httpx
 
-    from emulator.cli.cli_loop import weather_timezone
+    from emulator.cli.loop import weather_timezone
     from emulator.control.client import ControlClient
     from emulator.control.mpc import MpcConfig, OracleMpc
     from emulator.control.rbc import RuleBasedController
     from emulator.loop.comfort import ComfortConfig, comfort_bounds
-    from emulator.loop.loop import run_loop
-    from emulator.plant.building import Building
+    from emulator.loop.harness import run_loop
     from emulator.plant.disturbances import builtin_disturbances
-    from emulator.plant.house import builtin_house
     from emulator.plant.hydronics import Hydronics
+    from emulator.plant.simulator import Building
+    from emulator.plant.six_zone_house import builtin_house
 
     env = builtin_house()
     hyd = Hydronics.for_envelope(env)

@@ -16,10 +16,10 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 
-from emulator.plant.building import Building
 from emulator.plant.disturbances import builtin_disturbances
-from emulator.plant.house import builtin_house
 from emulator.plant.hydronics import Hydronics
+from emulator.plant.simulator import Building
+from emulator.plant.six_zone_house import builtin_house
 
 STEPS_PER_YEAR = 365 * 96
 TARGET_S = 3.0

@@ -71,8 +71,8 @@ def tree_cpu_s(pid: int) -> float:
 
 def write_synthetic_policy(model_dir: Path) -> Path:
     """A paper-size MLP policy (tests/onnx_models.py ``mlp`` kind, 4 x 100) with the built-in house's interface."""
-    from emulator.plant.house import builtin_house
     from emulator.plant.hydronics import Hydronics
+    from emulator.plant.six_zone_house import builtin_house
     from tests.onnx_models import write_policy_onnx
 
     env = builtin_house()

@@ -25,14 +25,14 @@ import numpy as np
 import onnxruntime as ort
 import pandas as pd
 
-from emulator.cli.cli_loop import weather_timezone
+from emulator.cli.loop import weather_timezone
 from emulator.loop.comfort import ComfortConfig
-from emulator.loop.loop import Observation, bounds_ahead
-from emulator.loop.run_report import LoopPlant, run_and_report, steps_in
+from emulator.loop.harness import Observation, bounds_ahead
+from emulator.loop.run import LoopPlant, run_and_report, steps_in
 from emulator.plant.disturbances import builtin_disturbances, load_disturbances, utc_timestamp
 from emulator.plant.envelope import load_envelope
-from emulator.plant.house import builtin_house
 from emulator.plant.hydronics import Hydronics
+from emulator.plant.six_zone_house import builtin_house
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata
 
 WARMUP_DAYS = 2.0

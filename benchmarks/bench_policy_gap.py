@@ -33,7 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from emulator.loop.report import read_trajectory  # noqa: E402
+from emulator.loop.trajectory import read_trajectory  # noqa: E402
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import LossTerms, dpc_loss, heat_delivered  # noqa: E402

@@ -13,7 +13,7 @@ the band tightened by ``--margin``) through the very same SSM for the one situat
 ``--iterations`` Adam steps on the N x nu input trajectory (inputs kept inside the actuator box by a sigmoid),
 warm-started from the previous step's solution shifted by one step (300 steps at the first one), from the state
 the SSM's observer makes of the past window (outputs, applied inputs, measured disturbances). Its first input
-is applied to the built-in house, exactly as the DPC loop applies the policy's (``emulator.loop.loop.run_loop``, the
+is applied to the built-in house, exactly as the DPC loop applies the policy's (``emulator.loop.harness.run_loop``, the
 same RBC warm-up, weather, comfort schedule, sensor noise and seed as ``python -m emulator loop``).
 
 What it tells: if this controller does much better on the plant than the policy, the policy is far from optimal
@@ -37,14 +37,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from emulator.cli.cli_loop import weather_timezone  # noqa: E402
+from emulator.cli.loop import weather_timezone  # noqa: E402
 from emulator.loop.comfort import ComfortConfig  # noqa: E402
-from emulator.loop.loop import Observation  # noqa: E402
-from emulator.loop.run_report import LoopPlant, run_and_report, steps_in  # noqa: E402
+from emulator.loop.harness import Observation  # noqa: E402
+from emulator.loop.run import LoopPlant, run_and_report, steps_in  # noqa: E402
 from emulator.plant.disturbances import builtin_disturbances, load_disturbances, utc_timestamp  # noqa: E402
 from emulator.plant.envelope import load_envelope  # noqa: E402
-from emulator.plant.house import builtin_house  # noqa: E402
 from emulator.plant.hydronics import Hydronics  # noqa: E402
+from emulator.plant.six_zone_house import builtin_house  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import dpc_loss  # noqa: E402
 from training.policy import PolicyInputs  # noqa: E402

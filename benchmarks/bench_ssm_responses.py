@@ -30,11 +30,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from emulator.plant.building import Building  # noqa: E402
 from emulator.plant.disturbances import builtin_disturbances, load_disturbances  # noqa: E402
 from emulator.plant.envelope import Envelope, load_envelope  # noqa: E402
-from emulator.plant.house import builtin_house  # noqa: E402
 from emulator.plant.hydronics import Hydronics  # noqa: E402
+from emulator.plant.simulator import Building  # noqa: E402
+from emulator.plant.six_zone_house import builtin_house  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 
 

@@ -6,7 +6,7 @@
     .venv/bin/python benchmarks/soak.py --duration 60 --out /tmp/soak                  # a quick look
 
 It starts ``python -m service`` (1 uvicorn worker, access log on, as deployed) on a free loopback port, waits for
-``/readyz``, then runs the virtual buildings of :mod:`emulator.loadtest.loadtest` on the built-in house, each sending
+``/readyz``, then runs the virtual buildings of :mod:`emulator.loadtest.engine` on the built-in house, each sending
 one request per ``--step-interval`` seconds (fixed rate: ``buildings / step_interval`` requests per second). The
 server's resident memory (VmRSS from /proc) and CPU are sampled every ``--sample-s`` seconds.
 
@@ -134,14 +134,14 @@ def run_load(url: str, args: argparse.Namespace) -> Any:
     import httpx
     import pandas as pd
 
-    from emulator.cli.cli_loop import weather_timezone
+    from emulator.cli.loop import weather_timezone
     from emulator.control.client import ControlClient
     from emulator.control.rbc import RuleBasedController
-    from emulator.loadtest.loadtest import FleetConfig, LoadConfig, make_fleet, open_client, run_fleet
+    from emulator.loadtest.engine import FleetConfig, LoadConfig, make_fleet, open_client, run_fleet
     from emulator.loop.comfort import ComfortConfig
     from emulator.plant.disturbances import builtin_disturbances
-    from emulator.plant.house import builtin_house
     from emulator.plant.hydronics import Hydronics
+    from emulator.plant.six_zone_house import builtin_house
 
     envelope = builtin_house()
     hydronics = Hydronics.for_envelope(envelope)

@@ -8,10 +8,10 @@ import sys
 
 # command -> module; each module defines HELP (one line), add_arguments(parser) and run(args) -> int.
 COMMANDS: dict[str, str] = {
-    "generate": "emulator.cli.cli_generate",
-    "loop": "emulator.cli.cli_loop",
-    "compare": "emulator.cli.cli_compare",
-    "loadtest": "emulator.cli.cli_loadtest",
+    "generate": "emulator.cli.generate",
+    "loop": "emulator.cli.loop",
+    "compare": "emulator.cli.compare",
+    "loadtest": "emulator.cli.loadtest",
 }
 
 

@@ -172,7 +172,7 @@ def _context(root: Path, patterns: list[str]) -> set[str]:
 
 def test_dockerignore_keeps_data_artifacts_venvs_and_caches_out(tmp_path: Path, dockerignore: list[str]) -> None:
     files = ["pyproject.toml", "service/app.py", "service/__pycache__/app.cpython-311.pyc", "training/ssm.py",
-             "emulator/loop/loop.py", "deploy/requirements.py", "deploy/train-policy", "deploy/models/README.md",
+             "emulator/loop/harness.py", "deploy/requirements.py", "deploy/train-policy", "deploy/models/README.md",
              "deploy/kubernetes/deployment.yaml", "data/sysid.csv", "data/sysid.meta.json",
              "artifacts/policy.onnx", "artifacts/ssm/model.pt", "artifacts/ssm/config.json", "reports/dpc/kpis.json",
              ".venv/bin/python", ".git/HEAD", ".pytest_cache/v/x", ".ruff_cache/x", "tests/test_x.py",
@@ -181,7 +181,7 @@ def test_dockerignore_keeps_data_artifacts_venvs_and_caches_out(tmp_path: Path, 
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_text("x")
     assert _context(tmp_path, dockerignore) == {
-        "pyproject.toml", "service/app.py", "training/ssm.py", "emulator/loop/loop.py", "deploy/requirements.py",
+        "pyproject.toml", "service/app.py", "training/ssm.py", "emulator/loop/harness.py", "deploy/requirements.py",
         "deploy/train-policy", "deploy/models/README.md", "artifacts/policy.onnx",
         "Dockerfile"}  # the builder always sends the Dockerfile itself
 
@@ -334,7 +334,7 @@ def test_compose_runs_the_plain_dpc_loop_of_the_makefile() -> None:
     import argparse
     import re
 
-    from emulator.cli import cli_loop
+    from emulator.cli import loop as loop_command
 
     makefile = (ROOT / "Makefile").read_text()
     days, start = (re.findall(rf"^{name} +\?= (.+)$", makefile, flags=re.MULTILINE)[0]
@@ -342,6 +342,6 @@ def test_compose_runs_the_plain_dpc_loop_of_the_makefile() -> None:
     command = _documents(ROOT / "docker-compose.yml")[0]["services"]["emulator"]["command"]
     assert command[0] == "loop"
     parser = argparse.ArgumentParser()
-    cli_loop.add_arguments(parser)
+    loop_command.add_arguments(parser)
     args = parser.parse_args(command[1:])
     assert (args.controller, args.url, args.days, args.start) == ("dpc", "http://service:8000", float(days), start)

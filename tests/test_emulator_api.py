@@ -10,10 +10,11 @@ import pytest
 
 from emulator.plant.envelope import Envelope, EnvelopeError
 
-MODULES = ["emulator.plant.envelope", "emulator.plant.house", "emulator.plant.hydronics", "emulator.plant.weather",
-           "emulator.plant.disturbances", "emulator.plant.building", "emulator.identification.dataset",
-           "emulator.identification.plots_dataset", "emulator.cli.cli_generate", "emulator.loop.run_report",
-           "emulator.cli.cli_loop", "emulator.cli.cli_types", "emulator.control.client", "emulator.control.fields"]
+MODULES = ["emulator.plant.envelope", "emulator.plant.six_zone_house", "emulator.plant.hydronics",
+           "emulator.plant.weather", "emulator.plant.disturbances", "emulator.plant.simulator",
+           "emulator.identification.dataset", "emulator.identification.plot", "emulator.cli.generate",
+           "emulator.loop.run", "emulator.cli.loop", "emulator.cli.option_types", "emulator.control.client",
+           "emulator.control.config_checks"]
 
 
 @pytest.mark.parametrize("name", MODULES, ids=MODULES)

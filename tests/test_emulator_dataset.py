@@ -11,11 +11,11 @@ import pytest
 
 from emulator.__main__ import main
 from emulator.identification.dataset import DatasetError, ExcitationConfig, generate_dataset, split_rows
-from emulator.plant.building import Building
 from emulator.plant.disturbances import builtin_disturbances
 from emulator.plant.envelope import save_envelope
-from emulator.plant.house import builtin_house
 from emulator.plant.hydronics import Hydronics
+from emulator.plant.simulator import Building
+from emulator.plant.six_zone_house import builtin_house
 
 ZONES = ("living", "kitchen", "bathroom", "bedroom_1", "bedroom_2", "bedroom_3")
 

@@ -8,11 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from emulator.plant.building import Building
 from emulator.plant.disturbances import DisturbanceError, load_disturbances, utc_timestamp
 from emulator.plant.envelope import KELVIN_OFFSET, Envelope, EnvelopeError, load_envelope, save_envelope
-from emulator.plant.house import HouseNetwork, builtin_house, house_network
 from emulator.plant.hydronics import Hydronics
+from emulator.plant.simulator import Building
+from emulator.plant.six_zone_house import HouseNetwork, builtin_house, house_network
 
 
 @pytest.fixture(scope="module")

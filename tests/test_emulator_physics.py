@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import scipy.integrate
 
-from emulator.plant.building import Building, BuildingError
 from emulator.plant.envelope import Envelope, discretize
-from emulator.plant.house import (
+from emulator.plant.hydronics import WATER_CP, Hydronics, HydronicsError
+from emulator.plant.simulator import Building, BuildingError
+from emulator.plant.six_zone_house import (
     DESIGN_AMBIENT_C,
     DESIGN_GROUND_C,
     DESIGN_ZONE_C,
@@ -16,7 +17,6 @@ from emulator.plant.house import (
     builtin_house,
     house_network,
 )
-from emulator.plant.hydronics import WATER_CP, Hydronics, HydronicsError
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import pytest
 
 from emulator.plant.disturbances import DisturbanceError, builtin_disturbances
 from emulator.plant.envelope import Envelope
-from emulator.plant.house import builtin_house
+from emulator.plant.six_zone_house import builtin_house
 from emulator.plant.weather import (
     Weather,
     WeatherError,

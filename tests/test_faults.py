@@ -34,8 +34,8 @@ import pytest
 from emulator.control.client import ControlClient
 from emulator.control.rbc import RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.loop import Observation, run_loop
-from emulator.loop.report import TrajectoryWriter, kpis_from_trajectory, read_trajectory, trajectory_columns
+from emulator.loop.harness import Observation, run_loop
+from emulator.loop.trajectory import TrajectoryWriter, kpis_from_trajectory, read_trajectory, trajectory_columns
 from tests.onnx_models import random_request, write_policy_onnx
 from tests.test_loop_plant import toy_disturbances, toy_plant
 

@@ -19,7 +19,7 @@ import pytest
 from emulator.__main__ import build_parser
 from emulator.control.client import ControlClient
 from emulator.control.rbc import RuleBasedController
-from emulator.loadtest.loadtest import (
+from emulator.loadtest.engine import (
     BOUND_RTOL,
     Fleet,
     FleetConfig,
@@ -32,7 +32,7 @@ from emulator.loadtest.loadtest import (
     outside_bounds,
     run_fleet,
 )
-from emulator.loadtest.loadtest_report import format_table, summarize, write_report
+from emulator.loadtest.report import format_table, summarize, write_report
 from emulator.loop.comfort import ComfortConfig
 from service.main import create_app
 from service.settings import Settings
@@ -93,9 +93,9 @@ def run_mocked(fleet: Fleet, config: LoadConfig, handler: Callable[[httpx.Reques
 
 
 def test_public_surface() -> None:
-    import emulator.cli.cli_loadtest as cli
-    import emulator.loadtest.loadtest as engine
-    import emulator.loadtest.loadtest_report as report
+    import emulator.cli.loadtest as cli
+    import emulator.loadtest.engine as engine
+    import emulator.loadtest.report as report
 
     for module in (engine, report, cli):
         defined = {name for name, value in vars(module).items() if not name.startswith("_")
@@ -403,7 +403,7 @@ def test_a_stopped_run_keeps_the_answers_so_far(served: tuple[object, ControlCli
 
 
 def test_failed_requests_fail_the_run_and_lead_the_table(served: tuple[object, ControlClient]) -> None:
-    from emulator.cli.cli_loadtest import verdict
+    from emulator.cli.loadtest import verdict
 
     _, template = served
     fleet = fleet_of(template, 2)

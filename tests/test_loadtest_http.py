@@ -19,8 +19,8 @@ import pytest
 from emulator.__main__ import main
 from emulator.control.client import ControlClient
 from emulator.control.rbc import RuleBasedController
-from emulator.loadtest.loadtest import FleetConfig, LoadConfig, LoadResult, make_fleet, open_client, run_fleet
-from emulator.loadtest.loadtest_report import summarize
+from emulator.loadtest.engine import FleetConfig, LoadConfig, LoadResult, make_fleet, open_client, run_fleet
+from emulator.loadtest.report import summarize
 from emulator.loop.comfort import ComfortConfig
 from emulator.plant.disturbances import load_disturbances
 from emulator.plant.envelope import load_envelope, save_envelope

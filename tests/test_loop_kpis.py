@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from emulator.cli.cli_compare import format_table, load_runs
+from emulator.cli.compare import format_table, load_runs
 from emulator.loop import kpis as kpis_module
 from emulator.loop.kpis import KpiError, compute_kpis, violation_k
 
@@ -111,11 +111,11 @@ def test_compare_names_the_broken_kpis_file(tmp_path, text: str, message: str) -
     ("module", "names"),
     [
         ("emulator.control.client", {"ClientError", "ControlClient"}),
-        ("emulator.loop.loop", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead",
+        ("emulator.loop.harness", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead",
                            "forecast_with_error", "run_loop"}),
         ("emulator.control.rbc", {"RbcConfig", "RuleBasedController"}),
         ("emulator.control.mpc", {"MpcConfig", "OracleMpc", "heat_to_inputs"}),
-        ("emulator.loop.report", {"ReportError", "TrajectoryWriter", "kpis_from_trajectory", "plot_trajectory",
+        ("emulator.loop.trajectory", {"ReportError", "TrajectoryWriter", "kpis_from_trajectory", "plot_trajectory",
                              "read_trajectory", "trajectory_columns", "write_kpis"}),
     ],
 )
@@ -128,7 +128,7 @@ def test_loop_module_surfaces_are_small(module: str, names: set[str]) -> None:
 
 
 def test_forecast_error_is_zero_now_and_grows_to_sigma() -> None:
-    from emulator.loop.loop import forecast_with_error
+    from emulator.loop.harness import forecast_with_error
 
     rng = np.random.default_rng(0)
     base = np.zeros((32, 2))
@@ -141,8 +141,8 @@ def test_forecast_error_is_zero_now_and_grows_to_sigma() -> None:
 def test_compare_plots_beside_a_run_stopped_before_its_first_step(tmp_path) -> None:
     import argparse
 
-    from emulator.cli import cli_compare
-    from emulator.loop.report import trajectory_columns
+    from emulator.cli import compare as compare_command
+    from emulator.loop.trajectory import trajectory_columns
 
     for name in ("dpc", "mpc"):
         (tmp_path / name).mkdir()
@@ -150,7 +150,7 @@ def test_compare_plots_beside_a_run_stopped_before_its_first_step(tmp_path) -> N
         (tmp_path / name / "trajectory.csv").write_text(
             ",".join(trajectory_columns(["a"], ["supply", "flow_a"], ["degC", "kg/s"], ["ambient"], ["degC"])) + "\n")
     parser = argparse.ArgumentParser()
-    cli_compare.add_arguments(parser)
+    compare_command.add_arguments(parser)
     args = parser.parse_args([str(tmp_path / "dpc"), str(tmp_path / "mpc"), "--plot", str(tmp_path / "cmp.png")])
-    assert cli_compare.run(args) == 0
+    assert compare_command.run(args) == 0
     assert (tmp_path / "cmp.png").read_bytes()[:4] == b"\x89PNG"

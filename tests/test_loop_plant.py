@@ -10,11 +10,11 @@ import pytest
 from emulator.control.mpc import MpcConfig, OracleMpc, heat_to_inputs
 from emulator.control.rbc import RbcConfig, RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.loop import Observation
-from emulator.plant.building import Building
+from emulator.loop.harness import Observation
 from emulator.plant.disturbances import Disturbances
 from emulator.plant.envelope import Envelope, discretize
 from emulator.plant.hydronics import Hydronics
+from emulator.plant.simulator import Building
 
 TS = 900.0
 
@@ -77,7 +77,7 @@ def _observation(env: Envelope, dist: Disturbances, building: Building, k: int, 
                        input_history=building.last_u_applied[None, :].copy(),
                        disturbance_history=dist.measured[k:k + 1].copy(), lower=lower[k:k + n + 1],
                        upper=upper[k:k + n + 1], forecast=dist.measured[k:k + n], state=building.state.copy(),
-                       disturbances=dist.values[k:k + n])  # bounds: row 0 = now, rows 1..n, as emulator.loop.loop
+                       disturbances=dist.values[k:k + n])  # bounds: row 0 = now, rows 1..n, as emulator.loop.harness
 
 
 def _closed_loop(controller, zone_names, steps: int):

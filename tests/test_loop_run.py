@@ -8,10 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from emulator.cli import cli_compare, cli_loop
+from emulator.cli import compare as compare_command
+from emulator.cli import loop as loop_command
 from emulator.control.rbc import RuleBasedController
-from emulator.loop.loop import LoopError, run_loop
-from emulator.loop.report import (
+from emulator.loop.harness import LoopError, run_loop
+from emulator.loop.trajectory import (
     ReportError,
     TrajectoryWriter,
     kpis_from_trajectory,
@@ -33,14 +34,14 @@ def _files(tmp_path, steps: int = 400):
 def _args(tmp_path, *extra: str) -> argparse.Namespace:
     envelope, disturbances = _files(tmp_path)
     parser = argparse.ArgumentParser()
-    cli_loop.add_arguments(parser)
+    loop_command.add_arguments(parser)
     return parser.parse_args(["--envelope", str(envelope), "--disturbances", str(disturbances), "--days", "0.5",
                               "--warmup-days", "0.25", "--no-progress", "--out", str(tmp_path / "out"), *extra])
 
 
 @pytest.mark.parametrize("controller", ["rbc", "mpc"])
 def test_loop_command_writes_the_report(tmp_path, controller, capsys) -> None:
-    assert cli_loop.run(_args(tmp_path, "--controller", controller, "--horizon", "16")) == 0
+    assert loop_command.run(_args(tmp_path, "--controller", controller, "--horizon", "16")) == 0
     out = tmp_path / "out"
     kpis = json.loads((out / "kpis.json").read_text())
     frame = read_trajectory(out / "trajectory.csv")
@@ -52,8 +53,8 @@ def test_loop_command_writes_the_report(tmp_path, controller, capsys) -> None:
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["energy_kwh"] == pytest.approx(kpis["energy_kwh"])
     compare = argparse.ArgumentParser()
-    cli_compare.add_arguments(compare)
-    assert cli_compare.run(compare.parse_args([str(out), "--plot", str(tmp_path / "cmp.png")])) == 0
+    compare_command.add_arguments(compare)
+    assert compare_command.run(compare.parse_args([str(out), "--plot", str(tmp_path / "cmp.png")])) == 0
     row = capsys.readouterr().out.splitlines()[2].split()
     assert row[:2] == ["out", controller] and float(row[2]) == pytest.approx(kpis["energy_kwh"], abs=0.05)
     assert (tmp_path / "cmp.png").stat().st_size > 10_000
@@ -70,7 +71,7 @@ def test_interrupted_run_keeps_a_readable_log(tmp_path, monkeypatch) -> None:
         return step(self, obs)
 
     monkeypatch.setattr(RuleBasedController, "step", interrupted)
-    assert cli_loop.run(_args(tmp_path, "--controller", "rbc")) == 130
+    assert loop_command.run(_args(tmp_path, "--controller", "rbc")) == 130
     kpis = json.loads((tmp_path / "out" / "kpis.json").read_text())
     assert kpis["complete"] is False and kpis["steps"] == 10
     assert len(read_trajectory(tmp_path / "out" / "trajectory.csv")) == 10
@@ -141,7 +142,7 @@ def test_terminated_run_writes_its_report_like_an_interrupted_one(tmp_path, monk
 
     monkeypatch.setattr(RuleBasedController, "step", terminated)
     before = signal.getsignal(signal.SIGTERM)
-    assert cli_loop.run(_args(tmp_path, "--controller", "rbc")) == 130
+    assert loop_command.run(_args(tmp_path, "--controller", "rbc")) == 130
     assert signal.getsignal(signal.SIGTERM) is before
     kpis = json.loads((out / "kpis.json").read_text())
     assert kpis["complete"] is False and kpis["controller"] == "rbc" and kpis["steps"] in (9, 10)
@@ -158,7 +159,7 @@ def test_a_failing_run_leaves_no_previous_kpis_beside_its_log(tmp_path, monkeypa
 
     monkeypatch.setattr(RuleBasedController, "step", broken)
     with pytest.raises(RuntimeError, match="controller bug"):
-        cli_loop.run(_args(tmp_path, "--controller", "rbc"))
+        loop_command.run(_args(tmp_path, "--controller", "rbc"))
     assert not (out / "kpis.json").exists() and (out / "trajectory.csv").exists()
 
 
@@ -170,7 +171,7 @@ def test_a_failing_run_leaves_no_previous_kpis_beside_its_log(tmp_path, monkeypa
 ], ids=["too-short", "unknown-zone", "weather-and-disturbances"])
 def test_options_that_would_do_nothing_are_refused(tmp_path, extra: tuple[str, ...], message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        cli_loop.run(_args(tmp_path, "--controller", "rbc", *extra))
+        loop_command.run(_args(tmp_path, "--controller", "rbc", *extra))
 
 
 @pytest.mark.parametrize(("option", "value", "expected"), [
@@ -180,7 +181,7 @@ def test_options_that_would_do_nothing_are_refused(tmp_path, extra: tuple[str, .
 ])
 def test_numeric_options_are_checked_by_the_parser(tmp_path, capsys, option: str, value: str, expected: str) -> None:
     parser = argparse.ArgumentParser(prog="loop")
-    cli_loop.add_arguments(parser)
+    loop_command.add_arguments(parser)
     with pytest.raises(SystemExit):
         parser.parse_args([option, value, "--out", str(tmp_path)])
     assert f"argument {option}: expected {expected}, got '{value}'" in capsys.readouterr().err
@@ -193,31 +194,31 @@ def test_missing_trajectory_is_a_clear_error(tmp_path) -> None:
 
 def test_bad_profile_option_names_the_flag(tmp_path) -> None:
     with pytest.raises(ValueError, match="--profile must be ZONE=PROFILE, got 'living'"):
-        cli_loop.run(_args(tmp_path, "--controller", "rbc", "--profile", "living"))
+        loop_command.run(_args(tmp_path, "--controller", "rbc", "--profile", "living"))
 
 
 @pytest.mark.parametrize("start", ["", "2026-13-01"], ids=["empty", "month-13"])
 def test_bad_start_names_the_flag(tmp_path, start: str) -> None:
     with pytest.raises(ValueError, match=r"^--start: "):
-        cli_loop.run(_args(tmp_path, "--controller", "rbc", "--start", start))
+        loop_command.run(_args(tmp_path, "--controller", "rbc", "--start", start))
 
 
 def test_too_short_disturbances_give_the_simulated_and_forecast_rows(tmp_path) -> None:
     # 0.25 warm-up day + 4 days = 408 simulated steps of 900 s, and the MPC's 16 forecast steps
     with pytest.raises(DisturbanceError, match=r"has 400 rows, needs at least 424 \(408 simulated steps \+ 16 "
                        r"forecast steps of 900 s\); the loop reads its disturbances from --start minus"):
-        cli_loop.run(_args(tmp_path, "--controller", "mpc", "--horizon", "16", "--days", "4"))
+        loop_command.run(_args(tmp_path, "--controller", "mpc", "--horizon", "16", "--days", "4"))
 
 
 def test_weather_timezone_from_the_station_offset() -> None:
-    assert cli_loop.weather_timezone({"weather_station": {"utc_offset_h": -5.0}}) == "UTC-05:00"
-    assert cli_loop.weather_timezone({"weather_station": {"utc_offset_h": 5.5}}) == "UTC+05:30"
-    assert cli_loop.weather_timezone({}) == "UTC"
+    assert loop_command.weather_timezone({"weather_station": {"utc_offset_h": -5.0}}) == "UTC-05:00"
+    assert loop_command.weather_timezone({"weather_station": {"utc_offset_h": 5.5}}) == "UTC+05:30"
+    assert loop_command.weather_timezone({}) == "UTC"
 
 
 def test_unreachable_service_is_a_clear_error(tmp_path, capsys) -> None:
     args = _args(tmp_path, "--controller", "dpc", "--url", "http://127.0.0.1:9", "--timeout-s", "0.5")
-    assert cli_loop.run(args) == 2
+    assert loop_command.run(args) == 2
     assert "error: the service at http://127.0.0.1:9 cannot control this plant: GET /v1/models failed: ConnectError" \
         in capsys.readouterr().err
 
@@ -238,7 +239,7 @@ def test_run_and_report_writes_the_report_of_a_controller_brought_by_the_caller(
     import pandas as pd
 
     from emulator.loop.comfort import ComfortConfig
-    from emulator.loop.run_report import LoopPlant, run_and_report
+    from emulator.loop.run import LoopPlant, run_and_report
 
     env, hyd, _ = toy_plant(("living", "bedroom"))
     plant = LoopPlant(envelope=env, hydronics=hyd, disturbances=toy_disturbances(24 + 32 + 16), comfort=ComfortConfig(),
@@ -262,8 +263,8 @@ def test_run_and_report_refuses_a_misplaced_start_and_clashing_names(tmp_path) -
     import pandas as pd
 
     from emulator.loop.comfort import ComfortConfig
-    from emulator.loop.report import write_kpis
-    from emulator.loop.run_report import LoopPlant, run_and_report
+    from emulator.loop.run import LoopPlant, run_and_report
+    from emulator.loop.trajectory import write_kpis
 
     env, hyd, _ = toy_plant(("living", "bedroom"))
     settings = {"envelope": env, "hydronics": hyd, "disturbances": toy_disturbances(24 + 32 + 16),
@@ -295,17 +296,17 @@ def test_loop_reads_a_disturbance_csv_from_its_start(tmp_path) -> None:
     pd.DataFrame({"time": [t.isoformat() for t in weather.times],
                   "ambient_temperature": weather.values[:, 0]}).to_csv(csv, index=False)
     parser = argparse.ArgumentParser()
-    cli_loop.add_arguments(parser)
+    loop_command.add_arguments(parser)
     base = ["--controller", "rbc", "--envelope", str(envelope), "--disturbances", str(csv), "--days", "0.5",
             "--warmup-days", "0.25", "--no-progress", "--out", str(tmp_path / "out")]
-    assert cli_loop.run(parser.parse_args([*base, "--start", "2026-01-02T06:00:00+00:00"])) == 0
+    assert loop_command.run(parser.parse_args([*base, "--start", "2026-01-02T06:00:00+00:00"])) == 0
     frame = read_trajectory(tmp_path / "out" / "trajectory.csv")
     assert str(frame.index[0]) == "2026-01-02 06:00:00+00:00" and len(frame) == 48
     row = 24 * 4 + 6 * 4  # the CSV's row at 2026-01-02 06:00
     np.testing.assert_allclose(frame["d:ambient_temperature[degC]"].to_numpy(), weather.values[row:row + 48, 0])
     with pytest.raises(ValueError, match=r"no row at 2025-12-31T18:00:00\+00:00; its rows run from "
                        r"2026-01-01T00:00:00\+00:00 .*from --start minus --warmup-days"):
-        cli_loop.run(parser.parse_args([*base, "--start", "2026-01-01T00:00:00+00:00"]))
+        loop_command.run(parser.parse_args([*base, "--start", "2026-01-01T00:00:00+00:00"]))
 
 
 @pytest.mark.parametrize("option", ["--offset-feedback", "--offset-track", "--offset-feedback-warm",
@@ -319,5 +320,5 @@ def test_the_client_side_feedback_options_are_gone(tmp_path, option: str, capsys
 
 def test_the_default_warm_up_fills_a_two_day_past_window(tmp_path) -> None:
     parser = argparse.ArgumentParser()
-    cli_loop.add_arguments(parser)
+    loop_command.add_arguments(parser)
     assert parser.parse_args(["--out", str(tmp_path)]).warmup_days == 2.0

@@ -25,7 +25,7 @@ import numpy as np
 import pydantic
 
 from emulator.control.rbc import RuleBasedController
-from emulator.loop.loop import Observation, bounds_ahead
+from emulator.loop.harness import Observation, bounds_ahead
 from service.schemas import ControlRequest, ControlResponse, ModelInfo, ModelList
 
 __all__ = ["ClientError", "ControlClient"]

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from emulator.control.fields import require_nonnegative
+from emulator.control.config_checks import require_nonnegative
 from emulator.control.rbc import RuleBasedController
-from emulator.loop.loop import Observation, bounds_ahead
+from emulator.loop.harness import Observation, bounds_ahead
 from emulator.plant.envelope import Envelope
 from emulator.plant.hydronics import Hydronics
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from emulator.control.fields import require_nonnegative, require_positive
-from emulator.loop.loop import Observation
+from emulator.control.config_checks import require_nonnegative, require_positive
+from emulator.loop.harness import Observation
 from emulator.plant.hydronics import Hydronics
 
 __all__ = ["RbcConfig", "RuleBasedController"]

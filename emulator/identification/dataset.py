@@ -32,9 +32,9 @@ from tqdm import tqdm
 
 from emulator.control.rbc import RbcConfig, RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.loop import Observation
-from emulator.plant.building import Building
+from emulator.loop.harness import Observation
 from emulator.plant.disturbances import Disturbances
+from emulator.plant.simulator import Building
 
 __all__ = [
     "EXCITATIONS",

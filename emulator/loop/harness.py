@@ -4,7 +4,7 @@ Every step k: measure the zone temperatures (with sensor noise), build an :class
 outputs, applied inputs and measured disturbances of the past steps, comfort bounds and measured-disturbance
 forecast for the next N steps; the true state and disturbances for the oracle only), time
 ``controller.step(obs) -> u_traj``, apply row 0 (receding horizon; the actuators clip and count), advance the
-plant by one step, and log the row (see :mod:`emulator.loop.report`).
+plant by one step, and log the row (see :mod:`emulator.loop.trajectory`).
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import pandas as pd
 from tqdm import tqdm
 
 if TYPE_CHECKING:
-    from emulator.loop.report import TrajectoryWriter
-    from emulator.plant.building import Building
+    from emulator.loop.trajectory import TrajectoryWriter
     from emulator.plant.disturbances import Disturbances
+    from emulator.plant.simulator import Building
 
 __all__ = ["HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead", "forecast_with_error",
            "run_loop"]
@@ -51,7 +51,7 @@ class Observation:
     """Inputs applied (as the actuators clipped them) over the last steps (H, nu), input units, rows as
     ``history``: row i acted from the time of ``history`` row i-1 to that of row i, so the last row is the input
     applied over the last step, which led to ``y``. The first row of a run (the plant's reset) follows no step:
-    there it is the plant's inputs at reset (:attr:`emulator.plant.building.Building.last_u_applied`)."""
+    there it is the plant's inputs at reset (:attr:`emulator.plant.simulator.Building.last_u_applied`)."""
     disturbance_history: np.ndarray
     """Measured disturbances over the last steps (H, nm) in ``Disturbances.measured_names`` order (the actual
     values, not a forecast), rows as ``input_history``: row i = over the step of ``input_history`` row i. The first
@@ -120,10 +120,10 @@ def run_loop(
 ) -> int:
     """Run ``warmup_steps`` unlogged steps with ``warmup`` (e.g. the rule-based controller, so that every
     controller starts from the same settled state and measured history), then ``steps`` closed-loop steps with
-    ``controller``, writing one row per step to ``writer`` (a :class:`emulator.loop.report.TrajectoryWriter`); returns
-    the number of steps logged.
+    ``controller``, writing one row per step to ``writer`` (a :class:`emulator.loop.trajectory.TrajectoryWriter`);
+    returns the number of steps logged.
 
-    ``building`` is an :class:`emulator.plant.building.Building` (reset here), ``disturbances`` an
+    ``building`` is an :class:`emulator.plant.simulator.Building` (reset here), ``disturbances`` an
     :class:`emulator.plant.disturbances.Disturbances` with at least ``warmup_steps + steps + horizon`` rows from the
     start of the warm-up, ``lower``/``upper`` (T, nz) the comfort bounds on the same time grid, ``u_min``/``u_max``
     (nu,) the actuator limits. Rows are flushed as they are written, so an interruption (KeyboardInterrupt)

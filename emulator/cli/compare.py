@@ -100,7 +100,7 @@ def _plot(runs: list[dict[str, Any]], dirs: list[Path], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from emulator.loop.report import read_trajectory
+    from emulator.loop.trajectory import read_trajectory
 
     names = [item["run"] for item in runs]
     fig = plt.figure(figsize=(13, 8))

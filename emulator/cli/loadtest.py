@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from emulator.cli.cli_types import nonnegative_float, nonnegative_int, positive_float, positive_int
+from emulator.cli.option_types import nonnegative_float, nonnegative_int, positive_float, positive_int
 
 __all__ = ["HELP", "add_arguments", "run", "verdict"]
 
@@ -75,10 +75,10 @@ def run(args: argparse.Namespace) -> int:
     import httpx
     import pandas as pd
 
-    from emulator.cli.cli_loop import weather_timezone
+    from emulator.cli.loop import weather_timezone
     from emulator.control.client import ControlClient
     from emulator.control.rbc import RuleBasedController
-    from emulator.loadtest.loadtest import (
+    from emulator.loadtest.engine import (
         FleetConfig,
         LoadConfig,
         LoadResult,
@@ -87,12 +87,12 @@ def run(args: argparse.Namespace) -> int:
         open_client,
         run_fleet,
     )
-    from emulator.loadtest.loadtest_report import format_table, write_report
+    from emulator.loadtest.report import format_table, write_report
     from emulator.loop.comfort import ComfortConfig
     from emulator.plant.disturbances import Disturbances, builtin_disturbances, load_disturbances, utc_timestamp
     from emulator.plant.envelope import load_envelope
-    from emulator.plant.house import builtin_house
     from emulator.plant.hydronics import Hydronics
+    from emulator.plant.six_zone_house import builtin_house
 
     check_loopback(args.url, allow_remote=args.allow_remote)  # before anything touches the network
     fleet_config = FleetConfig(buildings=args.buildings, seed=args.seed, schedule_shift_h=args.schedule_shift_h,

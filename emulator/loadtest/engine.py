@@ -1,6 +1,6 @@
 """Load test: N virtual buildings, each closing its own loop against one service, all at once.
 
-Every virtual building has its own plant (:class:`~emulator.plant.building.Building`, seeded sensor noise), its own
+Every virtual building has its own plant (:class:`~emulator.plant.simulator.Building`, seeded sensor noise), its own
 comfort schedule (the occupancy profiles of :mod:`emulator.loop.comfort` shifted by a seeded number of hours) and its
 own rule-based fallback. All of them run in one asyncio loop and share one ``httpx.AsyncClient`` (one connection
 pool). Per step a building builds its request exactly as the closed-loop client does (``ControlClient.request``),
@@ -40,12 +40,12 @@ from tqdm import tqdm
 from emulator.control.client import ControlClient
 from emulator.control.rbc import RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
+from emulator.loop.harness import HISTORY_STEPS, Observation
 from emulator.loop.kpis import Kpis, compute_kpis
-from emulator.loop.loop import HISTORY_STEPS, Observation
-from emulator.plant.building import Building
 from emulator.plant.disturbances import Disturbances
 from emulator.plant.envelope import Envelope
 from emulator.plant.hydronics import Hydronics
+from emulator.plant.simulator import Building
 from service.schemas import BatchControlResponse, ControlResponse
 
 __all__ = [
@@ -198,7 +198,7 @@ class VirtualBuilding:
             [np.array(building.last_u_applied, dtype=float)], maxlen=HISTORY_STEPS)
         self.disturbance_history: collections.deque[np.ndarray] = collections.deque(maxlen=HISTORY_STEPS)
         """Measured disturbances, rows as ``input_history``; its first row, the first step's (as in
-        emulator.loop.loop), is added at the first observation, which knows the disturbances."""
+        emulator.loop.harness), is added at the first observation, which knows the disturbances."""
         self.steps = 0
         self.last_fallback = False
         self.input_violations = 0
@@ -218,7 +218,7 @@ class VirtualBuilding:
     def observation(self, disturbances: Disturbances, horizon: int) -> Observation:
         """What the controller gets now: bounds and forecast for the next ``horizon`` steps, the history."""
         window = slice(self.k, self.k + horizon)
-        bounds = slice(self.k, self.k + horizon + 1)  # as emulator.loop.loop: row 0 = now, rows 1..N after each step
+        bounds = slice(self.k, self.k + horizon + 1)  # as emulator.loop.harness: row 0 = now, rows 1..N after each step
         if not self.disturbance_history:
             self.disturbance_history.append(np.array(disturbances.measured[self.k], dtype=float))
         return Observation(k=self.k, time=disturbances.times[self.k], y=self.y.copy(), history=np.array(self.history),

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from emulator.cli.cli_types import nonnegative_float, nonnegative_int, positive_float, utc_offset_hours
+from emulator.cli.option_types import nonnegative_float, nonnegative_int, positive_float, utc_offset_hours
 from emulator.identification.dataset import (
     EXCITATIONS,
     DatasetError,
@@ -17,12 +17,12 @@ from emulator.identification.dataset import (
     generate_dataset,
     write_dataset,
 )
-from emulator.identification.plots_dataset import plot_dataset
-from emulator.plant.building import Building, BuildingError
+from emulator.identification.plot import plot_dataset
 from emulator.plant.disturbances import DisturbanceError, builtin_disturbances, load_disturbances
 from emulator.plant.envelope import EnvelopeError, load_envelope
-from emulator.plant.house import builtin_house
 from emulator.plant.hydronics import Hydronics, HydronicsError
+from emulator.plant.simulator import Building, BuildingError
+from emulator.plant.six_zone_house import builtin_house
 from emulator.plant.weather import WeatherError
 
 __all__ = ["DEFAULT_START", "HELP", "add_arguments", "run"]

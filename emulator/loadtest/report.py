@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from emulator.loadtest.loadtest import LoadResult
+from emulator.loadtest.engine import LoadResult
 
 __all__ = ["PERCENTILES", "format_table", "machine_info", "plot_latency", "summarize", "write_report"]
 

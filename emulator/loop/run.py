@@ -1,11 +1,11 @@
 """One closed-loop run of a controller on a plant, written as a report directory.
 
 ``run_and_report`` is what ``python -m emulator loop`` and the benchmarks that bring their own controller share:
-the building with its sensor noise, the loop with its rule-based warm-up (``emulator.loop.loop.run_loop``), and the
+the building with its sensor noise, the loop with its rule-based warm-up (``emulator.loop.harness.run_loop``), and the
 report: ``trajectory.csv`` (every step, flushed as it goes), ``kpis.json`` and ``plot.png``
-(``emulator.loop.report``). An interruption (KeyboardInterrupt; the loop command maps SIGTERM to it) ends the run early;
-the report of the steps so far is still written, marked ``"complete": false``. A previous run's ``kpis.json`` and
-``plot.png`` in the directory are removed first, so they never stand beside another run's trajectory.
+(``emulator.loop.trajectory``). An interruption (KeyboardInterrupt; the loop command maps SIGTERM to it) ends the run
+early; the report of the steps so far is still written, marked ``"complete": false``. A previous run's ``kpis.json``
+and ``plot.png`` in the directory are removed first, so they never stand beside another run's trajectory.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ import pandas as pd
 
 from emulator.control.rbc import RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.loop import Controller, run_loop
-from emulator.loop.report import (
+from emulator.loop.harness import Controller, run_loop
+from emulator.loop.trajectory import (
     Kpis,
     TrajectoryWriter,
     kpis_from_trajectory,
@@ -29,10 +29,10 @@ from emulator.loop.report import (
     trajectory_columns,
     write_kpis,
 )
-from emulator.plant.building import Building
 from emulator.plant.disturbances import Disturbances
 from emulator.plant.envelope import Envelope
 from emulator.plant.hydronics import Hydronics
+from emulator.plant.simulator import Building
 
 __all__ = ["LoopPlant", "RunReport", "run_and_report", "steps_in"]
 

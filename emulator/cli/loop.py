@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from emulator.cli.cli_types import finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int
+from emulator.cli.option_types import finite_float, nonnegative_float, nonnegative_int, positive_float, positive_int
 from emulator.loop.comfort import PROFILES, ComfortConfig
 
 if TYPE_CHECKING:
@@ -103,11 +103,11 @@ def run(args: argparse.Namespace) -> int:
 
     from emulator.control.client import ClientError, ControlClient
     from emulator.control.mpc import MpcConfig, OracleMpc
-    from emulator.loop.run_report import LoopPlant, run_and_report, steps_in
+    from emulator.loop.run import LoopPlant, run_and_report, steps_in
     from emulator.plant.disturbances import utc_timestamp
     from emulator.plant.envelope import load_envelope
-    from emulator.plant.house import builtin_house
     from emulator.plant.hydronics import Hydronics
+    from emulator.plant.six_zone_house import builtin_house
 
     if args.disturbances is not None and args.envelope is None:
         raise ValueError("--disturbances needs --envelope (the built-in house has its own weather)")
