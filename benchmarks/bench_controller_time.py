@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from emulator.loop.harness import bounds_ahead
+from emulator.control.observation import bounds_ahead
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
@@ -53,7 +53,7 @@ class InProcessDpc:
         self.input_upper = np.tile(u_max, (1, self.n, 1)).astype(np.float32)
         self.output = OUTPUT_TENSOR
 
-    def step(self, obs) -> np.ndarray:  # noqa: ANN001 - an emulator.loop.harness.Observation
+    def step(self, obs) -> np.ndarray:  # noqa: ANN001 - an emulator.control.observation.Observation
         def last(history: np.ndarray) -> np.ndarray:  # the last P rows, the oldest repeated, as the client does
             past = np.asarray(history, dtype=np.float32)[-self.p:]
             return np.vstack([np.repeat(past[:1], self.p - len(past), axis=0), past])[None]

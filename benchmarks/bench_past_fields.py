@@ -26,8 +26,8 @@ import onnxruntime as ort
 import pandas as pd
 
 from emulator.cli.loop import weather_timezone
+from emulator.control.observation import Observation, bounds_ahead
 from emulator.loop.comfort import ComfortConfig
-from emulator.loop.harness import Observation, bounds_ahead
 from emulator.loop.run import LoopPlant, run_and_report, steps_in
 from emulator.plant.disturbances import builtin_disturbances, load_disturbances, utc_timestamp
 from emulator.plant.envelope import load_envelope

@@ -38,8 +38,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from emulator.cli.loop import weather_timezone  # noqa: E402
+from emulator.control.observation import Observation  # noqa: E402
 from emulator.loop.comfort import ComfortConfig  # noqa: E402
-from emulator.loop.harness import Observation  # noqa: E402
 from emulator.loop.run import LoopPlant, run_and_report, steps_in  # noqa: E402
 from emulator.plant.disturbances import builtin_disturbances, load_disturbances, utc_timestamp  # noqa: E402
 from emulator.plant.envelope import load_envelope  # noqa: E402

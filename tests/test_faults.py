@@ -32,9 +32,10 @@ import numpy as np
 import pytest
 
 from emulator.control.client import ControlClient
+from emulator.control.observation import Observation
 from emulator.control.rbc import RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.harness import Observation, run_loop
+from emulator.loop.harness import run_loop
 from emulator.loop.trajectory import TrajectoryWriter, kpis_from_trajectory, read_trajectory, trajectory_columns
 from tests.onnx_models import random_request, write_policy_onnx
 from tests.test_loop_plant import toy_disturbances, toy_plant

@@ -94,7 +94,7 @@ def test_answers_are_32_steps_inside_the_bounds_even_when_clipped(tmp_path, plan
 
 def _obs(plant, dist, k: int, y: np.ndarray, lower: np.ndarray, upper: np.ndarray):
     """An observation at step ``k`` with one row of history: ``y``, the minimum inputs and step k's disturbance."""
-    from emulator.loop.harness import Observation
+    from emulator.control.observation import Observation
 
     env, hyd, _ = plant
     return Observation(k=k, time=dist.times[k], y=y, history=y[None], input_history=hyd.u_min[None],
@@ -103,7 +103,7 @@ def _obs(plant, dist, k: int, y: np.ndarray, lower: np.ndarray, upper: np.ndarra
 
 
 def test_the_request_pads_a_short_history_with_its_oldest_rows(tmp_path, plant) -> None:
-    from emulator.loop.harness import Observation
+    from emulator.control.observation import Observation
 
     env, hyd, _ = plant
     with _served(tmp_path, plant) as http:

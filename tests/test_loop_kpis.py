@@ -111,12 +111,12 @@ def test_compare_names_the_broken_kpis_file(tmp_path, text: str, message: str) -
     ("module", "names"),
     [
         ("emulator.control.client", {"ClientError", "ControlClient"}),
-        ("emulator.loop.harness", {"HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead",
-                           "forecast_with_error", "run_loop"}),
+        ("emulator.control.observation", {"HISTORY_STEPS", "Controller", "Observation", "bounds_ahead"}),
+        ("emulator.loop.harness", {"LoopError", "forecast_with_error", "run_loop"}),
         ("emulator.control.rbc", {"RbcConfig", "RuleBasedController"}),
         ("emulator.control.mpc", {"MpcConfig", "OracleMpc", "heat_to_inputs"}),
         ("emulator.loop.trajectory", {"ReportError", "TrajectoryWriter", "kpis_from_trajectory", "plot_trajectory",
-                             "read_trajectory", "trajectory_columns", "write_kpis"}),
+                                      "read_trajectory", "trajectory_columns", "write_kpis"}),
     ],
 )
 def test_loop_module_surfaces_are_small(module: str, names: set[str]) -> None:

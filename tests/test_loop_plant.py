@@ -8,9 +8,9 @@ import pandas as pd
 import pytest
 
 from emulator.control.mpc import MpcConfig, OracleMpc, heat_to_inputs
+from emulator.control.observation import Observation
 from emulator.control.rbc import RbcConfig, RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.harness import Observation
 from emulator.plant.disturbances import Disturbances
 from emulator.plant.envelope import Envelope, discretize
 from emulator.plant.hydronics import Hydronics

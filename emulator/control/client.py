@@ -24,8 +24,8 @@ import httpx
 import numpy as np
 import pydantic
 
+from emulator.control.observation import Observation, bounds_ahead
 from emulator.control.rbc import RuleBasedController
-from emulator.loop.harness import Observation, bounds_ahead
 from service.schemas import ControlRequest, ControlResponse, ModelInfo, ModelList
 
 __all__ = ["ClientError", "ControlClient"]

@@ -27,8 +27,8 @@ import cvxpy as cp
 import numpy as np
 
 from emulator.control.config_checks import require_nonnegative
+from emulator.control.observation import Observation, bounds_ahead
 from emulator.control.rbc import RuleBasedController
-from emulator.loop.harness import Observation, bounds_ahead
 from emulator.plant.envelope import Envelope
 from emulator.plant.hydronics import Hydronics
 

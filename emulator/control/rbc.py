@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from emulator.control.config_checks import require_nonnegative, require_positive
-from emulator.loop.harness import Observation
+from emulator.control.observation import Observation
 from emulator.plant.hydronics import Hydronics
 
 __all__ = ["RbcConfig", "RuleBasedController"]

@@ -30,9 +30,9 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from emulator.control.observation import Observation
 from emulator.control.rbc import RbcConfig, RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.harness import Observation
 from emulator.plant.disturbances import Disturbances
 from emulator.plant.simulator import Building
 

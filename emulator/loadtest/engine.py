@@ -38,9 +38,9 @@ import pydantic
 from tqdm import tqdm
 
 from emulator.control.client import ControlClient
+from emulator.control.observation import HISTORY_STEPS, Observation
 from emulator.control.rbc import RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.harness import HISTORY_STEPS, Observation
 from emulator.loop.kpis import Kpis, compute_kpis
 from emulator.plant.disturbances import Disturbances
 from emulator.plant.envelope import Envelope

@@ -1,91 +1,33 @@
 """The closed-loop harness, one for every controller (dpc over HTTP, rbc, oracle mpc).
 
-Every step k: measure the zone temperatures (with sensor noise), build an :class:`Observation` (the measured
-outputs, applied inputs and measured disturbances of the past steps, comfort bounds and measured-disturbance
-forecast for the next N steps; the true state and disturbances for the oracle only), time
-``controller.step(obs) -> u_traj``, apply row 0 (receding horizon; the actuators clip and count), advance the
-plant by one step, and log the row (see :mod:`emulator.loop.trajectory`).
+Every step k: measure the zone temperatures (with sensor noise), build an
+:class:`~emulator.control.observation.Observation` (the measured outputs, applied inputs and measured disturbances
+of the past steps, comfort bounds and measured-disturbance forecast for the next N steps; the true state and
+disturbances for the oracle only), time ``controller.step(obs) -> u_traj``, apply row 0 (receding horizon; the
+actuators clip and count), advance the plant by one step, and log the row (see :mod:`emulator.loop.trajectory`).
 """
 
 from __future__ import annotations
 
 import collections
 import time as _time
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 from tqdm import tqdm
+
+from emulator.control.observation import HISTORY_STEPS, Controller, Observation
 
 if TYPE_CHECKING:
     from emulator.loop.trajectory import TrajectoryWriter
     from emulator.plant.disturbances import Disturbances
     from emulator.plant.simulator import Building
 
-__all__ = ["HISTORY_STEPS", "Controller", "LoopError", "Observation", "bounds_ahead", "forecast_with_error",
-           "run_loop"]
-
-HISTORY_STEPS = 672
-"""Rows of measured history an observation carries (a week at 15 min)."""
+__all__ = ["LoopError", "forecast_with_error", "run_loop"]
 
 
 class LoopError(ValueError):
     """Inputs of the loop disagree (lengths, shapes, names) or a controller answered a bad shape."""
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What a controller gets at step k. Shapes (time, dim); row 0 is now."""
-
-    k: int
-    """Step index from the start of the run."""
-    time: pd.Timestamp
-    """UTC time at the start of the step."""
-    y: np.ndarray
-    """Measured zone temperatures (nz,), degC, with sensor noise."""
-    history: np.ndarray
-    """Measured zone temperatures of the last steps (H, nz), degC, oldest first, last row = ``y``
-    (H <= ``HISTORY_STEPS``; fewer at the start of a run, warm-up steps included)."""
-    input_history: np.ndarray
-    """Inputs applied (as the actuators clipped them) over the last steps (H, nu), input units, rows as
-    ``history``: row i acted from the time of ``history`` row i-1 to that of row i, so the last row is the input
-    applied over the last step, which led to ``y``. The first row of a run (the plant's reset) follows no step:
-    there it is the plant's inputs at reset (:attr:`emulator.plant.simulator.Building.last_u_applied`)."""
-    disturbance_history: np.ndarray
-    """Measured disturbances over the last steps (H, nm) in ``Disturbances.measured_names`` order (the actual
-    values, not a forecast), rows as ``input_history``: row i = over the step of ``input_history`` row i. The first
-    row of a run follows no step: there it is the first step's."""
-    lower: np.ndarray
-    """Lower comfort bounds (N + 1, nz), degC: row 0 = now, row i = after i steps (N rows are accepted too)."""
-    upper: np.ndarray
-    """Upper comfort bounds (N + 1, nz), degC, rows as ``lower``."""
-    forecast: np.ndarray
-    """Forecast of the measured disturbances (N, nm) in ``Disturbances.measured_names`` order (with error if set)."""
-    state: np.ndarray
-    """True plant state (nx,); only the oracle MPC may use it."""
-    disturbances: np.ndarray
-    """True disturbance rows (N, nd) the envelope's E multiplies; only the oracle MPC may use them."""
-
-
-def bounds_ahead(bounds: np.ndarray, n: int) -> np.ndarray:
-    """The bound rows for the predicted outputs y_{k+1..k+n}: rows 1..n of an observation's ``lower`` or ``upper``
-    (row 0 is the bound now), the last row repeated when the observation holds fewer. (n, nz)."""
-    rows = np.asarray(bounds, dtype=float)
-    ahead = rows[1:n + 1]
-    if len(ahead) < n:
-        ahead = np.vstack([ahead, np.repeat(rows[-1:], n - len(ahead), axis=0)])
-    return ahead
-
-
-class Controller(Protocol):
-    """Anything with ``step(obs) -> u_traj`` (n, nu), row 0 applied now, and ``last_fallback`` (this step fell
-    back to the rule-based controller)."""
-
-    name: str
-    last_fallback: bool
-
-    def step(self, obs: Observation) -> np.ndarray: ...
 
 
 def forecast_with_error(measured: np.ndarray, *, sigma_k: float, column: int, rng: np.random.Generator) -> np.ndarray:

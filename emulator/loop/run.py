@@ -17,9 +17,10 @@ from typing import Any
 
 import pandas as pd
 
+from emulator.control.observation import Controller
 from emulator.control.rbc import RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
-from emulator.loop.harness import Controller, run_loop
+from emulator.loop.harness import run_loop
 from emulator.loop.trajectory import (
     Kpis,
     TrajectoryWriter,
