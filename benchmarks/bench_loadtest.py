@@ -70,10 +70,11 @@ def tree_cpu_s(pid: int) -> float:
 
 
 def write_synthetic_policy(model_dir: Path) -> Path:
-    """A paper-size MLP policy (tests/onnx_models.py ``mlp`` kind, 4 x 100) with the built-in house's interface."""
+    """A paper-size MLP policy (tests/fixtures/onnx_models.py ``mlp`` kind, 4 x 100) with the built-in house's
+    interface."""
     from emulator.plant.hydronics import Hydronics
     from emulator.plant.six_zone_house import builtin_house
-    from tests.onnx_models import write_policy_onnx
+    from tests.fixtures.onnx_models import write_policy_onnx
 
     env = builtin_house()
     hyd = Hydronics.for_envelope(env)
@@ -255,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         if model_dir is None:
             model_dir = Path(tmp) / "models"
             write_synthetic_policy(model_dir)
-            source = "synthetic mlp 4 x 100 (tests/onnx_models.py), built-in house interface"
+            source = "synthetic mlp 4 x 100 (tests/fixtures/onnx_models.py), built-in house interface"
         elif not list(model_dir.glob("*.onnx")):
             parser.error(f"--model-dir {model_dir} holds no *.onnx; run `make policy` or leave --model-dir out")
         print(f"# machine: {os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}, "

@@ -130,7 +130,7 @@ def measure_rss(model_dir: Path, body: bytes) -> tuple[float, float]:
 def run(args: argparse.Namespace) -> int:
     import orjson
 
-    from tests.onnx_models import binary_infer_body, random_request, write_policy_onnx
+    from tests.fixtures.onnx_models import binary_infer_body, random_request, write_policy_onnx
 
     dims = {"ny": args.ny, "nu": args.nu, "nd": args.nd, "past_window": args.past_window, "horizon": args.horizon}
     with tempfile.TemporaryDirectory() as tmp:
@@ -220,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="uvicorn's HTTP implementation (auto: httptools when installed)")
     parser.add_argument("--policy", choices=["exported", "synthetic"], default="exported",
                         help="exported: the served law (observer + DPCPolicy) via training.export (default, imports "
-                             "torch in this process only); synthetic: the onnx.helper MLP of tests/onnx_models.py")
+                             "torch in this process only); synthetic: the onnx.helper MLP of "
+                             "tests/fixtures/onnx_models.py")
     parser.add_argument("--serve", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)

@@ -6,8 +6,8 @@
 The policy (``--policy``) is either ``exported`` (default): the served law of ``training.export`` (the state
 observer of an untrained ``NeuralSSM`` over the past window, then ``training.policy.DPCPolicy``, 4 x 100 GELU,
 the paper's form and size, random weights) written by ``training.export.export_policy``, served against that same
-torch module in eager mode; or ``synthetic``: the ``mlp`` kind of tests/onnx_models.py against a torch twin with
-the same weights (no training package needed). Each figure is the median over ``--repeats`` calls of the whole
+torch module in eager mode; or ``synthetic``: the ``mlp`` kind of tests/fixtures/onnx_models.py against a torch twin
+with the same weights (no training package needed). Each figure is the median over ``--repeats`` calls of the whole
 ASGI app (routing, middleware, JSON access log to /dev/null, metrics), called directly without a socket:
 
 * ``route``: POST /v1/control, the fast path (msgspec structure, the numbers parsed by simdjson, numpy checks,
@@ -57,7 +57,7 @@ from service.policy import OnnxPolicy  # noqa: E402
 from service.rawbody import decode_request, stack_raw  # noqa: E402
 from service.schemas import ControlRequest, ControlResponse  # noqa: E402
 from service.settings import Settings  # noqa: E402
-from tests.onnx_models import binary_infer_body, mlp_parameters, random_request, write_policy_onnx  # noqa: E402
+from tests.fixtures.onnx_models import binary_infer_body, mlp_parameters, random_request, write_policy_onnx  # noqa: E402
 
 CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.thread_time, "wall": time.perf_counter}
 """cpu: this thread's CPU time (robust to other processes taking the cores; onnxruntime and torch run in this
@@ -128,7 +128,7 @@ def exported_policy(path: Path, dims: dict[str, int], hidden: tuple[int, ...], s
     training)."""
     import torch
 
-    from tests.onnx_models import contract_metadata
+    from tests.fixtures.onnx_models import contract_metadata
     from training.config import SysidConfig
     from training.export import ServedLaw, export_policy
     from training.observer import StateObserver
@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="cpu: the thread's CPU time per call (default; robust on a shared machine); wall")
     parser.add_argument("--policy", choices=["exported", "synthetic"], default="exported",
                         help="exported: training.policy.DPCPolicy via training.export (default); synthetic: the "
-                             "onnx.helper MLP of tests/onnx_models.py")
+                             "onnx.helper MLP of tests/fixtures/onnx_models.py")
     args = parser.parse_args(argv)
     CLOCK[0] = CLOCKS[args.clock]
     return asyncio.run(run(args))

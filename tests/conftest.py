@@ -1,4 +1,6 @@
-"""Shared, small and fast fixtures. Package-specific fixtures live in their own test modules."""
+"""Shared, small and fast pytest fixtures (requested by argument). The helpers that test modules import by name
+(toy plant, ONNX policies, the app in-process, ...) are in tests/fixtures/; a fixture used by one module only
+lives in that module. No test module imports another."""
 
 from __future__ import annotations
 

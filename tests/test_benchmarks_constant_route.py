@@ -12,8 +12,8 @@ from benchmarks.constant_route import CONSTANT_PATH, add_constant_route
 from service.main import create_app
 from service.routes_v1 import router as v1_router
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 
 def _route_paths(app: FastAPI) -> list[str]:

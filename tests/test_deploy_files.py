@@ -18,7 +18,8 @@ import pytest
 import yaml
 from docker.utils.build import exclude_paths
 
-from tests.deploy_dockerfile import Stage, exec_form, read_stages
+from tests.fixtures.dockerfile import Stage, exec_form, read_stages
+from tests.fixtures.scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 K8S = ROOT / "deploy" / "kubernetes"
@@ -212,11 +213,8 @@ def test_every_copy_source_of_the_dockerfile_is_in_the_context(tmp_path: Path, d
 def test_requirements_are_the_extras_of_pyproject(tmp_path: Path) -> None:
     import tomllib
 
-    sys.path.insert(0, str(ROOT / "deploy"))
-    try:
-        from requirements import ExtraError, requirements
-    finally:
-        sys.path.remove(str(ROOT / "deploy"))
+    script = load_script(ROOT / "deploy" / "requirements.py")
+    ExtraError, requirements = script.ExtraError, script.requirements
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     service = requirements(ROOT / "pyproject.toml", ["service"])
     assert service == list(dict.fromkeys(project["dependencies"] + project["optional-dependencies"]["service"]))

@@ -17,6 +17,8 @@ from types import ModuleType
 
 import pytest
 
+from tests.fixtures.scripts import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_POLICY = ROOT / "deploy" / "train-policy"
 SMOKE_CHECK = ROOT / "deploy" / "smoke_check.py"
@@ -108,12 +110,7 @@ def test_train_policy_help_lists_every_option(fake_python: dict[str, str]) -> No
 # ---- deploy/smoke_check.py ----
 
 def _load_smoke_check() -> ModuleType:
-    sys.path.insert(0, str(SMOKE_CHECK.parent))
-    try:
-        import smoke_check
-    finally:
-        sys.path.remove(str(SMOKE_CHECK.parent))
-    return smoke_check
+    return load_script(SMOKE_CHECK)
 
 
 @pytest.mark.parametrize(("ny", "nu", "nd", "past", "horizon"), [(6, 7, 2, 32, 32), (1, 1, 1, 4, 8), (3, 2, 5, 1, 16)],
@@ -166,7 +163,7 @@ WITH_SERVICE = ROOT / "scripts" / "with_service.py"
 
 
 def test_with_service_runs_the_command_against_the_started_service(tmp_path: Path) -> None:
-    from tests.onnx_models import write_policy_onnx
+    from tests.fixtures.onnx_models import write_policy_onnx
 
     write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
     probe = ("import sys, urllib.request; "
@@ -190,7 +187,7 @@ def test_with_service_says_why_the_service_is_not_ready_at_once(tmp_path: Path) 
 
 
 def test_with_service_names_a_command_it_cannot_run(tmp_path: Path) -> None:
-    from tests.onnx_models import write_policy_onnx
+    from tests.fixtures.onnx_models import write_policy_onnx
 
     write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
     done = subprocess.run([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
@@ -212,7 +209,7 @@ def _with_service_running(tmp_path: Path, script: str, *,
                           launcher: tuple[str, ...] = ()) -> Iterator[subprocess.Popen[str]]:
     """with_service.py (behind ``launcher``, e.g. nohup) running ``python -c script`` in a process group of its
     own (as a shell job), once the command has printed its first line; the group is killed if still there."""
-    from tests.onnx_models import write_policy_onnx
+    from tests.fixtures.onnx_models import write_policy_onnx
 
     write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
     process = subprocess.Popen([*launcher, sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",
@@ -281,7 +278,7 @@ def test_with_service_kills_a_command_that_outlives_a_second_signal(tmp_path: Pa
 
 
 def test_with_service_reports_a_command_ended_by_a_signal_as_the_shell_does(tmp_path: Path) -> None:
-    from tests.onnx_models import write_policy_onnx
+    from tests.fixtures.onnx_models import write_policy_onnx
 
     write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=1, nd=1)
     done = subprocess.run([sys.executable, str(WITH_SERVICE), "--model-dir", str(tmp_path), "--log",

@@ -3,7 +3,7 @@
 What the service image installs, checked without an image: a missing dependency of the service (imported by it but
 not listed in the extra) fails here, in CI, instead of in a user's container. The service is started with the
 Dockerfile's own command and health check (deploy/smoke_check.py, the check that scripts/build-image runs inside
-the built image), on a small ONNX policy from tests/onnx_models.py.
+the built image), on a small ONNX policy from tests/fixtures/onnx_models.py.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.deploy_dockerfile import exec_form, read_stages
-from tests.onnx_models import write_policy_onnx
+from tests.fixtures.dockerfile import exec_form, read_stages
+from tests.fixtures.onnx_models import write_policy_onnx
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("pyproject.toml", "README.md", "service", "training", "emulator")

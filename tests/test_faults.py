@@ -37,8 +37,8 @@ from emulator.control.rbc import RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
 from emulator.loop.harness import run_loop
 from emulator.loop.trajectory import TrajectoryWriter, kpis_from_trajectory, read_trajectory, trajectory_columns
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_loop_plant import toy_disturbances, toy_plant
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
+from tests.fixtures.toy_plant import toy_disturbances, toy_plant
 
 REPO = Path(__file__).resolve().parents[1]
 DIMS = {"ny": 2, "nu": 2, "nd": 1, "past_window": 4, "horizon": 8}

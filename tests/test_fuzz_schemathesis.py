@@ -26,7 +26,7 @@ from schemathesis.checks import positive_data_acceptance
 
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import write_policy_onnx
+from tests.fixtures.onnx_models import write_policy_onnx
 
 pytestmark = pytest.mark.slow
 

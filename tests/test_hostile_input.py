@@ -19,8 +19,8 @@ import pytest
 
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 P, N = 4, 8
 DIMS = {"house_a": (2, 2, 1), "house_b": (3, 1, 2)}

@@ -36,29 +36,15 @@ from emulator.loadtest.report import format_table, summarize, write_report
 from emulator.loop.comfort import ComfortConfig
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import write_policy_onnx
-from tests.test_loop_plant import toy_disturbances, toy_plant
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.toy_plant import ZONES, toy_disturbances, toy_plant, write_toy_policy
 
 N, P = 32, 8
-ZONES = ("living", "bedroom")
-
-
-def write_toy_policy(path: Path, *, gain: float = 0.5) -> Path:
-    """A policy of the toy plant's interface (2 zones, 3 inputs, ambient temperature only)."""
-    env, hyd, _ = toy_plant(ZONES)
-    names = {"output_names": json.dumps(list(env.zone_names)), "input_names": json.dumps(list(hyd.input_names)),
-             "input_units": json.dumps(list(hyd.input_units)),
-             "disturbance_names": json.dumps(["ambient_temperature"]), "disturbance_units": json.dumps(["degC"])}
-    return write_policy_onnx(path, ny=len(ZONES), nu=hyd.nu, nd=1, past_window=P, horizon=N, gain=gain, seed=1,
-                             input_min=hyd.u_min.tolist(), input_max=hyd.u_max.tolist(), metadata_overrides=names)
-
-
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[object, ControlClient]]:
     """The service app (lifespan running) and a request template connected to it."""
     models = tmp_path_factory.mktemp("models")
-    write_toy_policy(models / "policy.onnx")
+    write_toy_policy(models / "policy.onnx", past_window=P, horizon=N)
     app = create_app(Settings(model_dir=models, access_log=False))
     env, hyd, _ = toy_plant(ZONES)
     with serve_in_process(app) as http:

@@ -25,9 +25,8 @@ from emulator.loop.comfort import ComfortConfig
 from emulator.plant.disturbances import load_disturbances
 from emulator.plant.envelope import load_envelope, save_envelope
 from emulator.plant.hydronics import Hydronics
-from tests.live_service import live_service
-from tests.test_loadtest import ZONES, write_toy_policy
-from tests.test_loop_plant import toy_disturbances, toy_plant
+from tests.fixtures.live_service import live_service
+from tests.fixtures.toy_plant import ZONES, toy_disturbances, toy_plant, write_toy_policy
 
 pytestmark = pytest.mark.slow  # starting the server process takes seconds on a busy machine
 

@@ -16,9 +16,9 @@ from emulator.loop.harness import run_loop
 from emulator.loop.trajectory import TrajectoryWriter, kpis_from_trajectory, read_trajectory, trajectory_columns
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import contract_metadata, write_policy_onnx
-from tests.test_loop_plant import toy_disturbances, toy_plant
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import contract_metadata, write_policy_onnx
+from tests.fixtures.toy_plant import toy_disturbances, toy_plant
 
 N, P = 32, 8
 

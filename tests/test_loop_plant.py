@@ -1,10 +1,9 @@
-"""A small generic plant (any zone count, ambient-only disturbances) and the two baselines on it: the rule-based
-controller and the oracle MPC. ``toy_plant`` is imported by the other loop tests."""
+"""The two baselines on the toy plant (``tests/fixtures/toy_plant.py``: any zone count, ambient-only
+disturbances): the rule-based controller and the oracle MPC."""
 
 from __future__ import annotations
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from emulator.control.mpc import MpcConfig, OracleMpc, heat_to_inputs
@@ -12,63 +11,9 @@ from emulator.control.observation import Observation
 from emulator.control.rbc import RbcConfig, RuleBasedController
 from emulator.loop.comfort import ComfortConfig, comfort_bounds
 from emulator.plant.disturbances import Disturbances
-from emulator.plant.envelope import Envelope, discretize
-from emulator.plant.hydronics import Hydronics
+from emulator.plant.envelope import Envelope
 from emulator.plant.simulator import Building
-
-TS = 900.0
-
-
-def toy_envelope(zone_names: tuple[str, ...] = ("living", "bedroom"), *, ts: float = TS) -> Envelope:
-    """Each zone: an air node (1 MJ/K) and a mass node (20 MJ/K), 80 W/K to ambient, 40 W/K between zones."""
-    nz = len(zone_names)
-    nx = 2 * nz
-    a = np.zeros((nx, nx))
-    b_heat = np.zeros((nx, nz))
-    e = np.zeros((nx, 1))
-    cap = np.array([1e6, 20e6] * nz)
-    for i in range(nz):
-        air, mass = 2 * i, 2 * i + 1
-        for p, q, g in ((air, mass, 300.0),):
-            a[p, q] += g
-            a[q, p] += g
-            a[p, p] -= g
-            a[q, q] -= g
-        a[air, air] -= 80.0
-        e[air, 0] += 80.0
-        b_heat[air, i] = 1.0
-        if i + 1 < nz:
-            nxt = 2 * (i + 1)
-            a[air, nxt] += 40.0
-            a[nxt, air] += 40.0
-            a[air, air] -= 40.0
-            a[nxt, nxt] -= 40.0
-    a /= cap[:, None]
-    b = np.hstack([b_heat, e]) / cap[:, None]
-    A, BE = discretize(a, b, ts=ts)
-    C = np.zeros((nz, nx))
-    C[np.arange(nz), 2 * np.arange(nz)] = 1.0
-    return Envelope(A=A, B=BE[:, :nz], E=BE[:, nz:], C=C, ts=ts, zone_names=zone_names,
-                    disturbance_names=("ambient_temperature",), ambient_index=0,
-                    q_max=np.full(nz, 1.5 * 80.0 * 30.0), x0=np.full(nx, 20.0))
-
-
-def toy_disturbances(steps: int, *, start: str = "2026-01-12", seed: int = 0) -> Disturbances:
-    """Ambient temperature: 0 degC with a 4 K daily swing plus noise, degC."""
-    times = pd.date_range(pd.Timestamp(start, tz="UTC"), periods=steps, freq=pd.Timedelta(seconds=TS))
-    hours = np.arange(steps) * TS / 3600.0
-    rng = np.random.default_rng(seed)
-    ambient = -4.0 * np.cos(2 * np.pi * (hours - 3.0) / 24.0) + 0.3 * rng.standard_normal(steps)
-    values = ambient[:, None]
-    return Disturbances(times=times, values=values, measured_names=("ambient_temperature",),
-                        measured_units=("degC",), measured=values.copy())
-
-
-def toy_plant(zone_names: tuple[str, ...] = ("living", "bedroom"), *, noise_sigma_k: float = 0.05, seed: int = 0):
-    """(envelope, hydronics, building) of the toy plant."""
-    env = toy_envelope(zone_names)
-    hyd = Hydronics.for_envelope(env)
-    return env, hyd, Building(env, hyd, noise_sigma_k=noise_sigma_k, seed=seed)
+from tests.fixtures.toy_plant import TS, toy_disturbances, toy_plant
 
 
 def _observation(env: Envelope, dist: Disturbances, building: Building, k: int, lower, upper, n: int = 32):

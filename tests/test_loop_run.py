@@ -21,7 +21,7 @@ from emulator.loop.trajectory import (
 )
 from emulator.plant.disturbances import DisturbanceError
 from emulator.plant.envelope import save_envelope
-from tests.test_loop_plant import toy_disturbances, toy_envelope, toy_plant
+from tests.fixtures.toy_plant import toy_disturbances, toy_envelope, toy_plant
 
 
 def _files(tmp_path, steps: int = 400):

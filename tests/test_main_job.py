@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from emulator.plant.envelope import save_envelope
-from tests.test_loop_plant import toy_disturbances, toy_envelope
+from tests.fixtures.toy_plant import toy_disturbances, toy_envelope
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,8 +14,8 @@ from service.auth import KeysFileError, KeyStore, parse_keys
 from service.errors import NotAuthenticated
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 KEYS = {"keys": [
     {"name": "house-a", "key": "key-for-house-a", "models": ["a"]},

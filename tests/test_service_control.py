@@ -13,8 +13,8 @@ import pytest
 from service.main import create_app
 from service.model_contract import INPUT_TENSORS
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 # (ny, nu, nd, past_window, horizon): the built-in house's size, a tiny building, one with P != N
 DIMS = [(6, 7, 3, 32, 32), (1, 1, 1, 32, 32), (3, 2, 4, 5, 12)]

@@ -18,8 +18,8 @@ from urllib.parse import urlsplit
 import pytest
 from playwright.sync_api import BrowserContext, Route, sync_playwright
 
-from tests.live_service import LiveService, live_service
-from tests.onnx_models import write_policy_onnx
+from tests.fixtures.live_service import LiveService, live_service
+from tests.fixtures.onnx_models import write_policy_onnx
 
 pytestmark = pytest.mark.slow
 

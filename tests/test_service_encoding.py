@@ -16,8 +16,8 @@ from service.encoding import CHUNK_BYTES, RequestDecodingMiddleware
 from service.errors import BadRequest, PayloadTooLarge
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import binary_infer_body, random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import binary_infer_body, random_request, write_policy_onnx
 
 NY, NU, ND, P, N = 3, 2, 2, 6, 10
 LIMIT = 64 * 1024

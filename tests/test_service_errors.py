@@ -12,8 +12,8 @@ import pytest
 
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 NY, NU, ND = 3, 2, 2
 

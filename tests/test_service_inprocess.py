@@ -1,9 +1,4 @@
-"""The app in-process: a synchronous httpx client on the ASGI app with its lifespan, and the app's wiring.
-
-``serve_in_process(app)`` is reused by the other service tests and by the emulator client's tests (their client
-takes an ``httpx.Client``). It uses httpx's ``ASGITransport`` behind an anyio blocking portal, the way
-``starlette.testclient`` does, without its deprecation warning.
-"""
+"""The app in-process (``tests/fixtures/in_process.py``): its lifespan, its wiring, what serving imports."""
 
 from __future__ import annotations
 
@@ -11,61 +6,16 @@ import re
 import subprocess
 import sys
 import textwrap
-from collections.abc import AsyncIterator, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
-import anyio.from_thread
-import httpx
 import pytest
-from fastapi import FastAPI
 
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-
-__all__ = ["serve_in_process"]
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-class _PortalTransport(httpx.BaseTransport):
-    """A sync transport that runs each request on the app through ``httpx.ASGITransport`` in the portal's loop."""
-
-    def __init__(self, app: FastAPI, portal: anyio.from_thread.BlockingPortal) -> None:
-        self._inner = httpx.ASGITransport(app=app, raise_app_exceptions=False)  # a 500 is an answer, as over HTTP
-        self._portal = portal
-
-    def handle_request(self, request: httpx.Request) -> httpx.Response:
-        content = request.read()
-
-        async def chunked() -> AsyncIterator[bytes]:  # no Content-Length, as a streaming client sends it
-            yield content
-
-        streamed = "content-length" not in request.headers
-
-        async def call() -> tuple[int, httpx.Headers, bytes]:
-            inner = httpx.Request(request.method, request.url, headers=request.headers,
-                                  content=chunked() if streamed else content)
-            response = await self._inner.handle_async_request(inner)
-            body = b"".join([chunk async for chunk in response.stream])  # type: ignore[union-attr]
-            return response.status_code, response.headers, body
-
-        status, headers, body = self._portal.call(call)
-        return httpx.Response(status, headers=headers, content=body, request=request)
-
-
-@contextmanager
-def serve_in_process(app: FastAPI) -> Iterator[httpx.Client]:
-    """An ``httpx.Client`` on ``app`` (base URL ``http://testserver``), with the app's lifespan run around it."""
-    with anyio.from_thread.start_blocking_portal() as portal:
-        lifespan = app.router.lifespan_context(app)
-        portal.call(lifespan.__aenter__)
-        try:
-            with httpx.Client(transport=_PortalTransport(app, portal), base_url="http://testserver") as client:
-                yield client
-        finally:
-            portal.call(lifespan.__aexit__, None, None, None)
 
 
 def test_lifespan_loads_every_onnx_file_by_stem(tmp_path: Path) -> None:
@@ -133,8 +83,8 @@ def test_serving_imports_no_torch_training_or_emulator(tmp_path: Path) -> None:
         os.environ["DPC_MODEL_DIR"] = {str(tmp_path)!r}
         import service.__main__, service.app  # the two entry points
         from service.main import create_app
-        from tests.test_service_inprocess import serve_in_process
-        from tests.onnx_models import random_request
+        from tests.fixtures.in_process import serve_in_process
+        from tests.fixtures.onnx_models import random_request
         body = random_request(ny=2, nu=1, nd=1)
         with serve_in_process(create_app()) as client:
             assert client.post("/v1/control", json=body).status_code == 200
@@ -142,7 +92,7 @@ def test_serving_imports_no_torch_training_or_emulator(tmp_path: Path) -> None:
         bad = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "training", "emulator"))
         print("BAD", bad)
     """)
-    # tests.onnx_models imports onnx (the builder), which is not torch; run the app in a fresh interpreter
+    # tests.fixtures.onnx_models imports onnx (the builder), which is not torch; run the app in a fresh interpreter
     result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60,
                             check=False)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -10,8 +10,8 @@ import numpy as np
 from service.main import create_app
 from service.metrics import BUCKETS_S, Histogram, Metrics
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 
 def _samples(text: str) -> dict[str, float]:

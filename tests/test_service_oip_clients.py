@@ -27,8 +27,8 @@ import tritonclient.http.aio as triton_aio
 from tritonclient.utils import InferenceServerException
 
 from service.model_contract import INPUT_TENSORS
-from tests.live_service import LiveService, live_service
-from tests.onnx_models import random_request, write_policy_onnx
+from tests.fixtures.live_service import LiveService, live_service
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 pytestmark = pytest.mark.slow  # starting the server process takes seconds on a busy machine
 

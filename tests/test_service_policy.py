@@ -15,7 +15,7 @@ from service.errors import InvalidInput, ModelLoadError
 from service.model_contract import INPUT_TENSORS
 from service.policy import FALLBACKS, OnnxPolicy, float32_inside, probe_inputs
 from service.schemas import FALLBACK_NAMES
-from tests.onnx_models import affine_law, write_policy_onnx
+from tests.fixtures.onnx_models import affine_law, write_policy_onnx
 
 CASES = [(6, 7, 3, 32, 32), (1, 1, 1, 1, 1), (4, 3, 5, 8, 16)]
 IDS = ["6zones", "minimal", "P8-N16"]

@@ -24,8 +24,8 @@ from hypothesis.extra import numpy as hnp
 
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import write_policy_onnx
 
 MAGNITUDE = 1e30
 """Largest |value| generated: finite in float32 (3.4e38) with room for the network's arithmetic."""

@@ -20,8 +20,8 @@ from service.model_contract import INPUT_TENSORS
 from service.parsing import stack_field
 from service.rawbody import FLOAT64_FIELDS, decode_batch, decode_request, stack_raw
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 NY, NU, ND, P, N = 3, 2, 2, 5, 4
 SHAPES = {"past_outputs": (P, NY), "past_inputs": (P, NU), "past_disturbances": (P, ND), "output_lower": (N, NY),

@@ -15,8 +15,8 @@ from service.main import create_app
 from service.model_contract import INPUT_TENSORS
 from service.registry import ModelRegistry
 from service.settings import Settings
-from tests.onnx_models import random_request, write_policy_onnx
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.onnx_models import random_request, write_policy_onnx
 
 DIMS = {"ny": 2, "nu": 2, "nd": 1}
 

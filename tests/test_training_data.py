@@ -1,4 +1,5 @@
-"""Dataset loading and validation (training/data.py), on small synthetic RC-plant datasets written here."""
+"""Dataset loading and validation (training/data.py), on small synthetic RC-plant datasets
+(tests/fixtures/rc_dataset.py)."""
 
 from __future__ import annotations
 
@@ -10,76 +11,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.fixtures.rc_dataset import write_rc_dataset
 from training import data as data_module
 from training.data import DatasetError, load_dataset, make_windows, window_starts
-
-CP_WATER = 4186.0  # J/(kg K)
-
-
-def simulate_rc_plant(*, zones: int = 2, days: float = 6.0, seed: int = 0, dt: float = 900.0,
-                      noise_sigma: float = 0.02) -> dict[str, np.ndarray]:
-    """A hydronically heated multi-zone RC plant (air + thermal mass per zone), numpy, 1-minute Euler sub-steps.
-
-    Returns times (T,) datetime64[s], y (T, zones) degC with sensor noise, u (T, 1 + zones) = supply temperature
-    degC then one mass flow per zone kg/s, d (T, 2) = ambient degC and global irradiance W/m2.
-    """
-    rng = np.random.default_rng(seed)
-    n = int(days * 86400 / dt)
-    hold = rng.integers(4, 16, size=n)  # random piecewise-constant excitation, 1-4 h holds
-    u = np.empty((n, 1 + zones))
-    t = 0
-    while t < n:
-        u[t:t + hold[t], 0] = rng.uniform(30.0, 60.0)
-        u[t:t + hold[t], 1:] = rng.uniform(0.0, 0.08, size=zones) * (rng.uniform(size=zones) > 0.3)
-        t += hold[t]
-    hours = np.arange(n) * dt / 3600.0
-    ambient = 2.0 + 5.0 * np.sin(2 * np.pi * (hours - 9) / 24) + np.cumsum(rng.normal(0, 0.05, n))
-    ghi = np.clip(600.0 * np.sin(2 * np.pi * (hours - 6) / 24), 0.0, None)
-    d = np.stack([ambient, ghi], axis=1)
-    ua_out, ua_mass, ua_zone, c_air, c_mass, eps = 80.0, 400.0, 40.0, 1.5e6, 2.0e7, 0.3
-    window_area = 2.0 + np.arange(zones)
-    air = np.full(zones, 20.0)
-    mass = np.full(zones, 20.0)
-    y = np.empty((n, zones))
-    sub = int(dt // 60)
-    for k in range(n):
-        y[k] = air
-        for _ in range(sub):
-            heat = eps * u[k, 1:] * CP_WATER * (u[k, 0] - air)
-            neighbours = np.roll(air, 1) + np.roll(air, -1) - 2 * air if zones > 1 else 0.0
-            q_air = (heat + ua_out * (d[k, 0] - air) + ua_mass * (mass - air) + ua_zone * neighbours
-                     + 0.3 * window_area * d[k, 1])
-            q_mass = ua_mass * (air - mass) + 0.2 * window_area * d[k, 1]
-            air = air + 60.0 * q_air / c_air
-            mass = mass + 60.0 * q_mass / c_mass
-    y = y + rng.normal(0.0, noise_sigma, y.shape)
-    times = np.datetime64("2026-01-01T00:00:00") + (np.arange(n) * dt).astype("timedelta64[s]")
-    return {"times": times, "y": y, "u": u, "d": d}
-
-
-def write_rc_dataset(path: Path, *, zones: int = 2, days: float = 6.0, seed: int = 0, meta: bool = True) -> Path:
-    """Write a synthetic plant dataset in the documented CSV (+ sidecar) format; returns the CSV path."""
-    sim = simulate_rc_plant(zones=zones, days=days, seed=seed)
-    names = [f"zone{i}" for i in range(zones)]
-    frame = pd.DataFrame({"time": [str(pd.Timestamp(t, tz="UTC").isoformat()) for t in sim["times"]]})
-    for j, name in enumerate(names):
-        frame[f"y:{name}[degC]"] = sim["y"][:, j]
-    frame["u:supply_temperature[degC]"] = sim["u"][:, 0]
-    for j, name in enumerate(names):
-        frame[f"u:mass_flow_{name}[kg/s]"] = sim["u"][:, 1 + j]
-    frame["d:ambient_temperature[degC]"] = sim["d"][:, 0]
-    frame["d:global_horizontal_irradiance[W/m2]"] = sim["d"][:, 1]
-    frame["aux:ignored[W]"] = 0.0
-    frame.to_csv(path, index=False)
-    if meta:
-        n = len(frame)
-        data_module.meta_path_for(path).write_text(json.dumps({
-            "sampling_time_s": 900, "input_min": [20.0] + [0.0] * zones, "input_max": [70.0] + [0.1] * zones,
-            "noise_sigma_k": 0.02, "seed": seed,
-            "split": {"train": [0, n // 3], "dev": [n // 3, 2 * n // 3], "test": [2 * n // 3, n]},
-            "source": {"generator": "tests.simulate_rc_plant"},
-        }))
-    return path
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_training_data import write_rc_dataset
+from tests.fixtures.rc_dataset import write_rc_dataset
 from training.artifact import FORMAT_VERSION, ArtifactError, load_ssm, save_ssm
 from training.config import SysidConfig
 from training.data import load_dataset, make_windows

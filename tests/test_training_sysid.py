@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_training_data import write_rc_dataset
+from tests.fixtures.rc_dataset import write_rc_dataset
 from training import cli_sysid
 from training.artifact import load_ssm
 from training.baselines import fit_arx, persistence
