@@ -17,9 +17,9 @@ import orjson
 import pytest
 
 from emulator.__main__ import build_parser
-from emulator.client import ControlClient
-from emulator.comfort import ComfortConfig
-from emulator.loadtest import (
+from emulator.control.client import ControlClient
+from emulator.control.rbc import RuleBasedController
+from emulator.loadtest.engine import (
     BOUND_RTOL,
     Fleet,
     FleetConfig,
@@ -32,33 +32,19 @@ from emulator.loadtest import (
     outside_bounds,
     run_fleet,
 )
-from emulator.loadtest_report import format_table, summarize, write_report
-from emulator.rbc import RuleBasedController
+from emulator.loadtest.report import format_table, summarize, write_report
+from emulator.loop.comfort import ComfortConfig
 from service.main import create_app
 from service.settings import Settings
-from tests.onnx_models import write_policy_onnx
-from tests.test_loop_plant import toy_disturbances, toy_plant
-from tests.test_service_inprocess import serve_in_process
+from tests.fixtures.in_process import serve_in_process
+from tests.fixtures.toy_plant import ZONES, toy_disturbances, toy_plant, write_toy_policy
 
 N, P = 32, 8
-ZONES = ("living", "bedroom")
-
-
-def write_toy_policy(path: Path, *, gain: float = 0.5) -> Path:
-    """A policy of the toy plant's interface (2 zones, 3 inputs, ambient temperature only)."""
-    env, hyd, _ = toy_plant(ZONES)
-    names = {"output_names": json.dumps(list(env.zone_names)), "input_names": json.dumps(list(hyd.input_names)),
-             "input_units": json.dumps(list(hyd.input_units)),
-             "disturbance_names": json.dumps(["ambient_temperature"]), "disturbance_units": json.dumps(["degC"])}
-    return write_policy_onnx(path, ny=len(ZONES), nu=hyd.nu, nd=1, past_window=P, horizon=N, gain=gain, seed=1,
-                             input_min=hyd.u_min.tolist(), input_max=hyd.u_max.tolist(), metadata_overrides=names)
-
-
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[object, ControlClient]]:
     """The service app (lifespan running) and a request template connected to it."""
     models = tmp_path_factory.mktemp("models")
-    write_toy_policy(models / "policy.onnx")
+    write_toy_policy(models / "policy.onnx", past_window=P, horizon=N)
     app = create_app(Settings(model_dir=models, access_log=False))
     env, hyd, _ = toy_plant(ZONES)
     with serve_in_process(app) as http:
@@ -93,9 +79,9 @@ def run_mocked(fleet: Fleet, config: LoadConfig, handler: Callable[[httpx.Reques
 
 
 def test_public_surface() -> None:
-    import emulator.cli_loadtest as cli
-    import emulator.loadtest as engine
-    import emulator.loadtest_report as report
+    import emulator.cli.loadtest as cli
+    import emulator.loadtest.engine as engine
+    import emulator.loadtest.report as report
 
     for module in (engine, report, cli):
         defined = {name for name, value in vars(module).items() if not name.startswith("_")
@@ -403,7 +389,7 @@ def test_a_stopped_run_keeps_the_answers_so_far(served: tuple[object, ControlCli
 
 
 def test_failed_requests_fail_the_run_and_lead_the_table(served: tuple[object, ControlClient]) -> None:
-    from emulator.cli_loadtest import verdict
+    from emulator.cli.loadtest import verdict
 
     _, template = served
     fleet = fleet_of(template, 2)
