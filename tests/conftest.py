@@ -46,7 +46,7 @@ TOY_POLE = 0.95
 
 
 def _toy_ssm(ny: int = 2, *, past_window: int = 4, gain: float = 0.5, disturbance_observer_gain: float = 0.1,
-             radiator_products: bool = False, input_min: np.ndarray | None = None,
+             input_min: np.ndarray | None = None,
              input_max: np.ndarray | None = None, model_class: type[NeuralSSM] | None = None) -> NeuralSSM:
     """A NeuralSSM set by hand to a heated toy building, one latent state per zone (latent_size = ny, so the state
     [x, w] has nx = 2 ny), in degC:
@@ -54,7 +54,7 @@ def _toy_ssm(ny: int = 2, *, past_window: int = 4, gain: float = 0.5, disturbanc
         x+ = 0.95 x + s_0 e(s_j) + 0.01 (T_amb - 2) + w,    w+ = w,    y = x + 15 degC,
 
     s = (u - input_min) / (input_max - input_min) (supply temperature first, then one flow per zone; ``e(s) = s``,
-    or the radiator flow law with ``radiator_products``), so heating off at 2 degC outside settles at 15 degC and
+    the radiator flow law at its largest k = e^3), so heating off at 2 degC outside settles at 15 degC and
     full heating adds up to 1 K a step (20 K in steady state); the integrating disturbance w is an unmodelled heat
     of w K a step per zone (B_w = I). Observer gain L = [``gain`` I; ``disturbance_observer_gain`` I]. Input limits
     default to the toy dataset's; ``model_class`` a subclass of NeuralSSM to build."""
@@ -66,7 +66,7 @@ def _toy_ssm(ny: int = 2, *, past_window: int = 4, gain: float = 0.5, disturbanc
     lo = np.array([20.0] + [0.0] * ny) if input_min is None else np.asarray(input_min, dtype=float)
     hi = np.array([70.0] + [0.2] * ny) if input_max is None else np.asarray(input_max, dtype=float)
     config = SysidConfig(latent_size=ny, past_window=past_window, horizon=4, input_hidden=(), disturbance_hidden=(),
-                         input_products=True, radiator_products=radiator_products, input_linear_terms=False)
+                         input_products=True)
     model = (model_class or NeuralSSM)(ny=ny, nu=ny + 1, nd=1, config=config)
     model.set_normalization(y_mean=np.full(ny, 20.0), y_scale=np.ones(ny), u_mean=lo, u_scale=hi - lo,
                             d_mean=np.array([2.0]), d_scale=np.array([5.0]))
@@ -74,6 +74,7 @@ def _toy_ssm(ny: int = 2, *, past_window: int = 4, gain: float = 0.5, disturbanc
     with torch.no_grad():
         model.transition.skew.zero_()  # Q = I: A = diag(s)
         model.transition.logit.fill_(float(np.log(share / (1.0 - share))))
+        model.log_radiator_k.fill_(3.0)  # e(s) = s (1 - exp(-20 / s)) / (1 - exp(-20)): s in float32 for s <= 1
         model.input_map.linear.weight.copy_(torch.eye(ny))
         model.disturbance_map[0].weight.fill_(0.05)  # per 5 K of ambient temperature
         model.output_map.weight.copy_(torch.eye(ny))
@@ -85,14 +86,14 @@ def _toy_ssm(ny: int = 2, *, past_window: int = 4, gain: float = 0.5, disturbanc
 
 @pytest.fixture(scope="session")
 def toy_ssm() -> Callable[..., NeuralSSM]:
-    """``toy_ssm(ny=2, *, past_window=4, gain=0.5, disturbance_observer_gain=0.1, radiator_products=False,
-    input_min=None, input_max=None, model_class=NeuralSSM)``: the hand-set heated toy building as a NeuralSSM
+    """``toy_ssm(ny=2, *, past_window=4, gain=0.5, disturbance_observer_gain=0.1, input_min=None,
+    input_max=None, model_class=NeuralSSM)``: the hand-set heated toy building as a NeuralSSM
     (see ``_toy_ssm``)."""
     return _toy_ssm
 
 
 def _make_policy(*, state_size: int | None = None, horizon: int = 6, ny: int = 2, nu: int = 3, nd: int = 1,
-                 hidden: tuple[int, ...] = (16, 16), seed: int = 0, output_stretch: float = 0.0) -> DPCPolicy:
+                 hidden: tuple[int, ...] = (16, 16), seed: int = 0) -> DPCPolicy:
     """A fresh policy whose state's zone temperatures are ``20 degC + state[:ny]`` (output map I, bias 20), states
     standardised with centre 0 and scale 2, zones with 20 degC and 2 K, inputs on [0, 1..2]."""
     import torch
@@ -106,13 +107,12 @@ def _make_policy(*, state_size: int | None = None, horizon: int = 6, ny: int = 2
                              output_scale=np.full(ny, 2.0), disturbance_center=np.zeros(nd),
                              disturbance_scale=np.full(nd, 5.0), input_min=np.zeros(nu),
                              input_max=np.linspace(1.0, 2.0, nu))
-    return DPCPolicy(state_size=nx, horizon=horizon, ny=ny, nu=nu, nd=nd, scaling=scaling, hidden=hidden,
-                     output_stretch=output_stretch)
+    return DPCPolicy(state_size=nx, horizon=horizon, ny=ny, nu=nu, nd=nd, scaling=scaling, hidden=hidden)
 
 
 @pytest.fixture(scope="session")
 def make_policy() -> Callable[..., DPCPolicy]:
-    """``make_policy(*, state_size=ny, horizon=6, ny=2, nu=3, nd=1, hidden=(16, 16), seed=0, output_stretch=0)``."""
+    """``make_policy(*, state_size=ny, horizon=6, ny=2, nu=3, nd=1, hidden=(16, 16), seed=0)``."""
     return _make_policy
 
 

@@ -99,8 +99,7 @@ def test_too_short_a_split_names_the_sizes(loop) -> None:
     ("closed_loop_share", 1.5, r"closed_loop_share must be in \[0, 1\], got 1.5"),
     ("closed_loop_start", -1, "closed_loop_start must be an integer >= 0, got -1"),
     ("closed_loop_pool", 0, "closed_loop_pool must be an integer >= 1, got 0"),
-    ("final_learning_rate_share", 0.0, r"final_learning_rate_share must be in \(0, 1\], got 0.0"),
-], ids=["share", "start", "pool", "final-lr"])
+], ids=["share", "start", "pool"])
 def test_config_errors(field: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         PolicyConfig(**{field: value})

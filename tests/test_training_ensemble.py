@@ -130,7 +130,7 @@ def test_members_may_differ_in_width_activation_and_scaling(served, make_policy,
                                    disturbance_center=np.array([-3.0]), disturbance_scale=np.array([2.0]),
                                    input_min=np.zeros(3), input_max=np.array([1.0, 1.5, 2.0]))
     tanh = DPCPolicy(state_size=4, horizon=6, ny=2, nu=3, nd=1, scaling=other_scaling, hidden=(16,),
-                     activation="tanh", output_stretch=0.1)
+                     activation="tanh")
     ensemble = PolicyEnsemble([make_policy(state_size=4, horizon=6, ny=2, nu=3, nd=1), wide, tanh]).eval()
     metadata = policy_metadata(ensemble, observer=observer, dataset=data, ssm_sha256="cd" * 32, training_settings={})
     _, parity = export_checked(ensemble, tmp_path / "mixed.onnx", observer=observer, metadata=metadata, samples=500)

@@ -138,16 +138,6 @@ def test_float32_graph_folds_the_normalisation_into_the_first_layer(exported, tm
     assert list(weight.dims) == [32, n_in] and n_in == policy.n_features - policy.ny  # no level feature left
 
 
-@pytest.mark.parametrize("stretch", [0.0, 0.1])
-def test_folded_graph_matches_the_unfolded_policy_with_either_output_map(exported, stretch: float,
-                                                                        tmp_path: Path) -> None:
-    data, observer = exported.data, exported.observer
-    policy = _policy(data, observer, seed=2, config=dataclasses.replace(CONFIG, output_stretch=stretch))
-    path = tmp_path / "policy.onnx"
-    export_policy(policy, path, observer=observer, metadata=_metadata(policy, observer, data))
-    assert check_parity(policy, path, observer=observer, samples=1000, seed=1) <= PARITY_TOLERANCE
-
-
 def test_float64_graph_matches_torch_in_float64(exported, tmp_path: Path) -> None:
     policy, observer, _, _, metadata = exported
     path = tmp_path / "policy64.onnx"

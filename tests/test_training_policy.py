@@ -82,27 +82,6 @@ def test_saturated_network_outputs_land_on_the_requested_bound(make_policy, rand
     torch.testing.assert_close(u, getattr(inputs, bound), atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("stretch", [0.05, 0.2])
-def test_stretched_output_map_reaches_the_bounds_exactly_at_a_finite_output(make_policy, random_inputs,
-                                                                           stretch: float) -> None:
-    policy = make_policy(output_stretch=stretch)
-    inputs = random_inputs(policy, 16)
-    lower, upper = inputs.input_lower.flatten(1), inputs.input_upper.flatten(1)
-    edge = float(np.log((1 + stretch) / stretch))  # sigmoid(edge) = (1 + e) / (1 + 2 e): the share is exactly 1
-    for z, bound in ((edge + 0.01, upper), (-edge - 0.01, lower)):
-        u = policy.controls(torch.full_like(lower, z), inputs.input_lower, inputs.input_upper).flatten(1)
-        torch.testing.assert_close(u, bound, atol=1e-6, rtol=0)  # share exactly 0 or 1; float32 rounding of the sum
-    inside = policy.controls(torch.full_like(lower, edge - 0.5), inputs.input_lower, inputs.input_upper).flatten(1)
-    assert torch.all(inside < upper) and torch.all(inside > lower)
-    plain = make_policy().controls(torch.full_like(lower, edge + 0.01), inputs.input_lower, inputs.input_upper)
-    assert torch.all(plain.flatten(1) < upper)  # the plain sigmoid stays short of the bound
-
-
-def test_output_stretch_outside_its_range_is_refused(make_policy) -> None:
-    with pytest.raises(ValueError, match=r"output_stretch must be in \[0, 0.5\], got 0.6"):
-        make_policy(output_stretch=0.6)
-
-
 def test_fresh_policy_starts_near_the_middle_of_the_bounds(make_policy, random_inputs) -> None:
     policy = make_policy()
     inputs = random_inputs(policy, 32)

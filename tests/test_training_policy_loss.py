@@ -33,44 +33,6 @@ def test_heat_proxy_is_flow_times_cp_times_positive_temperature_lift() -> None:
     torch.testing.assert_close(heat, expected)
 
 
-def test_radiator_heat_is_the_proxy_times_the_effectiveness_ntu_law() -> None:
-    # zone 0: k = 0.5 at full flow (m = m_max = 0.2 kg/s), effectiveness 1 - exp(-0.5); zone 1: a quarter of its
-    # maximum flow, NTU = 2 * 0.1 / 0.025 = 8, effectiveness ~1; a closed valve carries no heat
-    controls = torch.tensor([[[50.0, 0.2, 0.025], [50.0, 0.0, 0.1]]])
-    zones = torch.tensor([[[20.0, 30.0], [20.0, 30.0]]])
-    k, flow_max = torch.tensor([0.5, 2.0]), torch.tensor([0.2, 0.1])
-    heat = heat_delivered(controls, zones, radiators=(k, flow_max))
-    expected = torch.tensor([[[0.2 * SPECIFIC_HEAT_WATER * 30.0 * (1 - np.exp(-0.5)),
-                               0.025 * SPECIFIC_HEAT_WATER * 20.0 * (1 - np.exp(-8.0))],
-                              [0.0, 0.1 * SPECIFIC_HEAT_WATER * 20.0 * (1 - np.exp(-2.0))]]], dtype=torch.float32)
-    torch.testing.assert_close(heat, expected)
-    # never more than the proxy, and the gap grows with the flow: large flows return warm water
-    proxy = heat_delivered(controls, zones)
-    assert torch.all(heat <= proxy)
-    flows = torch.linspace(0.01, 0.2, 20)
-    share = [float(heat_delivered(torch.tensor([[[50.0, m]]]), torch.tensor([[[20.0]]]),
-                                  radiators=(k[:1], flow_max[:1])) / (m * SPECIFIC_HEAT_WATER * 30.0)) for m in flows]
-    assert all(a > b for a, b in zip(share, share[1:], strict=False))
-
-
-def test_radiator_energy_prices_the_radiators_heat_and_needs_their_constants() -> None:
-    inputs = _inputs(lower=15.0, upper=30.0)
-    controls = torch.tensor([[[45.0, 0.1], [70.0, 0.2]]])
-    result = _result(controls, torch.tensor([[[20.5], [21.0]]]), now=20.0)
-    u_min, u_max = np.array([20.0, 0.0]), np.array([70.0, 0.2])
-    terms = dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="radiator",
-                     radiator_k=torch.tensor([0.5]))
-    reference = SPECIFIC_HEAT_WATER * 0.2 * 50.0
-    heat = [0.1 * SPECIFIC_HEAT_WATER * 25.0 * (1 - np.exp(-1.0)),  # half the flow: NTU = 0.5 * 0.2 / 0.1
-            0.2 * SPECIFIC_HEAT_WATER * 49.5 * (1 - np.exp(-0.5))]
-    assert terms.as_floats()["energy"] == pytest.approx(np.mean(heat) / reference, rel=1e-5)
-    with pytest.raises(ValueError, match=r"energy='radiator' needs the radiator constants k of the SSM"):
-        dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="radiator")
-    with pytest.raises(ValueError, match=r"one radiator constant per flow input: expected shape \(1,\), got \(2,\)"):
-        dpc_loss(result, inputs, input_min=u_min, input_max=u_max, energy="radiator",
-                 radiator_k=torch.tensor([0.5, 0.5]))
-
-
 def test_heat_proxy_needs_one_flow_per_zone() -> None:
     with pytest.raises(ValueError, match=r"expected nu = ny \+ 1 = 3, got nu = 2; use energy='input'"):
         heat_delivered(torch.ones(1, 2, 2), torch.ones(1, 2, 2))
@@ -123,7 +85,7 @@ def test_input_energy_is_the_papers_squared_scaled_inputs() -> None:
 
 def test_unknown_energy_term_lists_the_valid_ones() -> None:
     with pytest.raises(ValueError,
-                       match=r"energy term 'gas' is unknown; expected one of \['heat', 'input', 'radiator'\]"):
+                       match=r"energy term 'gas' is unknown; expected one of \['heat', 'input'\]"):
         energy_term("gas")
 
 
@@ -250,26 +212,3 @@ def test_per_sample_losses_are_each_samples_own_loss_and_average_to_the_total() 
         torch.testing.assert_close(terms.per_sample[i], alone.total)
 
 
-def test_log_balance_trains_on_the_mean_log_of_the_per_sample_losses() -> None:
-    from training.config import PolicyConfig
-    from training.dpc import _training_objective
-    from training.losses import LossTerms
-
-    per_sample = torch.tensor([0.09, 99.0])
-    zero = torch.tensor(0.0)
-    terms = LossTerms(total=per_sample.mean(), energy=zero, input_rate=zero, output_violation=zero,
-                      input_violation=zero, per_sample=per_sample)
-    assert float(_training_objective(terms, PolicyConfig())) == pytest.approx(49.545)
-    balanced = _training_objective(terms, PolicyConfig(sample_balance="log", log_floor=1.0))
-    assert float(balanced) == pytest.approx((np.log(1.09) + np.log(100.0)) / 2)
-
-
-@pytest.mark.parametrize(("field", "value", "message"), [
-    ("sample_balance", "median", r"PolicyConfig.sample_balance must be one of \['mean', 'log'\], got 'median'"),
-    ("log_floor", 0.0, "PolicyConfig.log_floor must be > 0, got 0.0"),
-], ids=["unknown-balance", "zero-floor"])
-def test_sample_balance_settings_are_checked(field: str, value: object, message: str) -> None:
-    from training.config import ConfigError, PolicyConfig
-
-    with pytest.raises(ConfigError, match=message):
-        PolicyConfig(**{field: value})  # type: ignore[arg-type]

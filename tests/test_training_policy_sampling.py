@@ -100,28 +100,6 @@ def test_anchored_states_lie_near_the_first_lower_bound(indexed_dataset, random_
     assert np.abs(above[:, 0] - above[:, 1]).mean() > 0.3  # zones are anchored independently
 
 
-@pytest.mark.parametrize("reference", ["occupied_lower", "horizon_lower"])
-def test_anchor_references_reach_from_the_low_to_the_high_reference(indexed_dataset, random_ssm,
-                                                                    reference: str) -> None:
-    """'occupied_lower': from first lower + low to max(first lower, occupied lower) + high, so set-back samples
-    start up to the occupied level; 'horizon_lower': from the highest lower bound of the horizon + low."""
-    data = indexed_dataset
-    observer = StateObserver(random_ssm(data, past_window=P))
-    config = dataclasses.replace(QUIET, horizon=32, anchor_range=(-0.5, 1.0), anchor_reference=reference)
-    batch = ControlSampler(data, observer=observer, horizon=32, config=config).sample("train", 3000,
-                                                                                     rng=np.random.default_rng(6))
-    with torch.no_grad():
-        now = observer.output(batch.state).numpy()
-    lower = batch.output_lower.numpy()
-    low = (lower.max(axis=1) if reference == "horizon_lower" else lower[:, 0]) - 0.5
-    assert np.all(now >= low - 1e-3)
-    occupied_ceiling = config.occupied_lower[1] + 1.0
-    assert np.all(now <= np.maximum(lower.max(axis=1), occupied_ceiling) + 1e-3)
-    # a set-back sample (first bound below every occupied bound) may start above first lower + 1 K
-    setback = lower[:, 0] < config.occupied_lower[0] - 0.1
-    assert setback.sum() > 100 and (now[setback] - lower[:, 0][setback] > 1.0 + 1e-3).mean() > 0.3
-
-
 def test_comfort_bounds_are_ordered_and_in_the_configured_ranges(toy_dataset, toy_ssm) -> None:
     data = toy_dataset(ny=3, steps=900)
     sampler = ControlSampler(data, observer=StateObserver(toy_ssm(ny=3)), horizon=8, config=QUIET)
@@ -194,8 +172,12 @@ def test_bad_split_and_size_are_refused(toy_dataset, toy_ssm) -> None:
     ("energy_weight", float("inf"), r"PolicyConfig.energy_weight must be a finite number, got inf"),
     ("comfort_margin", "0.6", r"PolicyConfig.comfort_margin must be a finite number, got '0.6'"),
     ("activation", None, r"PolicyConfig.activation must be a string, got None"),
+    ("activation", "swish", r"PolicyConfig.activation must be one of \['gelu', 'relu', 'tanh', 'elu'\], got 'swish'"),
+    ("energy", "radiator", r"PolicyConfig.energy must be one of \['heat', 'input'\], got 'radiator'"),
+    ("ensemble", 0, r"PolicyConfig.ensemble must be an integer >= 1, got 0"),
 ], ids=["reversed-range", "zero-width", "no-updates", "negative-margin", "narrowing-too-large", "reversed-anchor",
-        "anchor-null", "hidden-bools", "noise-bool", "weight-inf", "margin-text", "activation-null"])
+        "anchor-null", "hidden-bools", "noise-bool", "weight-inf", "margin-text", "activation-null",
+        "activation-unknown", "energy-unknown", "no-ensemble"])
 def test_policy_config_names_the_bad_field(field: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         PolicyConfig(**{field: value})
@@ -209,10 +191,31 @@ def test_a_config_file_with_a_removed_option_is_refused_naming_it(field: str) ->
         config_from_mapping(PolicyConfig, {"updates": 5, field: 0.0})
 
 
-def test_unknown_anchor_reference_lists_the_choices() -> None:
-    with pytest.raises(ConfigError, match=r"anchor_reference must be one of \['first_lower', 'occupied_lower', "
-                                          r"'horizon_lower'\], got 'last'"):
-        PolicyConfig(anchor_reference="last")
+REMOVED = [(SysidConfig, "a_parametrization", "spectral", "perron_frobenius"),
+           (SysidConfig, "monotone_inputs", False, True),
+           (SysidConfig, "radiator_products", True, False),
+           (SysidConfig, "input_linear_terms", False, True),
+           (PolicyConfig, "output_stretch", 0.0, 0.1),
+           (PolicyConfig, "final_learning_rate_share", 1.0, 0.1),
+           (PolicyConfig, "sample_balance", "mean", "log"),
+           (PolicyConfig, "log_floor", 0.01, 1.0),
+           (PolicyConfig, "anchor_reference", "first_lower", "occupied_lower")]
+
+
+@pytest.mark.parametrize(("cls", "field", "former_default", "alternative"), REMOVED,
+                         ids=[row[1] for row in REMOVED])
+def test_a_removed_option_is_accepted_at_its_former_default_only(cls: type, field: str, former_default: object,
+                                                                 alternative: object) -> None:
+    """Every SSM artifact and config written before these options were removed (docs/experiments.md) holds them at
+    their default, which is what the code now always does: accepted and dropped. The alternative is refused by name."""
+    assert config_from_mapping(cls, {"seed": 3, field: former_default}) == cls(seed=3)
+    assert not hasattr(cls(), field)
+    with pytest.raises(ConfigError, match=rf"{cls.__name__}.{field} was removed \(tried and off, "
+                                          rf"docs/experiments.md\): only its former default"):
+        config_from_mapping(cls, {field: alternative})
+    if isinstance(former_default, bool):  # JSON's 0 is not false
+        with pytest.raises(ConfigError, match=rf"{field} was removed"):
+            config_from_mapping(cls, {field: int(former_default)})
 
 
 @pytest.mark.parametrize("offset", [0.0, -5.0, 9.5])
@@ -282,7 +285,7 @@ def test_observer_gain_corrects_an_unmodelled_heat_input() -> None:
     plant's measured output to a small offset."""
     window = 64
     config = SysidConfig(latent_size=4, past_window=window, horizon=4, input_hidden=(), disturbance_hidden=(),
-                         input_products=False, input_linear_terms=True, lambda_min=0.5, lambda_max=0.98)
+                         input_products=False, lambda_min=0.5, lambda_max=0.98)
     torch.manual_seed(0)
     model = NeuralSSM(ny=2, nu=2, nd=1, config=config).double().requires_grad_(False)
     f64 = torch.float64

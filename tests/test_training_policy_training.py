@@ -118,26 +118,11 @@ def test_heat_energy_needs_the_hydronic_units(toy_dataset, toy_ssm) -> None:
         train_policy(toy_ssm(ny=2), data, config=SMALL, progress=False)
 
 
-def test_unknown_energy_term_fails_before_training(toy_dataset, toy_ssm) -> None:
-    with pytest.raises(ValueError, match=r"energy term 'cost' is unknown"):
-        train_policy(toy_ssm(ny=2), toy_dataset(ny=2), config=dataclasses.replace(SMALL, energy="cost"),
-                     progress=False)
-
-
 def test_evaluation_plot_is_a_png(trained, toy_dataset, tmp_path) -> None:
     model, _, result = trained
     path = tmp_path / "evaluation.png"
     plot_evaluation(result.policy, model, result.test_inputs, path, dataset=toy_dataset(ny=2), samples=2)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
-
-
-def test_radiator_energy_trains_through_a_model_with_radiator_constants_only(toy_dataset, toy_ssm) -> None:
-    data = toy_dataset(ny=2)
-    config = dataclasses.replace(SMALL, energy="radiator", updates=60, eval_every=30)
-    result = train_policy(toy_ssm(ny=2, radiator_products=True), data, config=config, progress=False)
-    assert result.history[-1]["dev_total"] < result.history[0]["dev_total"]
-    with pytest.raises(ValueError, match=r"energy='radiator' needs an SSM with radiator constants .* has none"):
-        train_policy(toy_ssm(ny=2, radiator_products=False), data, config=config, progress=False)
 
 
 def test_input_energy_variant_trains_too(toy_dataset, toy_ssm) -> None:
@@ -146,16 +131,6 @@ def test_input_energy_variant_trains_too(toy_dataset, toy_ssm) -> None:
     result = train_policy(toy_ssm(ny=2), data, config=config, progress=False)
     assert result.history[-1]["dev_total"] < result.history[0]["dev_total"]
     assert result.test_inputs.batch_size == config.test_size
-
-
-def test_log_balance_trains_on_its_objective_and_selects_by_it(toy_dataset, toy_ssm) -> None:
-    config = dataclasses.replace(SMALL, sample_balance="log", log_floor=0.1, updates=60, eval_every=20)
-    result = train_policy(toy_ssm(ny=2), toy_dataset(ny=2), config=config, progress=False)
-    objective = [entry["dev_objective"] for entry in result.history]
-    assert objective[-1] < objective[0]
-    assert result.best_update == result.history[int(np.argmin(objective))]["update"]
-    for entry in result.history:  # the log-balance objective is below the log of the mean loss (Jensen)
-        assert entry["dev_objective"] <= np.log(entry["dev_total"] + 0.1) + 1e-6
 
 
 class _DivergingSSM(NeuralSSM):

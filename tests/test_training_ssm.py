@@ -17,17 +17,13 @@ SMALL = SysidConfig(latent_size=6, past_window=4, horizon=5, input_hidden=(8,),
 
 
 def test_public_surface() -> None:
-    assert sorted(ssm_module.__all__) == ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear",
-                                          "ObserverKernels", "Rollout", "mlp", "monotone_mlp", "window_sum"]
-    assert sorted(ssm_module.A_PARAMETRIZATIONS) == ["perron_frobenius", "spectral"]
+    assert sorted(ssm_module.__all__) == ["InputMap", "NeuralSSM", "ObserverKernels", "Rollout", "mlp", "window_sum"]
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
-@pytest.mark.parametrize("parametrization", ["spectral", "perron_frobenius"])
 @pytest.mark.parametrize("seed", range(5))
-def test_eigenvalues_stay_in_band_for_random_parameters(parametrization: str, seed: int, dtype) -> None:
-    config = SysidConfig(latent_size=12, a_parametrization=parametrization, monotone_inputs=False, lambda_min=0.3,
-                         lambda_max=0.97)
+def test_eigenvalues_stay_in_band_for_random_parameters(seed: int, dtype) -> None:
+    config = SysidConfig(latent_size=12, lambda_min=0.3, lambda_max=0.97)
     torch.manual_seed(seed)
     model = NeuralSSM(ny=3, nu=2, nd=1, config=config).to(dtype)
     with torch.no_grad():
@@ -37,34 +33,8 @@ def test_eigenvalues_stay_in_band_for_random_parameters(parametrization: str, se
     radius = model.spectral_radius()
     eig = model.eigenvalues()
     assert 0.3 - tol <= radius <= 0.97 + tol
-    if parametrization == "spectral":  # every eigenvalue is real and inside the band
-        np.testing.assert_allclose(eig.imag, 0.0, atol=tol)
-        assert eig.real.min() >= 0.3 - tol and eig.real.max() <= 0.97 + tol
-    else:  # non-negative with row sums in the band
-        a = model.transition_matrix().detach().double().numpy()
-        assert a.min() >= 0.0
-        assert np.all((a.sum(1) >= 0.3 - tol) & (a.sum(1) <= 0.97 + tol))
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_monotone_input_path_only_warms_for_random_parameters(seed: int) -> None:
-    """A >= 0, f_u non-decreasing, C >= 0: raising any input never lowers any output at any step."""
-    torch.manual_seed(seed)
-    config = SysidConfig(latent_size=10, past_window=4, horizon=12, a_parametrization="perron_frobenius",
-                         monotone_inputs=True)
-    model = NeuralSSM(ny=3, nu=4, nd=2, config=config)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.add_(torch.randn_like(p) * 2.0)
-    past = (20 + torch.randn(8, 4, 3), torch.randn(8, 4, 4), torch.randn(8, 4, 2))
-    d = torch.randn(8, 12, 2)
-    u = torch.randn(8, 12, 4)
-    base = model(*past, u, d)
-    for j in range(4):
-        more = u.clone()
-        more[:, :, j] += torch.rand(8, 12)  # raise input j by a random non-negative amount at every step
-        assert torch.all(model(*past, more, d) - base >= -1e-5)
-    assert model.transition_matrix().min() >= 0 and model.output_map.weight.min() >= 0
+    np.testing.assert_allclose(eig.imag, 0.0, atol=tol)  # every eigenvalue is real and inside the band
+    assert eig.real.min() >= 0.3 - tol and eig.real.max() <= 0.97 + tol
 
 
 def test_forward_is_observe_then_steps_then_output() -> None:
@@ -116,7 +86,7 @@ def test_observer_with_past_inputs_gives_the_exact_state_of_a_noiseless_plant() 
     alone cannot tell its state, the window of inputs and disturbances through the model's dynamics does (the
     start error decays as F^P, here below 0.8^200)."""
     config = SysidConfig(latent_size=4, past_window=200, horizon=4, input_hidden=(), lambda_min=0.3,
-                         lambda_max=0.8, input_products=False, input_linear_terms=True)
+                         lambda_max=0.8, input_products=False)
     torch.manual_seed(4)
     model = NeuralSSM(ny=2, nu=2, nd=1, config=config).double()
     f64 = torch.float64
@@ -138,8 +108,7 @@ def test_linear_model_matches_exact_linear_system() -> None:
     """With linear maps the model is x+ = A x + B_w w + B u + E d (centred), w+ = w, y = C x + c: compare to the
     closed form."""
     config = SysidConfig(latent_size=3, past_window=2, horizon=6, input_hidden=(),
-                         disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95, monotone_inputs=False,
-                         input_products=False, input_linear_terms=True)
+                         disturbance_hidden=(), lambda_min=0.1, lambda_max=0.95, input_products=False)
     torch.manual_seed(1)
     model = NeuralSSM(ny=2, nu=1, nd=1, config=config).double()
     with torch.no_grad():
@@ -221,15 +190,12 @@ def test_default_observer_is_a_gain_not_a_network() -> None:
 
 @pytest.mark.parametrize(("field", "value", "message"), [
     ("lambda_max", 1.0, "0 <= lambda_min < lambda_max < 1"),
-    ("a_parametrization", "free", "must be one of ['perron_frobenius', 'spectral'], got 'free'"),
-    ("monotone_inputs", True, "monotone_inputs=True needs a_parametrization='perron_frobenius'"),
     ("horizon", 0, "SysidConfig.horizon must be an integer >= 1, got 0"),
     ("input_hidden", [8], "SysidConfig.input_hidden must be a tuple of integers (a list in JSON), got [8]"),
     ("learning_rate", "0.01", "SysidConfig.learning_rate must be a finite number, got '0.01'"),
     ("contribution_bound", True, "SysidConfig.contribution_bound must be a finite number, got True"),
     ("lambda_max", float("inf"), "SysidConfig.lambda_max must be a finite number, got inf"),
-], ids=["unstable-band", "parametrization", "monotone-needs-pf", "horizon", "hidden-list", "rate-text",
-                      "bound-bool", "lambda-inf"])
+], ids=["unstable-band", "horizon", "hidden-list", "rate-text", "bound-bool", "lambda-inf"])
 def test_config_errors(field: str, value, message: str) -> None:
     with pytest.raises(ConfigError) as info:
         SysidConfig(**{field: value})
@@ -238,9 +204,8 @@ def test_config_errors(field: str, value, message: str) -> None:
 
 def test_radiator_products_follow_the_effectiveness_flow_law() -> None:
     """s_0 * e(s_j), e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)): zero without flow or supply, one at the maximum,
-    concave and increasing in the flow; without the linear terms only the nu - 1 products remain."""
-    config = dataclasses.replace(SMALL, radiator_products=True, input_linear_terms=False)
-    model = NeuralSSM(ny=2, nu=3, nd=1, config=config).double()  # k starts at 0.5
+    concave and increasing in the flow; f_u sees only the nu - 1 products."""
+    model = NeuralSSM(ny=2, nu=3, nd=1, config=SMALL).double()  # k starts at 0.5
     flows = torch.tensor([0.0, 0.1, 0.25, 0.5, 0.75, 1.0], dtype=torch.float64)
     u = torch.stack([torch.ones_like(flows), flows, flows], dim=-1)  # scale 1, mean 0: s = u
     features = model.input_features(u).detach()
@@ -256,9 +221,8 @@ def test_radiator_products_follow_the_effectiveness_flow_law() -> None:
     at_rest = torch.tensor([[1.0, 0.0, 1e-7]], dtype=torch.float64, requires_grad=True)  # no flow, a trickle
     model.input_features(at_rest).sum().backward()
     assert torch.isfinite(at_rest.grad).all() and torch.isfinite(model.log_radiator_k.grad).all()
-    plain = NeuralSSM(ny=2, nu=3, nd=1, config=dataclasses.replace(SMALL, radiator_products=False,
-                                                                   input_linear_terms=True))
-    assert plain.log_radiator_k is None and plain.input_features(u.float()).shape == (6, 5)
+    plain = NeuralSSM(ny=2, nu=3, nd=1, config=dataclasses.replace(SMALL, input_products=False))
+    assert plain.log_radiator_k is None and plain.input_features(u.float()).shape == (6, 3)
     assert plain.radiator_constants() is None
     torch.testing.assert_close(model.radiator_constants(), torch.full((2,), 0.5, dtype=torch.float64))
 

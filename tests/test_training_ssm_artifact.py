@@ -106,6 +106,33 @@ def test_an_artifact_of_format_version_1_is_refused_with_what_to_do(saved) -> No
         load_ssm(directory)
 
 
+REMOVED_SYSID_FIELDS = {"a_parametrization": "spectral", "monotone_inputs": False, "radiator_products": True,
+                        "input_linear_terms": False}
+"""SysidConfig fields removed after format version 2 was introduced (docs/experiments.md), as every artifact of
+the default settings written before holds them in config.json's "sysid"."""
+
+
+def test_an_artifact_written_before_options_were_removed_loads_and_predicts_alike(saved) -> None:
+    """An artifact of the default settings from before the removal (the removed fields at their defaults, which the
+    code now always does) loads to the same model; one identified with a removed alternative is refused by name."""
+    directory, model, dataset, digest = saved
+    config = json.loads((directory / "config.json").read_text())
+    assert not set(REMOVED_SYSID_FIELDS) & set(config["sysid"])  # written without them now
+    old = config | {"sysid": config["sysid"] | REMOVED_SYSID_FIELDS}
+    (directory / "config.json").write_text(json.dumps(old))
+    artifact = load_ssm(directory)
+    w = make_windows(dataset, "test", past_window=6, horizon=4)
+    args = tuple(torch.from_numpy(a) for a in (w.y_past, w.u_past, w.d_past, w.u, w.d))
+    with torch.no_grad():
+        torch.testing.assert_close(artifact.model(*args), model.eval()(*args), rtol=0, atol=0)
+    assert artifact.sysid_config == CONFIG and artifact.sha256 == digest
+    for field, value in (("monotone_inputs", True), ("a_parametrization", "perron_frobenius")):
+        (directory / "config.json").write_text(json.dumps(old | {"sysid": old["sysid"] | {field: value}}))
+        with pytest.raises(ArtifactError, match=rf"config.json does not describe a model: SysidConfig.{field} was "
+                                                rf"removed \(tried and off, docs/experiments.md\)"):
+            load_ssm(directory)
+
+
 def test_failed_save_leaves_the_existing_artifact_whole(saved) -> None:
     """Files are written into a staging directory and moved into place together: a save that fails half-way
     (here in the plot) keeps the previous artifact loadable and leaves no staging directory behind."""

@@ -325,7 +325,7 @@ def test_a_linear_plant_identified_from_its_own_data_recovers_its_step_responses
     from training.evaluation import ssm_gains
 
     structure = SysidConfig(latent_size=3, past_window=200, horizon=96, input_hidden=(), input_products=False,
-                            input_linear_terms=True, lambda_min=0.5, lambda_max=0.95, gain_sign_weight=0.0,
+                            lambda_min=0.5, lambda_max=0.95, gain_sign_weight=0.0,
                             contribution_weight=0.0, smoothness_weight=0.0, epochs=40, patience=40, batch_size=32,
                             learning_rate=1e-2, threads=1)
     torch.manual_seed(11)

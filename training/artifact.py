@@ -198,7 +198,7 @@ def load_ssm(directory: Path) -> SSMArtifact:
         raise ArtifactError(f"SSM artifact {directory}: {DATA_FILE} is not the dataset these weights were "
                             f"identified from (its sha256 differs from config.json's data_sha256)")
     try:
-        # artifacts written before the radiator features existed used plain products next to the scaled inputs
+        # a field since removed from SysidConfig is accepted at the value the code now always behaves as
         sysid = config_from_mapping(SysidConfig, config["sysid"])
         model = NeuralSSM(ny=config["ny"], nu=config["nu"], nd=config["nd"], config=sysid)
     except (ValueError, TypeError) as error:

@@ -23,7 +23,7 @@ HELP = "Identify the neural state-space model from a dataset; write weights, con
 _OVERRIDES: dict[str, str] = {
     "latent_size": "latent_size", "horizon": "horizon", "window": "past_window", "epochs": "epochs",
     "seed": "seed", "batch_size": "batch_size", "learning_rate": "learning_rate", "threads": "threads",
-    "max_minutes": "max_minutes", "a_parametrization": "a_parametrization",
+    "max_minutes": "max_minutes",
 }
 
 
@@ -42,8 +42,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--learning-rate", type=float, help=f"Adam learning rate (default {defaults.learning_rate})")
     parser.add_argument("--threads", type=int, help=f"torch threads (default {defaults.threads})")
     parser.add_argument("--max-minutes", type=float, help=f"training time budget (default {defaults.max_minutes})")
-    parser.add_argument("--a-parametrization", choices=("spectral", "perron_frobenius"),
-                        help=f"stable parametrisation of A (default {defaults.a_parametrization})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

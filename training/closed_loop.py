@@ -49,8 +49,8 @@ def closed_loop_states(policy: DPCPolicy, model: StateSpaceModel, sampler: Contr
     dataset = sampler.dataset
     t0 = rng.choice(rollout_starts(sampler, split, steps=steps), size=size)
     rows = t0[:, None] + np.arange(steps + horizon)[None, :]
-    lower, upper, occupied_lower = sampler.comfort_bounds(sampler.hours_of(rows + 1), rng)  # for y at rows + 1
-    x = sampler.states(t0, lower, occupied_lower, rng)
+    lower, upper = sampler.comfort_bounds(sampler.hours_of(rows + 1), rng)  # for y at rows + 1
+    x = sampler.states(t0, lower, rng)
     input_lower, input_upper = sampler.input_bounds(size, rng)
     d = torch.as_tensor(dataset.d[rows], dtype=torch.float32)
     lower_t, upper_t = (torch.as_tensor(a, dtype=torch.float32) for a in (lower, upper))

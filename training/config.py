@@ -11,10 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-ANCHOR_REFERENCES: tuple[str, ...] = ("first_lower", "occupied_lower", "horizon_lower")
-"""The choices of ``PolicyConfig.anchor_reference`` (see there and ``training.sampling``)."""
-SAMPLE_BALANCES: tuple[str, ...] = ("mean", "log")
-"""The choices of ``PolicyConfig.sample_balance`` (see there and ``training.dpc``)."""
+from training.losses import ENERGY_TERMS
+from training.policy import ACTIVATIONS
 
 __all__ = ["ConfigError", "PolicyConfig", "SysidConfig", "config_from_mapping", "is_finite_number",
            "load_config_json"]
@@ -87,26 +85,12 @@ class SysidConfig:
     disturbance_hidden: tuple[int, ...] = ()
     """Hidden layer widths of the disturbance map f_d (nd -> nx); empty tuple = linear (the default: it extrapolates
     to ambient temperatures outside the training range, where an MLP did worse on the dev split)."""
-    a_parametrization: str = "spectral"
-    """How A is kept stable: 'spectral' (A = Q diag(s) Q^T, every eigenvalue in the band) or 'perron_frobenius'
-    (non-negative A with row sums in the band, so the spectral radius is in the band)."""
-    monotone_inputs: bool = False
-    """Sign the input path like heating: f_u non-decreasing in every input (non-negative weights, tanh) and C >= 0;
-    with the non-negative A of 'perron_frobenius' every input then raises every output. Needs 'perron_frobenius';
-    turn off for inputs that cool."""
     input_products: bool = True
-    """Append s_0 * s_j (j >= 1) to f_u's inputs, s = input scaled to [0, 1] on its actuator range: for hydronic
-    heating (supply temperature first, then one flow per zone, docs/contracts.md) the heat is ~ flow x supply."""
-    radiator_products: bool = True
-    """With ``input_products``: shape each product like a radiator's heat, ``s_0 * e_j(s_j)`` with the
-    effectiveness-NTU flow law ``e(s) = s (1 - exp(-k / s)) / (1 - exp(-k))`` (heat saturates with flow; k > 0
-    learnt per zone, k = UA / (m_max c_p)), instead of ``s_0 * s_j``. On the built-in house this, with
-    ``input_linear_terms=False``, cut the 32-step MAE from 0.330 to 0.287 K and brought the 8-hour responses to
-    supply temperature, flows and heating off from 0.5-1.8x the plant's to 0.67-1.02x (docs/training.md)."""
-    input_linear_terms: bool = False
-    """With ``input_products``: give f_u the scaled inputs s themselves besides the products; False = heat enters
-    only through the products (no heat without both supply temperature and flow, as in a hydronic radiator).
-    Without ``input_products`` f_u always sees s."""
+    """f_u sees the radiator products ``s_0 e_j(s_j)`` (j >= 1) of the inputs s scaled to [0, 1] on their actuator
+    range: supply temperature times the effectiveness-NTU flow law ``e(s) = s (1 - exp(-k / s)) / (1 - exp(-k))``
+    of each zone's flow (k > 0 learnt per zone, k = UA / (m_max c_p)), so there is no heat without both supply
+    temperature and flow. Needs the hydronic inputs (supply temperature first, then one flow per zone,
+    docs/contracts.md); False: f_u sees s itself, for other actuators (say heaters in W)."""
     lambda_min: float = 0.5
     """Lower end of the eigenvalue band of A (per step, 0 <= lambda_min < lambda_max)."""
     lambda_max: float = 0.9995
@@ -119,8 +103,7 @@ class SysidConfig:
     """Weight of the penalty on the mean squared latent change |x_{t+1} - x_t|^2 (normalised units)."""
     gain_sign_weight: float = 10.0
     """Weight of the penalty on negative linearised step-response gains from the inputs to the outputs after N and
-    4N steps and in steady state (heating must not cool a zone); unused with ``monotone_inputs``, which rules them
-    out by construction."""
+    4N steps and in steady state (heating must not cool a zone)."""
     gain_samples: int = 16
     """Input vectors per batch at which the gain-sign penalty linearises f_u."""
     observer_weight: float = 1.0
@@ -153,22 +136,11 @@ class SysidConfig:
         positive_ints = ("latent_size", "past_window", "horizon", "epochs", "batch_size", "patience",
                          "window_stride", "arx_lags", "threads", "gain_samples")
         for name in positive_ints:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ConfigError(f"SysidConfig.{name} must be an integer >= 1, got {value!r}")
+            if getattr(self, name) < 1:
+                raise ConfigError(f"SysidConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
         for name in ("input_hidden", "disturbance_hidden"):
-            value = getattr(self, name)
-            if not isinstance(value, tuple) or not all(isinstance(v, int) and v >= 1 for v in value):
-                raise ConfigError(f"SysidConfig.{name} must be a tuple of integers >= 1, got {value!r}")
-        if self.a_parametrization not in ("spectral", "perron_frobenius"):
-            raise ConfigError(f"SysidConfig.a_parametrization must be one of ['perron_frobenius', 'spectral'], "
-                              f"got {self.a_parametrization!r}")
-        for name in ("monotone_inputs", "input_products", "radiator_products", "input_linear_terms"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"SysidConfig.{name} must be a bool, got {getattr(self, name)!r}")
-        if self.monotone_inputs and self.a_parametrization != "perron_frobenius":
-            raise ConfigError(f"SysidConfig.monotone_inputs=True needs a_parametrization='perron_frobenius' (A >= 0),"
-                              f" got {self.a_parametrization!r}")
+            if not all(v >= 1 for v in getattr(self, name)):
+                raise ConfigError(f"SysidConfig.{name} must be a tuple of integers >= 1, got {getattr(self, name)!r}")
         if not 0.0 <= self.lambda_min < self.lambda_max < 1.0:
             raise ConfigError(f"SysidConfig.lambda_min/lambda_max must satisfy 0 <= lambda_min < lambda_max < 1, "
                               f"got {self.lambda_min}, {self.lambda_max}")
@@ -185,16 +157,38 @@ class SysidConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
 
+_REMOVED_FIELDS: dict[str, dict[str, Any]] = {
+    "SysidConfig": {"a_parametrization": "spectral", "monotone_inputs": False, "radiator_products": True,
+                    "input_linear_terms": False},
+    "PolicyConfig": {"output_stretch": 0.0, "final_learning_rate_share": 1.0, "sample_balance": "mean",
+                     "log_floor": 0.01, "anchor_reference": "first_lower"},
+}
+"""Config class name -> fields removed from it (tried and off, docs/experiments.md) -> the value the code always
+behaves as now, their former default. Every SSM artifact and config JSON written before the removal holds them;
+:func:`config_from_mapping` accepts a removed field at that value (and drops it) and refuses any other."""
+
+
+def _is_value(value: Any, kept: Any) -> bool:
+    """``value`` is ``kept`` as JSON would hold it (1 and 1.0 alike, but a boolean is not a number)."""
+    return isinstance(value, bool) == isinstance(kept, bool) and value == kept
+
+
 def config_from_mapping(cls: type, values: Mapping[str, Any]) -> Any:
     """Build the frozen dataclass ``cls`` from a mapping (e.g. parsed JSON); lists become tuples.
 
-    Raises :class:`ConfigError` naming an unknown field.
+    Raises :class:`ConfigError` naming an unknown field, or a removed one (:data:`_REMOVED_FIELDS`) at another value
+    than the one the code now always behaves as.
     """
+    removed = _REMOVED_FIELDS.get(cls.__name__, {})
+    for name in sorted(set(values) & set(removed)):
+        if not _is_value(values[name], removed[name]):
+            raise ConfigError(f"{cls.__name__}.{name} was removed (tried and off, docs/experiments.md): only its "
+                              f"former default {removed[name]!r} is accepted, got {values[name]!r:.80}")
     fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - fields)
+    unknown = sorted(set(values) - fields - set(removed))
     if unknown:
         raise ConfigError(f"{cls.__name__} has no fields {unknown}; expected a subset of {sorted(fields)}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k not in removed})
 
 
 def load_config_json(cls: type, path: Path) -> Any:
@@ -219,18 +213,12 @@ class PolicyConfig:
     """Hidden layer widths of the policy MLP (the paper: 4 x 100)."""
     activation: str = "gelu"
     """Hidden activation, one of ``training.policy.ACTIVATIONS``."""
-    output_stretch: float = 0.0
-    """e in [0, 0.5] of the output map ``clip((1 + 2 e) sigmoid(z) - e, 0, 1)`` between the input bounds
-    (``training.policy.DPCPolicy``): 0 is the plain sigmoid, > 0 lets the policy reach a bound exactly."""
     updates: int = 1000
     """Number of Adam updates (gradient steps)."""
     batch_size: int = 256
     """Samples of D_ctrl per update, drawn fresh from the train split each update."""
     learning_rate: float = 1e-3
-    """Adam learning rate (at the first update)."""
-    final_learning_rate_share: float = 1.0
-    """Cosine decay of the learning rate over the updates down to ``learning_rate`` x this share (in (0, 1];
-    1 = constant)."""
+    """Adam learning rate (constant)."""
     seed: int = 0
     """Seed of the policy initialisation and of every D_ctrl draw."""
     ensemble: int = 1
@@ -248,10 +236,8 @@ class PolicyConfig:
     """Samples in the fixed test set (dataset's test split) of the nominal evaluation."""
     energy: str = "heat"
     """Energy term, one of ``training.losses.ENERGY_TERMS``: 'heat' (delivered heat proxy sum_i m_i c_p
-    (T_supply - y_i)^+, relative to the largest deliverable heat; needs u = [T_supply, m_1..m_ny]), 'radiator' (the
-    same times each radiator's effectiveness 1 - exp(-k_i m_max_i / m_i) with the SSM's learnt k_i: the heat
-    the radiators deliver; needs an SSM identified with ``radiator_products``) or 'input' (the paper's squared
-    inputs, each scaled to its actuator range)."""
+    (T_supply - y_i)^+, relative to the largest deliverable heat; needs u = [T_supply, m_1..m_ny]) or 'input' (the
+    paper's squared inputs, each scaled to its actuator range: for other actuators)."""
     energy_weight: float = 1.0
     """Q_umin, weight of the energy term."""
     rate_weight: float = 0.1
@@ -264,15 +250,6 @@ class PolicyConfig:
     """Constraint back-off, K: training penalises leaving [lower + margin, upper - margin] (capped at a third of
     the band), so that plant-model mismatch does not take the real building out of [lower, upper]. On the
     built-in house 0.6 K cut the closed-loop discomfort about 5x against 0.3 K for about 6 % more energy."""
-    sample_balance: str = "mean"
-    """How a batch's per-sample losses L_i make the training objective, one of ``SAMPLE_BALANCES``: 'mean' (their
-    mean, the paper's) or 'log' (the mean of ``log(L_i + log_floor)``: each sample's gradient is divided by its own
-    loss, so that the many cheap samples, a zone inside its band that should coast, are not drowned by the few
-    expensive ones, a zone far below a band it cannot reach; every sample's own optimum is unchanged, only how
-    the network's capacity is shared between samples). Dev selection uses the same objective."""
-    log_floor: float = 0.01
-    """'log' balance: added to each sample's loss before the logarithm (the scale below which samples count as
-    solved), in the loss's units."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the past outputs of the sampled windows, K (it reaches the
     state through the observer)."""
@@ -290,15 +267,8 @@ class PolicyConfig:
     closed_loop_start: int = 200
     """First update that uses on-policy states (the untrained policy's states teach little)."""
     anchor_range: tuple[float, float] = (0.0, 3.0)
-    """Range of the current zone temperature of an anchored sample relative to the references of
-    ``anchor_reference``, K: from ``low reference + anchor_range[0]`` to ``high reference + anchor_range[1]``."""
-    anchor_reference: str = "first_lower"
-    """What anchored windows are placed relative to, one of ``ANCHOR_REFERENCES`` (low reference / high reference):
-    'first_lower' (the lower bound of the first predicted step, both ends), 'occupied_lower' (first lower / the
-    higher of it and the zone's occupied lower bound: during a set-back the closed loop's zones are still near the
-    occupied level, several K above the set-back bound) or 'horizon_lower' (the highest lower bound over the
-    horizon / the higher of it and the occupied lower bound: a zone starts near the band it will have to meet, so
-    that samples are feasible and hopeless violations do not dominate the loss)."""
+    """Range of the current zone temperature of a sample relative to the lower comfort bound of its first predicted
+    step, K."""
     occupied_lower: tuple[float, float] = (19.5, 22.5)
     """Range of the lower comfort bound while occupied, degC."""
     occupied_width: tuple[float, float] = (1.5, 5.0)
@@ -317,15 +287,15 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         _check_field_types(self)
         positive_ints = ("horizon", "updates", "batch_size", "threads", "eval_every", "dev_size", "test_size",
-                         "closed_loop_steps", "closed_loop_pool", "closed_loop_refresh")
+                         "closed_loop_steps", "closed_loop_pool", "closed_loop_refresh", "ensemble")
         for name in positive_ints:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ConfigError(f"PolicyConfig.{name} must be an integer >= 1, got {value!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
-            raise ConfigError(f"PolicyConfig.seed must be an integer, got {self.seed!r}")
-        if not isinstance(self.hidden, tuple) or not all(isinstance(v, int) and v >= 1 for v in self.hidden):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"PolicyConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if not all(v >= 1 for v in self.hidden):
             raise ConfigError(f"PolicyConfig.hidden must be a tuple of integers >= 1, got {self.hidden!r}")
+        for name, choices in (("activation", ACTIVATIONS), ("energy", ENERGY_TERMS)):
+            if getattr(self, name) not in choices:
+                raise ConfigError(f"PolicyConfig.{name} must be one of {list(choices)}, got {getattr(self, name)!r}")
         if not self.learning_rate > 0:
             raise ConfigError(f"PolicyConfig.learning_rate must be > 0, got {self.learning_rate!r}")
         nonnegative = ("energy_weight", "rate_weight", "output_weight", "input_weight", "comfort_margin",
@@ -335,31 +305,15 @@ class PolicyConfig:
                 raise ConfigError(f"PolicyConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("occupied_lower", "occupied_width", "unoccupied_lower", "unoccupied_width", "anchor_range"):
             value = getattr(self, name)
-            if not (isinstance(value, tuple) and len(value) == 2 and value[0] <= value[1]):
+            if not value[0] <= value[1]:
                 raise ConfigError(f"PolicyConfig.{name} must be a (low, high) pair with low <= high, got {value!r}")
         for name in ("occupied_width", "unoccupied_width"):
             if not getattr(self, name)[0] > 0:
                 raise ConfigError(f"PolicyConfig.{name} must be positive, got {getattr(self, name)!r}")
-        if self.sample_balance not in SAMPLE_BALANCES:
-            raise ConfigError(f"PolicyConfig.sample_balance must be one of {list(SAMPLE_BALANCES)}, "
-                              f"got {self.sample_balance!r}")
-        if not (isinstance(self.log_floor, int | float) and self.log_floor > 0):
-            raise ConfigError(f"PolicyConfig.log_floor must be > 0, got {self.log_floor!r}")
-        if self.anchor_reference not in ANCHOR_REFERENCES:
-            raise ConfigError(f"PolicyConfig.anchor_reference must be one of {list(ANCHOR_REFERENCES)}, "
-                              f"got {self.anchor_reference!r}")
         if not 0.0 <= self.closed_loop_share <= 1.0:
             raise ConfigError(f"PolicyConfig.closed_loop_share must be in [0, 1], got {self.closed_loop_share!r}")
-        if (not isinstance(self.closed_loop_start, int) or isinstance(self.closed_loop_start, bool)
-                or self.closed_loop_start < 0):
+        if self.closed_loop_start < 0:
             raise ConfigError(f"PolicyConfig.closed_loop_start must be an integer >= 0, got {self.closed_loop_start!r}")
-        if not isinstance(self.ensemble, int) or isinstance(self.ensemble, bool) or self.ensemble < 1:
-            raise ConfigError(f"PolicyConfig.ensemble must be an integer >= 1, got {self.ensemble!r}")
-        if not isinstance(self.output_stretch, int | float) or not 0.0 <= self.output_stretch <= 0.5:
-            raise ConfigError(f"PolicyConfig.output_stretch must be in [0, 0.5], got {self.output_stretch!r}")
-        if not 0.0 < self.final_learning_rate_share <= 1.0:
-            raise ConfigError(f"PolicyConfig.final_learning_rate_share must be in (0, 1], got "
-                              f"{self.final_learning_rate_share!r}")
         if not 0.0 <= self.full_input_range_share <= 1.0:
             raise ConfigError(
                 f"PolicyConfig.full_input_range_share must be in [0, 1], got {self.full_input_range_share}")

@@ -20,7 +20,7 @@ from training.closed_loop import closed_loop_states, rollout_starts
 from training.config import PolicyConfig
 from training.data import Dataset, hydronic_layout_problem, valid_rows, window_starts
 from training.ensemble import PolicyEnsemble
-from training.losses import LossTerms, dpc_loss, energy_term, heat_delivered
+from training.losses import LossTerms, dpc_loss, heat_delivered
 from training.observer import StateObserver
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
 from training.rollout import Rollout, StateSpaceModel, rollout
@@ -68,8 +68,7 @@ def build_policy(dataset: Dataset, *, sampler: ControlSampler, config: PolicyCon
                                        output_map=output_map, output_bias=output_bias,
                                        input_min=dataset.input_min, input_max=dataset.input_max)
     return DPCPolicy(state_size=observer.nx, horizon=config.horizon, ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
-                     scaling=scaling, hidden=config.hidden, activation=config.activation,
-                     output_stretch=config.output_stretch)
+                     scaling=scaling, hidden=config.hidden, activation=config.activation)
 
 
 def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs, *, dataset: Dataset,
@@ -79,22 +78,8 @@ def policy_loss(policy: DPCPolicy, model: StateSpaceModel, inputs: PolicyInputs,
     terms = dpc_loss(result, inputs, input_min=dataset.input_min, input_max=dataset.input_max,
                      energy=config.energy, energy_weight=config.energy_weight, rate_weight=config.rate_weight,
                      output_weight=config.output_weight, input_weight=config.input_weight,
-                     comfort_margin=config.comfort_margin,
-                     radiator_k=_radiator_k(model) if config.energy == "radiator" else None)
+                     comfort_margin=config.comfort_margin)
     return terms, result
-
-
-def _radiator_k(model: StateSpaceModel) -> torch.Tensor | None:
-    """The model's radiator constants (``NeuralSSM.radiator_constants``), None if it has none."""
-    constants = getattr(model, "radiator_constants", None)
-    return None if constants is None else constants()
-
-
-def _training_objective(terms: LossTerms, config: PolicyConfig) -> torch.Tensor:
-    """The scalar a policy is trained on: the mean loss, or the mean log-loss (``PolicyConfig.sample_balance``)."""
-    if config.sample_balance == "log":
-        return torch.log(terms.per_sample + config.log_floor).mean()
-    return terms.total
 
 
 def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, progress: bool = True,
@@ -106,14 +91,10 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
     the best dev weights are kept. ``label`` names the progress bar; ``observer`` defaults to the model's
     (:class:`training.observer.StateObserver`; pass one to share it between the members of an ensemble).
     """
-    energy_term(config.energy)  # fail before any work on an unknown energy term
-    layout = hydronic_layout_problem(dataset) if config.energy in ("heat", "radiator") else None
+    layout = hydronic_layout_problem(dataset) if config.energy == "heat" else None
     if layout is not None:
         raise ValueError(f"PolicyConfig.energy={config.energy!r} needs inputs [supply temperature, one flow per "
                          f"zone]: {layout}; use energy='input'")
-    if config.energy == "radiator" and _radiator_k(model) is None:
-        raise ValueError("PolicyConfig.energy='radiator' needs an SSM with radiator constants (identified with "
-                         "SysidConfig.radiator_products=True); this model has none; use energy='heat'")
     model.eval()
     model.requires_grad_(False)
     torch.set_num_threads(config.threads)
@@ -125,13 +106,10 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
     dev = sampler.sample("dev", config.dev_size, rng=np.random.default_rng([config.seed, 1]))
     test = sampler.sample("test", config.test_size, rng=np.random.default_rng([config.seed, 2]))
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
-        optimizer, T_max=config.updates, eta_min=config.learning_rate * config.final_learning_rate_share)
 
     def dev_terms() -> dict[str, float]:
         with torch.no_grad():
-            terms = policy_loss(policy, model, dev, dataset=dataset, config=config)[0]
-            return {**terms.as_floats(), "objective": float(_training_objective(terms, config))}
+            return policy_loss(policy, model, dev, dataset=dataset, config=config)[0].as_floats()
 
     on_policy = round(config.closed_loop_share * config.batch_size)
     if on_policy and config.closed_loop_start < config.updates:  # fail before any work if the split is too short
@@ -154,7 +132,7 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
             return PolicyInputs(*states)
         return PolicyInputs(*(torch.cat([a, b]) for a, b in zip(states, synthetic, strict=True)))
 
-    best = dev_terms()["objective"]
+    best = dev_terms()["total"]
     best_state, best_update = copy.deepcopy(policy.state_dict()), 0
     history: list[dict[str, float | None]] = [{"update": 0, "train_loss": None,
                                         **{f"dev_{k}": v for k, v in dev_terms().items()}}]
@@ -163,7 +141,7 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
     bar = tqdm(range(1, config.updates + 1), desc=label, unit="update", disable=not progress)
     for update in bar:
         terms, _ = policy_loss(policy, model, draw(update), dataset=dataset, config=config)
-        objective = _training_objective(terms, config)
+        objective = terms.total
         if not torch.isfinite(objective):
             raise FloatingPointError(f"DPC loss is not finite at update {update} ({terms.as_floats()}): the SSM's "
                                      f"predictions diverge for these inputs (check the artifact's metrics), or the "
@@ -171,16 +149,15 @@ def train_policy(model: nn.Module, dataset: Dataset, *, config: PolicyConfig, pr
         optimizer.zero_grad(set_to_none=True)
         objective.backward()
         optimizer.step()
-        schedule.step()
         running.append(float(objective.detach()))
         if update % config.eval_every == 0 or update == config.updates:
             dev_now = dev_terms()
             history.append({"update": update, "train_loss": float(np.mean(running)),
                             **{f"dev_{k}": v for k, v in dev_now.items()}})
             running = []
-            if dev_now["objective"] < best:
-                best, best_state, best_update = dev_now["objective"], copy.deepcopy(policy.state_dict()), update
-            bar.set_postfix(train=f"{history[-1]['train_loss']:.4g}", dev=f"{dev_now['objective']:.4g}")
+            if dev_now["total"] < best:
+                best, best_state, best_update = dev_now["total"], copy.deepcopy(policy.state_dict()), update
+            bar.set_postfix(train=f"{history[-1]['train_loss']:.4g}", dev=f"{dev_now['total']:.4g}")
     seconds = time.perf_counter() - started
     policy.load_state_dict(best_state)
     policy.eval()

@@ -16,8 +16,8 @@ writes float32 and falls back to float64 when the float32 graph misses the toler
 ``metadata_props`` are written with :func:`service.model_contract.encode_metadata`, which validates them.
 :func:`check_parity` compares onnxruntime with the policy itself in torch (unfolded, in the graph's precision) on
 random feature sets, so it checks the folding too. An ensemble's members are stacked into one network over a
-member axis when they have equal widths, activation and output map (:class:`_StackedEnsemble`), else their
-graphs are side by side with their mean.
+member axis when they have equal widths and activation (:class:`_StackedEnsemble`), else their graphs are
+side by side with their mean.
 """
 
 from __future__ import annotations
@@ -151,8 +151,8 @@ class _Mean(nn.Module):
 
 
 class _StackedEnsemble(nn.Module):
-    """The float32 graph of an ensemble whose members have the same widths, activation and output map: the folded
-    members as one network. Their first layers side by side are one GEMM (n_in -> K h1); the other layers are
+    """The float32 graph of an ensemble whose members have the same widths and activation: the folded members as
+    one network. Their first layers side by side are one GEMM (n_in -> K h1); the other layers are
     batched matrix products over the member axis (K, B, width); the output map is affine in the sigmoid share,
     so the mean of the members' controls is the output map of their mean share. About 25 nodes for any K
     instead of K times 25."""
@@ -184,10 +184,9 @@ class _StackedEnsemble(nn.Module):
 
     @staticmethod
     def fits(members: list[DPCPolicy]) -> bool:
-        """Whether ``members`` can be stacked: equal widths, activation and output map."""
+        """Whether ``members`` can be stacked: equal widths and activation."""
         first = members[0]
-        return all((m.hidden, m.activation, m.output_stretch) == (first.hidden, first.activation, first.output_stretch)
-                   for m in members)
+        return all((m.hidden, m.activation) == (first.hidden, first.activation) for m in members)
 
     def forward(self, *tensors: Tensor) -> Tensor:
         flat = _deviations(tensors, self.center)

@@ -9,10 +9,8 @@
     inputs ``u = [T_supply, m_1..m_ny]`` (docs/contracts.md) and prices what the boiler actually pays for:
     hot water with no flow, or flow at the zone's temperature, costs nothing. It is the heat of a radiator that
     cools the water down to the zone's temperature, so it over-prices large flows, whose water returns warm.
-  - ``"radiator"``: the same with each radiator's effectiveness, ``m_i c_p (T_supply - y_i)^+ (1 - exp(-k_i
-    m_max_i / m_i))`` (the effectiveness-NTU law, k_i = UA_i / (m_max_i c_p) as learnt by the SSM,
-    ``NeuralSSM.radiator_constants``): the heat the radiators deliver under the model the policy is trained on.
-  - ``"input"``: the paper's ``||u||^2`` with each input scaled to its actuator range, ``((u - u_min) / span)^2``.
+  - ``"input"``: the paper's ``||u||^2`` with each input scaled to its actuator range, ``((u - u_min) / span)^2``,
+    for actuators other than the hydronic layout.
 * input rate, weight ``Q_du``: ``||(u_k - u_{k-1}) / span||^2`` within the trajectory;
 * output bounds, weight ``Q_y``: ``relu(lower + margin - y)^2 + relu(y - upper + margin)^2`` in K^2, against the
   comfort band tightened by the back-off ``margin`` (capped at a third of the band's width);
@@ -56,60 +54,38 @@ class LossTerms:
                 ("total", "energy", "input_rate", "output_violation", "input_violation")}
 
 
-def heat_delivered(controls: Tensor, zone_temperatures: Tensor, *,
-                   radiators: tuple[Tensor, Tensor] | None = None) -> Tensor:
+def heat_delivered(controls: Tensor, zone_temperatures: Tensor) -> Tensor:
     """Heat per zone, W, (B, N, ny) from ``controls`` (B, N, 1 + ny) = ``[T_supply degC, m_i kg/s]`` and
-    ``zone_temperatures`` (B, N, ny) degC at the start of each step: ``m_i c_p (T_supply - y_i)^+``, times the
-    effectiveness ``1 - exp(-k_i m_max_i / m_i)`` if ``radiators`` = (k (ny,), m_max (ny,) kg/s) is given."""
+    ``zone_temperatures`` (B, N, ny) degC at the start of each step: ``m_i c_p (T_supply - y_i)^+``."""
     if controls.shape[-1] != zone_temperatures.shape[-1] + 1:
         raise ValueError(f"heat energy needs inputs [supply temperature, one mass flow per zone]: expected "
                          f"nu = ny + 1 = {zone_temperatures.shape[-1] + 1}, got nu = {controls.shape[-1]}; "
                          f"use energy='input' for other actuators")
     supply, flows = controls[..., :1], controls[..., 1:].clamp(min=0.0)
-    heat = flows * SPECIFIC_HEAT_WATER * torch.relu(supply - zone_temperatures)
-    if radiators is None:
-        return heat
-    k, flow_max = radiators
-    ntu = k * flow_max / flows.clamp(min=1e-9)  # UA / (m c_p); a vanishing flow leaves the radiator at the zone's
-    return heat * -torch.expm1(-ntu)            # temperature (effectiveness 1) and carries no heat anyway
+    return flows * SPECIFIC_HEAT_WATER * torch.relu(supply - zone_temperatures)
 
 
-def _heat_energy(result: Rollout, inputs: PolicyInputs, input_min: Tensor, input_max: Tensor,
-                 radiator_k: Tensor | None = None) -> Tensor:
+def _heat_energy(result: Rollout, inputs: PolicyInputs, input_min: Tensor, input_max: Tensor) -> Tensor:
     # zone temperature at the start of step k: the state's now, then the predictions; detached, so that the
     # energy term prices the policy's actions and never rewards warming the zones
     start = torch.cat([result.now[:, None], result.outputs[:, :-1]], dim=1).detach()
-    radiators = None if radiator_k is None else (radiator_k.to(result.controls.dtype), input_max[1:])
-    heat = heat_delivered(result.controls, start, radiators=radiators).sum(dim=-1)
+    heat = heat_delivered(result.controls, start).sum(dim=-1)
     supply_span = torch.clamp(input_max[0] - input_min[0], min=1.0)
     reference = SPECIFIC_HEAT_WATER * input_max[1:].clamp(min=1e-9).sum() * supply_span
     return heat / reference
 
 
-def _radiator_energy(result: Rollout, inputs: PolicyInputs, input_min: Tensor, input_max: Tensor,
-                     radiator_k: Tensor | None = None) -> Tensor:
-    if radiator_k is None:
-        raise ValueError("energy='radiator' needs the radiator constants k of the SSM (an SSM identified with "
-                         "radiator_products); got none")
-    if radiator_k.shape != input_max[1:].shape:
-        raise ValueError(f"energy='radiator' needs one radiator constant per flow input: expected shape "
-                         f"{tuple(input_max[1:].shape)}, got {tuple(radiator_k.shape)}")
-    return _heat_energy(result, inputs, input_min, input_max, radiator_k)
-
-
-def _input_energy(result: Rollout, inputs: PolicyInputs, input_min: Tensor, input_max: Tensor,
-                  radiator_k: Tensor | None = None) -> Tensor:
+def _input_energy(result: Rollout, inputs: PolicyInputs, input_min: Tensor, input_max: Tensor) -> Tensor:
     span = torch.clamp(input_max - input_min, min=1e-6)
     return (((result.controls - input_min) / span) ** 2).sum(dim=-1)
 
 
-EnergyTerm = Callable[[Rollout, PolicyInputs, Tensor, Tensor, Tensor | None], Tensor]
-"""(rollout, inputs, input_min (nu,), input_max (nu,), radiator k (ny,) or None) -> energy per step (B, N)."""
+EnergyTerm = Callable[[Rollout, PolicyInputs, Tensor, Tensor], Tensor]
+"""(rollout, inputs, input_min (nu,), input_max (nu,)) -> energy per step (B, N)."""
 
 ENERGY_TERMS: dict[str, EnergyTerm] = {
     "heat": _heat_energy,
     "input": _input_energy,
-    "radiator": _radiator_energy,
 }
 
 
@@ -129,14 +105,13 @@ def tightened_bounds(lower: Tensor, upper: Tensor, margin: float) -> tuple[Tenso
 def dpc_loss(result: Rollout, inputs: PolicyInputs, *, input_min: np.ndarray | Tensor,
              input_max: np.ndarray | Tensor, energy: str = "heat", energy_weight: float = 1.0,
              rate_weight: float = 0.1, output_weight: float = 20.0, input_weight: float = 20.0,
-             comfort_margin: float = 0.0, radiator_k: Tensor | None = None) -> LossTerms:
-    """The DPC loss of one rollout; ``input_min``/``input_max`` (nu,) are the physical actuator limits;
-    ``radiator_k`` (ny,): the radiator constants of the ``"radiator"`` energy term."""
+             comfort_margin: float = 0.0) -> LossTerms:
+    """The DPC loss of one rollout; ``input_min``/``input_max`` (nu,) are the physical actuator limits."""
     dtype = result.controls.dtype
     u_min = torch.as_tensor(input_min, dtype=dtype)
     u_max = torch.as_tensor(input_max, dtype=dtype)
     span = torch.clamp(u_max - u_min, min=1e-6)
-    energy_per_step = energy_term(energy)(result, inputs, u_min, u_max, radiator_k)
+    energy_per_step = energy_term(energy)(result, inputs, u_min, u_max)
     scaled = result.controls / span
     changes = scaled.diff(dim=1)  # (B, N - 1, nu); empty for N = 1
     lower, upper = tightened_bounds(inputs.output_lower, inputs.output_upper, comfort_margin)

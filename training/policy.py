@@ -128,24 +128,18 @@ def _buffer(values: np.ndarray) -> Tensor:
 class DPCPolicy(nn.Module):
     """``U_f = pi(xi)``: MLP on the normalised features, output ``(B, N, nu)`` in physical input units.
 
-    ``u = input_lower + s(z) * (input_upper - input_lower)`` with ``z`` the network output and
-    ``s(z) = clip((1 + 2 e) sigmoid(z) - e, 0, 1)``, ``e = output_stretch``, so every input lies between the
-    requested bounds (when ``input_lower <= input_upper``). With ``e = 0`` this is the plain sigmoid, which reaches
-    a bound only as ``z -> +-inf``: a valve is never quite shut. With ``e > 0`` both bounds are reached at a
-    finite ``z`` (``|z| >= log((1 + e) / e)``).
+    ``u = input_lower + sigmoid(z) * (input_upper - input_lower)`` with ``z`` the network output, so every input
+    lies between the requested bounds (when ``input_lower <= input_upper``).
     """
 
     def __init__(self, *, state_size: int, horizon: int, ny: int, nu: int, nd: int, scaling: FeatureScaling,
-                 hidden: Sequence[int] = (100, 100, 100, 100), activation: str = "gelu",
-                 output_stretch: float = 0.0) -> None:
+                 hidden: Sequence[int] = (100, 100, 100, 100), activation: str = "gelu") -> None:
         super().__init__()
         for name, value in (("state_size", state_size), ("horizon", horizon), ("ny", ny), ("nu", nu), ("nd", nd)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"DPCPolicy {name} must be an integer >= 1, got {value!r}")
         if activation not in ACTIVATIONS:
             raise ValueError(f"DPCPolicy activation {activation!r} is unknown; expected one of {sorted(ACTIVATIONS)}")
-        if not 0.0 <= output_stretch <= 0.5:
-            raise ValueError(f"DPCPolicy output_stretch must be in [0, 0.5], got {output_stretch!r}")
         expected = {"output_center": (ny,), "output_scale": (ny,), "disturbance_center": (nd,),
                     "disturbance_scale": (nd,), "input_min": (nu,), "input_max": (nu,), "state_center": (state_size,),
                     "state_scale": (state_size,), "output_map": (ny, state_size), "output_bias": (ny,)}
@@ -156,7 +150,6 @@ class DPCPolicy(nn.Module):
         self.state_size, self.horizon, self.ny, self.nu, self.nd = state_size, horizon, ny, nu, nd
         self.hidden = tuple(int(h) for h in hidden)
         self.activation = activation
-        self.output_stretch = float(output_stretch)
         span = np.maximum(np.asarray(scaling.input_max) - np.asarray(scaling.input_min), 1e-6)
         for name in ("output_center", "output_scale", "disturbance_center", "disturbance_scale", "input_min",
                      "state_center", "state_scale", "output_map", "output_bias"):
@@ -243,10 +236,7 @@ class DPCPolicy(nn.Module):
 
     def share(self, z: Tensor) -> Tensor:
         """Where each control lies between its bounds, (B, N, nu) in [0, 1], for network output ``z`` (B, N * nu)."""
-        share = torch.sigmoid(z.reshape(-1, self.horizon, self.nu))
-        if self.output_stretch > 0.0:
-            share = ((1.0 + 2.0 * self.output_stretch) * share - self.output_stretch).clamp(0.0, 1.0)
-        return share
+        return torch.sigmoid(z.reshape(-1, self.horizon, self.nu))
 
     def act(self, inputs: PolicyInputs) -> Tensor:
         """``forward`` on a :class:`PolicyInputs`: controls (B, N, nu)."""

@@ -7,10 +7,9 @@ One sample at a time t of a split is:
   integrating disturbance w gets white noise of w's own spread over the train split (a building that departs from
   its model more than the data showed); then moved along the model's steady state
   (:meth:`~training.observer.StateObserver.shift_outputs`) zone by zone so that its zone temperature lies uniformly
-  between ``reference + anchor_range[0]`` and ``reference + anchor_range[1]``, the references being the first
-  lower comfort bound, or the highest lower bound of the horizon, and the zone's occupied lower bound
-  (``PolicyConfig.anchor_reference``): the states of the closed loop, in or near the band or coasting through a
-  set-back, so that the bounds are feasible and violations teach the policy something;
+  between ``lower + anchor_range[0]`` and ``lower + anchor_range[1]``, ``lower`` the comfort bound of the first
+  predicted step: the states of the closed loop, in or near the band, so that the bounds are feasible and
+  violations teach the policy something;
 * disturbance forecast ``d[t..t+N-1]`` of the dataset (the real weather at those times);
 * comfort bounds for steps t+1..t+N from a randomised occupancy schedule per zone: a template of ``SCHEDULES``
   (the occupants' local hours: UTC plus the dataset's ``utc_offset_h``), shifted by up to ``schedule_shift_hours``,
@@ -81,8 +80,8 @@ class ControlSampler:
         t = rng.choice(self._starts[split], size=size)
         ahead = t[:, None] + np.arange(self.horizon)[None, :]
         disturbances = self.dataset.d[ahead]
-        lower, upper, occupied_lower = self.comfort_bounds(self.hours_of(ahead + 1), rng)
-        state = self.states(t, lower, occupied_lower, rng)
+        lower, upper = self.comfort_bounds(self.hours_of(ahead + 1), rng)
+        state = self.states(t, lower, rng)
         input_lower, input_upper = self.input_bounds(size, rng)
         arrays = (lower, upper, input_lower, input_upper, disturbances)
         return PolicyInputs(state, *(torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32) for a in arrays))
@@ -91,14 +90,10 @@ class ControlSampler:
         """Hour of the day (UTC, [0, 24)) of dataset rows (any shape)."""
         return self._hours[rows]
 
-    def states(self, t: np.ndarray, lower: np.ndarray, occupied_lower: np.ndarray,
-               rng: np.random.Generator) -> torch.Tensor:
-        """States (B, nx) now at rows ``t`` (B,), anchored (``anchor_reference``) against the comfort bounds
-        ``lower`` (B, >= N, ny) of the predictions and the occupied lower bound (B, ny), degC."""
-        ahead = lower[:, :self.horizon]
-        low_ref = ahead.max(axis=1) if self.config.anchor_reference == "horizon_lower" else ahead[:, 0]
-        high_ref = low_ref if self.config.anchor_reference == "first_lower" else np.maximum(low_ref, occupied_lower)
-        return self._states(t, low_ref, high_ref, rng)
+    def states(self, t: np.ndarray, lower: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+        """States (B, nx) now at rows ``t`` (B,), anchored against the lower comfort bound of the first predicted
+        step, ``lower[:, 0]`` of the bounds ``lower`` (B, >= 1, ny) of the predictions, degC."""
+        return self._states(t, lower[:, 0], rng)
 
     def _observe_rows(self, t: np.ndarray) -> torch.Tensor:
         """The observer's states of the dataset's windows now at rows ``t`` in the rows of a (T, nx) tensor
@@ -123,10 +118,9 @@ class ControlSampler:
         with torch.no_grad():
             return clean + self.observer.output_noise(torch.as_tensor(noise, dtype=torch.float32))
 
-    def _states(self, t: np.ndarray, low_ref: np.ndarray, high_ref: np.ndarray,
-                rng: np.random.Generator) -> torch.Tensor:
-        """Observed states at rows ``t`` (B,) moved so that each zone lies between ``low_ref + anchor_range[0]``
-        and ``high_ref + anchor_range[1]`` (B, ny), degC."""
+    def _states(self, t: np.ndarray, reference: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+        """Observed states at rows ``t`` (B,) moved so that each zone lies between ``reference + anchor_range[0]``
+        and ``reference + anchor_range[1]`` (B, ny), degC."""
         c = self.config
         state = self.observed(t, rng)
         # randomised integrating disturbance: the observed one plus as much again, so that the policy learns to
@@ -134,15 +128,13 @@ class ControlSampler:
         extra = rng.normal(size=(len(t), self.dataset.ny)) * self._disturbance_spread.numpy()
         state = torch.cat([state[:, :-self.dataset.ny],
                            state[:, -self.dataset.ny:] + torch.as_tensor(extra, dtype=torch.float32)], dim=1)
-        low, high = low_ref + c.anchor_range[0], high_ref + c.anchor_range[1]
+        low, high = reference + c.anchor_range[0], reference + c.anchor_range[1]
         target = torch.as_tensor(low + rng.random(size=low.shape) * (high - low), dtype=torch.float32)
         with torch.no_grad():
             return self.observer.shift_outputs(state, target - self.observer.output(state))
 
-    def comfort_bounds(self, hours: np.ndarray,
-                        rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Lower and upper bounds (B, T, ny) degC at ``hours`` (B, T) of the day, one schedule per sample and zone,
-        and the occupied lower bound (B, ny) of each schedule, degC."""
+    def comfort_bounds(self, hours: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds (B, T, ny) degC at ``hours`` (B, T) of the day, one schedule per sample and zone."""
         c, ny = self.config, self.dataset.ny
         batch = hours.shape[0]
         templates = list(SCHEDULES.values())
@@ -156,7 +148,7 @@ class ControlSampler:
         occ_hi = occ_lo + rng.uniform(*c.occupied_width, size=(batch, 1, ny))
         un_lo = np.minimum(rng.uniform(*c.unoccupied_lower, size=(batch, 1, ny)), occ_lo)
         un_hi = np.maximum(un_lo + rng.uniform(*c.unoccupied_width, size=(batch, 1, ny)), occ_hi)
-        return np.where(occupied, occ_lo, un_lo), np.where(occupied, occ_hi, un_hi), occ_lo[:, 0, :]
+        return np.where(occupied, occ_lo, un_lo), np.where(occupied, occ_hi, un_hi)
 
     def input_bounds(self, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper input bounds (B, N, nu) inside the actuator limits."""

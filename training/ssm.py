@@ -1,6 +1,6 @@
 """The physics-constrained neural state-space model (Hammerstein structure of Drgona et al.).
 
-    x_{t+1} = A x_t + B_w w_t + f_u(u_t) + f_d(d_t)   A stable by construction: spectral radius in the band
+    x_{t+1} = A x_t + B_w w_t + f_u(u_t) + f_d(d_t)   A stable by construction: every eigenvalue in the band
     w_{t+1} = w_t                                     integrating disturbance (ny): the heat the model misses
     y_t     = C x_t + c                               linear output map
     [x_t, w_t] = observer over the past P steps       the model's own dynamics run over the applied inputs and
@@ -18,10 +18,6 @@ one step on under u_j and d_j, and z the normalised measured outputs. The output
 the walls and slabs are; the inputs and disturbances of the window can, through the model. The filter is linear
 in the drives and outputs, so :meth:`NeuralSSM.observer_kernels` folds it into two kernels over the window (one
 matrix product at serving time).
-
-With ``monotone_inputs`` (off by default) the input path is signed like heating: A >= 0 (Perron-Frobenius), f_u
-non-decreasing in every input and C >= 0, so (I - A)^-1 = sum A^k >= 0 and every input can only raise every
-output, at every horizon and in steady state; RC networks are exactly such positive systems.
 
 f_u and f_d are centred (f_u zero with the heating off, at the actuator lower limits; f_d zero at the mean
 training disturbance). This loses nothing: a constant drive b
@@ -42,8 +38,7 @@ from torch import Tensor, nn
 
 from training.config import SysidConfig
 
-__all__ = ["A_PARAMETRIZATIONS", "InputMap", "NeuralSSM", "NonNegativeLinear", "ObserverKernels", "Rollout", "mlp",
-           "monotone_mlp", "window_sum"]
+__all__ = ["InputMap", "NeuralSSM", "ObserverKernels", "Rollout", "mlp", "window_sum"]
 
 
 def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.0) -> nn.Sequential:
@@ -64,43 +59,6 @@ def mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.
     return nn.Sequential(*layers)
 
 
-class NonNegativeLinear(nn.Module):
-    """Affine map ``x W^T + b`` with W = |raw| >= 0 elementwise (bias free): non-decreasing in every input.
-
-    The absolute value (rather than softplus or exp) keeps Adam's steps additive, so small weights can grow fast.
-    """
-
-    def __init__(self, n_in: int, n_out: int, *, scale: float = 1.0, bias: bool = True) -> None:
-        super().__init__()
-        self.raw_weight = nn.Parameter(torch.rand(n_out, n_in) * 2.0 / n_in ** 0.5 * scale)
-        self.bias = nn.Parameter(torch.zeros(n_out)) if bias else None
-
-    @property
-    def weight(self) -> Tensor:
-        """The effective non-negative weight (n_out, n_in)."""
-        return self.raw_weight.abs()
-
-    def forward(self, x: Tensor) -> Tensor:
-        return nn.functional.linear(x, self.weight, self.bias)
-
-
-def monotone_mlp(n_in: int, hidden: tuple[int, ...], n_out: int, *, out_scale: float = 1.0) -> nn.Sequential:
-    """An MLP non-decreasing in every input: non-negative weights and tanh (monotone) activations.
-
-    With two hidden layers it approximates any continuous function that is non-decreasing in each input.
-    """
-    layers: list[nn.Module] = []
-    width = n_in
-    for h in hidden:
-        layer = NonNegativeLinear(width, h)
-        with torch.no_grad():  # spread the tanh centres over the normalised input range
-            layer.bias.uniform_(-1.0, 1.0).mul_(float(layer.weight.sum(1).mean()))
-        layers += [layer, nn.Tanh()]
-        width = h
-    layers.append(NonNegativeLinear(width, n_out, scale=out_scale))
-    return nn.Sequential(*layers)
-
-
 def _spread_logits(nx: int, lambda_min: float, lambda_max: float) -> Tensor:
     """Logits whose sigmoid puts nx values geometrically spread in time constant over the upper half of the band.
 
@@ -115,21 +73,17 @@ def _spread_logits(nx: int, lambda_min: float, lambda_max: float) -> Tensor:
 
 
 class InputMap(nn.Module):
-    """f_u on the input features: a linear path plus an MLP (``hidden`` non-empty); monotone = non-negative weights.
+    """f_u on the input features: a linear path plus an MLP (``hidden`` non-empty).
 
     The linear path learns the dominant, heat-like part fast; the MLP adds the saturation of radiators and valves.
     """
 
-    def __init__(self, n_features: int, hidden: tuple[int, ...], nx: int, *, monotone: bool) -> None:
+    def __init__(self, n_features: int, hidden: tuple[int, ...], nx: int) -> None:
         super().__init__()
-        if monotone:
-            self.linear: nn.Module = NonNegativeLinear(n_features, nx, scale=0.05, bias=False)
-            self.mlp = monotone_mlp(n_features, hidden, nx, out_scale=0.01) if hidden else None
-        else:
-            self.linear = nn.Linear(n_features, nx, bias=False)
-            with torch.no_grad():
-                self.linear.weight.mul_(0.05)
-            self.mlp = mlp(n_features, hidden, nx, out_scale=0.01) if hidden else None
+        self.linear = nn.Linear(n_features, nx, bias=False)
+        with torch.no_grad():
+            self.linear.weight.mul_(0.05)
+        self.mlp = mlp(n_features, hidden, nx, out_scale=0.01) if hidden else None
 
     def forward(self, features: Tensor) -> Tensor:
         """(..., n_features) -> (..., nx)."""
@@ -155,28 +109,6 @@ class _SpectralA(nn.Module):
         q = torch.linalg.matrix_exp((self.skew - self.skew.T).double())
         s = self.lambda_min + (self.lambda_max - self.lambda_min) * torch.sigmoid(self.logit.double())
         return ((q * s) @ q.T).to(self.skew.dtype)
-
-
-class _PerronFrobeniusA(nn.Module):
-    """A_ij = r_i softmax(M_i)_j with r_i = lambda_min + (lambda_max - lambda_min) sigmoid(p_i).
-
-    Non-negative with row sums r_i, so by Perron-Frobenius the spectral radius lies in [min r, max r], inside the
-    band; the other eigenvalues lie in the disc of that radius (they may be complex or negative and below
-    lambda_min: only the spectral radius is held in the band, which is what strict stability needs).
-    """
-
-    def __init__(self, nx: int, lambda_min: float, lambda_max: float) -> None:
-        super().__init__()
-        self.lambda_min, self.lambda_max = lambda_min, lambda_max
-        self.weight = nn.Parameter(torch.eye(nx) * 4.0 + 0.01 * torch.randn(nx, nx))
-        self.logit = nn.Parameter(_spread_logits(nx, lambda_min, lambda_max))
-
-    def forward(self) -> Tensor:
-        r = self.lambda_min + (self.lambda_max - self.lambda_min) * torch.sigmoid(self.logit)
-        return r[:, None] * torch.softmax(self.weight, dim=1)
-
-
-A_PARAMETRIZATIONS: dict[str, type[nn.Module]] = {"spectral": _SpectralA, "perron_frobenius": _PerronFrobeniusA}
 
 
 def window_sum(kernel: Tensor, window: Tensor) -> Tensor:
@@ -223,9 +155,6 @@ class NeuralSSM(nn.Module):
         for name, value in (("ny", ny), ("nu", nu), ("nd", nd)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"NeuralSSM {name} must be an integer >= 1, got {value!r}")
-        if config.a_parametrization not in A_PARAMETRIZATIONS:
-            raise ValueError(f"a_parametrization must be one of {sorted(A_PARAMETRIZATIONS)}, "
-                             f"got {config.a_parametrization!r}")
         self.ny, self.nu, self.nd = ny, nu, nd
         self.latent_size, self.past_window, self.horizon = config.latent_size, config.past_window, config.horizon
         self.nx = config.latent_size + ny
@@ -235,17 +164,13 @@ class NeuralSSM(nn.Module):
         self.observer_gain = nn.Parameter(torch.zeros(self.nx, ny))
         self.disturbance_gain = nn.Parameter(0.05 * torch.randn(nx, ny))
         """B_w (latent_size, ny): how the integrating disturbance drives the latent state."""
-        self.transition = A_PARAMETRIZATIONS[config.a_parametrization](nx, config.lambda_min, config.lambda_max)
-        self.monotone_inputs, self.input_products = config.monotone_inputs, config.input_products
+        self.transition = _SpectralA(nx, config.lambda_min, config.lambda_max)
         # products need a supply temperature and at least one flow; without them f_u sees the scaled inputs
-        self.input_linear_terms = config.input_linear_terms or not config.input_products or nu < 2
-        n_features = (nu if self.input_linear_terms else 0) + (nu - 1 if config.input_products else 0)
+        self.input_products = config.input_products and nu >= 2
         # log k of the radiator flow law per flow input, k = UA / (m_max c_p) ~ 0.5 for a radiator sized 70/50/20
-        self.log_radiator_k = (nn.Parameter(torch.full((nu - 1,), float(np.log(0.5))))
-                               if config.input_products and config.radiator_products and nu >= 2 else None)
-        self.input_map = InputMap(n_features, config.input_hidden, nx, monotone=config.monotone_inputs)
-        # monotone: non-negative A, f_u non-decreasing, C >= 0, so every input raises every output
-        self.output_map = NonNegativeLinear(nx, ny) if config.monotone_inputs else nn.Linear(nx, ny)
+        self.log_radiator_k = nn.Parameter(torch.full((nu - 1,), float(np.log(0.5)))) if self.input_products else None
+        self.input_map = InputMap(nu - 1 if self.input_products else nu, config.input_hidden, nx)
+        self.output_map = nn.Linear(nx, ny)
         self.disturbance_map = mlp(nd, config.disturbance_hidden, nx, out_scale=0.1)
         for name, size in (("y", ny), ("u", nu), ("d", nd)):
             self.register_buffer(f"{name}_mean", torch.zeros(size))
@@ -266,8 +191,8 @@ class NeuralSSM(nn.Module):
             buffer.copy_(torch.as_tensor(array, dtype=buffer.dtype))
 
     def transition_matrix(self) -> Tensor:
-        """A (latent_size, latent_size), with eigenvalues (spectral) or spectral radius (perron_frobenius) in the
-        band: the dynamics of the latent state (the integrating disturbance only adds B_w w)."""
+        """A (latent_size, latent_size), with every eigenvalue in the band: the dynamics of the latent state (the
+        integrating disturbance only adds B_w w)."""
         return self.transition()
 
     def state_transition(self) -> Tensor:
@@ -340,9 +265,8 @@ class NeuralSSM(nn.Module):
         return self.output_map(x[..., :self.latent_size]) * self.y_scale + self.y_mean
 
     def input_features(self, u: Tensor) -> Tensor:
-        """phi(u): u (..., nu) -> (..., n_features): s = (u - u_mean) / u_scale (unless ``input_linear_terms`` is
-        off), then the nu - 1 products s_0+ * s_j+ for j >= 1 (s_0+ * e_j(s_j+) with ``radiator_products``, see
-        SysidConfig): (..., nu - 1) with the defaults.
+        """phi(u): u (..., nu) -> (..., nu - 1): the radiator products s_0+ * e_j(s_j+) for j >= 1 (see
+        ``SysidConfig.input_products``), s = (u - u_mean) / u_scale; without ``input_products``, s itself (..., nu).
 
         ``fit_normalization`` sets u_mean/u_scale to the actuator range, so s is in [0, 1] and the products (supply
         temperature x flow, i.e. heat) are non-decreasing in both inputs on the actuator box.
@@ -352,16 +276,15 @@ class NeuralSSM(nn.Module):
             return s
         positive = torch.relu(s)  # below the actuator minimum a product would turn decreasing
         flows = positive[..., 1:]
-        if self.log_radiator_k is not None:  # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)), e(0) = 0, e(1) = 1, concave
-            k = self.radiator_constants()
-            safe = flows.clamp(min=1e-6)
-            # 1 - exp rather than -expm1, which ONNX lacks (k / s >= 0.01: no cancellation to speak of)
-            flows = torch.where(flows > 1e-6, safe * (1.0 - torch.exp(-k / safe)), flows) / (1.0 - torch.exp(-k))
-        products = positive[..., :1] * flows
-        return torch.cat([s, products], dim=-1) if self.input_linear_terms else products
+        # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k)), e(0) = 0, e(1) = 1, concave
+        k = self.radiator_constants()
+        safe = flows.clamp(min=1e-6)
+        # 1 - exp rather than -expm1, which ONNX lacks (k / s >= 0.01: no cancellation to speak of)
+        flows = torch.where(flows > 1e-6, safe * (1.0 - torch.exp(-k / safe)), flows) / (1.0 - torch.exp(-k))
+        return positive[..., :1] * flows
 
     def radiator_constants(self) -> Tensor | None:
-        """k (nu - 1,) of each zone's radiator flow law, k = UA / (m_max c_p), learnt with ``radiator_products``
+        """k (nu - 1,) of each zone's radiator flow law, k = UA / (m_max c_p), learnt with ``input_products``
         (clamped to 0.01..20; radiators are ~0.1..3), else None."""
         if self.log_radiator_k is None:
             return None

@@ -10,8 +10,7 @@ Loss per batch of windows (all on normalised outputs, ``(y - mean) / scale``):
 * smoothness (``smoothness_weight``): mean squared latent change per step;
 * gain sign (``gain_sign_weight``): mean squared negative part of the step-response gains C S_K J_u(u) after
   K = N and 4N steps and in steady state (S_K = sum_{k<K} A^k, J_u the Jacobian of f_u at inputs sampled from
-  the batch, per full actuator range, normalised output units): heating must not cool any zone. Zero by
-  construction, and skipped, with ``monotone_inputs``.
+  the batch, per full actuator range, normalised output units): heating must not cool any zone.
 
 Adam(W) with a cosine learning-rate decay, early stopping on the dev prediction MSE (best weights kept), seeded.
 """
@@ -134,7 +133,7 @@ def sysid_loss(model: NeuralSSM, batch: Batch, config: SysidConfig) -> tuple[Ten
     contribution = (torch.relu(out.input_part.abs() - bound) ** 2).mean() + \
         (torch.relu(out.disturbance_part.abs() - bound) ** 2).mean()
     smooth = ((out.x[:, 1:] - out.x[:, :-1]) ** 2).mean()
-    if config.gain_sign_weight > 0 and not config.monotone_inputs:
+    if config.gain_sign_weight > 0:
         flat = batch.u.reshape(-1, batch.u.shape[-1])
         picks = torch.linspace(0, len(flat) - 1, config.gain_samples).long()
         gains = step_response_gains(model, flat[picks], horizons=(config.horizon, 4 * config.horizon, None))
