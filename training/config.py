@@ -227,7 +227,7 @@ class PolicyConfig:
     mean was chosen against the seed lottery of the old law (past outputs only, client-side feedback) and is not
     measured against one policy for the served law with the observer (docs/experiments.md)."""
     threads: int = 1
-    """torch.set_num_threads during training (1 thread: 27 s for 1,000 updates on the 2 shared cores, 2: 71 s)."""
+    """torch.set_num_threads during training (1 is fastest for these small tensors, measured on 2 shared cores)."""
     eval_every: int = 50
     """Evaluate the loss on the dev set every this many updates; the best dev weights are kept."""
     dev_size: int = 512
@@ -248,16 +248,14 @@ class PolicyConfig:
     """Q_u, weight of the squared violation of the input bounds (inputs scaled to their range)."""
     comfort_margin: float = 0.6
     """Constraint back-off, K: training penalises leaving [lower + margin, upper - margin] (capped at a third of
-    the band), so that plant-model mismatch does not take the real building out of [lower, upper]. On the
-    built-in house 0.6 K cut the closed-loop discomfort about 5x against 0.3 K for about 6 % more energy."""
+    the band), so that plant-model mismatch does not take the real building out of [lower, upper]
+    (docs/experiments.md)."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the past outputs of the sampled windows, K (it reaches the
     state through the observer)."""
     closed_loop_share: float = 0.5
     """Share of each training batch taken from on-policy states: the inputs the current policy meets in closed loop
-    on the SSM (``training.closed_loop``), 0 = synthetic samples only. With the earlier law (an observer over past
-    outputs only) on the built-in house's validation fortnight, the plain policy's discomfort fell from 15.0 to
-    0.02 K h per zone and its energy rose from 800.8 to 886.5 kWh (it holds the zones warmer)."""
+    on the SSM (``training.closed_loop``), 0 = synthetic samples only (docs/experiments.md)."""
     closed_loop_steps: int = 96
     """Length of each closed-loop rollout on the SSM, steps (96 = one day at 15 min)."""
     closed_loop_pool: int = 2048
