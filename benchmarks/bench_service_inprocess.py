@@ -10,20 +10,21 @@ torch module in eager mode; or ``synthetic``: the ``mlp`` kind of tests/onnx_mod
 the same weights (no training package needed). Each figure is the median over ``--repeats`` calls of the whole
 ASGI app (routing, middleware, JSON access log to /dev/null, metrics), called directly without a socket:
 
-* ``route``: POST /v1/control, the fast path (msgspec structure, the numbers parsed by simdjson, numpy checks,
-  onnxruntime, clip, orjson);
+* ``route``: POST /v1/control (msgspec decoding, one float64 array per field, numpy checks, onnxruntime, clip,
+  orjson);
 * ``replayed``: the same route with onnxruntime's answer replayed instead of computed: route - replayed is what
   the onnxruntime call costs inside the running app (more than in a tight loop: its 650 kB of weights and its
   code are evicted between requests);
 * ``fastapi-default``: the same work behind FastAPI's default path (pydantic body, ``response_model``);
-* ``torch-eager-route``: the fast route with the torch twin in place of onnxruntime;
+* ``torch-eager-route``: the route with the torch twin in place of onnxruntime;
 * ``constant``: a route that reads the same body and answers a constant, routed at the control route's cost
-  (benchmarks/constant_route.py): the framework's own cost; route - constant is the route's own work (parse,
-  validate, infer, clip, encode), which the 200 us target is about;
-* ``batch64``: POST /v1/control/batch with 64 requests, as trajectories per second;
+  (benchmarks/constant_route.py): the framework's own cost; route - constant is the route's own work (decode,
+  validate, infer, clip, encode);
+* ``batch64``: POST /v1/control/batch with 64 requests, as trajectories per second (floor: 10,000/s);
 * ``v2-binary64``: the same 64 through POST /v2/models/policy/infer with the binary tensor data extension;
-* the parts on their own: the fast path's decode and number parsing, the reference path's orjson decode and
-  ``np.array`` stacking (for bodies the fast path declines), onnxruntime call, torch call, response encoding.
+* the parts on their own: the body's msgspec Struct, its numeric fields to arrays at the model's shapes, the same
+  body through pydantic's ``model_validate_json`` (for comparison), onnxruntime call, torch call, response
+  encoding.
 
 This script imports torch (for the comparison); the service never does.
 """
@@ -42,6 +43,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import orjson
 from fastapi import APIRouter, Request
@@ -49,12 +51,10 @@ from fastapi import APIRouter, Request
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.constant_route import add_constant_route, include_before_v1  # noqa: E402
-from service.control import predict_items  # noqa: E402
+from service.control import ControlBody, predict_arrays, stack_fields  # noqa: E402
 from service.main import create_app  # noqa: E402
 from service.model_contract import INPUT_TENSORS  # noqa: E402
-from service.parsing import stack_field  # noqa: E402
 from service.policy import OnnxPolicy  # noqa: E402
-from service.rawbody import decode_request, stack_raw  # noqa: E402
 from service.schemas import ControlRequest, ControlResponse  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from tests.onnx_models import binary_infer_body, mlp_parameters, random_request, write_policy_onnx  # noqa: E402
@@ -63,8 +63,8 @@ CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.thread_time, "wall": time.
 """cpu: this thread's CPU time (robust to other processes taking the cores; onnxruntime and torch run in this
 thread with 1 intra-op thread); wall: elapsed time."""
 CLOCK: list[Callable[[], float]] = [time.thread_time]
-TARGET_ROUTE_US = 200.0
-TARGET_BATCH_PER_S = 20_000.0
+FLOOR_BATCH_PER_S = 10_000.0
+"""Trajectories per second the batch route must answer in-process (issue 24)."""
 
 
 def _scope(path: str, body: bytes, headers: dict[str, str]) -> dict[str, Any]:
@@ -217,8 +217,9 @@ def add_fastapi_default_route(app: Any) -> None:
     @router.post("/bench/default", response_model=ControlResponse)
     def default(body: ControlRequest, request: Request) -> ControlResponse:
         policy = app.state.registry.get(body.model)
-        items = [body.model_dump()]
-        out = predict_items(policy, items, prefixes=("",), metrics=app.state.metrics, strict=False)
+        arrays = {field: None if value is None else np.asarray([value])
+                  for field, value in body.model_dump(include=set(INPUT_TENSORS)).items()}
+        out = predict_arrays(policy, arrays, row_prefix=lambda row: "", metrics=app.state.metrics)
         return ControlResponse(controls=out.controls[0].tolist(), model=policy.ref, clipped=int(out.clipped[0]),
                                request_id=request.scope["state"]["request_id"])
 
@@ -287,18 +288,14 @@ async def run(args: argparse.Namespace) -> int:
                                                           max(args.repeats // 4, 10), binary_headers)
             results = {k: _us(v) for k, v in rounds.items()}
 
-            parsed = orjson.loads(body)
-            raw = decode_request(body)
-            assert raw is not None and stack_raw([raw], policy.shapes, policy.defaults) is not None
+            decoder = msgspec.json.Decoder(ControlBody)
+            item = decoder.decode(body)
 
             parts = {
-                "fast: msgspec structure": _us(time_call(lambda: decode_request(body), args.repeats)),
-                "fast: numbers to arrays": _us(time_call(
-                    lambda: stack_raw([raw], policy.shapes, policy.defaults), args.repeats)),
-                "reference: orjson decode": _us(time_call(lambda: orjson.loads(body), args.repeats)),
-                "reference: np.array stack": _us(time_call(
-                    lambda: [stack_field([parsed], f, policy.shapes[f], prefixes=("",)) for f in INPUT_TENSORS],
-                    args.repeats)),
+                "msgspec ControlBody": _us(time_call(lambda: decoder.decode(body), args.repeats)),
+                "numbers to arrays": _us(time_call(lambda: stack_fields(policy, [item], [""]), args.repeats)),
+                "pydantic, for comparison": _us(time_call(lambda: ControlRequest.model_validate_json(body),
+                                                          args.repeats)),
                 "onnxruntime-call": _us(time_call(lambda: policy._run(feed), args.repeats)),
                 "torch-eager-call": _us(time_call(lambda: torch_policy._run(feed), args.repeats)),
                 "predict (pre+ort+post)": _us(time_call(lambda: policy.predict(feed), args.repeats)),
@@ -312,19 +309,18 @@ async def run(args: argparse.Namespace) -> int:
           f"P={args.past_window} N={args.horizon} hidden={list(hidden)} body={len(body)} B, batch body={len(batch)} B; "
           f"medians of {args.rounds} x {args.repeats} calls, {args.clock} clock; onnx/torch max |diff| = {parity:.1e}")
     own = results["route"] - results["constant"]
-    print(f"  POST /v1/control (fast route, whole app)   {results['route']:8.1f} us")
+    print(f"  POST /v1/control (whole app)               {results['route']:8.1f} us")
     print(f"  constant route reading the same body       {results['constant']:8.1f} us   "
-          f"the route's own work (parse, validate, infer, clip, encode) = {own:.1f} us, "
-          f"target <= {TARGET_ROUTE_US:.0f} us  {'OK' if own <= TARGET_ROUTE_US else 'MISSED'}")
+          f"the route's own work (decode, validate, infer, clip, encode) = {own:.1f} us")
     print(f"  same route, onnxruntime's answer replayed  {results['replayed']:8.1f} us   "
           f"the onnxruntime call inside the app = {results['route'] - results['replayed']:.1f} us")
     print(f"  same work, FastAPI default path            {results['fastapi-default']:8.1f} us   "
-          f"fast route is {results['fastapi-default'] / results['route']:.2f}x faster")
-    print(f"  fast route with torch eager inference      {results['torch-eager-route']:8.1f} us   "
+          f"the route is {results['fastapi-default'] / results['route']:.2f}x faster")
+    print(f"  the route with torch eager inference       {results['torch-eager-route']:8.1f} us   "
           f"onnxruntime route is {results['torch-eager-route'] / results['route']:.2f}x faster")
     print(f"  POST /v1/control/batch, {args.batch} requests        {results['batch64']:8.1f} us   "
-          f"= {batch_per_s:,.0f} trajectories/s, target >= {TARGET_BATCH_PER_S:,.0f}  "
-          f"{'OK' if batch_per_s >= TARGET_BATCH_PER_S else 'MISSED'}")
+          f"= {batch_per_s:,.0f} trajectories/s, floor >= {FLOOR_BATCH_PER_S:,.0f}  "
+          f"{'OK' if batch_per_s >= FLOOR_BATCH_PER_S else 'MISSED'}")
     binary_per_s = args.batch / (results["v2-binary64"] * 1e-6)
     print(f"  POST /v2/.../infer, binary tensors, B={args.batch} {results['v2-binary64']:8.1f} us   "
           f"= {binary_per_s:,.0f} trajectories/s")

@@ -13,8 +13,8 @@ from typing import Annotated, Any, NamedTuple
 from fastapi import Depends, Header, Request
 
 from service.auth import API_KEY_HEADER, Caller, KeyStore
+from service.body import scope_header
 from service.metrics import Metrics
-from service.parsing import scope_header
 from service.registry import ModelRegistry
 from service.settings import Settings
 

@@ -23,8 +23,8 @@ from collections.abc import Callable
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.body import scope_header
 from service.errors import BadRequest, PayloadTooLarge, UnsupportedEncoding
-from service.parsing import scope_header
 
 __all__ = ["CHUNK_BYTES", "ENCODINGS", "RequestDecodingMiddleware"]
 

@@ -48,7 +48,8 @@ __all__ = ["create_app"]
 logger = logging.getLogger("service")
 
 _RAW_BODY_MODELS = (ControlRequest, BatchControlRequest, V2InferRequest)
-"""Request models of the routes that parse their body themselves: added to the OpenAPI components by hand."""
+"""Request models of the routes that decode their body with msgspec (``service.decoding``): added to the OpenAPI
+components by hand."""
 
 _GZIP_MINIMUM_BYTES = 4096
 """Answers at least this long are gzip-compressed for a client that sends ``Accept-Encoding: gzip``. A single

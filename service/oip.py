@@ -11,6 +11,10 @@ Both wire forms of the protocol are read:
 The body may name the model and its version (``model_name``, ``model_version``, as the kserve SDK and Triton's
 clients send them); they must be those of the route, else a 400 says which is served.
 
+The JSON (part of the) body is decoded with :class:`InferBody`, a msgspec Struct mirroring
+``service.schemas.V2InferRequest``; each tensor's ``shape`` and ``data`` once its name gives the model's shape
+(see ``service.decoding``).
+
 The response is JSON, or binary (same extension) when the request asks for it with
 ``outputs[i].parameters.binary_data`` or ``parameters.binary_data_output``.
 """
@@ -18,28 +22,84 @@ The response is JSON, or binary (same extension) when the request asks for it wi
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import msgspec
 import numpy as np
 import orjson
 
+from service.decoding import (
+    ABSENT,
+    OPTIONAL_TENSORS,
+    BodyDecoder,
+    beyond_float64,
+    is_absent,
+    split_error,
+    type_error,
+    untyped,
+    within,
+)
 from service.errors import BadRequest, InvalidInput
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
-from service.parsing import OPTIONAL_TENSORS, check_fields, may_hold_booleans, parse_object, string_field
 from service.policy import OnnxPolicy, PolicyOutputs
 from service.schemas import MODEL_NAME_MAX, REQUEST_ID_MAX
 
-__all__ = ["HEADER_LENGTH", "InferRequest", "encode_response", "parse_infer_request"]
+__all__ = ["HEADER_LENGTH", "InferBody", "InferRequest", "OutputBody", "TensorBody", "decode_index_request",
+           "encode_response", "parse_infer_request"]
 
 HEADER_LENGTH = "inference-header-content-length"
 """The binary extension's header: bytes of the JSON part of the body."""
 
 _DATATYPES: dict[str, np.dtype] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
-_KINDS = {"U": "strings", "O": "null or objects", "b": "booleans"}
-_TENSOR_FIELDS = frozenset({"name", "shape", "datatype", "data", "parameters"})
-_REQUEST_FIELDS = frozenset({"id", "model_name", "model_version", "parameters", "inputs", "outputs"})
+_NULL = msgspec.Raw(b"null")
+
+
+class TensorBody(msgspec.Struct, forbid_unknown_fields=True):
+    """A V2Tensor as decoded: ``shape`` and ``data`` kept as JSON text until its name gives the expected shape."""
+
+    name: str | None = None
+    shape: msgspec.Raw = ABSENT
+    datatype: str | None = None
+    data: msgspec.Raw = ABSENT
+    parameters: dict[str, Any] | None = None
+
+
+class OutputBody(msgspec.Struct):
+    """A V2RequestedOutput as decoded (other fields are ignored)."""
+
+    name: str | None = None
+    parameters: dict[str, Any] | None = None
+
+
+class InferBody(msgspec.Struct, forbid_unknown_fields=True):
+    """A V2InferRequest as decoded."""
+
+    id: str | None = None
+    model_name: str | None = None
+    model_version: str | None = None
+    parameters: dict[str, Any] | None = None
+    inputs: list[TensorBody] | None = None
+    outputs: list[OutputBody] | None = None
+
+
+class _IndexBody(msgspec.Struct, forbid_unknown_fields=True):
+    """The body of ``POST /v2/repository/index``."""
+
+    ready: bool = False
+
+
+_INPUTS = f"a list of tensors named {list(INPUT_TENSORS)}"
+_DECODER = BodyDecoder(InferBody, objects={"": InferBody, "inputs[]": TensorBody}, expected={
+    "inputs": _INPUTS, "inputs[]": "a tensor object", "inputs[].name": f"one of {list(INPUT_TENSORS)}",
+    "inputs[].datatype": f"one of {list(_DATATYPES)}", "outputs": f"a list of outputs named {OUTPUT_TENSOR!r}",
+    "outputs[]": "an output object"})
+_INDEX_DECODER = BodyDecoder(_IndexBody, objects={"": _IndexBody})
+_SHAPE = msgspec.json.Decoder(list[int])
+_DATA = msgspec.json.Decoder(list[float | list[float | list[float]]])
+_KINDS = {"a string": "strings", "a boolean": "booleans", "null": "null or objects", "an object": "null or objects",
+          "an array": "arrays nested deeper than (B, time, dim)", "a number": "a number, not a list"}
+"""What a tensor's data held instead of numbers, as the messages say it."""
 
 
 @dataclass(frozen=True)
@@ -49,9 +109,15 @@ class InferRequest:
     request_id: str | None
     """The request's ``id``, if given."""
     arrays: dict[str, np.ndarray | None]
-    """(B, time, dim) float32 per graph input; None for an optional input left out."""
+    """(B, time, dim) per graph input (float64 from JSON, the datatype's from binary data); None for an optional
+    input left out."""
     binary_output: bool
     """Whether the controls are to be answered as binary tensor data."""
+
+
+def decode_index_request(body: bytes) -> bool:
+    """Whether a ``POST /v2/repository/index`` body (``{"ready": true}``, or nothing) asks for READY models only."""
+    return _INDEX_DECODER.decode(body).ready if body.strip() else False
 
 
 def _json_part(body: bytes, header_length: str | None) -> tuple[bytes, memoryview | None]:
@@ -64,81 +130,84 @@ def _json_part(body: bytes, header_length: str | None) -> tuple[bytes, memoryvie
     return body[:size], memoryview(body)[size:]
 
 
-def _shape(label: str, shape: Any, expected: tuple[int, int]) -> list[int]:
-    if (not isinstance(shape, list) or len(shape) != 3 or not all(type(s) is int for s in shape)
-            or shape[0] < 1 or tuple(shape[1:]) != expected):
-        raise InvalidInput(f"{label}.shape: expected [B, {expected[0]}, {expected[1]}] with B >= 1, got {shape!r}")
+def _shape(name: str, raw: msgspec.Raw, expected: tuple[int, int]) -> list[int]:
+    """The tensor's ``shape``: [B, time, dim] with B >= 1 and (time, dim) the model's."""
+    message = f"{name}.shape: expected [B, {expected[0]}, {expected[1]}] with B >= 1, got "
+    try:
+        shape = None if is_absent(raw) else _SHAPE.decode(raw)
+    except msgspec.DecodeError:
+        raise InvalidInput(f"{message}{untyped(raw, f'{name}.shape')!r}") from None
+    if shape is None or len(shape) != 3 or shape[0] < 1 or tuple(shape[1:]) != expected:
+        raise InvalidInput(f"{message}{shape!r}")
     return shape
 
 
-def _tensor(index: int, tensor: Any, policy: OnnxPolicy, *, strict: bool, binary: memoryview | None,
+def _data(name: str, raw: msgspec.Raw, shape: list[int]) -> np.ndarray:
+    """The tensor's JSON ``data``, flat or nested, as a float64 array of ``shape``."""
+    label = f"{name}.data"
+    try:
+        values = _DATA.decode(_NULL if is_absent(raw) else raw)
+    except msgspec.DecodeError as error:
+        untyped(raw or _NULL, label)  # text that is not JSON, a number beyond float64: a 400
+        what, path = split_error(error)
+        typed = type_error(what)
+        if typed is None:  # an integer no float64 holds
+            raise beyond_float64(label + path) from None
+        raise InvalidInput(f"{label}: expected numbers, got {_KINDS.get(typed[1], typed[1])}") from None
+    try:
+        data = np.array(values, dtype=np.float64)
+    except ValueError:
+        raise InvalidInput(f"{label}: expected numbers, flat or nested, got a ragged list") from None
+    count = math.prod(shape)
+    if data.size != count:
+        raise InvalidInput(f"{label}: expected {count} values for shape {shape}, got {data.size}")
+    return data.reshape(shape)  # float64: the policy casts to float32 and refuses what overflows
+
+
+def _tensor(index: int, tensor: TensorBody, policy: OnnxPolicy, *, binary: memoryview | None,
             offset: int) -> tuple[str, np.ndarray, int]:
-    """(name, float32 array, bytes of binary data used) of one input tensor."""
-    label = f"inputs[{index}]"
-    if not isinstance(tensor, dict):
-        raise InvalidInput(f"{label}: expected a tensor object, got {type(tensor).__name__}")
-    check_fields(tensor, allowed=_TENSOR_FIELDS, prefix=f"{label}.")
-    name = tensor.get("name")
+    """(name, array, bytes of binary data used) of one input tensor."""
+    name = tensor.name
     if name not in INPUT_TENSORS:
-        raise InvalidInput(f"{label}.name: expected one of {list(INPUT_TENSORS)}, got {name!r}")
-    datatype = tensor.get("datatype")
+        raise InvalidInput(f"inputs[{index}].name: expected one of {list(INPUT_TENSORS)}, got {name!r}")
+    datatype = tensor.datatype
     if datatype not in _DATATYPES:
         raise InvalidInput(f"{name}.datatype: expected one of {list(_DATATYPES)}, got {datatype!r}")
-    shape = _shape(name, tensor.get("shape"), policy.shapes[name])
-    count = math.prod(shape)
-    parameters = tensor.get("parameters") or {}
-    size = parameters.get("binary_data_size") if isinstance(parameters, dict) else None
-    if size is not None:
-        expected = count * _DATATYPES[datatype].itemsize
-        if binary is None:
-            raise InvalidInput(f"{name}.parameters.binary_data_size: given, but the request has no "
-                               "Inference-Header-Content-Length header")
-        if type(size) is not int or size != expected:  # 32.0 or true would compare equal and then not slice
-            raise InvalidInput(f"{name}.parameters.binary_data_size: expected the integer {expected} (bytes of "
-                               f"{datatype} {shape}), got {size!r}")
-        if offset + size > len(binary):
-            raise InvalidInput(f"{name}.parameters.binary_data_size: {size} bytes from byte {offset} of the binary "
-                               f"data, which holds only {len(binary)} (expected the tensors' bytes after the JSON "
-                               f"part, in the order of inputs)")
-        data = np.frombuffer(binary[offset:offset + size], dtype=_DATATYPES[datatype])
-        return name, data.reshape(shape), size  # FP64 stays float64: the policy meets the bounds as sent
-    values = tensor.get("data")
-    try:
-        data = np.array(values)
-    except (ValueError, TypeError):
-        raise InvalidInput(f"{name}.data: expected numbers, flat or nested, got a ragged list") from None
-    if data.dtype.kind not in "fiu" or (strict and _holds_boolean(values)):  # numpy reads true among numbers as 1
-        raise InvalidInput(f"{name}.data: expected numbers, got {_KINDS.get(data.dtype.kind, 'booleans')}")
-    if data.size != count:
-        raise InvalidInput(f"{name}.data: expected {count} values for shape {shape}, got {data.size}")
-    return name, data.reshape(shape), 0  # float64 or int: the policy casts to float32 and refuses what overflows
+    shape = _shape(name, tensor.shape, policy.shapes[name])
+    size = (tensor.parameters or {}).get("binary_data_size")
+    if size is None:
+        return name, _data(name, tensor.data, shape), 0
+    expected = math.prod(shape) * _DATATYPES[datatype].itemsize
+    if binary is None:
+        raise InvalidInput(f"{name}.parameters.binary_data_size: given, but the request has no "
+                           "Inference-Header-Content-Length header")
+    if type(size) is not int or size != expected:  # 32.0 or true would compare equal and then not slice
+        raise InvalidInput(f"{name}.parameters.binary_data_size: expected the integer {expected} (bytes of "
+                           f"{datatype} {shape}), got {size!r}")
+    if offset + size > len(binary):
+        raise InvalidInput(f"{name}.parameters.binary_data_size: {size} bytes from byte {offset} of the binary "
+                           f"data, which holds only {len(binary)} (expected the tensors' bytes after the JSON "
+                           f"part, in the order of inputs)")
+    data = np.frombuffer(binary[offset:offset + size], dtype=_DATATYPES[datatype])
+    return name, data.reshape(shape), size  # FP64 stays float64: the policy meets the bounds as sent
 
 
-def _holds_boolean(value: Any) -> bool:
-    """Whether a decoded JSON value holds ``true`` or ``false`` anywhere in its (nested) lists."""
-    if isinstance(value, list):
-        return any(_holds_boolean(item) for item in value)
-    return isinstance(value, bool)
-
-
-def _wants_binary(obj: Mapping[str, Any]) -> bool:
-    outputs = obj.get("outputs")
-    if outputs is not None and (not isinstance(outputs, list) or any(
-            not isinstance(o, dict) or o.get("name") != OUTPUT_TENSOR for o in outputs)):
-        raise InvalidInput(f"outputs: the only output is {OUTPUT_TENSOR!r}, got {outputs!r}")
-    parameters = obj.get("parameters")
-    if isinstance(parameters, dict) and parameters.get("binary_data_output") is True:
+def _wants_binary(request: InferBody) -> bool:
+    outputs = request.outputs
+    if outputs is not None and any(output.name != OUTPUT_TENSOR for output in outputs):
+        raise InvalidInput(f"outputs: the only output is {OUTPUT_TENSOR!r}, got "
+                           f"{[output.name for output in outputs]!r}")
+    if (request.parameters or {}).get("binary_data_output") is True:
         return True
-    return any(isinstance(o.get("parameters"), dict) and o["parameters"].get("binary_data") is True
-               for o in outputs or [])
+    return any((output.parameters or {}).get("binary_data") is True for output in outputs or [])
 
 
-def _check_model(obj: Mapping[str, Any], policy: OnnxPolicy) -> None:
+def _check_model(request: InferBody, policy: OnnxPolicy) -> None:
     """``model_name`` and ``model_version``, if given, are the route's model and the version it is served at."""
-    name = string_field(obj, "model_name", max_length=MODEL_NAME_MAX)
+    name = within(request.model_name, "model_name", MODEL_NAME_MAX)
     if name is not None and name != policy.name:
         raise BadRequest(f"model_name: expected {policy.name!r}, the model of the route, got {name!r}")
-    version = string_field(obj, "model_version", max_length=MODEL_NAME_MAX)
+    version = within(request.model_version, "model_version", MODEL_NAME_MAX)
     if version is not None and version != policy.version:
         raise BadRequest(f"model_version: expected {policy.version!r}, the version model {policy.name!r} is served "
                          f"at, got {version!r}")
@@ -146,20 +215,17 @@ def _check_model(obj: Mapping[str, Any], policy: OnnxPolicy) -> None:
 
 def parse_infer_request(body: bytes, *, header_length: str | None, policy: OnnxPolicy,
                         max_batch: int | None = None) -> InferRequest:
-    """Parse and check an infer body against ``policy``, with at most ``max_batch`` rows; raises BadRequest /
+    """Decode and check an infer body against ``policy``, with at most ``max_batch`` rows; raises BadRequest /
     InvalidInput naming the field."""
     json_part, binary = _json_part(body, header_length)
-    obj = parse_object(json_part)
-    check_fields(obj, allowed=_REQUEST_FIELDS)
-    _check_model(obj, policy)
-    tensors = obj.get("inputs")
-    if not isinstance(tensors, list) or not tensors:
-        raise InvalidInput(f"inputs: expected a list of tensors named {list(INPUT_TENSORS)}")
-    strict = may_hold_booleans(json_part)
+    request = _DECODER.decode(json_part)
+    _check_model(request, policy)
+    if not request.inputs:
+        raise InvalidInput(f"inputs: expected {_INPUTS}")
     arrays: dict[str, np.ndarray | None] = dict.fromkeys(INPUT_TENSORS)
     offset = 0
-    for index, tensor in enumerate(tensors):
-        name, array, used = _tensor(index, tensor, policy, strict=strict, binary=binary, offset=offset)
+    for index, tensor in enumerate(request.inputs):
+        name, array, used = _tensor(index, tensor, policy, binary=binary, offset=offset)
         offset += used
         if arrays[name] is not None:
             raise InvalidInput(f"inputs: tensor {name!r} given twice")
@@ -178,8 +244,8 @@ def parse_infer_request(body: bytes, *, header_length: str | None, policy: OnnxP
     if max_batch is not None and size > max_batch:
         raise InvalidInput(f"inputs: batch size B = {size} is over the most this service takes in one call, "
                            f"{max_batch} (max_batch_size in GET /v2/models/{policy.name}/config)")
-    return InferRequest(request_id=string_field(obj, "id", max_length=REQUEST_ID_MAX), arrays=arrays,
-                        binary_output=_wants_binary(obj))
+    return InferRequest(request_id=within(request.id, "id", REQUEST_ID_MAX), arrays=arrays,
+                        binary_output=_wants_binary(request))
 
 
 def encode_response(policy: OnnxPolicy, out: PolicyOutputs, *, request_id: str,

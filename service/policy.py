@@ -227,19 +227,17 @@ class OnnxPolicy:
             raise ModelLoadError(f"model {self.name!r}: probe output is not finite "
                                  f"({int((~np.isfinite(out)).sum())} of {out.size} entries)")
 
-    def predict(self, inputs: Mapping[str, np.ndarray | None], *, row_prefix: Callable[[int], str] = _no_prefix,
-                known_finite: bool = False) -> PolicyOutputs:
+    def predict(self, inputs: Mapping[str, np.ndarray | None], *,
+                row_prefix: Callable[[int], str] = _no_prefix) -> PolicyOutputs:
         """Controls for a batch.
 
         ``inputs`` maps each name of ``INPUT_TENSORS`` to an array (B, time, dim) already of the shapes in
         :attr:`shapes`; the optional ones may be None: ``input_lower``/``input_upper`` (the physical limits),
         ``past_inputs`` (``past_input_default`` on every row), ``past_disturbances`` (row 0 of
         ``disturbance_forecast`` on every row). Raises :class:`InvalidInput` naming the field (prefixed by
-        ``row_prefix(row)``) for non-finite values or lower > upper. ``known_finite``: the caller has checked that
-        every given value is finite and within float32's range (the fast path's magnitude check, < 2**53, does), so
-        that pass over the inputs is skipped.
+        ``row_prefix(row)``) for non-finite values or lower > upper.
         """
-        feed = self._pre_process(inputs, row_prefix=row_prefix, known_finite=known_finite)
+        feed = self._pre_process(inputs, row_prefix=row_prefix)
         return self._post_process(self._run(feed), feed)
 
     def past_disturbances_default(self, forecast: np.ndarray) -> np.ndarray:
@@ -247,8 +245,8 @@ class OnnxPolicy:
         ``disturbance_forecast`` (B, N, nd) on every past row (the measured disturbances now, held)."""
         return np.broadcast_to(forecast[:, :1], (forecast.shape[0], self.past_window, self.nd))
 
-    def _pre_process(self, inputs: Mapping[str, np.ndarray | None], *, row_prefix: Callable[[int], str],
-                     known_finite: bool) -> dict[str, np.ndarray]:
+    def _pre_process(self, inputs: Mapping[str, np.ndarray | None], *,
+                     row_prefix: Callable[[int], str]) -> dict[str, np.ndarray]:
         batch = inputs["past_outputs"].shape[0]  # type: ignore[union-attr]
         feed: dict[str, np.ndarray] = {}
         for field in INPUT_TENSORS:
@@ -261,13 +259,10 @@ class OnnxPolicy:
                 else:
                     raise InvalidInput(f"{row_prefix(0)}{field}: required, got nothing")
             if value.dtype is not _FLOAT32:  # the native float32 dtype is a singleton
-                if known_finite:  # the caller's check bounds every value far inside float32's range
+                with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused below
                     value = value.astype(np.float32)
-                else:
-                    with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused below
-                        value = value.astype(np.float32)
             feed[field] = np.ascontiguousarray(value)
-        if not known_finite and not self._all_finite(feed):
+        if not self._all_finite(feed):
             for field in _CHECK_ORDER:  # a default taken from another input blames that input
                 finite = np.isfinite(feed[field])
                 if not finite.all():

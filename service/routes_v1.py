@@ -1,7 +1,7 @@
 """The v1 API: control (one, batch), model metadata, reload. Thin: parse, delegate, encode.
 
-The control routes read the raw body (see ``service.control``) and answer orjson-encoded bytes; their request
-and response models are still the documented contract in the OpenAPI schema (``openapi_extra``,
+The control routes read the raw body, decode it with msgspec (see ``service.control``) and answer orjson-encoded
+bytes; their request and response models are the documented contract in the OpenAPI schema (``openapi_extra``,
 ``response_model``).
 """
 
@@ -13,10 +13,10 @@ import anyio
 import orjson
 from fastapi import APIRouter, Request, Response
 
+from service.body import read_body
 from service.control import answer_batch, answer_one
 from service.deps import API_KEY_PARAMETER, CallerDep, RegistryDep, hot_context
 from service.errors import ModelLoadError
-from service.parsing import read_body
 from service.policy import example_request
 from service.schemas import (
     BatchControlResponse,

@@ -24,12 +24,13 @@ from fastapi import APIRouter, Request, Response
 
 from service import __version__
 from service.auth import Caller
+from service.body import read_body
+from service.decoding import OPTIONAL_TENSORS
 from service.deps import API_KEY_PARAMETER, CallerDep, MetricsDep, RegistryDep, SettingsDep, hot_context
-from service.errors import InvalidInput, ModelLoadError, ModelNotFound, NoModelLoaded
+from service.errors import ModelLoadError, ModelNotFound, NoModelLoaded
 from service.metrics import Metrics, Totals
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
-from service.oip import HEADER_LENGTH, encode_response, parse_infer_request
-from service.parsing import OPTIONAL_TENSORS, check_fields, json_type, parse_object, read_body
+from service.oip import HEADER_LENGTH, decode_index_request, encode_response, parse_infer_request
 from service.policy import OnnxPolicy
 from service.registry import ModelRegistry
 from service.schemas import (
@@ -111,14 +112,7 @@ async def repository_index(request: Request, caller: CallerDep, registry: Regist
                            settings: SettingsDep) -> list[V2RepositoryModel]:
     """Every model file the key may use: loaded (READY, at its version) or not loaded at start-up (UNAVAILABLE,
     with the reason). Body (optional): ``{"ready": true}`` lists only the READY ones."""
-    body = await read_body(request, limit=settings.max_body_bytes)
-    ready_only = False
-    if body.strip():
-        obj = parse_object(body)
-        check_fields(obj, allowed=frozenset({"ready"}))
-        ready_only = obj.get("ready", False)
-        if not isinstance(ready_only, bool):
-            raise InvalidInput(f"ready: expected true or false, got {json_type(ready_only)}")
+    ready_only = decode_index_request(await read_body(request, limit=settings.max_body_bytes))
     visible = caller.models
     entries = [V2RepositoryModel(name=p.name, version=p.version, state="READY") for p in registry.all()]
     if not ready_only:

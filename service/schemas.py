@@ -4,8 +4,10 @@ The emulator's client imports these (pydantic only). Arrays are nested JSON list
 dimensions P (past window), N (horizon), ny, nu and nd come from the served model (``GET /v1/models/{name}``).
 Temperatures are in degC; inputs and disturbances are in the units the model's metadata lists.
 
-The hot routes parse their bodies with orjson and validate them by hand (same rules, same field names); these
-models are what the OpenAPI document at ``/docs`` shows and what clients build and parse.
+These models are what the OpenAPI document at ``/docs`` shows and what clients build and parse. The routes with a
+request body decode it with msgspec Structs that mirror them field for field (``service.control``,
+``service.oip``; tests/test_service_decoding.py checks the mirror), since pydantic takes about 1.6 times as long
+for the numbers of a batch (see docs/service.md, "How a request body is read").
 """
 
 from __future__ import annotations

@@ -140,7 +140,6 @@ def test_bad_body_is_refused_with_its_field_named(client: httpx.Client, edit, st
 RAW_BODIES = [
     ("malformed", b'{"past_outputs": [[1, 2', 400, "body: malformed JSON ("),
     ("nan-literal", b'{"past_outputs": [[NaN]]}', 400, "body: malformed JSON ("),
-    ("infinity", b'{"past_outputs": [[1e999]]}', 400, "body: the number at character 19 is beyond float64's range"),
     ("array", b"[1, 2, 3]", 400, "body: expected a JSON object, got an array"),
     ("empty", b"", 400, "body: malformed JSON ("),
 ]
@@ -153,6 +152,41 @@ def test_unparseable_body_is_a_400(client: httpx.Client, route: str, raw: bytes,
     response = client.post(route, content=raw, headers={"content-type": "application/json"})
     assert response.status_code == status
     assert response.json()["detail"].startswith(detail)
+
+
+BEYOND = "is beyond float64's range (|x| <= 1.8e308); expected finite numbers"
+BEYOND_FLOAT64 = [
+    ("single", "/v1/control", b'{"past_outputs": [[1e999]]}', f"body: the number at past_outputs[0][0] {BEYOND}"),
+    ("batch-item", "/v1/control/batch", b'{"requests": [{"past_outputs": [[-1e400]]}]}',
+     f"body: the number at requests[0].past_outputs[0][0] {BEYOND}"),
+    ("before-an-unknown-field", "/v1/control/batch", b'{"past_outputs": [[1e999]]}', f"body: a number {BEYOND}"),
+]
+
+
+@pytest.mark.parametrize(("route", "raw", "detail"), [case[1:] for case in BEYOND_FLOAT64],
+                         ids=[case[0] for case in BEYOND_FLOAT64])
+def test_a_number_beyond_float64_is_a_400(client: httpx.Client, route: str, raw: bytes, detail: str) -> None:
+    response = client.post(route, content=raw, headers={"content-type": "application/json"})
+    assert (response.status_code, response.json()) == (400, {"detail": detail})
+
+
+@pytest.mark.parametrize(("digits", "status"), [("123456789012345678901234567890", 200),
+                                                ("-9223372036854775809", 200), ("9" * 400, 400)],
+                         ids=["30-digits", "below-int64", "400-digits"])
+def test_integers_beyond_64_bits_are_read_as_floats(client: httpx.Client, digits: str, status: int) -> None:
+    body = _body()
+    body["past_outputs"][0][0] = 0.125  # a unique token to replace with the integer's digits
+    raw = orjson.dumps(body).replace(b"0.125", digits.encode(), 1)
+    single = client.post("/v1/control", content=raw)
+    batch = client.post("/v1/control/batch", content=b'{"requests": [' + raw + b"]}")
+    assert single.status_code == batch.status_code == status, single.text
+    if status == 200:
+        assert single.json()["controls"] == batch.json()["responses"][0]["controls"]
+        body["past_outputs"][0][0] = float(digits)
+        assert client.post("/v1/control", json=body).json()["controls"] == single.json()["controls"]
+    else:
+        assert single.json()["detail"] == f"body: the number at past_outputs[0][0] {BEYOND}"
+        assert batch.json()["detail"] == f"body: the number at requests[0].past_outputs[0][0] {BEYOND}"
 
 
 def test_body_over_one_mebibyte_is_a_413(client: httpx.Client) -> None:

@@ -151,12 +151,15 @@ def test_serving_imports_no_torch_training_or_emulator(tmp_path: Path) -> None:
 
 def test_module_surfaces_are_small() -> None:
     import service.auth
+    import service.body
+    import service.control
+    import service.decoding
     import service.encoding
     import service.errors
     import service.main
     import service.metrics
+    import service.oip
     import service.policy
-    import service.rawbody
     import service.registry
     import service.schemas
     import service.settings
@@ -166,8 +169,8 @@ def test_module_surfaces_are_small() -> None:
     assert set(service.policy.__all__) == {"FALLBACKS", "OnnxPolicy", "PolicyOutputs", "example_request",
                                            "float32_inside", "probe_inputs"}
     assert service.encoding.__all__ == ["CHUNK_BYTES", "ENCODINGS", "RequestDecodingMiddleware"]
-    for module in (service.auth, service.encoding, service.errors, service.metrics, service.rawbody, service.registry,
-                   service.schemas):
+    for module in (service.auth, service.body, service.control, service.decoding, service.encoding, service.errors,
+                   service.metrics, service.oip, service.registry, service.schemas):
         assert all(hasattr(module, name) for name in module.__all__), module.__name__
 
 
