@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -148,13 +150,10 @@ def test_model_may_be_omitted_only_when_one_is_loaded(tmp_path: Path) -> None:
     assert unknown.json()["detail"] == "model 'c' is not loaded; expected one of ['a', 'b']"
 
 
-@pytest.mark.parametrize("path", ["fast", "reference"])
-def test_an_unknown_or_missing_model_in_a_batch_names_its_item(tmp_path: Path, path: str) -> None:
+def test_an_unknown_or_missing_model_in_a_batch_names_its_item(tmp_path: Path) -> None:
     write_policy_onnx(tmp_path / "a.onnx", ny=2, nu=1, nd=1)
     write_policy_onnx(tmp_path / "b.onnx", ny=2, nu=1, nd=1, seed=1)
     body = random_request(ny=2, nu=1, nd=1)
-    if path == "reference":  # a magnitude the fast path is not sure of (>= 2**53) sends the body down the other
-        body["past_outputs"][0][0] = 1e16
     with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
         unknown = client.post("/v1/control/batch", json={"requests": [{**body, "model": "a"}, {**body, "model": "c"}]})
         missing = client.post("/v1/control/batch", json={"requests": [{**body, "model": "a"}, body]})
@@ -185,6 +184,64 @@ def test_batch_answers_in_order_with_one_call_per_model(tmp_path: Path) -> None:
             np.testing.assert_allclose(answers[i]["controls"], expected[k], atol=1e-6)
             assert answers[i]["clipped"] == int(np.count_nonzero(raw[k] != expected[k]))
     assert 'dpc_trajectories_total{model="a"} 6' in metrics and 'dpc_trajectories_total{model="b"} 3' in metrics
+
+
+def test_a_batch_error_names_the_index_in_the_request_and_nothing_is_predicted(tmp_path: Path) -> None:
+    write_policy_onnx(tmp_path / "a.onnx", ny=3, nu=2, nd=2, past_window=5, horizon=4, gain=2.0)
+    write_policy_onnx(tmp_path / "b.onnx", ny=3, nu=2, nd=2, past_window=5, horizon=4, seed=3)
+    items = [random_request(ny=3, nu=2, nd=2, past_window=5, horizon=4, seed=s, model="ab"[s % 2]) for s in range(6)]
+    items[5]["past_inputs"][2] = [0.5, "on"]  # model "b": the third item of its group
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        response = client.post("/v1/control/batch", json={"requests": items})
+        metrics = client.get("/metrics").text
+    assert response.status_code == 422
+    assert response.json()["detail"] == "requests[5].past_inputs[2][1]: expected a number, got a string"
+    assert "dpc_trajectories_total{" not in metrics  # model a's requests were decoded, not predicted
+
+
+def _integers(body: dict) -> None:
+    body["output_lower"] = [[20] * 3] * 32
+    body["past_outputs"][0] = [21, -0, 2**60]
+
+
+def _zero_forecast(body: dict) -> None:
+    body["disturbance_forecast"][0][0] = 0.0
+
+
+def _exponents(raw: bytes) -> bytes:
+    """The band's numbers (20.0, 23.0) with exponents, the forecast's first 0.0 as -0.0."""
+    raw = re.sub(rb"(?<=[\[ ])20\.0(?=[,\]])", b"2.0E1", raw)
+    raw = re.sub(rb"(?<=[\[ ])23\.0(?=[,\]])", b"2300e-2", raw)
+    return raw.replace(b'"disturbance_forecast": [[0.0', b'"disturbance_forecast": [[-0.0')
+
+
+SPELLINGS = {  # the same request, as the answer to it must show: (edit of the body, edit of its JSON text)
+    "indented": (None, lambda raw: json.dumps(json.loads(raw), indent=2).encode()),
+    "spaces-everywhere": (None, lambda raw: raw.replace(b",", b" ,\t").replace(b"[", b"[\n ").replace(b"]", b" ]")),
+    "exponents-and-signed-zero": (_zero_forecast, _exponents),
+    "null-input-bounds": (lambda body: body.update(input_lower=None, input_upper=None), lambda raw: raw),
+    "integers": (_integers, lambda raw: raw),
+    "duplicate-key-last-wins": (lambda body: body.update(past_outputs=[[0.0] * 3] * 32),
+                                lambda raw: raw[:-1] + b', "past_outputs": ' + json.dumps([[22.5] * 3] * 32).encode()
+                                + b"}"),
+}
+
+
+@pytest.mark.parametrize(("edit", "reformat"), list(SPELLINGS.values()), ids=list(SPELLINGS))
+def test_any_json_spelling_of_a_request_gets_the_same_answer(tmp_path: Path, edit, reformat) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=3, nu=2, nd=2, gain=2.0)
+    body = random_request(ny=3, nu=2, nd=2, seed=4)
+    if edit is not None:
+        edit(body)
+    raw = reformat(json.dumps(body).encode())
+    meant = json.loads(raw)  # what the text says, in Python's reading of JSON (last key wins)
+    meant = {key: value for key, value in meant.items() if value is not None}
+    with serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        spelled = client.post("/v1/control", content=raw)
+        batch = client.post("/v1/control/batch", content=b'{"requests": [' + raw + b"]}")
+        plain = client.post("/v1/control", json=meant)
+    assert spelled.status_code == batch.status_code == plain.status_code == 200, spelled.text
+    assert spelled.json()["controls"] == batch.json()["responses"][0]["controls"] == plain.json()["controls"]
 
 
 def test_batch_falls_back_only_on_the_rows_whose_output_is_not_finite(tmp_path: Path) -> None:

@@ -235,6 +235,17 @@ def test_batch_error_names_the_request_index(client: httpx.Client) -> None:
     assert detail == "requests[3].output_lower[0][0] = 30 is above output_upper[0][0] = 23; expected lower <= upper"
 
 
+def test_a_batch_item_over_a_string_limit_is_named(client: httpx.Client) -> None:
+    items = [_body() for _ in range(3)]
+    items[2]["request_id"] = "r" * 129
+    response = client.post("/v1/control/batch", json={"requests": items})
+    items[2]["request_id"] = "r" * 128
+    accepted = client.post("/v1/control/batch", json={"requests": items})
+    assert response.status_code == 422
+    assert response.json()["detail"] == "requests[2].request_id: expected at most 128 characters, got 129"
+    assert accepted.status_code == 200 and accepted.json()["responses"][2]["request_id"] == "r" * 128
+
+
 def test_batch_over_max_batch_is_refused(tmp_path: Path) -> None:
     write_policy_onnx(tmp_path / "policy.onnx", ny=1, nu=1, nd=1, past_window=2, horizon=2)
     items = [random_request(ny=1, nu=1, nd=1, past_window=2, horizon=2, seed=s) for s in range(3)]
