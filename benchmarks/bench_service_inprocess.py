@@ -26,6 +26,13 @@ ASGI app (routing, middleware, JSON access log to /dev/null, metrics), called di
   body through pydantic's ``model_validate_json`` (for comparison), onnxruntime call, torch call, response
   encoding.
 
+``--baseline DIR`` runs, after each round, one round of a second work tree's copy of this script (its own
+``service``) and prints the route, constant, batch and binary figures of both trees side by side, with the
+ratios:
+
+    git worktree add --detach /tmp/base <commit>
+    .venv/bin/python benchmarks/bench_service_inprocess.py --baseline /tmp/base
+
 This script imports torch (for the comparison); the service never does.
 """
 
@@ -35,7 +42,9 @@ import argparse
 import asyncio
 import logging
 import os
+import re
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -230,6 +239,36 @@ def _us(times: list[float]) -> float:
     return statistics.median(times) * 1e6
 
 
+COMPARED = {"route": "POST /v1/control, whole app", "constant": "constant route", "batch64": "POST /v1/control/batch",
+            "v2-binary64": "POST /v2/.../infer, binary"}
+"""The figures ``--baseline`` compares, with their labels."""
+_BASELINE_LINES = {
+    "route": re.compile(r"POST /v1/control \(.*?\)\s+([\d.]+) us"),
+    "constant": re.compile(r"constant route reading the same body\s+([\d.]+) us"),
+    "batch64": re.compile(r"POST /v1/control/batch, \d+ requests\s+([\d.]+) us"),
+    "v2-binary64": re.compile(r"POST /v2/\.\.\./infer, binary tensors, B=\d+\s+([\d.]+) us"),
+}
+"""The lines of this script's output that hold the compared figures (the same in the trees compared)."""
+
+
+def baseline_round(args: argparse.Namespace) -> dict[str, float]:
+    """One round of the baseline tree's copy of this script (its own ``service``), as its medians, us."""
+    root = args.baseline.resolve()
+    command = [sys.executable, str(root / "benchmarks" / "bench_service_inprocess.py"), "--rounds", "1",
+               "--repeats", str(args.repeats), "--ny", str(args.ny), "--nu", str(args.nu), "--nd", str(args.nd),
+               "--past-window", str(args.past_window), "--horizon", str(args.horizon), "--batch", str(args.batch),
+               "--seed", str(args.seed), "--clock", args.clock, "--policy", args.policy,
+               "--hidden", *map(str, args.hidden)]
+    output = subprocess.run(command, cwd=root, capture_output=True, text=True, check=True).stdout
+    figures = {}
+    for k, pattern in _BASELINE_LINES.items():
+        match = pattern.search(output)
+        if match is None:
+            raise RuntimeError(f"baseline output has no {k!r} line:\n{output}")
+        figures[k] = float(match[1])
+    return figures
+
+
 async def run(args: argparse.Namespace) -> int:
     dims = {"ny": args.ny, "nu": args.nu, "nd": args.nd, "past_window": args.past_window, "horizon": args.horizon}
     hidden = tuple(args.hidden)
@@ -273,7 +312,10 @@ async def run(args: argparse.Namespace) -> int:
             results: dict[str, float] = {}
             rounds: dict[str, list[float]] = {k: [] for k in ("route", "constant", "replayed", "fastapi-default",
                                                               "torch-eager-route", "batch64", "v2-binary64")}
+            per_round: dict[str, list[float]] = {k: [] for k in COMPARED}
+            baseline: dict[str, list[float]] = {k: [] for k in COMPARED}
             for _ in range(args.rounds):  # interleaved, so that the machine's load hits every figure alike
+                start = {k: len(rounds[k]) for k in COMPARED}
                 rounds["route"] += await time_route(app, "/v1/control", body, args.repeats)
                 rounds["constant"] += await time_route(app, "/bench/constant", body, args.repeats)
                 app.state.registry._models["policy"] = replay_policy
@@ -286,6 +328,11 @@ async def run(args: argparse.Namespace) -> int:
                 rounds["batch64"] += await time_route(app, "/v1/control/batch", batch, max(args.repeats // 20, 10))
                 rounds["v2-binary64"] += await time_route(app, "/v2/models/policy/infer", binary,
                                                           max(args.repeats // 4, 10), binary_headers)
+                for k in COMPARED:
+                    per_round[k].append(_us(rounds[k][start[k]:]))
+                if args.baseline is not None:  # the other tree's round right after this one's
+                    for k, value in baseline_round(args).items():
+                        baseline[k].append(value)
             results = {k: _us(v) for k, v in rounds.items()}
 
             decoder = msgspec.json.Decoder(ControlBody)
@@ -327,6 +374,16 @@ async def run(args: argparse.Namespace) -> int:
     for name, value in parts.items():
         print(f"    part: {name:<24} {value:8.1f} us")
     print(f"  torch eager / onnxruntime, one call: {parts['torch-eager-call'] / parts['onnxruntime-call']:.2f}x")
+    if args.baseline is not None:
+        print(f"  baseline {args.baseline} -> this tree, medians of the {args.rounds} rounds' medians "
+              f"(load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}):")
+        for k, label in COMPARED.items():
+            old, new = statistics.median(baseline[k]), statistics.median(per_round[k])
+            if k in ("batch64", "v2-binary64"):
+                print(f"    {label:<34} {args.batch / old * 1e6:9,.0f} -> {args.batch / new * 1e6:9,.0f} "
+                      f"trajectories/s   ratio {old / new:5.2f}")
+            else:
+                print(f"    {label:<34} {old:9.1f} -> {new:9.1f} us             ratio {old / new:5.2f}")
     return 0
 
 
@@ -344,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the request")
     parser.add_argument("--clock", choices=list(CLOCKS), default="cpu",
                         help="cpu: the thread's CPU time per call (default; robust on a shared machine); wall")
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="a second work tree (e.g. `git worktree add --detach /tmp/base <commit>`): each round, "
+                             "its copy of this script runs one round in a subprocess, and the figures are compared")
     parser.add_argument("--policy", choices=["exported", "synthetic"], default="exported",
                         help="exported: training.policy.DPCPolicy via training.export (default); synthetic: the "
                              "onnx.helper MLP of tests/onnx_models.py")

@@ -70,15 +70,6 @@ def _batch_prefix(rows: Sequence[int]) -> Callable[[int], str]:
     return lambda row: f"requests[{rows[row]}]."
 
 
-def _stacked(values: Sequence[list[list[float]]], shape: tuple[int, int]) -> np.ndarray:
-    """Decoded matrices of ``shape`` as one (len(values), time, dim) float64 array."""
-    flat: list[float] = []
-    for rows in values:
-        for row in rows:
-            flat += row
-    return np.array(flat, dtype=np.float64).reshape(len(values), *shape)
-
-
 def stack_fields(policy: OnnxPolicy, items: Sequence[ControlBody],
                  labels: Sequence[str]) -> dict[str, np.ndarray | None]:
     """Every input field of ``items`` at ``policy``'s shapes, as (B, time, dim) float64 arrays; errors name
@@ -95,14 +86,17 @@ def stack_fields(policy: OnnxPolicy, items: Sequence[ControlBody],
         if len(absent) == len(items):
             arrays[field] = None
             continue
-        given = [i for i, raw in enumerate(raws) if not is_absent(raw)]
-        array = _stacked([matrix(raws[i], shape, labels[i] + field) for i in given], shape)
+        array = np.empty((len(items), *shape))
+        rows_of = array.reshape(len(items), -1)
+        for i, raw in enumerate(raws):
+            if not is_absent(raw):  # each request's numbers made an array row at once, while in cache
+                flat: list[float] = []
+                for row in matrix(raw, shape, labels[i] + field):
+                    flat += row
+                rows_of[i] = flat
         if absent:
-            default = (policy.past_disturbances_default(arrays["disturbance_forecast"])[absent]  # type: ignore[arg-type]
-                       if field == "past_disturbances" else policy.defaults[field])
-            full = np.empty((len(items), *shape))
-            full[given], full[absent] = array, default
-            array = full
+            array[absent] = (policy.past_disturbances_default(arrays["disturbance_forecast"])[absent]  # type: ignore[arg-type]
+                             if field == "past_disturbances" else policy.defaults[field])
         arrays[field] = array
     return {field: arrays[field] for field in INPUT_TENSORS}
 
