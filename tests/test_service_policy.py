@@ -104,7 +104,7 @@ def test_load_of_a_missing_file_names_it(tmp_path: Path) -> None:
 
 
 def test_a_model_with_infinite_input_limits_is_refused_naming_the_input(tmp_path: Path) -> None:
-    # the limits fill left-out input bounds, which the fast path does not check again for finiteness
+    # the limits fill left-out input bounds: an infinite one would refuse every request that leaves them out
     path = tmp_path / "p.onnx"
     write_policy_onnx(path, ny=2, nu=3, nd=1, past_window=4, horizon=3)
     model = onnx.load(str(path))
