@@ -192,15 +192,18 @@ def matrix(raw: msgspec.Raw, shape: tuple[int, int], label: str) -> list[list[fl
 
 
 def _matrix_fault(raw: msgspec.Raw, shape: tuple[int, int], label: str, error: Exception) -> ServiceError:
+    """The first fault, in the order the contract names them: the number of rows, then row by row its length and
+    its elements (msgspec's refusal is the first wrong element, or row, in the text)."""
     value = untyped(raw, label)
     expected = f"expected shape {shape}"
     if not isinstance(value, list) or len(value) != shape[0]:
         return InvalidInput(f"{label}: {expected}, got {_shape_of(value)}")
-    for t, row in enumerate(value):
+    what, path = split_error(error)
+    refused_row = int(path[1:path.index("]")]) if path.startswith("[") else len(value) - 1
+    for t, row in enumerate(value[:refused_row + 1]):
         if not isinstance(row, list) or len(row) != shape[1]:
             got = f"{len(row)} entries" if isinstance(row, list) else _json_type(row)
             return InvalidInput(f"{label}: {expected}, got {_shape_of(value)} (row {t}: {got})")
-    what, path = split_error(error)
     typed = type_error(what)
     if typed is None:  # an integer no float64 holds (400 digits): "Number out of range"
         return beyond_float64(label + path)

@@ -56,20 +56,21 @@ _NULL = msgspec.Raw(b"null")
 
 
 class TensorBody(msgspec.Struct, forbid_unknown_fields=True):
-    """A V2Tensor as decoded: ``shape`` and ``data`` kept as JSON text until its name gives the expected shape."""
+    """A V2Tensor as decoded: ``shape`` and ``data`` kept as JSON text until its name gives the expected shape.
+    ``parameters`` other than an object are ignored, as they always were."""
 
     name: str | None = None
     shape: msgspec.Raw = ABSENT
     datatype: str | None = None
     data: msgspec.Raw = ABSENT
-    parameters: dict[str, Any] | None = None
+    parameters: Any = None
 
 
 class OutputBody(msgspec.Struct):
-    """A V2RequestedOutput as decoded (other fields are ignored)."""
+    """A V2RequestedOutput as decoded (other fields ignored)."""
 
     name: str | None = None
-    parameters: dict[str, Any] | None = None
+    parameters: Any = None
 
 
 class InferBody(msgspec.Struct, forbid_unknown_fields=True):
@@ -78,7 +79,7 @@ class InferBody(msgspec.Struct, forbid_unknown_fields=True):
     id: str | None = None
     model_name: str | None = None
     model_version: str | None = None
-    parameters: dict[str, Any] | None = None
+    parameters: Any = None
     inputs: list[TensorBody] | None = None
     outputs: list[OutputBody] | None = None
 
@@ -98,7 +99,7 @@ _INDEX_DECODER = BodyDecoder(_IndexBody, objects={"": _IndexBody})
 _SHAPE = msgspec.json.Decoder(list[int])
 _DATA = msgspec.json.Decoder(list[float | list[float | list[float]]])
 _KINDS = {"a string": "strings", "a boolean": "booleans", "null": "null or objects", "an object": "null or objects",
-          "an array": "arrays nested deeper than (B, time, dim)", "a number": "a number, not a list"}
+          "an array": "arrays nested deeper than (B, time, dim)", "a number": "a single number"}
 """What a tensor's data held instead of numbers, as the messages say it."""
 
 
@@ -174,7 +175,7 @@ def _tensor(index: int, tensor: TensorBody, policy: OnnxPolicy, *, binary: memor
     if datatype not in _DATATYPES:
         raise InvalidInput(f"{name}.datatype: expected one of {list(_DATATYPES)}, got {datatype!r}")
     shape = _shape(name, tensor.shape, policy.shapes[name])
-    size = (tensor.parameters or {}).get("binary_data_size")
+    size = _parameter(tensor.parameters, "binary_data_size")
     if size is None:
         return name, _data(name, tensor.data, shape), 0
     expected = math.prod(shape) * _DATATYPES[datatype].itemsize
@@ -192,14 +193,19 @@ def _tensor(index: int, tensor: TensorBody, policy: OnnxPolicy, *, binary: memor
     return name, data.reshape(shape), size  # FP64 stays float64: the policy meets the bounds as sent
 
 
+def _parameter(parameters: Any, key: str) -> Any:
+    """``parameters[key]``, or None if absent or ``parameters`` is not an object."""
+    return parameters.get(key) if isinstance(parameters, dict) else None
+
+
 def _wants_binary(request: InferBody) -> bool:
     outputs = request.outputs
     if outputs is not None and any(output.name != OUTPUT_TENSOR for output in outputs):
         raise InvalidInput(f"outputs: the only output is {OUTPUT_TENSOR!r}, got "
                            f"{[output.name for output in outputs]!r}")
-    if (request.parameters or {}).get("binary_data_output") is True:
+    if _parameter(request.parameters, "binary_data_output") is True:
         return True
-    return any((output.parameters or {}).get("binary_data") is True for output in outputs or [])
+    return any(_parameter(output.parameters, "binary_data") is True for output in outputs or [])
 
 
 def _check_model(request: InferBody, policy: OnnxPolicy) -> None:

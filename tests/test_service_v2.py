@@ -227,6 +227,14 @@ def test_booleans_among_numbers_in_json_data_are_refused(client: httpx.Client) -
     assert response.json()["error"] == "past_outputs.data: expected numbers, got booleans"
 
 
+def test_parameters_that_are_not_an_object_are_ignored(client: httpx.Client) -> None:
+    body = _infer_body(_bodies(1))
+    plain = client.post("/v2/models/policy/infer", json=body).json()["outputs"]
+    odd = {**_with(body, 0, parameters="binary"), "parameters": [1], "outputs": [{"name": "controls", "parameters": 2}]}
+    answer = client.post("/v2/models/policy/infer", json=odd)
+    assert answer.status_code == 200 and answer.json()["outputs"] == plain
+
+
 def test_the_versioned_routes_answer_for_the_served_version_only(client: httpx.Client) -> None:
     body = _infer_body(_bodies(2))
     assert client.get("/v2/models/policy/versions/7").json() == client.get("/v2/models/policy").json()
