@@ -13,7 +13,8 @@ tests/test_service_decoding.py checks the mirror). A body is decoded in two step
 msgspec says what it refused and where (``Expected `str | null`, got `int` - at `$.requests[3].model```); the
 errors raised here name the field with what was expected and what was got (``requests[3].model: expected a
 string, got a number``). A body that is not JSON at all is a 400 before any other fault in it, as from a parser
-that reads the whole body first; so is a number beyond float64's range (``1e400``).
+that reads the whole body first. A number beyond float64's range (``1e400``) is a 400 too, found where its field is
+decoded (or at once if the structure is at fault as well).
 """
 
 from __future__ import annotations
