@@ -28,18 +28,7 @@ import msgspec
 
 from service.errors import BadRequest, InvalidInput, ServiceError
 
-__all__ = [
-    "ABSENT",
-    "OPTIONAL_TENSORS",
-    "BodyDecoder",
-    "beyond_float64",
-    "is_absent",
-    "matrix",
-    "split_error",
-    "type_error",
-    "untyped",
-    "within",
-]
+__all__ = ["ABSENT", "OPTIONAL_TENSORS", "BodyDecoder", "is_absent", "matrix", "numbers", "untyped", "within"]
 
 T = TypeVar("T")
 
@@ -61,6 +50,10 @@ _GOT = {"int": "a number", "float": "a number", "str": "a string", "bool": "a bo
 _EXPECTED = {"str": "a string", "bool": "true or false", "int": "an integer", "float": "a number",
              "array": "an array", "object": "an object"}
 """msgspec's names of the types it expected (less `` | null``), in the service's words."""
+_NUMBERS = msgspec.json.Decoder(list[float | list[float | list[float]]])
+_KINDS = {"a string": "strings", "a boolean": "booleans", "null": "null or objects", "an object": "null or objects",
+          "an array": "arrays nested deeper than (B, time, dim)", "a number": "a single number"}
+"""What a tensor's data held instead of numbers, as the messages say it."""
 
 
 def is_absent(raw: msgspec.Raw) -> bool:
@@ -98,21 +91,21 @@ def _shape_of(value: Any) -> str:
     return f"({dims[0]},)" if len(dims) == 1 else f"({', '.join(map(str, dims))})"
 
 
-def split_error(error: Exception) -> tuple[str, str]:
+def _split(error: Exception) -> tuple[str, str]:
     """(what msgspec refused, where): the path is ``.requests[3].model``, ``[0][1]``, or '' for the value itself."""
     text = str(error)
     match = _AT.fullmatch(text)
     return (match["what"], match["path"] or "") if match else (text, "")
 
 
-def type_error(what: str) -> tuple[str, str] | None:
+def _type_error(what: str) -> tuple[str, str] | None:
     """(the type msgspec expected, what it got, in the service's words) of an ``Expected `x`, got `y``` refusal;
     None for any other (``Number out of range``, a length)."""
     match = _TYPE.fullmatch(what)
     return None if match is None else (match["expected"], _GOT.get(match["got"], match["got"]))
 
 
-def beyond_float64(where: str) -> BadRequest:
+def _beyond_float64(where: str) -> BadRequest:
     """The 400 of a number no float64 holds (``1e400``), at ``where`` (a field, or '' if not known)."""
     number = f"the number at {where}" if where else "a number"
     return BadRequest(f"body: {number} is beyond float64's range (|x| <= 1.8e308); expected finite numbers")
@@ -124,7 +117,7 @@ def untyped(raw: bytes, where: str) -> Any:
     try:
         return msgspec.json.decode(raw)
     except msgspec.ValidationError as error:  # decoding untyped, the only refusal is a number out of range
-        raise beyond_float64(where + split_error(error)[1] if where else "") from None
+        raise _beyond_float64(where + _split(error)[1] if where else "") from None
     except (msgspec.DecodeError, RecursionError) as error:  # DecodeError: after its subclass ValidationError
         raise BadRequest(f"body: malformed JSON ({error})") from None
 
@@ -155,14 +148,14 @@ class BodyDecoder(Generic[T]):
             raise BadRequest(f"body: malformed JSON ({error})") from None
 
     def _refused(self, error: msgspec.ValidationError, expected: Mapping[str, str]) -> ServiceError:
-        what, path = split_error(error)
+        what, path = _split(error)
         field = path.removeprefix(".")
         pattern = re.sub(r"\[\d+\]", "[]", field)
         unknown = _UNKNOWN.fullmatch(what)
         if unknown is not None:
             prefix = f"{field}." if field else ""
             return InvalidInput(f"{prefix}{unknown['field']}: unknown field; expected only {self._fields[pattern]}")
-        typed = type_error(what)
+        typed = _type_error(what)
         if typed is None:  # none of the Structs' types refuses anything else
             return InvalidInput(f"{field or 'body'}: {what}")
         wanted, got = typed
@@ -199,13 +192,29 @@ def _matrix_fault(raw: msgspec.Raw, shape: tuple[int, int], label: str, error: E
     expected = f"expected shape {shape}"
     if not isinstance(value, list) or len(value) != shape[0]:
         return InvalidInput(f"{label}: {expected}, got {_shape_of(value)}")
-    what, path = split_error(error)
+    what, path = _split(error)
     refused_row = int(path[1:path.index("]")]) if path.startswith("[") else len(value) - 1
     for t, row in enumerate(value[:refused_row + 1]):
         if not isinstance(row, list) or len(row) != shape[1]:
             got = f"{len(row)} entries" if isinstance(row, list) else _json_type(row)
             return InvalidInput(f"{label}: {expected}, got {_shape_of(value)} (row {t}: {got})")
-    typed = type_error(what)
+    typed = _type_error(what)
     if typed is None:  # an integer no float64 holds (400 digits): "Number out of range"
-        return beyond_float64(label + path)
+        return _beyond_float64(label + path)
     return InvalidInput(f"{label}{path}: expected a number, got {typed[1]}")
+
+
+def numbers(raw: msgspec.Raw, label: str) -> list[Any]:
+    """The JSON text ``raw`` of the field ``label`` (absent: null) as numbers, flat or nested up to three deep (a
+    tensor's data, (B, time, dim)). Raises :class:`InvalidInput` for anything else (``past_outputs.data: expected
+    numbers, got strings``), :class:`BadRequest` for a number beyond float64's range."""
+    raw = _NULL if is_absent(raw) else raw
+    try:
+        return _NUMBERS.decode(raw)
+    except msgspec.DecodeError as error:  # and its subclass ValidationError
+        untyped(raw, label)  # text that is not JSON, a float beyond float64: a 400
+        what, path = _split(error)
+        typed = _type_error(what)
+        if typed is None:  # an integer no float64 holds
+            raise _beyond_float64(label + path) from None
+        raise InvalidInput(f"{label}: expected numbers, got {_KINDS.get(typed[1], typed[1])}") from None

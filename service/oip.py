@@ -29,17 +29,7 @@ import msgspec
 import numpy as np
 import orjson
 
-from service.decoding import (
-    ABSENT,
-    OPTIONAL_TENSORS,
-    BodyDecoder,
-    beyond_float64,
-    is_absent,
-    split_error,
-    type_error,
-    untyped,
-    within,
-)
+from service.decoding import ABSENT, OPTIONAL_TENSORS, BodyDecoder, is_absent, numbers, untyped, within
 from service.errors import BadRequest, InvalidInput
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR
 from service.policy import OnnxPolicy, PolicyOutputs
@@ -52,7 +42,6 @@ HEADER_LENGTH = "inference-header-content-length"
 """The binary extension's header: bytes of the JSON part of the body."""
 
 _DATATYPES: dict[str, np.dtype] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
-_NULL = msgspec.Raw(b"null")
 
 
 class TensorBody(msgspec.Struct, forbid_unknown_fields=True):
@@ -97,10 +86,6 @@ _DECODER = BodyDecoder(InferBody, objects={"": InferBody, "inputs[]": TensorBody
     "outputs[]": "an output object"})
 _INDEX_DECODER = BodyDecoder(_IndexBody, objects={"": _IndexBody})
 _SHAPE = msgspec.json.Decoder(list[int])
-_DATA = msgspec.json.Decoder(list[float | list[float | list[float]]])
-_KINDS = {"a string": "strings", "a boolean": "booleans", "null": "null or objects", "an object": "null or objects",
-          "an array": "arrays nested deeper than (B, time, dim)", "a number": "a single number"}
-"""What a tensor's data held instead of numbers, as the messages say it."""
 
 
 @dataclass(frozen=True)
@@ -146,15 +131,7 @@ def _shape(name: str, raw: msgspec.Raw, expected: tuple[int, int]) -> list[int]:
 def _data(name: str, raw: msgspec.Raw, shape: list[int]) -> np.ndarray:
     """The tensor's JSON ``data``, flat or nested, as a float64 array of ``shape``."""
     label = f"{name}.data"
-    try:
-        values = _DATA.decode(_NULL if is_absent(raw) else raw)
-    except msgspec.DecodeError as error:
-        untyped(raw or _NULL, label)  # text that is not JSON, a number beyond float64: a 400
-        what, path = split_error(error)
-        typed = type_error(what)
-        if typed is None:  # an integer no float64 holds
-            raise beyond_float64(label + path) from None
-        raise InvalidInput(f"{label}: expected numbers, got {_KINDS.get(typed[1], typed[1])}") from None
+    values = numbers(raw, label)
     try:
         data = np.array(values, dtype=np.float64)
     except ValueError:

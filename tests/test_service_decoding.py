@@ -1,7 +1,10 @@
-"""The request decoders (service/decoding.py): each msgspec Struct mirrors its pydantic model, and msgspec's
-refusals still read as service.decoding expects (the API tests check the messages callers get)."""
+"""The request decoders (service/decoding.py): each msgspec Struct mirrors its pydantic model, and each kind of
+msgspec's refusal is still worded as the service words its errors (an upgrade of msgspec that rewords them fails
+here first; the API tests check the messages callers get)."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import msgspec
 import msgspec.inspect
@@ -9,7 +12,8 @@ import pytest
 from pydantic import BaseModel
 
 from service.control import BatchBody, ControlBody
-from service.decoding import split_error, type_error
+from service.decoding import BodyDecoder, matrix, numbers
+from service.errors import ServiceError
 from service.model_contract import INPUT_TENSORS
 from service.oip import InferBody, OutputBody, TensorBody
 from service.schemas import BatchControlRequest, ControlRequest, V2InferRequest, V2RequestedOutput, V2Tensor
@@ -29,20 +33,28 @@ def test_the_numeric_fields_are_the_graph_inputs() -> None:
     assert {field.name for field in fields if isinstance(field.type, msgspec.inspect.RawType)} == set(INPUT_TENSORS)
 
 
-REFUSALS = [
-    (list[list[float]], b"[[1.5, true]]", ("Expected `float`, got `bool`", "[0][1]"), ("float", "a boolean")),
-    (ControlBody, b'{"model": 3}', ("Expected `str | null`, got `int`", ".model"), ("str | null", "a number")),
-    (BatchBody, b'{"requests": [{}, {"x": 1}]}', ("Object contains unknown field `x`", ".requests[1]"), None),
-    (list[float], b"[1e400]", ("Number out of range", "[0]"), None),
-    (InferBody, b"[]", ("Expected `object`, got `array`", ""), ("object", "an array")),
-]
+def _refusal(decode: Callable[[], object]) -> tuple[int, str]:
+    with pytest.raises(ServiceError) as refusal:
+        decode()
+    return refusal.value.status_code, str(refusal.value)
 
 
-@pytest.mark.parametrize(("type_", "body", "split", "typed"), REFUSALS, ids=["element", "string", "unknown-field",
-                                                                           "range", "not-an-object"])
-def test_msgspec_refusals_are_read_as_expected(type_: type, body: bytes, split: tuple[str, str],
-                                               typed: tuple[str, str] | None) -> None:
-    with pytest.raises(msgspec.ValidationError) as refusal:
-        msgspec.json.decode(body, type=type_)
-    assert split_error(refusal.value) == split
-    assert type_error(split[0]) == typed
+_ONE = BodyDecoder(ControlBody, objects={"": ControlBody})
+_BATCH = BodyDecoder(BatchBody, objects={"": BatchBody, "requests[]": ControlBody})
+REFUSALS = {  # each of msgspec's kinds of refusal, as service.decoding reads its text
+    "element": (lambda: matrix(msgspec.Raw(b"[[1.5, true]]"), (1, 2), "f"), 422, "f[0][1]: expected a number, got a "
+                "boolean"),
+    "string": (lambda: _ONE.decode(b'{"model": 3}'), 422, "model: expected a string, got a number"),
+    "unknown-field": (lambda: _BATCH.decode(b'{"requests": [{}, {"x": 1}]}'), 422,
+                      f"requests[1].x: unknown field; expected only {sorted(ControlBody.__struct_fields__)}"),
+    "range": (lambda: matrix(msgspec.Raw(b"[[1, 1e400]]"), (1, 2), "f"), 400,
+              "body: the number at f[0][1] is beyond float64's range (|x| <= 1.8e308); expected finite numbers"),
+    "not-an-object": (lambda: _ONE.decode(b"[]"), 400, "body: expected a JSON object, got an array"),
+    "data": (lambda: numbers(msgspec.Raw(b'[1, [2, "x"]]'), "d.data"), 422, "d.data: expected numbers, got strings"),
+}
+
+
+@pytest.mark.parametrize(("decode", "status", "message"), list(REFUSALS.values()), ids=list(REFUSALS))
+def test_msgspec_refusals_are_worded_as_the_service_words_errors(decode: Callable[[], object], status: int,
+                                                                 message: str) -> None:
+    assert _refusal(decode) == (status, message)
