@@ -10,8 +10,10 @@ decoded and checked before the first prediction.
 from __future__ import annotations
 
 import logging
+import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
+from functools import lru_cache
 from typing import Any
 
 import msgspec
@@ -70,6 +72,13 @@ def _batch_prefix(rows: Sequence[int]) -> Callable[[int], str]:
     return lambda row: f"requests[{rows[row]}]."
 
 
+@lru_cache(maxsize=16)  # one per shape of a loaded model's inputs
+def _packer(count: int) -> struct.Struct:
+    """``count`` float64 in native order, as numpy holds them: the stdlib's C loop writes a list of floats into an
+    array two to three times as fast as numpy's assignment from the list (which checks each element)."""
+    return struct.Struct(f"{count}d")
+
+
 def stack_fields(policy: OnnxPolicy, items: Sequence[ControlBody],
                  labels: Sequence[str]) -> dict[str, np.ndarray | None]:
     """Every input field of ``items`` at ``policy``'s shapes, as (B, time, dim) float64 arrays; errors name
@@ -87,13 +96,13 @@ def stack_fields(policy: OnnxPolicy, items: Sequence[ControlBody],
             arrays[field] = None
             continue
         array = np.empty((len(items), *shape))
-        rows_of = array.reshape(len(items), -1)
+        packer = _packer(shape[0] * shape[1])
         for i, raw in enumerate(raws):
-            if not is_absent(raw):  # each request's numbers made an array row at once, while in cache
+            if not is_absent(raw):  # each request's numbers into its place in the array at once, while in cache
                 flat: list[float] = []
                 for row in matrix(raw, shape, labels[i] + field):
                     flat += row
-                rows_of[i] = flat
+                packer.pack_into(array, i * packer.size, *flat)
         if absent:
             array[absent] = (policy.past_disturbances_default(arrays["disturbance_forecast"])[absent]  # type: ignore[arg-type]
                              if field == "past_disturbances" else policy.defaults[field])
