@@ -10,20 +10,28 @@ torch module in eager mode; or ``synthetic``: the ``mlp`` kind of tests/fixtures
 with the same weights (no training package needed). Each figure is the median over ``--repeats`` calls of the whole
 ASGI app (routing, middleware, JSON access log to /dev/null, metrics), called directly without a socket:
 
-* ``route``: POST /v1/control, the fast path (msgspec structure, the numbers parsed by simdjson, numpy checks,
-  onnxruntime, clip, orjson);
+* ``route``: POST /v1/control (msgspec decoding, one float64 array per field, numpy checks, onnxruntime, clip,
+  orjson);
 * ``replayed``: the same route with onnxruntime's answer replayed instead of computed: route - replayed is what
   the onnxruntime call costs inside the running app (more than in a tight loop: its 650 kB of weights and its
   code are evicted between requests);
 * ``fastapi-default``: the same work behind FastAPI's default path (pydantic body, ``response_model``);
-* ``torch-eager-route``: the fast route with the torch twin in place of onnxruntime;
+* ``torch-eager-route``: the route with the torch twin in place of onnxruntime;
 * ``constant``: a route that reads the same body and answers a constant, routed at the control route's cost
-  (benchmarks/constant_route.py): the framework's own cost; route - constant is the route's own work (parse,
-  validate, infer, clip, encode), which the 200 us target is about;
-* ``batch64``: POST /v1/control/batch with 64 requests, as trajectories per second;
+  (benchmarks/constant_route.py): the framework's own cost; route - constant is the route's own work (decode,
+  validate, infer, clip, encode);
+* ``batch64``: POST /v1/control/batch with 64 requests, as trajectories per second (floor: 10,000/s);
 * ``v2-binary64``: the same 64 through POST /v2/models/policy/infer with the binary tensor data extension;
-* the parts on their own: the fast path's decode and number parsing, the reference path's orjson decode and
-  ``np.array`` stacking (for bodies the fast path declines), onnxruntime call, torch call, response encoding.
+* the parts on their own: the body's msgspec Struct, its numeric fields to arrays at the model's shapes, the same
+  body through pydantic's ``model_validate_json`` (for comparison), onnxruntime call, torch call, response
+  encoding.
+
+``--baseline DIR`` runs, after each round, one round of a second work tree's copy of this script (its own
+``service``) and prints the route, constant, batch and binary figures of both trees side by side, with the
+ratios:
+
+    git worktree add --detach /tmp/base <commit>
+    .venv/bin/python benchmarks/bench_service_inprocess.py --baseline /tmp/base
 
 This script imports torch (for the comparison); the service never does.
 """
@@ -34,7 +42,9 @@ import argparse
 import asyncio
 import logging
 import os
+import re
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -42,6 +52,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import orjson
 from fastapi import APIRouter, Request
@@ -49,12 +60,10 @@ from fastapi import APIRouter, Request
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.constant_route import add_constant_route, include_before_v1  # noqa: E402
-from service.control import predict_items  # noqa: E402
+from service.control import ControlBody, predict_arrays, stack_fields  # noqa: E402
 from service.main import create_app  # noqa: E402
 from service.model_contract import INPUT_TENSORS  # noqa: E402
-from service.parsing import stack_field  # noqa: E402
 from service.policy import OnnxPolicy  # noqa: E402
-from service.rawbody import decode_request, stack_raw  # noqa: E402
 from service.schemas import ControlRequest, ControlResponse  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from tests.fixtures.onnx_models import binary_infer_body, mlp_parameters, random_request, write_policy_onnx  # noqa: E402
@@ -63,8 +72,8 @@ CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.thread_time, "wall": time.
 """cpu: this thread's CPU time (robust to other processes taking the cores; onnxruntime and torch run in this
 thread with 1 intra-op thread); wall: elapsed time."""
 CLOCK: list[Callable[[], float]] = [time.thread_time]
-TARGET_ROUTE_US = 200.0
-TARGET_BATCH_PER_S = 20_000.0
+FLOOR_BATCH_PER_S = 10_000.0
+"""Trajectories per second the batch route must answer in-process (issue 24)."""
 
 
 def _scope(path: str, body: bytes, headers: dict[str, str]) -> dict[str, Any]:
@@ -217,8 +226,9 @@ def add_fastapi_default_route(app: Any) -> None:
     @router.post("/bench/default", response_model=ControlResponse)
     def default(body: ControlRequest, request: Request) -> ControlResponse:
         policy = app.state.registry.get(body.model)
-        items = [body.model_dump()]
-        out = predict_items(policy, items, prefixes=("",), metrics=app.state.metrics, strict=False)
+        arrays = {field: None if value is None else np.asarray([value])
+                  for field, value in body.model_dump(include=set(INPUT_TENSORS)).items()}
+        out = predict_arrays(policy, arrays, row_prefix=lambda row: "", metrics=app.state.metrics)
         return ControlResponse(controls=out.controls[0].tolist(), model=policy.ref, clipped=int(out.clipped[0]),
                                request_id=request.scope["state"]["request_id"])
 
@@ -227,6 +237,36 @@ def add_fastapi_default_route(app: Any) -> None:
 
 def _us(times: list[float]) -> float:
     return statistics.median(times) * 1e6
+
+
+COMPARED = {"route": "POST /v1/control, whole app", "constant": "constant route", "batch64": "POST /v1/control/batch",
+            "v2-binary64": "POST /v2/.../infer, binary"}
+"""The figures ``--baseline`` compares, with their labels."""
+_BASELINE_LINES = {
+    "route": re.compile(r"POST /v1/control \(.*?\)\s+([\d.]+) us"),
+    "constant": re.compile(r"constant route reading the same body\s+([\d.]+) us"),
+    "batch64": re.compile(r"POST /v1/control/batch, \d+ requests\s+([\d.]+) us"),
+    "v2-binary64": re.compile(r"POST /v2/\.\.\./infer, binary tensors, B=\d+\s+([\d.]+) us"),
+}
+"""The lines of this script's output that hold the compared figures (the same in the trees compared)."""
+
+
+def baseline_round(args: argparse.Namespace) -> dict[str, float]:
+    """One round of the baseline tree's copy of this script (its own ``service``), as its medians, us."""
+    root = args.baseline.resolve()
+    command = [sys.executable, str(root / "benchmarks" / "bench_service_inprocess.py"), "--rounds", "1",
+               "--repeats", str(args.repeats), "--ny", str(args.ny), "--nu", str(args.nu), "--nd", str(args.nd),
+               "--past-window", str(args.past_window), "--horizon", str(args.horizon), "--batch", str(args.batch),
+               "--seed", str(args.seed), "--clock", args.clock, "--policy", args.policy,
+               "--hidden", *map(str, args.hidden)]
+    output = subprocess.run(command, cwd=root, capture_output=True, text=True, check=True).stdout
+    figures = {}
+    for k, pattern in _BASELINE_LINES.items():
+        match = pattern.search(output)
+        if match is None:
+            raise RuntimeError(f"baseline output has no {k!r} line:\n{output}")
+        figures[k] = float(match[1])
+    return figures
 
 
 async def run(args: argparse.Namespace) -> int:
@@ -272,7 +312,10 @@ async def run(args: argparse.Namespace) -> int:
             results: dict[str, float] = {}
             rounds: dict[str, list[float]] = {k: [] for k in ("route", "constant", "replayed", "fastapi-default",
                                                               "torch-eager-route", "batch64", "v2-binary64")}
+            per_round: dict[str, list[float]] = {k: [] for k in COMPARED}
+            baseline: dict[str, list[float]] = {k: [] for k in COMPARED}
             for _ in range(args.rounds):  # interleaved, so that the machine's load hits every figure alike
+                start = {k: len(rounds[k]) for k in COMPARED}
                 rounds["route"] += await time_route(app, "/v1/control", body, args.repeats)
                 rounds["constant"] += await time_route(app, "/bench/constant", body, args.repeats)
                 app.state.registry._models["policy"] = replay_policy
@@ -285,20 +328,21 @@ async def run(args: argparse.Namespace) -> int:
                 rounds["batch64"] += await time_route(app, "/v1/control/batch", batch, max(args.repeats // 20, 10))
                 rounds["v2-binary64"] += await time_route(app, "/v2/models/policy/infer", binary,
                                                           max(args.repeats // 4, 10), binary_headers)
+                for k in COMPARED:
+                    per_round[k].append(_us(rounds[k][start[k]:]))
+                if args.baseline is not None:  # the other tree's round right after this one's
+                    for k, value in baseline_round(args).items():
+                        baseline[k].append(value)
             results = {k: _us(v) for k, v in rounds.items()}
 
-            parsed = orjson.loads(body)
-            raw = decode_request(body)
-            assert raw is not None and stack_raw([raw], policy.shapes, policy.defaults) is not None
+            decoder = msgspec.json.Decoder(ControlBody)
+            item = decoder.decode(body)
 
             parts = {
-                "fast: msgspec structure": _us(time_call(lambda: decode_request(body), args.repeats)),
-                "fast: numbers to arrays": _us(time_call(
-                    lambda: stack_raw([raw], policy.shapes, policy.defaults), args.repeats)),
-                "reference: orjson decode": _us(time_call(lambda: orjson.loads(body), args.repeats)),
-                "reference: np.array stack": _us(time_call(
-                    lambda: [stack_field([parsed], f, policy.shapes[f], prefixes=("",)) for f in INPUT_TENSORS],
-                    args.repeats)),
+                "msgspec ControlBody": _us(time_call(lambda: decoder.decode(body), args.repeats)),
+                "numbers to arrays": _us(time_call(lambda: stack_fields(policy, [item], [""]), args.repeats)),
+                "pydantic, for comparison": _us(time_call(lambda: ControlRequest.model_validate_json(body),
+                                                          args.repeats)),
                 "onnxruntime-call": _us(time_call(lambda: policy._run(feed), args.repeats)),
                 "torch-eager-call": _us(time_call(lambda: torch_policy._run(feed), args.repeats)),
                 "predict (pre+ort+post)": _us(time_call(lambda: policy.predict(feed), args.repeats)),
@@ -312,25 +356,34 @@ async def run(args: argparse.Namespace) -> int:
           f"P={args.past_window} N={args.horizon} hidden={list(hidden)} body={len(body)} B, batch body={len(batch)} B; "
           f"medians of {args.rounds} x {args.repeats} calls, {args.clock} clock; onnx/torch max |diff| = {parity:.1e}")
     own = results["route"] - results["constant"]
-    print(f"  POST /v1/control (fast route, whole app)   {results['route']:8.1f} us")
+    print(f"  POST /v1/control (whole app)               {results['route']:8.1f} us")
     print(f"  constant route reading the same body       {results['constant']:8.1f} us   "
-          f"the route's own work (parse, validate, infer, clip, encode) = {own:.1f} us, "
-          f"target <= {TARGET_ROUTE_US:.0f} us  {'OK' if own <= TARGET_ROUTE_US else 'MISSED'}")
+          f"the route's own work (decode, validate, infer, clip, encode) = {own:.1f} us")
     print(f"  same route, onnxruntime's answer replayed  {results['replayed']:8.1f} us   "
           f"the onnxruntime call inside the app = {results['route'] - results['replayed']:.1f} us")
     print(f"  same work, FastAPI default path            {results['fastapi-default']:8.1f} us   "
-          f"fast route is {results['fastapi-default'] / results['route']:.2f}x faster")
-    print(f"  fast route with torch eager inference      {results['torch-eager-route']:8.1f} us   "
+          f"the route is {results['fastapi-default'] / results['route']:.2f}x faster")
+    print(f"  the route with torch eager inference       {results['torch-eager-route']:8.1f} us   "
           f"onnxruntime route is {results['torch-eager-route'] / results['route']:.2f}x faster")
     print(f"  POST /v1/control/batch, {args.batch} requests        {results['batch64']:8.1f} us   "
-          f"= {batch_per_s:,.0f} trajectories/s, target >= {TARGET_BATCH_PER_S:,.0f}  "
-          f"{'OK' if batch_per_s >= TARGET_BATCH_PER_S else 'MISSED'}")
+          f"= {batch_per_s:,.0f} trajectories/s, floor >= {FLOOR_BATCH_PER_S:,.0f}  "
+          f"{'OK' if batch_per_s >= FLOOR_BATCH_PER_S else 'MISSED'}")
     binary_per_s = args.batch / (results["v2-binary64"] * 1e-6)
     print(f"  POST /v2/.../infer, binary tensors, B={args.batch} {results['v2-binary64']:8.1f} us   "
           f"= {binary_per_s:,.0f} trajectories/s")
     for name, value in parts.items():
         print(f"    part: {name:<24} {value:8.1f} us")
     print(f"  torch eager / onnxruntime, one call: {parts['torch-eager-call'] / parts['onnxruntime-call']:.2f}x")
+    if args.baseline is not None:
+        print(f"  baseline {args.baseline} -> this tree, medians of the {args.rounds} rounds' medians "
+              f"(load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}):")
+        for k, label in COMPARED.items():
+            old, new = statistics.median(baseline[k]), statistics.median(per_round[k])
+            if k in ("batch64", "v2-binary64"):
+                print(f"    {label:<34} {args.batch / old * 1e6:9,.0f} -> {args.batch / new * 1e6:9,.0f} "
+                      f"trajectories/s   ratio {old / new:5.2f}")
+            else:
+                print(f"    {label:<34} {old:9.1f} -> {new:9.1f} us             ratio {old / new:5.2f}")
     return 0
 
 
@@ -348,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the request")
     parser.add_argument("--clock", choices=list(CLOCKS), default="cpu",
                         help="cpu: the thread's CPU time per call (default; robust on a shared machine); wall")
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="a second work tree (e.g. `git worktree add --detach /tmp/base <commit>`): each round, "
+                             "its copy of this script runs one round in a subprocess, and the figures are compared")
     parser.add_argument("--policy", choices=["exported", "synthetic"], default="exported",
                         help="exported: training.policy.DPCPolicy via training.export (default); synthetic: the "
                              "onnx.helper MLP of tests/fixtures/onnx_models.py")

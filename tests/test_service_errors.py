@@ -85,6 +85,12 @@ BAD_BODIES = [
     ("three-d-rows", _set("past_outputs", [[[21.0]] * 3] * 32), 422,
      "past_outputs[0][0]: expected a number, got an array"),
     ("string", _set_cell("past_outputs", 3, 1, "warm"), 422, "past_outputs[3][1]: expected a number, got a string"),
+    ("string-before-a-short-row", lambda body: [_set_cell("output_lower", 2, 0, "x")(body),
+                                                _drop_cell("output_lower", 5)(body)], 422,
+     "output_lower[2][0]: expected a number, got a string"),
+    ("short-row-before-a-string", lambda body: [_drop_cell("output_lower", 2)(body),
+                                                _set_cell("output_lower", 5, 0, "x")(body)], 422,
+     "output_lower: expected shape (32, 3), got a ragged list of 32 rows (row 2: 2 entries)"),
     ("numeric-string", _set_cell("past_outputs", 0, 0, "21.5"), 422,
      "past_outputs[0][0]: expected a number, got a string"),
     ("null-cell", _set_cell("input_upper", 31, 1, None), 422, "input_upper[31][1]: expected a number, got null"),
@@ -140,7 +146,6 @@ def test_bad_body_is_refused_with_its_field_named(client: httpx.Client, edit, st
 RAW_BODIES = [
     ("malformed", b'{"past_outputs": [[1, 2', 400, "body: malformed JSON ("),
     ("nan-literal", b'{"past_outputs": [[NaN]]}', 400, "body: malformed JSON ("),
-    ("infinity", b'{"past_outputs": [[1e999]]}', 400, "body: the number at character 19 is beyond float64's range"),
     ("array", b"[1, 2, 3]", 400, "body: expected a JSON object, got an array"),
     ("empty", b"", 400, "body: malformed JSON ("),
 ]
@@ -153,6 +158,41 @@ def test_unparseable_body_is_a_400(client: httpx.Client, route: str, raw: bytes,
     response = client.post(route, content=raw, headers={"content-type": "application/json"})
     assert response.status_code == status
     assert response.json()["detail"].startswith(detail)
+
+
+BEYOND = "is beyond float64's range (|x| <= 1.8e308); expected finite numbers"
+BEYOND_FLOAT64 = [
+    ("single", "/v1/control", b'{"past_outputs": [[1e999]]}', f"body: the number at past_outputs[0][0] {BEYOND}"),
+    ("batch-item", "/v1/control/batch", b'{"requests": [{"past_outputs": [[-1e400]]}]}',
+     f"body: the number at requests[0].past_outputs[0][0] {BEYOND}"),
+    ("before-an-unknown-field", "/v1/control/batch", b'{"past_outputs": [[1e999]]}', f"body: a number {BEYOND}"),
+]
+
+
+@pytest.mark.parametrize(("route", "raw", "detail"), [case[1:] for case in BEYOND_FLOAT64],
+                         ids=[case[0] for case in BEYOND_FLOAT64])
+def test_a_number_beyond_float64_is_a_400(client: httpx.Client, route: str, raw: bytes, detail: str) -> None:
+    response = client.post(route, content=raw, headers={"content-type": "application/json"})
+    assert (response.status_code, response.json()) == (400, {"detail": detail})
+
+
+@pytest.mark.parametrize(("digits", "status"), [("123456789012345678901234567890", 200),
+                                                ("-9223372036854775809", 200), ("9" * 400, 400)],
+                         ids=["30-digits", "below-int64", "400-digits"])
+def test_integers_beyond_64_bits_are_read_as_floats(client: httpx.Client, digits: str, status: int) -> None:
+    body = _body()
+    body["past_outputs"][0][0] = 0.125  # a unique token to replace with the integer's digits
+    raw = orjson.dumps(body).replace(b"0.125", digits.encode(), 1)
+    single = client.post("/v1/control", content=raw)
+    batch = client.post("/v1/control/batch", content=b'{"requests": [' + raw + b"]}")
+    assert single.status_code == batch.status_code == status, single.text
+    if status == 200:
+        assert single.json()["controls"] == batch.json()["responses"][0]["controls"]
+        body["past_outputs"][0][0] = float(digits)
+        assert client.post("/v1/control", json=body).json()["controls"] == single.json()["controls"]
+    else:
+        assert single.json()["detail"] == f"body: the number at past_outputs[0][0] {BEYOND}"
+        assert batch.json()["detail"] == f"body: the number at requests[0].past_outputs[0][0] {BEYOND}"
 
 
 def test_body_over_one_mebibyte_is_a_413(client: httpx.Client) -> None:
@@ -199,6 +239,17 @@ def test_batch_error_names_the_request_index(client: httpx.Client) -> None:
     items[3]["output_lower"][0][0] = 30.0
     detail = client.post("/v1/control/batch", json={"requests": items}).json()["detail"]
     assert detail == "requests[3].output_lower[0][0] = 30 is above output_upper[0][0] = 23; expected lower <= upper"
+
+
+def test_a_batch_item_over_a_string_limit_is_named(client: httpx.Client) -> None:
+    items = [_body() for _ in range(3)]
+    items[2]["request_id"] = "r" * 129
+    response = client.post("/v1/control/batch", json={"requests": items})
+    items[2]["request_id"] = "r" * 128
+    accepted = client.post("/v1/control/batch", json={"requests": items})
+    assert response.status_code == 422
+    assert response.json()["detail"] == "requests[2].request_id: expected at most 128 characters, got 129"
+    assert accepted.status_code == 200 and accepted.json()["responses"][2]["request_id"] == "r" * 128
 
 
 def test_batch_over_max_batch_is_refused(tmp_path: Path) -> None:
