@@ -181,11 +181,12 @@ def test_normalisation_is_validated() -> None:
 
 def test_default_observer_is_a_gain_not_a_network() -> None:
     """The observer's only parameters are its gain L (nx, ny): the paper's MLP observer (about 20k of its 25k
-    parameters) is replaced by the model's own dynamics over the window."""
+    parameters) is replaced by the model's own dynamics over the window, and f_u and f_d are linear by default."""
     model = NeuralSSM(ny=6, nu=7, nd=4, config=SysidConfig())
     assert tuple(model.observer_gain.shape) == (30, 6) and tuple(model.disturbance_gain.shape) == (24, 6)
     assert model.past_window == 192 and model.horizon == 192
-    assert 2_000 <= model.parameter_count() <= 5_000
+    assert SysidConfig().input_hidden == () and SysidConfig().disturbance_hidden == ()
+    assert 1_000 <= model.parameter_count() <= 2_000
 
 
 @pytest.mark.parametrize(("field", "value", "message"), [
