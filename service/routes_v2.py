@@ -16,7 +16,6 @@ reloads), so that extension is not listed.
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import orjson
@@ -25,6 +24,7 @@ from fastapi import APIRouter, Request, Response
 from service import __version__
 from service.auth import Caller
 from service.body import read_body
+from service.control import predict_arrays
 from service.decoding import OPTIONAL_TENSORS
 from service.deps import API_KEY_PARAMETER, CallerDep, MetricsDep, RegistryDep, SettingsDep, hot_context
 from service.errors import ModelLoadError, ModelNotFound, NoModelLoaded
@@ -271,11 +271,7 @@ async def _infer(name: str, version: str | None, request: Request) -> Response:
     _require_version(policy, version)
     parsed = parse_infer_request(body, header_length=request.headers.get(HEADER_LENGTH), policy=policy,
                                  max_batch=ctx.settings.max_batch)
-    start = time.perf_counter()
-    out = policy.predict(parsed.arrays, row_prefix=lambda row: f"batch row {row}: ")
-    ctx.metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start,
-                                  trajectories=int(out.controls.shape[0]), clipped=int(out.clipped.sum()),
-                                  fallbacks=int(out.fallback.sum()))
+    out = predict_arrays(policy, parsed.arrays, row_prefix=lambda row: f"batch row {row}: ", metrics=ctx.metrics)
     request_id = parsed.request_id or request.scope["state"]["request_id"]
     content, headers = encode_response(policy, out, request_id=request_id, binary=parsed.binary_output)
     media_type = "application/octet-stream" if parsed.binary_output else "application/json"

@@ -352,3 +352,17 @@ def test_statistics_count_requests_executions_and_rows(client: httpx.Client) -> 
     old_sizes = {b["batch_size"]: b["compute_infer"]["count"] for b in before["batch_stats"]}
     assert sizes.get(3, 0) - old_sizes.get(3, 0) == 1 and sizes.get(1, 0) - old_sizes.get(1, 0) == 1
     assert client.get("/v2/models/stats").json()["model_stats"] == [after]
+
+
+def test_infer_fallback_is_counted_and_logged_as_on_v1(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    write_policy_onnx(tmp_path / "policy.onnx", ny=2, nu=2, nd=1, kind="nan_if_negative_past")
+    body = random_request(ny=2, nu=2, nd=1)
+    body["past_outputs"][0][0] = -1.0  # poisons this request's network output
+    with caplog.at_level("WARNING"), serve_in_process(create_app(Settings(model_dir=tmp_path))) as client:
+        answer = client.post("/v2/models/policy/infer", json=_infer_body([body]))
+        metrics = client.get("/metrics").text
+    assert answer.status_code == 200
+    assert answer.json()["parameters"]["fallback_rows"] == [0]
+    assert 'dpc_fallback_trajectories_total{model="policy"} 1' in metrics
+    assert [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "service.control"] == [
+        ("WARNING", "network output not finite: answered with the fallback")]
