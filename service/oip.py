@@ -116,15 +116,24 @@ def _json_part(body: bytes, header_length: str | None) -> tuple[bytes, memoryvie
     return body[:size], memoryview(body)[size:]
 
 
+def _as_json(value: Any) -> str:
+    """A decoded JSON value spelt as JSON for an error message (``[1, true]``, ``"x"``), or ``nothing`` if absent."""
+    if value is None:
+        return "nothing"
+    if isinstance(value, list):
+        return "[" + ", ".join("null" if v is None else _as_json(v) for v in value) + "]"
+    return msgspec.json.encode(value).decode()
+
+
 def _shape(name: str, raw: msgspec.Raw, expected: tuple[int, int]) -> list[int]:
     """The tensor's ``shape``: [B, time, dim] with B >= 1 and (time, dim) the model's."""
     message = f"{name}.shape: expected [B, {expected[0]}, {expected[1]}] with B >= 1, got "
     try:
         shape = None if is_absent(raw) else _SHAPE.decode(raw)
     except msgspec.DecodeError:
-        raise InvalidInput(f"{message}{untyped(raw, f'{name}.shape')!r}") from None
+        raise InvalidInput(f"{message}{_as_json(untyped(raw, f'{name}.shape'))}") from None
     if shape is None or len(shape) != 3 or shape[0] < 1 or tuple(shape[1:]) != expected:
-        raise InvalidInput(f"{message}{shape!r}")
+        raise InvalidInput(f"{message}{_as_json(shape)}")
     return shape
 
 
@@ -147,7 +156,7 @@ def _tensor(index: int, tensor: TensorBody, policy: OnnxPolicy, *, binary: memor
     """(name, array, bytes of binary data used) of one input tensor."""
     name = tensor.name
     if name not in INPUT_TENSORS:
-        raise InvalidInput(f"inputs[{index}].name: expected one of {list(INPUT_TENSORS)}, got {name!r}")
+        raise InvalidInput(f"inputs[{index}].name: expected one of {list(INPUT_TENSORS)}, got {_as_json(name)}")
     datatype = tensor.datatype
     if datatype not in _DATATYPES:
         raise InvalidInput(f"{name}.datatype: expected one of {list(_DATATYPES)}, got {datatype!r}")

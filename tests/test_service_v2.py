@@ -366,3 +366,21 @@ def test_infer_fallback_is_counted_and_logged_as_on_v1(tmp_path: Path, caplog: p
     assert 'dpc_fallback_trajectories_total{model="policy"} 1' in metrics
     assert [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "service.control"] == [
         ("WARNING", "network output not finite: answered with the fallback")]
+
+
+@pytest.mark.parametrize(("shape", "got"), [(None, "nothing"), ([1, True, 3], "[1, true, 3]"), ("x", '"x"')],
+                         ids=["absent", "boolean", "string"])
+def test_a_bad_shape_is_named_in_json_spelling(client: httpx.Client, shape: object, got: str) -> None:
+    body = _infer_body(_bodies(1))
+    body["inputs"][0]["shape"] = shape
+    answer = client.post("/v2/models/policy/infer", json=body)
+    assert answer.status_code == 422
+    assert answer.json()["error"] == f"past_outputs.shape: expected [B, {P}, {NY}] with B >= 1, got {got}"
+
+
+def test_a_missing_tensor_name_is_said_to_be_missing(client: httpx.Client) -> None:
+    body = _infer_body(_bodies(1))
+    del body["inputs"][0]["name"]
+    answer = client.post("/v2/models/policy/infer", json=body)
+    assert answer.status_code == 422
+    assert answer.json()["error"].endswith(", got nothing")
