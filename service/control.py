@@ -63,15 +63,6 @@ _STACK_ORDER = (*(field for field in INPUT_TENSORS if field != "past_disturbance
 """``past_disturbances`` last: its default is each request's forecast row 0."""
 
 
-def _no_prefix(row: int) -> str:
-    return ""
-
-
-def _batch_prefix(rows: Sequence[int]) -> Callable[[int], str]:
-    """``requests[i].`` of the ``row``-th predicted item, built only for an error message."""
-    return lambda row: f"requests[{rows[row]}]."
-
-
 @lru_cache(maxsize=16)  # one per shape of a loaded model's inputs
 def _packer(count: int) -> struct.Struct:
     """``count`` float64 in native order, as numpy holds them: the stdlib's C loop writes a list of floats into an
@@ -110,12 +101,12 @@ def stack_fields(policy: OnnxPolicy, items: Sequence[ControlBody],
     return {field: arrays[field] for field in INPUT_TENSORS}
 
 
-def predict_arrays(policy: OnnxPolicy, arrays: Mapping[str, np.ndarray | None], *,
-                   row_prefix: Callable[[int], str], metrics: Metrics) -> PolicyOutputs:
+def predict_arrays(policy: OnnxPolicy, arrays: Mapping[str, np.ndarray | None], *, metrics: Metrics,
+                   row_prefix: Callable[[int], str] | None = None) -> PolicyOutputs:
     """One batched prediction on (B, time, dim) arrays of ``policy.shapes``, counted in ``metrics``; errors name
-    ``row_prefix(row) + field``."""
+    ``row_prefix(row) + field`` (the field alone without ``row_prefix``)."""
     start = time.perf_counter()
-    out = policy.predict(arrays, row_prefix=row_prefix)
+    out = policy.predict(arrays) if row_prefix is None else policy.predict(arrays, row_prefix=row_prefix)
     fallbacks = int(np.count_nonzero(out.fallback))
     metrics.observe_inference(model=policy.name, seconds=time.perf_counter() - start,
                               trajectories=len(out.fallback), clipped=int(out.clipped.sum()), fallbacks=fallbacks)
@@ -133,7 +124,7 @@ def answer_one(body: bytes, *, registry: ModelRegistry, caller: Caller, metrics:
     state["model"] = policy.name
     caller.require_model(policy.name)
     own_id = within(item.request_id, "request_id", REQUEST_ID_MAX) or request_id
-    out = predict_arrays(policy, stack_fields(policy, [item], [""]), row_prefix=_no_prefix, metrics=metrics)
+    out = predict_arrays(policy, stack_fields(policy, [item], [""]), metrics=metrics)
     return {"controls": out.controls[0], "model": policy.ref, "clipped": int(out.clipped[0]),
             "fallback": policy.fallback if out.fallback[0] else None, "request_id": own_id}
 
@@ -146,8 +137,7 @@ def answer_batch(body: bytes, *, registry: ModelRegistry, caller: Caller, metric
     if items is None or not 1 <= len(items) <= max_batch:
         got = "null" if items is None else f"{len(items)} entries"
         raise InvalidInput(f"requests: expected {expected}, got {got}")
-    groups: dict[str, list[int]] = {}
-    policies: dict[str, OnnxPolicy] = {}
+    groups: dict[str, tuple[OnnxPolicy, list[int]]] = {}  # the rows of each model, in request order
     by_model: dict[str | None, OnnxPolicy] = {}  # each name looked up and authorised once per call
     ids: list[str] = []
     for i, item in enumerate(items):
@@ -156,15 +146,16 @@ def answer_batch(body: bytes, *, registry: ModelRegistry, caller: Caller, metric
         if policy is None:
             policy = by_model[name] = registry.get(name, visible=caller.models, field=f"requests[{i}].model")
             caller.require_model(policy.name)
-            policies[policy.name] = policy
-        groups.setdefault(policy.name, []).append(i)
+        groups.setdefault(policy.name, (policy, []))[1].append(i)
         ids.append(within(item.request_id, f"requests[{i}].request_id", REQUEST_ID_MAX) or f"{request_id}-{i}")
     state["model"] = ",".join(sorted(groups))
-    stacked = [(policies[name], rows, stack_fields(policies[name], [items[i] for i in rows],
-                                                   [f"requests[{i}]." for i in rows])) for name, rows in groups.items()]
+    stacked = []  # every group decoded before the first prediction, so a refused body counts no trajectory
+    for policy, rows in groups.values():
+        labels = [f"requests[{i}]." for i in rows]
+        stacked.append((policy, rows, labels, stack_fields(policy, [items[i] for i in rows], labels)))
     responses: list[dict[str, Any] | None] = [None] * len(items)
-    for policy, rows, arrays in stacked:
-        out = predict_arrays(policy, arrays, row_prefix=_batch_prefix(rows), metrics=metrics)
+    for policy, rows, labels, arrays in stacked:
+        out = predict_arrays(policy, arrays, row_prefix=labels.__getitem__, metrics=metrics)
         fallback = [policy.fallback if fell_back else None for fell_back in out.fallback.tolist()]
         for i, controls, clipped, row_fallback in zip(rows, out.controls, out.clipped.tolist(), fallback, strict=True):
             responses[i] = {"controls": controls, "model": policy.ref, "clipped": clipped, "fallback": row_fallback,
