@@ -4,6 +4,8 @@
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --out reports/ssm_mpc
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --margin 0.3 --out reports/ssm_mpc_m03
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --days 1 --out /tmp/ssm_mpc    # a quick look
+    python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --policy DIR/policy.onnx --iterations 60 \
+        --learning-rate 0.3 --out /tmp/policy_plus_60                                     # policy + 60 steps
     python benchmarks/bench_ssm_mpc.py --ssm DIR --envelope house.npz --disturbances weather.csv --start 2027-01-20 \
         --margin 0.6 --out /tmp/ssm_mpc_own                                              # another building
 
@@ -15,6 +17,10 @@ warm-started from the previous step's solution shifted by one step (300 steps at
 the SSM's observer makes of the past window (outputs, applied inputs, measured disturbances). Its first input
 is applied to the built-in house, exactly as the DPC loop applies the policy's (``emulator.loop.harness.run_loop``, the
 same RBC warm-up, weather, comfort schedule, sensor noise and seed as ``python -m emulator loop``).
+
+With ``--policy ONNX`` every step starts instead from that exported law's answer to the same request, with no
+warm start from the previous step: the policy plus ``--iterations`` Adam steps, as the served law's refinement
+(``training.refinement``) computes them in its graph, with autograd here.
 
 What it tells: if this controller does much better on the plant than the policy, the policy is far from optimal
 on its own model and better policy training pays; if not, the gap to the oracle MPC is the model's (plant-model
@@ -32,6 +38,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import pandas as pd
 import torch
 
@@ -45,6 +52,7 @@ from emulator.plant.disturbances import builtin_disturbances, load_disturbances,
 from emulator.plant.envelope import load_envelope  # noqa: E402
 from emulator.plant.hydronics import Hydronics  # noqa: E402
 from emulator.plant.six_zone_house import builtin_house  # noqa: E402
+from service.model_contract import INPUT_TENSORS  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import dpc_loss  # noqa: E402
 from training.policy import PolicyInputs  # noqa: E402
@@ -59,8 +67,11 @@ class SsmMpc:
 
     name = "ssm_mpc"
 
-    def __init__(self, ssm_dir: Path, *, horizon: int, margin: float, iterations: int, learning_rate: float) -> None:
+    def __init__(self, ssm_dir: Path, *, horizon: int, margin: float, iterations: int, learning_rate: float,
+                 policy: Path | None = None) -> None:
         artifact = load_ssm(ssm_dir)
+        self.session = None if policy is None else ort.InferenceSession(str(policy),
+                                                                        providers=["CPUExecutionProvider"])
         self.model, self.dataset = artifact.model, artifact.dataset
         self.model.eval()
         self.model.requires_grad_(False)
@@ -93,7 +104,14 @@ class SsmMpc:
         inputs = PolicyInputs(state, batch(lower), batch(upper), self.u_lower, self.u_upper,
                               batch(np.asarray(obs.forecast, float)[:n]))
         now = self.model.output(state)
-        if self.logits is None:
+        if self.session is not None:  # the served law's answer to the same request, refined
+            feed = dict(zip(INPUT_TENSORS, (past(obs.history), past(obs.input_history), past(obs.disturbance_history),
+                                            batch(lower), batch(upper), self.u_lower, self.u_upper,
+                                            batch(np.asarray(obs.forecast, float)[:n])), strict=True))
+            answer = torch.as_tensor(self.session.run(None, {k: v.numpy() for k, v in feed.items()})[0])
+            share = ((answer - self.u_lower) / (self.u_upper - self.u_lower).clamp(min=1e-6)).clamp(1e-3, 1 - 1e-3)
+            start, iterations = torch.logit(share), self.iterations
+        elif self.logits is None:
             start, iterations = torch.zeros_like(self.u_lower), FIRST_ITERATIONS
         else:
             start, iterations = torch.cat([self.logits[:, 1:], self.logits[:, -1:]], dim=1), self.iterations
@@ -134,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
                         "the policy's comfort_margin)")
     parser.add_argument("--iterations", type=int, default=60, help="Adam steps per control step (default 60)")
     parser.add_argument("--learning-rate", type=float, default=0.1, help="Adam step size on the logits (default 0.1)")
+    parser.add_argument("--policy", type=Path, default=None,
+                        help="start every step from this exported law's answer (no warm start): policy + K steps")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
@@ -142,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--days must be > 0, --warmup-days >= 0, --iterations and --horizon >= 1, --margin >= 0")
     torch.set_num_threads(args.threads)
     controller = SsmMpc(args.ssm, horizon=args.horizon, margin=args.margin, iterations=args.iterations,
-                        learning_rate=args.learning_rate)
+                        learning_rate=args.learning_rate, policy=args.policy)
     if (args.envelope is None) != (args.disturbances is None):
         parser.error("--envelope and --disturbances go together")
     envelope = builtin_house() if args.envelope is None else load_envelope(args.envelope)

@@ -19,8 +19,7 @@ from training.ssm import NeuralSSM
 @pytest.fixture(scope="module")
 def artifact(tmp_path_factory, toy_dataset):
     data = toy_dataset(ny=2, steps=300)
-    config = SysidConfig(latent_size=4, past_window=4, horizon=4, input_hidden=(8,),
-                         disturbance_hidden=(8,))
+    config = SysidConfig(latent_size=4, past_window=4, horizon=4)
     torch.manual_seed(0)
     model = NeuralSSM(ny=data.ny, nu=data.nu, nd=data.nd, config=config)
     directory = tmp_path_factory.mktemp("ssm")
@@ -49,8 +48,26 @@ def test_policy_command_writes_onnx_evaluation_and_plot(artifact, tmp_path, caps
     assert report["evaluation"]["training"]["updates"] == 6
     assert [m["seed"] for m in report["evaluation"]["training"]["members"]] == [0]  # default ensemble: one policy
     assert metadata["training_settings"]["ensemble"] == 1
+    assert metadata["training_settings"]["refine_iterations"] == 100  # the graph refines the policy's trajectory
     assert [h["update"] for h in report["history"]] == [0, 6]
     assert (tmp_path / "policy.evaluation.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_model_the_refinement_cannot_serve_exits_2_before_training(toy_dataset, tmp_path, capsys) -> None:
+    data = toy_dataset(ny=2, steps=300)
+    config = SysidConfig(latent_size=4, past_window=4, horizon=4, input_hidden=(8,))
+    model = NeuralSSM(ny=data.ny, nu=data.nu, nd=data.nd, config=config)
+    save_ssm(tmp_path / "ssm", model=model, config=config, dataset=data, metrics={"note": "untrained, for tests"})
+    arguments = ["policy", "--ssm", str(tmp_path / "ssm"), "--out", str(tmp_path / "p.onnx"), "--updates", "2",
+                 "--horizon", "4", "--batch-size", "8", "--parity-samples", "20", "--no-progress"]
+    assert main(arguments) == 2
+    assert capsys.readouterr().err == (
+        "error: the trajectory refinement needs a model linear in its inputs and disturbances: the model has an MLP "
+        "residual (SysidConfig input_hidden non-empty), expected (); identify it with those settings, or pass "
+        "--refine-iterations 0 to serve the policy's own trajectory\n")
+    assert not (tmp_path / "p.onnx").exists()
+    assert main([*arguments, "--refine-iterations", "0"]) == 0
+    assert (tmp_path / "p.onnx").is_file()
 
 
 def test_missing_artifact_exits_2_naming_the_problem(tmp_path, capsys) -> None:
@@ -74,5 +91,5 @@ def test_help_lists_the_options(capsys) -> None:
     assert exit_info.value.code == 0
     text = capsys.readouterr().out
     for option in ("--ssm", "--out", "--config", "--updates", "--ensemble", "--energy", "--comfort-margin",
-                   "--parity-samples"):
+                   "--refine-iterations", "--refine-step", "--parity-samples"):
         assert option in text

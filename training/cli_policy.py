@@ -15,6 +15,7 @@ from training.data import DatasetError, check_windows
 from training.dpc import plot_evaluation, train_ensemble, write_evaluation
 from training.export import ExportError, export_checked, policy_metadata
 from training.losses import ENERGY_TERMS
+from training.refinement import TrajectoryRefinement
 
 __all__ = ["HELP", "add_arguments", "build_config", "report_paths", "run"]
 
@@ -24,7 +25,7 @@ HELP = "Learn the DPC policy through the frozen SSM artifact; write policy.onnx,
 _OVERRIDES: dict[str, str] = {
     "updates": "updates", "batch_size": "batch_size", "seed": "seed", "learning_rate": "learning_rate",
     "energy": "energy", "comfort_margin": "comfort_margin", "threads": "threads", "horizon": "horizon",
-    "ensemble": "ensemble",
+    "ensemble": "ensemble", "refine_iterations": "refine_iterations", "refine_step": "refine_step",
 }
 
 
@@ -44,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--comfort-margin", type=float,
                         help=f"constraint back-off, K (default {defaults.comfort_margin})")
     parser.add_argument("--horizon", type=int, help=f"control horizon N, steps (default {defaults.horizon})")
+    parser.add_argument("--refine-iterations", type=int,
+                        help=f"Adam steps of the served law's trajectory refinement through the SSM, 0 = the "
+                             f"policy's own answer (default {defaults.refine_iterations})")
+    parser.add_argument("--refine-step", type=float,
+                        help=f"Adam step of the refinement on the inputs' logits (default {defaults.refine_step})")
     parser.add_argument("--threads", type=int, help=f"torch threads (default {defaults.threads})")
     parser.add_argument("--parity-samples", type=int, default=1000,
                         help="random feature sets of the onnxruntime-vs-torch parity check (default 1000)")
@@ -71,8 +77,15 @@ def run(args: argparse.Namespace) -> int:
         check_windows(artifact.dataset, past_window=artifact.model.past_window, horizon=config.horizon)
         if args.parity_samples < 1:
             raise ConfigError(f"--parity-samples must be >= 1, got {args.parity_samples}")
+        refinement = None if config.refine_iterations == 0 else TrajectoryRefinement(
+            artifact.model, config=config, input_min=artifact.dataset.input_min,
+            input_max=artifact.dataset.input_max, iterations=config.refine_iterations, step=config.refine_step)
     except (ArtifactError, DatasetError, ConfigError) as exc:
         sys.stderr.write(f"error: {exc}\n")
+        return 2
+    except ValueError as exc:  # a model the refinement cannot run through
+        sys.stderr.write(f"error: {exc}; identify it with those settings, or pass --refine-iterations 0 to serve "
+                         f"the policy's own trajectory\n")
         return 2
     result = train_ensemble(artifact.model, artifact.dataset, config=config, progress=not args.no_progress)
     settings = {**config.to_dict(), "training_seconds": round(result.seconds, 2), "best_update": result.best_update,
@@ -81,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
                                ssm_sha256=artifact.sha256, training_settings=settings)
     try:
         precision, parity = export_checked(result.policy, args.out, observer=result.observer, metadata=metadata,
-                                           samples=args.parity_samples, seed=config.seed)
+                                           samples=args.parity_samples, seed=config.seed, refinement=refinement)
     except (MetadataError, ValueError, ExportError) as exc:
         sys.stderr.write(f"error: {exc} ({args.out} left as it was)\n")
         return 2

@@ -285,6 +285,12 @@ class PolicyConfig:
     """Share of samples whose input bounds are the whole actuator range; the others are narrowed at random."""
     input_narrowing: float = 0.3
     """Largest fraction of the actuator range cut from each end of a narrowed input bound."""
+    refine_iterations: int = 100
+    """Adam steps of the served law's trajectory refinement (``training.refinement``): the exported graph refines
+    the policy's trajectory on this same loss through the SSM, from the same request; 0 serves the policy's own
+    answer (docs/experiments.md). Needs an SSM linear in its inputs and disturbances (the default)."""
+    refine_step: float = 0.25
+    """Adam's step on the logits of the inputs in the refinement."""
 
     def __post_init__(self) -> None:
         _check_field_types(self)
@@ -300,6 +306,9 @@ class PolicyConfig:
                 raise ConfigError(f"PolicyConfig.{name} must be one of {list(choices)}, got {getattr(self, name)!r}")
         if not self.learning_rate > 0:
             raise ConfigError(f"PolicyConfig.learning_rate must be > 0, got {self.learning_rate!r}")
+        if self.refine_iterations < 0 or not self.refine_step > 0:
+            raise ConfigError(f"PolicyConfig.refine_iterations must be an integer >= 0 and refine_step > 0, got "
+                              f"{self.refine_iterations!r} and {self.refine_step!r}")
         nonnegative = ("energy_weight", "rate_weight", "output_weight", "input_weight", "comfort_margin",
                        "past_noise", "schedule_shift_hours")
         for name in nonnegative:

@@ -42,15 +42,21 @@ from training.data import Dataset
 from training.ensemble import PolicyEnsemble, members_of
 from training.observer import StateObserver
 from training.policy import DPCPolicy, PolicyInputs
+from training.refinement import TrajectoryRefinement
 
-__all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "ExportError", "ServedLaw", "check_parity", "export_checked",
-           "export_policy", "policy_metadata", "random_contract_inputs"]
+__all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "REFINED_PARITY_MAX", "ExportError", "ServedLaw",
+           "check_parity", "export_checked", "export_policy", "policy_metadata", "random_contract_inputs"]
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4
 """Largest accepted |onnxruntime - torch| of any control as a share of its input's actuator range: 6 mK of a
 20-80 degC supply, 1e-6 kg/s of a 0.01 kg/s flow (an absolute 1e-4 let a flow be 1 % wrong, and failed every graph
 of an input in W, which float32 resolves only to 2.4e-4 at 2,633 W). Trained graphs agree to about 1e-6."""
+REFINED_PARITY_MAX = 0.05
+"""Largest accepted difference of one control, as a share of its range, between onnxruntime and torch for a law
+with the trajectory refinement, whose mean difference must still be within the tolerance: near the optimum the
+unrolled Adam steps can settle elsewhere from a rounding's difference (rarely; at most 8.5e-4 seen, on an SSM
+trained 3 epochs), while an export fault would move every answer."""
 PRECISIONS = ("float32", "float64")
 """What the graph computes in (its inputs and output are float32 either way)."""
 
@@ -202,16 +208,20 @@ class _StackedEnsemble(nn.Module):
 
 
 class ServedLaw(nn.Module):
-    """The whole served law: ``policy(observer(past window), bounds, forecast)``; arguments in the order of
-    ``service.model_contract.INPUT_TENSORS``, controls (B, N, nu)."""
+    """The whole served law: ``policy(observer(past window), bounds, forecast)``, then the ``refinement`` of that
+    trajectory from the same state (:class:`training.refinement.TrajectoryRefinement`) when given; arguments in
+    the order of ``service.model_contract.INPUT_TENSORS``, controls (B, N, nu)."""
 
-    def __init__(self, observer: StateObserver, policy: nn.Module) -> None:
+    def __init__(self, observer: StateObserver, policy: nn.Module, refinement: TrajectoryRefinement | None = None
+                 ) -> None:
         super().__init__()
-        self.observer, self.policy = observer, policy
+        self.observer, self.policy, self.refinement = observer, policy, refinement
 
     def forward(self, past_outputs: Tensor, past_inputs: Tensor, past_disturbances: Tensor,
                 *bounds_and_forecast: Tensor) -> Tensor:
-        return self.policy(self.observer(past_outputs, past_inputs, past_disturbances), *bounds_and_forecast)
+        state = self.observer(past_outputs, past_inputs, past_disturbances)
+        controls = self.policy(state, *bounds_and_forecast)
+        return controls if self.refinement is None else self.refinement(state, *bounds_and_forecast, controls)
 
 
 def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
@@ -224,6 +234,24 @@ def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Modu
     if len(members) > 1 and _StackedEnsemble.fits(members):
         return _StackedEnsemble(members).eval()
     return _Mean([_FoldedPolicy(member) for member in members]).eval()
+
+
+def _refinement_in(refinement: TrajectoryRefinement | None, precision: str) -> nn.Module | None:
+    """The refinement computing in ``precision`` (float32 inputs and output either way), or None."""
+    if refinement is None or precision == "float32":
+        return refinement
+    return _Float64Stage(refinement)
+
+
+class _Float64Stage(nn.Module):
+    """A stage computing in float64 between float32 tensors."""
+
+    def __init__(self, stage: nn.Module) -> None:
+        super().__init__()
+        self.stage = copy.deepcopy(stage).double()
+
+    def forward(self, *tensors: Tensor) -> Tensor:
+        return self.stage(*(t.double() for t in tensors)).float()
 
 
 def _reference_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
@@ -281,7 +309,8 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserv
 
 
 def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: StateObserver,
-                  metadata: Mapping[str, Any], precision: str = "float32") -> None:
+                  metadata: Mapping[str, Any], precision: str = "float32",
+                  refinement: TrajectoryRefinement | None = None) -> None:
     """Write ``policy`` behind ``observer`` (:class:`ServedLaw`) as an ONNX graph computing in ``precision`` with
     ``metadata`` (see :func:`policy_metadata`) to ``path``.
 
@@ -293,7 +322,7 @@ def export_policy(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: S
                        ("nu", policy.nu), ("nd", policy.nd)):
         if int(props[key]) != value:
             raise ValueError(f"metadata {key!r} is {props[key]}, expected the served law's {value}")
-    graph = ServedLaw(observer, _graph_module(policy, precision)).eval()
+    graph = ServedLaw(observer, _graph_module(policy, precision), _refinement_in(refinement, precision)).eval()
     example = random_contract_inputs(policy, observer, 2, rng=np.random.default_rng(0))
     dynamic = {name: {0: "batch"} for name in (*INPUT_TENSORS, OUTPUT_TENSOR)}
     buffer = io.BytesIO()
@@ -344,21 +373,32 @@ def random_contract_inputs(policy: DPCPolicy | PolicyEnsemble, observer: StateOb
 
 
 def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: StateObserver, samples: int = 1000,
-                 seed: int = 0, tolerance: float = PARITY_TOLERANCE, precision: str = "float32") -> float:
+                 seed: int = 0, tolerance: float = PARITY_TOLERANCE, precision: str = "float32",
+                 refinement: TrajectoryRefinement | None = None) -> float:
     """Max |onnxruntime - torch| / actuator range over ``samples`` random contract inputs (see
     :data:`PARITY_TOLERANCE`), torch computing the served law (observer, then the policy in ``precision``,
-    unfolded; output rounded to float32); raises :class:`ExportError` if it exceeds ``tolerance`` or the graph's
+    unfolded, then ``refinement`` if given; output rounded to float32); raises :class:`ExportError` if it exceeds
+    ``tolerance`` (with a refinement: if the mean exceeds it, or the max :data:`REFINED_PARITY_MAX`) or the graph's
     output has another shape than the policy's."""
     inputs = random_contract_inputs(policy, observer, samples, rng=np.random.default_rng(seed))
     with torch.no_grad():
-        expected = ServedLaw(observer, _reference_module(policy, precision))(*inputs).float().numpy()
+        expected = ServedLaw(observer, _reference_module(policy, precision),
+                             _refinement_in(refinement, precision))(*inputs).float().numpy()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     feed = {name: tensor.numpy() for name, tensor in zip(INPUT_TENSORS, inputs, strict=True)}
     (actual,) = session.run([OUTPUT_TENSOR], feed)
     if actual.shape != expected.shape:
         raise ExportError(f"{path}: ONNX output {OUTPUT_TENSOR!r} has shape {actual.shape}, expected "
                           f"{expected.shape}")
-    difference = float(np.max(np.abs(actual - expected) / policy.input_span.numpy()))  # spans (nu,) > 0
+    differences = np.abs(actual - expected) / policy.input_span.numpy()  # spans (nu,) > 0
+    if refinement is not None:
+        mean, largest = float(differences.mean()), float(differences.max())
+        if not (mean <= tolerance and largest <= REFINED_PARITY_MAX):
+            raise ExportError(f"{path}: |onnxruntime - torch| / input range of the refined law is {mean:.3g} on "
+                              f"average, {largest:.3g} at most on {samples} random contract inputs, expected <= "
+                              f"{tolerance:g} and <= {REFINED_PARITY_MAX:g}")
+        return largest
+    difference = float(differences.max())
     if not difference <= tolerance:
         raise ExportError(f"{path}: max |onnxruntime - torch| / input range = {difference:.3g} on {samples} random "
                           f"contract inputs, expected <= {tolerance:g}")
@@ -367,14 +407,18 @@ def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: St
 
 def export_checked(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: StateObserver,
                    metadata: Mapping[str, Any], samples: int = 1000, seed: int = 0,
-                   tolerance: float = PARITY_TOLERANCE) -> tuple[str, float]:
+                   tolerance: float = PARITY_TOLERANCE,
+                   refinement: TrajectoryRefinement | None = None) -> tuple[str, float]:
     """Export in float32 and check parity; if that misses ``tolerance``, export in float64 instead and check again.
 
-    The graph is written and checked beside ``path`` under a name the service does not load (``.NAME.partial``)
-    and moved onto ``path`` only once it passed, in one rename: a service reloading from that directory never sees
-    a half-written or failing graph, and a failed export leaves the previous file as it was.
+    Parity is checked on the law without its ``refinement`` first (that check chooses the precision), then, when
+    given, on the whole law in that precision (see :func:`check_parity`). The graph is written and checked beside
+    ``path`` under a name the service does not load (``.NAME.partial``) and moved onto ``path`` only once it passed,
+    in one rename: a service reloading from that directory never sees a half-written or failing graph, and a failed
+    export leaves the previous file as it was.
 
-    Returns (precision written, max |onnxruntime - torch|); raises :class:`ExportError` if float64 misses too.
+    Returns (precision written, max |onnxruntime - torch| of the law without its refinement); raises
+    :class:`ExportError` if float64 misses too, or the refined graph misses its check.
     """
     path = Path(path)
     partial = path.with_name(f".{path.name}.partial")
@@ -387,6 +431,11 @@ def export_checked(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: 
             export_policy(policy, partial, observer=observer, metadata=metadata, precision="float64")
             result = "float64", check_parity(policy, partial, observer=observer, samples=samples, seed=seed,
                                              tolerance=tolerance, precision="float64")
+        if refinement is not None:
+            export_policy(policy, partial, observer=observer, metadata=metadata, precision=result[0],
+                          refinement=refinement)
+            check_parity(policy, partial, observer=observer, samples=samples, seed=seed, tolerance=tolerance,
+                         precision=result[0], refinement=refinement)
         os.replace(partial, path)
         return result
     finally:

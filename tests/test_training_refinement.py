@@ -1,0 +1,179 @@
+"""The served law's trajectory refinement: the affine prediction is the model's, the written-out Adam steps are
+torch's Adam on ``dpc_loss``, the ONNX graph computes them, and settings and models it cannot serve are refused."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from service.model_contract import INPUT_TENSORS
+from training.config import ConfigError, PolicyConfig
+from training.export import ServedLaw, export_checked, policy_metadata, random_contract_inputs
+from training.losses import dpc_loss
+from training.observer import StateObserver
+from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
+from training.refinement import TrajectoryRefinement, affine_prediction
+from training.rollout import Rollout
+
+HORIZON = 6
+
+
+@pytest.fixture(scope="module")
+def model(toy_dataset, random_ssm):
+    """An untrained model linear in its inputs (radiator products with random k) and disturbances, 2 zones."""
+    dataset = toy_dataset()
+    ssm = random_ssm(dataset, input_hidden=(), latent_size=4, seed=3)
+    with torch.no_grad():
+        ssm.log_radiator_k.copy_(torch.tensor([-1.0, 0.5]))
+        ssm.input_map.linear.weight.mul_(20.0)  # heat that matters against the comfort band
+    ssm.eval()
+    ssm.requires_grad_(False)
+    return ssm, dataset
+
+
+def situations(model, dataset, batch: int, seed: int = 0) -> PolicyInputs:
+    """``batch`` random situations: states around the data's, comfort bands of 1-4 K near the zones' temperature,
+    input bounds inside the actuator limits with lower < upper."""
+    g = torch.Generator().manual_seed(seed)
+    ny, nu, nd = dataset.ny, dataset.nu, dataset.nd
+    u_min, u_max = (torch.as_tensor(a, dtype=torch.float32) for a in (dataset.input_min, dataset.input_max))
+    state = torch.randn(batch, model.nx, generator=g)
+    now = model.output(state)[:, None, :]
+    lower = now - 1.5 + 3 * torch.rand(batch, HORIZON, ny, generator=g)
+    share = torch.rand(batch, HORIZON, nu, generator=g) * 0.4
+    input_lower = u_min + share * (u_max - u_min)
+    input_upper = input_lower + (0.2 + 0.4 * torch.rand(batch, HORIZON, nu, generator=g)) * (u_max - u_min)
+    return PolicyInputs(state=state, output_lower=lower, output_upper=lower + 1 + 3 * torch.rand(
+        batch, HORIZON, ny, generator=g), input_lower=input_lower, input_upper=input_upper,
+        disturbance_forecast=dataset.d.mean() + 5 * torch.randn(batch, HORIZON, nd, generator=g))
+
+
+def loss_of(model, dataset, inputs: PolicyInputs, controls: torch.Tensor, config: PolicyConfig):
+    simulation = model.simulate(inputs.state, controls, inputs.disturbance_forecast)
+    result = Rollout(controls=controls, outputs=simulation.y, now=model.output(inputs.state), states=simulation.x)
+    return dpc_loss(result, inputs, input_min=dataset.input_min, input_max=dataset.input_max, energy=config.energy,
+                    energy_weight=config.energy_weight, rate_weight=config.rate_weight,
+                    output_weight=config.output_weight, input_weight=config.input_weight,
+                    comfort_margin=config.comfort_margin)
+
+
+def start_inside(inputs: PolicyInputs, seed: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return inputs.input_lower + torch.rand(inputs.input_lower.shape, generator=g) * (
+        inputs.input_upper - inputs.input_lower)
+
+
+def test_affine_prediction_is_the_models_simulation(model):
+    ssm, dataset = model
+    maps = affine_prediction(ssm, horizon=HORIZON)
+    inputs = situations(ssm, dataset, 16)
+    controls = start_inside(inputs)
+    m = ssm.double()
+    try:
+        expected = m.simulate(inputs.state.double(), controls.double(), inputs.disturbance_forecast.double()).y
+        phi = m.input_features(controls.double()) - m.input_features(m.u_mean)
+    finally:
+        ssm.float()
+    predicted = (inputs.state.double() @ maps["state"].T + inputs.disturbance_forecast.double().flatten(1)
+                 @ maps["disturbance"].T + maps["offset"] + phi.flatten(1) @ maps["features"].T)
+    np.testing.assert_allclose(predicted.reshape(expected.shape).numpy(), expected.numpy(), atol=1e-9)
+    # causal: y_{t+k+1} responds to the inputs of steps t..t+k, none later, and to the one of t+k at once
+    blocks = maps["features"].reshape(HORIZON, dataset.ny, HORIZON, -1)
+    for k in range(HORIZON - 1):
+        assert float(blocks[k, :, k + 1:].abs().max()) == 0.0
+        assert float(blocks[k, :, k].abs().max()) > 0.0
+
+
+@pytest.mark.parametrize("energy", ["heat", "input"])
+def test_refinement_is_adam_with_a_falling_step_on_the_dpc_loss(model, energy):
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON, energy=energy, comfort_margin=0.3)
+    inputs = situations(ssm, dataset, 32, seed=2)
+    start = start_inside(inputs)
+    refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
+                                      input_max=dataset.input_max, iterations=12, step=0.1)
+    with torch.no_grad():
+        refined = refinement(*inputs.as_tuple(), start)
+    span = inputs.input_upper - inputs.input_lower
+    share = ((start - inputs.input_lower) / span).clamp(1e-3, 1 - 1e-3)
+    logits = torch.log(share / (1 - share)).requires_grad_(True)
+    optimizer = torch.optim.Adam([logits], lr=0.1)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda done: (12 - done) / 12)  # falls to 0.1 / 12
+    for _ in range(12):
+        loss = loss_of(ssm, dataset, inputs, inputs.input_lower + torch.sigmoid(logits) * span, config)
+        optimizer.zero_grad()
+        loss.per_sample.sum().backward()
+        optimizer.step()
+        schedule.step()
+    expected = inputs.input_lower + torch.sigmoid(logits.detach()) * span
+    assert float(((refined - expected).abs() / span).max()) < 1e-4
+    with torch.no_grad():
+        before = loss_of(ssm, dataset, inputs, start, config).total
+        after = loss_of(ssm, dataset, inputs, refined, config).total
+    assert float(after) < float(before)
+    assert bool(((refined >= inputs.input_lower) & (refined <= inputs.input_upper)).all())
+
+
+def test_zero_iterations_return_the_start_inside_its_bounds(model):
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
+    inputs = situations(ssm, dataset, 8)
+    start = start_inside(inputs)
+    refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
+                                      input_max=dataset.input_max, iterations=0, step=0.1)
+    with torch.no_grad():
+        same = refinement(*inputs.as_tuple(), start)
+    assert float(((same - start).abs() / (inputs.input_upper - inputs.input_lower)).max()) < 1e-5
+
+
+def test_a_model_with_an_input_mlp_is_refused(toy_dataset, random_ssm):
+    dataset = toy_dataset()
+    ssm = random_ssm(dataset, input_hidden=(8,))
+    with pytest.raises(ValueError, match=r"linear in its inputs and disturbances: the model has an MLP residual "
+                                         r"\(SysidConfig input_hidden non-empty\), expected \(\)"):
+        TrajectoryRefinement(ssm, config=dataclasses.replace(PolicyConfig(), horizon=HORIZON),
+                             input_min=dataset.input_min, input_max=dataset.input_max, iterations=3, step=0.1)
+
+
+@pytest.mark.parametrize(("fields", "message"), [
+    ({"refine_iterations": -1}, "refine_iterations must be an integer >= 0 and refine_step > 0, got -1 and 0.25"),
+    ({"refine_step": 0.0}, "refine_iterations must be an integer >= 0 and refine_step > 0, got 100 and 0.0"),
+])
+def test_refinement_settings_are_checked(fields, message):
+    with pytest.raises(ConfigError, match=message):
+        PolicyConfig(**fields)
+
+
+def test_the_exported_graph_refines_as_torch_does(model, tmp_path):
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
+    observer = StateObserver(ssm)
+    torch.manual_seed(0)
+    scaling = FeatureScaling.from_data(dataset.y, dataset.d, np.random.default_rng(0).normal(size=(50, ssm.nx)),
+                                       output_map=(ssm.output_matrix() * ssm.y_scale[:, None]).detach().numpy(),
+                                       output_bias=(ssm.output_map.bias * ssm.y_scale + ssm.y_mean).detach().numpy(),
+                                       input_min=dataset.input_min, input_max=dataset.input_max)
+    policy = DPCPolicy(state_size=ssm.nx, horizon=HORIZON, ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
+                       scaling=scaling, hidden=(16,)).eval()
+    refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min, input_max=dataset.input_max,
+                                      iterations=10, step=0.1)
+    metadata = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
+                               training_settings=config.to_dict())
+    path = tmp_path / "refined.onnx"
+    precision, difference = export_checked(policy, path, observer=observer, metadata=metadata, samples=200,
+                                           refinement=refinement)
+    assert (precision, difference < 1e-4) == ("float32", True)
+    tensors = random_contract_inputs(policy, observer, 20, rng=np.random.default_rng(5))
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (answer,) = session.run(None, {name: t.numpy() for name, t in zip(INPUT_TENSORS, tensors, strict=True)})
+    with torch.no_grad():
+        plain = ServedLaw(observer, policy)(*tensors).numpy()
+        refined = ServedLaw(observer, policy, refinement)(*tensors).numpy()
+    span = dataset.input_max - dataset.input_min
+    assert np.max(np.abs(answer - refined) / span) < 1e-4
+    assert np.max(np.abs(answer - plain) / span) > 1e-2  # the refinement moved the policy's answer
+    assert np.all(answer >= tensors[5].numpy()) and np.all(answer <= tensors[6].numpy())

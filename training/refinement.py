@@ -1,0 +1,202 @@
+"""The served law's last stage: a fixed number of Adam steps on the DPC loss through the identified model, started
+from the policy's trajectory, with the gradient written out so that the ONNX graph holds it.
+
+The policy is an amortised solution: trained on the DPC loss on average over sampled situations, it lands well
+above the loss that the same model allows in the situation at hand (docs/experiments.md, "Learning to coast").
+The identified model is linear in its state, in the disturbances and in the input features ``phi(u)`` (the
+radiator products; ``SysidConfig.input_hidden = ()`` and ``disturbance_hidden = ()``), so its N predicted
+outputs are an affine map of the state, the forecast and ``phi``::
+
+    y = F_x x + F_d vec(d) + f_0 + T vec(phi(u) - phi(u_off))        y: (N, ny), T: (N ny, N nq)
+
+with ``u_off`` the heating-off input (the actuator lower limits). The loss of ``training.losses.dpc_loss`` and its
+gradient with respect to the logits ``z`` of ``u = lower + sigmoid(z) (upper - lower)`` are then a few matrix
+products per step, which :class:`TrajectoryRefinement` unrolls ``iterations`` times (Adam, its step falling
+linearly to zero so that the answer settles instead of bouncing about the optimum). Every request gets the same
+fixed work: no convergence test, no state kept between requests.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from training.config import PolicyConfig
+from training.losses import SPECIFIC_HEAT_WATER
+from training.ssm import NeuralSSM
+
+__all__ = ["TrajectoryRefinement", "affine_prediction"]
+
+_BETA1, _BETA2, _EPSILON = 0.9, 0.999, 1e-8
+"""Adam's constants (torch.optim.Adam's defaults)."""
+_SHARE_FLOOR = 1e-3
+"""The policy's trajectory enters the logits at shares clamped to [floor, 1 - floor] of its bounds."""
+
+
+def affine_prediction(model: NeuralSSM, *, horizon: int) -> dict[str, Tensor]:
+    """The model's N-step prediction as affine maps, float64: ``state`` (N ny, nx), ``disturbance``
+    (N ny, N nd), ``offset`` (N ny,) with the heating off, and ``features`` (N ny, N nq): the outputs' response
+    to ``phi(u_k) - phi(u_off)`` (row ``k ny + i`` is y_{t+k+1, i}, column ``j nq + q`` is phi_q at step t+j).
+
+    Raises ``ValueError`` if the model's input or disturbance map is not linear (an MLP residual)."""
+    nonlinear = [name for name, linear in (("input_hidden", model.input_map.mlp is None),
+                                           ("disturbance_hidden", len(model.disturbance_map) == 1)) if not linear]
+    if nonlinear:
+        raise ValueError(f"the trajectory refinement needs a model linear in its inputs and disturbances: the "
+                         f"model has an MLP residual (SysidConfig {', '.join(nonlinear)} non-empty), expected ()")
+    m = copy.deepcopy(model).double().eval()
+    nx, nd, ny = m.nx, m.nd, m.ny
+    with torch.no_grad():
+        off = m.u_mean.expand(1, horizon, m.nu)
+        mean_d = m.d_mean.expand(1, horizon, nd)
+        base = m.simulate(torch.zeros(1, nx, dtype=torch.float64), off, mean_d).y.reshape(-1)
+        eye = torch.eye(nx, dtype=torch.float64)
+        state = m.simulate(eye, off.expand(nx, -1, -1), mean_d.expand(nx, -1, -1)).y.reshape(nx, -1) - base
+        probes = torch.eye(horizon * nd, dtype=torch.float64).reshape(-1, horizon, nd)
+        disturbance = m.simulate(torch.zeros(len(probes), nx, dtype=torch.float64), off.expand(len(probes), -1, -1),
+                                 mean_d + probes).y.reshape(len(probes), -1) - base
+        offset = base - mean_d.reshape(-1) @ disturbance
+        # the response to a unit step of one feature at one step: the model's linear drive, then A's powers
+        phi_off = m.input_features(m.u_mean)
+        nq = phi_off.shape[-1]
+        drive = m.input_map(phi_off + torch.eye(nq, dtype=torch.float64)) - m.input_map(phi_off)  # (nq, latent)
+        a_t = m.transition_matrix().T
+        latent = m.latent_size
+        response = torch.zeros(horizon, nq, ny, dtype=torch.float64)  # y_{j+1+lag} per unit phi at step j
+        x = torch.cat([drive, torch.zeros(nq, ny, dtype=torch.float64)], dim=1)
+        for lag in range(horizon):
+            response[lag] = m.output(x) - m.output(torch.zeros_like(x))
+            x = torch.cat([x[:, :latent] @ a_t, x[:, latent:]], dim=1)
+        features = torch.zeros(horizon, ny, horizon, nq, dtype=torch.float64)
+        for k in range(horizon):
+            for j in range(k + 1):
+                features[k, :, j, :] = response[k - j].T
+    return {"state": state.T.contiguous(), "disturbance": disturbance.T.contiguous(), "offset": offset,
+            "features": features.reshape(horizon * ny, horizon * nq)}
+
+
+class TrajectoryRefinement(nn.Module):
+    """``iterations`` Adam steps on the logits (their size ``step``, falling linearly to ``step / iterations``) on
+    the DPC loss of ``config`` through ``model``,
+    from a trajectory inside the bounds; ``forward(state, output_lower, output_upper, input_lower, input_upper,
+    disturbance_forecast, controls) -> controls`` (B, N, nu), shapes as :class:`training.policy.PolicyInputs`.
+
+    The loss is :func:`training.losses.dpc_loss` without its input-bound term (the sigmoid keeps every input
+    between its bounds), the heat of each step priced at the zone temperatures predicted for its start, as in
+    training.
+    """
+
+    def __init__(self, model: NeuralSSM, *, config: PolicyConfig, input_min: np.ndarray, input_max: np.ndarray,
+                 iterations: int, step: float) -> None:
+        super().__init__()
+        if iterations < 0 or not step > 0:
+            raise ValueError(f"refinement iterations must be >= 0 and step > 0, got {iterations} and {step}")
+        if config.energy == "heat" and model.nu != model.ny + 1:
+            raise ValueError(f"energy 'heat' needs inputs [supply temperature, one flow per zone]: nu = "
+                             f"{model.nu}, ny = {model.ny}")
+        self.iterations, self.step, self.horizon = int(iterations), float(step), config.horizon
+        self.ny, self.nu, self.energy = model.ny, model.nu, config.energy
+        self.nq = model.nu - 1 if model.input_products else model.nu
+        """Number of input features phi."""
+        self.weights = (config.energy_weight, config.rate_weight, config.output_weight)
+        self.margin = config.comfort_margin
+        self.input_products = bool(model.input_products)
+        maps = affine_prediction(model, horizon=self.horizon)
+        n, output_weight = self.horizon, config.output_weight
+        with torch.no_grad():
+            phi_off = model.input_features(model.u_mean).double().reshape(-1).repeat(n)
+        self.register_buffer("map_state", maps["state"].float())
+        self.register_buffer("map_disturbance", maps["disturbance"].float())
+        self.register_buffer("map_base", (maps["offset"] - maps["features"] @ phi_off).float())
+        self.register_buffer("map_features", maps["features"].float())
+        # d (output term) / d phi = 2 w_y / N * violation @ T
+        self.register_buffer("map_output_gradient", (2.0 * output_weight / n * maps["features"]).float())
+        with torch.no_grad():
+            self.register_buffer("output_map", (model.output_matrix() * model.y_scale[:, None]).float())
+            self.register_buffer("output_bias", (model.output_map.bias * model.y_scale + model.y_mean).float())
+            self.register_buffer("u_mean", model.u_mean.float().clone())
+            self.register_buffer("u_scale", model.u_scale.float().clone())
+            k = model.radiator_constants() if self.input_products else torch.ones(1)
+            self.register_buffer("negative_k", (-k).float().clone())
+            self.register_buffer("inverse_norm", (1.0 / (1.0 - torch.exp(-k))).float().clone())
+        energy_weight, rate_weight, _ = self.weights
+        u_min = torch.as_tensor(np.asarray(input_min, dtype=np.float64))
+        u_span = torch.clamp(torch.as_tensor(np.asarray(input_max, dtype=np.float64)) - u_min, min=1e-6)
+        self.register_buffer("input_min", u_min.float())
+        # the input rate term's gradient: 2 w_du / (N - 1) (D^T D u) / span^2, D the first difference over time
+        difference = torch.eye(n, dtype=torch.float64)[1:] - torch.eye(n, dtype=torch.float64)[:-1]
+        self.register_buffer("rate_operator", (difference.T @ difference).float())
+        self.register_buffer("rate_scale", (2.0 * rate_weight / max(n - 1, 1) / u_span ** 2).float())
+        if config.energy == "heat":  # d heat / d T_supply = c_p sum_i m_i [lift_i > 0], d heat / d m_i = c_p lift_i
+            reference = SPECIFIC_HEAT_WATER * float(np.clip(input_max[1:], 1e-9, None).sum()) * max(
+                float(input_max[0] - input_min[0]), 1.0)
+            self.register_buffer("energy_scale", torch.tensor(energy_weight / n * SPECIFIC_HEAT_WATER / reference,
+                                                              dtype=torch.float32))
+        else:  # d/du of ((u - u_min) / span)^2
+            self.register_buffer("energy_scale", (2.0 * energy_weight / n / u_span ** 2).float())
+
+    def features(self, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``phi`` (B, N, nq) at the scaled inputs ``s = (u - u_mean) / u_scale`` (B, N, nu) and its derivatives
+        in s: with the radiator products ``phi_j = s_0 e_j(s_j)``, ``d phi_j / d s_0 = e_j(s_j)`` and ``d phi_j /
+        d s_j = s_0 e_j'(s_j)``; without them ``phi = s`` and both derivatives 1. Inside the actuator box (s >= 0)
+        this is the model's ``input_features``, the flows' e below 1e-6 taken at 1e-6."""
+        if not self.input_products:
+            ones = torch.ones_like(s)
+            return s, ones, ones
+        supply = s[..., :1].clamp(min=0.0)
+        flows = s[..., 1:].clamp(min=1e-6)
+        ratio = self.negative_k / flows  # -k / s
+        decay = torch.exp(ratio)
+        effect = (flows - flows * decay) * self.inverse_norm  # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k))
+        slope = (1.0 - decay + ratio * decay) * self.inverse_norm
+        return supply * effect, effect, supply * slope
+
+    def forward(self, state: Tensor, output_lower: Tensor, output_upper: Tensor, input_lower: Tensor,
+                input_upper: Tensor, disturbance_forecast: Tensor, controls: Tensor) -> Tensor:
+        n = self.horizon
+        # the outputs with every feature at phi_off (the free response), as (B, N ny)
+        free = state @ self.map_state.T + disturbance_forecast.flatten(1) @ self.map_disturbance.T + self.map_base
+        now = state @ self.output_map.T + self.output_bias
+        margin = torch.clamp(torch.clamp(output_upper - output_lower, min=0.0) / 3.0, max=self.margin)
+        lower, upper = output_lower + margin, output_upper - margin
+        span = input_upper - input_lower
+        scaled_lower = (input_lower - self.u_mean) / self.u_scale
+        scaled_span = span / self.u_scale
+        share = ((controls - input_lower) / torch.clamp(span, min=1e-6)).clamp(_SHARE_FLOOR, 1.0 - _SHARE_FLOOR)
+        logits = torch.log(share / (1.0 - share))
+        first = torch.zeros_like(logits)
+        second = torch.zeros_like(logits)
+        for step in range(1, self.iterations + 1):
+            sigma = torch.sigmoid(logits)
+            moved = sigma * span
+            u = input_lower + moved
+            phi, d_supply, d_flow = self.features(scaled_lower + sigma * scaled_span)
+            y = (free + phi.flatten(1) @ self.map_features.T).reshape(-1, n, self.ny)
+            violation = torch.relu(y - upper) - torch.relu(lower - y)
+            d_phi = (violation.flatten(1) @ self.map_output_gradient).reshape(-1, n, self.nq)
+            if self.input_products:
+                d_s = torch.cat([(d_phi * d_supply).sum(-1, keepdim=True), d_phi * d_flow], dim=-1)
+            else:
+                d_s = d_phi
+            grad = d_s / self.u_scale + self.rate_operator @ u * self.rate_scale
+            if self.energy == "heat":
+                start = torch.cat([now[:, None], y[:, :-1]], dim=1)
+                lift = torch.relu(u[..., :1] - start)
+                d_supply_heat = (u[..., 1:] * (lift > 0).to(u.dtype)).sum(-1, keepdim=True)
+                grad = grad + torch.cat([d_supply_heat, lift], dim=-1) * self.energy_scale
+            else:
+                grad = grad + (u - self.input_min) * self.energy_scale
+            grad = grad * (moved - moved * sigma)  # d u / d logits = sigma (1 - sigma) span
+            first = _BETA1 * first + (1.0 - _BETA1) * grad
+            second = _BETA2 * second + (1.0 - _BETA2) * grad * grad
+            # Adam's bias-corrected step, its size falling linearly to step / iterations: a constant step keeps
+            # bouncing about the optimum, so that float32 rounding moved the answer by 4-12 % of an input's range
+            rate = self.step * (self.iterations - step + 1) / self.iterations
+            correction = (1.0 - _BETA2 ** step) ** 0.5
+            logits = logits - (rate * correction / (1.0 - _BETA1 ** step)) * first / (
+                torch.sqrt(second) + _EPSILON * correction)
+        refined = input_lower + torch.sigmoid(logits) * span
+        return torch.minimum(torch.maximum(refined, input_lower), input_upper)
