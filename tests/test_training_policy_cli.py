@@ -49,6 +49,8 @@ def test_policy_command_writes_onnx_evaluation_and_plot(artifact, tmp_path, caps
     assert [m["seed"] for m in report["evaluation"]["training"]["members"]] == [0]  # default ensemble: one policy
     assert metadata["training_settings"]["ensemble"] == 1
     assert metadata["training_settings"]["refine_iterations"] == 100  # the graph refines the policy's trajectory
+    assert summary["refined_test_loss"] < summary["test_loss"]  # on the same test set, through the same model
+    assert report["evaluation"]["refined"]["samples"] == report["evaluation"]["samples"]
     assert [h["update"] for h in report["history"]] == [0, 6]
     assert (tmp_path / "policy.evaluation.png").read_bytes()[:4] == b"\x89PNG"
 

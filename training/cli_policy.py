@@ -12,10 +12,10 @@ from service.model_contract import MetadataError
 from training.artifact import ArtifactError, load_ssm
 from training.config import ConfigError, PolicyConfig, load_config_json
 from training.data import DatasetError, check_windows
-from training.dpc import plot_evaluation, train_ensemble, write_evaluation
+from training.dpc import evaluate_policy, plot_evaluation, train_ensemble, write_evaluation
 from training.export import ExportError, export_checked, policy_metadata
 from training.losses import ENERGY_TERMS
-from training.refinement import TrajectoryRefinement
+from training.refinement import RefinedPolicy, TrajectoryRefinement
 
 __all__ = ["HELP", "add_arguments", "build_config", "report_paths", "run"]
 
@@ -98,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
     except (MetadataError, ValueError, ExportError) as exc:
         sys.stderr.write(f"error: {exc} ({args.out} left as it was)\n")
         return 2
+    if refinement is not None:  # the nominal evaluation of what the graph serves, on the same test set
+        result.evaluation["refined"] = evaluate_policy(RefinedPolicy(result.policy, refinement), artifact.model,
+                                                       result.test_inputs, dataset=artifact.dataset, config=config)
     result.evaluation["export"] = {"path": str(args.out), "model_version": metadata["model_version"],
                                    "graph_precision": precision, "parity_max_diff_of_range": parity,
                                    "parity_samples": args.parity_samples}
@@ -110,7 +113,12 @@ def run(args: argparse.Namespace) -> int:
         "parameters": result.policy.parameter_count(), "training_seconds": round(result.seconds, 1),
         "best_update": result.best_update, "test_output_violation_mean_k": round(ev["output_violation_k"]["mean"], 4),
         "test_output_violation_max_k": round(ev["output_violation_k"]["max"], 4),
-        "test_energy": round(ev["loss"]["energy"], 5), "graph_precision": precision, "parity_max_diff_of_range": parity,
+        "test_energy": round(ev["loss"]["energy"], 5),
+        **({"refined_test_loss": round(ev["refined"]["loss"]["total"], 5),
+            "refined_test_energy": round(ev["refined"]["loss"]["energy"], 5),
+            "refined_test_output_violation_mean_k": round(ev["refined"]["output_violation_k"]["mean"], 4)}
+           if "refined" in ev else {}),
+        "test_loss": round(ev["loss"]["total"], 5), "graph_precision": precision, "parity_max_diff_of_range": parity,
         "evaluation": str(json_path), "plot": str(png_path),
     }) + "\n")
     return 0

@@ -26,9 +26,10 @@ from torch import Tensor, nn
 
 from training.config import PolicyConfig
 from training.losses import SPECIFIC_HEAT_WATER
+from training.policy import PolicyInputs
 from training.ssm import NeuralSSM
 
-__all__ = ["TrajectoryRefinement", "affine_prediction"]
+__all__ = ["RefinedPolicy", "TrajectoryRefinement", "affine_prediction"]
 
 _BETA1, _BETA2, _EPSILON = 0.9, 0.999, 1e-8
 """Adam's constants (torch.optim.Adam's defaults)."""
@@ -200,3 +201,17 @@ class TrajectoryRefinement(nn.Module):
                 torch.sqrt(second) + _EPSILON * correction)
         refined = input_lower + torch.sigmoid(logits) * span
         return torch.minimum(torch.maximum(refined, input_lower), input_upper)
+
+
+class RefinedPolicy(nn.Module):
+    """A policy followed by a refinement of its trajectory, as the served graph computes it; ``act(inputs)``
+    (B, N, nu) like :class:`training.policy.DPCPolicy`'s, so that ``training.dpc.evaluate_policy`` scores it."""
+
+    def __init__(self, policy: nn.Module, refinement: TrajectoryRefinement) -> None:
+        super().__init__()
+        self.policy, self.refinement = policy, refinement
+        self.ny, self.nu, self.nd = policy.ny, policy.nu, policy.nd
+        self.state_size, self.horizon = policy.state_size, policy.horizon
+
+    def act(self, inputs: PolicyInputs) -> Tensor:
+        return self.refinement(*inputs.as_tuple(), self.policy.act(inputs))
