@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emulator.loop.trajectory import read_trajectory  # noqa: E402
 from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
+from training.config import PolicyConfig  # noqa: E402
 from training.losses import LossTerms, dpc_loss, heat_delivered  # noqa: E402
 from training.observer import StateObserver  # noqa: E402
 from training.policy import POLICY_TENSORS, PolicyInputs  # noqa: E402
@@ -112,8 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--policy", type=Path, default=Path("artifacts/policy.onnx"), help="exported policy")
     parser.add_argument("--run", type=Path, default=Path("reports/dpc"), help="loop report directory (trajectory.csv)")
     parser.add_argument("--every-hours", type=float, default=4.0, help="one situation every this many hours (4)")
-    parser.add_argument("--margin", type=float, default=0.6, help="comfort back-off of the loss, K (0.6, the default "
-                        "PolicyConfig.comfort_margin)")
+    parser.add_argument("--margin", type=float, default=PolicyConfig().comfort_margin,
+                        help=f"comfort back-off of the loss, K (default {PolicyConfig().comfort_margin}, the policy's "
+                             f"PolicyConfig.comfort_margin)")
     parser.add_argument("--iterations", type=int, default=1500, help="Adam steps of the optimum (1500)")
     parser.add_argument("--learning-rate", type=float, default=0.05, help="Adam step on the logits (0.05)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1)")

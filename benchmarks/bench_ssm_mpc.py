@@ -7,7 +7,7 @@
     python benchmarks/bench_ssm_mpc.py --ssm artifacts/ssm --policy DIR/policy.onnx --iterations 60 \
         --learning-rate 0.3 --out /tmp/policy_plus_60                                     # policy + 60 steps
     python benchmarks/bench_ssm_mpc.py --ssm DIR --envelope house.npz --disturbances weather.csv --start 2027-01-20 \
-        --margin 0.6 --out /tmp/ssm_mpc_own                                              # another building
+        --out /tmp/ssm_mpc_own                                                          # another building
 
 A DPC policy is trained to minimise the DPC loss through the frozen SSM on average over sampled situations. This
 controller minimises the very same loss (``training.losses.dpc_loss``: heat, input rate, squared violations of
@@ -54,6 +54,7 @@ from emulator.plant.hydronics import Hydronics  # noqa: E402
 from emulator.plant.six_zone_house import builtin_house  # noqa: E402
 from service.model_contract import INPUT_TENSORS  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
+from training.config import PolicyConfig  # noqa: E402
 from training.losses import dpc_loss  # noqa: E402
 from training.policy import PolicyInputs  # noqa: E402
 from training.rollout import Rollout  # noqa: E402
@@ -148,8 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--disturbances", type=Path, default=None,
                         help="disturbance .npz/.csv for --envelope (a CSV is read from --start minus the warm-up)")
     parser.add_argument("--horizon", type=int, default=32, help="MPC horizon N, steps (default 32, the policy's)")
-    parser.add_argument("--margin", type=float, default=0.6, help="comfort back-off of the loss, K (default 0.6, "
-                        "the policy's comfort_margin)")
+    parser.add_argument("--margin", type=float, default=PolicyConfig().comfort_margin,
+                        help=f"comfort back-off of the loss, K (default {PolicyConfig().comfort_margin}, the policy's "
+                             f"comfort_margin)")
     parser.add_argument("--iterations", type=int, default=60, help="Adam steps per control step (default 60)")
     parser.add_argument("--learning-rate", type=float, default=0.1, help="Adam step size on the logits (default 0.1)")
     parser.add_argument("--policy", type=Path, default=None,

@@ -250,10 +250,11 @@ class PolicyConfig:
     """Q_y, weight of the squared violation of the (tightened) comfort bounds, per K^2 and zone."""
     input_weight: float = 20.0
     """Q_u, weight of the squared violation of the input bounds (inputs scaled to their range)."""
-    comfort_margin: float = 0.6
-    """Constraint back-off, K: training penalises leaving [lower + margin, upper - margin] (capped at a third of
-    the band), so that plant-model mismatch does not take the real building out of [lower, upper]
-    (docs/experiments.md)."""
+    comfort_margin: float = 0.3
+    """Constraint back-off, K: training and the refinement penalise leaving [lower + margin, upper - margin]
+    (capped at a third of the band), so that plant-model mismatch does not take the real building out of [lower,
+    upper]. Chosen on the validation fortnight as the smallest margin whose discomfort stays within half the
+    0.5 K h per zone target (docs/experiments.md)."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the past outputs of the sampled windows, K (it reaches the
     state through the observer)."""
