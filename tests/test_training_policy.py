@@ -24,10 +24,11 @@ PUBLIC = {
     "training.dpc": ["PolicyTrainingResult", "build_policy", "evaluate_policy", "plot_evaluation", "policy_loss",
                      "train_ensemble", "train_policy", "write_evaluation"],
     "training.ensemble": ["PolicyEnsemble", "members_of"],
-    "training.export": ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "REFINED_PARITY_MAX", "ExportError", "ServedLaw",
+    "training.export": ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "REFINED_PARITY_MAX", "REFINED_PARITY_SHARE",
+                        "ExportError", "ServedLaw",
                         "check_parity", "export_checked", "export_policy", "policy_metadata",
                         "random_contract_inputs"],
-    "training.refinement": ["RefinedPolicy", "TrajectoryRefinement", "affine_prediction"],
+    "training.refinement": ["RefinedPolicy", "RefinementError", "TrajectoryRefinement", "affine_prediction"],
     "training.closed_loop": ["closed_loop_states", "rollout_starts"],
     "training.cli_policy": ["HELP", "add_arguments", "build_config", "report_paths", "run"],
 }

@@ -3,6 +3,7 @@ torch's Adam on ``dpc_loss``, the ONNX graph computes them, and settings and mod
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -12,11 +13,20 @@ import torch
 
 from service.model_contract import INPUT_TENSORS
 from training.config import ConfigError, PolicyConfig
-from training.export import ServedLaw, export_checked, policy_metadata, random_contract_inputs
+from training.export import (
+    REFINED_PARITY_MAX,
+    ExportError,
+    ServedLaw,
+    check_parity,
+    export_checked,
+    export_policy,
+    policy_metadata,
+    random_contract_inputs,
+)
 from training.losses import dpc_loss
 from training.observer import StateObserver
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
-from training.refinement import TrajectoryRefinement, affine_prediction
+from training.refinement import RefinementError, TrajectoryRefinement, affine_prediction
 from training.rollout import Rollout
 
 HORIZON = 6
@@ -118,7 +128,7 @@ def test_refinement_is_adam_with_a_falling_step_on_the_dpc_loss(model, energy):
     assert bool(((refined >= inputs.input_lower) & (refined <= inputs.input_upper)).all())
 
 
-def test_zero_iterations_return_the_start_inside_its_bounds(model):
+def test_zero_iterations_return_the_start(model):
     ssm, dataset = model
     config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
     inputs = situations(ssm, dataset, 8)
@@ -127,13 +137,13 @@ def test_zero_iterations_return_the_start_inside_its_bounds(model):
                                       input_max=dataset.input_max, iterations=0, step=0.1)
     with torch.no_grad():
         same = refinement(*inputs.as_tuple(), start)
-    assert float(((same - start).abs() / (inputs.input_upper - inputs.input_lower)).max()) < 1e-5
+    assert torch.equal(same, start)
 
 
 def test_a_model_with_an_input_mlp_is_refused(toy_dataset, random_ssm):
     dataset = toy_dataset()
     ssm = random_ssm(dataset, input_hidden=(8,))
-    with pytest.raises(ValueError, match=r"linear in its inputs and disturbances: the model has an MLP residual "
+    with pytest.raises(RefinementError, match=r"linear in its inputs and disturbances: the model has an MLP residual "
                                          r"\(SysidConfig input_hidden non-empty\), expected \(\)"):
         TrajectoryRefinement(ssm, config=dataclasses.replace(PolicyConfig(), horizon=HORIZON),
                              input_min=dataset.input_min, input_max=dataset.input_max, iterations=3, step=0.1)
@@ -148,9 +158,8 @@ def test_refinement_settings_are_checked(fields, message):
         PolicyConfig(**fields)
 
 
-def test_the_exported_graph_refines_as_torch_does(model, tmp_path):
-    ssm, dataset = model
-    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
+def _law(ssm, dataset) -> tuple[StateObserver, DPCPolicy]:
+    """The model's observer and a fresh small policy for it (eval mode)."""
     observer = StateObserver(ssm)
     torch.manual_seed(0)
     scaling = FeatureScaling.from_data(dataset.y, dataset.d, np.random.default_rng(0).normal(size=(50, ssm.nx)),
@@ -159,6 +168,13 @@ def test_the_exported_graph_refines_as_torch_does(model, tmp_path):
                                        input_min=dataset.input_min, input_max=dataset.input_max)
     policy = DPCPolicy(state_size=ssm.nx, horizon=HORIZON, ny=dataset.ny, nu=dataset.nu, nd=dataset.nd,
                        scaling=scaling, hidden=(16,)).eval()
+    return observer, policy
+
+
+def test_the_exported_graph_refines_as_torch_does(model, tmp_path):
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
+    observer, policy = _law(ssm, dataset)
     refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min, input_max=dataset.input_max,
                                       iterations=10, step=0.1)
     metadata = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
@@ -177,3 +193,54 @@ def test_the_exported_graph_refines_as_torch_does(model, tmp_path):
     assert np.max(np.abs(answer - refined) / span) < 1e-4
     assert np.max(np.abs(answer - plain) / span) > 1e-2  # the refinement moved the policy's answer
     assert np.all(answer >= tensors[5].numpy()) and np.all(answer <= tensors[6].numpy())
+
+
+def test_zero_width_bounds_hold_their_input_and_stay_finite(model):
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
+    inputs = situations(ssm, dataset, 8)
+    pinned = inputs.input_lower.clone()
+    pinned[..., 1] = 0.05  # the first zone's flow pinned at 0.05 kg/s
+    inputs = dataclasses.replace(inputs, input_lower=pinned,
+                                 input_upper=torch.maximum(inputs.input_upper, pinned).clone())
+    upper = inputs.input_upper.clone()
+    upper[..., 1] = 0.05
+    inputs = dataclasses.replace(inputs, input_upper=upper)
+    refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
+                                      input_max=dataset.input_max, iterations=10, step=0.25)
+    with torch.no_grad():
+        refined = refinement(*inputs.as_tuple(), start_inside(inputs))
+    assert bool(torch.isfinite(refined).all())
+    assert float((refined[..., 1] - 0.05).abs().max()) < 1e-7
+
+
+def test_a_model_with_a_disturbance_mlp_is_refused(model):
+    from training.ssm import mlp
+
+    ssm, dataset = model
+    other = copy.deepcopy(ssm)
+    other.disturbance_map = mlp(dataset.nd, (8,), ssm.latent_size)
+    with pytest.raises(RefinementError, match=r"\(SysidConfig disturbance_hidden non-empty\)"):
+        affine_prediction(other, horizon=HORIZON)
+
+
+def test_a_refined_graph_that_is_not_the_law_fails_parity(model, tmp_path):
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
+    observer, policy = _law(ssm, dataset)
+    made = {step: TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
+                                       input_max=dataset.input_max, iterations=10, step=step)
+            for step in (0.25, 0.05)}
+    metadata = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
+                               training_settings=config.to_dict(), refinement=made[0.25])
+    path = tmp_path / "refined.onnx"
+    export_policy(policy, path, observer=observer, metadata=metadata, refinement=made[0.25])
+    assert check_parity(policy, path, observer=observer, samples=100, refinement=made[0.25]) < REFINED_PARITY_MAX
+    with pytest.raises(ExportError, match=r"of the refined law is .* on average, above 0.001 for .* of the "
+                                          r"controls and .* at most on 100 random contract inputs"):
+        check_parity(policy, path, observer=observer, samples=100, refinement=made[0.05])
+    other = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
+                            training_settings=config.to_dict(), refinement=made[0.05])
+    plain = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
+                            training_settings=config.to_dict())
+    assert len({metadata["model_version"], other["model_version"], plain["model_version"]}) == 3

@@ -15,7 +15,7 @@ from training.data import DatasetError, check_windows
 from training.dpc import evaluate_policy, plot_evaluation, train_ensemble, write_evaluation
 from training.export import ExportError, export_checked, policy_metadata
 from training.losses import ENERGY_TERMS
-from training.refinement import RefinedPolicy, TrajectoryRefinement
+from training.refinement import RefinedPolicy, RefinementError, TrajectoryRefinement
 
 __all__ = ["HELP", "add_arguments", "build_config", "report_paths", "run"]
 
@@ -83,15 +83,18 @@ def run(args: argparse.Namespace) -> int:
     except (ArtifactError, DatasetError, ConfigError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
-    except ValueError as exc:  # a model the refinement cannot run through
+    except RefinementError as exc:  # a model the refinement cannot run through
         sys.stderr.write(f"error: {exc}; identify it with those settings, or pass --refine-iterations 0 to serve "
                          f"the policy's own trajectory\n")
+        return 2
+    except ValueError as exc:  # settings the refinement cannot price (the heat energy on other actuators)
+        sys.stderr.write(f"error: {exc}\n")
         return 2
     result = train_ensemble(artifact.model, artifact.dataset, config=config, progress=not args.no_progress)
     settings = {**config.to_dict(), "training_seconds": round(result.seconds, 2), "best_update": result.best_update,
                 "parameter_count": result.policy.parameter_count()}
     metadata = policy_metadata(result.policy, observer=result.observer, dataset=artifact.dataset,
-                               ssm_sha256=artifact.sha256, training_settings=settings)
+                               ssm_sha256=artifact.sha256, training_settings=settings, refinement=refinement)
     try:
         precision, parity = export_checked(result.policy, args.out, observer=result.observer, metadata=metadata,
                                            samples=args.parity_samples, seed=config.seed, refinement=refinement)

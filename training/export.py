@@ -44,7 +44,8 @@ from training.observer import StateObserver
 from training.policy import DPCPolicy, PolicyInputs
 from training.refinement import TrajectoryRefinement
 
-__all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "REFINED_PARITY_MAX", "ExportError", "ServedLaw",
+__all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "REFINED_PARITY_MAX", "REFINED_PARITY_SHARE", "ExportError",
+           "ServedLaw",
            "check_parity", "export_checked", "export_policy", "policy_metadata", "random_contract_inputs"]
 
 OPSET = 17
@@ -52,6 +53,8 @@ PARITY_TOLERANCE = 1e-4
 """Largest accepted |onnxruntime - torch| of any control as a share of its input's actuator range: 6 mK of a
 20-80 degC supply, 1e-6 kg/s of a 0.01 kg/s flow (an absolute 1e-4 let a flow be 1 % wrong, and failed every graph
 of an input in W, which float32 resolves only to 2.4e-4 at 2,633 W). Trained graphs agree to about 1e-6."""
+REFINED_PARITY_SHARE = 1e-3
+"""Largest accepted share of a refined law's controls whose difference exceeds 10 x the tolerance."""
 REFINED_PARITY_MAX = 0.05
 """Largest accepted difference of one control, as a share of its range, between onnxruntime and torch for a law
 with the trajectory refinement, whose mean difference must still be within the tolerance: near the optimum the
@@ -265,11 +268,13 @@ def _reference_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.
 
 def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserver, dataset: Dataset,
                     ssm_sha256: str, training_settings: Mapping[str, Any],
-                    model_version: str | None = None) -> dict[str, Any]:
+                    model_version: str | None = None,
+                    refinement: TrajectoryRefinement | None = None) -> dict[str, Any]:
     """The contract values of ``policy`` behind ``observer``: dimensions, names and units from ``dataset``, the
     default of left-out past inputs (the mean input applied over the train split), the SSM's weights hash and the
     training settings. ``model_version`` defaults to ``"dpc-"`` + the first 12 hex digits of the sha256 of the
-    policy's parameters (deterministic for a given training). Raises ``ValueError`` if the policy was trained for
+    policy's parameters (deterministic for a given training) and of the ``refinement``'s settings when given.
+    Raises ``ValueError`` if the policy was trained for
     other input limits than ``dataset`` states (the service would clip and default to the wrong ones)."""
     for member in members_of(policy):
         trained_min = member.input_min.numpy().astype(np.float64)
@@ -284,6 +289,8 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserv
         for name, tensor in sorted(policy.state_dict().items()):
             digest.update(name.encode())
             digest.update(tensor.detach().cpu().numpy().astype(np.float32).tobytes())
+        if refinement is not None:  # the same policy refined otherwise is another law
+            digest.update(f"refinement {refinement.iterations} {refinement.step!r} {refinement.margin!r}".encode())
         model_version = "dpc-" + digest.hexdigest()[:12]
     return {
         "dpc_schema_version": SCHEMA_VERSION,
@@ -378,8 +385,9 @@ def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: St
     """Max |onnxruntime - torch| / actuator range over ``samples`` random contract inputs (see
     :data:`PARITY_TOLERANCE`), torch computing the served law (observer, then the policy in ``precision``,
     unfolded, then ``refinement`` if given; output rounded to float32); raises :class:`ExportError` if it exceeds
-    ``tolerance`` (with a refinement: if the mean exceeds it, or the max :data:`REFINED_PARITY_MAX`) or the graph's
-    output has another shape than the policy's."""
+    ``tolerance`` (with a refinement: if the mean exceeds it, more than :data:`REFINED_PARITY_SHARE` of the controls
+    exceed 10 x it, or the max exceeds :data:`REFINED_PARITY_MAX`) or the graph's output has another shape than the
+    policy's. Returns the max."""
     inputs = random_contract_inputs(policy, observer, samples, rng=np.random.default_rng(seed))
     with torch.no_grad():
         expected = ServedLaw(observer, _reference_module(policy, precision),
@@ -393,10 +401,12 @@ def check_parity(policy: DPCPolicy | PolicyEnsemble, path: Path, *, observer: St
     differences = np.abs(actual - expected) / policy.input_span.numpy()  # spans (nu,) > 0
     if refinement is not None:
         mean, largest = float(differences.mean()), float(differences.max())
-        if not (mean <= tolerance and largest <= REFINED_PARITY_MAX):
+        beyond = float((differences > 10 * tolerance).mean())
+        if not (mean <= tolerance and beyond <= REFINED_PARITY_SHARE and largest <= REFINED_PARITY_MAX):
             raise ExportError(f"{path}: |onnxruntime - torch| / input range of the refined law is {mean:.3g} on "
-                              f"average, {largest:.3g} at most on {samples} random contract inputs, expected <= "
-                              f"{tolerance:g} and <= {REFINED_PARITY_MAX:g}")
+                              f"average, above {10 * tolerance:g} for {beyond:.3g} of the controls and {largest:.3g} "
+                              f"at most on {samples} random contract inputs, expected <= {tolerance:g}, <= "
+                              f"{REFINED_PARITY_SHARE:g} and <= {REFINED_PARITY_MAX:g}")
         return largest
     difference = float(differences.max())
     if not difference <= tolerance:

@@ -29,7 +29,7 @@ from training.losses import SPECIFIC_HEAT_WATER
 from training.policy import PolicyInputs
 from training.ssm import NeuralSSM
 
-__all__ = ["RefinedPolicy", "TrajectoryRefinement", "affine_prediction"]
+__all__ = ["RefinedPolicy", "RefinementError", "TrajectoryRefinement", "affine_prediction"]
 
 _BETA1, _BETA2, _EPSILON = 0.9, 0.999, 1e-8
 """Adam's constants (torch.optim.Adam's defaults)."""
@@ -37,16 +37,20 @@ _SHARE_FLOOR = 1e-3
 """The policy's trajectory enters the logits at shares clamped to [floor, 1 - floor] of its bounds."""
 
 
+class RefinementError(ValueError):
+    """The model cannot be refined through: its input or disturbance map is not linear."""
+
+
 def affine_prediction(model: NeuralSSM, *, horizon: int) -> dict[str, Tensor]:
     """The model's N-step prediction as affine maps, float64: ``state`` (N ny, nx), ``disturbance``
     (N ny, N nd), ``offset`` (N ny,) with the heating off, and ``features`` (N ny, N nq): the outputs' response
     to ``phi(u_k) - phi(u_off)`` (row ``k ny + i`` is y_{t+k+1, i}, column ``j nq + q`` is phi_q at step t+j).
 
-    Raises ``ValueError`` if the model's input or disturbance map is not linear (an MLP residual)."""
+    Raises :class:`RefinementError` if the model's input or disturbance map is not linear (an MLP residual)."""
     nonlinear = [name for name, linear in (("input_hidden", model.input_map.mlp is None),
                                            ("disturbance_hidden", len(model.disturbance_map) == 1)) if not linear]
     if nonlinear:
-        raise ValueError(f"the trajectory refinement needs a model linear in its inputs and disturbances: the "
+        raise RefinementError(f"the trajectory refinement needs a model linear in its inputs and disturbances: the "
                          f"model has an MLP residual (SysidConfig {', '.join(nonlinear)} non-empty), expected ()")
     m = copy.deepcopy(model).double().eval()
     nx, nd, ny = m.nx, m.nd, m.ny
@@ -87,7 +91,9 @@ class TrajectoryRefinement(nn.Module):
 
     The loss is :func:`training.losses.dpc_loss` without its input-bound term (the sigmoid keeps every input
     between its bounds), the heat of each step priced at the zone temperatures predicted for its start, as in
-    training.
+    training. The gradient is exact for input bounds inside the actuator limits (the service clips a request's
+    bounds to them before the graph); below an actuator's lower limit it treats the radiator law as continued.
+    With 0 iterations ``forward`` returns ``controls`` as given.
     """
 
     def __init__(self, model: NeuralSSM, *, config: PolicyConfig, input_min: np.ndarray, input_max: np.ndarray,
@@ -157,6 +163,8 @@ class TrajectoryRefinement(nn.Module):
 
     def forward(self, state: Tensor, output_lower: Tensor, output_upper: Tensor, input_lower: Tensor,
                 input_upper: Tensor, disturbance_forecast: Tensor, controls: Tensor) -> Tensor:
+        if self.iterations == 0:
+            return controls
         n = self.horizon
         # the outputs with every feature at phi_off (the free response), as (B, N ny)
         free = state @ self.map_state.T + disturbance_forecast.flatten(1) @ self.map_disturbance.T + self.map_base
