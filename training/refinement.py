@@ -105,10 +105,9 @@ class TrajectoryRefinement(nn.Module):
             raise ValueError(f"energy 'heat' needs inputs [supply temperature, one flow per zone]: nu = "
                              f"{model.nu}, ny = {model.ny}")
         self.iterations, self.step, self.horizon = int(iterations), float(step), config.horizon
-        self.ny, self.nu, self.energy = model.ny, model.nu, config.energy
+        self.ny, self.energy = model.ny, config.energy
         self.nq = model.nu - 1 if model.input_products else model.nu
         """Number of input features phi."""
-        self.weights = (config.energy_weight, config.rate_weight, config.output_weight)
         self.margin = config.comfort_margin
         self.input_products = bool(model.input_products)
         maps = affine_prediction(model, horizon=self.horizon)
@@ -129,7 +128,7 @@ class TrajectoryRefinement(nn.Module):
             k = model.radiator_constants() if self.input_products else torch.ones(1)
             self.register_buffer("negative_k", (-k).float().clone())
             self.register_buffer("inverse_norm", (1.0 / (1.0 - torch.exp(-k))).float().clone())
-        energy_weight, rate_weight, _ = self.weights
+        energy_weight, rate_weight = config.energy_weight, config.rate_weight
         u_min = torch.as_tensor(np.asarray(input_min, dtype=np.float64))
         u_span = torch.clamp(torch.as_tensor(np.asarray(input_max, dtype=np.float64)) - u_min, min=1e-6)
         self.register_buffer("input_min", u_min.float())
