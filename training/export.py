@@ -45,8 +45,7 @@ from training.policy import DPCPolicy, PolicyInputs
 from training.refinement import TrajectoryRefinement
 
 __all__ = ["OPSET", "PARITY_TOLERANCE", "PRECISIONS", "REFINED_PARITY_MAX", "REFINED_PARITY_SHARE", "ExportError",
-           "ServedLaw",
-           "check_parity", "export_checked", "export_policy", "policy_metadata", "random_contract_inputs"]
+           "ServedLaw", "check_parity", "export_checked", "export_policy", "policy_metadata", "random_contract_inputs"]
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4
@@ -274,8 +273,8 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserv
     default of left-out past inputs (the mean input applied over the train split), the SSM's weights hash and the
     training settings. ``model_version`` defaults to ``"dpc-"`` + the first 12 hex digits of the sha256 of the
     policy's parameters (deterministic for a given training) and of the ``refinement``'s settings when given.
-    Raises ``ValueError`` if the policy was trained for
-    other input limits than ``dataset`` states (the service would clip and default to the wrong ones)."""
+    Raises ``ValueError`` if the policy was trained for other input limits than ``dataset`` states (the service
+    would clip and default to the wrong ones)."""
     for member in members_of(policy):
         trained_min = member.input_min.numpy().astype(np.float64)
         trained_max = trained_min + member.input_span.numpy().astype(np.float64)

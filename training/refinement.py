@@ -50,8 +50,9 @@ def affine_prediction(model: NeuralSSM, *, horizon: int) -> dict[str, Tensor]:
     nonlinear = [name for name, linear in (("input_hidden", model.input_map.mlp is None),
                                            ("disturbance_hidden", len(model.disturbance_map) == 1)) if not linear]
     if nonlinear:
-        raise RefinementError(f"the trajectory refinement needs a model linear in its inputs and disturbances: the "
-                         f"model has an MLP residual (SysidConfig {', '.join(nonlinear)} non-empty), expected ()")
+        raise RefinementError(f"the trajectory refinement needs a model linear in its inputs and disturbances: "
+                              f"the model has an MLP residual (SysidConfig {', '.join(nonlinear)} non-empty), "
+                              f"expected ()")
     m = copy.deepcopy(model).double().eval()
     nx, nd, ny = m.nx, m.nd, m.ny
     with torch.no_grad():
@@ -85,9 +86,9 @@ def affine_prediction(model: NeuralSSM, *, horizon: int) -> dict[str, Tensor]:
 
 class TrajectoryRefinement(nn.Module):
     """``iterations`` Adam steps on the logits (their size ``step``, falling linearly to ``step / iterations``) on
-    the DPC loss of ``config`` through ``model``,
-    from a trajectory inside the bounds; ``forward(state, output_lower, output_upper, input_lower, input_upper,
-    disturbance_forecast, controls) -> controls`` (B, N, nu), shapes as :class:`training.policy.PolicyInputs`.
+    the DPC loss of ``config`` through ``model``, from a trajectory inside the bounds; ``forward(state,
+    output_lower, output_upper, input_lower, input_upper, disturbance_forecast, controls) -> controls`` (B, N, nu),
+    shapes as :class:`training.policy.PolicyInputs`.
 
     The loss is :func:`training.losses.dpc_loss` without its input-bound term (the sigmoid keeps every input
     between its bounds), the heat of each step priced at the zone temperatures predicted for its start, as in
@@ -106,12 +107,12 @@ class TrajectoryRefinement(nn.Module):
                              f"{model.nu}, ny = {model.ny}")
         self.iterations, self.step, self.horizon = int(iterations), float(step), config.horizon
         self.ny, self.energy = model.ny, config.energy
-        self.nq = model.nu - 1 if model.input_products else model.nu
-        """Number of input features phi."""
         self.margin = config.comfort_margin
         self.input_products = bool(model.input_products)
         maps = affine_prediction(model, horizon=self.horizon)
         n, output_weight = self.horizon, config.output_weight
+        self.nq = maps["features"].shape[1] // n
+        """Number of input features phi."""
         with torch.no_grad():
             phi_off = model.input_features(model.u_mean).double().reshape(-1).repeat(n)
         self.register_buffer("map_state", maps["state"].float())
