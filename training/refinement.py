@@ -115,20 +115,21 @@ class TrajectoryRefinement(nn.Module):
         """Number of input features phi."""
         with torch.no_grad():
             phi_off = model.input_features(model.u_mean).double().reshape(-1).repeat(n)
+            k = model.radiator_constants().double() if self.input_products else torch.ones(1, dtype=torch.float64)
+            # the radiator law's normalisation 1 / (1 - exp(-k)) goes into the maps' columns (see features)
+            norm = (1.0 / (1.0 - torch.exp(-k))).repeat(n) if self.input_products else torch.ones_like(phi_off)
         self.register_buffer("map_state", maps["state"].float())
         self.register_buffer("map_disturbance", maps["disturbance"].float())
         self.register_buffer("map_base", (maps["offset"] - maps["features"] @ phi_off).float())
-        self.register_buffer("map_features", maps["features"].float())
+        self.register_buffer("map_features", (maps["features"] * norm).float())
         # d (output term) / d phi = 2 w_y / N * violation @ T
-        self.register_buffer("map_output_gradient", (2.0 * output_weight / n * maps["features"]).float())
+        self.register_buffer("map_output_gradient", (2.0 * output_weight / n * maps["features"] * norm).float())
         with torch.no_grad():
             self.register_buffer("output_map", (model.output_matrix() * model.y_scale[:, None]).float())
             self.register_buffer("output_bias", (model.output_map.bias * model.y_scale + model.y_mean).float())
             self.register_buffer("u_mean", model.u_mean.float().clone())
             self.register_buffer("u_scale", model.u_scale.float().clone())
-            k = model.radiator_constants() if self.input_products else torch.ones(1)
-            self.register_buffer("negative_k", (-k).float().clone())
-            self.register_buffer("inverse_norm", (1.0 / (1.0 - torch.exp(-k))).float().clone())
+            self.register_buffer("negative_k", (-k).float())
         energy_weight, rate_weight = config.energy_weight, config.rate_weight
         u_min = torch.as_tensor(np.asarray(input_min, dtype=np.float64))
         u_span = torch.clamp(torch.as_tensor(np.asarray(input_max, dtype=np.float64)) - u_min, min=1e-6)
@@ -147,35 +148,38 @@ class TrajectoryRefinement(nn.Module):
 
     def features(self, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``phi`` (B, N, nq) at the scaled inputs ``s = (u - u_mean) / u_scale`` (B, N, nu) and its derivatives
-        in s: with the radiator products ``phi_j = s_0 e_j(s_j)``, ``d phi_j / d s_0 = e_j(s_j)`` and ``d phi_j /
-        d s_j = s_0 e_j'(s_j)``; without them ``phi = s`` and both derivatives 1. Inside the actuator box (s >= 0)
-        this is the model's ``input_features``, the flows' e below 1e-6 taken at 1e-6."""
+        in s, each without the radiator law's normalisation ``1 / (1 - exp(-k))``, which the maps' columns hold:
+        with the radiator products ``phi_j = s_0 s_j (1 - exp(-k_j / s_j))``, ``d phi_j / d s_0 = s_j (1 -
+        exp(-k_j / s_j))`` and ``d phi_j / d s_j = s_0 (1 - exp(-k_j / s_j) (1 + k_j / s_j))``; without them ``phi =
+        s`` and both derivatives 1. Inside the actuator box (s >= 0) this is the model's ``input_features``, the
+        flows below 1e-6 taken at 1e-6."""
         if not self.input_products:
             ones = torch.ones_like(s)
             return s, ones, ones
-        supply = s[..., :1].clamp(min=0.0)
+        supply = s[..., :1]
         flows = s[..., 1:].clamp(min=1e-6)
         ratio = self.negative_k / flows  # -k / s
         decay = torch.exp(ratio)
-        effect = (flows - flows * decay) * self.inverse_norm  # e(s) = s (1 - exp(-k / s)) / (1 - exp(-k))
-        slope = (1.0 - decay + ratio * decay) * self.inverse_norm
-        return supply * effect, effect, supply * slope
+        rest = 1.0 - decay
+        effect = flows * rest
+        return supply * effect, effect, supply * (rest + ratio * decay)
 
     def forward(self, state: Tensor, output_lower: Tensor, output_upper: Tensor, input_lower: Tensor,
                 input_upper: Tensor, disturbance_forecast: Tensor, controls: Tensor) -> Tensor:
         if self.iterations == 0:
             return controls
-        n = self.horizon
+        n, ny = self.horizon, self.ny
         # the outputs with every feature at phi_off (the free response), as (B, N ny)
         free = state @ self.map_state.T + disturbance_forecast.flatten(1) @ self.map_disturbance.T + self.map_base
         now = state @ self.output_map.T + self.output_bias
         margin = torch.clamp(torch.clamp(output_upper - output_lower, min=0.0) / 3.0, max=self.margin)
-        lower, upper = output_lower + margin, output_upper - margin
+        lower, upper = (output_lower + margin).flatten(1), (output_upper - margin).flatten(1)
         span = input_upper - input_lower
         scaled_lower = (input_lower - self.u_mean) / self.u_scale
         scaled_span = span / self.u_scale
         share = ((controls - input_lower) / torch.clamp(span, min=1e-6)).clamp(_SHARE_FLOOR, 1.0 - _SHARE_FLOOR)
         logits = torch.log(share / (1.0 - share))
+        # Adam's moments without their (1 - beta) factors, which the step's constant takes
         first = torch.zeros_like(logits)
         second = torch.zeros_like(logits)
         for step in range(1, self.iterations + 1):
@@ -183,30 +187,30 @@ class TrajectoryRefinement(nn.Module):
             moved = sigma * span
             u = input_lower + moved
             phi, d_supply, d_flow = self.features(scaled_lower + sigma * scaled_span)
-            y = (free + phi.flatten(1) @ self.map_features.T).reshape(-1, n, self.ny)
-            violation = torch.relu(y - upper) - torch.relu(lower - y)
-            d_phi = (violation.flatten(1) @ self.map_output_gradient).reshape(-1, n, self.nq)
+            y = free + phi.flatten(1) @ self.map_features.T  # (B, N ny)
+            violation = y - torch.minimum(torch.maximum(y, lower), upper)
+            d_phi = (violation @ self.map_output_gradient).reshape(-1, n, self.nq)
             if self.input_products:
                 d_s = torch.cat([(d_phi * d_supply).sum(-1, keepdim=True), d_phi * d_flow], dim=-1)
             else:
                 d_s = d_phi
             grad = d_s / self.u_scale + self.rate_operator @ u * self.rate_scale
-            if self.energy == "heat":
-                start = torch.cat([now[:, None], y[:, :-1]], dim=1)
+            if self.energy == "heat":  # each step's heat priced at the zone temperatures at its start
+                start = torch.cat([now, y[:, :-ny]], dim=1).reshape(-1, n, ny)
                 lift = torch.relu(u[..., :1] - start)
-                d_supply_heat = (u[..., 1:] * (lift > 0).to(u.dtype)).sum(-1, keepdim=True)
+                d_supply_heat = (u[..., 1:] * torch.sign(lift)).sum(-1, keepdim=True)
                 grad = grad + torch.cat([d_supply_heat, lift], dim=-1) * self.energy_scale
             else:
                 grad = grad + (u - self.input_min) * self.energy_scale
             grad = grad * (moved - moved * sigma)  # d u / d logits = sigma (1 - sigma) span
-            first = _BETA1 * first + (1.0 - _BETA1) * grad
-            second = _BETA2 * second + (1.0 - _BETA2) * grad * grad
+            first = _BETA1 * first + grad
+            second = _BETA2 * second + grad * grad
             # Adam's bias-corrected step, its size falling linearly to step / iterations: a constant step keeps
             # bouncing about the optimum, so that float32 rounding moved the answer by 4-12 % of an input's range
             rate = self.step * (self.iterations - step + 1) / self.iterations
-            correction = (1.0 - _BETA2 ** step) ** 0.5
-            logits = logits - (rate * correction / (1.0 - _BETA1 ** step)) * first / (
-                torch.sqrt(second) + _EPSILON * correction)
+            first_share, second_share = (1.0 - _BETA1) / (1.0 - _BETA1 ** step), (1.0 - _BETA2) / (1.0 - _BETA2 ** step)
+            logits = logits - (rate * first_share / second_share ** 0.5) * first / (
+                torch.sqrt(second) + _EPSILON / second_share ** 0.5)
         refined = input_lower + torch.sigmoid(logits) * span
         return torch.minimum(torch.maximum(refined, input_lower), input_upper)
 
