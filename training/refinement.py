@@ -188,7 +188,7 @@ class TrajectoryRefinement(nn.Module):
             u = input_lower + moved
             phi, d_supply, d_flow = self.features(scaled_lower + sigma * scaled_span)
             y = free + phi.flatten(1) @ self.map_features.T  # (B, N ny)
-            violation = y - torch.minimum(torch.maximum(y, lower), upper)
+            violation = y - torch.minimum(torch.maximum(y, lower), upper)  # bands lower <= upper (the service's)
             d_phi = (violation @ self.map_output_gradient).reshape(-1, n, self.nq)
             if self.input_products:
                 d_s = torch.cat([(d_phi * d_supply).sum(-1, keepdim=True), d_phi * d_flow], dim=-1)
