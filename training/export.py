@@ -78,20 +78,27 @@ class _Float32Activation(nn.Module):
         return self.activation(x.float()).double()
 
 
-class _Float64Policy(nn.Module):
+class _Float64Stage(nn.Module):
+    """A float64 copy of a stage of the law, between float32 tensors."""
+
+    def __init__(self, stage: nn.Module) -> None:
+        super().__init__()
+        self.stage = copy.deepcopy(stage).double().eval()
+
+    def forward(self, *tensors: Tensor) -> Tensor:
+        return self.stage(*(t.double() for t in tensors)).float()
+
+
+class _Float64Policy(_Float64Stage):
     """A float64 copy of a policy with float32 inputs and output: what the ONNX graph computes (the activations
     in float32, see :class:`_Float32Activation`)."""
 
     def __init__(self, policy: DPCPolicy) -> None:
-        super().__init__()
-        self.policy = copy.deepcopy(policy).double().eval()
-        network = self.policy.network
+        super().__init__(policy)
+        network = self.stage.network
         for index, layer in enumerate(network):
             if not isinstance(layer, nn.Linear):
                 network[index] = _Float32Activation(layer)
-
-    def forward(self, *tensors: Tensor) -> Tensor:
-        return self.policy(*(t.double() for t in tensors)).float()
 
 
 def _deviations(tensors: tuple[Tensor, ...], center: Tensor) -> Tensor:
@@ -243,17 +250,6 @@ def _refinement_in(refinement: TrajectoryRefinement | None, precision: str) -> n
     if refinement is None or precision == "float32":
         return refinement
     return _Float64Stage(refinement)
-
-
-class _Float64Stage(nn.Module):
-    """A stage computing in float64 between float32 tensors."""
-
-    def __init__(self, stage: nn.Module) -> None:
-        super().__init__()
-        self.stage = copy.deepcopy(stage).double()
-
-    def forward(self, *tensors: Tensor) -> Tensor:
-        return self.stage(*(t.double() for t in tensors)).float()
 
 
 def _reference_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
