@@ -6,9 +6,10 @@
         python benchmarks/bench_controller_time.py --model artifacts/policy.onnx --url {url}
 
 The built-in house runs in closed loop under the oracle MPC for ``--steps`` steps (after a one-day RBC warm-up).
-At every step, on the very same observation, it times: the MPC step (QP solve + mapping to actuators), the DPC
-policy through onnxruntime in-process (request arrays built as the client builds them, one session run), and,
-with ``--url``, the DPC over HTTP (``ControlClient.step``: build, POST, parse; what ``loop`` logs as compute time).
+At every step, on the very same observation, it times: the MPC step (QP solve + mapping to actuators), the served
+law in-process (``OnnxPolicy.predict``, the request arrays built as the client builds them: ``dpc_onnxruntime``
+with its previous answer, ``dpc_cold_start`` without one, so with the ``cold_start_passes`` runs), and, with
+``--url``, the DPC over HTTP (``ControlClient.step``: build, POST, parse; what ``loop`` logs as compute time).
 The DPC answers are computed but not applied, so all three see the same states. Prints medians, p99 and the
 ratios MPC / DPC.
 """
@@ -33,43 +34,45 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 
 
 class InProcessDpc:
-    """The policy in onnxruntime, fed like the client feeds the service (float32, batch of one)."""
+    """The served law in-process (``service.policy.OnnxPolicy.predict``: the service's pre- and post-processing
+    around onnxruntime), fed like the client feeds the service (batch of one), with its last answer as
+    ``previous_controls`` when ``warm``, else none (a cold start on every call)."""
 
-    def __init__(self, path: Path, measured_names: tuple[str, ...], u_min: np.ndarray, u_max: np.ndarray) -> None:
-        import onnxruntime as ort
+    def __init__(self, path: Path, measured_names: tuple[str, ...], u_min: np.ndarray, u_max: np.ndarray, *,
+                 warm: bool) -> None:
+        from service.policy import OnnxPolicy
 
-        from service.model_contract import OUTPUT_TENSOR, decode_metadata
-
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
-        self.session = ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
-        meta = decode_metadata(self.session.get_modelmeta().custom_metadata_map)
-        self.p, self.n = meta["past_window"], meta["horizon"]
-        missing = sorted(set(meta["disturbance_names"]) - set(measured_names))
+        self.policy = OnnxPolicy.load(path, intra_op_threads=1)
+        self.p, self.n = self.policy.past_window, self.policy.horizon
+        names = self.policy.info.disturbance_names
+        missing = sorted(set(names) - set(measured_names))
         if missing:
             raise ValueError(f"policy needs disturbances {missing} the built-in house does not measure")
-        self.columns = [measured_names.index(name) for name in meta["disturbance_names"]]
-        self.input_lower = np.tile(u_min, (1, self.n, 1)).astype(np.float32)
-        self.input_upper = np.tile(u_max, (1, self.n, 1)).astype(np.float32)
-        self.output = OUTPUT_TENSOR
+        self.columns = [measured_names.index(name) for name in names]
+        self.input_lower = np.tile(np.asarray(u_min, np.float64), (1, self.n, 1))
+        self.input_upper = np.tile(np.asarray(u_max, np.float64), (1, self.n, 1))
+        self.warm = warm
+        self.previous: np.ndarray | None = None
 
     def step(self, obs) -> np.ndarray:  # noqa: ANN001 - an emulator.control.observation.Observation
         def last(history: np.ndarray) -> np.ndarray:  # the last P rows, the oldest repeated, as the client does
-            past = np.asarray(history, dtype=np.float32)[-self.p:]
+            past = np.asarray(history, dtype=np.float64)[-self.p:]
             return np.vstack([np.repeat(past[:1], self.p - len(past), axis=0), past])[None]
 
-        feeds = {
+        inputs = {
             "past_outputs": last(obs.history),
             "past_inputs": last(obs.input_history),
             "past_disturbances": last(obs.disturbance_history)[:, :, self.columns],
-            "output_lower": bounds_ahead(obs.lower, self.n).astype(np.float32)[None],
-            "output_upper": bounds_ahead(obs.upper, self.n).astype(np.float32)[None],
+            "output_lower": bounds_ahead(obs.lower, self.n)[None],
+            "output_upper": bounds_ahead(obs.upper, self.n)[None],
             "input_lower": self.input_lower,
             "input_upper": self.input_upper,
-            "disturbance_forecast": np.asarray(obs.forecast[:self.n], dtype=np.float32)[:, self.columns][None],
+            "disturbance_forecast": np.asarray(obs.forecast[:self.n], dtype=np.float64)[:, self.columns][None],
+            "previous_controls": self.previous if self.warm else None,
         }
-        controls = self.session.run([self.output], feeds)[0][0]
-        return np.clip(controls, self.input_lower[0], self.input_upper[0])
+        controls = self.policy.predict(inputs).controls
+        self.previous = controls
+        return controls[0]
 
 
 class Timed:
@@ -128,9 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     comfort = ComfortConfig(timezone=weather_timezone(dict(dist.source)))
     lower, upper = comfort_bounds(env.zone_names, dist.times, config=comfort)
     rbc = RuleBasedController(hyd, ts=env.ts)
-    dpc = InProcessDpc(args.model, dist.measured_names, hyd.u_min, hyd.u_max)
+    dpc = InProcessDpc(args.model, dist.measured_names, hyd.u_min, hyd.u_max, warm=True)
+    cold = InProcessDpc(args.model, dist.measured_names, hyd.u_min, hyd.u_max, warm=False)
     mpc = OracleMpc(env, hyd, fallback=RuleBasedController(hyd, ts=env.ts), config=MpcConfig(horizon=dpc.n))
-    others: dict[str, object] = {"dpc_onnxruntime": dpc}
+    others: dict[str, object] = {"dpc_onnxruntime": dpc, "dpc_cold_start": cold}
     http = None
     if args.url:
         http = httpx.Client(base_url=args.url, timeout=5.0)

@@ -27,14 +27,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import pandas as pd
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from emulator.loop.trajectory import read_trajectory  # noqa: E402
-from service.model_contract import INPUT_TENSORS, OUTPUT_TENSOR, decode_metadata  # noqa: E402
+from service.model_contract import INPUT_TENSORS  # noqa: E402
+from service.policy import OnnxPolicy  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.config import PolicyConfig  # noqa: E402
 from training.losses import LossTerms, dpc_loss, heat_delivered  # noqa: E402
@@ -50,10 +50,10 @@ def situations(frame: pd.DataFrame, *, zones: list[str], inputs: list[str], dist
                input_min: np.ndarray, input_max: np.ndarray, past: int, horizon: int,
                every: int) -> dict[str, torch.Tensor]:
     """The situations at every ``every``-th row of a loop's trajectory with a full past and horizon: the graph's
-    eight tensors (``INPUT_TENSORS`` order, float32, (B, ...)): the past P measured outputs, the applied inputs and
-    measured disturbances (columns ``inputs``, ``disturbances``) over the P steps that led to them, the logged
-    comfort band of the next N steps, the physical input limits ``input_min``/``input_max`` (nu,) as input bounds
-    and the logged disturbances of the next N steps as the forecast."""
+    tensors but ``previous_controls`` (``INPUT_TENSORS`` order, float32, (B, ...)): the past P measured outputs,
+    the applied inputs and measured disturbances (columns ``inputs``, ``disturbances``) over the P steps that led
+    to them, the logged comfort band of the next N steps, the physical input limits ``input_min``/``input_max``
+    (nu,) as input bounds and the logged disturbances of the next N steps as the forecast."""
     u = frame[inputs].to_numpy()
     y = frame[[f"y:{z}[degC]" for z in zones]].to_numpy()
     lower = frame[[f"lower:{z}[degC]" for z in zones]].to_numpy()
@@ -72,7 +72,7 @@ def situations(frame: pd.DataFrame, *, zones: list[str], inputs: list[str], dist
                f32([upper[k + 1:k + 1 + horizon] for k in rows]),
                f32([np.tile(input_min, (horizon, 1))] * len(rows)),
                f32([np.tile(input_max, (horizon, 1))] * len(rows)), f32([d[k:k + horizon] for k in rows]))
-    return dict(zip(INPUT_TENSORS, tensors, strict=True))
+    return dict(zip(INPUT_TENSORS[:-1], tensors, strict=True))
 
 
 def policy_inputs(observer: StateObserver, given: dict[str, torch.Tensor]) -> PolicyInputs:
@@ -83,12 +83,13 @@ def policy_inputs(observer: StateObserver, given: dict[str, torch.Tensor]) -> Po
     return PolicyInputs(state, *(given[name] for name in POLICY_TENSORS[1:]))
 
 
-def run_graph(session: ort.InferenceSession, given: dict[str, torch.Tensor]) -> np.ndarray:
-    """The exported graph's controls (B, N, nu) for the situations ``given``."""
-    return session.run([OUTPUT_TENSOR], {name: given[name].numpy() for name in INPUT_TENSORS})[0]
+def run_graph(policy: OnnxPolicy, given: dict[str, torch.Tensor]) -> np.ndarray:
+    """The served law's controls (B, N, nu) for the situations ``given``, requests without a previous answer
+    (``OnnxPolicy.predict``: the service's processing around the graph, its cold-start runs included)."""
+    return policy.predict({**{name: t.numpy() for name, t in given.items()}, "previous_controls": None}).controls
 
 
-def band_sensitivity(session: ort.InferenceSession, given: dict[str, torch.Tensor], input_max: np.ndarray, *,
+def band_sensitivity(session: OnnxPolicy, given: dict[str, torch.Tensor], input_max: np.ndarray, *,
                      hours: float) -> None:
     """Print how much the policy's answer depends on the comfort band: the same situations with each zone's
     narrowest band of the run (its occupied level) and its widest (the set-back) over the whole horizon of
@@ -127,8 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     model, dataset = artifact.model, artifact.dataset
     model.eval()
     model.requires_grad_(False)
-    session = ort.InferenceSession(str(args.policy), providers=["CPUExecutionProvider"])
-    metadata = decode_metadata(session.get_modelmeta().custom_metadata_map)
+    session = OnnxPolicy.load(args.policy)
+    metadata = session.metadata
     horizon = int(metadata["horizon"])
     if int(metadata["past_window"]) != model.past_window:
         parser.error(f"--policy {args.policy} observes {metadata['past_window']} past steps, the SSM {args.ssm} "

@@ -19,13 +19,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from emulator.loop.trajectory import read_trajectory  # noqa: E402
-from service.model_contract import decode_metadata  # noqa: E402
+from service.policy import OnnxPolicy  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.losses import SPECIFIC_HEAT_WATER  # noqa: E402
 
@@ -54,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.noise < 0:
         parser.error(f"--noise must be >= 0, got {args.noise}")
     model = load_ssm(args.ssm).model.eval()
-    session = ort.InferenceSession(str(args.policy), providers=["CPUExecutionProvider"])
-    meta = decode_metadata(session.get_modelmeta().custom_metadata_map)
+    policy = OnnxPolicy.load(args.policy)
+    meta = policy.metadata
     past, horizon = int(meta["past_window"]), int(meta["horizon"])
     frame = read_trajectory(args.run / "trajectory.csv")
     zones, inputs, disturbances = list(meta["output_names"]), list(meta["input_names"]), list(meta["disturbance_names"])
@@ -80,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         return np.ascontiguousarray(a[None], dtype=np.float32)
 
     start = past
+    previous = None  # the last answer, sent back as a plain client does
     with torch.no_grad():
         state = model.observe(*(torch.as_tensor(f32(a)) for a in (y[start - past + 1:start + 1],
                                                                  u[start - past:start], d[start - past:start])))
@@ -88,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
                     "past_disturbances": d[t - past:t], "output_lower": lower[t + 1:t + 1 + horizon],
                     "output_upper": upper[t + 1:t + 1 + horizon], "input_lower": np.tile(input_min, (horizon, 1)),
                     "input_upper": np.tile(input_max, (horizon, 1)), "disturbance_forecast": d[t:t + horizon]}
-            u[t] = np.clip(session.run(None, {k: f32(v) for k, v in feed.items()})[0][0, 0], input_min, input_max)
+            previous = policy.predict({**{k: f32(v) for k, v in feed.items()}, "previous_controls": previous}).controls
+            u[t] = previous[0, 0]
             state = model.step(state, torch.as_tensor(f32(u[t])[0]), torch.as_tensor(f32(d[t])[0]))
             y[t + 1] = model.output(state)[0].numpy() + rng.normal(0.0, args.noise, len(zones))
     span = slice(start, start + steps)

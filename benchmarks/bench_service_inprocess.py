@@ -188,7 +188,8 @@ def torch_twin(policy: OnnxPolicy, hidden: tuple[int, ...], seed: int) -> Any:
             self.network = network
 
         def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-            features = torch.cat([x.flatten(1) for x in inputs], dim=1)
+            features = torch.cat([x.flatten(1) for name, x in zip(INPUT_TENSORS, inputs, strict=True)
+                                  if name != "previous_controls"], dim=1)  # as the fixture's graph: unused
             z = self.network((features - 21.0) * 0.2).reshape(-1, horizon, nu)
             lower, upper = inputs[INPUT_TENSORS.index("input_lower")], inputs[INPUT_TENSORS.index("input_upper")]
             return lower + torch.sigmoid(z) * (upper - lower)
@@ -293,7 +294,8 @@ async def run(args: argparse.Namespace) -> int:
             binary, binary_headers = binary_infer_body(batch_bodies)
             constant_answer = (await call_asgi(app, "/v1/control", body))[1]
             add_constant_route(app, lambda request: constant_answer)
-            feed = {k: np.asarray([body_dict[k]], dtype=np.float32) for k in INPUT_TENSORS}
+            feed = {k: np.asarray([body_dict[k]], dtype=np.float32) for k in INPUT_TENSORS if k in body_dict}
+            feed["previous_controls"] = np.full_like(feed["input_lower"], np.nan)  # none
 
             if args.policy == "synthetic":
                 twin = torch_twin(policy, hidden, args.seed)

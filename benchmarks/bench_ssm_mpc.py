@@ -38,7 +38,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import pandas as pd
 import torch
 
@@ -53,6 +52,7 @@ from emulator.plant.envelope import load_envelope  # noqa: E402
 from emulator.plant.hydronics import Hydronics  # noqa: E402
 from emulator.plant.six_zone_house import builtin_house  # noqa: E402
 from service.model_contract import INPUT_TENSORS  # noqa: E402
+from service.policy import OnnxPolicy  # noqa: E402
 from training.artifact import load_ssm  # noqa: E402
 from training.config import PolicyConfig  # noqa: E402
 from training.losses import dpc_loss  # noqa: E402
@@ -71,8 +71,9 @@ class SsmMpc:
     def __init__(self, ssm_dir: Path, *, horizon: int, margin: float, iterations: int, learning_rate: float,
                  policy: Path | None = None) -> None:
         artifact = load_ssm(ssm_dir)
-        self.session = None if policy is None else ort.InferenceSession(str(policy),
-                                                                        providers=["CPUExecutionProvider"])
+        self.session = None if policy is None else OnnxPolicy.load(policy)
+        self.previous: np.ndarray | None = None
+        """The served law's last answer (1, N, nu), sent back with the next request as a plain client does."""
         self.model, self.dataset = artifact.model, artifact.dataset
         self.model.eval()
         self.model.requires_grad_(False)
@@ -108,8 +109,10 @@ class SsmMpc:
         if self.session is not None:  # the served law's answer to the same request, refined
             feed = dict(zip(INPUT_TENSORS, (past(obs.history), past(obs.input_history), past(obs.disturbance_history),
                                             batch(lower), batch(upper), self.u_lower, self.u_upper,
-                                            batch(np.asarray(obs.forecast, float)[:n])), strict=True))
-            answer = torch.as_tensor(self.session.run(None, {k: v.numpy() for k, v in feed.items()})[0])
+                                            batch(np.asarray(obs.forecast, float)[:n])), strict=False))
+            self.previous = self.session.predict({**{k: v.numpy() for k, v in feed.items()},
+                                                  "previous_controls": self.previous}).controls
+            answer = torch.as_tensor(self.previous)
             share = ((answer - self.u_lower) / (self.u_upper - self.u_lower).clamp(min=1e-6)).clamp(1e-3, 1 - 1e-3)
             start, iterations = torch.logit(share), self.iterations
         elif self.logits is None:

@@ -46,6 +46,7 @@ class ControlBody(msgspec.Struct, forbid_unknown_fields=True):
     input_lower: msgspec.Raw = ABSENT
     input_upper: msgspec.Raw = ABSENT
     disturbance_forecast: msgspec.Raw = ABSENT
+    previous_controls: msgspec.Raw = ABSENT
     request_id: str | None = None
 
 

@@ -32,10 +32,11 @@ __all__ = ["ABSENT", "OPTIONAL_TENSORS", "BodyDecoder", "is_absent", "matrix", "
 
 T = TypeVar("T")
 
-OPTIONAL_TENSORS: frozenset[str] = frozenset({"past_inputs", "past_disturbances", "input_lower", "input_upper"})
+OPTIONAL_TENSORS: frozenset[str] = frozenset({"past_inputs", "past_disturbances", "input_lower", "input_upper",
+                                              "previous_controls"})
 """Inputs a request may leave out; the policy fills them in (``OnnxPolicy.predict``): the input bounds with the
 model's physical limits, ``past_inputs`` with its ``past_input_default``, ``past_disturbances`` with row 0 of the
-request's ``disturbance_forecast``."""
+request's ``disturbance_forecast``, ``previous_controls`` with none (NaN)."""
 
 ABSENT = msgspec.Raw()
 """The value of a ``msgspec.Raw`` field the body leaves out (empty, so false)."""

@@ -15,6 +15,7 @@ output_upper           (B, N, ny)      upper comfort bound for the next N steps,
 input_lower            (B, N, nu)      lower input bound for the next N steps (input units)
 input_upper            (B, N, nu)      upper input bound for the next N steps (input units)
 disturbance_forecast   (B, N, nd)      forecast of the measured disturbances (their units)
+previous_controls      (B, N, nu)      a start trajectory for this call's N steps, input units; NaN: none
 =====================  ==============  =================================================
 
 The past rows are aligned step by step: ``past_inputs`` row i is the input that acted from the time of
@@ -24,11 +25,18 @@ measured disturbance over the step of ``past_inputs`` row i. The graph's state o
 over them. A request may leave both out: the service then fills ``past_inputs`` with the metadata's
 ``past_input_default`` on every row and ``past_disturbances`` with row 0 of ``disturbance_forecast`` on every row.
 
+``previous_controls`` is where the graph's refinement starts instead of the policy's trajectory, when its loss is
+no higher (a sample with a NaN anywhere in it has none). The service feeds it the request's ``previous_controls``
+(the answer to the caller's previous call) advanced one step: row k is the answer's row k + 1, the last row
+repeated. A request without one is answered by ``cold_start_passes`` runs of the graph: the first without a start,
+each further one started from the last run's ``controls``. A graph without a refinement does not use the input.
+
 ``metadata_props`` (all required): ``dpc_schema_version`` (:data:`SCHEMA_VERSION`; a model of another version is
 refused), ``model_version``, ``ssm_sha256``, the dimensions ``past_window`` (P), ``horizon`` (N), ``ny``, ``nu``,
 ``nd``, ``sampling_time_s``, the names and units of outputs, inputs and disturbances, the physical input limits
 ``input_min``/``input_max`` and ``past_input_default`` (nu numbers, input units: what the service fills in for a
-request without ``past_inputs``; the exporter writes the mean applied input of the identification data), and
+request without ``past_inputs``; the exporter writes the mean applied input of the identification data),
+``cold_start_passes`` (>= 1: runs of the graph for a request without ``previous_controls``) and
 ``training_settings`` (a JSON object).
 
 Graph output: ``controls`` (B, N, nu), physical input units, row 0 = the action to apply now. The graph does
@@ -53,7 +61,7 @@ __all__ = [
     "encode_metadata",
 ]
 
-SCHEMA_VERSION = "2"
+SCHEMA_VERSION = "3"
 
 INPUT_TENSORS: tuple[str, ...] = (
     "past_outputs",
@@ -64,10 +72,11 @@ INPUT_TENSORS: tuple[str, ...] = (
     "input_lower",
     "input_upper",
     "disturbance_forecast",
+    "previous_controls",
 )
 OUTPUT_TENSOR = "controls"
 
-INT_KEYS: tuple[str, ...] = ("past_window", "horizon", "ny", "nu", "nd")
+INT_KEYS: tuple[str, ...] = ("past_window", "horizon", "ny", "nu", "nd", "cold_start_passes")
 FLOAT_KEYS: tuple[str, ...] = ("sampling_time_s",)
 STRING_KEYS: tuple[str, ...] = ("dpc_schema_version", "model_version", "ssm_sha256")
 LIST_KEYS: tuple[str, ...] = (

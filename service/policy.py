@@ -1,10 +1,11 @@
 """``OnnxPolicy``: one exported policy behind ``predict(inputs) -> outputs``, with the service's hard guarantees.
 
 ``predict`` runs ``_pre_process`` (fill in the optional inputs a request left out, check finiteness and
-lower <= upper, intersect the input bounds with the model's physical limits), ``_run`` (one onnxruntime call for
-the whole batch) and ``_post_process`` (replace a non-finite row by the fallback, clip into the bounds, count the
-clipped entries). Whatever the network does, every returned control is finite and inside the request's input
-bounds and the model's physical limits.
+lower <= upper, intersect the input bounds with the model's physical limits, advance ``previous_controls`` one
+step), ``_answer`` (one onnxruntime call for the whole batch, then ``cold_start_passes - 1`` more for the
+requests without ``previous_controls``, each started from the last call's answer) and ``_post_process`` (replace
+a non-finite row by the fallback, clip into the bounds, count the clipped entries). Whatever the network does,
+every returned control is finite and inside the request's input bounds and the model's physical limits.
 
 Shapes are (batch, time, dim) everywhere: P = past_window, N = horizon.
 """
@@ -30,7 +31,10 @@ __all__ = ["FALLBACKS", "OnnxPolicy", "PolicyOutputs", "example_request", "float
 _FLOAT32 = np.dtype(np.float32)
 _BOUND_PAIRS: tuple[tuple[str, str], ...] = (("output_lower", "output_upper"), ("input_lower", "input_upper"))
 _BOUND_NAMES = tuple(name for pair in _BOUND_PAIRS for name in pair)
-_CHECK_ORDER = (*(name for name in INPUT_TENSORS if name != "past_disturbances"), "past_disturbances")
+_START = "previous_controls"
+"""The optional input that is not a number where a request leaves it out: NaN, none (service.model_contract)."""
+_NUMERIC = tuple(name for name in INPUT_TENSORS if name != _START)
+_CHECK_ORDER = (*(name for name in _NUMERIC if name != "past_disturbances"), "past_disturbances")
 """The order in which inputs are checked for finiteness: ``past_disturbances`` last, since its default is
 ``disturbance_forecast``'s row 0 (a fault there is reported as the forecast's)."""
 
@@ -138,25 +142,31 @@ class OnnxPolicy:
             "input_lower": (self.horizon, self.nu),
             "input_upper": (self.horizon, self.nu),
             "disturbance_forecast": (self.horizon, self.nd),
+            "previous_controls": (self.horizon, self.nu),
         }
         """(time, dim) of each graph input, without the batch dimension."""
+        self.cold_start_passes: int = metadata["cold_start_passes"]
+        """Runs of the graph for a request without ``previous_controls`` (service.model_contract)."""
         self.past_input_default = np.asarray(metadata["past_input_default"], dtype=np.float32)
         """(nu,) float32: the input assumed on every past step of a request without ``past_inputs``."""
         self.defaults: dict[str, np.ndarray] = {
             "past_inputs": np.broadcast_to(self.past_input_default, (self.past_window, self.nu)),
             "input_lower": np.broadcast_to(self.input_min, (self.horizon, self.nu)),
             "input_upper": np.broadcast_to(self.input_max, (self.horizon, self.nu)),
+            "previous_controls": np.full((self.horizon, self.nu), np.nan, dtype=np.float32),
         }
         """(time, dim) of the optional inputs whose default is the same for every request: ``past_inputs``
-        (``past_input_default`` on every row) and the input bounds (the physical limits on every step). The
-        default of ``past_disturbances`` is each request's own (:meth:`past_disturbances_default`)."""
+        (``past_input_default`` on every row), the input bounds (the physical limits on every step) and
+        ``previous_controls`` (NaN: none). The default of ``past_disturbances`` is each request's own
+        (:meth:`past_disturbances_default`)."""
         self.info = ModelInfo(
             name=name, version=self.version, sha256=sha256, past_window=self.past_window, horizon=self.horizon,
             sampling_time_s=metadata["sampling_time_s"], ny=self.ny, nu=self.nu, nd=self.nd,
             output_names=metadata["output_names"], output_units=metadata["output_units"],
             input_names=metadata["input_names"], input_units=metadata["input_units"],
             input_min=metadata["input_min"], input_max=metadata["input_max"],
-            past_input_default=metadata["past_input_default"], disturbance_names=metadata["disturbance_names"],
+            past_input_default=metadata["past_input_default"], cold_start_passes=self.cold_start_passes,
+            disturbance_names=metadata["disturbance_names"],
             disturbance_units=metadata["disturbance_units"],
         )
         self.ref = {"name": name, "version": self.version, "sha256": sha256}
@@ -216,7 +226,7 @@ class OnnxPolicy:
         """One inference on :func:`probe_inputs`; raises :class:`ModelLoadError` unless it is finite, of shape."""
         feed = probe_inputs(self)
         try:
-            out = self._run(feed)
+            out = self._answer(feed)
         except Exception as error:  # onnxruntime errors are untyped
             raise ModelLoadError(f"model {self.name!r}: probe inference failed: {str(error)[:200]}") from None
         expected = (1, self.horizon, self.nu)
@@ -234,11 +244,12 @@ class OnnxPolicy:
         ``inputs`` maps each name of ``INPUT_TENSORS`` to an array (B, time, dim) already of the shapes in
         :attr:`shapes`; the optional ones may be None: ``input_lower``/``input_upper`` (the physical limits),
         ``past_inputs`` (``past_input_default`` on every row), ``past_disturbances`` (row 0 of
-        ``disturbance_forecast`` on every row). Raises :class:`InvalidInput` naming the field (prefixed by
-        ``row_prefix(row)``) for non-finite values or lower > upper.
+        ``disturbance_forecast`` on every row), ``previous_controls`` (none: NaN). Raises :class:`InvalidInput`
+        naming the field (prefixed by ``row_prefix(row)``) for non-finite values (in ``previous_controls``:
+        infinite ones; a NaN there means none) or lower > upper.
         """
         feed = self._pre_process(inputs, row_prefix=row_prefix)
-        return self._post_process(self._run(feed), feed)
+        return self._post_process(self._answer(feed), feed)
 
     def past_disturbances_default(self, forecast: np.ndarray) -> np.ndarray:
         """``past_disturbances`` (B, P, nd) of requests that leave them out: row 0 of each request's
@@ -262,6 +273,16 @@ class OnnxPolicy:
                 with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused below
                     value = value.astype(np.float32)
             feed[field] = np.ascontiguousarray(value)
+        start = feed[_START]
+        if np.isinf(start).any():
+            row, t, j = np.argwhere(np.isinf(start))[0]
+            given = inputs.get(_START)
+            value = start[row, t, j] if given is None else given[row, t, j]
+            expected = ("a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value)
+                        else "a finite number")
+            raise InvalidInput(f"{row_prefix(int(row))}{_START}[{t}][{j}]: expected {expected}, got {value}")
+        # the previous answer advanced one step: its row k + 1 is this call's row k, its last row held
+        feed[_START] = np.concatenate([start[:, 1:], start[:, -1:]], axis=1)
         if not self._all_finite(feed):
             for field in _CHECK_ORDER:  # a default taken from another input blames that input
                 finite = np.isfinite(feed[field])
@@ -289,7 +310,7 @@ class OnnxPolicy:
 
     @staticmethod
     def _all_finite(feed: Mapping[str, np.ndarray]) -> bool:
-        values = np.concatenate([feed[field].ravel() for field in INPUT_TENSORS])
+        values = np.concatenate([feed[field].ravel() for field in _NUMERIC])
         return np.count_nonzero(np.isfinite(values)) == values.size  # one pass over every input
 
     def _refuse_bounds(self, as_sent: Mapping[str, np.ndarray], feed: Mapping[str, np.ndarray], lower: np.ndarray,
@@ -313,6 +334,21 @@ class OnnxPolicy:
         """One onnxruntime call: (B, N, nu) float32, exactly as the network computes it."""
         return self.session.run([OUTPUT_TENSOR], {name: feed[name] for name in INPUT_TENSORS})[0]
 
+    def _answer(self, feed: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The network's answer (B, N, nu): one run, then ``cold_start_passes - 1`` runs for the rows without a
+        start (a NaN in their ``previous_controls``), each started from the last run's answer."""
+        raw = self._run(feed)
+        if self.cold_start_passes == 1:
+            return raw
+        cold = np.flatnonzero(np.isnan(np.add.reduce(feed[_START].reshape(len(raw), -1), axis=1)))
+        if len(cold) == 0:
+            return raw
+        rows = {name: feed[name][cold] for name in INPUT_TENSORS}
+        for _ in range(self.cold_start_passes - 1):
+            rows[_START] = raw[cold]
+            raw[cold] = self._run(rows)
+        return raw
+
     def _post_process(self, raw: np.ndarray, feed: Mapping[str, np.ndarray]) -> PolicyOutputs:
         lower, upper = feed["_lower"], feed["_upper"]
         batch = raw.shape[0]
@@ -332,8 +368,8 @@ class OnnxPolicy:
 
 def probe_inputs(policy: OnnxPolicy) -> dict[str, np.ndarray]:
     """A batch of one plausible request: past outputs 21 degC, past inputs the model's ``past_input_default``,
-    band [20, 23] degC, the physical input limits, zero disturbances, past and forecast (shapes from the policy's
-    metadata)."""
+    band [20, 23] degC, the physical input limits, zero disturbances, past and forecast, no previous answer (NaN;
+    shapes from the policy's metadata)."""
     n, p = policy.horizon, policy.past_window
     return {
         "past_outputs": np.full((1, p, policy.ny), 21.0, dtype=np.float32),
@@ -344,11 +380,12 @@ def probe_inputs(policy: OnnxPolicy) -> dict[str, np.ndarray]:
         "input_lower": np.broadcast_to(policy.input_min, (1, n, policy.nu)).astype(np.float32),
         "input_upper": np.broadcast_to(policy.input_max, (1, n, policy.nu)).astype(np.float32),
         "disturbance_forecast": np.zeros((1, n, policy.nd), dtype=np.float32),
+        "previous_controls": np.full((1, n, policy.nu), np.nan, dtype=np.float32),
     }
 
 
 def example_request(policy: OnnxPolicy) -> ControlRequest:
     """:func:`probe_inputs` as a ControlRequest for ``policy``: valid as it stands (``GET /v1/models/{name}/example``
     and the API docs' example)."""
-    arrays = {field: value[0].tolist() for field, value in probe_inputs(policy).items()}
+    arrays = {field: value[0].tolist() for field, value in probe_inputs(policy).items() if field != _START}
     return ControlRequest(model=policy.name, **arrays)

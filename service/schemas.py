@@ -105,6 +105,13 @@ class ControlRequest(BaseModel):
         description="Forecast of the measured disturbances for the next N steps, their units "
         "(e.g. degC, W/m2), shape (N, nd).",
     )
+    previous_controls: Matrix | None = Field(
+        default=None,
+        description="The controls this model answered to your previous call, one sampling step ago, as answered, "
+        "shape (N, nu). Optional: the network's refinement then starts from that answer advanced one step (where "
+        "it does better than the policy's own trajectory) and needs fewer steps; without it the service runs the "
+        "network cold_start_passes times instead, which takes that many times as long.",
+    )
     request_id: str | None = Field(
         default=None,
         max_length=REQUEST_ID_MAX,
@@ -174,6 +181,10 @@ class ModelInfo(BaseModel):
     past_input_default: list[float] = Field(
         description="What the service fills in on every row of past_inputs when a request leaves it out, input units "
         "(the mean applied input of the identification data)."
+    )
+    cold_start_passes: int = Field(
+        description="Runs of the network for a request without previous_controls (the first from the policy's "
+        "trajectory, each further one from the last run's answer); 1 for a network without a refinement."
     )
     disturbance_names: list[str] = Field(description="Disturbance names, in column order.")
     disturbance_units: list[str] = Field(description="Disturbance units, in column order.")

@@ -133,7 +133,8 @@ def test_the_client_sends_what_the_contract_names_and_applies_row_0_unchanged(tm
     """Over a closed loop (3 warm-up steps, then 6 answered by a service double): each body holds exactly the
     contract's fields; the past rows are the measured outputs, the applied inputs and the measured disturbances of
     the steps before, aligned (the last past input is the one applied over the last step, which led to the current
-    measurement); the answer's row 0 is what the plant got, unchanged."""
+    measurement); from the second step on, the previous answer as it came; the answer's row 0 is what the plant
+    got, unchanged."""
     env, hyd, _ = plant
     sent: list[dict] = []
     answers: list[np.ndarray] = []
@@ -176,8 +177,11 @@ def test_the_client_sends_what_the_contract_names_and_applies_row_0_unchanged(tm
     np.testing.assert_allclose(frame.filter(like="u_cmd:").to_numpy(), [a[0] for a in answers], rtol=1e-9)
     np.testing.assert_allclose(u, [a[0] for a in answers], rtol=1e-9)  # inside the limits: applied as is
     for k, body in enumerate(sent):
-        assert set(body) == {"model", "request_id", "past_outputs", "past_inputs", "past_disturbances",
-                             "output_lower", "output_upper", "input_lower", "input_upper", "disturbance_forecast"}
+        fields = {"model", "request_id", "past_outputs", "past_inputs", "past_disturbances", "output_lower",
+                  "output_upper", "input_lower", "input_upper", "disturbance_forecast"}
+        assert set(body) == (fields | {"previous_controls"} if k else fields)
+        if k:
+            np.testing.assert_array_equal(body["previous_controls"], answers[k - 1])  # the last answer, unchanged
         assert body["model"] == "policy" and body["request_id"].startswith(f"k{k}-")
         past_y, past_u, past_d = (np.array(body[f]) for f in ("past_outputs", "past_inputs", "past_disturbances"))
         assert past_y.shape == (P, env.nz) and past_u.shape == (P, hyd.nu) and past_d.shape == (P, 1)
@@ -221,7 +225,7 @@ def _mock_info(plant) -> dict:
                 disturbance_names=["ambient_temperature"], name="policy", version="test-1", sha256="0" * 64)
     keep = ("name", "version", "sha256", "past_window", "horizon", "sampling_time_s", "ny", "nu", "nd",
             "output_names", "output_units", "input_names", "input_units", "input_min", "input_max",
-            "past_input_default", "disturbance_names", "disturbance_units")
+            "past_input_default", "cold_start_passes", "disturbance_names", "disturbance_units")
     return {key: meta[key] for key in keep}
 
 
@@ -283,8 +287,10 @@ def test_failed_steps_fall_back_to_the_rbc_and_are_counted(tmp_path, plant, hand
 def test_recovery_after_one_failed_step(tmp_path, plant) -> None:
     env, hyd, _ = plant
     answers = iter([500, 500, 200, 200])
+    sent: list[dict] = []
 
     def flaky(request: httpx.Request) -> httpx.Response:
+        sent.append(json.loads(request.content))
         status = next(answers)
         if status != 200:
             return httpx.Response(status, json={"detail": "internal error"})
@@ -295,6 +301,8 @@ def test_recovery_after_one_failed_step(tmp_path, plant) -> None:
     client, calls = _mock_client(plant, flaky, retries=1)
     frame = _run(tmp_path, plant, client, steps=3)
     assert frame["fallback"].tolist() == [1.0, 0.0, 0.0] and client.fallback_steps == 1 and len(calls) == 4
+    # no answer before the second step's, so no previous answer until the third
+    assert ["previous_controls" in body for body in sent] == [False, False, False, True]
 
 
 def test_client_refuses_bad_options(plant) -> None:

@@ -35,6 +35,8 @@ def _reference(path: Path, bodies: list[dict], *, lower: np.ndarray | None = Non
             default = lower if name == "input_lower" else upper
             horizon = len(bodies[0]["output_lower"])
             feed[name] = np.broadcast_to(default, (len(bodies), horizon, len(default))).astype(np.float32)
+        elif name == "previous_controls":  # none
+            feed[name] = np.full_like(feed["input_lower"], np.nan)
         else:
             raise ValueError(f"_reference needs {name} in the bodies")
     raw = session.run(None, feed)[0]
@@ -130,7 +132,7 @@ def test_a_model_whose_output_is_always_nan_still_answers_finite_controls(tmp_pa
     policy = OnnxPolicy(name="nan", session=session, path=path, sha256="0" * 64,
                         metadata=decode_metadata(session.get_modelmeta().custom_metadata_map))
     body = random_request(ny=2, nu=2, nd=1)
-    arrays = {k: np.asarray([body[k]], dtype=np.float32) for k in INPUT_TENSORS}
+    arrays = {k: np.asarray([body[k]], dtype=np.float32) for k in INPUT_TENSORS if k in body}
     out = policy.predict(arrays)
     assert np.isfinite(out.controls).all() and out.fallback.tolist() == [True] and out.clipped.tolist() == [0]
 

@@ -54,8 +54,11 @@ def client(server: LiveService) -> Iterator[triton.InferenceServerClient]:
 
 def _bodies(count: int, seed: int = 0) -> list[dict]:
     """Control requests whose numbers are float32 values, as the clients' FP32 tensors send them (a bound float32
-    cannot hold is met as sent on /v1, one float32 step inside the nearest float32)."""
+    cannot hold is met as sent on /v1, one float32 step inside the nearest float32), each with a previous answer
+    (the middle of its input bounds)."""
     bodies = [random_request(ny=NY, nu=NU, nd=ND, past_window=P, horizon=N, seed=seed + s) for s in range(count)]
+    for body in bodies:
+        body["previous_controls"] = (0.5 * (np.asarray(body["input_lower"]) + body["input_upper"])).tolist()
     return [{name: np.asarray(body[name], dtype=np.float32).astype(np.float64).tolist() for name in INPUT_TENSORS}
             for body in bodies]
 
@@ -87,7 +90,8 @@ def test_health_and_metadata(client: triton.InferenceServerClient) -> None:
     assert [(t["name"], t["shape"]) for t in meta["inputs"]] == [
         ("past_outputs", [-1, P, NY]), ("past_inputs", [-1, P, NU]), ("past_disturbances", [-1, P, ND]),
         ("output_lower", [-1, N, NY]), ("output_upper", [-1, N, NY]),
-        ("input_lower", [-1, N, NU]), ("input_upper", [-1, N, NU]), ("disturbance_forecast", [-1, N, ND])]
+        ("input_lower", [-1, N, NU]), ("input_upper", [-1, N, NU]), ("disturbance_forecast", [-1, N, ND]),
+        ("previous_controls", [-1, N, NU])]
 
 
 def test_model_configuration(client: triton.InferenceServerClient) -> None:
@@ -103,7 +107,8 @@ def test_model_configuration(client: triton.InferenceServerClient) -> None:
         {"name": "output_upper", "data_type": "TYPE_FP32", "dims": [N, NY], "optional": False},
         {"name": "input_lower", "data_type": "TYPE_FP32", "dims": [N, NU], "optional": True},
         {"name": "input_upper", "data_type": "TYPE_FP32", "dims": [N, NU], "optional": True},
-        {"name": "disturbance_forecast", "data_type": "TYPE_FP32", "dims": [N, ND], "optional": False}]
+        {"name": "disturbance_forecast", "data_type": "TYPE_FP32", "dims": [N, ND], "optional": False},
+        {"name": "previous_controls", "data_type": "TYPE_FP32", "dims": [N, NU], "optional": True}]
     assert config["parameters"]["model_version"] == {"string_value": "7"}
     assert config["parameters"]["sampling_time_s"] == {"string_value": "900.0"}
     assert client.get_model_config("policy", "7") == config
@@ -199,7 +204,7 @@ def test_the_aio_client(server: LiveService) -> None:
 def test_statistics_count_the_inferences(client: triton.InferenceServerClient) -> None:
     (before,) = client.get_inference_statistics("policy")["model_stats"]
     client.infer("policy", _inputs(_bodies(4, seed=30), binary=True))
-    bad = _inputs(_bodies(1), binary=False)[:-1]  # disturbance_forecast left out
+    bad = _inputs(_bodies(1), binary=False)[:-2]  # disturbance_forecast (and previous_controls) left out
     with pytest.raises(InferenceServerException):
         client.infer("policy", bad)
     (after,) = client.get_inference_statistics("policy")["model_stats"]

@@ -93,9 +93,12 @@ def test_load_reads_identity_and_metadata(tmp_path: Path) -> None:
     assert {k: v.shape for k, v in probe.items()} == {
         "past_outputs": (1, 32, 2), "past_inputs": (1, 32, 3), "past_disturbances": (1, 32, 1),
         "output_lower": (1, 32, 2), "output_upper": (1, 32, 2),
-        "input_lower": (1, 32, 3), "input_upper": (1, 32, 3), "disturbance_forecast": (1, 32, 1)}
+        "input_lower": (1, 32, 3), "input_upper": (1, 32, 3), "disturbance_forecast": (1, 32, 1),
+        "previous_controls": (1, 32, 3)}
     np.testing.assert_array_equal(probe["past_inputs"][0], np.tile([45.0, 0.25, 0.5], (32, 1)))
     assert not probe["past_disturbances"].any()
+    assert np.isnan(probe["previous_controls"]).all()  # none: the probe is a cold start
+    assert policy.cold_start_passes == policy.info.cold_start_passes == 1
 
 
 def test_load_of_a_missing_file_names_it(tmp_path: Path) -> None:
@@ -198,15 +201,16 @@ def test_a_non_finite_forecast_is_blamed_when_it_fills_the_past_disturbances(tmp
         policy.predict(inputs)
 
 
-def test_a_model_of_schema_version_1_is_refused_at_load_naming_the_key(tmp_path: Path) -> None:
-    """A model exported before past_inputs/past_disturbances (schema "1", no past_input_default): the version is
-    named, with expected and actual, not the missing key it implies."""
+def test_a_model_of_an_older_schema_version_is_refused_at_load_naming_the_key(tmp_path: Path) -> None:
+    """A model exported before previous_controls (schema "2", no cold_start_passes): the version is named, with
+    expected and actual, not the missing key it implies."""
     path = write_policy_onnx(tmp_path / "old.onnx", ny=2, nu=1, nd=1,
-                             metadata_overrides={"dpc_schema_version": "1", "past_input_default": None})
-    with pytest.raises(ModelLoadError, match=r"^model 'old': metadata 'dpc_schema_version' is '1', expected '2' "
+                             metadata_overrides={"dpc_schema_version": "2", "cold_start_passes": None})
+    with pytest.raises(ModelLoadError, match=r"^model 'old': metadata 'dpc_schema_version' is '2', expected '3' "
                                              r"\(graph inputs \['past_outputs', 'past_inputs', 'past_disturbances', "
                                              r"'output_lower', 'output_upper', 'input_lower', 'input_upper', "
-                                             r"'disturbance_forecast'\]\); export the policy again with this version$"):
+                                             r"'disturbance_forecast', 'previous_controls'\]\); export the policy "
+                                             r"again with this version$"):
         OnnxPolicy.load(path)
 
 

@@ -64,7 +64,7 @@ BAD_FILES = [
     ("metadata-missing-key", lambda p: write_policy_onnx(p, **DIMS, metadata_overrides={"nu": None}),
      "model 'policy': ONNX metadata is missing keys ['nu']"),
     ("metadata-wrong-schema", lambda p: write_policy_onnx(p, **DIMS, metadata_overrides={"dpc_schema_version": "9"}),
-     "model 'policy': metadata 'dpc_schema_version' is '9', expected '2'"),
+     "model 'policy': metadata 'dpc_schema_version' is '9', expected '3'"),
     ("metadata-disagrees-with-graph", lambda p: write_policy_onnx(p, **DIMS, metadata_overrides={
         "horizon": "16"}), "model 'policy': output_lower has shape ['batch', 32, 2], expected [batch, 16, 2]"),
     ("output-too-wide", lambda p: write_policy_onnx(p, **DIMS, kind="wrong_shape"),
@@ -120,7 +120,7 @@ def test_policies_in_use_keep_working_across_reloads(tmp_path: Path) -> None:
     registry = ModelRegistry(tmp_path)
     registry.load_all()
     body = random_request(**DIMS)
-    arrays = {k: np.asarray([body[k]], dtype=np.float32) for k in INPUT_TENSORS}
+    arrays = {k: np.asarray([body[k]], dtype=np.float32) for k in INPUT_TENSORS if k in body}
     errors: list[BaseException] = []
     versions: set[str] = set()
     stop = threading.Event()

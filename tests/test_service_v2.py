@@ -32,7 +32,11 @@ def _bodies(count: int) -> list[dict]:
     return [random_request(ny=NY, nu=NU, nd=ND, past_window=P, horizon=N, seed=s) for s in range(count)]
 
 
-def _infer_body(bodies: list[dict], *, flat: bool = True, names: tuple[str, ...] = INPUT_TENSORS) -> dict:
+SENT = tuple(name for name in INPUT_TENSORS if name != "previous_controls")
+"""The tensors of a request from ``random_request`` (no previous answer)."""
+
+
+def _infer_body(bodies: list[dict], *, flat: bool = True, names: tuple[str, ...] = SENT) -> dict:
     inputs = []
     for name in names:
         array = np.asarray([b[name] for b in bodies], dtype=np.float32)
@@ -52,7 +56,7 @@ def test_server_and_model_metadata(client: httpx.Client) -> None:
         ("past_outputs", [-1, P, NY], False), ("past_inputs", [-1, P, NU], True),
         ("past_disturbances", [-1, P, ND], True), ("output_lower", [-1, N, NY], False),
         ("output_upper", [-1, N, NY], False), ("input_lower", [-1, N, NU], True), ("input_upper", [-1, N, NU], True),
-        ("disturbance_forecast", [-1, N, ND], False)]
+        ("disturbance_forecast", [-1, N, ND], False), ("previous_controls", [-1, N, NU], True)]
     assert meta["outputs"] == [{"name": "controls", "datatype": "FP32", "shape": [-1, N, NU], "optional": False}]
 
 
@@ -78,7 +82,7 @@ def test_infer_equals_the_v1_batch_route(client: httpx.Client, flat: bool) -> No
 
 def test_infer_without_input_bounds_uses_the_physical_limits(client: httpx.Client) -> None:
     bodies = _bodies(2)
-    names = tuple(n for n in INPUT_TENSORS if n not in ("input_lower", "input_upper"))
+    names = tuple(n for n in SENT if n not in ("input_lower", "input_upper"))
     output = client.post("/v2/models/policy/infer", json=_infer_body(bodies, names=names)).json()["outputs"][0]
     controls = np.asarray(output["data"])
     assert controls.min() >= 0.0 and controls.max() <= 1.0 and {0.0, 1.0} <= set(controls.tolist())
@@ -87,7 +91,7 @@ def test_infer_without_input_bounds_uses_the_physical_limits(client: httpx.Clien
 def test_infer_without_the_past_inputs_and_disturbances_equals_v1_without_them(client: httpx.Client) -> None:
     """Left out, they get the documented defaults, as on /v1; sent, they reach the graph (another answer)."""
     bodies = _bodies(2)
-    names = tuple(n for n in INPUT_TENSORS if n not in ("past_inputs", "past_disturbances"))
+    names = tuple(n for n in SENT if n not in ("past_inputs", "past_disturbances"))
     output = client.post("/v2/models/policy/infer", json=_infer_body(bodies, names=names)).json()["outputs"][0]
     without = [{k: v for k, v in b.items() if k not in ("past_inputs", "past_disturbances")} for b in bodies]
     v1 = client.post("/v1/control/batch", json={"requests": without}).json()["responses"]
@@ -132,8 +136,8 @@ V2_ERRORS = [
      "batch row 0: past_inputs[0][0]: expected a number within float32's range (|x| <= 3.4e38), got 1e+39"),
     ("missing-with-optional", lambda b: {**b, "inputs": [t for t in b["inputs"] if t["name"] != "output_upper"]},
      "inputs: missing tensors ['output_upper']; expected ['past_outputs', 'past_inputs', 'past_disturbances', "
-     "'output_lower', 'output_upper', 'input_lower', 'input_upper', 'disturbance_forecast'] (past_inputs/"
-     "past_disturbances/input_lower/input_upper optional)"),
+     "'output_lower', 'output_upper', 'input_lower', 'input_upper', 'disturbance_forecast', 'previous_controls'] "
+     "(past_inputs/past_disturbances/input_lower/input_upper/previous_controls optional)"),
 ]
 
 
@@ -298,7 +302,8 @@ def test_the_model_configuration_follows_the_metadata_and_the_batch_limit(tmp_pa
         assert {t["name"]: (t["dims"], t["optional"]) for t in config["input"]} == {
             "past_outputs": ([P, NY], False), "past_inputs": ([P, NU], True), "past_disturbances": ([P, ND], True),
             "output_lower": ([N, NY], False), "output_upper": ([N, NY], False),
-            "input_lower": ([N, NU], True), "input_upper": ([N, NU], True), "disturbance_forecast": ([N, ND], False)}
+            "input_lower": ([N, NU], True), "input_upper": ([N, NU], True), "disturbance_forecast": ([N, ND], False),
+            "previous_controls": ([N, NU], True)}
         assert limited.post("/v2/models/policy/infer", json=_infer_body(_bodies(2))).status_code == 200
         over = limited.post("/v2/models/policy/infer", json=_infer_body(_bodies(3)))
         assert (over.status_code, over.json()) == (422, {"error": "inputs: batch size B = 3 is over the most this "

@@ -88,7 +88,7 @@ def test_ensemble_exports_as_one_graph_that_matches_the_mean(served, make_policy
     feed = {name: t.numpy() for name, t in zip(INPUT_TENSORS, inputs, strict=True)}
     with torch.no_grad():  # every member reads the one state of the observer
         state = observer(*inputs[:3])
-        expected = torch.stack([member(state, *inputs[3:]) for member in members]).mean(dim=0).numpy()
+        expected = torch.stack([member(state, *inputs[3:-1]) for member in members]).mean(dim=0).numpy()
     np.testing.assert_allclose(session.run([OUTPUT_TENSOR], feed)[0], expected, atol=PARITY_TOLERANCE, rtol=0)
     with pytest.raises(ExportError, match="max"):  # one member alone is another policy
         check_parity(members[0], path, observer=observer, samples=100)

@@ -100,7 +100,7 @@ def test_the_graph_is_the_served_law_and_reads_every_past_tensor(exported) -> No
     with torch.no_grad():
         law = ServedLaw(observer, policy)
         expected = law(*inputs)
-        torch.testing.assert_close(expected, policy(observer(*inputs[:3]), *inputs[3:]))
+        torch.testing.assert_close(expected, policy(observer(*inputs[:3]), *inputs[3:-1]))  # no refinement
     answer = _run(exported.path, inputs)
     assert np.max(np.abs(answer - expected.numpy()) / span) <= PARITY_TOLERANCE
     g = np.random.default_rng(6)
@@ -145,7 +145,7 @@ def test_float64_graph_matches_torch_in_float64(exported, tmp_path: Path) -> Non
     difference = check_parity(policy, path, observer=observer, samples=1000, seed=0, precision="float64")
     assert 0 <= difference <= PARITY_TOLERANCE
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    assert [node.type for node in session.get_inputs()] == ["tensor(float)"] * 8  # the contract either way
+    assert [node.type for node in session.get_inputs()] == ["tensor(float)"] * 9  # the contract either way
 
 
 def test_export_checked_falls_back_to_float64_when_float32_misses_the_tolerance(exported, tmp_path: Path) -> None:
@@ -190,7 +190,8 @@ def test_metadata_is_complete_and_decodes_to_the_policy_observer_and_dataset(exp
     props = session.get_modelmeta().custom_metadata_map
     assert set(METADATA_KEYS) <= set(props)
     decoded = decode_metadata(props)
-    assert decoded["dpc_schema_version"] == SCHEMA_VERSION == "2"
+    assert decoded["dpc_schema_version"] == SCHEMA_VERSION == "3"
+    assert decoded["cold_start_passes"] == 1  # the fixture's law has no refinement
     assert (decoded["past_window"], decoded["horizon"], decoded["ny"], decoded["nu"], decoded["nd"]) == (P, 8, 3, 4, 1)
     assert decoded["sampling_time_s"] == 900.0
     assert decoded["output_names"] == list(data.output_names)
@@ -213,6 +214,7 @@ def test_graph_has_the_contract_names_and_shapes_with_a_dynamic_batch(exported) 
     assert dims == {"past_outputs": ["batch", P, 3], "past_inputs": ["batch", P, 4],
                     "past_disturbances": ["batch", P, 1], "output_lower": ["batch", 8, 3],
                     "output_upper": ["batch", 8, 3], "input_lower": ["batch", 8, 4], "input_upper": ["batch", 8, 4],
+                    "previous_controls": ["batch", 8, 4],
                     "disturbance_forecast": ["batch", 8, 1], OUTPUT_TENSOR: ["batch", 8, 4]}
     session = ort.InferenceSession(str(exported.path), providers=["CPUExecutionProvider"])
     for batch in (1, 17):
@@ -286,9 +288,12 @@ def test_random_contract_inputs_are_plausible_and_ordered(exported) -> None:
     shapes = {name: tuple(t.shape[1:]) for name, t in inputs.items()}
     assert shapes == {"past_outputs": (P, 3), "past_inputs": (P, 4), "past_disturbances": (P, 1),
                       "output_lower": (8, 3), "output_upper": (8, 3), "input_lower": (8, 4), "input_upper": (8, 4),
-                      "disturbance_forecast": (8, 1)}
+                      "disturbance_forecast": (8, 1), "previous_controls": (8, 4)}
     u_min, u_max = policy.input_min, policy.input_min + policy.input_span
-    for name in ("past_inputs", "input_lower", "input_upper"):
+    previous = inputs.pop("previous_controls")
+    assert torch.isnan(previous[::2]).all() and not torch.isnan(previous[1::2]).any()  # none, then a start
+    inputs["previous_controls"] = previous[1::2]
+    for name in ("past_inputs", "input_lower", "input_upper", "previous_controls"):
         assert torch.all(inputs[name] >= u_min - 1e-5) and torch.all(inputs[name] <= u_max + 1e-5), name
     assert torch.all(inputs["input_lower"] < inputs["input_upper"])
     assert torch.all(inputs["output_lower"] < inputs["output_upper"])
@@ -329,7 +334,7 @@ def test_parity_catches_flows_off_by_a_small_share_of_their_range(exported) -> N
     inputs = random_contract_inputs(policy, observer, 200, rng=np.random.default_rng(0))
     with torch.no_grad():
         state = observer(*inputs[:3])
-        shift = (wrong(state, *inputs[3:]) - policy(state, *inputs[3:])).abs().amax(dim=(0, 1)).numpy()
+        shift = (wrong(state, *inputs[3:-1]) - policy(state, *inputs[3:-1])).abs().amax(dim=(0, 1)).numpy()
     assert shift[0] == 0 and 2e-5 < shift[1:].max() < 1e-4  # absolute: under the old bound
     with pytest.raises(ExportError, match=r"/ input range = .* expected <= 0.0001"):
         check_parity(wrong, path, observer=observer, samples=200)

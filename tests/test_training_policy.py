@@ -50,9 +50,10 @@ def test_public_surface(module_name: str) -> None:
 
 def test_policy_inputs_are_the_state_then_the_contracts_bounds_and_forecast() -> None:
     """The contract's past window (outputs, inputs, disturbances) is what the observer turns into the state; the
-    policy takes the state and the remaining contract tensors, by the same names and in the same order."""
+    policy takes the state and the contract tensors up to the previous answer (the refinement's start), by the same
+    names and in the same order."""
     assert tuple(f.name for f in dataclasses.fields(PolicyInputs)) == POLICY_TENSORS
-    assert ("state", *INPUT_TENSORS[3:]) == POLICY_TENSORS
+    assert ("state", *INPUT_TENSORS[3:-1]) == POLICY_TENSORS and INPUT_TENSORS[-1] == "previous_controls"
     assert INPUT_TENSORS[:3] == ("past_outputs", "past_inputs", "past_disturbances")
 
 

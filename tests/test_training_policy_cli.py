@@ -48,7 +48,8 @@ def test_policy_command_writes_onnx_evaluation_and_plot(artifact, tmp_path, caps
     assert report["evaluation"]["training"]["updates"] == 6
     assert [m["seed"] for m in report["evaluation"]["training"]["members"]] == [0]  # default ensemble: one policy
     assert metadata["training_settings"]["ensemble"] == 1
-    assert metadata["training_settings"]["refine_iterations"] == 100  # the graph refines the policy's trajectory
+    assert metadata["training_settings"]["refine_iterations"] == 25  # the graph refines a start trajectory
+    assert metadata["cold_start_passes"] == 4  # and is run 4 times for a request without a previous answer
     assert summary["refined_test_loss"] < summary["test_loss"]  # on the same test set, through the same model
     assert report["evaluation"]["refined"]["samples"] == report["evaluation"]["samples"]
     assert [h["update"] for h in report["history"]] == [0, 6]

@@ -26,7 +26,7 @@ from training.export import (
 from training.losses import dpc_loss
 from training.observer import StateObserver
 from training.policy import DPCPolicy, FeatureScaling, PolicyInputs
-from training.refinement import RefinementError, TrajectoryRefinement, affine_prediction
+from training.refinement import RefinedPolicy, RefinementError, TrajectoryRefinement, affine_prediction
 from training.rollout import Rollout
 
 HORIZON = 6
@@ -105,7 +105,8 @@ def test_refinement_is_adam_with_a_falling_step_on_the_dpc_loss(model, energy):
     inputs = situations(ssm, dataset, 32, seed=2)
     start = start_inside(inputs)
     refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
-                                      input_max=dataset.input_max, iterations=12, step=0.1)
+                                      input_max=dataset.input_max, iterations=12, step=0.1,
+                                      warm_step=0.05, cold_passes=1)
     with torch.no_grad():
         refined = refinement(*inputs.as_tuple(), start)
     span = inputs.input_upper - inputs.input_lower
@@ -134,7 +135,8 @@ def test_zero_iterations_return_the_start(model):
     inputs = situations(ssm, dataset, 8)
     start = start_inside(inputs)
     refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
-                                      input_max=dataset.input_max, iterations=0, step=0.1)
+                                      input_max=dataset.input_max, iterations=0, step=0.1,
+                                      warm_step=0.05, cold_passes=1)
     with torch.no_grad():
         same = refinement(*inputs.as_tuple(), start)
     assert torch.equal(same, start)
@@ -146,12 +148,15 @@ def test_a_model_with_an_input_mlp_is_refused(toy_dataset, random_ssm):
     with pytest.raises(RefinementError, match=r"linear in its inputs and disturbances: the model has an MLP residual "
                                          r"\(SysidConfig input_hidden non-empty\), expected \(\)"):
         TrajectoryRefinement(ssm, config=dataclasses.replace(PolicyConfig(), horizon=HORIZON),
-                             input_min=dataset.input_min, input_max=dataset.input_max, iterations=3, step=0.1)
+                             input_min=dataset.input_min, input_max=dataset.input_max, iterations=3, step=0.1,
+                                      warm_step=0.05, cold_passes=1)
 
 
 @pytest.mark.parametrize(("fields", "message"), [
-    ({"refine_iterations": -1}, "refine_iterations must be an integer >= 0 and refine_step > 0, got -1 and 0.25"),
-    ({"refine_step": 0.0}, "refine_iterations must be an integer >= 0 and refine_step > 0, got 100 and 0.0"),
+    ({"refine_iterations": -1}, "refine_iterations must be an integer >= 0 and refine_cold_passes >= 1, got -1 and 4"),
+    ({"refine_cold_passes": 0}, "refine_iterations must be an integer >= 0 and refine_cold_passes >= 1, got 25 and 0"),
+    ({"refine_step": 0.0}, "refine_step and refine_warm_step must be > 0, got 0.0 and 0.1"),
+    ({"refine_warm_step": -1.0}, "refine_step and refine_warm_step must be > 0, got 1.0 and -1.0"),
 ])
 def test_refinement_settings_are_checked(fields, message):
     with pytest.raises(ConfigError, match=message):
@@ -176,7 +181,8 @@ def test_the_exported_graph_refines_as_torch_does(model, tmp_path):
     config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
     observer, policy = _law(ssm, dataset)
     refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min, input_max=dataset.input_max,
-                                      iterations=10, step=0.1)
+                                      iterations=10, step=0.1,
+                                      warm_step=0.05, cold_passes=1)
     metadata = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
                                training_settings=config.to_dict())
     path = tmp_path / "refined.onnx"
@@ -207,7 +213,8 @@ def test_zero_width_bounds_hold_their_input_and_stay_finite(model):
     upper[..., 1] = 0.05
     inputs = dataclasses.replace(inputs, input_upper=upper)
     refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
-                                      input_max=dataset.input_max, iterations=10, step=0.25)
+                                      input_max=dataset.input_max, iterations=10, step=0.25,
+                                      warm_step=0.05, cold_passes=1)
     with torch.no_grad():
         refined = refinement(*inputs.as_tuple(), start_inside(inputs))
     assert bool(torch.isfinite(refined).all())
@@ -229,7 +236,8 @@ def test_a_refined_graph_that_is_not_the_law_fails_parity(model, tmp_path):
     config = dataclasses.replace(PolicyConfig(), horizon=HORIZON)
     observer, policy = _law(ssm, dataset)
     made = {step: TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
-                                       input_max=dataset.input_max, iterations=10, step=step)
+                                       input_max=dataset.input_max, iterations=10, step=step,
+                                      warm_step=0.05, cold_passes=1)
             for step in (0.25, 0.05)}
     metadata = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
                                training_settings=config.to_dict(), refinement=made[0.25])
@@ -244,3 +252,71 @@ def test_a_refined_graph_that_is_not_the_law_fails_parity(model, tmp_path):
     plain = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
                             training_settings=config.to_dict())
     assert len({metadata["model_version"], other["model_version"], plain["model_version"]}) == 3
+
+
+def test_the_refinements_loss_is_the_dpc_loss_inside_the_bounds(model):
+    ssm, dataset = model
+    for energy in ("heat", "input"):
+        config = dataclasses.replace(PolicyConfig(), horizon=HORIZON, energy=energy, comfort_margin=0.3)
+        refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
+                                          input_max=dataset.input_max, iterations=1, step=0.1, warm_step=0.1,
+                                          cold_passes=1)
+        inputs = situations(ssm, dataset, 16, seed=4)
+        controls = start_inside(inputs)
+        with torch.no_grad():
+            free = (inputs.state @ refinement.map_state.T + inputs.disturbance_forecast.flatten(1)
+                    @ refinement.map_disturbance.T + refinement.map_base)
+            now = inputs.state @ refinement.output_map.T + refinement.output_bias
+            margin = torch.clamp((inputs.output_upper - inputs.output_lower) / 3.0, max=0.3)
+            ours = refinement._loss(free, now, (inputs.output_lower + margin).flatten(1),
+                                    (inputs.output_upper - margin).flatten(1), controls)
+            expected = loss_of(ssm, dataset, inputs, controls, config).per_sample
+        np.testing.assert_allclose(ours.flatten().numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
+
+
+def test_a_start_is_taken_where_it_does_better_with_the_warm_step(model):
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON, comfort_margin=0.3)
+    made = {step: TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min, input_max=dataset.input_max,
+                                       iterations=10, step=step,
+                                      warm_step=0.05, cold_passes=1)
+            for step in (0.25, 0.05)}
+    inputs = situations(ssm, dataset, 48, seed=6)
+    lower, upper = inputs.input_lower, inputs.input_upper
+    proposal = start_inside(inputs)
+    with torch.no_grad():
+        better = made[0.25](*inputs.as_tuple(), proposal)  # the refined answer: a lower loss than the proposal's
+    start = better.clone()
+    start[16:] = lower[16:] + upper[16:] - better[16:] + 0.5 * (upper[16:] - lower[16:])  # mirrored, partly beyond
+    candidate = torch.minimum(torch.maximum(start, lower), upper)
+    start[:8] = float("nan")  # no start
+    start[8:12, 0, 0] = float("nan")  # an incomplete start is none
+    with torch.no_grad():
+        answer = made[0.25](*inputs.as_tuple(), proposal, start)
+        cold = made[0.25](*inputs.as_tuple(), proposal)
+        warm = made[0.05](*inputs.as_tuple(), candidate)
+        taken = (loss_of(ssm, dataset, inputs, candidate, config).per_sample
+                 <= loss_of(ssm, dataset, inputs, proposal, config).per_sample)
+    taken[:12] = False
+    assert bool(taken[12:16].all()) and 0 < int(taken[16:].sum()) < 32  # both kinds among the mirrored starts
+    expected = torch.where(taken[:, None, None], warm, cold)
+    np.testing.assert_allclose(((answer - expected) / (upper - lower)).numpy(), 0.0, atol=1e-5)
+
+
+def test_a_cold_request_is_refined_pass_after_pass(model):
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON, comfort_margin=0.3)
+    observer, policy = _law(ssm, dataset)
+    inputs = situations(ssm, dataset, 16, seed=7)
+    answers = {}
+    for passes in (1, 3):
+        refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
+                                          input_max=dataset.input_max, iterations=5, step=0.25, warm_step=0.05,
+                                          cold_passes=passes)
+        with torch.no_grad():
+            answers[passes] = RefinedPolicy(policy, refinement).act(inputs)
+            if passes == 1:
+                assert torch.equal(answers[1], refinement(*inputs.as_tuple(), policy.act(inputs)))
+    with torch.no_grad():
+        one, three = (loss_of(ssm, dataset, inputs, answers[p], config).total for p in (1, 3))
+    assert float(three) < float(one)

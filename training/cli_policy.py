@@ -26,6 +26,7 @@ _OVERRIDES: dict[str, str] = {
     "updates": "updates", "batch_size": "batch_size", "seed": "seed", "learning_rate": "learning_rate",
     "energy": "energy", "comfort_margin": "comfort_margin", "threads": "threads", "horizon": "horizon",
     "ensemble": "ensemble", "refine_iterations": "refine_iterations", "refine_step": "refine_step",
+    "refine_warm_step": "refine_warm_step", "refine_cold_passes": "refine_cold_passes",
 }
 
 
@@ -46,10 +47,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"constraint back-off, K (default {defaults.comfort_margin})")
     parser.add_argument("--horizon", type=int, help=f"control horizon N, steps (default {defaults.horizon})")
     parser.add_argument("--refine-iterations", type=int,
-                        help=f"Adam steps of the served law's trajectory refinement through the SSM, 0 = the "
-                             f"policy's own answer (default {defaults.refine_iterations})")
+                        help=f"Adam steps per call of the served law's trajectory refinement through the SSM, 0 = "
+                             f"the policy's own answer (default {defaults.refine_iterations})")
     parser.add_argument("--refine-step", type=float,
-                        help=f"Adam step of the refinement on the inputs' logits (default {defaults.refine_step})")
+                        help=f"first Adam step of the refinement on the inputs' logits, from the policy's trajectory "
+                             f"(default {defaults.refine_step})")
+    parser.add_argument("--refine-warm-step", type=float,
+                        help=f"first Adam step from the caller's previous answer (default "
+                             f"{defaults.refine_warm_step})")
+    parser.add_argument("--refine-cold-passes", type=int,
+                        help=f"calls of the refinement for a request without a previous answer (default "
+                             f"{defaults.refine_cold_passes})")
     parser.add_argument("--threads", type=int, help=f"torch threads (default {defaults.threads})")
     parser.add_argument("--parity-samples", type=int, default=1000,
                         help="random feature sets of the onnxruntime-vs-torch parity check (default 1000)")
@@ -79,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--parity-samples must be >= 1, got {args.parity_samples}")
         refinement = None if config.refine_iterations == 0 else TrajectoryRefinement(
             artifact.model, config=config, input_min=artifact.dataset.input_min,
-            input_max=artifact.dataset.input_max, iterations=config.refine_iterations, step=config.refine_step)
+            input_max=artifact.dataset.input_max, iterations=config.refine_iterations, step=config.refine_step,
+            warm_step=config.refine_warm_step, cold_passes=config.refine_cold_passes)
     except (ArtifactError, DatasetError, ConfigError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2

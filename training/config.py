@@ -250,7 +250,7 @@ class PolicyConfig:
     """Q_y, weight of the squared violation of the (tightened) comfort bounds, per K^2 and zone."""
     input_weight: float = 20.0
     """Q_u, weight of the squared violation of the input bounds (inputs scaled to their range)."""
-    comfort_margin: float = 0.3
+    comfort_margin: float = 0.15
     """Constraint back-off, K: training and the refinement penalise leaving [lower + margin, upper - margin]
     (capped at a third of the band), so that plant-model mismatch does not take the real building out of [lower,
     upper]. Chosen on the validation fortnight as the smallest margin whose discomfort stays within half the
@@ -286,12 +286,17 @@ class PolicyConfig:
     """Share of samples whose input bounds are the whole actuator range; the others are narrowed at random."""
     input_narrowing: float = 0.3
     """Largest fraction of the actuator range cut from each end of a narrowed input bound."""
-    refine_iterations: int = 100
-    """Adam steps of the served law's trajectory refinement (``training.refinement``): the exported graph refines
-    the policy's trajectory on this same loss through the SSM, from the same request; 0 serves the policy's own
+    refine_iterations: int = 25
+    """Adam steps of the served law's trajectory refinement per call (``training.refinement``): the exported graph
+    refines a start trajectory on this same loss through the SSM, from the same request; 0 serves the policy's own
     answer (docs/experiments.md). Needs an SSM linear in its inputs and disturbances (the default)."""
-    refine_step: float = 0.25
-    """Adam's step on the logits of the inputs in the refinement."""
+    refine_step: float = 1.0
+    """Adam's first step on the logits of the inputs when the refinement starts from the policy's trajectory."""
+    refine_warm_step: float = 0.1
+    """Adam's first step when it starts from the caller's previous answer (a request's ``previous_controls``)."""
+    refine_cold_passes: int = 4
+    """Calls of the refinement for a request without ``previous_controls``: the first from the policy's
+    trajectory, each further one from the last one's answer (metadata ``cold_start_passes``)."""
 
     def __post_init__(self) -> None:
         _check_field_types(self)
@@ -307,9 +312,12 @@ class PolicyConfig:
                 raise ConfigError(f"PolicyConfig.{name} must be one of {list(choices)}, got {getattr(self, name)!r}")
         if not self.learning_rate > 0:
             raise ConfigError(f"PolicyConfig.learning_rate must be > 0, got {self.learning_rate!r}")
-        if self.refine_iterations < 0 or not self.refine_step > 0:
-            raise ConfigError(f"PolicyConfig.refine_iterations must be an integer >= 0 and refine_step > 0, got "
-                              f"{self.refine_iterations!r} and {self.refine_step!r}")
+        if self.refine_iterations < 0 or self.refine_cold_passes < 1:
+            raise ConfigError(f"PolicyConfig.refine_iterations must be an integer >= 0 and refine_cold_passes >= 1, "
+                              f"got {self.refine_iterations!r} and {self.refine_cold_passes!r}")
+        if not (self.refine_step > 0 and self.refine_warm_step > 0):
+            raise ConfigError(f"PolicyConfig.refine_step and refine_warm_step must be > 0, got {self.refine_step!r} "
+                              f"and {self.refine_warm_step!r}")
         nonnegative = ("energy_weight", "rate_weight", "output_weight", "input_weight", "comfort_margin",
                        "past_noise", "schedule_shift_hours")
         for name in nonnegative:

@@ -218,19 +218,24 @@ class _StackedEnsemble(nn.Module):
 
 class ServedLaw(nn.Module):
     """The whole served law: ``policy(observer(past window), bounds, forecast)``, then the ``refinement`` of that
-    trajectory from the same state (:class:`training.refinement.TrajectoryRefinement`) when given; arguments in
-    the order of ``service.model_contract.INPUT_TENSORS``, controls (B, N, nu)."""
+    trajectory from the same state (:class:`training.refinement.TrajectoryRefinement`), started from
+    ``previous_controls`` where it is given and does better (NaN: none); without a refinement ``previous_controls``
+    is not used. Arguments in the order of ``service.model_contract.INPUT_TENSORS``, controls (B, N, nu)."""
 
     def __init__(self, observer: StateObserver, policy: nn.Module, refinement: TrajectoryRefinement | None = None
                  ) -> None:
         super().__init__()
         self.observer, self.policy, self.refinement = observer, policy, refinement
 
-    def forward(self, past_outputs: Tensor, past_inputs: Tensor, past_disturbances: Tensor,
-                *bounds_and_forecast: Tensor) -> Tensor:
+    def forward(self, past_outputs: Tensor, past_inputs: Tensor, past_disturbances: Tensor, output_lower: Tensor,
+                output_upper: Tensor, input_lower: Tensor, input_upper: Tensor, disturbance_forecast: Tensor,
+                previous_controls: Tensor) -> Tensor:
         state = self.observer(past_outputs, past_inputs, past_disturbances)
+        bounds_and_forecast = (output_lower, output_upper, input_lower, input_upper, disturbance_forecast)
         controls = self.policy(state, *bounds_and_forecast)
-        return controls if self.refinement is None else self.refinement(state, *bounds_and_forecast, controls)
+        if self.refinement is None:  # the graph keeps the contract's input, unused: NaN or not, the policy's answer
+            return torch.where(torch.isnan(previous_controls), controls, controls)
+        return self.refinement(state, *bounds_and_forecast, controls, previous_controls)
 
 
 def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Module:
@@ -285,7 +290,8 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserv
             digest.update(name.encode())
             digest.update(tensor.detach().cpu().numpy().astype(np.float32).tobytes())
         if refinement is not None:  # the same policy refined otherwise is another law
-            digest.update(f"refinement {refinement.iterations} {refinement.step!r} {refinement.margin!r}".encode())
+            digest.update(f"refinement {refinement.iterations} {refinement.step!r} {refinement.warm_step!r} "
+                          f"{refinement.cold_passes} {refinement.margin!r}".encode())
         model_version = "dpc-" + digest.hexdigest()[:12]
     return {
         "dpc_schema_version": SCHEMA_VERSION,
@@ -304,6 +310,7 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserv
         "input_min": [float(v) for v in dataset.input_min],
         "input_max": [float(v) for v in dataset.input_max],
         "past_input_default": [float(v) for v in dataset.u[slice(*dataset.split["train"])].mean(axis=0)],
+        "cold_start_passes": 1 if refinement is None else refinement.cold_passes,
         "disturbance_names": list(dataset.disturbance_names),
         "disturbance_units": list(dataset.disturbance_units),
         "training_settings": dict(training_settings),
@@ -355,7 +362,8 @@ def random_contract_inputs(policy: DPCPolicy | PolicyEnsemble, observer: StateOb
     zone temperatures and disturbances within +-3 of the policy's normalisation scales around its centres
     (temperatures at least +-5 K, so that a zone whose training data hardly varied is still checked at the offsets
     a building meets; a past window drifts from one level to another), inputs anywhere in the actuator range,
-    lower <= upper for every bound."""
+    lower <= upper for every bound; ``previous_controls`` NaN (none) for every other set, else a trajectory near a
+    random level of each input, partly outside the input bounds (the graph clips it in)."""
     p, n, ny, nu, nd = observer.past_window, policy.horizon, policy.ny, policy.nu, policy.nd
     y_c, y_s = policy.output_center.numpy(), np.maximum(policy.output_scale.numpy(), 5.0 / 3.0)
     d_c, d_s = policy.disturbance_center.numpy(), policy.disturbance_scale.numpy()
@@ -370,7 +378,10 @@ def random_contract_inputs(policy: DPCPolicy | PolicyEnsemble, observer: StateOb
     input_lower = u_min + span * rng.uniform(0.0, 0.45, size=(size, n, nu))
     input_upper = u_min + span * rng.uniform(0.55, 1.0, size=(size, n, nu))
     forecast = d_c + d_s * rng.uniform(-3, 3, size=(size, n, nd))
-    arrays = (past, past_inputs, past_disturbances, lower, upper, input_lower, input_upper, forecast)
+    previous = u_min + span * np.clip(rng.uniform(0.0, 1.0, size=(size, 1, nu))
+                                      + 0.05 * rng.normal(size=(size, n, nu)), 0.0, 1.0)
+    previous[::2] = np.nan
+    arrays = (past, past_inputs, past_disturbances, lower, upper, input_lower, input_upper, forecast, previous)
     return tuple(torch.as_tensor(a, dtype=torch.float32) for a in arrays)
 
 

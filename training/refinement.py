@@ -1,5 +1,6 @@
 """The served law's last stage: a fixed number of Adam steps on the DPC loss through the identified model, started
-from the policy's trajectory, with the gradient written out so that the ONNX graph holds it.
+from the caller's previous answer or from the policy's trajectory, with the gradient written out so that the ONNX
+graph holds it.
 
 The policy is an amortised solution: trained on the DPC loss on average over sampled situations, it lands well
 above the loss that the same model allows in the situation at hand (docs/experiments.md, "Learning to coast").
@@ -14,6 +15,12 @@ gradient with respect to the logits ``z`` of ``u = lower + sigmoid(z) (upper - l
 products per step, which :class:`TrajectoryRefinement` unrolls ``iterations`` times (Adam, its step falling
 linearly to zero so that the answer settles instead of bouncing about the optimum). Every request gets the same
 fixed work: no convergence test, no state kept between requests.
+
+The start is the warm start of real-time MPC: the answer to the caller's previous call, advanced one step, when the
+request carries it and its loss is no higher than the policy's trajectory's; small steps (``warm_step``) then
+follow the optimum as it moves from one call to the next. Otherwise the start is the policy's trajectory, with
+larger steps (``step``), and a request without a previous answer is refined ``cold_passes`` times, each time from
+the last answer (:class:`RefinedPolicy`; the service does the same).
 """
 
 from __future__ import annotations
@@ -85,10 +92,14 @@ def affine_prediction(model: NeuralSSM, *, horizon: int) -> dict[str, Tensor]:
 
 
 class TrajectoryRefinement(nn.Module):
-    """``iterations`` Adam steps on the logits (their size ``step``, falling linearly to ``step / iterations``) on
-    the DPC loss of ``config`` through ``model``, from a trajectory inside the bounds; ``forward(state,
-    output_lower, output_upper, input_lower, input_upper, disturbance_forecast, controls) -> controls`` (B, N, nu),
+    """``iterations`` Adam steps on the logits (their first size ``step`` or ``warm_step``, falling linearly to
+    1 / iterations of it) on the DPC loss of ``config`` through ``model``; ``forward(state, output_lower,
+    output_upper, input_lower, input_upper, disturbance_forecast, controls, start=None) -> controls`` (B, N, nu),
     shapes as :class:`training.policy.PolicyInputs`.
+
+    ``controls`` (B, N, nu) is the policy's trajectory, inside the bounds. ``start`` (B, N, nu), when given, is a
+    start on the same horizon for each sample (NaN anywhere in a sample's: none): clipped into the input bounds, it
+    replaces the policy's trajectory, with the step ``warm_step``, where its loss is no higher.
 
     The loss is :func:`training.losses.dpc_loss` without its input-bound term (the sigmoid keeps every input
     between its bounds), the heat of each step priced at the zone temperatures predicted for its start, as in
@@ -98,14 +109,19 @@ class TrajectoryRefinement(nn.Module):
     """
 
     def __init__(self, model: NeuralSSM, *, config: PolicyConfig, input_min: np.ndarray, input_max: np.ndarray,
-                 iterations: int, step: float) -> None:
+                 iterations: int, step: float, warm_step: float, cold_passes: int) -> None:
         super().__init__()
-        if iterations < 0 or not step > 0:
-            raise ValueError(f"refinement iterations must be >= 0 and step > 0, got {iterations} and {step}")
+        if iterations < 0 or not step > 0 or not warm_step > 0 or cold_passes < 1:
+            raise ValueError(f"refinement iterations must be >= 0, step and warm_step > 0 and cold_passes >= 1, got "
+                             f"{iterations}, {step}, {warm_step} and {cold_passes}")
         if config.energy == "heat" and model.nu != model.ny + 1:
             raise ValueError(f"energy 'heat' needs inputs [supply temperature, one flow per zone]: nu = "
                              f"{model.nu}, ny = {model.ny}")
-        self.iterations, self.step, self.horizon = int(iterations), float(step), config.horizon
+        self.iterations, self.step, self.warm_step = int(iterations), float(step), float(warm_step)
+        self.horizon = config.horizon
+        self.cold_passes = int(cold_passes)
+        """Calls of the law for a request without a previous answer: the first from the policy's trajectory, each
+        further one from the last call's answer (the service does this, ``cold_start_passes`` in the metadata)."""
         self.ny, self.energy = model.ny, config.energy
         self.margin = config.comfort_margin
         self.input_products = bool(model.input_products)
@@ -124,6 +140,8 @@ class TrajectoryRefinement(nn.Module):
         self.register_buffer("map_features", (maps["features"] * norm).float())
         # d (output term) / d phi = 2 w_y / N * violation @ T
         self.register_buffer("map_output_gradient", (2.0 * output_weight / n * maps["features"] * norm).float())
+        self.output_scale = output_weight / n
+        """The output term's weight per squared violation, 1 / K^2 (``output_weight`` over the horizon)."""
         with torch.no_grad():
             self.register_buffer("output_map", (model.output_matrix() * model.y_scale[:, None]).float())
             self.register_buffer("output_bias", (model.output_map.bias * model.y_scale + model.y_mean).float())
@@ -164,16 +182,51 @@ class TrajectoryRefinement(nn.Module):
         effect = flows * rest
         return supply * effect, effect, supply * (rest + ratio * decay)
 
+    def _outputs(self, free: Tensor, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The predicted outputs (B, N ny) at the scaled inputs ``s`` (B, N, nu), with the two derivatives of
+        :meth:`features`."""
+        phi, d_supply, d_flow = self.features(s)
+        return free + phi.flatten(1) @ self.map_features.T, d_supply, d_flow
+
+    def _start_of_steps(self, now: Tensor, y: Tensor) -> Tensor:
+        """The zone temperatures (B, N, ny) at the start of each step: now, then the predictions (B, N ny)."""
+        return torch.cat([now, y[:, :-self.ny]], dim=1).reshape(-1, self.horizon, self.ny)
+
+    def _loss(self, free: Tensor, now: Tensor, lower: Tensor, upper: Tensor, u: Tensor) -> Tensor:
+        """Each sample's loss (B, 1, 1) of the controls ``u`` (B, N, nu), inside the input bounds: the
+        refinement's loss, :func:`training.losses.dpc_loss` less its input-bound term."""
+        y, _, _ = self._outputs(free, (u - self.u_mean) / self.u_scale)
+        violation = y - torch.minimum(torch.maximum(y, lower), upper)
+        total = self.output_scale * (violation * violation).sum(1)
+        change = u[:, 1:] - u[:, :-1]
+        total = total + 0.5 * (change * change * self.rate_scale).sum((1, 2))
+        if self.energy == "heat":
+            lift = torch.relu(u[..., :1] - self._start_of_steps(now, y))
+            total = total + self.energy_scale * (u[..., 1:] * lift).sum((1, 2))
+        else:
+            above = u - self.input_min
+            total = total + 0.5 * (above * above * self.energy_scale).sum((1, 2))
+        return total[:, None, None]
+
     def forward(self, state: Tensor, output_lower: Tensor, output_upper: Tensor, input_lower: Tensor,
-                input_upper: Tensor, disturbance_forecast: Tensor, controls: Tensor) -> Tensor:
+                input_upper: Tensor, disturbance_forecast: Tensor, controls: Tensor,
+                start: Tensor | None = None) -> Tensor:
         if self.iterations == 0:
             return controls
-        n, ny = self.horizon, self.ny
+        n = self.horizon
         # the outputs with every feature at phi_off (the free response), as (B, N ny)
         free = state @ self.map_state.T + disturbance_forecast.flatten(1) @ self.map_disturbance.T + self.map_base
         now = state @ self.output_map.T + self.output_bias
         margin = torch.clamp(torch.clamp(output_upper - output_lower, min=0.0) / 3.0, max=self.margin)
         lower, upper = (output_lower + margin).flatten(1), (output_upper - margin).flatten(1)
+        first_step = torch.full_like(controls[:, :1, :1], self.step)  # (B, 1, 1)
+        if start is not None:  # the start if it is complete and its loss no higher than the policy's trajectory's
+            given = torch.isnan(start).float().sum((1, 2), keepdim=True) == 0.0
+            candidate = torch.minimum(torch.maximum(torch.where(given, start, controls), input_lower), input_upper)
+            warm = given & (self._loss(free, now, lower, upper, candidate)
+                            <= self._loss(free, now, lower, upper, controls))
+            controls = torch.where(warm, candidate, controls)
+            first_step = torch.where(warm, torch.full_like(first_step, self.warm_step), first_step)
         span = input_upper - input_lower
         scaled_lower = (input_lower - self.u_mean) / self.u_scale
         scaled_span = span / self.u_scale
@@ -186,8 +239,7 @@ class TrajectoryRefinement(nn.Module):
             sigma = torch.sigmoid(logits)
             moved = sigma * span
             u = input_lower + moved
-            phi, d_supply, d_flow = self.features(scaled_lower + sigma * scaled_span)
-            y = free + phi.flatten(1) @ self.map_features.T  # (B, N ny)
+            y, d_supply, d_flow = self._outputs(free, scaled_lower + sigma * scaled_span)  # (B, N ny)
             violation = y - torch.minimum(torch.maximum(y, lower), upper)  # bands lower <= upper (the service's)
             d_phi = (violation @ self.map_output_gradient).reshape(-1, n, self.nq)
             if self.input_products:
@@ -196,8 +248,7 @@ class TrajectoryRefinement(nn.Module):
                 d_s = d_phi
             grad = d_s / self.u_scale + self.rate_operator @ u * self.rate_scale
             if self.energy == "heat":  # each step's heat priced at the zone temperatures at its start
-                start = torch.cat([now, y[:, :-ny]], dim=1).reshape(-1, n, ny)
-                lift = torch.relu(u[..., :1] - start)
+                lift = torch.relu(u[..., :1] - self._start_of_steps(now, y))
                 d_supply_heat = (u[..., 1:] * torch.sign(lift)).sum(-1, keepdim=True)
                 grad = grad + torch.cat([d_supply_heat, lift], dim=-1) * self.energy_scale
             else:
@@ -205,11 +256,12 @@ class TrajectoryRefinement(nn.Module):
             grad = grad * (moved - moved * sigma)  # d u / d logits = sigma (1 - sigma) span
             first = _BETA1 * first + grad
             second = _BETA2 * second + grad * grad
-            # Adam's bias-corrected step, its size falling linearly to step / iterations: a constant step keeps
-            # bouncing about the optimum, so that float32 rounding moved the answer by 4-12 % of an input's range
-            rate = self.step * (self.iterations - step + 1) / self.iterations
+            # Adam's bias-corrected step, its size falling linearly to first_step / iterations: a constant step
+            # keeps bouncing about the optimum, so that float32 rounding moved the answer by 4-12 % of an input's
+            # range
+            fall = (self.iterations - step + 1) / self.iterations
             first_share, second_share = (1.0 - _BETA1) / (1.0 - _BETA1 ** step), (1.0 - _BETA2) / (1.0 - _BETA2 ** step)
-            logits = logits - (rate * first_share / second_share ** 0.5) * first / (
+            logits = logits - (first_step * (fall * first_share / second_share ** 0.5)) * first / (
                 torch.sqrt(second) + _EPSILON / second_share ** 0.5)
         refined = input_lower + torch.sigmoid(logits) * span
         return torch.minimum(torch.maximum(refined, input_lower), input_upper)
@@ -226,4 +278,11 @@ class RefinedPolicy(nn.Module):
         self.state_size, self.horizon = policy.state_size, policy.horizon
 
     def act(self, inputs: PolicyInputs) -> Tensor:
-        return self.refinement(*inputs.as_tuple(), self.policy.act(inputs))
+        """The answer to a request without a previous answer: ``cold_passes`` calls of the refinement, each
+        from the last one's answer."""
+        tensors = inputs.as_tuple()
+        proposal = self.policy.act(inputs)
+        controls = self.refinement(*tensors, proposal)
+        for _ in range(self.refinement.cold_passes - 1):
+            controls = self.refinement(*tensors, proposal, controls)
+        return controls

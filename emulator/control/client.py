@@ -4,7 +4,8 @@
 and refuses a plant whose zones, inputs or measured disturbances do not match it. ``step(obs) -> u_traj`` (N, nu)
 then builds the request (the last P measured outputs, the last P applied inputs and the last P measured
 disturbances, the comfort bounds and the measured-disturbance forecast of the next N steps, disturbances in the
-model's order, the actuator limits as input bounds), POSTs it with a timeout and a bounded retry within one time
+model's order, the actuator limits as input bounds, and the service's answer to the previous step as it came, if
+that step had one), POSTs it with a timeout and a bounded retry within one time
 budget per step, and returns the controls unchanged: a plain caller of the service, with no control logic of its
 own (the law, its state estimate included, is the served one). When the service cannot answer in time,
 answers an error or controls outside the limits it was sent, or answers with its own safe fallback, that step is
@@ -97,6 +98,8 @@ class ControlClient:
         self.answered_by: collections.Counter[str] = collections.Counter()
         """Answered steps per model ("name version sha256[:12]"): more than one key means the model was reloaded
         during the run."""
+        self.previous_controls: list[list[float]] | None = None
+        """The service's answer to the last step, as answered (N x nu); None after a step it did not answer."""
 
     @classmethod
     def connect(
@@ -142,7 +145,7 @@ class ControlClient:
         as past inputs and of ``obs.disturbance_history`` as past disturbances (fewer rows at the start of a run:
         the oldest repeated), the comfort band for the steps t+1..t+N that the policy's predictions are judged at,
         the disturbance forecast for the steps t..t+N-1 that the inputs act over, the actuator limits as input
-        bounds."""
+        bounds, and :attr:`previous_controls`."""
         n, p = self.info.horizon, self.info.past_window
         if len(obs.lower) < n or len(obs.forecast) < n:
             raise ValueError(f"the observation needs {n} rows of bounds and forecast, got {len(obs.lower)} "
@@ -161,11 +164,12 @@ class ControlClient:
             input_lower=self._input_lower,
             input_upper=self._input_upper,
             disturbance_forecast=np.asarray(obs.forecast[:n], float)[:, self._columns].tolist(),
+            previous_controls=self.previous_controls,
             request_id=f"k{obs.k}-{uuid.uuid4().hex[:8]}",
         )
 
-    def _post(self, body: bytes) -> tuple[np.ndarray | None, str]:
-        """POST with bounded retry within :attr:`step_budget_s`; returns (controls or None, reason of failure).
+    def _post(self, body: bytes) -> tuple[ControlResponse | None, str]:
+        """POST with bounded retry within :attr:`step_budget_s`; returns (the answer or None, reason of failure).
 
         Each attempt gets ``timeout_s`` or what is left of the budget; the answer is read as a stream and dropped
         once the budget is spent, so a server that trickles its answer cannot hold the step (httpx's read timeout
@@ -211,7 +215,7 @@ class ControlClient:
                 return None, "outside_bounds"
             self.service_clipped += answer.clipped
             self.answered_by[f"{answer.model.name} {answer.model.version} {answer.model.sha256[:12]}"] += 1
-            return controls, ""
+            return answer, ""
         return None, reason
 
     def _attempt(self, body: bytes, *, timeout_s: float, deadline: float) -> tuple[int, bytes]:
@@ -230,10 +234,12 @@ class ControlClient:
         """The control trajectory u_traj (N, nu) as the service answered it, or (1, nu) from the fallback; row 0
         applies now."""
         body = self.request(obs).model_dump_json(exclude_none=True).encode()
-        controls, reason = self._post(body)
-        if controls is not None:
+        answer, reason = self._post(body)
+        if answer is not None:
             self.last_fallback = False
-            return controls
+            self.previous_controls = answer.controls
+            return np.asarray(answer.controls, dtype=float)
+        self.previous_controls = None
         if not self.last_fallback:
             self.fallback.reset()  # a fresh PI start rather than an integrator that was not in the loop
         self.last_fallback = True

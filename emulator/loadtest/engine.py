@@ -3,9 +3,10 @@
 Every virtual building has its own plant (:class:`~emulator.plant.simulator.Building`, seeded sensor noise), its own
 comfort schedule (the occupancy profiles of :mod:`emulator.loop.comfort` shifted by a seeded number of hours) and its
 own rule-based fallback. All of them run in one asyncio loop and share one ``httpx.AsyncClient`` (one connection
-pool). Per step a building builds its request exactly as the closed-loop client does (``ControlClient.request``),
-POSTs it (``/v1/control``, or queued into ``/v1/control/batch`` calls with ``batch=True``), checks the answer
-(shape, finite, every entry inside the requested input bounds), applies row 0 and advances its plant. An error,
+pool). Per step a building builds its request exactly as the closed-loop client does (``ControlClient.request``,
+with its own last answer), POSTs it (``/v1/control``, or queued into ``/v1/control/batch`` calls with
+``batch=True``), checks the answer (shape, finite, every entry inside the requested input bounds), applies row 0
+and advances its plant. An error,
 a timeout or the service's own fallback makes that step run on the building's rule-based controller; it is
 counted.
 
@@ -201,6 +202,9 @@ class VirtualBuilding:
         emulator.loop.harness), is added at the first observation, which knows the disturbances."""
         self.steps = 0
         self.last_fallback = False
+        self.previous_controls: list[list[float]] | None = None
+        """The service's last answer to this building (N x nu), sent back with its next request; None after a step
+        the service did not answer, as the closed-loop client does."""
         self.input_violations = 0
         self._y_true = np.empty((capacity, nz))
         self._lower = np.empty((capacity, nz))
@@ -528,6 +532,7 @@ async def _building_loop(vb: VirtualBuilding, fleet: Fleet, sender: _Sender, *, 
         obs = vb.observation(fleet.disturbances, template.info.horizon)
         request = template.request(obs)
         request.request_id = f"b{vb.index}-k{vb.steps}"
+        request.previous_controls = vb.previous_controls
         body = request.model_dump_json(exclude_none=True).encode()
         started = time.perf_counter()
         answer = await sender.send(body)
@@ -547,6 +552,7 @@ async def _building_loop(vb: VirtualBuilding, fleet: Fleet, sender: _Sender, *, 
             tally.outside += bad > 0
             tally.outside_entries += bad
         use_service = answer.controls is not None
+        vb.previous_controls = answer.controls.tolist() if use_service else None
         if use_service:
             u_cmd = answer.controls[0]
         else:
