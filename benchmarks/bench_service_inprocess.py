@@ -133,7 +133,7 @@ def time_call(fn: Callable[[], object], repeats: int) -> list[float]:
 def exported_policy(path: Path, dims: dict[str, int], hidden: tuple[int, ...], seed: int) -> Any:
     """The served law of an untrained ``NeuralSSM`` (default ``SysidConfig`` but the window P) and a ``DPCPolicy``
     with random weights, exported to ``path`` by ``training.export``; returns it as the torch module
-    (``training.export.ServedLaw``) that takes the contract's eight tensors positionally (imports torch and
+    (``training.export.ServedLaw``) that takes the contract's nine tensors positionally (imports torch and
     training)."""
     import torch
 
@@ -168,7 +168,7 @@ def torch_twin(policy: OnnxPolicy, hidden: tuple[int, ...], seed: int) -> Any:
     """The ``mlp`` policy in torch eager, same weights (imports torch)."""
     import torch
 
-    n_features = sum(t * d for t, d in policy.shapes.values())
+    n_features = sum(t * d for name, (t, d) in policy.shapes.items() if name != "previous_controls")  # as the graph
     layers = mlp_parameters(n_features, hidden, policy.horizon * policy.nu, seed=seed)
     modules: list[torch.nn.Module] = []
     for k, (weight, bias) in enumerate(layers):

@@ -281,8 +281,13 @@ class OnnxPolicy:
             expected = ("a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value)
                         else "a finite number")
             raise InvalidInput(f"{row_prefix(int(row))}{_START}[{t}][{j}]: expected {expected}, got {value}")
-        # the previous answer advanced one step: its row k + 1 is this call's row k, its last row held
-        feed[_START] = np.concatenate([start[:, 1:], start[:, -1:]], axis=1)
+        # the previous answer advanced one step: its row k + 1 is this call's row k, its last row held; a NaN
+        # anywhere in a request's (a binary tensor's, or the default) makes all of it none, the dropped row's too
+        advanced = np.concatenate([start[:, 1:], start[:, -1:]], axis=1)
+        none = np.isnan(start).any(axis=(1, 2))
+        if none.any():
+            advanced[none] = np.nan
+        feed[_START] = advanced
         if not self._all_finite(feed):
             for field in _CHECK_ORDER:  # a default taken from another input blames that input
                 finite = np.isfinite(feed[field])
@@ -340,7 +345,7 @@ class OnnxPolicy:
         raw = self._run(feed)
         if self.cold_start_passes == 1:
             return raw
-        cold = np.flatnonzero(np.isnan(np.add.reduce(feed[_START].reshape(len(raw), -1), axis=1)))
+        cold = np.flatnonzero(np.isnan(feed[_START]).any(axis=(1, 2)))
         if len(cold) == 0:
             return raw
         rows = {name: feed[name][cold] for name in INPUT_TENSORS}

@@ -267,6 +267,32 @@ def test_errors_are_counted_by_type_and_fall_back(served: tuple[object, ControlC
     assert result.outside_bounds == 0
 
 
+def test_each_building_sends_back_its_own_last_answer(served: tuple[object, ControlClient]) -> None:
+    """As the closed-loop client: a building's first request has no previous answer, each later one the answer
+    to that building's request before, as it came; after a failed step none."""
+    _, template = served
+    fleet = fleet_of(template, 3)
+    answered: dict[int, list] = {}
+    sent: dict[int, list] = {}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        body = orjson.loads(request.content)
+        building = _building_of(request)
+        sent.setdefault(building, []).append(body.get("previous_controls"))
+        if building == 2 and len(sent[2]) == 2:
+            answered.setdefault(building, []).append(None)
+            return httpx.Response(503, json={"detail": "no model is loaded"})
+        controls = np.asarray(body["input_lower"]) + 0.001 * building + 1e-4 * len(sent[building])
+        answered.setdefault(building, []).append(controls.tolist())
+        return _answer(body, controls)
+
+    run_mocked(fleet, LoadConfig(duration_s=30.0, max_requests=18, as_fast_as_possible=True), handler)
+    for building, previous in sent.items():
+        assert len(previous) >= 3
+        assert previous == [None, *answered[building][:-1]]  # None after the failed step too
+    assert sent[2][2] is None
+
+
 def test_calls_in_flight_are_capped_in_the_client(served: tuple[object, ControlClient]) -> None:
     _, template = served
     fleet = fleet_of(template, 8)

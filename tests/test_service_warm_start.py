@@ -12,7 +12,7 @@ import pytest
 from service.main import create_app
 from service.settings import Settings
 from tests.fixtures.in_process import serve_in_process
-from tests.fixtures.onnx_models import random_request, write_policy_onnx
+from tests.fixtures.onnx_models import binary_infer_body, random_request, write_policy_onnx
 
 NY, NU, ND, P, N = 2, 3, 1, 4, 6
 NUDGE = np.float32(0.01)
@@ -93,3 +93,32 @@ def test_the_v2_metadata_lists_the_previous_answer_as_optional(tmp_path: Path) -
         inputs = {t["name"]: t for t in client.get("/v2/models/policy").json()["inputs"]}
     assert inputs["previous_controls"]["shape"] == [-1, N, NU]
     assert inputs["previous_controls"]["optional"] is True
+
+
+def test_v2_binary_tensors_carry_none_as_nan_and_refuse_inf(tmp_path: Path) -> None:
+    """A binary ``previous_controls`` may mark a row without a start by NaN, anywhere in it (the row dropped by
+    the advance too); such rows get the cold passes, the others the advanced start; inf is refused."""
+    previous = np.full((N, NU), 0.5)
+    partial = previous.copy()
+    partial[0, 0] = np.nan  # the row the advance drops: still none
+    bodies = [_body(seed=5, previous_controls=np.full((N, NU), np.nan).tolist()),
+              _body(seed=6, previous_controls=previous.tolist()),
+              _body(seed=7, previous_controls=partial.tolist())]
+    with _serve(tmp_path) as client:
+        content, headers = binary_infer_body(bodies, binary_output=False)
+        response = client.post("/v2/models/policy/infer", content=content, headers=headers)
+        bad = [dict(b) for b in bodies]
+        bad[1]["previous_controls"] = np.where(np.arange(NU) == 1, np.inf, previous).tolist()
+        content, headers = binary_infer_body(bad, binary_output=False)
+        refused = client.post("/v2/models/policy/infer", content=content, headers=headers)
+    assert response.status_code == 200, response.text
+    (output,) = response.json()["outputs"]
+    answers = np.asarray(output["data"], dtype=np.float32).reshape(3, N, NU)
+    for row in (0, 2):  # no start: three runs, input_lower, then two nudges
+        np.testing.assert_allclose(answers[row], np.asarray(bodies[row]["input_lower"], np.float32) + 2 * NUDGE,
+                                   atol=1e-6)
+    warm = np.clip(np.float32(0.5) + NUDGE, np.asarray(bodies[1]["input_lower"], np.float32),
+                   np.asarray(bodies[1]["input_upper"], np.float32))
+    np.testing.assert_allclose(answers[1], warm, atol=1e-6)
+    assert refused.status_code == 422
+    assert refused.json()["error"] == "batch row 1: previous_controls[0][1]: expected a finite number, got inf"

@@ -308,15 +308,53 @@ def test_a_cold_request_is_refined_pass_after_pass(model):
     config = dataclasses.replace(PolicyConfig(), horizon=HORIZON, comfort_margin=0.3)
     observer, policy = _law(ssm, dataset)
     inputs = situations(ssm, dataset, 16, seed=7)
-    answers = {}
-    for passes in (1, 3):
-        refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min,
-                                          input_max=dataset.input_max, iterations=5, step=0.25, warm_step=0.05,
-                                          cold_passes=passes)
-        with torch.no_grad():
-            answers[passes] = RefinedPolicy(policy, refinement).act(inputs)
-            if passes == 1:
-                assert torch.equal(answers[1], refinement(*inputs.as_tuple(), policy.act(inputs)))
+    refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min, input_max=dataset.input_max,
+                                      iterations=5, step=0.25, warm_step=0.05, cold_passes=3)
     with torch.no_grad():
-        one, three = (loss_of(ssm, dataset, inputs, answers[p], config).total for p in (1, 3))
-    assert float(three) < float(one)
+        answer = RefinedPolicy(policy, refinement).act(inputs)
+        proposal = policy.act(inputs)
+        chain = refinement(*inputs.as_tuple(), proposal)  # the first pass: no start
+        for _ in range(2):  # then each from the last answer, against the policy's trajectory
+            chain = refinement(*inputs.as_tuple(), proposal, chain)
+        one = refinement(*inputs.as_tuple(), proposal)
+    torch.testing.assert_close(answer, chain, rtol=0, atol=0)
+    losses = [float(loss_of(ssm, dataset, inputs, c, config).total) for c in (proposal, one, answer)]
+    assert losses[2] < losses[1] < losses[0]
+
+
+def test_the_served_graph_answers_as_the_refined_law(model, tmp_path):
+    """Through the service's own processing (OnnxPolicy): a request without a previous answer gets the cold
+    passes of RefinedPolicy, one with it the refinement from it advanced one step."""
+    from service.policy import OnnxPolicy
+
+    ssm, dataset = model
+    config = dataclasses.replace(PolicyConfig(), horizon=HORIZON, comfort_margin=0.3)
+    observer, policy = _law(ssm, dataset)
+    refinement = TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min, input_max=dataset.input_max,
+                                      iterations=6, step=0.25, warm_step=0.05, cold_passes=3)
+    metadata = policy_metadata(policy, observer=observer, dataset=dataset, ssm_sha256="0" * 64,
+                               training_settings=config.to_dict(), refinement=refinement)
+    path = tmp_path / "policy.onnx"
+    export_checked(policy, path, observer=observer, metadata=metadata, samples=100, refinement=refinement)
+    served = OnnxPolicy.load(path)
+    assert served.cold_start_passes == 3
+    tensors = dict(zip(INPUT_TENSORS, random_contract_inputs(policy, observer, 8, rng=np.random.default_rng(9)),
+                       strict=True))
+    tensors["input_lower"] = torch.maximum(tensors["input_lower"], torch.as_tensor(served.input_min))
+    tensors["input_upper"] = torch.minimum(tensors["input_upper"], torch.as_tensor(served.input_max))
+    request = {name: t.numpy() for name, t in tensors.items() if name != "previous_controls"}
+    with torch.no_grad():
+        state = observer(tensors["past_outputs"], tensors["past_inputs"], tensors["past_disturbances"])
+        inputs = PolicyInputs(state, *(tensors[name] for name in INPUT_TENSORS[3:-1]))
+        cold = RefinedPolicy(policy, refinement).act(inputs)
+        previous = cold.clone()
+        advanced = torch.cat([previous[:, 1:], previous[:, -1:]], dim=1)
+        warm = refinement(*inputs.as_tuple(), policy.act(inputs), advanced)
+    span = dataset.input_max - dataset.input_min
+    answer = served.predict({**request, "previous_controls": None}).controls
+    assert np.max(np.abs(answer - cold.numpy()) / span) < 1e-4
+    answer = served.predict({**request, "previous_controls": previous.numpy()}).controls
+    assert np.max(np.abs(answer - warm.numpy()) / span) < 1e-4
+    with torch.no_grad():  # not advanced, the start would be another one
+        unshifted = refinement(*inputs.as_tuple(), policy.act(inputs), previous)
+    assert np.max(np.abs(answer - unshifted.numpy()) / span) > 1e-3

@@ -254,7 +254,8 @@ class PolicyConfig:
     """Constraint back-off, K: training and the refinement penalise leaving [lower + margin, upper - margin]
     (capped at a third of the band), so that plant-model mismatch does not take the real building out of [lower,
     upper]. Chosen on the validation fortnight as the smallest margin whose discomfort stays within half the
-    0.5 K h per zone target (docs/experiments.md)."""
+    0.5 K h per zone target (docs/experiments.md, "The warm start": the refinement's margin on one trained policy;
+    the law trained and served at 0.15 K gave 741.5 kWh / 0.193 K h per zone there)."""
     past_noise: float = 0.1
     """Standard deviation of the white noise added to the past outputs of the sampled windows, K (it reaches the
     state through the observer)."""

@@ -251,8 +251,11 @@ def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Modu
 
 
 def _refinement_in(refinement: TrajectoryRefinement | None, precision: str) -> nn.Module | None:
-    """The refinement computing in ``precision`` (float32 inputs and output either way), or None."""
-    if refinement is None or precision == "float32":
+    """The refinement computing in ``precision`` (float32 inputs and output either way), or None (also for one of
+    0 iterations, which changes nothing)."""
+    if refinement is None or refinement.iterations == 0:
+        return None
+    if precision == "float32":
         return refinement
     return _Float64Stage(refinement)
 
@@ -310,7 +313,7 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserv
         "input_min": [float(v) for v in dataset.input_min],
         "input_max": [float(v) for v in dataset.input_max],
         "past_input_default": [float(v) for v in dataset.u[slice(*dataset.split["train"])].mean(axis=0)],
-        "cold_start_passes": 1 if refinement is None else refinement.cold_passes,
+        "cold_start_passes": 1 if refinement is None or refinement.iterations == 0 else refinement.cold_passes,
         "disturbance_names": list(dataset.disturbance_names),
         "disturbance_units": list(dataset.disturbance_units),
         "training_settings": dict(training_settings),

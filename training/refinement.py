@@ -103,8 +103,9 @@ class TrajectoryRefinement(nn.Module):
 
     The loss is :func:`training.losses.dpc_loss` without its input-bound term (the sigmoid keeps every input
     between its bounds), the heat of each step priced at the zone temperatures predicted for its start, as in
-    training. The gradient is exact for input bounds inside the actuator limits (the service clips a request's
-    bounds to them before the graph); below an actuator's lower limit it treats the radiator law as continued.
+    training. The gradient is exact for input bounds inside the actuator limits; for bounds beyond them (the graph
+    gets a request's bounds as sent, and the service clips its answer into the limits after it) it treats the
+    radiator law as continued below an actuator's lower limit.
     With 0 iterations ``forward`` returns ``controls`` as given.
     """
 
