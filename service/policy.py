@@ -273,21 +273,7 @@ class OnnxPolicy:
                 with np.errstate(over="ignore"):  # numbers too big for float32 become inf, refused below
                     value = value.astype(np.float32)
             feed[field] = np.ascontiguousarray(value)
-        start = feed[_START]
-        if np.isinf(start).any():
-            row, t, j = np.argwhere(np.isinf(start))[0]
-            given = inputs.get(_START)
-            value = start[row, t, j] if given is None else given[row, t, j]
-            expected = ("a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value)
-                        else "a finite number")
-            raise InvalidInput(f"{row_prefix(int(row))}{_START}[{t}][{j}]: expected {expected}, got {value}")
-        # the previous answer advanced one step: its row k + 1 is this call's row k, its last row held; a NaN
-        # anywhere in a request's (a binary tensor's, or the default) makes all of it none, the dropped row's too
-        advanced = np.concatenate([start[:, 1:], start[:, -1:]], axis=1)
-        none = np.isnan(start).any(axis=(1, 2))
-        if none.any():
-            advanced[none] = np.nan
-        feed[_START] = advanced
+        feed[_START] = self._advanced_start(feed[_START], inputs.get(_START), row_prefix=row_prefix)
         if not self._all_finite(feed):
             for field in _CHECK_ORDER:  # a default taken from another input blames that input
                 finite = np.isfinite(feed[field])
@@ -312,6 +298,25 @@ class OnnxPolicy:
             if given is not None and given.dtype is not _FLOAT32:
                 feed[f"_{field}_as_given"] = given
         return feed
+
+    @staticmethod
+    def _advanced_start(start: np.ndarray, given: np.ndarray | None, *,
+                        row_prefix: Callable[[int], str]) -> np.ndarray:
+        """The graph's ``previous_controls`` (B, N, nu) float32 from the request's ``start`` (the same, float32,
+        NaN where a request has none; ``given`` as sent): advanced one step, its row k + 1 this call's row k and its
+        last row held. A NaN anywhere in a request's (a binary tensor's) makes all of it none, the row the advance
+        drops too. Raises :class:`InvalidInput` for an infinite entry."""
+        if np.isinf(start).any():
+            row, t, j = np.argwhere(np.isinf(start))[0]
+            value = start[row, t, j] if given is None else given[row, t, j]
+            expected = ("a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value)
+                        else "a finite number")
+            raise InvalidInput(f"{row_prefix(int(row))}{_START}[{t}][{j}]: expected {expected}, got {value}")
+        advanced = np.concatenate([start[:, 1:], start[:, -1:]], axis=1)
+        none = np.isnan(start).any(axis=(1, 2))
+        if none.any():
+            advanced[none] = np.nan
+        return advanced
 
     @staticmethod
     def _all_finite(feed: Mapping[str, np.ndarray]) -> bool:
