@@ -16,7 +16,7 @@ import hashlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import onnxruntime as ort
@@ -84,6 +84,16 @@ def float32_inside(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np
     if crossed.any():
         lo, hi = np.where(crossed, nearest_lower, lo), np.where(crossed, nearest_lower, hi)
     return lo, hi
+
+
+def _refuse_entry(field: str, bad: np.ndarray, fed: np.ndarray, given: np.ndarray | None, *,
+                  row_prefix: Callable[[int], str]) -> NoReturn:
+    """Raise :class:`InvalidInput` for the first True of ``bad`` (B, time, dim) in ``field``: the value as ``given``
+    (or as ``fed``, float32, where the field was filled in), a number beyond float32's range or not finite."""
+    row, t, j = np.argwhere(bad)[0]
+    value = fed[row, t, j] if given is None else given[row, t, j]
+    expected = "a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value) else "a finite number"
+    raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected {expected}, got {value}")
 
 
 def _inside_as_given(controls: np.ndarray, feed: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -278,12 +288,7 @@ class OnnxPolicy:
             for field in _CHECK_ORDER:  # a default taken from another input blames that input
                 finite = np.isfinite(feed[field])
                 if not finite.all():
-                    row, t, j = np.argwhere(~finite)[0]
-                    given = inputs.get(field)
-                    value = feed[field][row, t, j] if given is None else given[row, t, j]
-                    expected = ("a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value)
-                                else "a finite number")
-                    raise InvalidInput(f"{row_prefix(int(row))}{field}[{t}][{j}]: expected {expected}, got {value}")
+                    _refuse_entry(field, ~finite, feed[field], inputs.get(field), row_prefix=row_prefix)
         lower = np.maximum(feed["input_lower"], self.input_min)
         upper = np.minimum(feed["input_upper"], self.input_max)
         as_sent = {name: feed[name] if inputs.get(name) is None else inputs[name] for name in _BOUND_NAMES}
@@ -306,12 +311,9 @@ class OnnxPolicy:
         NaN where a request has none; ``given`` as sent): advanced one step, its row k + 1 this call's row k and its
         last row held. A NaN anywhere in a request's (a binary tensor's) makes all of it none, the row the advance
         drops too. Raises :class:`InvalidInput` for an infinite entry."""
-        if np.isinf(start).any():
-            row, t, j = np.argwhere(np.isinf(start))[0]
-            value = start[row, t, j] if given is None else given[row, t, j]
-            expected = ("a number within float32's range (|x| <= 3.4e38)" if np.isfinite(value)
-                        else "a finite number")
-            raise InvalidInput(f"{row_prefix(int(row))}{_START}[{t}][{j}]: expected {expected}, got {value}")
+        infinite = np.isinf(start)
+        if infinite.any():
+            _refuse_entry(_START, infinite, start, given, row_prefix=row_prefix)
         advanced = np.concatenate([start[:, 1:], start[:, -1:]], axis=1)
         none = np.isnan(start).any(axis=(1, 2))
         if none.any():
