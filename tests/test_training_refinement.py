@@ -274,7 +274,7 @@ def test_the_refinements_loss_is_the_dpc_loss_inside_the_bounds(model):
         np.testing.assert_allclose(ours.flatten().numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
 
 
-def test_a_start_is_taken_where_it_does_better_with_the_warm_step(model):
+def test_a_start_is_refined_beside_the_policys_trajectory_and_the_better_kept(model):
     ssm, dataset = model
     config = dataclasses.replace(PolicyConfig(), horizon=HORIZON, comfort_margin=0.3)
     made = {step: TrajectoryRefinement(ssm, config=config, input_min=dataset.input_min, input_max=dataset.input_max,
@@ -288,17 +288,18 @@ def test_a_start_is_taken_where_it_does_better_with_the_warm_step(model):
         better = made[0.25](*inputs.as_tuple(), proposal)  # the refined answer: a lower loss than the proposal's
     start = better.clone()
     start[16:] = lower[16:] + upper[16:] - better[16:] + 0.5 * (upper[16:] - lower[16:])  # mirrored, partly beyond
+    start[16:32] = 0.5 * (start[16:32] + better[16:32])  # half-way back: some of these end better, some worse
     candidate = torch.minimum(torch.maximum(start, lower), upper)
     start[:8] = float("nan")  # no start
     start[8:12, 0, 0] = float("nan")  # an incomplete start is none
     with torch.no_grad():
         answer = made[0.25](*inputs.as_tuple(), proposal, start)
-        cold = made[0.25](*inputs.as_tuple(), proposal)
-        warm = made[0.05](*inputs.as_tuple(), candidate)
-        taken = (loss_of(ssm, dataset, inputs, candidate, config).per_sample
-                 <= loss_of(ssm, dataset, inputs, proposal, config).per_sample)
+        cold = made[0.25](*inputs.as_tuple(), proposal)  # the policy's trajectory refined with its step
+        warm = made[0.05](*inputs.as_tuple(), candidate)  # the start refined with the warm step
+        taken = (loss_of(ssm, dataset, inputs, warm, config).per_sample
+                 <= loss_of(ssm, dataset, inputs, cold, config).per_sample)
     taken[:12] = False
-    assert bool(taken[12:16].all()) and 0 < int(taken[16:].sum()) < 32  # both kinds among the mirrored starts
+    assert bool(taken[12:16].all()) and 0 < int(taken[16:].sum()) < 32  # both kinds among the moved starts
     expected = torch.where(taken[:, None, None], warm, cold)
     np.testing.assert_allclose(((answer - expected) / (upper - lower)).numpy(), 0.0, atol=1e-5)
 

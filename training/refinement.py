@@ -17,10 +17,12 @@ linearly to zero so that the answer settles instead of bouncing about the optimu
 fixed work: no convergence test, no state kept between requests.
 
 The start is the warm start of real-time MPC: the answer to the caller's previous call, advanced one step, when the
-request carries it and its loss is no higher than the policy's trajectory's; small steps (``warm_step``) then
-follow the optimum as it moves from one call to the next. Otherwise the start is the policy's trajectory, with
-larger steps (``step``), and a request without a previous answer is refined ``cold_passes`` times, each time from
-the last answer (:class:`RefinedPolicy`; the service does the same).
+request carries it, refined with small steps (``warm_step``) that follow the optimum as it moves from one call to
+the next. The policy's trajectory is refined beside it, with larger steps (``step``), in the same batch, and the
+answer is whichever of the two ends with the lower loss: a stale or wrong start costs nothing but that second
+refinement, which runs alongside the first at little extra time (the graph's work is mostly its number of nodes).
+Without a start only the policy's trajectory is refined, and a request without a previous answer is refined
+``cold_passes`` times, each time from the last answer (:class:`RefinedPolicy`; the service does the same).
 """
 
 from __future__ import annotations
@@ -99,7 +101,8 @@ class TrajectoryRefinement(nn.Module):
 
     ``controls`` (B, N, nu) is the policy's trajectory, inside the bounds. ``start`` (B, N, nu), when given, is a
     start on the same horizon for each sample (NaN anywhere in a sample's: none): clipped into the input bounds, it
-    replaces the policy's trajectory, with the step ``warm_step``, where its loss is no higher.
+    is refined with the step ``warm_step`` beside the policy's trajectory, and replaces that trajectory's
+    refinement where it ends with a loss no higher.
 
     The loss is :func:`training.losses.dpc_loss` without its input-bound term (the sigmoid keeps every input
     between its bounds), the heat of each step priced at the zone temperatures predicted for its start, as in
@@ -214,20 +217,34 @@ class TrajectoryRefinement(nn.Module):
                 start: Tensor | None = None) -> Tensor:
         if self.iterations == 0:
             return controls
-        n = self.horizon
         # the outputs with every feature at phi_off (the free response), as (B, N ny)
         free = state @ self.map_state.T + disturbance_forecast.flatten(1) @ self.map_disturbance.T + self.map_base
         now = state @ self.output_map.T + self.output_bias
         margin = torch.clamp(torch.clamp(output_upper - output_lower, min=0.0) / 3.0, max=self.margin)
         lower, upper = (output_lower + margin).flatten(1), (output_upper - margin).flatten(1)
         first_step = torch.full_like(controls[:, :1, :1], self.step)  # (B, 1, 1)
-        if start is not None:  # the start if it is complete and its loss no higher than the policy's trajectory's
-            given = torch.isnan(start).float().sum((1, 2), keepdim=True) == 0.0
-            candidate = torch.minimum(torch.maximum(torch.where(given, start, controls), input_lower), input_upper)
-            warm = given & (self._loss(free, now, lower, upper, candidate)
-                            <= self._loss(free, now, lower, upper, controls))
-            controls = torch.where(warm, candidate, controls)
-            first_step = torch.where(warm, torch.full_like(first_step, self.warm_step), first_step)
+        if start is None:
+            return self._descend(free, now, lower, upper, input_lower, input_upper, controls, first_step)
+        # both starts side by side, as one batch of 2B: the policy's trajectory with its step, and the start where
+        # it is complete (else the policy's trajectory again), clipped into the bounds, with the warm step
+        given = torch.isnan(start).float().sum((1, 2), keepdim=True) == 0.0
+        candidate = torch.minimum(torch.maximum(torch.where(given, start, controls), input_lower), input_upper)
+        pair = [torch.cat([t, t]) for t in (free, now, lower, upper, input_lower, input_upper)]
+        refined = self._descend(*pair, torch.cat([controls, candidate]),
+                                torch.cat([first_step, torch.where(given, torch.full_like(first_step, self.warm_step),
+                                                            first_step)]))
+        batch = controls.shape[0]
+        losses = self._loss(*pair[:4], refined)
+        # the refined start where it ends no higher than the refined policy's trajectory
+        warm = given & (losses[batch:] <= losses[:batch])
+        return torch.where(warm, refined[batch:], refined[:batch])
+
+    def _descend(self, free: Tensor, now: Tensor, lower: Tensor, upper: Tensor, input_lower: Tensor,
+                 input_upper: Tensor, controls: Tensor, first_step: Tensor) -> Tensor:
+        """``iterations`` Adam steps from ``controls`` (B, N, nu), inside the input bounds, each sample's first
+        step ``first_step`` (B, 1, 1); the free response, the outputs now and the tightened band (B, N ny) as
+        :meth:`forward` makes them. Returns the refined controls (B, N, nu)."""
+        n = self.horizon
         span = input_upper - input_lower
         scaled_lower = (input_lower - self.u_mean) / self.u_scale
         scaled_span = span / self.u_scale
