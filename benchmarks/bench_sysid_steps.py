@@ -5,11 +5,12 @@
 For every window of the artifact's dataset's ``--split`` (or ``--data``'s, a dataset of the same building), the
 model's 1-step prediction of each zone (observed from the window's past, as ``python -m training sysid`` scores it)
 is binned by how much that zone's own flow changes at the step, as a share of its actuator range: ``u_t - u_{t-1}``
-of the zone's flow input. Per bin: the number of (window, zone) pairs, the signed and absolute 1-step error, the
-zone's measured change ``y_{t+1} - y_t`` and the model's ``y_hat_{t+1} - y_hat_t`` (from its own nowcast), and the
-signed error after 2 and 4 steps. A model that follows the plant's first response to a valve has its change close
-to the measured one in every bin. Also printed: per split, the share of (step, zone) pairs whose flow changes by
-more than a fifth of its range, and the share with the flow open (what each split shows the model of the radiators).
+of the zone's flow input, by its size (below 0.02, to 0.2, to 0.5, from 0.5) and sign. Per bin: the number of
+(window, zone) pairs, the signed and absolute 1-step error, the zone's measured change ``y_{t+1} - y_t`` and the
+model's ``y_hat_{t+1} - y_hat_t`` (from its own nowcast), and the signed error after 2 and 4 steps. A model that
+follows the plant's first response to a valve has its change close to the measured one in every bin. Also printed:
+per split, the share of (step, zone) pairs whose flow changes by at least a fifth of its range, and the share with
+the flow above its lower limit (what each split shows the model of the radiators), over the rows outside gaps.
 
 Needs the hydronic inputs of docs/contracts.md (supply temperature, then one mass flow per zone).
 """
@@ -26,19 +27,29 @@ import torch
 from training.artifact import load_ssm
 from training.data import Dataset, hydronic_layout_problem, load_dataset, make_windows
 
-BINS: tuple[float, ...] = (-1.0, -0.5, -0.2, -0.02, 0.02, 0.2, 0.5, 1.0)
-"""Edges of the flow-change bins, share of the flow's range (the last bin includes 1)."""
+SIZES: tuple[float, ...] = (0.02, 0.2, 0.5)
+"""Edges of the flow-change sizes, share of the flow's range: below 0.02 (no change), to 0.2, to 0.5, from 0.5."""
+_SAME = ("output_names", "input_names", "disturbance_names", "sampling_time_s")
+"""Dataset attributes that must match the artifact's for its model to read ``--data``."""
+
+
+def flow_span(dataset: Dataset) -> np.ndarray:
+    """(ny,) each flow input's actuator range (1 where it has none)."""
+    span = dataset.input_max[1:] - dataset.input_min[1:]
+    return np.where(span > 0, span, 1.0)
 
 
 def split_activity(dataset: Dataset) -> dict[str, tuple[float, float]]:
-    """Per split: (share of (step, zone) pairs whose flow changes by more than 0.2 of its range, share with the
-    flow above 0)."""
-    span = np.where(dataset.input_max[1:] > dataset.input_min[1:], dataset.input_max[1:] - dataset.input_min[1:], 1.0)
+    """Per split: (share of (step, zone) pairs whose flow changes by at least 0.2 of its range, share with the flow
+    above its lower limit), over the rows outside gaps (a change only between two such rows)."""
     out = {}
     for split, (start, stop) in dataset.split.items():
-        flows = dataset.u[start:stop, 1:]
-        change = np.abs(np.diff(flows, axis=0)) / span
-        out[split] = (float(np.nanmean(change > 0.2)), float(np.nanmean(flows > dataset.input_min[1:] + 1e-9)))
+        flows, valid = dataset.u[start:stop, 1:], dataset.valid[start:stop]
+        both = valid[1:] & valid[:-1]
+        change = np.abs(np.diff(flows, axis=0))[both] / flow_span(dataset)
+        open_ = flows[valid] > dataset.input_min[1:] + 1e-9
+        out[split] = (float((change >= SIZES[1]).mean()) if len(change) else float("nan"),
+                      float(open_.mean()) if len(open_) else float("nan"))
     return out
 
 
@@ -51,6 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     artifact = load_ssm(args.ssm)
     model = artifact.model
     dataset = artifact.dataset if args.data is None else load_dataset(args.data)
+    for name in _SAME:
+        ours, theirs = getattr(artifact.dataset, name), getattr(dataset, name)
+        if ours != theirs:
+            sys.stderr.write(f"error: --data {args.data}: {name} is {theirs!r}, the artifact's is {ours!r}\n")
+            return 2
     problem = hydronic_layout_problem(dataset)
     if problem is not None:
         sys.stderr.write(f"error: the flow bins need the hydronic inputs of docs/contracts.md: {problem}\n")
@@ -62,23 +78,26 @@ def main(argv: list[str] | None = None) -> int:
         now = model.output(state).numpy()
         predicted = model.simulate(state, *tensors[3:]).y.numpy()
     error = predicted - windows.y_next  # (B, 4, ny)
-    span = np.where(dataset.input_max[1:] > dataset.input_min[1:], dataset.input_max[1:] - dataset.input_min[1:], 1.0)
-    change = (windows.u[:, 0, 1:] - windows.u_past[:, -1, 1:]) / span  # (B, ny) own flow's change at the step
+    change = (windows.u[:, 0, 1:] - windows.u_past[:, -1, 1:]) / flow_span(dataset)  # (B, ny) own flow's, at the step
     measured = windows.y_next[:, 0] - windows.y_past[:, -1]
     modelled = predicted[:, 0] - now
     print(f"{args.ssm}, {args.split} split: {len(windows.starts)} windows x {dataset.ny} zones; 1-step MAE "
           f"{np.abs(error[:, 0]).mean():.3f} K")
     print(f"{'own flow change':>18} {'pairs':>6} {'error':>7} {'|error|':>7} {'plant dy':>8} {'model dy':>8} "
           f"{'err 2':>6} {'err 4':>6}   (K; change as a share of the flow's range)")
-    for i, (low, high) in enumerate(zip(BINS[:-1], BINS[1:], strict=True)):
-        inside = (change >= low) & ((change < high) if i < len(BINS) - 2 else (change <= high))
+    size = np.digitize(np.abs(change), SIZES)  # 0: below 0.02, ... 3: from 0.5
+    edges = (0.0, *SIZES, np.inf)
+    bins = [(-1, k) for k in (3, 2, 1)] + [(0, 0)] + [(1, k) for k in (1, 2, 3)]
+    for sign, k in bins:
+        inside = (size == k) & ((np.sign(change) == sign) if k else True)
         if not inside.any():
             continue
-        print(f"{f'[{low:+.2f}, {high:+.2f}' + (')' if i < len(BINS) - 2 else ']'):>18} {int(inside.sum()):>6} "
+        label = f"|dm| < {SIZES[0]:g}" if not k else (f"{'+' if sign > 0 else '-'}[{edges[k]:g}, {edges[k + 1]:g})")
+        print(f"{label:>18} {int(inside.sum()):>6} "
               f"{error[:, 0][inside].mean():>+7.3f} {np.abs(error[:, 0][inside]).mean():>7.3f} "
               f"{measured[inside].mean():>+8.3f} {modelled[inside].mean():>+8.3f} "
               f"{error[:, 1][inside].mean():>+6.3f} {error[:, 3][inside].mean():>+6.3f}")
-    print("flow activity per split (share of step-zone pairs): changing by > 0.2 of the range / open")
+    print("flow activity per split (share of step-zone pairs): changing by >= 0.2 of the range / open")
     for split, (changing, open_) in split_activity(dataset).items():
         print(f"  {split:<5} {changing:.3f} / {open_:.2f}")
     return 0

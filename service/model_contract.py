@@ -26,10 +26,11 @@ over them. A request may leave both out: the service then fills ``past_inputs`` 
 ``past_input_default`` on every row and ``past_disturbances`` with row 0 of ``disturbance_forecast`` on every row.
 
 ``previous_controls`` is a second start of the graph's refinement beside the policy's trajectory; the graph answers
-the refinement from it where that ends with a loss no higher (a sample with a NaN anywhere in it has none). The service feeds it the request's ``previous_controls``
-(the answer to the caller's previous call) advanced one step: row k is the answer's row k + 1, the last row
-repeated. A request without one is answered by ``cold_start_passes`` runs of the graph: the first without a start,
-each further one started from the last run's ``controls``. A graph without a refinement does not use the input.
+the refinement from it where that ends with a loss no higher (a sample with a NaN anywhere in it has none). The
+service feeds it the request's ``previous_controls`` (the answer to the caller's previous call) advanced one step:
+row k is the answer's row k + 1, the last row repeated. A request without one is answered by
+``cold_start_passes`` runs of the graph: the first without a start, each further one started from the last run's
+``controls``. A graph without a refinement does not use the input.
 
 ``metadata_props`` (all required): ``dpc_schema_version`` (:data:`SCHEMA_VERSION`; a model of another version is
 refused), ``model_version``, ``ssm_sha256``, the dimensions ``past_window`` (P), ``horizon`` (N), ``ny``, ``nu``,

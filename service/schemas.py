@@ -108,9 +108,9 @@ class ControlRequest(BaseModel):
     previous_controls: Matrix | None = Field(
         default=None,
         description="The controls this model answered to your previous call, one sampling step ago, as answered, "
-        "shape (N, nu). Optional: the network's refinement then starts from that answer advanced one step (where "
-        "it does better than the policy's own trajectory) and needs fewer steps; without it the service runs the "
-        "network cold_start_passes times instead, which takes that many times as long.",
+        "shape (N, nu). Optional: the network's refinement then also starts from that answer advanced one step, "
+        "beside the policy's own trajectory, and answers whichever ends with the lower loss; without it the "
+        "service runs the network cold_start_passes times instead, which takes that many times as long.",
     )
     request_id: str | None = Field(
         default=None,

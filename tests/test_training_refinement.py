@@ -298,8 +298,11 @@ def test_a_start_is_refined_beside_the_policys_trajectory_and_the_better_kept(mo
         warm = made[0.05](*inputs.as_tuple(), candidate)  # the start refined with the warm step
         taken = (loss_of(ssm, dataset, inputs, warm, config).per_sample
                  <= loss_of(ssm, dataset, inputs, cold, config).per_sample)
+        before = (loss_of(ssm, dataset, inputs, candidate, config).per_sample
+                  <= loss_of(ssm, dataset, inputs, proposal, config).per_sample)
     taken[:12] = False
     assert bool(taken[12:16].all()) and 0 < int(taken[16:].sum()) < 32  # both kinds among the moved starts
+    assert bool((taken[12:] != before[12:]).any())  # a choice before refining would answer otherwise
     expected = torch.where(taken[:, None, None], warm, cold)
     np.testing.assert_allclose(((answer - expected) / (upper - lower)).numpy(), 0.0, atol=1e-5)
 

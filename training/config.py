@@ -94,9 +94,10 @@ class SysidConfig:
     temperature and flow. Needs the hydronic inputs (supply temperature first, then one flow per zone,
     docs/contracts.md); False: f_u sees s itself, for other actuators (say heaters in W)."""
     lambda_min: float = 0.0
-    """Lower end of the eigenvalue band of A (per step, 0 <= lambda_min < lambda_max). 0 admits every stable real
-    mode, down to those that settle within a step: a zone's air warms within minutes of its radiator's flow
-    opening, which a band from 0.5 (time constants >= 1.4 steps) could not follow (docs/experiments.md)."""
+    """Lower end of the eigenvalue band of A (per step, 0 <= lambda_min < lambda_max). 0 admits every non-negative
+    (non-oscillating) mode, down to those that settle within a step, as a zone's air does after its radiator's
+    valve moves; against a band from 0.5 (time constants >= 1.4 steps) it gave lower errors at every horizon on
+    every seed and the foreign building (docs/benchmarks.md, "System identification")."""
     lambda_max: float = 0.9995
     """Upper end of the eigenvalue band of A (per step, < 1: strictly stable, dissipative envelope)."""
     contribution_bound: float = 0.2

@@ -218,9 +218,10 @@ class _StackedEnsemble(nn.Module):
 
 class ServedLaw(nn.Module):
     """The whole served law: ``policy(observer(past window), bounds, forecast)``, then the ``refinement`` of that
-    trajectory from the same state (:class:`training.refinement.TrajectoryRefinement`), started from
-    ``previous_controls`` where it is given and does better (NaN: none); without a refinement ``previous_controls``
-    is not used. Arguments in the order of ``service.model_contract.INPUT_TENSORS``, controls (B, N, nu)."""
+    trajectory from the same state (:class:`training.refinement.TrajectoryRefinement`), and beside it the
+    refinement of ``previous_controls`` where that is given (NaN: none), kept where it ends no worse; without a
+    refinement ``previous_controls`` is not used. Arguments in the order of
+    ``service.model_contract.INPUT_TENSORS``, controls (B, N, nu)."""
 
     def __init__(self, observer: StateObserver, policy: nn.Module, refinement: TrajectoryRefinement | None = None
                  ) -> None:
