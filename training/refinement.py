@@ -21,8 +21,7 @@ request carries it, refined with small steps (``warm_step``) that follow the opt
 the next. The policy's trajectory is refined beside it, with larger steps (``step``), in the same batch, and the
 answer is whichever of the two ends with the lower loss: a stale or wrong start costs nothing but that second
 refinement, which runs alongside the first for about 12 % more time (the graph's time is mostly its number of
-nodes).
-Without a start only the policy's trajectory is refined, and a request without a previous answer is refined
+nodes). Without a start only the policy's trajectory is refined, and a request without a previous answer is refined
 ``cold_passes`` times, each time from the last answer (:class:`RefinedPolicy`; the service does the same).
 """
 
@@ -234,11 +233,10 @@ class TrajectoryRefinement(nn.Module):
         refined = self._descend(*pair, torch.cat([controls, candidate]),
                                 torch.cat([first_step, torch.where(given, torch.full_like(first_step, self.warm_step),
                                                             first_step)]))
-        batch = controls.shape[0]
-        losses = self._loss(*pair[:4], refined)
+        from_policy, from_start = refined.chunk(2)
+        loss_policy, loss_start = self._loss(*pair[:4], refined).chunk(2)
         # the refined start where it ends no higher than the refined policy's trajectory
-        warm = given & (losses[batch:] <= losses[:batch])
-        return torch.where(warm, refined[batch:], refined[:batch])
+        return torch.where(given & (loss_start <= loss_policy), from_start, from_policy)
 
     def _descend(self, free: Tensor, now: Tensor, lower: Tensor, upper: Tensor, input_lower: Tensor,
                  input_upper: Tensor, controls: Tensor, first_step: Tensor) -> Tensor:
