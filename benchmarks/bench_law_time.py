@@ -5,7 +5,8 @@
 Each model answers the same plausible request (``service.policy.probe_inputs``: what ``GET /v1/models/{name}/example``
 shows) through ``OnnxPolicy.predict``, the service's own processing around the graph, one onnxruntime thread as the
 service runs it: warm (with ``previous_controls``, the model's own answer to the request) and cold (without, so
-``cold_start_passes`` runs of the graph). The models take turns round by round, so a busy machine slows them alike.
+``cold_start_passes`` runs of the graph); ``--batch B`` sends B copies of it in one call (the batch route's work).
+The models take turns round by round, so a busy machine slows them alike.
 Prints each model's median over the rounds of the per-round median, ms, and every model's ratio to the first.
 """
 
@@ -24,12 +25,13 @@ KINDS = ("warm", "cold")
 """A request with the previous answer, and one without."""
 
 
-def time_rounds(policies: list[OnnxPolicy], *, rounds: int, repeats: int) -> np.ndarray:
-    """(models, kinds, rounds) per-round median time of ``predict``, s; the models take turns each round."""
+def time_rounds(policies: list[OnnxPolicy], *, rounds: int, repeats: int, batch: int = 1) -> np.ndarray:
+    """(models, kinds, rounds) per-round median time of ``predict`` on ``batch`` copies of the request, s; the
+    models take turns each round."""
     times = np.zeros((len(policies), len(KINDS), rounds))
     for r in range(rounds):
         for i, policy in enumerate(policies):
-            request = probe_inputs(policy)
+            request = {name: np.repeat(value, batch, axis=0) for name, value in probe_inputs(policy).items()}
             previous = policy.predict(request).controls
             for k, kind in enumerate(KINDS):
                 feed = {**request, "previous_controls": previous if kind == "warm" else None}
@@ -47,13 +49,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models", type=Path, nargs="+", required=True, help="exported policies (.onnx), 1 or more")
     parser.add_argument("--rounds", type=int, default=5, help="rounds, the models taking turns (default 5)")
     parser.add_argument("--repeats", type=int, default=30, help="calls per model, kind and round (default 30)")
+    parser.add_argument("--batch", type=int, default=1, help="copies of the request per call (default 1)")
     args = parser.parse_args(argv)
-    if args.rounds < 1 or args.repeats < 1:
-        parser.error(f"--rounds and --repeats must be >= 1, got {args.rounds} and {args.repeats}")
+    if args.rounds < 1 or args.repeats < 1 or args.batch < 1:
+        parser.error(f"--rounds, --repeats and --batch must be >= 1, got {args.rounds}, {args.repeats} and "
+                     f"{args.batch}")
     policies = [OnnxPolicy.load(path) for path in args.models]
-    times = time_rounds(policies, rounds=args.rounds, repeats=args.repeats) * 1e3
+    times = time_rounds(policies, rounds=args.rounds, repeats=args.repeats, batch=args.batch) * 1e3
     medians = np.median(times, axis=2)
-    print(f"OnnxPolicy.predict, ms (median of {args.rounds} rounds of {args.repeats} calls); load average "
+    print(f"OnnxPolicy.predict, batch {args.batch}, ms per call (median of {args.rounds} rounds of {args.repeats} "
+          f"calls); load average "
           f"{os.getloadavg()[0]:.2f}")
     print(f"{'model':<50} {'warm':>8} {'cold':>8} {'warm / first':>13} {'cold / first':>13}")
     for path, row in zip(args.models, medians, strict=True):

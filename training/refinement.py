@@ -20,9 +20,10 @@ The start is the warm start of real-time MPC: the answer to the caller's previou
 request carries it, refined with small steps (``warm_step``) that follow the optimum as it moves from one call to
 the next. The policy's trajectory is refined beside it, with larger steps (``step``), in the same batch, and the
 answer is whichever of the two ends with the lower loss: a stale or wrong start costs nothing but that second
-refinement, which runs alongside the first for about 12 % more time (the graph's time is mostly its number of
-nodes). Without a start only the policy's trajectory is refined, and a request without a previous answer is refined
-``cold_passes`` times, each time from the last answer (:class:`RefinedPolicy`; the service does the same).
+refinement, which runs alongside the first for up to about 12 % more time on one request (the graph's time is
+then mostly its number of nodes), 1.8 x on 64 at once. Without a start only the policy's trajectory is refined,
+and a request without a previous answer is refined ``cold_passes`` times, each time from the last answer
+(:class:`RefinedPolicy`; the service does the same).
 """
 
 from __future__ import annotations
