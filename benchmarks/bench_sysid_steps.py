@@ -24,13 +24,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.artifact import load_ssm
-from training.data import Dataset, hydronic_layout_problem, load_dataset, make_windows
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_sysid_transfer import other_building_problem  # noqa: E402
+
+from training.artifact import load_ssm  # noqa: E402
+from training.data import Dataset, hydronic_layout_problem, load_dataset, make_windows  # noqa: E402
 
 SIZES: tuple[float, ...] = (0.02, 0.2, 0.5)
 """Edges of the flow-change sizes, share of the flow's range: below 0.02 (no change), to 0.2, to 0.5, from 0.5."""
-_SAME = ("output_names", "input_names", "disturbance_names", "sampling_time_s")
-"""Dataset attributes that must match the artifact's for its model to read ``--data``."""
 
 
 def flow_span(dataset: Dataset) -> np.ndarray:
@@ -62,11 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     artifact = load_ssm(args.ssm)
     model = artifact.model
     dataset = artifact.dataset if args.data is None else load_dataset(args.data)
-    for name in _SAME:
-        ours, theirs = getattr(artifact.dataset, name), getattr(dataset, name)
-        if ours != theirs:
-            sys.stderr.write(f"error: --data {args.data}: {name} is {theirs!r}, the artifact's is {ours!r}\n")
-            return 2
+    problem = None if args.data is None else other_building_problem(artifact.dataset, dataset)
+    if problem is not None:
+        sys.stderr.write(f"error: --data {args.data}: {problem}\n")
+        return 2
     problem = hydronic_layout_problem(dataset)
     if problem is not None:
         sys.stderr.write(f"error: the flow bins need the hydronic inputs of docs/contracts.md: {problem}\n")

@@ -22,11 +22,19 @@ from pathlib import Path
 from training.artifact import load_ssm
 from training.baselines import fit_arx
 from training.config import SysidConfig
-from training.data import load_dataset
+from training.data import Dataset, load_dataset
 from training.evaluation import evaluate, format_report
 
-_SAME = ("output_names", "input_names", "disturbance_names", "sampling_time_s")
+SAME_BUILDING = ("output_names", "input_names", "disturbance_names", "sampling_time_s")
 """Dataset attributes that must match the artifact's for its model to read the other dataset."""
+
+
+def other_building_problem(ours: Dataset, theirs: Dataset) -> str | None:
+    """What in ``theirs`` differs from the artifact's dataset ``ours`` (:data:`SAME_BUILDING`), or None."""
+    for name in SAME_BUILDING:
+        if getattr(ours, name) != getattr(theirs, name):
+            return f"{name} is {getattr(theirs, name)!r}, the artifact's is {getattr(ours, name)!r}"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,11 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     artifact = load_ssm(args.ssm)
     dataset = load_dataset(args.data)
-    for name in _SAME:
-        ours, theirs = getattr(artifact.dataset, name), getattr(dataset, name)
-        if ours != theirs:
-            sys.stderr.write(f"error: --data {args.data}: {name} is {theirs!r}, the artifact's is {ours!r}\n")
-            return 2
+    problem = other_building_problem(artifact.dataset, dataset)
+    if problem is not None:
+        sys.stderr.write(f"error: --data {args.data}: {problem}\n")
+        return 2
     settings = {**SysidConfig().to_dict(), **artifact.config.get("sysid", {})}
     arx = fit_arx(dataset, lags=min(settings["arx_lags"], artifact.model.past_window), ridge=settings["arx_ridge"])
     metrics = evaluate(artifact.model, dataset, arx=arx, split=args.split)

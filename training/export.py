@@ -251,10 +251,16 @@ def _graph_module(policy: DPCPolicy | PolicyEnsemble, precision: str) -> nn.Modu
     return _Mean([_FoldedPolicy(member) for member in members]).eval()
 
 
+def _refining(refinement: TrajectoryRefinement | None) -> TrajectoryRefinement | None:
+    """``refinement``, or None if there is none or it has 0 iterations (which changes nothing)."""
+    return None if refinement is None or refinement.iterations == 0 else refinement
+
+
 def _refinement_in(refinement: TrajectoryRefinement | None, precision: str) -> nn.Module | None:
     """The refinement computing in ``precision`` (float32 inputs and output either way), or None (also for one of
-    0 iterations, which changes nothing)."""
-    if refinement is None or refinement.iterations == 0:
+    0 iterations)."""
+    refinement = _refining(refinement)
+    if refinement is None:
         return None
     if precision == "float32":
         return refinement
@@ -297,6 +303,7 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserv
             digest.update(f"refinement {refinement.iterations} {refinement.step!r} {refinement.warm_step!r} "
                           f"{refinement.cold_passes} {refinement.margin!r}".encode())
         model_version = "dpc-" + digest.hexdigest()[:12]
+    refining = _refining(refinement)
     return {
         "dpc_schema_version": SCHEMA_VERSION,
         "model_version": model_version,
@@ -314,7 +321,7 @@ def policy_metadata(policy: DPCPolicy | PolicyEnsemble, *, observer: StateObserv
         "input_min": [float(v) for v in dataset.input_min],
         "input_max": [float(v) for v in dataset.input_max],
         "past_input_default": [float(v) for v in dataset.u[slice(*dataset.split["train"])].mean(axis=0)],
-        "cold_start_passes": 1 if refinement is None or refinement.iterations == 0 else refinement.cold_passes,
+        "cold_start_passes": 1 if refining is None else refining.cold_passes,
         "disturbance_names": list(dataset.disturbance_names),
         "disturbance_units": list(dataset.disturbance_units),
         "training_settings": dict(training_settings),
